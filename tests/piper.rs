@@ -1,5 +1,7 @@
 //! The driver against the emulator running as its own process, over the cross-process virtual
-//! bus: start-up, streaming, watchdog quick stop, limit refusals, e-stop, bus-off recovery.
+//! bus: start-up, streaming, watchdog quick stop, limit refusals, e-stop, bus-off recovery; and
+//! the `bas piper` commands (status, enable, disable, home, run with recording and calibration
+//! through a real `bas serve`, inject).
 
 use bas_piper::bus::{CanBus, VirtualBus};
 use bas_piper::codec::{Codec, Message, StopAction};
@@ -108,9 +110,9 @@ fn start_up_streaming_watchdog_and_refusals() {
 fn bus_off_is_recovered() {
     let name = bus_name("busoff");
     let _emu = Emulator::start(&name, &[]);
-    let injector = VirtualBus::open(&name).unwrap();
     let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default()).expect("start-up");
-    injector.inject_bus_off().unwrap();
+    let out = bas(&["piper", "inject", "--bus", &format!("virtual:{name}"), "bus-off"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     std::thread::sleep(Duration::from_millis(300));
     let s = driver.state();
     assert!(s.health.bus_off_recoveries >= 1, "{:?}", s.health);
@@ -160,4 +162,106 @@ fn chunk_executor_plays_chunks_and_counts_underruns() {
     assert_eq!((r.chunks, r.underruns), (3, 2));
     assert!(r.chunk_wait_us.iter().all(|&w| w > 50_000.0), "{:?}", r.chunk_wait_us);
     assert_eq!(driver.state().health.watchdog_trips, 0, "holding the last target keeps the watchdog quiet");
+}
+
+fn bas(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_bas")).args(args).output().unwrap()
+}
+
+fn json_of(out: &std::process::Output) -> serde_json::Value {
+    assert!(out.status.success(), "bas failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+fn enabled(v: &serde_json::Value) -> Vec<bool> {
+    v["enabled"].as_array().unwrap().iter().map(|b| b.as_bool().unwrap()).collect()
+}
+
+#[test]
+fn cli_status_enable_disable_home() {
+    let name = bus_name("cli");
+    let bus = format!("virtual:{name}");
+    let _emu = Emulator::start(&name, &[]);
+    let s = json_of(&bas(&["piper", "status", "--bus", &bus]));
+    assert_eq!(s["state"]["firmware"], "S-V1.8-2");
+    let lim: Vec<f64> = s["arm_limits"][0].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!((lim[0] + 2.618).abs() < 2e-3 && (lim[1] - 2.618).abs() < 2e-3, "the arm's own 0x473 reply, in 0.1 degree steps: {lim:?}");
+    assert!(s["state"]["joints_age_s"].as_f64().unwrap() < 0.1, "{s}");
+    assert_eq!(enabled(&s["state"]), [false; 6], "status does not enable");
+
+    let e = json_of(&bas(&["piper", "enable", "--bus", &bus]));
+    assert_eq!(enabled(&e), [true; 6]);
+    let refused = bas(&["piper", "disable", "--bus", &bus]);
+    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("--arm-is-supported"));
+    assert_eq!(enabled(&json_of(&bas(&["piper", "status", "--bus", &bus]))["state"]), [true; 6], "a refused disable sends nothing");
+    let d = json_of(&bas(&["piper", "disable", "--bus", &bus, "--arm-is-supported"]));
+    assert_eq!(enabled(&d), [false; 6]);
+
+    let h = json_of(&bas(&["piper", "home", "--bus", &bus, "--pose", "0.2,0.5,-0.4,0,0.1,0", "--tolerance", "0.005"]));
+    let j: Vec<f64> = h["joints_rad"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    for (a, b) in j.iter().zip([0.2, 0.5, -0.4, 0.0, 0.1, 0.0]) {
+        assert!((a - b).abs() <= 0.006, "{j:?}");
+    }
+    let bad = bas(&["piper", "home", "--bus", &bus, "--pose", "0,9,0,0,0,0"]);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("joint 2 target 9"), "{}", String::from_utf8_lossy(&bad.stderr));
+}
+
+fn write_chunks(dir: &std::path::Path, chunks: &[Vec<[f64; 7]>]) -> std::path::PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let p = dir.join("chunks.json");
+    std::fs::write(&p, serde_json::to_string(chunks).unwrap()).unwrap();
+    p
+}
+
+#[test]
+fn cli_run_records_mcap_and_calibrates_through_the_service() {
+    let name = bus_name("run");
+    let bus = format!("virtual:{name}");
+    let dir = std::env::temp_dir().join(format!("bas-piper-run-{}", std::process::id()));
+    let _emu = Emulator::start(&name, &[]);
+    // 4 chunks of 10 rows, a slow sweep of joint 1 from a mid-range pose.
+    let chunks: Vec<Vec<[f64; 7]>> = (0..4).map(|k| (0..10).map(|t| [0.005 * (k * 10 + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.035]).collect()).collect();
+    let file = write_chunks(&dir, &chunks);
+    let mcap = dir.join("run.mcap");
+    let r = json_of(&bas(&["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap(), "--control-hz", "50", "--execute-rows", "5", "--record", mcap.to_str().unwrap()]));
+    assert_eq!((r["chunks"].as_u64(), r["commands"].as_u64(), r["underruns"].as_u64()), (Some(4), Some(20), Some(0)), "{r}");
+    assert_eq!(r["watchdog_trips"], 0);
+    let msgs = bas_record::read_json(&mcap).unwrap();
+    let topic = |t: &str| msgs.iter().filter(|m| m.0 == t).collect::<Vec<_>>();
+    let (cmds, states, timing) = (topic("/piper/command"), topic("/piper/joint_states"), topic("/piper/timing"));
+    assert_eq!((cmds.len(), states.len(), timing.len()), (20, 20, 20));
+    assert_eq!(states[0].1, "foxglove.JointStates");
+    // Command 7 is chunk 1's row 2 (5 rows executed per chunk), exactly as in the file.
+    assert_eq!(cmds[7].3["chunk"], 1);
+    assert_eq!(cmds[7].3["joints_rad"][0].as_f64().unwrap(), chunks[1][2][0]);
+    assert!(states.windows(2).all(|w| w[0].2 <= w[1].2), "log times ascend");
+    // The emulated arm follows: the last measured joint 1 is near the last command.
+    let last = states.last().unwrap().3["joints"][0]["position"].as_f64().unwrap();
+    assert!((last - chunks[3][4][0]).abs() < 0.05, "measured {last}");
+
+    // The same chunks, each calibrated through a real `bas serve` (the embedded checkpoint).
+    let service = format!("bastest/{}/piper", std::process::id());
+    let mut serve = Command::new(env!("CARGO_BIN_EXE_bas")).args(["serve", "--service", &service, "--residual-scale", "0.05"]).env("RUST_LOG", "info").stderr(Stdio::piped()).spawn().unwrap();
+    let mut lines = BufReader::new(serve.stderr.take().unwrap()).lines();
+    assert!(lines.any(|l| l.is_ok_and(|l| l.contains("serving"))), "bas serve did not start");
+    std::thread::spawn(move || for _ in lines {});
+    let mcap2 = dir.join("calibrated.mcap");
+    let out = bas(&["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap(), "--control-hz", "50", "--execute-rows", "5", "--record", mcap2.to_str().unwrap(), "--service", &service, "--instruction", "pick up the milk and place it in the basket"]);
+    let _ = serve.kill();
+    let _ = serve.wait();
+    let r = json_of(&out);
+    assert_eq!(r["commands"], 20);
+    assert!(r["calibrate_p50_us"].as_f64().unwrap() > 0.0, "{r}");
+    let cal = bas_record::read_json(&mcap2).unwrap();
+    let cal_cmds: Vec<_> = cal.iter().filter(|m| m.0 == "/piper/command").collect();
+    let moved = cal_cmds.iter().zip(&cmds).filter(|(a, b)| a.3["joints_rad"] != b.3["joints_rad"]).count();
+    assert!(moved > 0, "calibration changed the commands");
+    let max_change = cal_cmds.iter().zip(&cmds).flat_map(|(a, b)| (0..6).map(move |j| (a.3["joints_rad"][j].as_f64().unwrap() - b.3["joints_rad"][j].as_f64().unwrap()).abs())).fold(0.0, f64::max);
+    assert!(max_change <= 0.35 * 0.05 + 1e-6, "bounded by delta_scale x residual_scale: {max_change}");
+
+    // Bad files are refused before the arm moves, naming what is wrong.
+    std::fs::write(dir.join("bad.json"), "[[[0,0,0,0,0,0]]]").unwrap();
+    let bad = bas(&["piper", "run", "--bus", &bus, "--chunks", dir.join("bad.json").to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("chunk 0 row 0 has 6 values, expected 7"), "{}", String::from_utf8_lossy(&bad.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
 }

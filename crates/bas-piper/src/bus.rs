@@ -1,8 +1,8 @@
 //! Transports behind one trait. `VirtualBus` is a CAN bus in shared memory (iceoryx2
 //! publish/subscribe): every endpoint with the same name, in this process or another, sees every
 //! frame the others send, with a receive timestamp; faults (error frames, bus-off) can be
-//! injected and are surfaced as errors until `restart`. The SocketCAN transport for a real
-//! `can0` comes next (see the README).
+//! injected and are surfaced as errors until `restart`. `SocketCanBus` is a raw SocketCAN socket
+//! on a real interface (can0), with kernel receive timestamps, error frames and bus-off restart.
 
 use crate::frame::CanFrame;
 use iceoryx2::port::publisher::Publisher;
@@ -149,6 +149,128 @@ impl CanBus for VirtualBus {
     }
 }
 
+/// A real CAN interface through SocketCAN (Linux). Error frames are received (the error filter
+/// accepts all classes); bus-off is reported as `BusError::BusOff` until `restart`, which asks
+/// the kernel to restart the controller (needs CAP_NET_ADMIN, or `restart-ms` set on the
+/// interface: `ip link set can0 type can bitrate 1000000 restart-ms 100`) and reopens the socket.
+#[cfg(target_os = "linux")]
+pub struct SocketCanBus {
+    iface: String,
+    socket: socketcan::CanSocket,
+    bus_off: bool,
+}
+
+#[cfg(target_os = "linux")]
+impl SocketCanBus {
+    pub fn open(iface: &str) -> Result<Self, BusError> {
+        Ok(Self { iface: iface.into(), socket: Self::socket(iface)?, bus_off: false })
+    }
+
+    fn socket(iface: &str) -> Result<socketcan::CanSocket, BusError> {
+        use socketcan::{Socket, SocketOptions};
+        let io = |what: &str, e: std::io::Error| BusError::Io { name: iface.into(), message: format!("{what}: {e} (is the interface up? `ip link set {iface} up type can bitrate 1000000`)") };
+        let s = socketcan::CanSocket::open(iface).map_err(|e| io("opening the SocketCAN interface", e))?;
+        s.set_error_filter_accept_all().map_err(|e| io("error filter", e))?;
+        s.set_recv_timestamp(true).map_err(|e| io("receive timestamps", e))?;
+        s.set_nonblocking(true).map_err(|e| io("non-blocking mode", e))?;
+        Ok(s)
+    }
+
+    fn io(&self, what: &str, e: impl std::fmt::Display) -> BusError {
+        BusError::Io { name: self.iface.clone(), message: format!("{what}: {e}") }
+    }
+
+    fn convert(&mut self, f: socketcan::CanFrame, at: Instant) -> Result<Option<Received>, BusError> {
+        use socketcan::{EmbeddedFrame, Frame};
+        match f {
+            socketcan::CanFrame::Data(d) => {
+                if d.is_extended() {
+                    return Ok(None); // the PiPER speaks 11-bit ids only
+                }
+                let mut data = [0u8; 8];
+                data[..d.data().len()].copy_from_slice(d.data());
+                Ok(Some(Received { frame: CanFrame { id: d.raw_id() as u16, len: d.dlc() as u8, data }, at }))
+            }
+            socketcan::CanFrame::Remote(_) => Ok(None),
+            socketcan::CanFrame::Error(e) => {
+                let err = e.into_error();
+                if err.is_bus_off() {
+                    self.bus_off = true;
+                    Err(BusError::BusOff)
+                } else {
+                    Err(BusError::ErrorFrame(err.to_string()))
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_os = "linux")]
+impl CanBus for SocketCanBus {
+    fn send(&mut self, frame: &CanFrame) -> Result<(), BusError> {
+        use socketcan::{EmbeddedFrame, Socket, StandardId};
+        if self.bus_off {
+            return Err(BusError::BusOff);
+        }
+        let id = StandardId::new(frame.id).ok_or_else(|| self.io("send", format!("id {:#x} is not an 11-bit id", frame.id)))?;
+        let f = socketcan::CanFrame::new(id, &frame.data[..usize::from(frame.len.min(8))]).ok_or_else(|| self.io("send", "more than 8 data bytes"))?;
+        // A full transmit queue (ENOBUFS/EAGAIN) is an error for this frame; the next cycle sends anew.
+        self.socket.write_frame(&f).map_err(|e| self.io("send", e))
+    }
+
+    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<Received>, BusError> {
+        use socketcan::Socket;
+        if self.bus_off {
+            return Err(BusError::BusOff);
+        }
+        let deadline = Instant::now() + timeout;
+        loop {
+            // Frames already queued carry the kernel's arrival time.
+            match self.socket.read_frame_with_timestamp() {
+                Ok((f, ts)) => {
+                    let age = std::time::SystemTime::now().duration_since(ts).unwrap_or_default();
+                    let at = Instant::now().checked_sub(age).unwrap_or_else(Instant::now);
+                    match self.convert(f, at)? {
+                        Some(r) => return Ok(Some(r)),
+                        None => continue,
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+                Err(e) => return Err(self.io("receive", e)),
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            // Wait for the next frame; it arrives now, so now is its time.
+            match self.socket.read_frame_timeout(deadline - now) {
+                Ok(f) => match self.convert(f, Instant::now())? {
+                    Some(r) => return Ok(Some(r)),
+                    None => continue,
+                },
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock) => return Ok(None),
+                Err(e) => return Err(self.io("receive", e)),
+            }
+        }
+    }
+
+    fn restart(&mut self) -> Result<(), BusError> {
+        if self.bus_off {
+            match socketcan::CanInterface::open(&self.iface).and_then(|i| i.restart()) {
+                Ok(()) => tracing::info!("{}: controller restarted after bus-off", self.iface),
+                Err(e) => tracing::warn!("{}: cannot restart the controller ({e}); relying on the interface's restart-ms", self.iface),
+            }
+        }
+        self.socket = Self::socket(&self.iface)?;
+        self.bus_off = false;
+        Ok(())
+    }
+
+    fn name(&self) -> &str {
+        &self.iface
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -170,5 +292,14 @@ mod tests {
         assert_eq!(b.recv_timeout(Duration::from_millis(100)).unwrap().unwrap().frame, f);
         a.inject_error_frame().unwrap();
         assert!(matches!(b.recv_timeout(Duration::from_millis(100)), Err(BusError::ErrorFrame(_))));
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn socketcan_names_a_missing_interface() {
+        // No CAN hardware (and no vcan module) here: opening must fail clearly, naming the interface.
+        let e = SocketCanBus::open("bascan9").err().expect("no such interface");
+        let s = e.to_string();
+        assert!(s.contains("bascan9") && s.contains("ip link set"), "{s}");
     }
 }

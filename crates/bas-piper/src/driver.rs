@@ -19,6 +19,8 @@ pub enum DriverError {
     NoFeedback { bus: String, ms: u128 },
     #[error("the arm did not report all six joints enabled within {ms} ms (enabled: {enabled:?})")]
     EnableTimeout { ms: u128, enabled: [bool; 6] },
+    #[error("the arm still reports joints enabled after {ms} ms (enabled: {enabled:?})")]
+    DisableTimeout { ms: u128, enabled: [bool; 6] },
     #[error("refusing to start: nonsense joint limits from the arm: {0}")]
     NonsenseLimits(String),
     #[error("joint {joint} target {value} rad is outside [{min}, {max}]")]
@@ -199,84 +201,11 @@ impl Driver {
     /// Runs the start-up sequence on `bus`, then streams on its own thread.
     pub fn start(bus: Box<dyn CanBus>, cfg: DriverConfig) -> Result<Self, DriverError> {
         let mut link = Link { bus, codec: Codec::default(), allow_flash: cfg.allow_flash_writes };
-        let mut health = Health::default();
-        let mut rx = Received::default();
+        let up = start_up(&mut link, &cfg)?;
         let bus_name = link.bus.name().to_string();
-
-        // 1. Feedback present.
-        let t0 = Instant::now();
-        loop {
-            if t0.elapsed() > cfg.feedback_timeout {
-                return Err(DriverError::NoFeedback { bus: bus_name, ms: cfg.feedback_timeout.as_millis() });
-            }
-            if let Some(r) = link.bus.recv_timeout(Duration::from_millis(10))? {
-                health.frames_rx += 1;
-                if let Ok(m) = link.codec.decode(&r.frame) {
-                    update(&mut rx, &m, r.at);
-                    if matches!(m, Message::Status(_)) {
-                        break;
-                    }
-                }
-            }
-        }
-        // 2. Limits (0x472 -> 0x473) and firmware (0x4AF).
-        for motor in 1..=6u8 {
-            link.send(&Message::Query { motor, kind: 1 }, &mut health)?;
-        }
-        link.send(&Message::FirmwareRequest, &mut health)?;
-        let mut arm_limits: [Option<(f64, f64)>; 6] = [None; 6];
-        let mut fw = FirmwareAssembler::default();
-        let t1 = Instant::now();
-        while t1.elapsed() < Duration::from_millis(300) && (arm_limits.iter().any(Option::is_none) || fw.software_version().is_none()) {
-            if let Some(r) = link.bus.recv_timeout(Duration::from_millis(5))? {
-                health.frames_rx += 1;
-                match link.codec.decode(&r.frame) {
-                    Ok(Message::MotorLimitsReply(l)) if (1..=6).contains(&l.motor) => {
-                        if let (Some(hi), Some(lo)) = (l.max_angle_rad, l.min_angle_rad) {
-                            arm_limits[usize::from(l.motor - 1)] = Some((lo, hi));
-                        }
-                    }
-                    Ok(Message::FirmwareChunk(c)) => fw.push(c),
-                    Ok(m) => update(&mut rx, &m, r.at),
-                    Err(_) => health.bus_errors += 1,
-                }
-            }
-        }
-        let version = fw.software_version();
-        match version.as_deref().and_then(FirmwareProfile::from_version) {
-            Some(p) => link.codec.firmware = p,
-            None => tracing::warn!("no firmware version from the arm; assuming S-V1.8-2 layouts (MIT frames are not sent)"),
-        }
-        let limits = combine_limits(&cfg.joint_limits, &arm_limits)?;
-
-        // 3. Enable loop with verification, 4. gripper, 5. mode.
-        let t2 = Instant::now();
-        let mut last_enable = Instant::now() - Duration::from_secs(1);
-        loop {
-            let all_fresh = rx.enabled_at.iter().all(|t| t.is_some_and(|t| t >= t2));
-            if all_fresh && rx.enabled.iter().all(|&e| e) {
-                break;
-            }
-            if t2.elapsed() > cfg.enable_timeout {
-                return Err(DriverError::EnableTimeout { ms: cfg.enable_timeout.as_millis(), enabled: rx.enabled });
-            }
-            if last_enable.elapsed() >= Duration::from_millis(10) {
-                link.send(&Message::Enable { motor: 7, enable: true }, &mut health)?;
-                last_enable = Instant::now();
-            }
-            if let Some(r) = link.bus.recv_timeout(Duration::from_millis(2))? {
-                health.frames_rx += 1;
-                if let Ok(m) = link.codec.decode(&r.frame) {
-                    update(&mut rx, &m, r.at);
-                }
-            }
-        }
-        link.send(&Message::GripperCtrl(GripperCtrl { stroke_m: 0.0, torque_nm: cfg.gripper_torque_nm, enable: GripperEnable::Enable, set_zero: false }), &mut health)?;
-        link.send(&Message::Mode(ModeCtrl::joint_streaming(cfg.speed_percent)), &mut health)?;
-        tracing::info!(bus = %bus_name, firmware = ?version, "PiPER enabled, streaming at {} Hz", cfg.rate_hz);
-
-        let state = ArmState { firmware: version, limits, health, ..ArmState::default() };
-        let shared = Arc::new(Shared { rx: Mutex::new(rx), lateness_us: Mutex::new(std::collections::VecDeque::with_capacity(LATENESS_KEPT)), target: Mutex::new(None), state: Mutex::new(state), estop: AtomicBool::new(false), stop: AtomicBool::new(false) });
+        tracing::info!(bus = %bus_name, firmware = ?up.firmware, "PiPER enabled, streaming at {} Hz", cfg.rate_hz);
+        let state = ArmState { firmware: up.firmware, limits: up.limits, health: up.health, ..ArmState::default() };
+        let shared = Arc::new(Shared { rx: Mutex::new(up.rx), lateness_us: Mutex::new(std::collections::VecDeque::with_capacity(LATENESS_KEPT)), target: Mutex::new(None), state: Mutex::new(state), estop: AtomicBool::new(false), stop: AtomicBool::new(false) });
         let s2 = shared.clone();
         let gripper_range = cfg.gripper_range;
         let thread = std::thread::Builder::new().name("piper-stream".into()).spawn(move || stream(link, cfg, s2)).map_err(|e| DriverError::Bus(BusError::Io { name: bus_name, message: e.to_string() }))?;
@@ -325,20 +254,17 @@ impl Driver {
     }
 
     pub fn state(&self) -> ArmState {
-        let mut s = self.lock_state().clone();
-        let rx = self.shared.rx.lock().unwrap_or_else(|e| e.into_inner());
-        let age = |t: Option<Instant>| t.map(|t| t.elapsed().as_secs_f64());
-        s.joints_rad = rx.joints;
-        s.joints_age_s = rx.joints_at.iter().map(|t| age(*t)).try_fold(0.0f64, |a, b| b.map(|b| a.max(b)));
-        s.gripper_m = rx.gripper;
-        s.gripper_age_s = age(rx.gripper_at);
-        s.status = rx.status;
-        s.status_age_s = age(rx.status_at);
-        s.enabled = rx.enabled;
-        s.enabled_age_s = rx.enabled_at.iter().map(|t| age(*t)).try_fold(0.0f64, |a, b| b.map(|b| a.max(b)));
+        let base = self.lock_state().clone();
+        let mut s = snapshot(&self.shared.rx.lock().unwrap_or_else(|e| e.into_inner()), base);
         s.estop = self.shared.estop.load(Ordering::Relaxed);
         s.lateness_us = self.shared.lateness_us.lock().unwrap_or_else(|e| e.into_inner()).iter().copied().collect();
         s
+    }
+
+    /// The last joint (rad) and gripper (m) feedback, without copying the whole state.
+    pub fn joints(&self) -> ([f64; 6], f64) {
+        let rx = self.shared.rx.lock().unwrap_or_else(|e| e.into_inner());
+        (rx.joints, rx.gripper)
     }
 
     fn lock_state(&self) -> std::sync::MutexGuard<'_, ArmState> {
@@ -359,6 +285,163 @@ impl Drop for Driver {
             let _ = t.join();
         }
     }
+}
+
+/// What the start-up sequence learnt.
+struct StartUp {
+    rx: Received,
+    health: Health,
+    limits: [(f64, f64); 6],
+    firmware: Option<String>,
+}
+
+/// Start-up: 1. feedback present, 2. limits and firmware, 3. enable loop with verification,
+/// 4. gripper enable, 5. joint-streaming mode. The arm then holds where it is.
+fn start_up(link: &mut Link, cfg: &DriverConfig) -> Result<StartUp, DriverError> {
+    let mut health = Health::default();
+    let mut rx = Received::default();
+    wait_for_feedback(link, cfg.feedback_timeout, &mut rx, &mut health)?;
+    let (arm_limits, firmware) = query_limits_and_firmware(link, &mut rx, &mut health)?;
+    let limits = combine_limits(&cfg.joint_limits, &arm_limits)?;
+    set_enabled(link, true, cfg.enable_timeout, &mut rx, &mut health)?;
+    link.send(&Message::GripperCtrl(GripperCtrl { stroke_m: 0.0, torque_nm: cfg.gripper_torque_nm, enable: GripperEnable::Enable, set_zero: false }), &mut health)?;
+    link.send(&Message::Mode(ModeCtrl::joint_streaming(cfg.speed_percent)), &mut health)?;
+    Ok(StartUp { rx, health, limits, firmware })
+}
+
+fn recv_into(link: &mut Link, wait: Duration, rx: &mut Received, health: &mut Health) -> Result<Option<Message>, DriverError> {
+    let Some(r) = link.bus.recv_timeout(wait)? else { return Ok(None) };
+    health.frames_rx += 1;
+    match link.codec.decode(&r.frame) {
+        Ok(m) => {
+            update(rx, &m, r.at);
+            Ok(Some(m))
+        }
+        Err(_) => {
+            health.bus_errors += 1;
+            Ok(None)
+        }
+    }
+}
+
+fn wait_for_feedback(link: &mut Link, timeout: Duration, rx: &mut Received, health: &mut Health) -> Result<(), DriverError> {
+    let t0 = Instant::now();
+    while t0.elapsed() <= timeout {
+        if let Some(Message::Status(_)) = recv_into(link, Duration::from_millis(10), rx, health)? {
+            return Ok(());
+        }
+    }
+    Err(DriverError::NoFeedback { bus: link.bus.name().to_string(), ms: timeout.as_millis() })
+}
+
+/// 0x472 limit queries (-> 0x473) and the firmware request (-> 0x4AF); both only read. The codec
+/// switches to the layouts of the firmware the arm reports.
+fn query_limits_and_firmware(link: &mut Link, rx: &mut Received, health: &mut Health) -> Result<([Option<(f64, f64)>; 6], Option<String>), DriverError> {
+    for motor in 1..=6u8 {
+        link.send(&Message::Query { motor, kind: 1 }, health)?;
+    }
+    link.send(&Message::FirmwareRequest, health)?;
+    let mut arm_limits: [Option<(f64, f64)>; 6] = [None; 6];
+    let mut fw = FirmwareAssembler::default();
+    let t1 = Instant::now();
+    while t1.elapsed() < Duration::from_millis(300) && (arm_limits.iter().any(Option::is_none) || fw.software_version().is_none()) {
+        match recv_into(link, Duration::from_millis(5), rx, health)? {
+            Some(Message::MotorLimitsReply(l)) if (1..=6).contains(&l.motor) => {
+                if let (Some(hi), Some(lo)) = (l.max_angle_rad, l.min_angle_rad) {
+                    arm_limits[usize::from(l.motor - 1)] = Some((lo, hi));
+                }
+            }
+            Some(Message::FirmwareChunk(c)) => fw.push(c),
+            _ => {}
+        }
+    }
+    let version = fw.software_version();
+    match version.as_deref().and_then(FirmwareProfile::from_version) {
+        Some(p) => link.codec.firmware = p,
+        None => tracing::warn!("no firmware version from the arm; assuming S-V1.8-2 layouts (MIT frames are not sent)"),
+    }
+    Ok((arm_limits, version))
+}
+
+/// Sends enable (or disable) requests every 10 ms until all six joints report it in fresh
+/// driver frames, or `timeout`.
+fn set_enabled(link: &mut Link, enable: bool, timeout: Duration, rx: &mut Received, health: &mut Health) -> Result<(), DriverError> {
+    let t2 = Instant::now();
+    let mut last = t2 - Duration::from_secs(1);
+    loop {
+        let all_fresh = rx.enabled_at.iter().all(|t| t.is_some_and(|t| t >= t2));
+        if all_fresh && rx.enabled.iter().all(|&e| e == enable) {
+            return Ok(());
+        }
+        if t2.elapsed() > timeout {
+            return Err(if enable { DriverError::EnableTimeout { ms: timeout.as_millis(), enabled: rx.enabled } } else { DriverError::DisableTimeout { ms: timeout.as_millis(), enabled: rx.enabled } });
+        }
+        if last.elapsed() >= Duration::from_millis(10) {
+            link.send(&Message::Enable { motor: 7, enable }, health)?;
+            last = Instant::now();
+        }
+        recv_into(link, Duration::from_millis(2), rx, health)?;
+    }
+}
+
+/// What the arm says about itself, read without moving it: feedback for `listen`, its limits
+/// (None where it did not answer) and its firmware. For `bas piper status`.
+#[derive(Clone, Debug, Serialize)]
+pub struct Observation {
+    pub bus: String,
+    pub state: ArmState,
+    pub arm_limits: [Option<(f64, f64)>; 6],
+}
+
+pub fn observe(bus: Box<dyn CanBus>, listen: Duration, feedback_timeout: Duration) -> Result<(Observation, Box<dyn CanBus>), DriverError> {
+    let mut link = Link { bus, codec: Codec::default(), allow_flash: false };
+    let mut rx = Received::default();
+    let mut health = Health::default();
+    wait_for_feedback(&mut link, feedback_timeout, &mut rx, &mut health)?;
+    let (arm_limits, firmware) = query_limits_and_firmware(&mut link, &mut rx, &mut health)?;
+    let t0 = Instant::now();
+    while t0.elapsed() < listen {
+        recv_into(&mut link, Duration::from_millis(5), &mut rx, &mut health)?;
+    }
+    let mut state = snapshot(&rx, ArmState { firmware, limits: PiperModel::piper().joint_limits, health, ..ArmState::default() });
+    if let Ok(l) = combine_limits(&state.limits, &arm_limits) {
+        state.limits = l;
+    }
+    Ok((Observation { bus: link.bus.name().to_string(), state, arm_limits }, link.bus))
+}
+
+/// Enables the arm (the start-up sequence) and leaves it holding in joint mode, for `bas piper enable`.
+pub fn enable(bus: Box<dyn CanBus>, cfg: &DriverConfig) -> Result<(ArmState, Box<dyn CanBus>), DriverError> {
+    let mut link = Link { bus, codec: Codec::default(), allow_flash: cfg.allow_flash_writes };
+    let up = start_up(&mut link, cfg)?;
+    let state = snapshot(&up.rx, ArmState { firmware: up.firmware, limits: up.limits, health: up.health, ..ArmState::default() });
+    Ok((state, link.bus))
+}
+
+/// Takes the torque off all joints (0x471 [07 01]) until every joint reports disabled. The arm
+/// FALLS unless it is supported; callers must make sure it is.
+pub fn disable(bus: Box<dyn CanBus>, timeout: Duration) -> Result<(ArmState, Box<dyn CanBus>), DriverError> {
+    let mut link = Link { bus, codec: Codec::default(), allow_flash: false };
+    let mut rx = Received::default();
+    let mut health = Health::default();
+    wait_for_feedback(&mut link, timeout, &mut rx, &mut health)?;
+    set_enabled(&mut link, false, timeout, &mut rx, &mut health)?;
+    let state = snapshot(&rx, ArmState { health, ..ArmState::default() });
+    Ok((state, link.bus))
+}
+
+/// `base` with the received values and their ages filled in.
+fn snapshot(rx: &Received, mut s: ArmState) -> ArmState {
+    let age = |t: Option<Instant>| t.map(|t| t.elapsed().as_secs_f64());
+    s.joints_rad = rx.joints;
+    s.joints_age_s = rx.joints_at.iter().map(|t| age(*t)).try_fold(0.0f64, |a, b| b.map(|b| a.max(b)));
+    s.gripper_m = rx.gripper;
+    s.gripper_age_s = age(rx.gripper_at);
+    s.status = rx.status;
+    s.status_age_s = age(rx.status_at);
+    s.enabled = rx.enabled;
+    s.enabled_age_s = rx.enabled_at.iter().map(|t| age(*t)).try_fold(0.0f64, |a, b| b.map(|b| a.max(b)));
+    s
 }
 
 /// The tighter of the project's and the arm's limits; nonsense from the arm refuses start-up.

@@ -34,6 +34,16 @@ impl ExecReport {
     }
 }
 
+/// One command as the executor sent it.
+#[derive(Clone, Copy, Debug)]
+pub struct Sent {
+    /// Index of its chunk, from 0.
+    pub chunk: usize,
+    pub row: [f64; 7],
+    pub lateness_us: f64,
+    pub at: std::time::SystemTime,
+}
+
 pub struct ChunkExecutor<'a> {
     pub driver: &'a Driver,
     pub control_hz: f64,
@@ -45,6 +55,11 @@ impl ChunkExecutor<'_> {
     /// Executes chunks from `chunks` until the sender hangs up. While waiting for a late chunk the
     /// last target is held (so the watchdog stays quiet) and the wait is counted as an underrun.
     pub fn run(&self, chunks: &Receiver<JointChunk>) -> Result<ExecReport, DriverError> {
+        self.run_observed(chunks, |_| {})
+    }
+
+    /// `run`, telling `observe` about every command as it is sent (for recording).
+    pub fn run_observed(&self, chunks: &Receiver<JointChunk>, mut observe: impl FnMut(&Sent)) -> Result<ExecReport, DriverError> {
         let period = Duration::from_secs_f64(1.0 / self.control_hz);
         let mut report = ExecReport::default();
         let mut next = Instant::now();
@@ -86,8 +101,10 @@ impl ChunkExecutor<'_> {
                 if next > now {
                     std::thread::sleep(next - now);
                 }
-                report.lateness_us.push(Instant::now().saturating_duration_since(next).as_secs_f64() * 1e6);
+                let lateness_us = Instant::now().saturating_duration_since(next).as_secs_f64() * 1e6;
+                report.lateness_us.push(lateness_us);
                 self.driver.set_target(joints(row), row[6])?;
+                observe(&Sent { chunk: report.chunks - 1, row: *row, lateness_us, at: std::time::SystemTime::now() });
                 report.commands += 1;
                 last = Some(*row);
                 next += period;

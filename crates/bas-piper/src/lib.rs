@@ -9,6 +9,7 @@ pub mod emulator;
 pub mod executor;
 pub mod frame;
 pub mod model;
+pub mod record;
 
 pub use codec::{Codec, CodecError, FirmwareProfile, Message};
 pub use frame::CanFrame;
