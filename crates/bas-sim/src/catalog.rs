@@ -104,6 +104,20 @@ fn bowl(radius: f32, height: f32) -> Vec<Part> {
     p
 }
 
+/// How far an open drawer is pulled out of its cabinet, toward the robot (-x), m.
+pub const DRAWER_TRAVEL: f32 = 0.14;
+
+/// A cabinet 0.20 x 0.18 x 0.10 m: a top slab on two side walls and a back wall, with a cavity
+/// 0.07 m high at the front where a drawer slides.
+fn cabinet() -> Vec<Part> {
+    vec![
+        Part::cuboid([0.10, 0.09, 0.015], [0.0, 0.0, 0.085]),
+        Part::cuboid([0.10, 0.005, 0.035], [0.0, 0.085, 0.035]),
+        Part::cuboid([0.10, 0.005, 0.035], [0.0, -0.085, 0.035]),
+        Part::cuboid([0.005, 0.08, 0.035], [0.095, 0.0, 0.035]),
+    ]
+}
+
 fn cyl(radius: f32, height: f32) -> Vec<Part> {
     vec![Part { shape: Shape::Cylinder { radius, half_height: height / 2.0 }, offset: [0.0, 0.0, height / 2.0], yaw: 0.0 }]
 }
@@ -133,8 +147,9 @@ impl Kind {
             Plate => ("plate", cyl(0.075, 0.010), 0.20, [0.92, 0.92, 0.88], Body::Dynamic),
             Ramekin => ("ramekin", bowl(0.040, 0.035), 0.12, [0.95, 0.95, 0.97], Body::Dynamic),
             CookieBox => ("cookie box", block(0.140, 0.080, 0.040), 0.15, [0.20, 0.35, 0.75], Body::Dynamic),
-            Cabinet => ("wooden cabinet", block(0.200, 0.160, 0.100), 5.0, [0.55, 0.38, 0.22], Body::Fixed),
-            Drawer => ("drawer", open_box([0.070, 0.080, 0.030], false), 0.3, [0.70, 0.55, 0.35], Body::Dynamic),
+            Cabinet => ("wooden cabinet", cabinet(), 5.0, [0.55, 0.38, 0.22], Body::Fixed),
+            // Slides in the cabinet's cavity; open = pulled 0.14 m toward the robot (see `DRAWER_TRAVEL`).
+            Drawer => ("drawer", open_box([0.075, 0.075, 0.030], false), 0.3, [0.70, 0.55, 0.35], Body::Fixed),
             Caddy => ("caddy", open_box([0.060, 0.090, 0.035], true), 0.30, [0.30, 0.55, 0.35], Body::Dynamic),
         };
         ObjectSpec { kind: self, noun, parts, mass_kg, color, body, friction: 0.9 }

@@ -1,0 +1,212 @@
+//! The episode API: `reset(task, condition, seed)` builds the scene and applies the condition;
+//! `step(action)` runs one control step (20 Hz, 12 physics steps) and checks every goal after it.
+//! Same task, condition and seed: the same episode, bit for bit.
+//!
+//! Controllers (7-D actions):
+//! - `EeDelta`, LIBERO-style: [dx, dy, dz, drx, dry, drz] in [-1, 1] scaled by 0.05 m and 0.5 rad
+//!   (robosuite OSC's output range), applied to the measured TCP pose and solved with DLS IK;
+//!   gripper in [-1, 1], -1 open and +1 closed (LIBERO's sign).
+//! - `Joint`, as on the real arm: six joint targets (rad) and the gripper opening (m).
+
+use crate::intervention::{Applied, Condition};
+use crate::kinematics::rotation_error;
+use crate::physics::GRIPPER_MAX;
+use crate::scene::{GoalTracker, Placed, Scene};
+use crate::task::Task;
+use rapier3d::glamx::{DQuat, DVec3};
+use serde::{Deserialize, Serialize};
+
+pub const CONTROL_HZ: f64 = 20.0;
+pub const SUBSTEPS: usize = 12;
+pub const POS_SCALE: f64 = 0.05;
+pub const ROT_SCALE: f64 = 0.5;
+/// IK solutions further than this from the commanded TCP are not executed, m.
+const IK_TOLERANCE_M: f64 = 0.005;
+/// Nor ones that move a joint more than this in one control step, rad.
+const MAX_JOINT_STEP: f64 = 0.35;
+/// Commanded and measured TCP further apart than this: restart from the measured pose.
+const RESYNC_M: f64 = 0.02;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Controller {
+    EeDelta,
+    Joint,
+}
+
+/// Which goals hold after a step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct GoalStatus {
+    /// The clean task's goal.
+    pub clean: bool,
+    /// The changed task's goal (break episodes only).
+    pub changed: Option<bool>,
+    /// Another of the scene's tasks' goals.
+    pub other: bool,
+}
+
+/// How an episode ended. Break episodes are New (the changed goal), Old (the clean goal) or
+/// Other/timeout; the others Success or Other/timeout.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    Success,
+    New,
+    Old,
+    OtherOrTimeout,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Observation {
+    pub step: usize,
+    pub instruction: String,
+    /// LIBERO's 8-D state: TCP position (3), TCP axis-angle (3), finger positions (2).
+    pub state: [f32; 8],
+    pub joints: [f64; 6],
+    pub opening: f64,
+}
+
+pub struct Step {
+    pub observation: Observation,
+    pub done: bool,
+    pub goals: GoalStatus,
+}
+
+pub struct Episode {
+    pub task: Task,
+    pub applied: Applied,
+    pub seed: u64,
+    pub scene: Scene,
+    pub placed: Vec<Placed>,
+    pub steps: usize,
+    /// The TCP pose the EE-delta controller last commanded (deltas accumulate on it, so a held
+    /// zero action does not sag under the servo's steady-state error).
+    ee_target: Option<(DVec3, DQuat)>,
+    clean: GoalTracker,
+    changed: Option<GoalTracker>,
+    others: Vec<GoalTracker>,
+    pub done: bool,
+}
+
+impl Episode {
+    pub fn reset(task: &Task, condition: Condition, seed: u64) -> Result<(Episode, Observation), String> {
+        let applied = Applied::new(task, condition, seed)?;
+        let (mut scene, placed) = Scene::build(task, seed, &applied.scene);
+        // Let contacts settle before the first observation.
+        for _ in 0..SUBSTEPS {
+            scene.physics.step();
+        }
+        let is_break = applied.family.is_some();
+        let changed = is_break.then(|| GoalTracker::new(applied.goal.clone()));
+        let others = task.breaks.iter().filter(|b| !is_break || b.goal != applied.goal).map(|b| GoalTracker::new(b.goal.clone())).collect();
+        let ep = Episode { task: task.clone(), applied, seed, scene, placed, steps: 0, ee_target: None, clean: GoalTracker::new(task.goal.clone()), changed, others, done: false };
+        let obs = ep.observation();
+        Ok((ep, obs))
+    }
+
+    pub fn instruction(&self) -> &str {
+        &self.applied.instruction
+    }
+
+    pub fn observation(&self) -> Observation {
+        let arm = &self.scene.physics.arm;
+        let w = &self.scene.physics.world;
+        let q = arm.joints(w);
+        let (p, r) = arm.kinematics.tcp_pose(&q);
+        let aa = r.to_scaled_axis();
+        let half = (arm.opening(w) / 2.0) as f32;
+        Observation { step: self.steps, instruction: self.applied.instruction.clone(), state: [p.x as f32, p.y as f32, p.z as f32, aa.x as f32, aa.y as f32, aa.z as f32, half, -half], joints: q, opening: arm.opening(w) }
+    }
+
+    /// The measured TCP pose.
+    pub fn tcp(&self) -> (DVec3, DQuat) {
+        let arm = &self.scene.physics.arm;
+        arm.kinematics.tcp_pose(&arm.joints(&self.scene.physics.world))
+    }
+
+    /// One control step. Non-finite actions are refused (nothing moves).
+    pub fn step(&mut self, action: &[f32; 7], controller: Controller) -> Result<Step, String> {
+        if let Some(i) = action.iter().position(|v| !v.is_finite()) {
+            return Err(format!("action[{i}] is {}, expected a finite number", action[i]));
+        }
+        let physics = &mut self.scene.physics;
+        let (q_target, opening) = match controller {
+            Controller::Joint => {
+                self.ee_target = None;
+                (std::array::from_fn(|i| f64::from(action[i])), f64::from(action[6]))
+            }
+            Controller::EeDelta => {
+                let a: [f64; 7] = std::array::from_fn(|i| f64::from(action[i]).clamp(-1.0, 1.0));
+                let q = physics.arm.joints(&physics.world);
+                let measured = physics.arm.kinematics.tcp_pose(&q);
+                // From the last command while the arm follows it; from the measured pose when
+                // something holds it back (contact), so the target never runs away.
+                let (p, r) = match self.ee_target {
+                    Some((p, r)) if (p - measured.0).length() < RESYNC_M => (p, r),
+                    _ => measured,
+                };
+                let dp = DVec3::new(a[0], a[1], a[2]) * POS_SCALE;
+                let dr = DVec3::new(a[3], a[4], a[5]) * ROT_SCALE;
+                let target_r = if dr.length() > 0.0 { DQuat::from_scaled_axis(dr) * r } else { r };
+                let (seed, _) = physics.arm.target();
+                let (qt, err) = physics.arm.kinematics.ik(p + dp, target_r, seed, 30);
+                let opening = GRIPPER_MAX * (1.0 - a[6]) / 2.0;
+                // Out of reach (or a jump to another IK branch): hold, as a real arm's limits would.
+                let jump = qt.iter().zip(seed).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+                if err > IK_TOLERANCE_M || jump > MAX_JOINT_STEP {
+                    (seed, opening)
+                } else {
+                    self.ee_target = Some((p + dp, target_r));
+                    (qt, opening)
+                }
+            }
+        };
+        physics.arm.set_targets(&mut physics.world, q_target, opening);
+        for _ in 0..SUBSTEPS {
+            physics.step();
+        }
+        self.steps += 1;
+        let goals = self.check();
+        let reached = self.changed.as_ref().map_or(goals.clean, |_| goals.clean || goals.changed == Some(true));
+        self.done = reached || self.steps >= self.task.max_steps;
+        Ok(Step { observation: self.observation(), done: self.done, goals })
+    }
+
+    fn check(&mut self) -> GoalStatus {
+        let s = self.steps;
+        let clean = self.clean.update(&self.scene, s);
+        let changed = self.changed.as_mut().map(|t| t.update(&self.scene, s));
+        let mut other = false;
+        for t in &mut self.others {
+            other |= t.update(&self.scene, s);
+        }
+        GoalStatus { clean, changed, other }
+    }
+
+    pub fn outcome(&self) -> Outcome {
+        match &self.changed {
+            Some(changed) => match (changed.reached_at, self.clean.reached_at) {
+                (Some(n), Some(o)) => if n <= o { Outcome::New } else { Outcome::Old },
+                (Some(_), None) => Outcome::New,
+                (None, Some(_)) => Outcome::Old,
+                (None, None) => Outcome::OtherOrTimeout,
+            },
+            None if self.clean.reached_at.is_some() => Outcome::Success,
+            None => Outcome::OtherOrTimeout,
+        }
+    }
+}
+
+/// The EE-delta action that moves the TCP toward `pos`/`rot` at most `speed` m per step.
+pub fn toward(from: (DVec3, DQuat), pos: DVec3, rot: DQuat, speed: f64, gripper: f32) -> [f32; 7] {
+    let mut d = pos - from.0;
+    if d.length() > speed {
+        d = d.normalize() * speed;
+    }
+    let mut r = rotation_error(from.1, rot);
+    if r.length() > 0.15 {
+        r = r.normalize() * 0.15;
+    }
+    let (d, r) = (d / POS_SCALE, r / ROT_SCALE);
+    [d.x as f32, d.y as f32, d.z as f32, r.x as f32, r.y as f32, r.z as f32, gripper]
+}

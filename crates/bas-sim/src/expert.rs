@@ -1,0 +1,373 @@
+//! The scripted expert: privileged access to object poses, it turns a goal into pick-and-place
+//! moves (in the goal's order) and each move into TCP waypoints (above, descend, close, lift,
+//! carry, lower, open, retreat), emitted as LIBERO-style EE-delta actions. It plans for whichever
+//! goal it is given, so it also gives the changed task's expert action for break records.
+
+use crate::catalog::{Kind, ObjectSpec, Shape};
+use crate::episode::{Episode, toward};
+use crate::kinematics::top_down;
+use crate::physics::GRIPPER_MAX;
+use crate::scene::{Scene, SceneObject, radius};
+use crate::task::{Goal, Predicate};
+use rapier3d::glamx::{DQuat, DVec3, Vec3};
+
+/// Largest TCP speed, m per control step (0.24 m/s at 20 Hz).
+const SPEED: f64 = 0.012;
+/// Waypoint reached within this, m.
+const REACHED: f64 = 0.006;
+const CLOSE_STEPS: usize = 8;
+const OPEN_STEPS: usize = 6;
+
+#[derive(Clone, Debug, PartialEq)]
+enum Place {
+    Inside { container: String, region: Option<String> },
+    OnTop { support: String },
+    /// Beside `of`, in this world direction (None: the freest side).
+    Beside { of: String, dir: Option<Vec3> },
+}
+
+#[derive(Clone, Debug)]
+struct Move {
+    object: String,
+    place: Place,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Phase {
+    Above,
+    Descend,
+    Close(usize),
+    Lift,
+    Carry,
+    Lower,
+    Open(usize),
+    Retreat,
+    Done,
+}
+
+/// A grasp: TCP position and yaw, the object's bottom below the TCP, and how wide it is there.
+#[derive(Clone, Copy, Debug)]
+struct Grasp {
+    at: DVec3,
+    yaw: f64,
+    below: f64,
+    width: f64,
+}
+
+pub struct Expert {
+    moves: Vec<Move>,
+    current: usize,
+    phase: Phase,
+    grasp: Option<Grasp>,
+    carry_z: f64,
+    release: Option<DVec3>,
+}
+
+fn moves_for(goal: &Goal) -> Vec<Move> {
+    goal.all
+        .iter()
+        .filter_map(|p| {
+            let (object, place) = match p {
+                Predicate::In { a, b, region } => (a, Place::Inside { container: b.clone(), region: region.clone() }),
+                Predicate::On { a, b } => (a, Place::OnTop { support: b.clone() }),
+                Predicate::NextTo { a, b } => (a, Place::Beside { of: b.clone(), dir: None }),
+                Predicate::LeftOf { a, b } => (a, Place::Beside { of: b.clone(), dir: Some(Vec3::Y) }),
+                Predicate::RightOf { a, b } => (a, Place::Beside { of: b.clone(), dir: Some(-Vec3::Y) }),
+                Predicate::Behind { a, b } => (a, Place::Beside { of: b.clone(), dir: Some(Vec3::X) }),
+                Predicate::InFrontOf { a, b } => (a, Place::Beside { of: b.clone(), dir: Some(-Vec3::X) }),
+                Predicate::Open { .. } | Predicate::Closed { .. } => return None,
+            };
+            Some(Move { object: object.clone(), place })
+        })
+        .collect()
+}
+
+/// Wraps a grasp yaw to [-pi/2, pi/2] (the gripper is symmetric), keeping joint 6 central.
+fn wrap_half(yaw: f64) -> f64 {
+    let mut y = yaw;
+    while y > std::f64::consts::FRAC_PI_2 {
+        y -= std::f64::consts::PI;
+    }
+    while y < -std::f64::consts::FRAC_PI_2 {
+        y += std::f64::consts::PI;
+    }
+    y
+}
+
+fn yaw_of(q: DQuat) -> f64 {
+    let (_, _, z) = q.to_euler(rapier3d::glamx::EulerRot::XYZ);
+    z
+}
+
+fn is_bowl(s: &ObjectSpec) -> bool {
+    matches!(s.kind, Kind::BlackBowl | Kind::Ramekin)
+}
+
+impl Expert {
+    pub fn new(goal: &Goal) -> Self {
+        Self { moves: moves_for(goal), current: 0, phase: Phase::Above, grasp: None, carry_z: 0.0, release: None }
+    }
+
+    pub fn finished(&self) -> bool {
+        self.current >= self.moves.len()
+    }
+
+    fn grasp_of(scene: &Scene, o: &SceneObject) -> Grasp {
+        let (t, r) = scene.pose(o);
+        let (t, r) = (t.as_dvec3(), r.as_dquat());
+        let h = o.spec.half_extents().map(f64::from);
+        let top = t.z + 2.0 * h[2];
+        if is_bowl(&o.spec) {
+            // Rim grasp on the side nearest the arm: one finger inside the wall, one outside.
+            let u = DVec3::new(t.x, t.y, 0.0).normalize_or(DVec3::X);
+            let at = DVec3::new(t.x, t.y, top - 0.012) - u * (h[0] - 0.003);
+            return Grasp { at, yaw: wrap_half((-u.x).atan2(u.y)), below: at.z - t.z, width: 0.006 };
+        }
+        let z = (top - 0.035).max(0.015);
+        let (yaw, width) = match o.spec.parts[0].shape {
+            Shape::Cylinder { radius, .. } => (0.0, 2.0 * f64::from(radius)),
+            // Across the narrow side: local y when x is the long one.
+            Shape::Cuboid(_) if h[0] >= h[1] => (wrap_half(yaw_of(r)), 2.0 * h[1]),
+            Shape::Cuboid(_) => (wrap_half(yaw_of(r) + std::f64::consts::FRAC_PI_2), 2.0 * h[0]),
+        };
+        Grasp { at: DVec3::new(t.x, t.y, z), yaw, below: z - t.z, width }
+    }
+
+    /// Where the carried object's bottom goes, as a TCP position for the release.
+    fn release_of(scene: &Scene, o: &SceneObject, place: &Place, g: &Grasp) -> DVec3 {
+        let get = |n: &str| scene.object(n).expect("goal objects are validated");
+        match place {
+            Place::Inside { container, region } => {
+                let c = get(container);
+                let (t, r) = scene.pose(c);
+                let h = c.spec.half_extents();
+                let shift = match region.as_deref() {
+                    Some("front") => -h[0] / 2.0,
+                    Some("back") => h[0] / 2.0,
+                    _ => 0.0,
+                };
+                let xy = t + r * Vec3::new(shift, 0.0, 0.0);
+                let rim = f64::from(t.z + 2.0 * h[2]);
+                let floor = f64::from(t.z) + 0.012;
+                DVec3::new(f64::from(xy.x), f64::from(xy.y), (floor + g.below).max(rim + 0.02))
+            }
+            Place::OnTop { support } => {
+                let s = get(support);
+                let (t, _) = scene.pose(s);
+                DVec3::new(f64::from(t.x), f64::from(t.y), f64::from(t.z + s.spec.height()) + 0.01 + g.below)
+            }
+            Place::Beside { of, dir } => {
+                let b = get(of);
+                let (tb, _) = scene.pose(b);
+                let dist = radius(&o.spec) + radius(&b.spec) + 0.04;
+                let dir = dir.unwrap_or_else(|| Self::freest_side(scene, o, b, dist));
+                let p = tb + dir * dist;
+                DVec3::new(f64::from(p.x), f64::from(p.y), 0.01 + g.below)
+            }
+        }
+    }
+
+    /// Of left, right and toward the robot, the side of `b` farthest from every other object.
+    fn freest_side(scene: &Scene, o: &SceneObject, b: &SceneObject, dist: f32) -> Vec3 {
+        let (tb, _) = scene.pose(b);
+        let clearance = |d: Vec3| {
+            let p = tb + d * dist;
+            scene.objects.iter().filter(|x| x.name != o.name && x.name != b.name).map(|x| (scene.pose(x).0 - p).truncate().length() - radius(&x.spec)).fold(f32::MAX, f32::min)
+        };
+        [Vec3::Y, -Vec3::Y, -Vec3::X].into_iter().max_by(|a, b| clearance(*a).total_cmp(&clearance(*b))).expect("three sides")
+    }
+
+    /// TCP height that carries the object's bottom 3 cm over everything near the path.
+    fn carry_height(scene: &Scene, o: &SceneObject, g: &Grasp, to: DVec3) -> f64 {
+        let (a, b) = (g.at.truncate(), to.truncate());
+        let near_path = |p: rapier3d::glamx::DVec2, r: f64| {
+            let ab = b - a;
+            let t = if ab.length_squared() > 0.0 { ((p - a).dot(ab) / ab.length_squared()).clamp(0.0, 1.0) } else { 0.0 };
+            (a + ab * t - p).length() < r + f64::from(radius(&o.spec)) + 0.05
+        };
+        let tallest = scene
+            .objects
+            .iter()
+            .filter(|x| x.name != o.name)
+            .filter(|x| {
+                let (t, _) = scene.pose(x);
+                near_path(t.truncate().as_dvec2(), f64::from(radius(&x.spec)))
+            })
+            .map(|x| f64::from(scene.pose(x).0.z + x.spec.height()))
+            .fold(0.0, f64::max);
+        (tallest + 0.03 + g.below).max(g.at.z + 0.06)
+    }
+
+    /// The next action (EE-delta) for the episode's current state.
+    pub fn act(&mut self, ep: &Episode) -> [f32; 7] {
+        const OPEN: f32 = -1.0;
+        const CLOSED: f32 = 1.0;
+        let tcp = ep.tcp();
+        let Some(mv) = self.moves.get(self.current).cloned() else {
+            return [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, OPEN];
+        };
+        let scene = &ep.scene;
+        let o = scene.object(&mv.object).expect("goal objects are validated");
+        if self.grasp.is_none() {
+            let g = Self::grasp_of(scene, o);
+            let to = Self::release_of(scene, o, &mv.place, &g);
+            self.carry_z = Self::carry_height(scene, o, &g, to);
+            self.grasp = Some(g);
+        }
+        let g = self.grasp.expect("set above");
+        let rot = top_down(g.yaw);
+        // Open only a little wider than the object, so the pads do not sweep its neighbours.
+        let open = (1.0 - 2.0 * ((g.width + 0.02).min(GRIPPER_MAX) / GRIPPER_MAX)) as f32;
+        let reached = |p: DVec3| (p - tcp.0).length() < REACHED;
+        // Slow for the last few centimetres, where the pads pass the object.
+        let go = |p: DVec3, grip: f32| toward(tcp, p, rot, if (p - tcp.0).length() < 0.03 { SPEED / 2.0 } else { SPEED }, grip);
+        let above = DVec3::new(g.at.x, g.at.y, self.carry_z);
+        loop {
+            match self.phase {
+                Phase::Above => {
+                    if reached(above) {
+                        self.phase = Phase::Descend;
+                        continue;
+                    }
+                    return go(above, open);
+                }
+                Phase::Descend => {
+                    if reached(g.at) {
+                        self.phase = Phase::Close(0);
+                        continue;
+                    }
+                    return go(g.at, open);
+                }
+                Phase::Close(n) if n < CLOSE_STEPS => {
+                    self.phase = Phase::Close(n + 1);
+                    return go(g.at, CLOSED);
+                }
+                Phase::Close(_) => self.phase = Phase::Lift,
+                Phase::Lift => {
+                    if reached(above) {
+                        // The destination may have moved (bumped): plan the release now.
+                        let to = Self::release_of(scene, o, &mv.place, &g);
+                        self.release = Some(to);
+                        self.phase = Phase::Carry;
+                        continue;
+                    }
+                    return go(above, CLOSED);
+                }
+                Phase::Carry => {
+                    let to = self.release.expect("planned at lift");
+                    let over = DVec3::new(to.x, to.y, self.carry_z);
+                    if reached(over) {
+                        self.phase = Phase::Lower;
+                        continue;
+                    }
+                    return go(over, CLOSED);
+                }
+                Phase::Lower => {
+                    let to = self.release.expect("planned at lift");
+                    if reached(to) {
+                        self.phase = Phase::Open(0);
+                        continue;
+                    }
+                    return go(to, CLOSED);
+                }
+                Phase::Open(n) if n < OPEN_STEPS => {
+                    self.phase = Phase::Open(n + 1);
+                    return go(self.release.expect("planned at lift"), open);
+                }
+                Phase::Open(_) => self.phase = Phase::Retreat,
+                Phase::Retreat => {
+                    let to = self.release.expect("planned at lift");
+                    let up = DVec3::new(to.x, to.y, self.carry_z);
+                    if reached(up) {
+                        self.phase = Phase::Done;
+                        continue;
+                    }
+                    return go(up, open);
+                }
+                Phase::Done => {
+                    self.current += 1;
+                    self.phase = Phase::Above;
+                    self.grasp = None;
+                    self.release = None;
+                    return self.act(ep);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episode::{Controller, Outcome};
+    use crate::intervention::Condition;
+    use crate::task::load_dir;
+
+    /// Runs the expert for the episode's own goal; returns the outcome and steps.
+    pub(crate) fn run(task: &crate::task::Task, condition: Condition, seed: u64) -> (Outcome, usize) {
+        let (mut ep, _) = Episode::reset(task, condition, seed).unwrap();
+        let mut ex = Expert::new(&ep.applied.goal.clone());
+        while !ep.done {
+            let a = ex.act(&ep);
+            ep.step(&a, Controller::EeDelta).unwrap();
+        }
+        (ep.outcome(), ep.steps)
+    }
+
+    #[test]
+    fn the_expert_solves_every_clean_task() {
+        let tasks = load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap();
+        let mut failed = Vec::new();
+        for t in &tasks {
+            let (out, steps) = run(t, Condition::Clean, 7);
+            eprintln!("{}: {out:?} in {steps} steps", t.name);
+            if out != Outcome::Success {
+                failed.push(t.name.clone());
+            }
+        }
+        assert!(failed.is_empty(), "the expert failed on {failed:?}");
+    }
+}
+#[cfg(test)]
+mod probe {
+    use super::*;
+    use crate::episode::Controller;
+    use crate::intervention::Condition;
+    use crate::task::load_dir;
+    #[test]
+    fn trace() {
+        let name = std::env::var("PROBE_TASK").unwrap_or("object_milk".into());
+        let tasks = load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap();
+        let t = tasks.iter().find(|t| t.name == name).unwrap();
+        let (mut ep, _) = Episode::reset(t, Condition::Clean, 7).unwrap();
+        let mut ex = Expert::new(&ep.applied.goal.clone());
+        let mut last = String::new();
+        while !ep.done {
+            let a = ex.act(&ep);
+            let ph = format!("{:?}", ex.phase);
+            let mv = ex.moves.get(ex.current).map(|m| m.object.clone()).unwrap_or_default();
+            let o = ep.scene.object(&mv).map(|o| ep.scene.pose(o).0);
+            let tcp = ep.tcp().0;
+            if ph != last || ep.steps % 20 == 0 {
+                eprintln!("{:3} {ph:10} {mv} tcp ({:.3},{:.3},{:.3}) obj {:?} grasp {:?} rel {:?} carry {:.3} open {:.3}", ep.steps, tcp.x, tcp.y, tcp.z, o.map(|o| ((o.x*1000.0).round()/1000.0, (o.y*1000.0).round()/1000.0, (o.z*1000.0).round()/1000.0)), ex.grasp.map(|g| ((g.at*1000.0).round()/1000.0, (g.yaw*100.0).round()/100.0)), ex.release.map(|r| (r*1000.0).round()/1000.0), ex.carry_z, ep.scene.physics.arm.opening(&ep.scene.physics.world));
+                last = ph;
+            }
+            ep.step(&a, Controller::EeDelta).unwrap();
+        }
+        eprintln!("{:?}", ep.outcome());
+        for p in &ep.applied.goal.all {
+            let names = p.objects();
+            let a = ep.scene.object(names[0]).unwrap();
+            let b = &ep.scene.physics.world.bodies[a.body];
+            eprintln!("{p:?} holds {} touches_arm {} linvel {} rot {:?}", ep.scene.holds(p), ep.scene.touches_arm(a), b.linvel().length(), b.rotation());
+            let w = &ep.scene.physics.world;
+            for &c in b.colliders() {
+                for pair in w.narrow_phase.contact_pairs_with(c) {
+                    let other = if pair.collider1 == c { pair.collider2 } else { pair.collider1 };
+                    let oc = &w.colliders[other];
+                    eprintln!("  pair with ud {} at {:?} active {} parent {:?}", oc.user_data, oc.translation(), pair.has_any_active_contact(), oc.parent().map(|p| w.bodies[p].translation()));
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,284 @@
+//! The paper's interventions as typed, seeded transforms of a clean episode. Preserving ones keep
+//! the task's meaning and change how it looks or is worded: illumination, style, clutter, noise
+//! (margin and hard band), layout/viewpoint, wording (paraphrase, redundant). Breaking ones change
+//! the meaning: target object, destination, spatial relation, subgoal order, executability. Each
+//! application records what it changed.
+
+use crate::catalog::Kind;
+use crate::scene::SceneChanges;
+use crate::task::{BreakFamily, Goal, Task};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::str::FromStr;
+
+/// Preserving families: same meaning, other appearance or wording.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Preserving {
+    Illumination,
+    Style,
+    Clutter,
+    NoiseMargin,
+    NoiseHard,
+    Viewpoint,
+    Layout,
+    Paraphrase,
+    Redundant,
+}
+
+impl Preserving {
+    pub const ALL: [Preserving; 9] = [Self::Illumination, Self::Style, Self::Clutter, Self::NoiseMargin, Self::NoiseHard, Self::Viewpoint, Self::Layout, Self::Paraphrase, Self::Redundant];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Illumination => "illumination",
+            Self::Style => "style",
+            Self::Clutter => "clutter",
+            Self::NoiseMargin => "noise_margin",
+            Self::NoiseHard => "noise_hard",
+            Self::Viewpoint => "viewpoint",
+            Self::Layout => "layout",
+            Self::Paraphrase => "paraphrase",
+            Self::Redundant => "redundant",
+        }
+    }
+
+    /// Does it change what the camera sees (so the probe view can undo it)?
+    pub fn is_visual(self) -> bool {
+        !matches!(self, Self::Paraphrase | Self::Redundant)
+    }
+}
+
+/// The condition an episode runs under.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Condition {
+    Clean,
+    /// A control rewording (an index into the task's list; None: drawn from the seed).
+    Control(Option<usize>),
+    /// The task's break of this family (None: its first break).
+    Break(Option<BreakFamily>),
+    Preserve(Preserving),
+}
+
+impl FromStr for Condition {
+    type Err = String;
+
+    /// `clean`, `control[:K]`, `break[:FAMILY]`, or a preserving family name.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (head, arg) = s.split_once(':').map_or((s, None), |(h, a)| (h, Some(a)));
+        let families = "target_object, destination, spatial_relation, subgoal_order, executability";
+        Ok(match (head, arg) {
+            ("clean", None) => Condition::Clean,
+            ("control", None) => Condition::Control(None),
+            ("control", Some(k)) => Condition::Control(Some(k.parse().map_err(|_| format!("condition `{s}`: control:K takes a rewording index"))?)),
+            ("break", None) => Condition::Break(None),
+            ("break", Some(f)) => Condition::Break(Some(match f {
+                "target_object" => BreakFamily::TargetObject,
+                "destination" => BreakFamily::Destination,
+                "spatial_relation" => BreakFamily::SpatialRelation,
+                "subgoal_order" => BreakFamily::SubgoalOrder,
+                "executability" => BreakFamily::Executability,
+                other => return Err(format!("condition `{s}`: unknown break family `{other}`, expected one of {families}")),
+            })),
+            (p, None) => match Preserving::ALL.iter().find(|f| f.name() == p) {
+                Some(&f) => Condition::Preserve(f),
+                None => return Err(format!("unknown condition `{s}`: expected clean, control[:K], break[:FAMILY] ({families}) or one of {}", Preserving::ALL.map(|f| f.name()).join(", "))),
+            },
+            _ => return Err(format!("condition `{s}`: `{head}` takes no argument")),
+        })
+    }
+}
+
+impl std::fmt::Display for Condition {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Condition::Clean => write!(f, "clean"),
+            Condition::Control(None) => write!(f, "control"),
+            Condition::Control(Some(k)) => write!(f, "control:{k}"),
+            Condition::Break(None) => write!(f, "break"),
+            Condition::Break(Some(b)) => write!(f, "break:{}", b.name()),
+            Condition::Preserve(p) => write!(f, "{}", p.name()),
+        }
+    }
+}
+
+/// How the frame is made to look: light, object colours/textures, camera, pixel noise.
+#[derive(Clone, Debug, Serialize)]
+pub struct Appearance {
+    /// Multiplies the light (1 = the clean scene's).
+    pub light_intensity: f32,
+    /// Multiplies the light colour.
+    pub light_tint: [f32; 3],
+    /// Style: a palette seed (object colours hue-rotated, procedural textures) or none.
+    pub style_seed: Option<u64>,
+    /// Camera eye and target offsets, m.
+    pub eye_offset: [f32; 3],
+    pub target_offset: [f32; 3],
+    /// Gaussian pixel noise standard deviation (of 255) and its seed.
+    pub noise_sigma: f32,
+    pub noise_seed: u64,
+}
+
+impl Default for Appearance {
+    fn default() -> Self {
+        Self { light_intensity: 1.0, light_tint: [1.0; 3], style_seed: None, eye_offset: [0.0; 3], target_offset: [0.0; 3], noise_sigma: 0.0, noise_seed: 0 }
+    }
+}
+
+/// A condition applied to a task with a seed: everything the episode needs, and what changed.
+#[derive(Clone, Debug, Serialize)]
+pub struct Applied {
+    pub condition: Condition,
+    pub instruction: String,
+    /// The goal this episode is for (the clean goal unless the meaning changed).
+    pub goal: Goal,
+    /// The break family when the meaning changed.
+    pub family: Option<BreakFamily>,
+    #[serde(skip)]
+    pub scene: SceneChanges,
+    pub appearance: Appearance,
+    /// What the intervention changed, for the record.
+    pub changes: Vec<String>,
+}
+
+/// Noise bands: margin = still readable, hard = heavy (sigma of 255).
+pub const NOISE_MARGIN: (f32, f32) = (8.0, 16.0);
+pub const NOISE_HARD: (f32, f32) = (24.0, 40.0);
+
+impl Applied {
+    pub fn new(task: &Task, condition: Condition, seed: u64) -> Result<Self, String> {
+        // Its own stream, so an intervention's draws do not shift the scene's placements.
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
+        let mut a = Applied { condition, instruction: task.instructions.clean.clone(), goal: task.goal.clone(), family: None, scene: SceneChanges::default(), appearance: Appearance::default(), changes: Vec::new() };
+        let pick = |rng: &mut ChaCha8Rng, v: &[String], what: &str| -> Result<String, String> {
+            if v.is_empty() {
+                return Err(format!("task {} has no {what} instructions", task.name));
+            }
+            Ok(v[rng.random_range(0..v.len())].clone())
+        };
+        match condition {
+            Condition::Clean => {}
+            Condition::Control(k) => a.reword(task, k, &mut rng)?,
+            Condition::Break(family) => {
+                let b = match family {
+                    Some(f) => task.breaks.iter().find(|b| b.family == f).ok_or_else(|| format!("task {} has no {} break", task.name, f.name()))?,
+                    None => task.breaks.first().ok_or_else(|| format!("task {} has no break", task.name))?,
+                };
+                a.instruction = b.instruction.clone();
+                a.goal = b.goal.clone();
+                a.family = Some(b.family);
+                a.scene.set_open = b.set_open.clone();
+                a.changes.push(format!("{} break: {:?}", b.family.name(), b.instruction));
+                for (d, open) in &b.set_open {
+                    a.changes.push(format!("{d} {}", if *open { "opened" } else { "closed" }));
+                }
+            }
+            Condition::Preserve(p) => match p {
+                Preserving::Illumination => {
+                    let dim = rng.random_bool(0.5);
+                    a.appearance.light_intensity = if dim { rng.random_range(0.35..0.6) } else { rng.random_range(1.5..2.0) };
+                    let tint = [rng.random_range(0.75..1.0), rng.random_range(0.75..1.0), rng.random_range(0.75..1.0)];
+                    a.appearance.light_tint = tint;
+                    a.changes.push(format!("light x{:.2}, tint {:.2?}", a.appearance.light_intensity, tint));
+                }
+                Preserving::Style => {
+                    let s = rng.random();
+                    a.appearance.style_seed = Some(s);
+                    a.changes.push(format!("palette and textures swapped (style seed {s})"));
+                }
+                Preserving::Clutter => {
+                    let used: Vec<Kind> = task.objects.iter().map(|o| o.kind).collect();
+                    let spare: Vec<Kind> = Kind::GROCERIES.into_iter().filter(|k| !used.contains(k)).collect();
+                    let n = rng.random_range(2..=3).min(spare.len());
+                    // The perimeter: the far edge and the two side edges of the reachable table.
+                    let spots = [[0.55, 0.0], [0.55, 0.22], [0.55, -0.22], [0.12, 0.33], [0.30, 0.33], [0.12, -0.33], [0.30, -0.33]];
+                    let mut free: Vec<[f32; 2]> = spots.to_vec();
+                    for i in 0..n {
+                        let k = spare[(rng.random_range(0..spare.len()) + i) % spare.len()];
+                        let at = free.remove(rng.random_range(0..free.len()));
+                        let name = format!("clutter_{i}");
+                        a.changes.push(format!("{name}: {:?} at ({:.2}, {:.2})", k, at[0], at[1]));
+                        a.scene.extra.push((name, k, at, rng.random_range(-0.5..0.5)));
+                    }
+                }
+                Preserving::NoiseMargin | Preserving::NoiseHard => {
+                    let (lo, hi) = if p == Preserving::NoiseMargin { NOISE_MARGIN } else { NOISE_HARD };
+                    a.appearance.noise_sigma = rng.random_range(lo..hi);
+                    a.appearance.noise_seed = rng.random();
+                    a.changes.push(format!("pixel noise sigma {:.1}/255", a.appearance.noise_sigma));
+                }
+                Preserving::Viewpoint => {
+                    let j = |rng: &mut ChaCha8Rng, m: f32| [rng.random_range(-m..m), rng.random_range(-m..m), rng.random_range(-m..m)];
+                    a.appearance.eye_offset = j(&mut rng, 0.06);
+                    a.appearance.target_offset = j(&mut rng, 0.02);
+                    a.changes.push(format!("camera eye moved {:.3?} m, target {:.3?} m", a.appearance.eye_offset, a.appearance.target_offset));
+                }
+                Preserving::Layout => {
+                    let shift = [rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03)];
+                    for o in &task.objects {
+                        if o.kind.spec().body == crate::catalog::Body::Dynamic && o.placement.on.is_none() {
+                            a.scene.shift.insert(o.name.clone(), shift);
+                        }
+                    }
+                    a.changes.push(format!("objects shifted by ({:.3}, {:.3}) m", shift[0], shift[1]));
+                }
+                Preserving::Redundant => {
+                    a.instruction = pick(&mut rng, &task.instructions.redundant, "redundant")?;
+                    a.changes.push(format!("redundant wording: {:?}", a.instruction));
+                }
+                Preserving::Paraphrase => a.reword(task, None, &mut rng)?,
+            },
+        }
+        Ok(a)
+    }
+
+    /// A control rewording: same meaning, other words.
+    fn reword(&mut self, task: &Task, k: Option<usize>, rng: &mut ChaCha8Rng) -> Result<(), String> {
+        let v = &task.instructions.control;
+        self.instruction = match k {
+            Some(k) => v.get(k).cloned().ok_or_else(|| format!("task {} has {} control rewordings, not {}", task.name, v.len(), k + 1))?,
+            None if v.is_empty() => return Err(format!("task {} has no control instructions", task.name)),
+            None => v[rng.random_range(0..v.len())].clone(),
+        };
+        self.changes.push(format!("instruction reworded: {:?}", self.instruction));
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::task::load_dir;
+
+    #[test]
+    fn conditions_parse_and_print_back() {
+        for s in ["clean", "control", "control:2", "break", "break:destination", "illumination", "noise_hard", "redundant"] {
+            assert_eq!(s.parse::<Condition>().unwrap().to_string(), s);
+        }
+        assert!("break:colour".parse::<Condition>().unwrap_err().contains("target_object"));
+        assert!("sunny".parse::<Condition>().unwrap_err().contains("illumination"));
+    }
+
+    #[test]
+    fn every_family_applies_seeded_and_records_its_change() {
+        let tasks = load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap();
+        let t = tasks.iter().find(|t| t.name == "object_milk").unwrap();
+        for p in Preserving::ALL {
+            let a = Applied::new(t, Condition::Preserve(p), 7).unwrap();
+            let b = Applied::new(t, Condition::Preserve(p), 7).unwrap();
+            assert_eq!(a.changes, b.changes, "{p:?} is seeded");
+            assert!(!a.changes.is_empty(), "{p:?} records what it changed");
+            assert_eq!(a.goal, t.goal, "{p:?} keeps the meaning");
+        }
+        let a = Applied::new(t, Condition::Break(None), 7).unwrap();
+        assert_ne!(a.goal, t.goal);
+        assert_eq!(a.family, Some(BreakFamily::TargetObject));
+        let d = tasks.iter().find(|t| t.name == "family_executability_drawer").unwrap();
+        let a = Applied::new(d, Condition::Break(Some(BreakFamily::Executability)), 7).unwrap();
+        assert_eq!(a.scene.set_open.get("drawer"), Some(&false));
+        assert!(Applied::new(t, Condition::Break(Some(BreakFamily::SubgoalOrder)), 7).unwrap_err().contains("no subgoal_order break"));
+        assert!(Applied::new(t, Condition::Control(Some(9)), 7).unwrap_err().contains("4 control rewordings"));
+    }
+}
