@@ -36,6 +36,11 @@ enum Command {
         #[command(subcommand)]
         command: cmd::piper::PiperCommand,
     },
+    /// The simulator: tasks, renders, recordings, the scripted expert.
+    Sim {
+        #[command(subcommand)]
+        command: cmd::sim::SimCommand,
+    },
     /// Latency measurements (the reference's protocol).
     Bench {
         #[command(subcommand)]
@@ -61,6 +66,7 @@ fn main() -> Result<()> {
         Command::Info(a) => cmd::info::run(a),
         Command::Proxy(a) => cmd::proxy::run(a),
         Command::Piper { command } => cmd::piper::run(command),
+        Command::Sim { command } => cmd::sim::run(command),
         Command::Bench { command } => cmd::bench::run(command),
     }
 }

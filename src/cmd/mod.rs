@@ -6,6 +6,7 @@ pub mod info;
 pub mod piper;
 pub mod proxy;
 pub mod serve;
+pub mod sim;
 pub mod synth;
 pub mod train;
 

@@ -34,6 +34,12 @@ pub const RAW_IMAGE: Schema = schema!(
     r#""timestamp","frame_id","width","height","encoding","step","data""#
 );
 
+pub const COMPRESSED_IMAGE: Schema = schema!(
+    "foxglove.CompressedImage",
+    r#""timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string","description":"jpeg, png, webp or avif"}"#,
+    r#""timestamp","frame_id","data","format""#
+);
+
 pub const JOINT_STATES: Schema = schema!(
     "foxglove.JointStates",
     r#""timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"joints":{"type":"array","items":{"type":"object","title":"foxglove.JointState","properties":{"name":{"type":"string"},"position":{"type":"number"},"velocity":{"type":"number"},"effort":{"type":"number"}},"required":["name"]}}"#,
@@ -72,10 +78,26 @@ impl RawImage {
         Self::new(t, frame_id, width, height, "mono8", 1, data)
     }
 
-    /// Depth in metres, little-endian f32 (`32FC1`).
-    pub fn depth32(t: SystemTime, frame_id: &str, width: u32, height: u32, depth_m: &[f32]) -> Self {
-        let bytes: Vec<u8> = depth_m.iter().flat_map(|v| v.to_le_bytes()).collect();
-        Self::new(t, frame_id, width, height, "32FC1", 4, &bytes)
+    /// Depth in millimetres, little-endian u16 (`16UC1`; 0 = no return), as depth cameras send it.
+    pub fn depth_mm(t: SystemTime, frame_id: &str, width: u32, height: u32, depth_m: &[f32]) -> Self {
+        let bytes: Vec<u8> = depth_m.iter().flat_map(|&v| (if v.is_finite() { (v * 1000.0).round().clamp(0.0, 65535.0) as u16 } else { 0 }).to_le_bytes()).collect();
+        Self::new(t, frame_id, width, height, "16UC1", 2, &bytes)
+    }
+}
+
+/// An encoded image (PNG here: lossless, so masks keep their exact colours).
+#[derive(Clone, Debug, Serialize)]
+pub struct CompressedImage {
+    pub timestamp: Time,
+    pub frame_id: String,
+    /// Base64 of the encoded bytes.
+    pub data: String,
+    pub format: &'static str,
+}
+
+impl CompressedImage {
+    pub fn png(t: SystemTime, frame_id: &str, png_bytes: &[u8]) -> Self {
+        Self { timestamp: t.into(), frame_id: frame_id.into(), data: base64::engine::general_purpose::STANDARD.encode(png_bytes), format: "png" }
     }
 }
 

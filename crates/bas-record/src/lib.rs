@@ -122,7 +122,7 @@ mod tests {
         assert_eq!(msgs[3].3["joints"][0]["position"], 0.2);
         assert_eq!(msgs[3].3["joints"][1]["name"], "j2");
         // Every schema is valid JSON with the title Foxglove keys on.
-        for s in [foxglove::RAW_IMAGE, foxglove::JOINT_STATES, foxglove::LOG] {
+        for s in [foxglove::RAW_IMAGE, foxglove::COMPRESSED_IMAGE, foxglove::JOINT_STATES, foxglove::LOG] {
             let v: serde_json::Value = serde_json::from_str(s.json).unwrap();
             assert_eq!(v["title"], s.name);
         }

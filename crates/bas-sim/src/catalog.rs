@@ -72,12 +72,15 @@ pub struct ObjectSpec {
     pub friction: f32,
 }
 
+/// Bowl walls: thin enough for a rim grasp.
 const WALL: f32 = 0.006;
+/// Box walls and floors: thick enough that a dropped object cannot tunnel through at dt 1/240.
+const BOX_WALL: f32 = 0.012;
 
 /// An open box (floor + 4 walls) of outer half extents `h`, with an optional divider across x = 0.
 fn open_box(h: [f32; 3], divider: bool) -> Vec<Part> {
     let [hx, hy, hz] = h;
-    let w = WALL / 2.0;
+    let w = BOX_WALL / 2.0;
     let mut p = vec![
         Part::cuboid([hx, hy, w], [0.0, 0.0, w]),
         Part::cuboid([w, hy, hz], [hx - w, 0.0, hz]),
@@ -95,7 +98,7 @@ fn open_box(h: [f32; 3], divider: bool) -> Vec<Part> {
 fn bowl(radius: f32, height: f32) -> Vec<Part> {
     let n = 12;
     let seg = std::f32::consts::TAU * radius / n as f32 / 2.0 + 0.001;
-    let mut p = vec![Part { shape: Shape::Cylinder { radius: radius * 0.75, half_height: WALL / 2.0 }, offset: [0.0, 0.0, WALL / 2.0], yaw: 0.0 }];
+    let mut p = vec![Part { shape: Shape::Cylinder { radius: radius * 0.8, half_height: BOX_WALL / 2.0 }, offset: [0.0, 0.0, BOX_WALL / 2.0], yaw: 0.0 }];
     for k in 0..n {
         let a = k as f32 / n as f32 * std::f32::consts::TAU;
         let r = radius - WALL / 2.0;
@@ -105,16 +108,16 @@ fn bowl(radius: f32, height: f32) -> Vec<Part> {
 }
 
 /// How far an open drawer is pulled out of its cabinet, toward the robot (-x), m.
-pub const DRAWER_TRAVEL: f32 = 0.14;
+pub const DRAWER_TRAVEL: f32 = 0.17;
 
-/// A cabinet 0.20 x 0.18 x 0.10 m: a top slab on two side walls and a back wall, with a cavity
+/// A cabinet 0.22 x 0.20 x 0.10 m: a top slab on two side walls and a back wall, with a cavity
 /// 0.07 m high at the front where a drawer slides.
 fn cabinet() -> Vec<Part> {
     vec![
-        Part::cuboid([0.10, 0.09, 0.015], [0.0, 0.0, 0.085]),
-        Part::cuboid([0.10, 0.005, 0.035], [0.0, 0.085, 0.035]),
-        Part::cuboid([0.10, 0.005, 0.035], [0.0, -0.085, 0.035]),
-        Part::cuboid([0.005, 0.08, 0.035], [0.095, 0.0, 0.035]),
+        Part::cuboid([0.11, 0.10, 0.015], [0.0, 0.0, 0.085]),
+        Part::cuboid([0.11, 0.005, 0.035], [0.0, 0.095, 0.035]),
+        Part::cuboid([0.11, 0.005, 0.035], [0.0, -0.095, 0.035]),
+        Part::cuboid([0.005, 0.09, 0.035], [0.105, 0.0, 0.035]),
     ]
 }
 
@@ -145,12 +148,12 @@ impl Kind {
             Basket => ("basket", open_box([0.085, 0.085, 0.035], false), 0.40, [0.60, 0.45, 0.25], Body::Dynamic),
             BlackBowl => ("black bowl", bowl(0.050, 0.040), 0.15, [0.06, 0.06, 0.07], Body::Dynamic),
             Plate => ("plate", cyl(0.075, 0.010), 0.20, [0.92, 0.92, 0.88], Body::Dynamic),
-            Ramekin => ("ramekin", bowl(0.040, 0.035), 0.12, [0.95, 0.95, 0.97], Body::Dynamic),
+            Ramekin => ("ramekin", bowl(0.036, 0.035), 0.12, [0.95, 0.95, 0.97], Body::Dynamic),
             CookieBox => ("cookie box", block(0.140, 0.080, 0.040), 0.15, [0.20, 0.35, 0.75], Body::Dynamic),
             Cabinet => ("wooden cabinet", cabinet(), 5.0, [0.55, 0.38, 0.22], Body::Fixed),
             // Slides in the cabinet's cavity; open = pulled 0.14 m toward the robot (see `DRAWER_TRAVEL`).
-            Drawer => ("drawer", open_box([0.075, 0.075, 0.030], false), 0.3, [0.70, 0.55, 0.35], Body::Fixed),
-            Caddy => ("caddy", open_box([0.060, 0.090, 0.035], true), 0.30, [0.30, 0.55, 0.35], Body::Dynamic),
+            Drawer => ("drawer", open_box([0.085, 0.085, 0.030], false), 0.3, [0.70, 0.55, 0.35], Body::Fixed),
+            Caddy => ("caddy", open_box([0.090, 0.090, 0.035], true), 0.30, [0.30, 0.55, 0.35], Body::Dynamic),
         };
         ObjectSpec { kind: self, noun, parts, mass_kg, color, body, friction: 0.9 }
     }

@@ -15,7 +15,10 @@ use rapier3d::glamx::{DQuat, DVec3, Vec3};
 const SPEED: f64 = 0.012;
 /// Waypoint reached within this, m.
 const REACHED: f64 = 0.006;
-const CLOSE_STEPS: usize = 8;
+/// Steps without TCP motion after which the current waypoint is given up as reached.
+const STALL_STEPS: usize = 6;
+/// At most this many steps to close on an object.
+const CLOSE_STEPS: usize = 24;
 const OPEN_STEPS: usize = 6;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -49,6 +52,8 @@ enum Phase {
 #[derive(Clone, Copy, Debug)]
 struct Grasp {
     at: DVec3,
+    /// TCP minus object centre, horizontally (rim grasps hold the object off-centre).
+    offset: DVec3,
     yaw: f64,
     below: f64,
     width: f64,
@@ -61,6 +66,13 @@ pub struct Expert {
     grasp: Option<Grasp>,
     carry_z: f64,
     release: Option<DVec3>,
+    /// Where the TCP let go.
+    let_go: Option<DVec3>,
+    /// Grasps tried again after a miss or a drop.
+    pub retries: usize,
+    last_opening: f64,
+    last_tcp: DVec3,
+    stalled: usize,
 }
 
 fn moves_for(goal: &Goal) -> Vec<Move> {
@@ -105,7 +117,7 @@ fn is_bowl(s: &ObjectSpec) -> bool {
 
 impl Expert {
     pub fn new(goal: &Goal) -> Self {
-        Self { moves: moves_for(goal), current: 0, phase: Phase::Above, grasp: None, carry_z: 0.0, release: None }
+        Self { moves: moves_for(goal), current: 0, phase: Phase::Above, grasp: None, carry_z: 0.0, release: None, let_go: None, retries: 0, last_opening: 0.0, last_tcp: DVec3::ZERO, stalled: 0 }
     }
 
     pub fn finished(&self) -> bool {
@@ -121,7 +133,7 @@ impl Expert {
             // Rim grasp on the side nearest the arm: one finger inside the wall, one outside.
             let u = DVec3::new(t.x, t.y, 0.0).normalize_or(DVec3::X);
             let at = DVec3::new(t.x, t.y, top - 0.012) - u * (h[0] - 0.003);
-            return Grasp { at, yaw: wrap_half((-u.x).atan2(u.y)), below: at.z - t.z, width: 0.006 };
+            return Grasp { at, offset: at - DVec3::new(t.x, t.y, at.z), yaw: wrap_half((-u.x).atan2(u.y)), below: at.z - t.z, width: 0.006 };
         }
         let z = (top - 0.035).max(0.015);
         let (yaw, width) = match o.spec.parts[0].shape {
@@ -130,10 +142,10 @@ impl Expert {
             Shape::Cuboid(_) if h[0] >= h[1] => (wrap_half(yaw_of(r)), 2.0 * h[1]),
             Shape::Cuboid(_) => (wrap_half(yaw_of(r) + std::f64::consts::FRAC_PI_2), 2.0 * h[0]),
         };
-        Grasp { at: DVec3::new(t.x, t.y, z), yaw, below: z - t.z, width }
+        Grasp { at: DVec3::new(t.x, t.y, z), offset: DVec3::ZERO, yaw, below: z - t.z, width }
     }
 
-    /// Where the carried object's bottom goes, as a TCP position for the release.
+    /// Where the carried object goes: its centre's x, y and the TCP's release height.
     fn release_of(scene: &Scene, o: &SceneObject, place: &Place, g: &Grasp) -> DVec3 {
         let get = |n: &str| scene.object(n).expect("goal objects are validated");
         match place {
@@ -146,7 +158,16 @@ impl Expert {
                     Some("back") => h[0] / 2.0,
                     _ => 0.0,
                 };
-                let xy = t + r * Vec3::new(shift, 0.0, 0.0);
+                // Of the spots in the container (compartment), the one farthest from what is
+                // already inside.
+                // Spots keep the object clear of the walls.
+                let room = |half: f32| (half - 0.012 - radius(&o.spec) - 0.005).max(0.0);
+                let (qx, qy) = ((h[0] / 4.0).min(room(h[0])), (h[1] / 3.0).min(room(h[1])));
+                let spots: Vec<Vec3> = if region.is_some() { vec![Vec3::new(shift, 0.0, 0.0), Vec3::new(shift, qy, 0.0), Vec3::new(shift, -qy, 0.0)] } else { vec![Vec3::ZERO, Vec3::new(qx, qy, 0.0), Vec3::new(-qx, qy, 0.0), Vec3::new(qx, -qy, 0.0), Vec3::new(-qx, -qy, 0.0)] };
+                let inside: Vec<Vec3> = scene.objects.iter().filter(|x| x.name != o.name && x.name != c.name).map(|x| scene.pose(x).0).filter(|p| (r.inverse() * (*p - t)).truncate().abs().cmple(rapier3d::glamx::Vec2::new(h[0], h[1])).all()).collect();
+                let clearance = |s: &Vec3| inside.iter().map(|p| (t + r * *s - *p).truncate().length()).fold(f32::MAX, f32::min);
+                let best = spots.iter().max_by(|a, b| clearance(a).total_cmp(&clearance(b))).copied().unwrap_or(Vec3::ZERO);
+                let xy = t + r * best;
                 let rim = f64::from(t.z + 2.0 * h[2]);
                 let floor = f64::from(t.z) + 0.012;
                 DVec3::new(f64::from(xy.x), f64::from(xy.y), (floor + g.below).max(rim + 0.02))
@@ -159,7 +180,7 @@ impl Expert {
             Place::Beside { of, dir } => {
                 let b = get(of);
                 let (tb, _) = scene.pose(b);
-                let dist = radius(&o.spec) + radius(&b.spec) + 0.04;
+                let dist = radius(&o.spec) + radius(&b.spec) + 0.025;
                 let dir = dir.unwrap_or_else(|| Self::freest_side(scene, o, b, dist));
                 let p = tb + dir * dist;
                 DVec3::new(f64::from(p.x), f64::from(p.y), 0.01 + g.below)
@@ -167,14 +188,14 @@ impl Expert {
         }
     }
 
-    /// Of left, right and toward the robot, the side of `b` farthest from every other object.
+    /// Of left and right, the side of `b` farthest from every other object.
     fn freest_side(scene: &Scene, o: &SceneObject, b: &SceneObject, dist: f32) -> Vec3 {
         let (tb, _) = scene.pose(b);
         let clearance = |d: Vec3| {
             let p = tb + d * dist;
             scene.objects.iter().filter(|x| x.name != o.name && x.name != b.name).map(|x| (scene.pose(x).0 - p).truncate().length() - radius(&x.spec)).fold(f32::MAX, f32::min)
         };
-        [Vec3::Y, -Vec3::Y, -Vec3::X].into_iter().max_by(|a, b| clearance(*a).total_cmp(&clearance(*b))).expect("three sides")
+        [Vec3::Y, -Vec3::Y].into_iter().max_by(|a, b| clearance(*a).total_cmp(&clearance(*b))).expect("three sides")
     }
 
     /// TCP height that carries the object's bottom 3 cm over everything near the path.
@@ -198,6 +219,17 @@ impl Expert {
         (tallest + 0.03 + g.below).max(g.at.z + 0.06)
     }
 
+    /// Is the object still in the hand: between the pads as grasped, not hanging lower?
+    fn holds(&self, ep: &Episode, o: &SceneObject, g: &Grasp) -> bool {
+        let (tcp, _) = ep.tcp();
+        let (c, _) = ep.scene.pose(o);
+        let c = c.as_dvec3();
+        let off = DVec3::new(tcp.x - c.x, tcp.y - c.y, 0.0);
+        let opening = ep.scene.physics.arm.opening(&ep.scene.physics.world);
+        // Loose: a rim-held bowl tilts and swings in the hand without being lost.
+        (off - g.offset).length() < 0.06 && tcp.z - c.z < g.below + 0.08 && opening > 0.001
+    }
+
     /// The next action (EE-delta) for the episode's current state.
     pub fn act(&mut self, ep: &Episode) -> [f32; 7] {
         const OPEN: f32 = -1.0;
@@ -216,8 +248,23 @@ impl Expert {
         }
         let g = self.grasp.expect("set above");
         let rot = top_down(g.yaw);
+        // The TCP over the release spot, corrected by how the object now hangs in the grasp
+        // (a rim-held bowl swings off its grasp offset while carried).
+        let (oc, _) = scene.pose(o);
+        let hang = DVec3::new(tcp.0.x - f64::from(oc.x), tcp.0.y - f64::from(oc.y), 0.0);
+        let over_spot = |spot: DVec3| spot + hang;
         // Open only a little wider than the object, so the pads do not sweep its neighbours.
         let open = (1.0 - 2.0 * ((g.width + 0.02).min(GRIPPER_MAX) / GRIPPER_MAX)) as f32;
+        // A waypoint the arm cannot get closer to (out of reach, blocked) counts as reached
+        // once the TCP has stalled for a few steps, so the script never deadlocks.
+        let holding_still = matches!(self.phase, Phase::Close(_) | Phase::Open(_));
+        if (tcp.0 - self.last_tcp).length() < 0.001 && !holding_still {
+            self.stalled += 1;
+        } else {
+            self.stalled = 0;
+        }
+        self.last_tcp = tcp.0;
+        let mut stalled = self.stalled >= STALL_STEPS;
         let reached = |p: DVec3| (p - tcp.0).length() < REACHED;
         // Slow for the last few centimetres, where the pads pass the object.
         let go = |p: DVec3, grip: f32| toward(tcp, p, rot, if (p - tcp.0).length() < 0.03 { SPEED / 2.0 } else { SPEED }, grip);
@@ -225,7 +272,7 @@ impl Expert {
         loop {
             match self.phase {
                 Phase::Above => {
-                    if reached(above) {
+                    if reached(above) || std::mem::take(&mut stalled) {
                         self.phase = Phase::Descend;
                         continue;
                     }
@@ -239,12 +286,24 @@ impl Expert {
                     return go(g.at, open);
                 }
                 Phase::Close(n) if n < CLOSE_STEPS => {
-                    self.phase = Phase::Close(n + 1);
+                    // Until the pads have stopped on the object (the drive closes at a finite speed).
+                    let opening = ep.scene.physics.arm.opening(&ep.scene.physics.world);
+                    let settled = n >= 4 && (opening - self.last_opening).abs() < 3e-4;
+                    self.last_opening = opening;
+                    self.phase = if settled { Phase::Close(CLOSE_STEPS) } else { Phase::Close(n + 1) };
                     return go(g.at, CLOSED);
                 }
                 Phase::Close(_) => self.phase = Phase::Lift,
+                Phase::Lift | Phase::Carry | Phase::Lower if !self.holds(ep, o, &g) => {
+                    // Missed or dropped it: open, and grasp again from above where it now is.
+                    self.retries += 1;
+                    self.phase = Phase::Above;
+                    self.grasp = None;
+                    self.release = None;
+                    return go(tcp.0 + DVec3::new(0.0, 0.0, SPEED), -1.0);
+                }
                 Phase::Lift => {
-                    if reached(above) {
+                    if reached(above) || std::mem::take(&mut stalled) {
                         // The destination may have moved (bumped): plan the release now.
                         let to = Self::release_of(scene, o, &mv.place, &g);
                         self.release = Some(to);
@@ -254,17 +313,17 @@ impl Expert {
                     return go(above, CLOSED);
                 }
                 Phase::Carry => {
-                    let to = self.release.expect("planned at lift");
+                    let to = over_spot(self.release.expect("planned at lift"));
                     let over = DVec3::new(to.x, to.y, self.carry_z);
-                    if reached(over) {
+                    if reached(over) || std::mem::take(&mut stalled) {
                         self.phase = Phase::Lower;
                         continue;
                     }
                     return go(over, CLOSED);
                 }
                 Phase::Lower => {
-                    let to = self.release.expect("planned at lift");
-                    if reached(to) {
+                    let to = over_spot(self.release.expect("planned at lift"));
+                    if reached(to) || std::mem::take(&mut stalled) {
                         self.phase = Phase::Open(0);
                         continue;
                     }
@@ -272,13 +331,14 @@ impl Expert {
                 }
                 Phase::Open(n) if n < OPEN_STEPS => {
                     self.phase = Phase::Open(n + 1);
-                    return go(self.release.expect("planned at lift"), open);
+                    let at = *self.let_go.get_or_insert(tcp.0);
+                    return go(at, open);
                 }
                 Phase::Open(_) => self.phase = Phase::Retreat,
                 Phase::Retreat => {
-                    let to = self.release.expect("planned at lift");
-                    let up = DVec3::new(to.x, to.y, self.carry_z);
-                    if reached(up) {
+                    let to = self.let_go.expect("set while opening");
+                    let up = DVec3::new(to.x, to.y, self.carry_z.max(to.z + 0.06));
+                    if reached(up) || std::mem::take(&mut stalled) {
                         self.phase = Phase::Done;
                         continue;
                     }
@@ -289,6 +349,7 @@ impl Expert {
                     self.phase = Phase::Above;
                     self.grasp = None;
                     self.release = None;
+                    self.let_go = None;
                     return self.act(ep);
                 }
             }
@@ -339,7 +400,8 @@ mod probe {
         let name = std::env::var("PROBE_TASK").unwrap_or("object_milk".into());
         let tasks = load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap();
         let t = tasks.iter().find(|t| t.name == name).unwrap();
-        let (mut ep, _) = Episode::reset(t, Condition::Clean, 7).unwrap();
+        let seed = std::env::var("PROBE_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(7);
+        let (mut ep, _) = Episode::reset(t, Condition::Clean, seed).unwrap();
         let mut ex = Expert::new(&ep.applied.goal.clone());
         let mut last = String::new();
         while !ep.done {
@@ -348,7 +410,7 @@ mod probe {
             let mv = ex.moves.get(ex.current).map(|m| m.object.clone()).unwrap_or_default();
             let o = ep.scene.object(&mv).map(|o| ep.scene.pose(o).0);
             let tcp = ep.tcp().0;
-            if ph != last || ep.steps % 20 == 0 {
+            if ph != last || ep.steps % 40 == 0 {
                 eprintln!("{:3} {ph:10} {mv} tcp ({:.3},{:.3},{:.3}) obj {:?} grasp {:?} rel {:?} carry {:.3} open {:.3}", ep.steps, tcp.x, tcp.y, tcp.z, o.map(|o| ((o.x*1000.0).round()/1000.0, (o.y*1000.0).round()/1000.0, (o.z*1000.0).round()/1000.0)), ex.grasp.map(|g| ((g.at*1000.0).round()/1000.0, (g.yaw*100.0).round()/100.0)), ex.release.map(|r| (r*1000.0).round()/1000.0), ex.carry_z, ep.scene.physics.arm.opening(&ep.scene.physics.world));
                 last = ph;
             }
@@ -365,9 +427,46 @@ mod probe {
                 for pair in w.narrow_phase.contact_pairs_with(c) {
                     let other = if pair.collider1 == c { pair.collider2 } else { pair.collider1 };
                     let oc = &w.colliders[other];
+                    if oc.user_data != 1000 { continue; }
+                    eprintln!("   dists {:?}", pair.manifolds().iter().flat_map(|m| m.points.iter().map(|p| p.dist)).collect::<Vec<_>>());
                     eprintln!("  pair with ud {} at {:?} active {} parent {:?}", oc.user_data, oc.translation(), pair.has_any_active_contact(), oc.parent().map(|p| w.bodies[p].translation()));
                 }
             }
+        }
+    }
+}
+#[cfg(test)]
+mod probe_many {
+    use super::*;
+    use crate::intervention::Condition;
+    use crate::episode::{Controller, Outcome};
+    use crate::task::load_dir;
+    #[test]
+    fn many() {
+        let n: u64 = std::env::var("SEEDS").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
+        let only = std::env::var("PROBE_TASK").ok();
+        let tasks = load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap();
+        for t in tasks.iter().filter(|t| only.as_ref().is_none_or(|o| &t.name == o)) {
+            let mut fails = vec![];
+            for s in 0..n {
+                let (mut ep, _) = Episode::reset(t, Condition::Clean, 1000 + s).unwrap();
+                let mut ex = Expert::new(&ep.applied.goal.clone());
+                let mut hist = vec![];
+                while !ep.done {
+                    let a = ex.act(&ep);
+                    let ph = format!("{:?}", ex.phase);
+                    if hist.last() != Some(&ph) && !ph.starts_with("Close(") && !ph.starts_with("Open(") { hist.push(ph); }
+                    ep.step(&a, Controller::EeDelta).unwrap();
+                }
+                if ep.outcome() != Outcome::Success {
+                    let mv = ex.moves.get(ex.current.min(ex.moves.len()-1)).unwrap();
+                    let o = ep.scene.object(&mv.object).unwrap();
+                    let (p, r) = ep.scene.pose(o);
+                    fails.push(format!("{}: move {} {} phases {:?} obj ({:.3},{:.3},{:.3}) tilt {:.2}", 1000 + s, ex.current, mv.object, hist.iter().rev().take(3).collect::<Vec<_>>(), p.x, p.y, p.z, (r * rapier3d::glamx::Vec3::Z).z));
+                }
+            }
+            eprintln!("{:45} {}/{}", t.name, n as usize - fails.len(), n);
+            for f in fails { eprintln!("    {f}"); }
         }
     }
 }

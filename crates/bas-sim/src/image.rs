@@ -38,12 +38,23 @@ fn write_png(
     color: png::ColorType,
     channels: usize,
 ) -> Result<(), ImageError> {
+    let file = File::create(path).map_err(|source| ImageError::Io { path: path.into(), source })?;
+    encode(path, BufWriter::new(file), w, h, data, color, channels)
+}
+
+/// An 8-bit RGB PNG in memory (for recordings).
+pub fn encode_png_rgb(w: u32, h: u32, data: &[u8]) -> Result<Vec<u8>, ImageError> {
+    let mut out = Vec::new();
+    encode(Path::new("<in-memory PNG>"), &mut out, w, h, data, png::ColorType::Rgb, 3)?;
+    Ok(out)
+}
+
+fn encode(path: &Path, sink: impl std::io::Write, w: u32, h: u32, data: &[u8], color: png::ColorType, channels: usize) -> Result<(), ImageError> {
     if data.len() != w as usize * h as usize * channels {
         return Err(ImageError::Size { path: path.into(), len: data.len(), width: w, height: h, channels });
     }
     let encode = |source| ImageError::Encode { path: path.into(), source };
-    let file = File::create(path).map_err(|source| ImageError::Io { path: path.into(), source })?;
-    let mut encoder = png::Encoder::new(BufWriter::new(file), w, h);
+    let mut encoder = png::Encoder::new(sink, w, h);
     encoder.set_color(color);
     encoder.set_depth(png::BitDepth::Eight);
     let mut writer = encoder.write_header().map_err(encode)?;

@@ -9,6 +9,8 @@ pub mod image;
 pub mod intervention;
 pub mod kinematics;
 pub mod physics;
+pub mod record;
 pub mod render;
 pub mod scene;
 pub mod task;
+pub mod view;

@@ -24,7 +24,13 @@ const ARM_DAMPING: f32 = 300.0;
 /// Finger motors: force based, so a blocked finger squeezes with at most `FINGER_MAX_FORCE`.
 const FINGER_STIFFNESS: f32 = 1000.0;
 const FINGER_DAMPING: f32 = 20.0;
-const FINGER_MAX_FORCE: f32 = 20.0;
+/// The gripper's closing and opening speed (total opening), m/s.
+const FINGER_SPEED: f64 = 10.0;
+/// A closing gripper aims this far past closed, so a thin object (a bowl's wall) is squeezed
+/// with nearly the full force rather than k x (its half width); the finger joint limit stops
+/// an empty grasp.
+const FINGER_SQUEEZE: f32 = 0.015;
+const FINGER_MAX_FORCE: f32 = 12.0;
 
 pub struct Arm {
     joints: [MultibodyJointHandle; 6],
@@ -32,6 +38,9 @@ pub struct Arm {
     pub kinematics: Kinematics,
     target_q: [f64; 6],
     target_opening: f64,
+    /// The finger drive's current set point (total opening, m): it follows `target_opening` at
+    /// `FINGER_SPEED`, so the pads meet an object gently and both at once.
+    drive_opening: f64,
 }
 
 pub struct Physics {
@@ -94,6 +103,8 @@ impl Physics {
 
     /// One physics step (dt), with the arm servoing to its targets.
     pub fn step(&mut self) {
+        let dt = f64::from(self.world.integration_parameters.dt);
+        self.arm.ramp_fingers(&mut self.world, dt);
         self.world.step();
     }
 
@@ -133,7 +144,7 @@ impl Arm {
         };
         let joints = ARM_JOINTS.map(find);
         let fingers = [find("joint7"), find("joint8")];
-        let arm = Self { joints, fingers, kinematics: Kinematics::piper(), target_q: READY_Q, target_opening: GRIPPER_MAX };
+        let arm = Self { joints, fingers, kinematics: Kinematics::piper(), target_q: READY_Q, target_opening: GRIPPER_MAX, drive_opening: GRIPPER_MAX };
         for (k, &h) in arm.joints.iter().enumerate() {
             let (mb, link) = world.multibody_joints.get_mut(h).expect("arm joint");
             let data = &mut mb.link_mut(link).expect("arm link").joint.data;
@@ -184,7 +195,20 @@ impl Arm {
             let (mb, link) = world.multibody_joints.get_mut(h).expect("arm joint");
             mb.link_mut(link).expect("arm link").joint.data.set_motor_position(JointAxis::AngX, self.target_q[k] as f32, ARM_STIFFNESS, ARM_DAMPING);
         }
-        let half = (self.target_opening / 2.0) as f32;
+        self.drive_fingers(world);
+    }
+
+    fn ramp_fingers(&mut self, world: &mut PhysicsWorld, dt: f64) {
+        if self.drive_opening != self.target_opening {
+            let step = FINGER_SPEED * dt;
+            self.drive_opening += (self.target_opening - self.drive_opening).clamp(-step, step);
+            self.drive_fingers(world);
+        }
+    }
+
+    fn drive_fingers(&self, world: &mut PhysicsWorld) {
+        let half = (self.drive_opening / 2.0) as f32;
+        let half = if self.drive_opening < 0.01 { half - FINGER_SQUEEZE } else { half };
         for (h, target) in self.fingers.iter().zip([half, -half]) {
             let (mb, link) = world.multibody_joints.get_mut(*h).expect("finger joint");
             mb.link_mut(link).expect("finger link").joint.data.set_motor_position(JointAxis::LinX, target, FINGER_STIFFNESS, FINGER_DAMPING);
@@ -207,6 +231,7 @@ impl Arm {
         mb.generalized_velocity_mut().fill(0.0);
         mb.forward_kinematics(&world.bodies, true);
         mb.update_rigid_bodies(&mut world.bodies, false);
+        self.drive_opening = opening.clamp(0.0, GRIPPER_MAX);
         self.set_targets(world, q, opening);
     }
 }
