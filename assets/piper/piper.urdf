@@ -43,14 +43,14 @@
     <collision><origin xyz="0 0 0.07" rpy="0 0 0"/><geometry><box size="0.08 0.04 0.04"/></geometry></collision>
   </link>
   <link name="link7">
-    <inertial><origin xyz="0 0 0.025" rpy="0 0 0"/><mass value="0.025"/><inertia ixx="2.500e-06" ixy="0" ixz="0" iyy="2.500e-06" iyz="0" izz="2.500e-06"/></inertial>
-    <visual><origin xyz="0 0 0.025" rpy="0 0 0"/><geometry><box size="0.02 0.02 0.05"/></geometry></visual>
-    <collision><origin xyz="0 0 0.025" rpy="0 0 0"/><geometry><box size="0.02 0.02 0.05"/></geometry></collision>
+    <inertial><origin xyz="0 0 0.01" rpy="0 0 0"/><mass value="0.025"/><inertia ixx="2.500e-06" ixy="0" ixz="0" iyy="2.500e-06" iyz="0" izz="2.500e-06"/></inertial>
+    <visual><origin xyz="0 0 0.01" rpy="0 0 0"/><geometry><box size="0.02 0.02 0.02"/></geometry></visual>
+    <collision><origin xyz="0 0 0.01" rpy="0 0 0"/><geometry><box size="0.02 0.02 0.02"/></geometry></collision>
   </link>
   <link name="link8">
-    <inertial><origin xyz="0 0 0.025" rpy="0 0 0"/><mass value="0.025"/><inertia ixx="2.500e-06" ixy="0" ixz="0" iyy="2.500e-06" iyz="0" izz="2.500e-06"/></inertial>
-    <visual><origin xyz="0 0 0.025" rpy="0 0 0"/><geometry><box size="0.02 0.02 0.05"/></geometry></visual>
-    <collision><origin xyz="0 0 0.025" rpy="0 0 0"/><geometry><box size="0.02 0.02 0.05"/></geometry></collision>
+    <inertial><origin xyz="0 0 0.01" rpy="0 0 0"/><mass value="0.025"/><inertia ixx="2.500e-06" ixy="0" ixz="0" iyy="2.500e-06" iyz="0" izz="2.500e-06"/></inertial>
+    <visual><origin xyz="0 0 0.01" rpy="0 0 0"/><geometry><box size="0.02 0.02 0.02"/></geometry></visual>
+    <collision><origin xyz="0 0 0.01" rpy="0 0 0"/><geometry><box size="0.02 0.02 0.02"/></geometry></collision>
   </link>
   <joint name="joint1" type="revolute"><parent link="base_link"/><child link="link1"/><origin xyz="0 0 0.123" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-2.618" upper="2.618" effort="100" velocity="5"/></joint>
   <joint name="joint2" type="revolute"><parent link="link1"/><child link="link2"/><origin xyz="0 0 0" rpy="1.5708 -0.1359 -3.1416"/><axis xyz="0 0 1"/><limit lower="0" upper="3.14" effort="100" velocity="5"/></joint>

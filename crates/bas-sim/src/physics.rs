@@ -24,8 +24,9 @@ const ARM_DAMPING: f32 = 300.0;
 /// Finger motors: force based, so a blocked finger squeezes with at most `FINGER_MAX_FORCE`.
 const FINGER_STIFFNESS: f32 = 1000.0;
 const FINGER_DAMPING: f32 = 20.0;
-/// The gripper's closing and opening speed (total opening), m/s.
-const FINGER_SPEED: f64 = 10.0;
+/// The gripper's closing and opening speed (total opening), m/s: slow enough that a pad
+/// cannot pass through a 6 mm bowl wall in one physics step.
+const FINGER_SPEED: f64 = 0.15;
 /// A closing gripper aims this far past closed, so a thin object (a bowl's wall) is squeezed
 /// with nearly the full force rather than k x (its half width); the finger joint limit stops
 /// an empty grasp.
@@ -171,6 +172,11 @@ impl Arm {
     /// Measured joint angles, rad.
     pub fn joints(&self, world: &PhysicsWorld) -> [f64; 6] {
         self.joints.map(|h| Self::coord(world, h, 3))
+    }
+
+    /// Measured finger joint positions (joint7, joint8), m.
+    pub fn fingers(&self, world: &PhysicsWorld) -> (f64, f64) {
+        (Self::coord(world, self.fingers[0], 0), Self::coord(world, self.fingers[1], 0))
     }
 
     /// Measured total finger opening, m.

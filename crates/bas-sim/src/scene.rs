@@ -94,15 +94,18 @@ impl Scene {
         (b.translation(), *b.rotation())
     }
 
-    /// Is any collider of `o` touching the arm?
+    /// Is any collider of `o` touching the arm? Measured (parry's distance), because recycled
+    /// contact manifolds can keep stale distances for a pair that has come apart.
     pub fn touches_arm(&self, o: &SceneObject) -> bool {
         let w = &self.physics.world;
         w.bodies[o.body].colliders().iter().any(|&c| {
+            let mine = &w.colliders[c];
             w.narrow_phase.contact_pairs_with(c).any(|pair| {
                 let other = if pair.collider1 == c { pair.collider2 } else { pair.collider1 };
-                // Solver contacts include speculative ones a few mm apart: look at the distances.
-                let touching = pair.manifolds().iter().any(|m| m.points.iter().any(|p| p.dist < 0.002));
-                touching && w.colliders.get(other).is_some_and(|oc| oc.user_data == u128::from(ARM_ID))
+                w.colliders.get(other).is_some_and(|oc| {
+                    oc.user_data == u128::from(ARM_ID)
+                        && rapier3d::parry::query::distance(mine.position(), mine.shape(), oc.position(), oc.shape()).is_ok_and(|d| d.distance < 0.002)
+                })
             })
         })
     }
