@@ -11,6 +11,8 @@ use crate::scene::{Scene, SceneObject, radius};
 use crate::task::{Goal, Predicate};
 use rapier3d::glamx::{DQuat, DVec3, Vec3};
 
+/// How close the TCP must be to the grasp point before the gripper closes, m.
+const GRASP_PRECISION: f64 = 0.002;
 /// Distance from the base where top-down grasps are easiest, m.
 const COMFORTABLE_REACH: f64 = 0.33;
 /// Largest TCP speed, m per control step (0.24 m/s at 20 Hz).
@@ -300,7 +302,9 @@ impl Expert {
                     return go(above, open);
                 }
                 Phase::Descend => {
-                    if reached(g.at) {
+                    // Centred to 2 mm before closing: a pad that touches first pushes a tall
+                    // bottle over long before the other arrives.
+                    if (g.at - tcp.0).length() < GRASP_PRECISION || std::mem::take(&mut stalled) {
                         self.phase = Phase::Close(0);
                         continue;
                     }

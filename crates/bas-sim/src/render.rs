@@ -1207,7 +1207,6 @@ mod tests {
     #[test]
     fn two_cuboids_mask_depth_and_colour() {
         let mut r = renderer(256, 256);
-        eprintln!("adapter: {}", r.adapter_info());
         let cube = r.add_mesh(&Mesh::cuboid([0.1, 0.1, 0.1]));
         let cam = front_camera();
         let (red, green) = ([0.8, 0.1, 0.1], [0.1, 0.7, 0.15]);
