@@ -145,7 +145,7 @@ impl Kind {
             Milk => ("milk", block(0.046, 0.046, 0.110), 0.20, [0.95, 0.95, 0.95], Body::Dynamic),
             ChocolatePudding => ("chocolate pudding", block(0.065, 0.044, 0.028), 0.09, [0.40, 0.22, 0.12], Body::Dynamic),
             OrangeJuice => ("orange juice", block(0.046, 0.046, 0.120), 0.21, [0.98, 0.55, 0.05], Body::Dynamic),
-            Basket => ("basket", open_box([0.085, 0.085, 0.035], false), 0.40, [0.60, 0.45, 0.25], Body::Dynamic),
+            Basket => ("basket", open_box([0.100, 0.090, 0.035], false), 0.40, [0.60, 0.45, 0.25], Body::Dynamic),
             BlackBowl => ("black bowl", bowl(0.050, 0.040), 0.15, [0.06, 0.06, 0.07], Body::Dynamic),
             Plate => ("plate", cyl(0.075, 0.010), 0.20, [0.92, 0.92, 0.88], Body::Dynamic),
             Ramekin => ("ramekin", bowl(0.036, 0.035), 0.12, [0.95, 0.95, 0.97], Body::Dynamic),
@@ -206,6 +206,6 @@ mod tests {
             assert!(nouns.insert(s.noun));
         }
         let b = Kind::Basket.spec().half_extents();
-        assert!((b[0] - 0.085).abs() < 1e-6 && (b[2] - 0.035).abs() < 1e-6, "{b:?}");
+        assert!((b[0] - 0.100).abs() < 1e-6 && (b[2] - 0.035).abs() < 1e-6, "{b:?}");
     }
 }

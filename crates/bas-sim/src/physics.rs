@@ -18,6 +18,9 @@ pub const TABLE_HALF: [f32; 3] = [0.45, 0.55, 0.025];
 /// Where the table's centre is (the arm stands at its back edge).
 pub const TABLE_CENTER: [f32; 2] = [0.35, 0.0];
 
+/// Natural frequency of dynamic-dynamic contacts, Hz.
+const CONTACT_HZ: f32 = 120.0;
+
 /// Arm motor gains: acceleration-based position servo (stiff, gravity handled by the solver).
 const ARM_STIFFNESS: f32 = 20000.0;
 const ARM_DAMPING: f32 = 300.0;
@@ -59,6 +62,9 @@ impl Physics {
         let mut world = PhysicsWorld::new();
         world.gravity = Vec3::new(0.0, 0.0, -9.81);
         world.integration_parameters.dt = 1.0 / 240.0;
+        // Stiffer contacts than Rapier's 30 Hz default: a 12 N squeeze on a light bowl's 6 mm wall
+        // would otherwise sink the pads through it (soft-contact stiffness scales with mass).
+        world.integration_parameters.contact_softness = SpringCoefficients::new(CONTACT_HZ, 5.0);
         let table = world.colliders.insert(
             ColliderBuilder::cuboid(TABLE_HALF[0], TABLE_HALF[1], TABLE_HALF[2])
                 .translation(Vec3::new(TABLE_CENTER[0], TABLE_CENTER[1], -TABLE_HALF[2]))
