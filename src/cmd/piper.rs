@@ -327,6 +327,7 @@ struct RunReport {
 fn run_chunks(a: &RunArgs) -> Result<()> {
     let chunks = load_chunks(&a.chunks)?;
     anyhow::ensure!(a.control_hz.is_finite() && a.control_hz > 0.0 && a.control_hz <= a.motion.rate_hz, "--control-hz {}: expected (0, --rate-hz]", a.control_hz);
+    anyhow::ensure!(a.execute_rows != Some(0), "--execute-rows 0: expected at least one row per chunk");
     let mode: bas_gate::Mode = a.mode.parse()?;
     let calibrate = match &a.service {
         Some(service) => {

@@ -1,6 +1,7 @@
 //! bas-piper: the AgileX PiPER arm over CAN. Its model (the project's URDF), the typed frame codec
-//! (every frame of the PiPER sheet, both directions), transports behind `CanBus` (a cross-process
-//! virtual bus), an emulator, and the driver with its safety layer.
+//! (every frame of the PiPER sheet, both directions), transports behind `CanBus` (SocketCAN for a
+//! real can0, and a cross-process virtual bus), an emulator, the driver with its safety layer, the
+//! chunk executor, and MCAP recording of runs.
 
 pub mod bus;
 pub mod codec;
