@@ -189,12 +189,7 @@ fn expert(a: &ExpertArgs) -> Result<()> {
         let mut steps = Vec::new();
         for k in 0..a.episodes {
             let seed = a.first_seed + k;
-            let (mut ep, _) = Episode::reset(t, c, seed).map_err(anyhow::Error::msg)?;
-            let mut ex = Expert::new(&ep.applied.goal.clone());
-            while !ep.done {
-                let act = ex.act(&ep);
-                ep.step(&act, Controller::EeDelta).map_err(anyhow::Error::msg)?;
-            }
+            let ep = Expert::solve(t, c, seed).map_err(anyhow::Error::msg)?;
             if matches!(ep.outcome(), Outcome::Success | Outcome::New) {
                 success += 1;
                 steps.push(ep.steps);

@@ -242,6 +242,18 @@ impl Expert {
         (tallest + 0.03 + g.below).max(g.at.z + 0.06)
     }
 
+    /// Runs a fresh episode of `task` under `condition` with the expert for the episode's own
+    /// goal until it ends; returns the finished episode.
+    pub fn solve(task: &crate::task::Task, condition: crate::intervention::Condition, seed: u64) -> Result<Episode, String> {
+        let (mut ep, _) = Episode::reset(task, condition, seed)?;
+        let mut ex = Expert::new(&ep.applied.goal.clone());
+        while !ep.done {
+            let a = ex.act(&ep);
+            ep.step(&a, crate::episode::Controller::EeDelta)?;
+        }
+        Ok(ep)
+    }
+
     /// Is the object still in the hand: between the pads as grasped, not hanging lower?
     fn holds(&self, ep: &Episode, o: &SceneObject, g: &Grasp) -> bool {
         let (tcp, _) = ep.tcp();
@@ -385,18 +397,13 @@ impl Expert {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::episode::{Controller, Outcome};
+    use crate::episode::Outcome;
     use crate::intervention::Condition;
     use crate::task::load_dir;
 
     /// Runs the expert for the episode's own goal; returns the outcome and steps.
-    pub(crate) fn run(task: &crate::task::Task, condition: Condition, seed: u64) -> (Outcome, usize) {
-        let (mut ep, _) = Episode::reset(task, condition, seed).unwrap();
-        let mut ex = Expert::new(&ep.applied.goal.clone());
-        while !ep.done {
-            let a = ex.act(&ep);
-            ep.step(&a, Controller::EeDelta).unwrap();
-        }
+    fn run(task: &crate::task::Task, condition: Condition, seed: u64) -> (Outcome, usize) {
+        let ep = Expert::solve(task, condition, seed).unwrap();
         (ep.outcome(), ep.steps)
     }
 
