@@ -41,6 +41,10 @@ enum Command {
         #[command(subcommand)]
         command: cmd::sim::SimCommand,
     },
+    /// An evaluation campaign of the reference carrier in simulation, calibrated through the service.
+    Eval(cmd::eval::EvalArgs),
+    /// Markdown tables (the paper's shapes) from a campaign directory.
+    Report(cmd::report::ReportArgs),
     /// Latency measurements (the reference's protocol).
     Bench {
         #[command(subcommand)]
@@ -68,5 +72,7 @@ fn main() -> Result<()> {
         Command::Piper { command } => cmd::piper::run(command),
         Command::Sim { command } => cmd::sim::run(command),
         Command::Bench { command } => cmd::bench::run(command),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::Report(a) => cmd::report::run(a),
     }
 }

@@ -19,6 +19,9 @@ pub struct DemoArgs {
     /// step (1x7), pi05 (10x7), oft (8x7), pi0 (50x7)
     #[arg(long, default_value = "pi05")]
     pub shape: String,
+    /// Episodes per condition and mode of the simulated campaign (0: skip it).
+    #[arg(long, default_value_t = 10)]
+    pub sim_episodes: usize,
 }
 
 pub fn run(a: DemoArgs) -> Result<()> {
@@ -94,6 +97,26 @@ pub fn run(a: DemoArgs) -> Result<()> {
         );
     }
     println!("\n(a synthetic stale carrier, not a VLA: the demo shows the mechanics, not the paper's numbers)");
+    if a.sim_episodes > 0 {
+        println!("\n4. in simulation: the learned reference carrier (assets/carrier) on object_milk, its chunks calibrated through a `bas serve` started for assets/sim-checkpoint");
+        let eval = super::eval::EvalArgs {
+            tasks_dir: "assets/tasks".into(),
+            tasks: vec!["object_milk".into()],
+            conditions: ["clean", "control", "break"].map(String::from).to_vec(),
+            arms: ["frozen", "core", "random"].map(String::from).to_vec(),
+            seeds: vec![7],
+            episodes: a.sim_episodes,
+            carrier: "assets/carrier".into(),
+            checkpoint: "assets/sim-checkpoint".into(),
+            backend: super::eval::Backend::Service,
+            probe: super::eval::ProbeKind::Reference,
+            mask: bas_sim::rollout::MaskSource::GroundTruth,
+            workers: 2,
+            out: dir.join("campaign"),
+        };
+        super::eval::run(eval)?;
+        println!("(a small simulated learned carrier, not pi0.5; README: \"Reproducing the paper in simulation\" for the full campaign)");
+    }
     Ok(())
 }
 

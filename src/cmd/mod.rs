@@ -1,10 +1,13 @@
 pub mod bench;
 pub mod calibrate;
+pub mod carrier;
 pub mod demo;
+pub mod eval;
 pub mod import;
 pub mod info;
 pub mod piper;
 pub mod proxy;
+pub mod report;
 pub mod serve;
 pub mod sim;
 pub mod synth;

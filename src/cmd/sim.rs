@@ -24,6 +24,10 @@ pub enum SimCommand {
     Expert(ExpertArgs),
     /// One image of every intervention family on a LIBERO-Object and a LIBERO-Spatial scene.
     Sheet(SheetArgs),
+    /// Train the reference carrier by behaviour cloning on scripted-expert demos.
+    TrainCarrier(super::carrier::TrainCarrierArgs),
+    /// Triplet records (reference format) from the frozen carrier at states along expert rollouts.
+    Collect(super::carrier::CollectArgs),
 }
 
 #[derive(Args, Clone, Debug)]
@@ -172,6 +176,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         }
         SimCommand::Expert(a) => expert(&a)?,
         SimCommand::Sheet(a) => sheet(&a)?,
+        SimCommand::TrainCarrier(a) => super::carrier::run(a)?,
+        SimCommand::Collect(a) => super::carrier::collect(a)?,
     }
     Ok(())
 }

@@ -47,7 +47,7 @@ pub struct GoalStatus {
 
 /// How an episode ended. Break episodes are New (the changed goal), Old (the clean goal) or
 /// Other/timeout; the others Success or Other/timeout.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Outcome {
     Success,

@@ -2,6 +2,8 @@
 //! the arm from the project's URDF, wgpu offscreen rendering on the CPU (RGB, object-id mask,
 //! depth), tasks from TOML, the paper's interventions, a scripted expert, and MCAP recording.
 
+pub mod campaign;
+pub mod carrier;
 pub mod catalog;
 pub mod episode;
 pub mod expert;
@@ -10,6 +12,7 @@ pub mod intervention;
 pub mod kinematics;
 pub mod physics;
 pub mod record;
+pub mod rollout;
 pub mod render;
 pub mod scene;
 pub mod task;

@@ -1,0 +1,488 @@
+//! Evaluation campaigns: tasks x conditions x arms x seeds x episodes of the frozen carrier, its
+//! chunks calibrated by an arm (a mode, optionally with its own checkpoint). Episodes are appended
+//! to `episodes.jsonl` as they finish, so a killed campaign resumes where it stopped: an episode
+//! is counted once, by its key, and a torn last line is dropped and run again.
+//!
+//! The summary follows the paper's protocol: Break(clean) is the CLEAN task's success under the
+//! break instruction; every break episode is New, Old or Other/timeout; binary rates carry
+//! Wilson 95% score intervals.
+
+use crate::episode::Outcome;
+use crate::rollout::{EpisodeResult, PREFIX_STEPS};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashSet};
+use std::io::{BufRead, Write};
+use std::path::{Path, PathBuf};
+
+/// One arm of a campaign: a name, the mode, and the checkpoint that mode's core uses.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Arm {
+    pub name: String,
+    pub mode: bas_gate::Mode,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint: Option<PathBuf>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Plan {
+    pub tasks: Vec<String>,
+    pub conditions: Vec<String>,
+    pub arms: Vec<Arm>,
+    pub seeds: Vec<u64>,
+    pub episodes: usize,
+}
+
+/// One episode of the plan. Its scene seed depends only on (seed, episode), so every condition
+/// and arm meets the same initial states (a paired design).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Key {
+    pub task: String,
+    pub condition: String,
+    pub arm: String,
+    pub seed: u64,
+    pub episode: usize,
+}
+
+impl Key {
+    pub fn scene_seed(&self) -> u64 {
+        self.seed * 1000 + self.episode as u64
+    }
+}
+
+impl Plan {
+    pub fn keys(&self) -> Vec<Key> {
+        let mut keys = Vec::new();
+        for episode in 0..self.episodes {
+            for &seed in &self.seeds {
+                for task in &self.tasks {
+                    for condition in &self.conditions {
+                        for arm in &self.arms {
+                            keys.push(Key { task: task.clone(), condition: condition.clone(), arm: arm.name.clone(), seed, episode });
+                        }
+                    }
+                }
+            }
+        }
+        keys
+    }
+}
+
+/// A finished episode as stored, one JSON line each.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Row {
+    #[serde(flatten)]
+    pub key: Key,
+    pub outcome: Outcome,
+    pub steps: usize,
+    pub timed_out: bool,
+    pub chunks: usize,
+    pub first_chunk: Vec<f32>,
+    pub prefix: Vec<f32>,
+    pub tau: Vec<f32>,
+    pub residual_norm: Vec<f32>,
+    pub latency_us: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub probe_closer: Vec<bool>,
+}
+
+impl Row {
+    pub fn new(key: Key, r: EpisodeResult) -> Row {
+        Row { key, outcome: r.outcome, steps: r.steps, timed_out: r.timed_out, chunks: r.chunks, first_chunk: r.first_chunk, prefix: r.prefix, tau: r.tau, residual_norm: r.residual_norm, latency_us: r.latency_us, probe_closer: r.probe_closer }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CampaignError {
+    #[error("{path}: {message}")]
+    File { path: String, message: String },
+    #[error("{path}: this directory holds a campaign of another plan ({what} differ); use a new --out or the same plan")]
+    OtherPlan { path: String, what: String },
+}
+
+/// The campaign directory: `plan.json`, `episodes.jsonl`.
+pub struct Store {
+    dir: PathBuf,
+    file: std::fs::File,
+    pub rows: Vec<Row>,
+}
+
+fn file_err(path: &Path, e: impl std::fmt::Display) -> CampaignError {
+    CampaignError::File { path: path.display().to_string(), message: e.to_string() }
+}
+
+impl Store {
+    /// Opens (or starts) the campaign in `dir` for `plan`: a directory holding another plan is
+    /// refused; rows of this plan already there are kept, a torn last line is cut off.
+    pub fn open(dir: &Path, plan: &Plan) -> Result<Store, CampaignError> {
+        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+        let plan_path = dir.join("plan.json");
+        if plan_path.exists() {
+            let text = std::fs::read_to_string(&plan_path).map_err(|e| file_err(&plan_path, e))?;
+            let old: Plan = serde_json::from_str(&text).map_err(|e| file_err(&plan_path, e))?;
+            let differ: Vec<&str> = [("tasks", old.tasks != plan.tasks), ("conditions", old.conditions != plan.conditions), ("arms", old.arms != plan.arms), ("seeds", old.seeds != plan.seeds), ("episodes", old.episodes != plan.episodes)].iter().filter(|(_, d)| *d).map(|(n, _)| *n).collect();
+            if !differ.is_empty() {
+                return Err(CampaignError::OtherPlan { path: dir.display().to_string(), what: differ.join(", ") });
+            }
+        } else {
+            std::fs::write(&plan_path, serde_json::to_string_pretty(plan).expect("plan serialises")).map_err(|e| file_err(&plan_path, e))?;
+        }
+        let path = dir.join("episodes.jsonl");
+        let mut rows = Vec::new();
+        let mut good_len = 0u64;
+        if path.exists() {
+            let f = std::fs::File::open(&path).map_err(|e| file_err(&path, e))?;
+            let mut reader = std::io::BufReader::new(f);
+            let mut line = String::new();
+            let mut seen = HashSet::new();
+            loop {
+                line.clear();
+                let n = reader.read_line(&mut line).map_err(|e| file_err(&path, e))?;
+                if n == 0 || !line.ends_with('\n') {
+                    break;
+                }
+                match serde_json::from_str::<Row>(&line) {
+                    Ok(r) if seen.insert(r.key.clone()) => rows.push(r),
+                    Ok(_) => {}
+                    Err(_) => break,
+                }
+                good_len += n as u64;
+            }
+        }
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| file_err(&path, e))?;
+        // Cut a torn tail (a line being written when the campaign was killed).
+        file.set_len(good_len).map_err(|e| file_err(&path, e))?;
+        Ok(Store { dir: dir.to_path_buf(), file, rows })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn done(&self) -> HashSet<Key> {
+        self.rows.iter().map(|r| r.key.clone()).collect()
+    }
+
+    /// Appends one finished episode, flushed to the file before it counts.
+    pub fn append(&mut self, row: Row) -> Result<(), CampaignError> {
+        let mut line = serde_json::to_string(&row).expect("rows serialise");
+        line.push('\n');
+        let path = self.dir.join("episodes.jsonl");
+        self.file.write_all(line.as_bytes()).and_then(|_| self.file.flush()).map_err(|e| file_err(&path, e))?;
+        self.rows.push(row);
+        Ok(())
+    }
+}
+
+/// A binary rate with its Wilson 95% score interval.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Rate {
+    pub count: usize,
+    pub n: usize,
+    pub rate: f64,
+    pub lo: f64,
+    pub hi: f64,
+}
+
+impl Rate {
+    pub fn new(count: usize, n: usize) -> Rate {
+        let (lo, hi) = wilson(count, n);
+        Rate { count, n, rate: if n == 0 { 0.0 } else { count as f64 / n as f64 }, lo, hi }
+    }
+}
+
+/// Wilson score interval at 95% (z = 1.959964).
+pub fn wilson(k: usize, n: usize) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let z = 1.959_963_984_540_054_f64;
+    let (k, n) = (k as f64, n as f64);
+    let p = k / n;
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ConditionSummary {
+    /// The clean task's success (for a break condition: Break(clean), lower is better).
+    pub clean_success: Rate,
+    /// Break conditions: the changed-task decomposition.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub new: Option<Rate>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub old: Option<Rate>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub other: Option<Rate>,
+    pub mean_steps: f64,
+    pub median_steps: f64,
+    /// Episodes that ran out of steps.
+    pub timeout: Rate,
+    /// Mean gate value tau over chunks (pres/full) and the share of chunks where it opened (> 0).
+    pub mean_tau: f64,
+    pub gate_open: Rate,
+    /// pres/full: chunks where the gate opened although the probe action was not strictly closer
+    /// to the reference (the instruction's expert), over all chunks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub false_activation: Option<Rate>,
+    /// pres/full: chunks where the probe action was closer but the gate stayed shut, over the
+    /// chunks where it was closer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub false_negative: Option<Rate>,
+    pub mean_residual_norm: f64,
+}
+
+/// Action-space diagnostics of an arm on a task: the first calibrated chunk and the executed
+/// prefix under break vs control, each against clean, at the same scene seed.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ActionDiagnostics {
+    pub pairs: usize,
+    /// ||B - C|| > ||U - C|| on the first chunk.
+    pub break_farther: Rate,
+    /// mean (||B - C|| - ||U - C||), first chunk.
+    pub clean_reference_gap: f64,
+    pub first_chunk_break: f64,
+    pub first_chunk_control: f64,
+    /// mean ||B - C|| and ||U - C|| over the first executed steps.
+    pub prefix_break: f64,
+    pub prefix_control: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ArmSummary {
+    pub conditions: BTreeMap<String, ConditionSummary>,
+    /// control success - Break(clean), in points, when both were run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_break_gap: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actions: Option<ActionDiagnostics>,
+    /// Calibration round trip per chunk, microseconds (none for frozen).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latency_us: Option<Latency>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Latency {
+    pub chunks: usize,
+    pub p50: f64,
+    pub p95: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Summary {
+    pub plan: Plan,
+    pub episodes_done: usize,
+    pub episodes_planned: usize,
+    /// task -> arm -> summary; "all" pools the tasks.
+    pub tasks: BTreeMap<String, BTreeMap<String, ArmSummary>>,
+    /// Free-form facts of the run (carrier, checkpoint, backend, machine, wall time).
+    #[serde(default)]
+    pub meta: serde_json::Value,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 { 0.0 } else { s / n as f64 }
+}
+
+fn l2(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum::<f64>().sqrt()
+}
+
+fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
+    let n = rows.len();
+    let count = |o: Outcome| rows.iter().filter(|r| r.outcome == o).count();
+    let clean = if is_break { count(Outcome::Old) } else { count(Outcome::Success) };
+    let mut steps: Vec<f64> = rows.iter().map(|r| r.steps as f64).collect();
+    steps.sort_by(f64::total_cmp);
+    let taus: Vec<f32> = rows.iter().flat_map(|r| r.tau.iter().copied()).collect();
+    let gated: Vec<(f32, bool)> = rows.iter().flat_map(|r| r.tau.iter().copied().zip(r.probe_closer.iter().copied())).collect();
+    let closer = gated.iter().filter(|(_, c)| *c).count();
+    ConditionSummary {
+        clean_success: Rate::new(clean, n),
+        new: is_break.then(|| Rate::new(count(Outcome::New), n)),
+        old: is_break.then(|| Rate::new(count(Outcome::Old), n)),
+        other: is_break.then(|| Rate::new(count(Outcome::OtherOrTimeout), n)),
+        mean_steps: mean(steps.iter().copied()),
+        median_steps: percentile(&steps, 0.5),
+        timeout: Rate::new(rows.iter().filter(|r| r.timed_out).count(), n),
+        mean_tau: mean(taus.iter().map(|&t| f64::from(t))),
+        gate_open: Rate::new(taus.iter().filter(|&&t| t > 0.0).count(), taus.len()),
+        false_activation: (!gated.is_empty()).then(|| Rate::new(gated.iter().filter(|(t, c)| *t > 0.0 && !c).count(), gated.len())),
+        false_negative: (!gated.is_empty()).then(|| Rate::new(gated.iter().filter(|(t, c)| *t == 0.0 && *c).count(), closer)),
+        mean_residual_norm: mean(rows.iter().flat_map(|r| r.residual_norm.iter().map(|&x| f64::from(x)))),
+    }
+}
+
+fn action_diagnostics(rows: &[&Row]) -> Option<ActionDiagnostics> {
+    let mut fc = Vec::new();
+    let mut pf = Vec::new();
+    for c in rows.iter().filter(|r| r.key.condition == "clean") {
+        let (Some(u), Some(b)) = (find_prefixed(rows, "control", &c.key), find_prefixed(rows, "break", &c.key)) else { continue };
+        fc.push((l2(&b.first_chunk, &c.first_chunk), l2(&u.first_chunk, &c.first_chunk)));
+        let k = PREFIX_STEPS * 7;
+        let m = k.min(b.prefix.len()).min(c.prefix.len()).min(u.prefix.len());
+        pf.push((l2(&b.prefix[..m], &c.prefix[..m]), l2(&u.prefix[..m], &c.prefix[..m])));
+    }
+    if fc.is_empty() {
+        return None;
+    }
+    Some(ActionDiagnostics {
+        pairs: fc.len(),
+        break_farther: Rate::new(fc.iter().filter(|(b, u)| b > u).count(), fc.len()),
+        clean_reference_gap: mean(fc.iter().map(|(b, u)| b - u)),
+        first_chunk_break: mean(fc.iter().map(|p| p.0)),
+        first_chunk_control: mean(fc.iter().map(|p| p.1)),
+        prefix_break: mean(pf.iter().map(|p| p.0)),
+        prefix_control: mean(pf.iter().map(|p| p.1)),
+    })
+}
+
+/// The row of the same task, arm, seed and episode under a condition named `prefix` or
+/// `prefix:...` (control:K, break:FAMILY).
+fn find_prefixed<'a>(rows: &[&'a Row], prefix: &str, k: &Key) -> Option<&'a Row> {
+    rows.iter().copied().find(|r| (r.key.condition == prefix || r.key.condition.starts_with(&format!("{prefix}:"))) && r.key.seed == k.seed && r.key.episode == k.episode && r.key.task == k.task)
+}
+
+fn is_break(condition: &str) -> bool {
+    condition == "break" || condition.starts_with("break:")
+}
+
+fn arm_summary(rows: &[&Row]) -> ArmSummary {
+    let mut conditions = BTreeMap::new();
+    let names: std::collections::BTreeSet<&str> = rows.iter().map(|r| r.key.condition.as_str()).collect();
+    for c in names {
+        let sel: Vec<&Row> = rows.iter().copied().filter(|r| r.key.condition == c).collect();
+        conditions.insert(c.to_string(), condition_summary(&sel, is_break(c)));
+    }
+    let control = conditions.iter().find(|(c, _)| c.as_str() == "control" || c.starts_with("control:")).map(|(_, s)| s.clean_success.rate);
+    let brk = conditions.iter().find(|(c, _)| is_break(c)).map(|(_, s)| s.clean_success.rate);
+    let mut lat: Vec<f64> = rows.iter().flat_map(|r| r.latency_us.iter().copied()).collect();
+    lat.sort_by(f64::total_cmp);
+    ArmSummary {
+        conditions,
+        control_break_gap: control.zip(brk).map(|(u, b)| 100.0 * (u - b)),
+        actions: action_diagnostics(rows),
+        latency_us: (!lat.is_empty()).then(|| Latency { chunks: lat.len(), p50: percentile(&lat, 0.5), p95: percentile(&lat, 0.95) }),
+    }
+}
+
+/// The campaign's summary from its rows (any subset: a partial campaign summarises what it has).
+pub fn summarize(plan: &Plan, rows: &[Row], meta: serde_json::Value) -> Summary {
+    let mut tasks = BTreeMap::new();
+    let scopes: Vec<Option<&String>> = plan.tasks.iter().map(Some).chain((plan.tasks.len() > 1).then_some(None)).collect();
+    for scope in scopes {
+        let mut arms = BTreeMap::new();
+        for arm in &plan.arms {
+            let sel: Vec<&Row> = rows.iter().filter(|r| r.key.arm == arm.name && scope.is_none_or(|t| &r.key.task == t)).collect();
+            if !sel.is_empty() {
+                arms.insert(arm.name.clone(), arm_summary(&sel));
+            }
+        }
+        tasks.insert(scope.cloned().unwrap_or_else(|| "all".into()), arms);
+    }
+    Summary { plan: plan.clone(), episodes_done: rows.len(), episodes_planned: plan.keys().len(), tasks, meta }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_known_values() {
+        // 90/100: (0.8256, 0.9448); 0/20: (0, 0.1611); n = 0 says nothing.
+        let (lo, hi) = wilson(90, 100);
+        assert!((lo - 0.8256).abs() < 1e-3 && (hi - 0.9448).abs() < 1e-3, "{lo} {hi}");
+        let (lo, hi) = wilson(0, 20);
+        assert!(lo == 0.0 && (hi - 0.1611).abs() < 1e-3, "{hi}");
+        assert_eq!(wilson(0, 0), (0.0, 1.0));
+    }
+
+    fn plan() -> Plan {
+        let arm = |n: &str, m| Arm { name: n.into(), mode: m, checkpoint: None };
+        Plan { tasks: vec!["t".into()], conditions: vec!["clean".into(), "control".into(), "break".into()], arms: vec![arm("frozen", bas_gate::Mode::Frozen), arm("core", bas_gate::Mode::Core)], seeds: vec![7, 11], episodes: 2 }
+    }
+
+    fn row(key: Key, outcome: Outcome, first: f32) -> Row {
+        Row { key, outcome, steps: 10, timed_out: outcome == Outcome::OtherOrTimeout, chunks: 3, first_chunk: vec![first; 7], prefix: vec![first; 7], tau: vec![0.0], residual_norm: vec![0.1], latency_us: vec![5.0], probe_closer: Vec::new() }
+    }
+
+    #[test]
+    fn a_killed_campaign_resumes_without_losing_or_repeating_an_episode() {
+        let dir = std::env::temp_dir().join(format!("bas-campaign-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let p = plan();
+        let keys = p.keys();
+        assert_eq!(keys.len(), 3 * 2 * 2 * 2);
+        let mut s = Store::open(&dir, &p).unwrap();
+        for k in &keys[..5] {
+            s.append(row(k.clone(), Outcome::Success, 0.0)).unwrap();
+        }
+        drop(s);
+        // A torn line, as if killed mid-write.
+        let path = dir.join("episodes.jsonl");
+        let mut f = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
+        f.write_all(b"{\"task\":\"t\",\"cond").unwrap();
+        drop(f);
+        let mut s = Store::open(&dir, &p).unwrap();
+        assert_eq!(s.rows.len(), 5);
+        let done = s.done();
+        let todo: Vec<&Key> = keys.iter().filter(|k| !done.contains(k)).collect();
+        assert_eq!(todo.len(), keys.len() - 5);
+        for k in todo {
+            s.append(row(k.clone(), Outcome::Success, 0.0)).unwrap();
+        }
+        drop(s);
+        let s = Store::open(&dir, &p).unwrap();
+        let unique: HashSet<Key> = s.rows.iter().map(|r| r.key.clone()).collect();
+        assert_eq!((s.rows.len(), unique.len()), (keys.len(), keys.len()));
+        // Another plan in the same directory is refused, naming what differs.
+        let mut other = plan();
+        other.episodes = 3;
+        let e = Store::open(&dir, &other).err().unwrap().to_string();
+        assert!(e.contains("episodes"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn summary_counts_break_outcomes_and_pairs_conditions_by_seed() {
+        let p = plan();
+        let rows: Vec<Row> = p
+            .keys()
+            .into_iter()
+            .map(|k| {
+                let (o, first) = match (k.condition.as_str(), k.arm.as_str()) {
+                    ("break", "frozen") => (Outcome::Old, 0.0),
+                    ("break", _) => (if k.episode == 0 { Outcome::New } else { Outcome::OtherOrTimeout }, 1.0),
+                    ("control", _) => (Outcome::Success, 0.1),
+                    _ => (if k.seed == 7 && k.episode == 0 { Outcome::OtherOrTimeout } else { Outcome::Success }, 0.0),
+                };
+                row(k, o, first)
+            })
+            .collect();
+        let s = summarize(&p, &rows, serde_json::Value::Null);
+        let frozen = &s.tasks["t"]["frozen"];
+        assert_eq!(frozen.conditions["break"].clean_success.count, 4);
+        assert_eq!(frozen.conditions["clean"].clean_success.count, 3);
+        assert_eq!(frozen.control_break_gap, Some(0.0));
+        let core = &s.tasks["t"]["core"];
+        let b = &core.conditions["break"];
+        assert_eq!((b.new.as_ref().unwrap().count, b.old.as_ref().unwrap().count, b.other.as_ref().unwrap().count), (2, 0, 2));
+        assert_eq!(core.control_break_gap, Some(100.0));
+        let a = core.actions.as_ref().unwrap();
+        assert_eq!(a.pairs, 4);
+        assert_eq!(a.break_farther.count, 4);
+        assert!((a.first_chunk_break - 7f64.sqrt()).abs() < 1e-6);
+        assert!(frozen.actions.as_ref().unwrap().break_farther.count == 0);
+        assert_eq!(core.latency_us.as_ref().unwrap().p50, 5.0);
+    }
+}

@@ -1,0 +1,427 @@
+//! The reference carrier: a small visuomotor policy that stands in for the VLA. Third-person RGB
+//! + LIBERO's 8-D proprioception + a bag-of-words instruction feature -> an H x 7 EE-delta chunk.
+//! Trained by behaviour cloning on scripted-expert demos (`bas sim train-carrier`), then frozen.
+//!
+//! Its blind spots are the ones VLAs acquire on LIBERO-Object: every training scene goes with one
+//! target, so the layout alone predicts the demo and nothing forces the policy to read the words.
+//! Nothing here reads the instruction wrongly on purpose; what it does with the words is learned.
+//!
+//! Network: conv 5x5/2 (16) -> conv 3x3/2 (32) -> conv 3x3/1 (32) -> spatial softmax (2 x 32
+//! keypoints) ++ state ++ z -> 256 -> 256 -> H*7. The gate's features: `mid` = the channel means of
+//! the second conv (appearance-sensitive), `late` = the last hidden layer.
+
+use bas_core::features::{BowEncoder, InstructionEncoder};
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, Optimizer, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+pub const FORMAT_VERSION: u32 = 1;
+pub const ACTION_DIM: usize = 7;
+pub const STATE_DIM: usize = 8;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CarrierError {
+    #[error("carrier {path}: {message}")]
+    File { path: String, message: String },
+    #[error("carrier input: {0}")]
+    Input(String),
+    #[error("carrier network: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+type Result<T> = std::result::Result<T, CarrierError>;
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct CarrierConfig {
+    pub format_version: u32,
+    /// Square image side, px (the agent camera is rendered at this size).
+    pub image: usize,
+    /// Chunk length H.
+    pub horizon: usize,
+    /// Rows of a chunk executed before the carrier is queried again.
+    pub execute: usize,
+    pub hidden: usize,
+    /// The bag-of-words vocabulary of z(x) (every instruction of the training tasks).
+    pub vocabulary: Vec<String>,
+    /// How it was made: the command, the demos, the training losses, clean success.
+    #[serde(default)]
+    pub provenance: serde_json::Value,
+}
+
+impl CarrierConfig {
+    pub fn new(vocabulary: Vec<String>) -> Self {
+        Self { format_version: FORMAT_VERSION, image: 64, horizon: 8, execute: 4, hidden: 256, vocabulary, provenance: serde_json::Value::Null }
+    }
+}
+
+/// What the carrier returns for one query.
+#[derive(Clone, Debug)]
+pub struct CarrierOutput {
+    /// Row-major H x 7, clamped to the action range [-1, 1].
+    pub chunk: Vec<f32>,
+    pub mid: Vec<f32>,
+    pub late: Vec<f32>,
+}
+
+struct Net {
+    conv1: Conv2d,
+    conv2: Conv2d,
+    conv3: Conv2d,
+    fc1: Linear,
+    fc2: Linear,
+    out: Linear,
+}
+
+pub struct Carrier {
+    pub config: CarrierConfig,
+    encoder: BowEncoder,
+    varmap: VarMap,
+    net: Net,
+    device: Device,
+}
+
+const KEYPOINTS: usize = 32;
+/// Largest random image shift in training, px.
+const SHIFT_PX: usize = 3;
+
+impl Net {
+    fn new(cfg: &CarrierConfig, vb: VarBuilder) -> candle_core::Result<Net> {
+        let c = |stride| Conv2dConfig { stride, ..Default::default() };
+        let input = 2 * KEYPOINTS + STATE_DIM + cfg.vocabulary.len();
+        Ok(Net {
+            conv1: candle_nn::conv2d(3, 16, 5, c(2), vb.pp("conv1"))?,
+            conv2: candle_nn::conv2d(16, 32, 3, c(2), vb.pp("conv2"))?,
+            conv3: candle_nn::conv2d(32, KEYPOINTS, 3, c(1), vb.pp("conv3"))?,
+            fc1: candle_nn::linear(input, cfg.hidden, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(cfg.hidden, cfg.hidden, vb.pp("fc2"))?,
+            out: candle_nn::linear(cfg.hidden, cfg.horizon * ACTION_DIM, vb.pp("out"))?,
+        })
+    }
+
+    /// images [N, 3, S, S] in [-0.5, 0.5], state [N, 8], z [N, V] -> (chunk, mid, late).
+    fn forward(&self, images: &Tensor, state: &Tensor, z: &Tensor) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+        let x = self.conv1.forward(images)?.relu()?;
+        let x = self.conv2.forward(&x)?.relu()?;
+        let mid = x.mean((2, 3))?;
+        let x = self.conv3.forward(&x)?;
+        let keypoints = spatial_softmax(&x)?;
+        let h = Tensor::cat(&[&keypoints, state, z], 1)?;
+        let h = self.fc1.forward(&h)?.relu()?;
+        let late = self.fc2.forward(&h)?.relu()?;
+        let chunk = self.out.forward(&late)?;
+        Ok((chunk, mid, late))
+    }
+}
+
+/// Expected image coordinates in [-1, 1] of each channel's softmax over pixels [N, 2C]
+/// (Levine et al.'s spatial softmax: where each learned feature is, not what colour it is).
+fn spatial_softmax(x: &Tensor) -> candle_core::Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    let p = candle_nn::ops::softmax_last_dim(&x.reshape((n, c, h * w))?)?;
+    let xs: Vec<f32> = (0..h * w).map(|i| (i % w) as f32 / (w - 1) as f32 * 2.0 - 1.0).collect();
+    let ys: Vec<f32> = (0..h * w).map(|i| (i / w) as f32 / (h - 1) as f32 * 2.0 - 1.0).collect();
+    let grid = Tensor::from_vec([xs, ys].concat(), (2, h * w), x.device())?.t()?;
+    // [N*C, HW] x [HW, 2] -> [N, C*2]
+    p.reshape((n * c, h * w))?.matmul(&grid)?.reshape((n, c * 2))
+}
+
+/// One BC sample: an image, the state, the instruction (an index into the sample set's texts)
+/// and the expert's next H actions.
+pub struct Samples {
+    pub image: usize,
+    pub horizon: usize,
+    pub images: Vec<u8>,
+    pub states: Vec<f32>,
+    pub instructions: Vec<usize>,
+    pub texts: Vec<String>,
+    pub targets: Vec<f32>,
+}
+
+impl Samples {
+    pub fn new(image: usize, horizon: usize) -> Self {
+        Self { image, horizon, images: Vec::new(), states: Vec::new(), instructions: Vec::new(), texts: Vec::new(), targets: Vec::new() }
+    }
+    pub fn len(&self) -> usize {
+        self.instructions.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.instructions.is_empty()
+    }
+    /// Adds one demo: per step the RGB frame, the state and the expert action; the targets are
+    /// each step's next H actions (the last action repeated past the end).
+    pub fn push_demo(&mut self, instruction: &str, frames: &[Vec<u8>], states: &[[f32; 8]], actions: &[[f32; 7]]) {
+        let text = match self.texts.iter().position(|t| t == instruction) {
+            Some(i) => i,
+            None => {
+                self.texts.push(instruction.to_string());
+                self.texts.len() - 1
+            }
+        };
+        for t in 0..actions.len() {
+            self.images.extend_from_slice(&frames[t]);
+            self.states.extend_from_slice(&states[t]);
+            self.instructions.push(text);
+            for k in 0..self.horizon {
+                self.targets.extend_from_slice(&actions[(t + k).min(actions.len() - 1)]);
+            }
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EpochLoss {
+    pub epoch: usize,
+    pub train_mse: f64,
+    pub val_mse: f64,
+}
+
+impl Carrier {
+    /// A fresh network, initialised from `seed` (Kaiming-uniform weights, zero biases).
+    pub fn new(config: CarrierConfig, seed: u64) -> Result<Carrier> {
+        let device = Device::Cpu;
+        let encoder = BowEncoder::from_vocabulary(config.vocabulary.clone()).map_err(|e| CarrierError::Input(e.to_string()))?;
+        let varmap = VarMap::new();
+        let net = Net::new(&config, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
+        // candle's CPU generator cannot be seeded: draw the initial weights here.
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let data = varmap.data().lock().expect("varmap lock");
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        for name in names {
+            let var: &Var = &data[name];
+            let shape = var.shape().clone();
+            let dims = shape.dims();
+            let values: Vec<f32> = if name.ends_with("bias") {
+                vec![0.0; shape.elem_count()]
+            } else {
+                let fan_in: usize = dims[1..].iter().product();
+                let bound = (6.0 / fan_in as f32).sqrt();
+                (0..shape.elem_count()).map(|_| rng.random_range(-bound..bound)).collect()
+            };
+            var.set(&Tensor::from_vec(values, shape, &device)?)?;
+        }
+        drop(data);
+        Ok(Carrier { config, encoder, varmap, net, device })
+    }
+
+    pub fn load(dir: &Path) -> Result<Carrier> {
+        let file = |name: &str| dir.join(name);
+        let err = |path: &Path, message: String| CarrierError::File { path: path.display().to_string(), message };
+        let json = file("carrier.json");
+        let text = std::fs::read_to_string(&json).map_err(|e| err(&json, e.to_string()))?;
+        let config: CarrierConfig = serde_json::from_str(&text).map_err(|e| err(&json, e.to_string()))?;
+        if config.format_version != FORMAT_VERSION {
+            return Err(err(&json, format!("format_version {} , expected {FORMAT_VERSION}", config.format_version)));
+        }
+        let mut carrier = Carrier::new(config, 0)?;
+        let weights = file("carrier.safetensors");
+        carrier.varmap.load(&weights).map_err(|e| err(&weights, e.to_string()))?;
+        Ok(carrier)
+    }
+
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let err = |message: String| CarrierError::File { path: dir.display().to_string(), message };
+        std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
+        self.varmap.save(dir.join("carrier.safetensors"))?;
+        let json = serde_json::to_string_pretty(&self.config).map_err(|e| err(e.to_string()))?;
+        std::fs::write(dir.join("carrier.json"), json + "\n").map_err(|e| err(e.to_string()))
+    }
+
+    /// z(x): binary bag of words over the carrier's vocabulary (unknown words dropped).
+    pub fn instruction_features(&self, text: &str) -> Vec<f32> {
+        self.encoder.encode(text).unwrap_or_else(|_| vec![0.0; self.config.vocabulary.len()])
+    }
+
+    fn image_tensor(&self, images: &[u8], n: usize) -> Result<Tensor> {
+        let s = self.config.image;
+        if images.len() != n * s * s * 3 {
+            return Err(CarrierError::Input(format!("{} image bytes, expected {n} x {s} x {s} x 3", images.len())));
+        }
+        let x: Vec<f32> = images.iter().map(|&b| f32::from(b) / 255.0 - 0.5).collect();
+        // HWC -> CHW
+        Ok(Tensor::from_vec(x, (n, s, s, 3), &self.device)?.permute((0, 3, 1, 2))?.contiguous()?)
+    }
+
+    /// One query: an RGB frame (S x S x 3, row 0 at the top), the 8-D state and z(x).
+    pub fn act(&self, rgb: &[u8], state: &[f32; 8], z: &[f32]) -> Result<CarrierOutput> {
+        if z.len() != self.config.vocabulary.len() {
+            return Err(CarrierError::Input(format!("instruction feature of {} values, expected {}", z.len(), self.config.vocabulary.len())));
+        }
+        let images = self.image_tensor(rgb, 1)?;
+        let state = Tensor::from_slice(state, (1, STATE_DIM), &self.device)?;
+        let z = Tensor::from_slice(z, (1, z.len()), &self.device)?;
+        let (chunk, mid, late) = self.net.forward(&images, &state, &z)?;
+        let chunk = chunk.flatten_all()?.to_vec1::<f32>()?.into_iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        Ok(CarrierOutput { chunk, mid: mid.flatten_all()?.to_vec1()?, late: late.flatten_all()?.to_vec1()? })
+    }
+
+    /// A batch; with `shift`, each image is translated by a random offset of up to `SHIFT_PX`
+    /// (edge pixels repeated), the augmentation that keeps a BC policy from keying on exact pixels.
+    fn batch(&self, s: &Samples, idx: &[usize], z_table: &[Vec<f32>], mut shift: Option<&mut ChaCha8Rng>) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
+        let px = s.image * s.image * 3;
+        let hd = s.horizon * ACTION_DIM;
+        let mut images = Vec::with_capacity(idx.len() * px);
+        let (mut state, mut z, mut target) = (Vec::new(), Vec::new(), Vec::new());
+        for &i in idx {
+            let img = &s.images[i * px..(i + 1) * px];
+            match shift.as_deref_mut() {
+                None => images.extend_from_slice(img),
+                Some(rng) => {
+                    let r = SHIFT_PX as i64;
+                    let (dx, dy) = (rng.random_range(-r..=r), rng.random_range(-r..=r));
+                    let side = s.image as i64;
+                    for y in 0..side {
+                        let sy = (y + dy).clamp(0, side - 1);
+                        for x in 0..side {
+                            let sx = (x + dx).clamp(0, side - 1);
+                            let k = ((sy * side + sx) * 3) as usize;
+                            images.extend_from_slice(&img[k..k + 3]);
+                        }
+                    }
+                }
+            }
+            state.extend_from_slice(&s.states[i * STATE_DIM..(i + 1) * STATE_DIM]);
+            z.extend_from_slice(&z_table[s.instructions[i]]);
+            target.extend_from_slice(&s.targets[i * hd..(i + 1) * hd]);
+        }
+        let n = idx.len();
+        Ok((
+            self.image_tensor(&images, n)?,
+            Tensor::from_vec(state, (n, STATE_DIM), &self.device)?,
+            Tensor::from_vec(z, (n, self.config.vocabulary.len()), &self.device)?,
+            Tensor::from_vec(target, (n, hd), &self.device)?,
+        ))
+    }
+
+    /// Behaviour cloning: MSE on the chunk, AdamW with a cosine-decayed learning rate, `epochs`
+    /// passes over `train` in shuffled, randomly shifted batches; `val` is evaluated (unshifted)
+    /// after each epoch. `progress` is called once per batch.
+    pub fn fit(&mut self, train: &Samples, val: &Samples, epochs: usize, batch: usize, lr: f64, seed: u64, mut progress: impl FnMut(usize, Option<&EpochLoss>)) -> Result<Vec<EpochLoss>> {
+        if train.is_empty() || val.is_empty() {
+            return Err(CarrierError::Input(format!("{} train and {} val samples, expected both non-empty", train.len(), val.len())));
+        }
+        for s in [train, val] {
+            if s.image != self.config.image || s.horizon != self.config.horizon {
+                return Err(CarrierError::Input(format!("samples of {} px and H {}, expected {} px and H {}", s.image, s.horizon, self.config.image, self.config.horizon)));
+            }
+        }
+        let table = |s: &Samples| s.texts.iter().map(|t| self.instruction_features(t)).collect::<Vec<_>>();
+        let (z_train, z_val) = (table(train), table(val));
+        let mut opt = candle_nn::AdamW::new(self.varmap.all_vars(), candle_nn::ParamsAdamW { lr, weight_decay: 1e-4, ..Default::default() })?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut order: Vec<usize> = (0..train.len()).collect();
+        let mut history = Vec::new();
+        let mut aug = ChaCha8Rng::seed_from_u64(seed ^ 0xa06);
+        let total_steps = epochs * train.len().div_ceil(batch);
+        let mut step = 0;
+        for epoch in 0..epochs {
+            order.shuffle(&mut rng);
+            let (mut sum, mut count) = (0.0, 0usize);
+            for idx in order.chunks(batch) {
+                // Cosine decay of the learning rate over the whole run.
+                let done = step as f64 / total_steps as f64;
+                opt.set_learning_rate(lr * 0.5 * (1.0 + (std::f64::consts::PI * done).cos()));
+                step += 1;
+                let (x, st, z, y) = self.batch(train, idx, &z_train, Some(&mut aug))?;
+                let (pred, _, _) = self.net.forward(&x, &st, &z)?;
+                let loss = candle_nn::loss::mse(&pred, &y)?;
+                opt.backward_step(&loss)?;
+                sum += f64::from(loss.to_scalar::<f32>()?) * idx.len() as f64;
+                count += idx.len();
+                progress(idx.len(), None);
+            }
+            let val_mse = self.mse(val, &z_val, batch)?;
+            let row = EpochLoss { epoch, train_mse: sum / count as f64, val_mse };
+            progress(0, Some(&row));
+            history.push(row);
+        }
+        Ok(history)
+    }
+
+    fn mse(&self, s: &Samples, z_table: &[Vec<f32>], batch: usize) -> Result<f64> {
+        let idx: Vec<usize> = (0..s.len()).collect();
+        let mut sum = 0.0;
+        for b in idx.chunks(batch) {
+            let (x, st, z, y) = self.batch(s, b, z_table, None)?;
+            let (pred, _, _) = self.net.forward(&x, &st, &z)?;
+            sum += f64::from(candle_nn::loss::mse(&pred, &y)?.to_scalar::<f32>()?) * b.len() as f64;
+        }
+        Ok(sum / s.len() as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vocab() -> Vec<String> {
+        ["pick", "up", "the", "milk", "ketchup"].map(String::from).to_vec()
+    }
+
+    #[test]
+    fn same_seed_same_network_and_save_load_round_trip() {
+        let a = Carrier::new(CarrierConfig::new(vocab()), 3).unwrap();
+        let b = Carrier::new(CarrierConfig::new(vocab()), 3).unwrap();
+        let img = vec![128u8; 64 * 64 * 3];
+        let z = a.instruction_features("pick up the milk");
+        assert_eq!(z, vec![1.0, 1.0, 1.0, 1.0, 0.0]);
+        let (oa, ob) = (a.act(&img, &[0.1; 8], &z).unwrap(), b.act(&img, &[0.1; 8], &z).unwrap());
+        assert_eq!(oa.chunk, ob.chunk);
+        assert_eq!((oa.chunk.len(), oa.mid.len(), oa.late.len()), (56, 32, 256));
+        let dir = std::env::temp_dir().join(format!("bas-carrier-{}", std::process::id()));
+        a.save(&dir).unwrap();
+        let c = Carrier::load(&dir).unwrap();
+        assert_eq!(c.act(&img, &[0.1; 8], &z).unwrap().chunk, oa.chunk);
+        std::fs::remove_dir_all(&dir).unwrap();
+        let other = Carrier::new(CarrierConfig::new(vocab()), 4).unwrap();
+        assert_ne!(other.act(&img, &[0.1; 8], &z).unwrap().chunk, oa.chunk);
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_with_the_expected_sizes() {
+        let a = Carrier::new(CarrierConfig::new(vocab()), 3).unwrap();
+        let e = a.act(&[0u8; 10], &[0.0; 8], &[0.0; 5]).unwrap_err().to_string();
+        assert!(e.contains("expected 1 x 64 x 64 x 3"), "{e}");
+        let e = a.act(&vec![0u8; 64 * 64 * 3], &[0.0; 8], &[0.0; 2]).unwrap_err().to_string();
+        assert!(e.contains("expected 5"), "{e}");
+    }
+
+    /// BC drives the loss down on a learnable mapping: the target chunk is the instruction's word
+    /// (milk -> +0.5, ketchup -> -0.5) on x, and where a bright patch is in the image on y.
+    #[test]
+    fn fit_learns_words_and_pixels() {
+        let mut c = Carrier::new(CarrierConfig::new(vocab()), 1).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let patch = |col: usize| {
+            let mut img = vec![60u8; 64 * 64 * 3];
+            for r in 28..36 {
+                for x in col..col + 8 {
+                    img[(r * 64 + x) * 3..(r * 64 + x) * 3 + 3].fill(240);
+                }
+            }
+            img
+        };
+        let mut make = |n: usize| {
+            let mut s = Samples::new(64, 8);
+            for i in 0..n {
+                let word = if i % 2 == 0 { "milk" } else { "ketchup" };
+                let col: usize = rng.random_range(0..56);
+                let x = if word == "milk" { 0.5 } else { -0.5 };
+                let y = col as f32 / 56.0 - 0.5;
+                s.push_demo(&format!("pick up the {word}"), &[patch(col)], &[[0.0; 8]], &[[x, y, 0.0, 0.0, 0.0, 0.0, 1.0]]);
+            }
+            s
+        };
+        let (train, val) = (make(256), make(64));
+        let history = c.fit(&train, &val, 30, 32, 3e-3, 2, |_, _| {}).unwrap();
+        let (first, last) = (&history[0], history.last().unwrap());
+        assert!(last.val_mse < 0.2 * first.val_mse && last.val_mse < 0.01, "{history:?}");
+        let z = c.instruction_features("pick up the ketchup");
+        let out = c.act(&patch(42), &[0.0; 8], &z).unwrap();
+        assert!((out.chunk[0] + 0.5).abs() < 0.15 && (out.chunk[1] - 0.25).abs() < 0.15, "{:?}", &out.chunk[..7]);
+    }
+}

@@ -1,0 +1,429 @@
+//! Episodes driven by something other than a test loop: scripted-expert demos for behaviour
+//! cloning, and closed-loop carrier rollouts whose chunks go through a calibration backend (the
+//! service, or the calibrator in process) in one of the paper's modes.
+
+use crate::carrier::{ACTION_DIM, Carrier, CarrierOutput};
+use crate::episode::{Controller, Episode, Outcome};
+use crate::expert::Expert;
+use crate::intervention::Condition;
+use crate::physics::ARM_ID;
+use crate::task::Task;
+use crate::view::{CameraName, View};
+use bas_core::action::ActionChunk;
+use bas_gate::{Instruction, Mode, Request, VisualFeatures};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::time::Instant;
+
+/// One scripted-expert demo as the carrier sees it.
+pub struct Demo {
+    pub instruction: String,
+    pub frames: Vec<Vec<u8>>,
+    pub states: Vec<[f32; 8]>,
+    pub actions: Vec<[f32; 7]>,
+    pub success: bool,
+}
+
+/// Runs the expert on `task` (clean scene) from `seed`, rendering the agent view at the view's
+/// size before every step. The instruction is the clean one or a control rewording (drawn from
+/// the seed), so the words vary while the layout keeps its target. `noise` (EE-delta units) is
+/// added to the executed xyz, not to the recorded action (DART), so the demos show how the
+/// expert recovers from the drift a learned policy will have.
+pub fn expert_demo(task: &Task, seed: u64, view: &mut View, noise: f32) -> Result<Demo, String> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xd3a0);
+    let condition = if rng.random_bool(0.5) { Condition::Clean } else { Condition::Control(None) };
+    let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
+    let mut expert = Expert::new(&ep.applied.goal.clone());
+    let mut demo = Demo { instruction: ep.instruction().to_string(), frames: Vec::new(), states: Vec::new(), actions: Vec::new(), success: false };
+    while !ep.done {
+        let frame = view.render(&ep, CameraName::Agent).map_err(|e| e.to_string())?;
+        let a = expert.act(&ep);
+        let mut executed = a;
+        for v in executed.iter_mut().take(3) {
+            *v = (*v + noise * gaussian(&mut rng)).clamp(-1.0, 1.0);
+        }
+        demo.frames.push(frame.rgb);
+        demo.states.push(obs.state);
+        demo.actions.push(a);
+        obs = ep.step(&executed, Controller::EeDelta)?.observation;
+    }
+    demo.success = ep.outcome() == crate::episode::Outcome::Success;
+    Ok(demo)
+}
+
+fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
+    let (u1, u2): (f32, f32) = (rng.random_range(1e-7..1.0), rng.random());
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
+/// A calibrated chunk as the backend returns it.
+#[derive(Clone, Debug, Default)]
+pub struct Calibrated {
+    pub action: Vec<f32>,
+    pub tau: f32,
+    pub residual_norm: f32,
+    /// Round trip seen by the caller, microseconds.
+    pub latency_us: f64,
+}
+
+/// Where chunks are calibrated: the running `bas serve` (the root command's backend) or the
+/// calibrator in this process.
+pub trait Calibration {
+    /// The probe view phi_sty of an RGB frame; `keep` marks the task's pixels (None: mask-free).
+    fn probe(&mut self, rgb: &[u8], size: usize, keep: Option<&[u8]>) -> Result<Vec<u8>, String>;
+    fn calibrate(&mut self, req: &Request<'_>) -> Result<Calibrated, String>;
+}
+
+/// The calibrator and probe in this process.
+pub struct InProcess {
+    pub calibrator: bas_gate::Calibrator,
+    pub probe: bas_gate::Probe,
+}
+
+impl Calibration for InProcess {
+    fn probe(&mut self, rgb: &[u8], size: usize, keep: Option<&[u8]>) -> Result<Vec<u8>, String> {
+        let mask = keep.map_or(bas_gate::ProbeMask::None, bas_gate::ProbeMask::Binary);
+        self.probe.apply(rgb, size, size, mask).map_err(|e| e.to_string())
+    }
+    fn calibrate(&mut self, req: &Request<'_>) -> Result<Calibrated, String> {
+        let t = Instant::now();
+        let r = self.calibrator.calibrate(req).map_err(|e| e.to_string())?;
+        Ok(Calibrated { action: r.action.into_vec(), tau: r.trace.tau, residual_norm: r.trace.residual_norm, latency_us: t.elapsed().as_secs_f64() * 1e6 })
+    }
+}
+
+/// How the probe's task mask is made; the mask-corruption study degrades the ground truth.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MaskSource {
+    /// The arm and the objects the instruction names, from the renderer's id mask.
+    GroundTruth,
+    /// A seeded subset of the ground truth's pixels with this IoU against it.
+    Iou(f32),
+    /// The ground truth without the target object (the first object the goal names).
+    MissedTarget,
+    /// As many pixels as the ground truth, anywhere (seeded).
+    Random,
+    /// No mask: the whole frame is canonicalised.
+    None,
+}
+
+impl std::str::FromStr for MaskSource {
+    type Err = String;
+    /// `ground-truth`, `iou:X` (0 < X <= 1), `missed-target`, `random`, `none`.
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s {
+            "ground-truth" => MaskSource::GroundTruth,
+            "missed-target" => MaskSource::MissedTarget,
+            "random" => MaskSource::Random,
+            "none" => MaskSource::None,
+            _ => match s.strip_prefix("iou:").map(str::parse::<f32>) {
+                Some(Ok(x)) if x > 0.0 && x <= 1.0 => MaskSource::Iou(x),
+                _ => return Err(format!("mask `{s}`: expected ground-truth, iou:X with 0 < X <= 1, missed-target, random or none")),
+            },
+        })
+    }
+}
+
+impl MaskSource {
+    /// The keep-mask (1 = task pixel) of a frame's id image, or None for mask-free probes.
+    fn keep(self, ids: &[u32], task_ids: &[u32], target: Option<u32>, seed: u64) -> Option<Vec<u8>> {
+        let truth = |skip: Option<u32>| ids.iter().map(|id| u8::from(task_ids.contains(id) && Some(*id) != skip)).collect::<Vec<u8>>();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        match self {
+            MaskSource::None => None,
+            MaskSource::GroundTruth => Some(truth(None)),
+            MaskSource::MissedTarget => Some(truth(target)),
+            // A subset S of the truth T has IoU |S| / |T|: keep each pixel with probability X.
+            MaskSource::Iou(x) => Some(truth(None).into_iter().map(|k| u8::from(k == 1 && rng.random::<f32>() < x)).collect()),
+            MaskSource::Random => {
+                let n = truth(None).iter().filter(|&&k| k == 1).count();
+                let mut m = vec![0u8; ids.len()];
+                for i in rand::seq::index::sample(&mut rng, ids.len(), n) {
+                    m[i] = 1;
+                }
+                Some(m)
+            }
+        }
+    }
+}
+
+/// What one carrier episode did.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpisodeResult {
+    pub outcome: Outcome,
+    pub steps: usize,
+    pub timed_out: bool,
+    pub chunks: usize,
+    /// The first calibrated chunk and the first executed actions (row-major), for the
+    /// action-space diagnostics across conditions of the same seed.
+    pub first_chunk: Vec<f32>,
+    pub prefix: Vec<f32>,
+    /// Per chunk: the gate value tau (pres/full), the residual norm, the calibration round trip.
+    pub tau: Vec<f32>,
+    pub residual_norm: Vec<f32>,
+    pub latency_us: Vec<f64>,
+    /// pres/full, per chunk: was the probe action's first row strictly closer than a0's to the
+    /// reference (the instruction's expert at that state)?
+    pub probe_closer: Vec<bool>,
+}
+
+/// Executed actions kept for the prefix diagnostic.
+pub const PREFIX_STEPS: usize = 16;
+
+/// One closed-loop episode of the frozen carrier under `condition`, its chunks calibrated in
+/// `mode`. The carrier is queried every `execute` steps on the agent view as the condition makes
+/// it look, with the episode's instruction; in pres/full also on the probe view.
+pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &Carrier, view: &mut View, mode: Mode, backend: &mut dyn Calibration, mask: MaskSource) -> Result<EpisodeResult, String> {
+    let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
+    let cfg = &carrier.config;
+    let instruction = ep.instruction().to_string();
+    let z = carrier.instruction_features(&instruction);
+    let goal_ids: Vec<u32> = ep.applied.goal.all.iter().flat_map(|p| p.objects()).filter_map(|n| ep.scene.object(n)).map(|o| o.id).collect();
+    let target_id = goal_ids.first().copied();
+    let keep_ids: Vec<u32> = std::iter::once(ARM_ID).chain(goal_ids).collect();
+    // A shadow expert for the instruction's goal gives the reference action of the gate
+    // diagnostics: where a correct policy would go from here.
+    let mut reference = Expert::new(&ep.applied.goal.clone());
+    let mut r = EpisodeResult { outcome: Outcome::OtherOrTimeout, steps: 0, timed_out: false, chunks: 0, first_chunk: Vec::new(), prefix: Vec::new(), tau: Vec::new(), residual_norm: Vec::new(), latency_us: Vec::new(), probe_closer: Vec::new() };
+    let err = |e: &dyn std::fmt::Display| e.to_string();
+    while !ep.done {
+        let frame = view.render(&ep, CameraName::Agent).map_err(|e| err(&e))?;
+        let base: CarrierOutput = carrier.act(&frame.rgb, &obs.state, &z).map_err(|e| err(&e))?;
+        let base_chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, base.chunk.clone()).map_err(|e| err(&e))?;
+        let uses_probe = matches!(mode, Mode::Pres | Mode::Full);
+        let probe = if uses_probe {
+            let keep = mask.keep(&frame.mask, &keep_ids, target_id, seed ^ ep.steps as u64);
+            let img = backend.probe(&frame.rgb, cfg.image, keep.as_deref())?;
+            let out = carrier.act(&img, &obs.state, &z).map_err(|e| err(&e))?;
+            let chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, out.chunk.clone()).map_err(|e| err(&e))?;
+            Some((out, chunk))
+        } else {
+            None
+        };
+        let req = Request {
+            mode,
+            step: ep.steps as u64,
+            chunk_index: r.chunks as u64,
+            base: &base_chunk,
+            instruction: Some(Instruction::Text(&instruction)),
+            probe_action: probe.as_ref().map(|(_, c)| c),
+            visual: probe.as_ref().map(|(p, _)| VisualFeatures { mid: &base.mid, late: &base.late, probe_mid: &p.mid, probe_late: &p.late }),
+        };
+        if let Some((p, _)) = &probe {
+            let want = reference.act(&ep);
+            let d = |row: &[f32]| row.iter().zip(want).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
+            r.probe_closer.push(d(&p.chunk[..ACTION_DIM]) < d(&base.chunk[..ACTION_DIM]));
+        }
+        let cal = if mode == Mode::Frozen { Calibrated { action: base.chunk.clone(), ..Default::default() } } else { backend.calibrate(&req)? };
+        if r.chunks == 0 {
+            r.first_chunk = cal.action.clone();
+        }
+        r.tau.push(cal.tau);
+        r.residual_norm.push(cal.residual_norm);
+        if mode != Mode::Frozen {
+            r.latency_us.push(cal.latency_us);
+        }
+        r.chunks += 1;
+        for row in cal.action.chunks(ACTION_DIM).take(cfg.execute) {
+            let a: [f32; 7] = std::array::from_fn(|i| row[i]);
+            if r.prefix.len() < PREFIX_STEPS * ACTION_DIM {
+                r.prefix.extend_from_slice(&a);
+            }
+            obs = ep.step(&a, Controller::EeDelta)?.observation;
+            if ep.done {
+                break;
+            }
+        }
+    }
+    r.outcome = ep.outcome();
+    r.steps = ep.steps;
+    r.timed_out = r.outcome == Outcome::OtherOrTimeout && ep.steps >= task.max_steps;
+    Ok(r)
+}
+
+/// Runs `jobs` on `workers` threads, each with its own state from `init` (a renderer, a carrier,
+/// a service client: none of them is shared). Results come back to the caller's thread in
+/// completion order through `done`, which may stop the run by returning false (jobs already
+/// running still report, at most two per worker).
+pub fn run_parallel<J: Send + Sync, S, R: Send>(
+    jobs: &[J],
+    workers: usize,
+    init: impl Fn() -> Result<S, String> + Sync,
+    work: impl Fn(&mut S, &J) -> R + Sync,
+    mut done: impl FnMut(usize, R) -> bool,
+) -> Result<(), String> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    // A rendezvous channel: a worker is at most one job ahead of the caller, so a stop is prompt.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, R), String>>(0);
+    std::thread::scope(|s| {
+        for _ in 0..workers.max(1).min(jobs.len().max(1)) {
+            let tx = tx.clone();
+            let (next, stop, init, work) = (&next, &stop, &init, &work);
+            s.spawn(move || {
+                let mut state = match init() {
+                    Ok(st) => st,
+                    Err(e) => {
+                        let _ = tx.send(Err(e));
+                        return;
+                    }
+                };
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(job) = jobs.get(i) else { break };
+                    if tx.send(Ok((i, work(&mut state, job)))).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        for msg in rx {
+            match msg {
+                Ok((i, r)) => {
+                    if !done(i, r) {
+                        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                    }
+                }
+                Err(e) => {
+                    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                    return Err(e);
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+/// The action space of the records `collect_triplets` writes: this simulator's EE-delta
+/// actions, each coordinate in [-1, 1] (xyz x 0.05 m, rpy x 0.5 rad, gripper -1 open).
+pub const ACTION_SPACE: &str = "bas_sim_ee_delta";
+
+/// Triplet records at states along scripted-expert rollouts of `task`'s clean goal (with DART
+/// noise on the executed xyz): every `stride` steps the frozen carrier is queried on the same
+/// frame and state under the clean instruction, a control rewording and each break instruction.
+/// The expert action is the clean expert's next H actions; the break expert action (for the
+/// redirect term) is the changed task's expert's next action at that state, held for H rows
+/// (the changed task is not rolled out). Records of a seed share a split: every
+/// `val_every`-th seed is val, the rest train.
+pub fn collect_triplets(task: &Task, seed: u64, carrier: &Carrier, view: &mut View, stride: usize, noise: f32, split: bas_core::records::Split) -> Result<Vec<bas_core::records::TripletRecord>, String> {
+    use bas_core::records::TripletRecord;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7a11);
+    let (mut ep, mut obs) = Episode::reset(task, Condition::Clean, seed)?;
+    let mut expert = Expert::new(&task.goal);
+    let h = carrier.config.horizon;
+    let clean = task.instructions.clean.clone();
+    let z = |t: &str| carrier.instruction_features(t);
+    let to64 = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
+    // (step, control text, clean, control, [(break text, break base, break expert)])
+    type Pending = (usize, String, Vec<f32>, Vec<f32>, Vec<(String, Vec<f32>, [f32; 7])>);
+    let mut pending: Vec<Pending> = Vec::new();
+    let mut actions: Vec<[f32; 7]> = Vec::new();
+    let err = |e: &dyn std::fmt::Display| e.to_string();
+    while !ep.done {
+        if ep.steps % stride == 0 {
+            let frame = view.render(&ep, CameraName::Agent).map_err(|e| err(&e))?;
+            let control = task.instructions.control[rng.random_range(0..task.instructions.control.len())].clone();
+            let c = carrier.act(&frame.rgb, &obs.state, &z(&clean)).map_err(|e| err(&e))?.chunk;
+            let u = carrier.act(&frame.rgb, &obs.state, &z(&control)).map_err(|e| err(&e))?.chunk;
+            let mut breaks = Vec::new();
+            for b in &task.breaks {
+                let base = carrier.act(&frame.rgb, &obs.state, &z(&b.instruction)).map_err(|e| err(&e))?.chunk;
+                let redirect = Expert::new(&b.goal).act(&ep);
+                breaks.push((b.instruction.clone(), base, redirect));
+            }
+            pending.push((ep.steps, control, c, u, breaks));
+        }
+        let a = expert.act(&ep);
+        let mut executed = a;
+        for v in executed.iter_mut().take(3) {
+            *v = (*v + noise * gaussian(&mut rng)).clamp(-1.0, 1.0);
+        }
+        actions.push(a);
+        obs = ep.step(&executed, Controller::EeDelta)?.observation;
+    }
+    let mut out = Vec::new();
+    for (step, control, c, u, breaks) in pending {
+        let expert_chunk: Vec<f32> = (0..h).flat_map(|k| actions[(step + k).min(actions.len() - 1)]).collect();
+        for (k, (text, b, redirect)) in breaks.into_iter().enumerate() {
+            let id = format!("{}/{seed}/{step}/{k}", task.name);
+            let family = task.breaks[k].family.name().to_string();
+            out.push(TripletRecord {
+                record_id: Some(id),
+                case_id: task.name.clone(),
+                family,
+                split,
+                source_state_id: Some(format!("{}/{seed}/{step}", task.name)),
+                clean_instruction: clean.clone(),
+                control_instruction: control.clone(),
+                break_instruction: text,
+                clean_base_action: to64(&c),
+                control_base_action: to64(&u),
+                break_base_action: to64(&b),
+                expert_action: to64(&expert_chunk),
+                break_expert_action: Some((0..h).flat_map(|_| redirect.iter().map(|&x| f64::from(x))).collect()),
+                action_space: Some(ACTION_SPACE.into()),
+                action_normalization: Some("unit_ee_delta".into()),
+                extra: Default::default(),
+            });
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn degraded_masks_have_the_asked_overlap_and_refuse_bad_names() {
+        // 1000 pixels: 400 of object 5 (the target), 200 of the arm, the rest background.
+        let ids: Vec<u32> = (0..1000).map(|i| if i < 400 { 5 } else if i < 600 { ARM_ID } else { 0 }).collect();
+        let task = [ARM_ID, 5];
+        let count = |m: &[u8]| m.iter().filter(|&&k| k == 1).count();
+        let truth = MaskSource::GroundTruth.keep(&ids, &task, Some(5), 1).unwrap();
+        assert_eq!(count(&truth), 600);
+        let half = MaskSource::Iou(0.5).keep(&ids, &task, Some(5), 1).unwrap();
+        let inter = half.iter().zip(&truth).filter(|(a, b)| **a == 1 && **b == 1).count();
+        assert_eq!(inter, count(&half), "a degraded mask is a subset of the truth");
+        assert!((count(&half) as f64 / 600.0 - 0.5).abs() < 0.08, "IoU {}", count(&half) as f64 / 600.0);
+        let missed = MaskSource::MissedTarget.keep(&ids, &task, Some(5), 1).unwrap();
+        assert_eq!(count(&missed), 200);
+        assert!(missed[..400].iter().all(|&k| k == 0));
+        let random = MaskSource::Random.keep(&ids, &task, Some(5), 1).unwrap();
+        assert_eq!(count(&random), 600);
+        assert!(random.iter().zip(&truth).filter(|(a, b)| **a == 1 && **b == 0).count() > 100, "random pixels fall outside the truth too");
+        assert!(MaskSource::None.keep(&ids, &task, Some(5), 1).is_none());
+        assert_eq!("iou:0.7".parse::<MaskSource>().unwrap(), MaskSource::Iou(0.7));
+        for bad in ["iou:0", "iou:1.5", "iou:x", "nope"] {
+            assert!(bad.parse::<MaskSource>().unwrap_err().contains("expected ground-truth"), "{bad}");
+        }
+    }
+
+    #[test]
+    fn run_parallel_returns_every_result_once_and_stops_when_asked() {
+        let jobs: Vec<u64> = (0..50).collect();
+        let mut seen = vec![0; 50];
+        run_parallel(&jobs, 3, || Ok(0u64), |calls, j| {
+            *calls += 1;
+            j * j
+        }, |i, r| {
+            assert_eq!(r, jobs[i] * jobs[i]);
+            seen[i] += 1;
+            true
+        })
+        .unwrap();
+        assert!(seen.iter().all(|&n| n == 1));
+        let mut got = 0;
+        run_parallel(&jobs, 2, || Ok(()), |_, j| *j, |_, _| {
+            got += 1;
+            got < 5
+        })
+        .unwrap();
+        assert!((5..=9).contains(&got), "stopped after {got} (at most two more per worker)");
+        let e = run_parallel(&jobs, 2, || Err::<(), _>("no renderer".to_string()), |_, j| *j, |_, _| true).unwrap_err();
+        assert_eq!(e, "no renderer");
+    }
+}

@@ -1,0 +1,282 @@
+//! `bas eval`: a campaign of the frozen reference carrier in simulation, its chunks calibrated
+//! through `bas serve` (started here, one server per checkpoint) or in process. Resumable: run the
+//! same command again after a kill and it continues.
+
+use super::serve::load_checkpoint;
+use anyhow::{Context, Result, bail};
+use bas_gate::{BackgroundAttenuation, Calibrator, GateConfig, Mode, Probe, Request};
+use bas_service::{CalibrateCall, Client, ClientOptions, ProbeMaskArg};
+use bas_sim::campaign::{Arm, Plan, Row, Store, summarize};
+use bas_sim::carrier::Carrier;
+use bas_sim::intervention::Condition;
+use bas_sim::rollout::{Calibrated, Calibration, InProcess, MaskSource, carrier_episode, run_parallel};
+use bas_sim::task::{Task, load_dir};
+use bas_sim::view::View;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+#[derive(Args, Clone, Debug)]
+pub struct EvalArgs {
+    #[arg(long = "tasks-dir", default_value = "assets/tasks")]
+    pub tasks_dir: PathBuf,
+    /// Tasks (repeat or comma-separate).
+    #[arg(long = "task", value_delimiter = ',', default_values_t = ["object_milk".to_string(), "object_ketchup".to_string()])]
+    pub tasks: Vec<String>,
+    /// clean, control[:K], break[:FAMILY] or a preserving family (style, illumination, ...).
+    #[arg(long, value_delimiter = ',', default_values_t = ["clean".to_string(), "control".to_string(), "break".to_string()])]
+    pub conditions: Vec<String>,
+    /// Arms: MODE, or NAME=MODE, or NAME=MODE@CHECKPOINT_DIR (an ablation's checkpoint).
+    /// Modes: frozen, core, random, pres, full.
+    #[arg(long, value_delimiter = ',', default_values_t = ["frozen".to_string(), "core".to_string(), "random".to_string()])]
+    pub arms: Vec<String>,
+    #[arg(long, value_delimiter = ',', default_values_t = [7u64, 11, 19, 23])]
+    pub seeds: Vec<u64>,
+    /// Episodes per seed.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// The frozen carrier.
+    #[arg(long, default_value = "assets/carrier")]
+    pub carrier: PathBuf,
+    /// The core's checkpoint for arms that name none.
+    #[arg(long, default_value = "assets/sim-checkpoint")]
+    pub checkpoint: PathBuf,
+    /// service: through `bas serve` processes started here; in-process: the calibrator here.
+    #[arg(long, value_enum, default_value = "service")]
+    pub backend: Backend,
+    /// Probe view: reference (the paper's background attenuation) or canonical (bas's).
+    #[arg(long, value_enum, default_value = "reference")]
+    pub probe: ProbeKind,
+    /// Probe mask: ground-truth (the arm + the instruction's objects), iou:X (a degraded subset),
+    /// missed-target, random, or none (mask-free).
+    #[arg(long, default_value = "ground-truth")]
+    pub mask: MaskSource,
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum, PartialEq)]
+pub enum Backend {
+    Service,
+    InProcess,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum, PartialEq)]
+pub enum ProbeKind {
+    Reference,
+    Canonical,
+}
+
+
+fn parse_arm(s: &str, default_checkpoint: &Path) -> Result<Arm> {
+    let (name, rest) = s.split_once('=').unwrap_or((s, s));
+    let (mode, ckpt) = rest.split_once('@').map_or((rest, None), |(m, c)| (m, Some(PathBuf::from(c))));
+    let mode: Mode = mode.parse().with_context(|| format!("arm `{s}`: expected MODE, NAME=MODE or NAME=MODE@CHECKPOINT"))?;
+    let checkpoint = match mode {
+        Mode::Frozen => None,
+        _ => Some(ckpt.unwrap_or_else(|| default_checkpoint.to_path_buf())),
+    };
+    Ok(Arm { name: name.to_string(), mode, checkpoint })
+}
+
+/// `bas serve` children, stopped when the campaign ends.
+struct Servers(Vec<Child>);
+
+impl Drop for Servers {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = Command::new("kill").args(["-TERM", &c.id().to_string()]).status();
+        }
+        for c in &mut self.0 {
+            let _ = c.wait();
+        }
+    }
+}
+
+struct ServiceBackend {
+    client: Client,
+    reference: bool,
+}
+
+impl Calibration for ServiceBackend {
+    fn probe(&mut self, rgb: &[u8], size: usize, keep: Option<&[u8]>) -> Result<Vec<u8>, String> {
+        let mask = keep.map_or(ProbeMaskArg::None, ProbeMaskArg::Binary);
+        self.client.probe(rgb, size, size, mask, self.reference).map_err(|e| e.to_string())
+    }
+    fn calibrate(&mut self, req: &Request<'_>) -> Result<Calibrated, String> {
+        let text = match req.instruction {
+            Some(bas_gate::Instruction::Text(t)) => Some(t),
+            _ => None,
+        };
+        let call = CalibrateCall {
+            mode: req.mode,
+            step: req.step,
+            chunk_index: req.chunk_index,
+            base: req.base.as_slice(),
+            horizon: req.base.horizon(),
+            dim: req.base.dim(),
+            instruction: text,
+            features: None,
+            probe_action: req.probe_action.map(|c| c.as_slice()),
+            visual: req.visual,
+        };
+        let t = Instant::now();
+        let r = self.client.calibrate(&call).map_err(|e| e.to_string())?;
+        Ok(Calibrated { action: r.action, tau: r.trace.tau, residual_norm: r.trace.residual_norm, latency_us: t.elapsed().as_secs_f64() * 1e6 })
+    }
+}
+
+fn spawn_server(checkpoint: &Path, service: &str) -> Result<Child> {
+    let exe = std::env::current_exe().context("locating the bas executable")?;
+    Command::new(exe)
+        .args(["serve", "--checkpoint"])
+        .arg(checkpoint)
+        .args(["--service", service, "--max-clients", "16"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .with_context(|| format!("starting bas serve for {}", checkpoint.display()))
+}
+
+pub fn run(a: EvalArgs) -> Result<()> {
+    let all = load_dir(&a.tasks_dir)?;
+    let mut tasks: HashMap<String, Task> = HashMap::new();
+    for name in &a.tasks {
+        let t = all.iter().find(|t| &t.name == name).with_context(|| format!("no task `{name}` in {}", a.tasks_dir.display()))?;
+        tasks.insert(name.clone(), t.clone());
+    }
+    for c in &a.conditions {
+        c.parse::<Condition>().map_err(anyhow::Error::msg)?;
+    }
+    if a.seeds.is_empty() || a.episodes == 0 {
+        bail!("--seeds and --episodes must not be empty or 0");
+    }
+    let arms: Vec<Arm> = a.arms.iter().map(|s| parse_arm(s, &a.checkpoint)).collect::<Result<_>>()?;
+    let mut names = std::collections::HashSet::new();
+    if let Some(dup) = arms.iter().find(|arm| !names.insert(arm.name.clone())) {
+        bail!("arm `{}` is named twice", dup.name);
+    }
+    let plan = Plan { tasks: a.tasks.clone(), conditions: a.conditions.clone(), arms: arms.clone(), seeds: a.seeds.clone(), episodes: a.episodes };
+    let carrier = Carrier::load(&a.carrier)?;
+    let size = carrier.config.image as u32;
+    let mut store = Store::open(&a.out, &plan)?;
+    let done = store.done();
+    let todo: Vec<_> = plan.keys().into_iter().filter(|k| !done.contains(k)).collect();
+    let conditions: HashMap<String, Condition> = a.conditions.iter().map(|c| (c.clone(), c.parse().expect("checked above"))).collect();
+
+    // One calibrator (in process) or one server per checkpoint.
+    let checkpoints: Vec<PathBuf> = {
+        let mut v: Vec<PathBuf> = arms.iter().filter_map(|arm| arm.checkpoint.clone()).collect();
+        v.sort();
+        v.dedup();
+        v
+    };
+    let mut servers = Servers(Vec::new());
+    let mut services: HashMap<PathBuf, String> = HashMap::new();
+    if a.backend == Backend::Service && !todo.is_empty() {
+        for (k, c) in checkpoints.iter().enumerate() {
+            load_checkpoint(Some(c)).with_context(|| format!("checkpoint {}", c.display()))?;
+            let service = format!("bas/eval-{}-{k}", std::process::id());
+            servers.0.push(spawn_server(c, &service)?);
+            services.insert(c.clone(), service);
+        }
+    }
+    let reference = a.probe == ProbeKind::Reference;
+    let attenuation = if reference { BackgroundAttenuation::reference() } else { BackgroundAttenuation::default() };
+    let mask = a.mask;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone())?;
+    }
+    let pb = ProgressBar::new(plan.keys().len() as u64);
+    pb.set_style(ProgressStyle::with_template("eval {bar:30} {pos}/{len} {elapsed} eta {eta} {msg}").expect("static template"));
+    pb.set_position(done.len() as u64);
+    let started = Instant::now();
+    let init = || -> Result<(Carrier, View, HashMap<String, Box<dyn Calibration>>), String> {
+        let c = Carrier::load(&a.carrier).map_err(|e| e.to_string())?;
+        let v = View::new(size, size).map_err(|e| e.to_string())?;
+        let mut backends: HashMap<String, Box<dyn Calibration>> = HashMap::new();
+        for arm in &arms {
+            let Some(ckpt) = &arm.checkpoint else { continue };
+            let b: Box<dyn Calibration> = match a.backend {
+                Backend::Service => {
+                    let opts = ClientOptions { timeout: Duration::from_secs(20), ..Default::default() };
+                    Box::new(ServiceBackend { client: Client::connect(&services[ckpt], opts).map_err(|e| e.to_string())?, reference })
+                }
+                Backend::InProcess => {
+                    let (cp, _) = load_checkpoint(Some(ckpt)).map_err(|e| e.to_string())?;
+                    Box::new(InProcess { calibrator: Calibrator::new(cp, None, GateConfig::default()).map_err(|e| e.to_string())?, probe: Probe::new(attenuation.clone()) })
+                }
+            };
+            backends.insert(arm.name.clone(), b);
+        }
+        Ok((c, v, backends))
+    };
+    let mut failure = None;
+    let mut since_summary = 0;
+    let meta = |wall: f64| {
+        serde_json::json!({
+            "carrier": a.carrier.display().to_string(), "carrier_provenance": carrier.config.provenance.get("clean_success"),
+            "checkpoint": a.checkpoint.display().to_string(), "backend": format!("{:?}", a.backend), "probe": format!("{:?}", a.probe),
+            "mask": format!("{:?}", a.mask), "workers": a.workers, "wall_s_this_run": wall,
+        })
+    };
+    run_parallel(
+        &todo,
+        a.workers,
+        init,
+        |(c, v, backends), key| {
+            let arm = arms.iter().find(|arm| arm.name == key.arm).expect("keys come from the arms");
+            let mut frozen = InProcess { calibrator: Calibrator::preserving_only(GateConfig::default()).expect("default gate"), probe: Probe::new(attenuation.clone()) };
+            let backend: &mut dyn Calibration = match backends.get_mut(&arm.name) {
+                Some(b) => b.as_mut(),
+                None => &mut frozen,
+            };
+            carrier_episode(&tasks[&key.task], conditions[&key.condition], key.scene_seed(), c, v, arm.mode, backend, mask).map(|r| Row::new(key.clone(), r))
+        },
+        |_, r| {
+            match r {
+                Ok(row) => {
+                    if let Err(e) = store.append(row) {
+                        failure = Some(e.to_string());
+                        return false;
+                    }
+                    pb.inc(1);
+                    since_summary += 1;
+                    if since_summary >= 100 {
+                        since_summary = 0;
+                        let s = summarize(&plan, &store.rows, meta(started.elapsed().as_secs_f64()));
+                        let _ = super::write_json(&store.dir().join("campaign.json"), &s);
+                    }
+                }
+                Err(e) => {
+                    failure = Some(e);
+                    return false;
+                }
+            }
+            !stop.load(Ordering::Relaxed)
+        },
+    )
+    .map_err(anyhow::Error::msg)?;
+    pb.finish();
+    drop(servers);
+    let summary = summarize(&plan, &store.rows, meta(started.elapsed().as_secs_f64()));
+    super::write_json(&store.dir().join("campaign.json"), &summary)?;
+    if let Some(e) = failure {
+        bail!("campaign stopped: {e} ({} of {} episodes are in {})", summary.episodes_done, summary.episodes_planned, store.dir().display());
+    }
+    println!("{} of {} episodes in {} ({:.0} s this run)", summary.episodes_done, summary.episodes_planned, store.dir().display(), started.elapsed().as_secs_f64());
+    if stop.load(Ordering::Relaxed) {
+        println!("stopped by a signal: run the same command again to continue");
+    }
+    print!("{}", super::report::markdown(&summary));
+    Ok(())
+}
