@@ -71,7 +71,7 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
     // A campaign through `bas serve`, stopped by SIGTERM part way, then resumed.
     let camp = d.join("campaign");
     let args = ["eval", "--task", "object_milk", "--conditions", "clean,control,break", "--arms", "frozen,core,random", "--seeds", "7", "--episodes", "3", "--checkpoint", s(&ckpt), "--out", s(&camp)];
-    let mut child = Command::new(env!("CARGO_BIN_EXE_bas")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let child = Command::new(env!("CARGO_BIN_EXE_bas")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
     let t = Instant::now();
     while rows(&camp).len() < 4 && t.elapsed() < Duration::from_secs(120) {
         std::thread::sleep(Duration::from_millis(50));

@@ -30,7 +30,10 @@ pub struct TrainCarrierArgs {
     /// DART noise on the executed xyz (EE-delta units; the recorded action stays the expert's).
     #[arg(long, default_value_t = 0.03)]
     pub noise: f32,
-    #[arg(long, default_value_t = 12)]
+    /// Weight of the gripper coordinate in the BC loss.
+    #[arg(long, default_value_t = 1.0)]
+    pub gripper_weight: f32,
+    #[arg(long, default_value_t = 25)]
     pub epochs: usize,
     #[arg(long, default_value_t = 64)]
     pub batch: usize,
@@ -110,7 +113,7 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     let mut carrier = Carrier::new(config, a.seed)?;
     let batches = train.len().div_ceil(a.batch) as u64;
     let pb = bar(batches * a.epochs as u64, "train");
-    let history = carrier.fit(&train, &val, a.epochs, a.batch, a.lr, a.seed, |_, row| match row {
+    let history = carrier.fit(&train, &val, a.epochs, a.batch, a.lr, a.gripper_weight, a.seed, |_, row| match row {
         None => pb.inc(1),
         Some(r) => {
             pb.set_message(format!("epoch {} train {:.4} val {:.4}", r.epoch, r.train_mse, r.val_mse));
@@ -156,7 +159,7 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     }
     carrier.config.provenance = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
-        "suite": a.suite, "demos_per_task": a.demos, "val_demos_per_task": a.val_demos, "noise": a.noise,
+        "suite": a.suite, "demos_per_task": a.demos, "val_demos_per_task": a.val_demos, "noise": a.noise, "gripper_weight": a.gripper_weight,
         "epochs": a.epochs, "batch": a.batch, "lr": a.lr, "seed": a.seed, "demo_seed_start": DEMO_SEED,
         "demos": per_task, "history": history, "clean_success": success, "clean_success_seed_start": CHECK_SEED,
     });

@@ -111,6 +111,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             backend: super::eval::Backend::Service,
             probe: super::eval::ProbeKind::Reference,
             mask: bas_sim::rollout::MaskSource::GroundTruth,
+            serve_config: None,
             workers: 2,
             out: dir.join("campaign"),
         };

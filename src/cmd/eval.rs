@@ -56,10 +56,28 @@ pub struct EvalArgs {
     /// missed-target, random, or none (mask-free).
     #[arg(long, default_value = "ground-truth")]
     pub mask: MaskSource,
+    /// A `bas serve --config` TOML file for the calibration (its [gate] table is used in
+    /// process too), e.g. `[gate]` `phase_unit = "chunks"`.
+    #[arg(long)]
+    pub serve_config: Option<PathBuf>,
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
     #[arg(long)]
     pub out: PathBuf,
+}
+
+/// The [gate] table of a serve config file (the reference's gate when there is none).
+fn gate_of(config: Option<&Path>) -> Result<GateConfig> {
+    #[derive(serde::Deserialize)]
+    struct File {
+        #[serde(default)]
+        gate: GateConfig,
+    }
+    let Some(p) = config else { return Ok(GateConfig::default()) };
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let f: File = toml::from_str(&text).with_context(|| format!("{}: invalid serve config", p.display()))?;
+    f.gate.validate()?;
+    Ok(f.gate)
 }
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum, PartialEq)]
@@ -133,11 +151,15 @@ impl Calibration for ServiceBackend {
     }
 }
 
-fn spawn_server(checkpoint: &Path, service: &str) -> Result<Child> {
+fn spawn_server(checkpoint: &Path, service: &str, config: Option<&Path>) -> Result<Child> {
     let exe = std::env::current_exe().context("locating the bas executable")?;
-    Command::new(exe)
-        .args(["serve", "--checkpoint"])
-        .arg(checkpoint)
+    let mut cmd = Command::new(exe);
+    if let Some(c) = config {
+        cmd.args(["serve", "--config"]).arg(c).arg("--checkpoint");
+    } else {
+        cmd.args(["serve", "--checkpoint"]);
+    }
+    cmd.arg(checkpoint)
         .args(["--service", service, "--max-clients", "16"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -163,7 +185,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let Some(dup) = arms.iter().find(|arm| !names.insert(arm.name.clone())) {
         bail!("arm `{}` is named twice", dup.name);
     }
-    let plan = Plan { tasks: a.tasks.clone(), conditions: a.conditions.clone(), arms: arms.clone(), seeds: a.seeds.clone(), episodes: a.episodes };
+    let gate = gate_of(a.serve_config.as_deref())?;
+    let settings = serde_json::json!({"carrier": a.carrier, "probe": format!("{:?}", a.probe), "mask": a.mask, "gate": &gate});
+    let plan = Plan { tasks: a.tasks.clone(), conditions: a.conditions.clone(), arms: arms.clone(), seeds: a.seeds.clone(), episodes: a.episodes, settings };
     let carrier = Carrier::load(&a.carrier)?;
     let size = carrier.config.image as u32;
     let mut store = Store::open(&a.out, &plan)?;
@@ -184,7 +208,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         for (k, c) in checkpoints.iter().enumerate() {
             load_checkpoint(Some(c)).with_context(|| format!("checkpoint {}", c.display()))?;
             let service = format!("bas/eval-{}-{k}", std::process::id());
-            servers.0.push(spawn_server(c, &service)?);
+            servers.0.push(spawn_server(c, &service, a.serve_config.as_deref())?);
             services.insert(c.clone(), service);
         }
     }
@@ -213,7 +237,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
                 }
                 Backend::InProcess => {
                     let (cp, _) = load_checkpoint(Some(ckpt)).map_err(|e| e.to_string())?;
-                    Box::new(InProcess { calibrator: Calibrator::new(cp, None, GateConfig::default()).map_err(|e| e.to_string())?, probe: Probe::new(attenuation.clone()) })
+                    Box::new(InProcess { calibrator: Calibrator::new(cp, None, gate.clone()).map_err(|e| e.to_string())?, probe: Probe::new(attenuation.clone()) })
                 }
             };
             backends.insert(arm.name.clone(), b);
@@ -226,7 +250,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         serde_json::json!({
             "carrier": a.carrier.display().to_string(), "carrier_provenance": carrier.config.provenance.get("clean_success"),
             "checkpoint": a.checkpoint.display().to_string(), "backend": format!("{:?}", a.backend), "probe": format!("{:?}", a.probe),
-            "mask": format!("{:?}", a.mask), "workers": a.workers, "wall_s_this_run": wall,
+            "mask": format!("{:?}", a.mask), "gate": &gate, "workers": a.workers, "wall_s_this_run": wall,
         })
     };
     run_parallel(

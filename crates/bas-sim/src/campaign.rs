@@ -30,6 +30,9 @@ pub struct Plan {
     pub arms: Vec<Arm>,
     pub seeds: Vec<u64>,
     pub episodes: usize,
+    /// Everything else an episode depends on (carrier, probe, mask, gate), compared on resume.
+    #[serde(default)]
+    pub settings: serde_json::Value,
 }
 
 /// One episode of the plan. Its scene seed depends only on (seed, episode), so every condition
@@ -119,7 +122,7 @@ impl Store {
         if plan_path.exists() {
             let text = std::fs::read_to_string(&plan_path).map_err(|e| file_err(&plan_path, e))?;
             let old: Plan = serde_json::from_str(&text).map_err(|e| file_err(&plan_path, e))?;
-            let differ: Vec<&str> = [("tasks", old.tasks != plan.tasks), ("conditions", old.conditions != plan.conditions), ("arms", old.arms != plan.arms), ("seeds", old.seeds != plan.seeds), ("episodes", old.episodes != plan.episodes)].iter().filter(|(_, d)| *d).map(|(n, _)| *n).collect();
+            let differ: Vec<&str> = [("tasks", old.tasks != plan.tasks), ("conditions", old.conditions != plan.conditions), ("arms", old.arms != plan.arms), ("seeds", old.seeds != plan.seeds), ("episodes", old.episodes != plan.episodes), ("settings", old.settings != plan.settings)].iter().filter(|(_, d)| *d).map(|(n, _)| *n).collect();
             if !differ.is_empty() {
                 return Err(CampaignError::OtherPlan { path: dir.display().to_string(), what: differ.join(", ") });
             }
@@ -409,7 +412,7 @@ mod tests {
 
     fn plan() -> Plan {
         let arm = |n: &str, m| Arm { name: n.into(), mode: m, checkpoint: None };
-        Plan { tasks: vec!["t".into()], conditions: vec!["clean".into(), "control".into(), "break".into()], arms: vec![arm("frozen", bas_gate::Mode::Frozen), arm("core", bas_gate::Mode::Core)], seeds: vec![7, 11], episodes: 2 }
+        Plan { tasks: vec!["t".into()], conditions: vec!["clean".into(), "control".into(), "break".into()], arms: vec![arm("frozen", bas_gate::Mode::Frozen), arm("core", bas_gate::Mode::Core)], seeds: vec![7, 11], episodes: 2, settings: serde_json::json!({"mask": "ground_truth"}) }
     }
 
     fn row(key: Key, outcome: Outcome, first: f32) -> Row {
@@ -450,6 +453,10 @@ mod tests {
         other.episodes = 3;
         let e = Store::open(&dir, &other).err().unwrap().to_string();
         assert!(e.contains("episodes"), "{e}");
+        let mut other = plan();
+        other.settings = serde_json::json!({"mask": "none"});
+        let e = Store::open(&dir, &other).err().unwrap().to_string();
+        assert!(e.contains("settings"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -117,6 +117,11 @@ impl Net {
     }
 }
 
+/// Mean of w * (pred - target)^2 (the weights broadcast over the batch).
+fn weighted_mse(pred: &Tensor, target: &Tensor, w: &Tensor) -> candle_core::Result<Tensor> {
+    (pred - target)?.sqr()?.broadcast_mul(w)?.mean_all()
+}
+
 /// Expected image coordinates in [-1, 1] of each channel's softmax over pixels [N, 2C]
 /// (Levine et al.'s spatial softmax: where each learned feature is, not what colour it is).
 fn spatial_softmax(x: &Tensor) -> candle_core::Result<Tensor> {
@@ -297,10 +302,10 @@ impl Carrier {
         ))
     }
 
-    /// Behaviour cloning: MSE on the chunk, AdamW with a cosine-decayed learning rate, `epochs`
+    /// Behaviour cloning: MSE on the chunk (the gripper weighted by `gripper_weight`), AdamW with a cosine-decayed learning rate, `epochs`
     /// passes over `train` in shuffled, randomly shifted batches; `val` is evaluated (unshifted)
     /// after each epoch. `progress` is called once per batch.
-    pub fn fit(&mut self, train: &Samples, val: &Samples, epochs: usize, batch: usize, lr: f64, seed: u64, mut progress: impl FnMut(usize, Option<&EpochLoss>)) -> Result<Vec<EpochLoss>> {
+    pub fn fit(&mut self, train: &Samples, val: &Samples, epochs: usize, batch: usize, lr: f64, gripper_weight: f32, seed: u64, mut progress: impl FnMut(usize, Option<&EpochLoss>)) -> Result<Vec<EpochLoss>> {
         if train.is_empty() || val.is_empty() {
             return Err(CarrierError::Input(format!("{} train and {} val samples, expected both non-empty", train.len(), val.len())));
         }
@@ -316,6 +321,7 @@ impl Carrier {
         let mut order: Vec<usize> = (0..train.len()).collect();
         let mut history = Vec::new();
         let mut aug = ChaCha8Rng::seed_from_u64(seed ^ 0xa06);
+        let weights = self.loss_weights(gripper_weight)?;
         let total_steps = epochs * train.len().div_ceil(batch);
         let mut step = 0;
         for epoch in 0..epochs {
@@ -328,13 +334,13 @@ impl Carrier {
                 step += 1;
                 let (x, st, z, y) = self.batch(train, idx, &z_train, Some(&mut aug))?;
                 let (pred, _, _) = self.net.forward(&x, &st, &z)?;
-                let loss = candle_nn::loss::mse(&pred, &y)?;
+                let loss = weighted_mse(&pred, &y, &weights)?;
                 opt.backward_step(&loss)?;
                 sum += f64::from(loss.to_scalar::<f32>()?) * idx.len() as f64;
                 count += idx.len();
                 progress(idx.len(), None);
             }
-            let val_mse = self.mse(val, &z_val, batch)?;
+            let val_mse = self.mse(val, &z_val, batch, gripper_weight)?;
             let row = EpochLoss { epoch, train_mse: sum / count as f64, val_mse };
             progress(0, Some(&row));
             history.push(row);
@@ -342,13 +348,21 @@ impl Carrier {
         Ok(history)
     }
 
-    fn mse(&self, s: &Samples, z_table: &[Vec<f32>], batch: usize) -> Result<f64> {
+    /// Per-coordinate loss weights [H*7]: the gripper counts `gripper` times (when to close is
+    /// one coordinate but decides the grasp).
+    fn loss_weights(&self, gripper: f32) -> Result<Tensor> {
+        let w: Vec<f32> = (0..self.config.horizon * ACTION_DIM).map(|i| if i % ACTION_DIM == 6 { gripper } else { 1.0 }).collect();
+        Ok(Tensor::from_vec(w, (1, self.config.horizon * ACTION_DIM), &self.device)?)
+    }
+
+    fn mse(&self, s: &Samples, z_table: &[Vec<f32>], batch: usize, gripper: f32) -> Result<f64> {
+        let weights = self.loss_weights(gripper)?;
         let idx: Vec<usize> = (0..s.len()).collect();
         let mut sum = 0.0;
         for b in idx.chunks(batch) {
             let (x, st, z, y) = self.batch(s, b, z_table, None)?;
             let (pred, _, _) = self.net.forward(&x, &st, &z)?;
-            sum += f64::from(candle_nn::loss::mse(&pred, &y)?.to_scalar::<f32>()?) * b.len() as f64;
+            sum += f64::from(weighted_mse(&pred, &y, &weights)?.to_scalar::<f32>()?) * b.len() as f64;
         }
         Ok(sum / s.len() as f64)
     }
@@ -417,7 +431,7 @@ mod tests {
             s
         };
         let (train, val) = (make(256), make(64));
-        let history = c.fit(&train, &val, 30, 32, 3e-3, 2, |_, _| {}).unwrap();
+        let history = c.fit(&train, &val, 30, 32, 3e-3, 1.0, 2, |_, _| {}).unwrap();
         let (first, last) = (&history[0], history.last().unwrap());
         assert!(last.val_mse < 0.2 * first.val_mse && last.val_mse < 0.01, "{history:?}");
         let z = c.instruction_features("pick up the ketchup");

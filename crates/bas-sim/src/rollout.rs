@@ -39,10 +39,7 @@ pub fn expert_demo(task: &Task, seed: u64, view: &mut View, noise: f32) -> Resul
     while !ep.done {
         let frame = view.render(&ep, CameraName::Agent).map_err(|e| e.to_string())?;
         let a = expert.act(&ep);
-        let mut executed = a;
-        for v in executed.iter_mut().take(3) {
-            *v = (*v + noise * gaussian(&mut rng)).clamp(-1.0, 1.0);
-        }
+        let executed = perturb(a, noise, &mut rng);
         demo.frames.push(frame.rgb);
         demo.states.push(obs.state);
         demo.actions.push(a);
@@ -50,6 +47,15 @@ pub fn expert_demo(task: &Task, seed: u64, view: &mut View, noise: f32) -> Resul
     }
     demo.success = ep.outcome() == crate::episode::Outcome::Success;
     Ok(demo)
+}
+
+/// DART: the executed action is the expert's plus Gaussian noise of `noise` on xyz.
+fn perturb(a: [f32; 7], noise: f32, rng: &mut ChaCha8Rng) -> [f32; 7] {
+    let mut out = a;
+    for v in out.iter_mut().take(3) {
+        *v = (*v + noise * gaussian(rng)).clamp(-1.0, 1.0);
+    }
+    out
 }
 
 fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
@@ -337,10 +343,7 @@ pub fn collect_triplets(task: &Task, seed: u64, carrier: &Carrier, view: &mut Vi
             pending.push((ep.steps, control, c, u, breaks));
         }
         let a = expert.act(&ep);
-        let mut executed = a;
-        for v in executed.iter_mut().take(3) {
-            *v = (*v + noise * gaussian(&mut rng)).clamp(-1.0, 1.0);
-        }
+        let executed = perturb(a, noise, &mut rng);
         actions.push(a);
         obs = ep.step(&executed, Controller::EeDelta)?.observation;
     }
