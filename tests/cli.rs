@@ -154,8 +154,9 @@ fn bad_inputs_give_clear_errors() {
 #[test]
 fn demo_prints_the_table() {
     let t = tmp("demo");
-    let out = ok(&["demo", "--out", s(&t), "--states", "160"]);
-    for row in ["| frozen |", "| core |", "| random |", "| core + redirect |"] {
+    let out = ok(&["demo", "--out", s(&t), "--states", "160", "--sim-episodes", "2"]);
+    // The simulated campaign through `bas serve`: 3 conditions x 3 modes x 2 episodes.
+    for row in ["| frozen |", "| core |", "| random |", "| core + redirect |", "18 of 18 episodes", "| object_milk | core |", "Calibration latency"] {
         assert!(out.contains(row), "{row} missing from:\n{out}");
     }
 }
