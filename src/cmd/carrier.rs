@@ -3,11 +3,11 @@
 
 use anyhow::{Context, Result, bail};
 use bas_core::features::BowEncoder;
-use bas_gate::{Calibrator, GateConfig, Mode, Probe};
+use bas_gate::Mode;
 use bas_sim::carrier::{Carrier, CarrierConfig, Samples};
 use bas_sim::episode::Outcome;
 use bas_sim::intervention::Condition;
-use bas_sim::rollout::{Demo, InProcess, MaskSource, carrier_episode, collect_triplets, expert_demo, run_parallel};
+use bas_sim::rollout::{Demo, MaskSource, carrier_episode, collect_triplets, expert_demo, run_parallel};
 use bas_sim::task::{Task, load_dir};
 use bas_sim::view::View;
 use clap::Args;
@@ -135,10 +135,9 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
         || {
             let c = Carrier::load(&dir).map_err(|e| e.to_string())?;
             let v = View::new(size as u32, size as u32).map_err(|e| e.to_string())?;
-            let b = InProcess { calibrator: Calibrator::preserving_only(GateConfig::default()).map_err(|e| e.to_string())?, probe: Probe::default() };
-            Ok((c, v, b))
+            Ok((c, v))
         },
-        |(c, v, b), &(t, seed)| carrier_episode(&tasks[t], Condition::Clean, seed, c, v, Mode::Frozen, b, MaskSource::None),
+        |(c, v), &(t, seed)| carrier_episode(&tasks[t], Condition::Clean, seed, c, v, Mode::Frozen, None, MaskSource::None),
         |i, r| {
             pb.inc(1);
             match r {

@@ -259,11 +259,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         init,
         |(c, v, backends), key| {
             let arm = arms.iter().find(|arm| arm.name == key.arm).expect("keys come from the arms");
-            let mut frozen = InProcess { calibrator: Calibrator::preserving_only(GateConfig::default()).expect("default gate"), probe: Probe::new(attenuation.clone()) };
-            let backend: &mut dyn Calibration = match backends.get_mut(&arm.name) {
-                Some(b) => b.as_mut(),
-                None => &mut frozen,
-            };
+            let backend = backends.get_mut(&arm.name).map(|b| b.as_mut() as &mut dyn Calibration);
             carrier_episode(&tasks[&key.task], conditions[&key.condition], key.scene_seed(), c, v, arm.mode, backend, mask).map(|r| Row::new(key.clone(), r))
         },
         |_, r| {

@@ -180,8 +180,12 @@ pub const PREFIX_STEPS: usize = 16;
 
 /// One closed-loop episode of the frozen carrier under `condition`, its chunks calibrated in
 /// `mode`. The carrier is queried every `execute` steps on the agent view as the condition makes
-/// it look, with the episode's instruction; in pres/full also on the probe view.
-pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &Carrier, view: &mut View, mode: Mode, backend: &mut dyn Calibration, mask: MaskSource) -> Result<EpisodeResult, String> {
+/// it look, with the episode's instruction; in pres/full also on the probe view. Frozen needs no
+/// backend; every other mode does.
+pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &Carrier, view: &mut View, mode: Mode, mut backend: Option<&mut dyn Calibration>, mask: MaskSource) -> Result<EpisodeResult, String> {
+    if mode != Mode::Frozen && backend.is_none() {
+        return Err(format!("mode {mode} needs a calibration backend (the service or the calibrator in process)"));
+    }
     let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
     let cfg = &carrier.config;
     let instruction = ep.instruction().to_string();
@@ -201,7 +205,7 @@ pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &C
         let uses_probe = matches!(mode, Mode::Pres | Mode::Full);
         let probe = if uses_probe {
             let keep = mask.keep(&frame.mask, &keep_ids, target_id, seed ^ ep.steps as u64);
-            let img = backend.probe(&frame.rgb, cfg.image, keep.as_deref())?;
+            let img = backend.as_deref_mut().expect("checked above").probe(&frame.rgb, cfg.image, keep.as_deref())?;
             let out = carrier.act(&img, &obs.state, &z).map_err(|e| err(&e))?;
             let chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, out.chunk.clone()).map_err(|e| err(&e))?;
             Some((out, chunk))
@@ -222,7 +226,10 @@ pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &C
             let d = |row: &[f32]| row.iter().zip(want).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
             r.probe_closer.push(d(&p.chunk[..ACTION_DIM]) < d(&base.chunk[..ACTION_DIM]));
         }
-        let cal = if mode == Mode::Frozen { Calibrated { action: base.chunk.clone(), ..Default::default() } } else { backend.calibrate(&req)? };
+        let cal = match backend.as_deref_mut() {
+            Some(b) if mode != Mode::Frozen => b.calibrate(&req)?,
+            _ => Calibrated { action: base.chunk.clone(), ..Default::default() },
+        };
         if r.chunks == 0 {
             r.first_chunk = cal.action.clone();
         }
