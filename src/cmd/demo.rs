@@ -98,6 +98,12 @@ pub fn run(a: DemoArgs) -> Result<()> {
     }
     println!("\n(a synthetic stale carrier, not a VLA: the demo shows the mechanics, not the paper's numbers)");
     if a.sim_episodes > 0 {
+        // The campaign renders on the CPU (lavapipe); a machine without a Vulkan/GL driver gets
+        // the first three parts and a pointer to what is missing.
+        if let Err(e) = bas_sim::view::View::new(64, 64) {
+            println!("\n4. (skipped: no renderer for the simulated campaign: {e}; `apt-get install mesa-vulkan-drivers` or run scripts/test.sh, which installs it)");
+            return Ok(());
+        }
         println!("\n4. in simulation: the learned reference carrier (assets/carrier) on object_milk, its chunks calibrated through a `bas serve` started for assets/sim-checkpoint");
         let eval = super::eval::EvalArgs {
             tasks_dir: "assets/tasks".into(),
