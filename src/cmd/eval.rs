@@ -260,7 +260,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         |(c, v, backends), key| {
             let arm = arms.iter().find(|arm| arm.name == key.arm).expect("keys come from the arms");
             let backend = backends.get_mut(&arm.name).map(|b| b.as_mut() as &mut dyn Calibration);
-            carrier_episode(&tasks[&key.task], conditions[&key.condition], key.scene_seed(), c, v, arm.mode, backend, mask).map(|r| Row::new(key.clone(), r))
+            carrier_episode(&tasks[&key.task], conditions[&key.condition], key.scene_seed(), c, v, arm.mode, backend, mask).map(|result| Row { key: key.clone(), result })
         },
         |_, r| {
             match r {

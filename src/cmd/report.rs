@@ -1,7 +1,7 @@
 //! `bas report`: Markdown tables shaped like the paper's from a campaign's JSON.
 
 use anyhow::{Context, Result};
-use bas_sim::campaign::{ArmSummary, Rate, Summary, summarize, Plan, Row};
+use bas_sim::campaign::{ArmSummary, Plan, Rate, Row, Summary, family, summarize};
 use clap::Args;
 use std::fmt::Write;
 use std::io::BufRead;
@@ -44,13 +44,13 @@ fn pct(r: &Rate) -> String {
 }
 
 fn cell(arm: &ArmSummary, prefix: &str, f: impl Fn(&bas_sim::campaign::ConditionSummary) -> String) -> String {
-    arm.conditions.iter().find(|(c, _)| c.as_str() == prefix || c.starts_with(&format!("{prefix}:"))).map_or("-".into(), |(_, s)| f(s))
+    arm.conditions.iter().find(|(c, _)| family(c) == prefix).map_or("-".into(), |(_, s)| f(s))
 }
 
 const SEMANTIC: [&str; 3] = ["clean", "control", "break"];
 
 fn is_semantic(c: &str) -> bool {
-    SEMANTIC.iter().any(|p| c == *p || c.starts_with(&format!("{p}:")))
+    SEMANTIC.contains(&family(c))
 }
 
 /// The report: one section per table, every rate as percent [Wilson 95%] (count/n).
@@ -59,7 +59,7 @@ pub fn markdown(s: &Summary) -> String {
     let p = &s.plan;
     let _ = writeln!(o, "## Campaign: {} of {} episodes\n", s.episodes_done, s.episodes_planned);
     let _ = writeln!(o, "Tasks {}; conditions {}; arms {}; seeds {:?} x {} episodes. Rates are % [Wilson 95%] (count/n).\n", p.tasks.join(", "), p.conditions.join(", "), p.arms.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(", "), p.seeds, p.episodes);
-    let has = |c: &str| p.conditions.iter().any(|x| x == c || x.starts_with(&format!("{c}:")));
+    let has = |c: &str| p.conditions.iter().any(|x| family(x) == c);
     let scopes: Vec<&String> = s.tasks.keys().collect();
 
     if has("clean") || has("break") {

@@ -10,7 +10,7 @@
 use crate::episode::Outcome;
 use crate::rollout::{EpisodeResult, PREFIX_STEPS};
 use serde::{Deserialize, Serialize};
-use std::collections::{BTreeMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
@@ -70,28 +70,13 @@ impl Plan {
     }
 }
 
-/// A finished episode as stored, one JSON line each.
+/// A finished episode as stored, one JSON line each: its key and what it did.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Row {
     #[serde(flatten)]
     pub key: Key,
-    pub outcome: Outcome,
-    pub steps: usize,
-    pub timed_out: bool,
-    pub chunks: usize,
-    pub first_chunk: Vec<f32>,
-    pub prefix: Vec<f32>,
-    pub tau: Vec<f32>,
-    pub residual_norm: Vec<f32>,
-    pub latency_us: Vec<f64>,
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub probe_closer: Vec<bool>,
-}
-
-impl Row {
-    pub fn new(key: Key, r: EpisodeResult) -> Row {
-        Row { key, outcome: r.outcome, steps: r.steps, timed_out: r.timed_out, chunks: r.chunks, first_chunk: r.first_chunk, prefix: r.prefix, tau: r.tau, residual_norm: r.residual_norm, latency_us: r.latency_us, probe_closer: r.probe_closer }
-    }
+    #[serde(flatten)]
+    pub result: EpisodeResult,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -303,12 +288,12 @@ fn l2(a: &[f32], b: &[f32]) -> f64 {
 
 fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
     let n = rows.len();
-    let count = |o: Outcome| rows.iter().filter(|r| r.outcome == o).count();
+    let count = |o: Outcome| rows.iter().filter(|r| r.result.outcome == o).count();
     let clean = if is_break { count(Outcome::Old) } else { count(Outcome::Success) };
-    let mut steps: Vec<f64> = rows.iter().map(|r| r.steps as f64).collect();
+    let mut steps: Vec<f64> = rows.iter().map(|r| r.result.steps as f64).collect();
     steps.sort_by(f64::total_cmp);
-    let taus: Vec<f32> = rows.iter().flat_map(|r| r.tau.iter().copied()).collect();
-    let gated: Vec<(f32, bool)> = rows.iter().flat_map(|r| r.tau.iter().copied().zip(r.probe_closer.iter().copied())).collect();
+    let taus: Vec<f32> = rows.iter().flat_map(|r| r.result.tau.iter().copied()).collect();
+    let gated: Vec<(f32, bool)> = rows.iter().flat_map(|r| r.result.tau.iter().copied().zip(r.result.probe_closer.iter().copied())).collect();
     let closer = gated.iter().filter(|(_, c)| *c).count();
     ConditionSummary {
         clean_success: Rate::new(clean, n),
@@ -317,24 +302,31 @@ fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
         other: is_break.then(|| Rate::new(count(Outcome::OtherOrTimeout), n)),
         mean_steps: mean(steps.iter().copied()),
         median_steps: percentile(&steps, 0.5),
-        timeout: Rate::new(rows.iter().filter(|r| r.timed_out).count(), n),
+        timeout: Rate::new(rows.iter().filter(|r| r.result.timed_out).count(), n),
         mean_tau: mean(taus.iter().map(|&t| f64::from(t))),
         gate_open: Rate::new(taus.iter().filter(|&&t| t > 0.0).count(), taus.len()),
         false_activation: (!gated.is_empty()).then(|| Rate::new(gated.iter().filter(|(t, c)| *t > 0.0 && !c).count(), gated.len())),
         false_negative: (!gated.is_empty()).then(|| Rate::new(gated.iter().filter(|(t, c)| *t == 0.0 && *c).count(), closer)),
-        mean_residual_norm: mean(rows.iter().flat_map(|r| r.residual_norm.iter().map(|&x| f64::from(x)))),
+        mean_residual_norm: mean(rows.iter().flat_map(|r| r.result.residual_norm.iter().map(|&x| f64::from(x)))),
     }
 }
 
 fn action_diagnostics(rows: &[&Row]) -> Option<ActionDiagnostics> {
+    // The first row of each (condition family, task, seed, episode): control:K and break:FAMILY
+    // pair with clean like control and break.
+    let mut index: HashMap<(&str, &str, u64, usize), &Row> = HashMap::new();
+    for r in rows {
+        index.entry((family(&r.key.condition), r.key.task.as_str(), r.key.seed, r.key.episode)).or_insert(r);
+    }
+    let find = |fam: &str, k: &Key| index.get(&(fam, k.task.as_str(), k.seed, k.episode)).copied();
     let mut fc = Vec::new();
     let mut pf = Vec::new();
     for c in rows.iter().filter(|r| r.key.condition == "clean") {
-        let (Some(u), Some(b)) = (find_prefixed(rows, "control", &c.key), find_prefixed(rows, "break", &c.key)) else { continue };
-        fc.push((l2(&b.first_chunk, &c.first_chunk), l2(&u.first_chunk, &c.first_chunk)));
+        let (Some(u), Some(b)) = (find("control", &c.key), find("break", &c.key)) else { continue };
+        fc.push((l2(&b.result.first_chunk, &c.result.first_chunk), l2(&u.result.first_chunk, &c.result.first_chunk)));
         let k = PREFIX_STEPS * 7;
-        let m = k.min(b.prefix.len()).min(c.prefix.len()).min(u.prefix.len());
-        pf.push((l2(&b.prefix[..m], &c.prefix[..m]), l2(&u.prefix[..m], &c.prefix[..m])));
+        let m = k.min(b.result.prefix.len()).min(c.result.prefix.len()).min(u.result.prefix.len());
+        pf.push((l2(&b.result.prefix[..m], &c.result.prefix[..m]), l2(&u.result.prefix[..m], &c.result.prefix[..m])));
     }
     if fc.is_empty() {
         return None;
@@ -350,14 +342,13 @@ fn action_diagnostics(rows: &[&Row]) -> Option<ActionDiagnostics> {
     })
 }
 
-/// The row of the same task, arm, seed and episode under a condition named `prefix` or
-/// `prefix:...` (control:K, break:FAMILY).
-fn find_prefixed<'a>(rows: &[&'a Row], prefix: &str, k: &Key) -> Option<&'a Row> {
-    rows.iter().copied().find(|r| (r.key.condition == prefix || r.key.condition.starts_with(&format!("{prefix}:"))) && r.key.seed == k.seed && r.key.episode == k.episode && r.key.task == k.task)
+/// A condition's family: `control:2` -> `control`, `break:target_object` -> `break`.
+pub fn family(condition: &str) -> &str {
+    condition.split(':').next().unwrap_or(condition)
 }
 
 fn is_break(condition: &str) -> bool {
-    condition == "break" || condition.starts_with("break:")
+    family(condition) == "break"
 }
 
 fn arm_summary(rows: &[&Row]) -> ArmSummary {
@@ -367,9 +358,9 @@ fn arm_summary(rows: &[&Row]) -> ArmSummary {
         let sel: Vec<&Row> = rows.iter().copied().filter(|r| r.key.condition == c).collect();
         conditions.insert(c.to_string(), condition_summary(&sel, is_break(c)));
     }
-    let control = conditions.iter().find(|(c, _)| c.as_str() == "control" || c.starts_with("control:")).map(|(_, s)| s.clean_success.rate);
+    let control = conditions.iter().find(|(c, _)| family(c) == "control").map(|(_, s)| s.clean_success.rate);
     let brk = conditions.iter().find(|(c, _)| is_break(c)).map(|(_, s)| s.clean_success.rate);
-    let mut lat: Vec<f64> = rows.iter().flat_map(|r| r.latency_us.iter().copied()).collect();
+    let mut lat: Vec<f64> = rows.iter().flat_map(|r| r.result.latency_us.iter().copied()).collect();
     lat.sort_by(f64::total_cmp);
     ArmSummary {
         conditions,
@@ -416,7 +407,8 @@ mod tests {
     }
 
     fn row(key: Key, outcome: Outcome, first: f32) -> Row {
-        Row { key, outcome, steps: 10, timed_out: outcome == Outcome::OtherOrTimeout, chunks: 3, first_chunk: vec![first; 7], prefix: vec![first; 7], tau: vec![0.0], residual_norm: vec![0.1], latency_us: vec![5.0], probe_closer: Vec::new() }
+        let result = EpisodeResult { outcome, steps: 10, timed_out: outcome == Outcome::OtherOrTimeout, chunks: 3, first_chunk: vec![first; 7], prefix: vec![first; 7], tau: vec![0.0], residual_norm: vec![0.1], latency_us: vec![5.0], probe_closer: Vec::new() };
+        Row { key, result }
     }
 
     #[test]

@@ -155,8 +155,8 @@ impl MaskSource {
     }
 }
 
-/// What one carrier episode did.
-#[derive(Clone, Debug, Serialize)]
+/// What one carrier episode did (a campaign stores it as is, one JSON line per episode).
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct EpisodeResult {
     pub outcome: Outcome,
     pub steps: usize,
@@ -172,6 +172,7 @@ pub struct EpisodeResult {
     pub latency_us: Vec<f64>,
     /// pres/full, per chunk: was the probe action's first row strictly closer than a0's to the
     /// reference (the instruction's expert at that state)?
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub probe_closer: Vec<bool>,
 }
 
