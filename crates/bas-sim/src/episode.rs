@@ -147,9 +147,17 @@ impl Episode {
                 };
                 let dp = DVec3::new(a[0], a[1], a[2]) * POS_SCALE;
                 let dr = DVec3::new(a[3], a[4], a[5]) * ROT_SCALE;
-                let target_r = if dr.length() > 0.0 { DQuat::from_scaled_axis(dr) * r } else { r };
+                let mut target_r = if dr.length() > 0.0 { DQuat::from_scaled_axis(dr) * r } else { r };
                 let (seed, _) = physics.arm.target();
-                let (qt, err) = physics.arm.kinematics.ik(p + dp, target_r, seed, 30);
+                let (mut qt, mut err) = physics.arm.kinematics.ik(p + dp, target_r, seed, 30);
+                if err > IK_TOLERANCE_M {
+                    // The orientation may be what is out of reach (far out and high the wrist is
+                    // at its limit): move the TCP keeping the orientation the arm has.
+                    let (q2, e2) = physics.arm.kinematics.ik(p + dp, measured.1, seed, 30);
+                    if e2 < err {
+                        (qt, err, target_r) = (q2, e2, measured.1);
+                    }
+                }
                 let opening = GRIPPER_MAX * (1.0 - a[6]) / 2.0;
                 // Out of reach (or a jump to another IK branch): hold, as a real arm's limits would.
                 let jump = qt.iter().zip(seed).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);

@@ -24,6 +24,8 @@ const STALL_STEPS: usize = 6;
 /// At most this many steps to close on an object.
 const CLOSE_STEPS: usize = 24;
 const OPEN_STEPS: usize = 6;
+/// The finger pads' thickness, m (assets/piper/piper.urdf, link7 and link8).
+const PAD_THICKNESS: f32 = 0.02;
 
 #[derive(Clone, Debug, PartialEq)]
 enum Place {
@@ -110,6 +112,16 @@ fn wrap_half(yaw: f64) -> f64 {
     y
 }
 
+/// A stall ends the current waypoint once: the count restarts with the next one, or the arm,
+/// still at rest as it turns toward the new waypoint, would skip that one too.
+fn take_stall(stalled: &mut bool, count: &mut usize) -> bool {
+    let was = std::mem::take(stalled);
+    if was {
+        *count = 0;
+    }
+    was
+}
+
 fn yaw_of(q: DQuat) -> f64 {
     let (_, _, z) = q.to_euler(rapier3d::glamx::EulerRot::XYZ);
     z
@@ -176,24 +188,31 @@ impl Expert {
                     Some("back") => h[0] / 2.0,
                     _ => 0.0,
                 };
-                // Of the spots in the container (compartment), the one farthest from what is
-                // already inside.
-                // Spots keep the object clear of the walls.
-                let room = |half: f32| (half - 0.012 - radius(&o.spec) - 0.005).max(0.0);
-                let (qx, qy) = ((h[0] / 4.0).min(room(h[0])), (h[1] / 3.0).min(room(h[1])));
-                // The centre only when nothing else of the goal goes into this container.
+                // The open pads reach past the object (1 cm each side, 2 cm thick). Spots keep
+                // them clear of the walls, so the object is lowered to the floor rather than
+                // dropped from above the rim (a dropped can lands on its edge and wobbles).
+                let reach = radius(&o.spec).max((g.width as f32 + 0.02) / 2.0 + PAD_THICKNESS);
+                let room = |half: f32| half - 0.012 - reach - 0.005;
+                let half_x = if region.is_some() { h[0] / 2.0 } else { h[0] };
+                let lowered = room(half_x) >= 0.0 && room(h[1]) >= 0.0;
+                let (qx, qy) = (room(half_x).max(0.0), room(h[1]).max(0.0));
+                // The container's (compartment's) centre, then its corners; the centre only when
+                // nothing else of the goal goes into this container.
                 let shared = self.moves.iter().filter(|m| matches!(&m.place, Place::Inside { container: c2, .. } if c2 == container)).count() > 1;
-                let mut spots: Vec<Vec3> = if region.is_some() { vec![Vec3::new(shift, 0.0, 0.0), Vec3::new(shift, qy, 0.0), Vec3::new(shift, -qy, 0.0)] } else { vec![Vec3::new(qx, qy, 0.0), Vec3::new(-qx, qy, 0.0), Vec3::new(qx, -qy, 0.0), Vec3::new(-qx, -qy, 0.0)] };
-                if !shared && region.is_none() {
-                    spots.insert(0, Vec3::ZERO);
-                }
+                let spots: Vec<Vec3> = [(0.0, 0.0), (qx, qy), (-qx, -qy), (qx, -qy), (-qx, qy)]
+                    .into_iter()
+                    .skip(usize::from(shared))
+                    .map(|(x, y)| Vec3::new(shift + x, y, 0.0))
+                    .collect();
+                // The first spot farthest from what is already inside.
                 let inside: Vec<Vec3> = scene.objects.iter().filter(|x| x.name != o.name && x.name != c.name).map(|x| scene.pose(x).0).filter(|p| (r.inverse() * (*p - t)).truncate().abs().cmple(rapier3d::glamx::Vec2::new(h[0], h[1])).all()).collect();
                 let clearance = |s: &Vec3| inside.iter().map(|p| (t + r * *s - *p).truncate().length()).fold(f32::MAX, f32::min);
-                let best = spots.iter().max_by(|a, b| clearance(a).total_cmp(&clearance(b))).copied().unwrap_or(Vec3::ZERO);
+                let best = spots.iter().min_by(|a, b| clearance(b).total_cmp(&clearance(a))).copied().unwrap_or(Vec3::ZERO);
                 let xy = t + r * best;
                 let rim = f64::from(t.z + 2.0 * h[2]);
                 let floor = f64::from(t.z) + 0.012;
-                DVec3::new(f64::from(xy.x), f64::from(xy.y), (floor + g.below).max(rim + 0.02))
+                let z = if lowered { floor + g.below + 0.005 } else { (floor + g.below).max(rim + 0.02) };
+                DVec3::new(f64::from(xy.x), f64::from(xy.y), z)
             }
             Place::OnTop { support } => {
                 let s = get(support);
@@ -307,7 +326,7 @@ impl Expert {
         loop {
             match self.phase {
                 Phase::Above => {
-                    if reached(above) || std::mem::take(&mut stalled) {
+                    if reached(above) || take_stall(&mut stalled, &mut self.stalled) {
                         self.phase = Phase::Descend;
                         continue;
                     }
@@ -316,7 +335,7 @@ impl Expert {
                 Phase::Descend => {
                     // Centred to 2 mm before closing: a pad that touches first pushes a tall
                     // bottle over long before the other arrives.
-                    if (g.at - tcp.0).length() < GRASP_PRECISION || std::mem::take(&mut stalled) {
+                    if (g.at - tcp.0).length() < GRASP_PRECISION || take_stall(&mut stalled, &mut self.stalled) {
                         self.phase = Phase::Close(0);
                         continue;
                     }
@@ -340,7 +359,7 @@ impl Expert {
                     return go(tcp.0 + DVec3::new(0.0, 0.0, SPEED), -1.0);
                 }
                 Phase::Lift => {
-                    if reached(above) || std::mem::take(&mut stalled) {
+                    if reached(above) || take_stall(&mut stalled, &mut self.stalled) {
                         // The destination may have moved (bumped): plan the release now.
                         let to = self.release_of(scene, o, &mv.place, &g);
                         self.release = Some(to);
@@ -352,7 +371,7 @@ impl Expert {
                 Phase::Carry => {
                     let to = over_spot(self.release.expect("planned at lift"));
                     let over = DVec3::new(to.x, to.y, self.carry_z);
-                    if reached(over) || std::mem::take(&mut stalled) {
+                    if reached(over) || take_stall(&mut stalled, &mut self.stalled) {
                         self.phase = Phase::Lower;
                         continue;
                     }
@@ -360,7 +379,7 @@ impl Expert {
                 }
                 Phase::Lower => {
                     let to = over_spot(self.release.expect("planned at lift"));
-                    if reached(to) || std::mem::take(&mut stalled) {
+                    if reached(to) || take_stall(&mut stalled, &mut self.stalled) {
                         self.phase = Phase::Open(0);
                         continue;
                     }
@@ -375,7 +394,7 @@ impl Expert {
                 Phase::Retreat => {
                     let to = self.let_go.expect("set while opening");
                     let up = DVec3::new(to.x, to.y, self.carry_z.max(to.z + 0.06));
-                    if reached(up) || std::mem::take(&mut stalled) {
+                    if reached(up) || take_stall(&mut stalled, &mut self.stalled) {
                         self.phase = Phase::Done;
                         continue;
                     }
@@ -409,20 +428,20 @@ mod tests {
 
     #[test]
     fn the_expert_solves_the_clean_tasks() {
-        // CI size, a regression guard: 5 seeded episodes per clean task, at least 3 of them and 90% of
+        // CI size, a regression guard: 5 seeded episodes per clean task, at least 4 of them and 98% of
         // all succeed. The 50-episode rates are measured by `bas sim expert` (README).
         let tasks = load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap();
         let (mut ok, mut n) = (0, 0);
         let mut weak = Vec::new();
         for t in &tasks {
             let wins = (0..5).filter(|k| run(t, Condition::Clean, 1000 + k).0 == Outcome::Success).count();
-            if wins < 3 {
+            if wins < 4 {
                 weak.push(format!("{} {wins}/5", t.name));
             }
             ok += wins;
             n += 5;
         }
-        assert!(ok * 100 >= n * 90 && weak.is_empty(), "expert success {ok}/{n}; below 3/5: {weak:?}");
+        assert!(ok * 100 >= n * 98 && weak.is_empty(), "expert success {ok}/{n}; below 4/5: {weak:?}");
     }
 
     #[test]

@@ -96,6 +96,10 @@ impl Kinematics {
             if ep.length() < 1e-5 && er.length() < 1e-4 {
                 break;
             }
+            // Orientation weighs less than position (m per rad): where a joint limit makes the
+            // pose unreachable (far out and high, the wrist at its limit) the TCP still gets to
+            // the point, tilted, instead of the error spreading over both and the step failing.
+            let er = er * ROT_WEIGHT;
             let e = Vector6::new(ep.x, ep.y, ep.z, er.x, er.y, er.z);
             let mut jac = Matrix6::<f64>::zeros();
             let h = 1e-6;
@@ -104,7 +108,7 @@ impl Kinematics {
                 qk[k] += h;
                 let (pk, rk) = self.tcp_pose(&qk);
                 let dp = (pk - p) / h;
-                let dr = rotation_error(r, rk) / h;
+                let dr = rotation_error(r, rk) / h * ROT_WEIGHT;
                 for (row, v) in [dp.x, dp.y, dp.z, dr.x, dr.y, dr.z].into_iter().enumerate() {
                     jac[(row, k)] = v;
                 }
@@ -120,6 +124,9 @@ impl Kinematics {
         (q, err)
     }
 }
+
+/// IK weight of the rotation error against the position error, m/rad.
+const ROT_WEIGHT: f64 = 0.3;
 
 /// The grasp orientation: gripper pointing straight down, fingers closing along the world axis
 /// at `yaw` (rad) from world y.

@@ -21,6 +21,9 @@ pub const TABLE_CENTER: [f32; 2] = [0.35, 0.0];
 /// Natural frequency of dynamic-dynamic contacts, Hz.
 const CONTACT_HZ: f32 = 120.0;
 
+/// The approximate size of the scene's dynamic bodies, m (Rapier's `length_unit`).
+const LENGTH_UNIT: f32 = 0.1;
+
 /// Arm motor gains: acceleration-based position servo (stiff, gravity handled by the solver).
 const ARM_STIFFNESS: f32 = 20000.0;
 const ARM_DAMPING: f32 = 300.0;
@@ -65,6 +68,14 @@ impl Physics {
         // Stiffer contacts than Rapier's 30 Hz default: a 12 N squeeze on a light bowl's 6 mm wall
         // would otherwise sink the pads through it (soft-contact stiffness scales with mass).
         world.integration_parameters.contact_softness = SpringCoefficients::new(CONTACT_HZ, 5.0);
+        // Rapier's tolerances (allowed penetration 5 mm, prediction distance 2 cm) are sized for
+        // metre-scale bodies; scaled to these 5-10 cm objects, a can set down on a tilt settles
+        // instead of wobbling on its rim for seconds.
+        world.integration_parameters.length_unit = LENGTH_UNIT;
+        // No contact recycling: it keeps a pair's contacts while its relative pose drifts less
+        // than a tolerance, and a pad passing a bottle's rim then keeps pushing on a stale
+        // diagonal normal and tips the bottle before the grasp.
+        world.integration_parameters.contact_recycling = false;
         let table = world.colliders.insert(
             ColliderBuilder::cuboid(TABLE_HALF[0], TABLE_HALF[1], TABLE_HALF[2])
                 .translation(Vec3::new(TABLE_CENTER[0], TABLE_CENTER[1], -TABLE_HALF[2]))

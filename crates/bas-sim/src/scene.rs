@@ -94,8 +94,8 @@ impl Scene {
         (b.translation(), *b.rotation())
     }
 
-    /// Is any collider of `o` touching the arm? Measured (parry's distance), because recycled
-    /// contact manifolds can keep stale distances for a pair that has come apart.
+    /// Is any collider of `o` touching the arm? Measured (parry's distance): a pair's contact
+    /// manifold also holds predictive points of shapes that are not touching yet.
     pub fn touches_arm(&self, o: &SceneObject) -> bool {
         let w = &self.physics.world;
         w.bodies[o.body].colliders().iter().any(|&c| {
