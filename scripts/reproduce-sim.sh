@@ -45,5 +45,5 @@ for m in ground-truth iou:0.7 iou:0.5 missed-target random none; do
   $BAS eval --carrier "$CARRIER" --checkpoint "$CKPT" --task $TASKS --seeds 7 --conditions style --arms pres \
     --mask "$m" --out "$OUT/mask-${m/:/-}"
 done
-for d in swap ablations preserving; do $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md"; done
+for d in swap ablations preserving; do $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md" --plots "$OUT/$d"; done
 echo "reports: $OUT/{swap,ablations,preserving}/report.md; mask study: $OUT/mask-*/campaign.json"

@@ -40,9 +40,15 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     let success = meta["provenance"]["clean_success"].as_object().unwrap();
     assert_eq!(success.len(), 10, "one entry per LIBERO-Object task");
     assert_eq!(meta["provenance"]["history"].as_array().unwrap().len(), 1);
-    assert!(meta["vocabulary"].as_array().unwrap().iter().any(|w| w == "ketchup"));
+    // z(x) is MiniLM's, cached for every instruction of the task files, breaks included.
+    let cache = meta["instruction"]["cache"].as_object().unwrap();
+    assert_eq!(meta["instruction"]["kind"], "minilm");
+    assert!(cache.contains_key("pick up the tomato sauce and place it in the basket"));
+    assert!(cache.values().all(|v| v.as_array().unwrap().len() == 384));
     let carrier = bas_sim::carrier::Carrier::load(&out).unwrap();
     assert_eq!(carrier.config.horizon, 8);
+    let z = carrier.instruction_features("pick up the milk and place it in the basket").unwrap();
+    assert!((z.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-4, "unit length");
     // Refusals name what was wrong.
     let e = bas(&["sim", "train-carrier", "--demos", "2", "--val-demos", "2", "--out", s(&out)]);
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--val-demos 2"));
@@ -121,5 +127,16 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
     for needle in ["Breaking results", "| object_milk | frozen |", "| object_milk | random |", "New / Old / Other-timeout", "Action-space diagnostics", "Calibration latency"] {
         assert!(report.contains(needle), "report lacks {needle}:\n{report}");
     }
+    // The figures: process.png (three panels) and action-gap.png (two), with the arms' bars
+    // drawn in their colours (frozen's mean-steps bars are never empty).
+    let plots = d.join("plots");
+    ok(&bas(&["report", "--campaign", s(&camp), "--plots", s(&plots)]));
+    let (rgb, w, h) = bas_sim::image::read_png_rgb(plots.join("process.png")).unwrap();
+    assert_eq!((w, h), (1680, 420));
+    let frozen = rgb.chunks(3).filter(|p| *p == [78, 121, 167]).count();
+    assert!(frozen > 2000, "{frozen} pixels of frozen's colour");
+    let (rgb, w, h) = bas_sim::image::read_png_rgb(plots.join("action-gap.png")).unwrap();
+    assert_eq!((w, h), (1120, 420));
+    assert!(rgb.chunks(3).filter(|p| *p == [78, 121, 167]).count() > 500, "frozen's action-gap bars");
     std::fs::remove_dir_all(&d).unwrap();
 }

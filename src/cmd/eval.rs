@@ -28,7 +28,8 @@ pub struct EvalArgs {
     /// Tasks (repeat or comma-separate).
     #[arg(long = "task", value_delimiter = ',', default_values_t = ["object_milk".to_string(), "object_ketchup".to_string()])]
     pub tasks: Vec<String>,
-    /// clean, control[:K], break[:FAMILY] or a preserving family (style, illumination, ...).
+    /// clean, control[:K], break[:FAMILY], a preserving family (style, illumination, ...), or
+    /// break[:FAMILY]+VISUAL (a break under a visual shift: the 2 x 2 gate design's fourth cell).
     #[arg(long, value_delimiter = ',', default_values_t = ["clean".to_string(), "control".to_string(), "break".to_string()])]
     pub conditions: Vec<String>,
     /// Arms: MODE, or NAME=MODE, or NAME=MODE@CHECKPOINT_DIR (an ablation's checkpoint).

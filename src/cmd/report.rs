@@ -1,4 +1,5 @@
-//! `bas report`: Markdown tables shaped like the paper's from a campaign's JSON.
+//! `bas report`: Markdown tables shaped like the paper's from a campaign's JSON, and with
+//! `--plots` its PNG figures (`plots`).
 
 use anyhow::{Context, Result};
 use bas_sim::campaign::{ArmSummary, Plan, Rate, Row, Summary, family, summarize};
@@ -15,6 +16,10 @@ pub struct ReportArgs {
     /// Markdown output (default: stdout).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Also write PNG figures here: process.png (success, changed-task decomposition, steps) and
+    /// action-gap.png (action-space separation).
+    #[arg(long)]
+    pub plots: Option<PathBuf>,
 }
 
 pub fn run(a: ReportArgs) -> Result<()> {
@@ -31,7 +36,13 @@ pub fn run(a: ReportArgs) -> Result<()> {
         }
     }
     let meta = std::fs::read_to_string(a.campaign.join("campaign.json")).ok().and_then(|t| serde_json::from_str::<Summary>(&t).ok()).map(|s| s.meta).unwrap_or_default();
-    let text = markdown(&summarize(&plan, &rows, meta));
+    let summary = summarize(&plan, &rows, meta);
+    let text = markdown(&summary);
+    if let Some(dir) = &a.plots {
+        for p in crate::cmd::plots::write(&summary, dir)? {
+            eprintln!("wrote {}", p.display());
+        }
+    }
     match a.out {
         Some(p) => std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?,
         None => print!("{text}"),
@@ -49,8 +60,9 @@ fn cell(arm: &ArmSummary, prefix: &str, f: impl Fn(&bas_sim::campaign::Condition
 
 const SEMANTIC: [&str; 3] = ["clean", "control", "break"];
 
+/// Clean, control and break conditions, a break under a visual shift included.
 fn is_semantic(c: &str) -> bool {
-    SEMANTIC.contains(&family(c))
+    family(c).split('+').next().is_some_and(|f| SEMANTIC.contains(&f))
 }
 
 /// The report: one section per table, every rate as percent [Wilson 95%] (count/n).

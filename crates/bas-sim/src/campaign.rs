@@ -347,8 +347,9 @@ pub fn family(condition: &str) -> &str {
     condition.split(':').next().unwrap_or(condition)
 }
 
+/// `break`, `break:FAMILY` and a break under a visual shift (`break+style`).
 fn is_break(condition: &str) -> bool {
-    family(condition) == "break"
+    family(condition).split('+').next() == Some("break")
 }
 
 fn arm_summary(rows: &[&Row]) -> ArmSummary {
@@ -483,5 +484,21 @@ mod tests {
         assert!((a.first_chunk_break - 7f64.sqrt()).abs() < 1e-6);
         assert!(frozen.actions.as_ref().unwrap().break_farther.count == 0);
         assert_eq!(core.latency_us.as_ref().unwrap().p50, 5.0);
+    }
+
+    #[test]
+    fn a_break_under_a_visual_shift_gets_the_changed_task_decomposition_and_no_pairing() {
+        let mut p = plan();
+        p.conditions.push("break+style".into());
+        let rows: Vec<Row> = p.keys().into_iter().map(|k| {
+            let o = if k.condition == "break+style" && k.episode == 0 { Outcome::Old } else { Outcome::OtherOrTimeout };
+            row(k, o, 1.0)
+        }).collect();
+        let s = summarize(&p, &rows, serde_json::Value::Null);
+        let b = &s.tasks["t"]["frozen"].conditions["break+style"];
+        assert_eq!((b.new.as_ref().unwrap().count, b.old.as_ref().unwrap().count, b.other.as_ref().unwrap().count), (0, 2, 2));
+        assert_eq!(b.clean_success.count, 2, "Break(clean) counts the old task done");
+        // The action pairs stay break vs control at the same seed: 4, not 8.
+        assert_eq!(s.tasks["t"]["core"].actions.as_ref().unwrap().pairs, 4);
     }
 }

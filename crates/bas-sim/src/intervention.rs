@@ -60,13 +60,27 @@ pub enum Condition {
     /// The task's break of this family (None: its first break).
     Break(Option<BreakFamily>),
     Preserve(Preserving),
+    /// A break seen through a visual shift: the 2 x 2 gate design's fourth cell, where the probe
+    /// view undoes the shift but the meaning changed, so the gate must stay shut.
+    BreakUnder(Option<BreakFamily>, Preserving),
 }
 
 impl FromStr for Condition {
     type Err = String;
 
-    /// `clean`, `control[:K]`, `break[:FAMILY]`, or a preserving family name.
+    /// `clean`, `control[:K]`, `break[:FAMILY]`, a preserving family name, or
+    /// `break[:FAMILY]+VISUAL` (a break under a visual preserving shift).
     fn from_str(s: &str) -> Result<Self, String> {
+        if let Some((b, v)) = s.split_once('+') {
+            let visual = match v.parse::<Condition>() {
+                Ok(Condition::Preserve(p)) if p.is_visual() => p,
+                _ => return Err(format!("condition `{s}`: after `+` expected a visual preserving family ({})", Preserving::ALL.iter().filter(|p| p.is_visual()).map(|p| p.name()).collect::<Vec<_>>().join(", "))),
+            };
+            return match b.parse::<Condition>() {
+                Ok(Condition::Break(f)) => Ok(Condition::BreakUnder(f, visual)),
+                _ => Err(format!("condition `{s}`: before `+` expected break[:FAMILY]")),
+            };
+        }
         let (head, arg) = s.split_once(':').map_or((s, None), |(h, a)| (h, Some(a)));
         let families = "target_object, destination, spatial_relation, subgoal_order, executability";
         Ok(match (head, arg) {
@@ -100,6 +114,7 @@ impl std::fmt::Display for Condition {
             Condition::Break(None) => write!(f, "break"),
             Condition::Break(Some(b)) => write!(f, "break:{}", b.name()),
             Condition::Preserve(p) => write!(f, "{}", p.name()),
+            Condition::BreakUnder(b, p) => write!(f, "{}+{}", Condition::Break(*b), p.name()),
         }
     }
 }
@@ -152,86 +167,100 @@ impl Applied {
         // Its own stream, so an intervention's draws do not shift the scene's placements.
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
         let mut a = Applied { condition, instruction: task.instructions.clean.clone(), goal: task.goal.clone(), family: None, scene: SceneChanges::default(), appearance: Appearance::default(), changes: Vec::new() };
+        match condition {
+            Condition::Clean => {}
+            Condition::Control(k) => a.reword(task, k, &mut rng)?,
+            Condition::Break(family) => a.break_task(task, family)?,
+            Condition::Preserve(p) => a.preserve(task, p, &mut rng)?,
+            Condition::BreakUnder(family, p) => {
+                a.break_task(task, family)?;
+                a.preserve(task, p, &mut rng)?;
+            }
+        }
+        Ok(a)
+    }
+
+    /// The task's break of `family` (None: its first): its instruction, goal and scene changes.
+    fn break_task(&mut self, task: &Task, family: Option<BreakFamily>) -> Result<(), String> {
+        let b = match family {
+            Some(f) => task.breaks.iter().find(|b| b.family == f).ok_or_else(|| format!("task {} has no {} break", task.name, f.name()))?,
+            None => task.breaks.first().ok_or_else(|| format!("task {} has no break", task.name))?,
+        };
+        self.instruction = b.instruction.clone();
+        self.goal = b.goal.clone();
+        self.family = Some(b.family);
+        self.scene.set_open = b.set_open.clone();
+        self.changes.push(format!("{} break: {:?}", b.family.name(), b.instruction));
+        for (d, open) in &b.set_open {
+            self.changes.push(format!("{d} {}", if *open { "opened" } else { "closed" }));
+        }
+        Ok(())
+    }
+
+    /// A preserving intervention: the scene, appearance or wording changes of `p`.
+    fn preserve(&mut self, task: &Task, p: Preserving, rng: &mut ChaCha8Rng) -> Result<(), String> {
         let pick = |rng: &mut ChaCha8Rng, v: &[String], what: &str| -> Result<String, String> {
             if v.is_empty() {
                 return Err(format!("task {} has no {what} instructions", task.name));
             }
             Ok(v[rng.random_range(0..v.len())].clone())
         };
-        match condition {
-            Condition::Clean => {}
-            Condition::Control(k) => a.reword(task, k, &mut rng)?,
-            Condition::Break(family) => {
-                let b = match family {
-                    Some(f) => task.breaks.iter().find(|b| b.family == f).ok_or_else(|| format!("task {} has no {} break", task.name, f.name()))?,
-                    None => task.breaks.first().ok_or_else(|| format!("task {} has no break", task.name))?,
-                };
-                a.instruction = b.instruction.clone();
-                a.goal = b.goal.clone();
-                a.family = Some(b.family);
-                a.scene.set_open = b.set_open.clone();
-                a.changes.push(format!("{} break: {:?}", b.family.name(), b.instruction));
-                for (d, open) in &b.set_open {
-                    a.changes.push(format!("{d} {}", if *open { "opened" } else { "closed" }));
+        match p {
+            Preserving::Illumination => {
+                let dim = rng.random_bool(0.5);
+                self.appearance.light_intensity = if dim { rng.random_range(0.35..0.6) } else { rng.random_range(1.5..2.0) };
+                let tint = [rng.random_range(0.75..1.0), rng.random_range(0.75..1.0), rng.random_range(0.75..1.0)];
+                self.appearance.light_tint = tint;
+                self.changes.push(format!("light x{:.2}, tint {:.2?}", self.appearance.light_intensity, tint));
+            }
+            Preserving::Style => {
+                let s = rng.random();
+                self.appearance.style_seed = Some(s);
+                self.changes.push(format!("palette and textures swapped (style seed {s})"));
+            }
+            Preserving::Clutter => {
+                let used: Vec<Kind> = task.objects.iter().map(|o| o.kind).collect();
+                let spare: Vec<Kind> = Kind::GROCERIES.into_iter().filter(|k| !used.contains(k)).collect();
+                let n = rng.random_range(2..=3).min(spare.len());
+                // The perimeter: the far edge and the two side edges of the reachable table.
+                let spots = [[0.55, 0.0], [0.55, 0.22], [0.55, -0.22], [0.12, 0.33], [0.30, 0.33], [0.12, -0.33], [0.30, -0.33]];
+                let mut free: Vec<[f32; 2]> = spots.to_vec();
+                for i in 0..n {
+                    let k = spare[(rng.random_range(0..spare.len()) + i) % spare.len()];
+                    let at = free.remove(rng.random_range(0..free.len()));
+                    let name = format!("clutter_{i}");
+                    self.changes.push(format!("{name}: {:?} at ({:.2}, {:.2})", k, at[0], at[1]));
+                    self.scene.extra.push((name, k, at, rng.random_range(-0.5..0.5)));
                 }
             }
-            Condition::Preserve(p) => match p {
-                Preserving::Illumination => {
-                    let dim = rng.random_bool(0.5);
-                    a.appearance.light_intensity = if dim { rng.random_range(0.35..0.6) } else { rng.random_range(1.5..2.0) };
-                    let tint = [rng.random_range(0.75..1.0), rng.random_range(0.75..1.0), rng.random_range(0.75..1.0)];
-                    a.appearance.light_tint = tint;
-                    a.changes.push(format!("light x{:.2}, tint {:.2?}", a.appearance.light_intensity, tint));
-                }
-                Preserving::Style => {
-                    let s = rng.random();
-                    a.appearance.style_seed = Some(s);
-                    a.changes.push(format!("palette and textures swapped (style seed {s})"));
-                }
-                Preserving::Clutter => {
-                    let used: Vec<Kind> = task.objects.iter().map(|o| o.kind).collect();
-                    let spare: Vec<Kind> = Kind::GROCERIES.into_iter().filter(|k| !used.contains(k)).collect();
-                    let n = rng.random_range(2..=3).min(spare.len());
-                    // The perimeter: the far edge and the two side edges of the reachable table.
-                    let spots = [[0.55, 0.0], [0.55, 0.22], [0.55, -0.22], [0.12, 0.33], [0.30, 0.33], [0.12, -0.33], [0.30, -0.33]];
-                    let mut free: Vec<[f32; 2]> = spots.to_vec();
-                    for i in 0..n {
-                        let k = spare[(rng.random_range(0..spare.len()) + i) % spare.len()];
-                        let at = free.remove(rng.random_range(0..free.len()));
-                        let name = format!("clutter_{i}");
-                        a.changes.push(format!("{name}: {:?} at ({:.2}, {:.2})", k, at[0], at[1]));
-                        a.scene.extra.push((name, k, at, rng.random_range(-0.5..0.5)));
+            Preserving::NoiseMargin | Preserving::NoiseHard => {
+                let (lo, hi) = if p == Preserving::NoiseMargin { NOISE_MARGIN } else { NOISE_HARD };
+                self.appearance.noise_sigma = rng.random_range(lo..hi);
+                self.appearance.noise_seed = rng.random();
+                self.changes.push(format!("pixel noise sigma {:.1}/255", self.appearance.noise_sigma));
+            }
+            Preserving::Viewpoint => {
+                let j = |rng: &mut ChaCha8Rng, m: f32| [rng.random_range(-m..m), rng.random_range(-m..m), rng.random_range(-m..m)];
+                self.appearance.eye_offset = j(rng, 0.06);
+                self.appearance.target_offset = j(rng, 0.02);
+                self.changes.push(format!("camera eye moved {:.3?} m, target {:.3?} m", self.appearance.eye_offset, self.appearance.target_offset));
+            }
+            Preserving::Layout => {
+                let shift = [rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03)];
+                for o in &task.objects {
+                    if o.kind.spec().body == crate::catalog::Body::Dynamic && o.placement.on.is_none() {
+                        self.scene.shift.insert(o.name.clone(), shift);
                     }
                 }
-                Preserving::NoiseMargin | Preserving::NoiseHard => {
-                    let (lo, hi) = if p == Preserving::NoiseMargin { NOISE_MARGIN } else { NOISE_HARD };
-                    a.appearance.noise_sigma = rng.random_range(lo..hi);
-                    a.appearance.noise_seed = rng.random();
-                    a.changes.push(format!("pixel noise sigma {:.1}/255", a.appearance.noise_sigma));
-                }
-                Preserving::Viewpoint => {
-                    let j = |rng: &mut ChaCha8Rng, m: f32| [rng.random_range(-m..m), rng.random_range(-m..m), rng.random_range(-m..m)];
-                    a.appearance.eye_offset = j(&mut rng, 0.06);
-                    a.appearance.target_offset = j(&mut rng, 0.02);
-                    a.changes.push(format!("camera eye moved {:.3?} m, target {:.3?} m", a.appearance.eye_offset, a.appearance.target_offset));
-                }
-                Preserving::Layout => {
-                    let shift = [rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03)];
-                    for o in &task.objects {
-                        if o.kind.spec().body == crate::catalog::Body::Dynamic && o.placement.on.is_none() {
-                            a.scene.shift.insert(o.name.clone(), shift);
-                        }
-                    }
-                    a.changes.push(format!("objects shifted by ({:.3}, {:.3}) m", shift[0], shift[1]));
-                }
-                Preserving::Redundant => {
-                    a.instruction = pick(&mut rng, &task.instructions.redundant, "redundant")?;
-                    a.changes.push(format!("redundant wording: {:?}", a.instruction));
-                }
-                Preserving::Paraphrase => a.reword(task, None, &mut rng)?,
-            },
+                self.changes.push(format!("objects shifted by ({:.3}, {:.3}) m", shift[0], shift[1]));
+            }
+            Preserving::Redundant => {
+                self.instruction = pick(rng, &task.instructions.redundant, "redundant")?;
+                self.changes.push(format!("redundant wording: {:?}", self.instruction));
+            }
+            Preserving::Paraphrase => self.reword(task, None, rng)?,
         }
-        Ok(a)
+        Ok(())
     }
 
     /// A control rewording: same meaning, other words.
@@ -254,11 +283,14 @@ mod tests {
 
     #[test]
     fn conditions_parse_and_print_back() {
-        for s in ["clean", "control", "control:2", "break", "break:destination", "illumination", "noise_hard", "redundant"] {
+        for s in ["clean", "control", "control:2", "break", "break:destination", "illumination", "noise_hard", "redundant", "break+style", "break:destination+viewpoint"] {
             assert_eq!(s.parse::<Condition>().unwrap().to_string(), s);
         }
         assert!("break:colour".parse::<Condition>().unwrap_err().contains("target_object"));
         assert!("sunny".parse::<Condition>().unwrap_err().contains("illumination"));
+        // A composite is a break under a visual shift, nothing else.
+        assert!("break+paraphrase".parse::<Condition>().unwrap_err().contains("visual preserving family"));
+        assert!("clean+style".parse::<Condition>().unwrap_err().contains("before `+` expected break"));
     }
 
     #[test]
@@ -275,6 +307,12 @@ mod tests {
         let a = Applied::new(t, Condition::Break(None), 7).unwrap();
         assert_ne!(a.goal, t.goal);
         assert_eq!(a.family, Some(BreakFamily::TargetObject));
+        // break+style: the break's instruction and goal with the style shift's appearance.
+        let both = Applied::new(t, Condition::BreakUnder(None, Preserving::Style), 7).unwrap();
+        let style = Applied::new(t, Condition::Preserve(Preserving::Style), 7).unwrap();
+        assert_eq!((&both.instruction, &both.goal, both.family), (&a.instruction, &a.goal, a.family));
+        assert_eq!(both.appearance.style_seed, style.appearance.style_seed);
+        assert!(both.appearance.style_seed.is_some() && both.changes.len() == a.changes.len() + style.changes.len());
         let d = tasks.iter().find(|t| t.name == "family_executability_drawer").unwrap();
         let a = Applied::new(d, Condition::Break(Some(BreakFamily::Executability)), 7).unwrap();
         assert_eq!(a.scene.set_open.get("drawer"), Some(&false));

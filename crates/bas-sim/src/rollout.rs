@@ -190,7 +190,7 @@ pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &C
     let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
     let cfg = &carrier.config;
     let instruction = ep.instruction().to_string();
-    let z = carrier.instruction_features(&instruction);
+    let z = carrier.instruction_features(&instruction).map_err(|e| e.to_string())?;
     let goal_ids: Vec<u32> = ep.applied.goal.all.iter().flat_map(|p| p.objects()).filter_map(|n| ep.scene.object(n)).map(|o| o.id).collect();
     let target_id = goal_ids.first().copied();
     let keep_ids: Vec<u32> = std::iter::once(ARM_ID).chain(goal_ids).collect();
@@ -329,7 +329,7 @@ pub fn collect_triplets(task: &Task, seed: u64, carrier: &Carrier, view: &mut Vi
     let mut expert = Expert::new(&task.goal);
     let h = carrier.config.horizon;
     let clean = task.instructions.clean.clone();
-    let z = |t: &str| carrier.instruction_features(t);
+    let z = |t: &str| carrier.instruction_features(t).map_err(|e| e.to_string());
     let to64 = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
     // (step, control text, clean, control, [(break text, break base, break expert)])
     type Pending = (usize, String, Vec<f32>, Vec<f32>, Vec<(String, Vec<f32>, [f32; 7])>);
@@ -340,11 +340,11 @@ pub fn collect_triplets(task: &Task, seed: u64, carrier: &Carrier, view: &mut Vi
         if ep.steps % stride == 0 {
             let frame = view.render(&ep, CameraName::Agent).map_err(|e| err(&e))?;
             let control = task.instructions.control[rng.random_range(0..task.instructions.control.len())].clone();
-            let c = carrier.act(&frame.rgb, &obs.state, &z(&clean)).map_err(|e| err(&e))?.chunk;
-            let u = carrier.act(&frame.rgb, &obs.state, &z(&control)).map_err(|e| err(&e))?.chunk;
+            let c = carrier.act(&frame.rgb, &obs.state, &z(&clean)?).map_err(|e| err(&e))?.chunk;
+            let u = carrier.act(&frame.rgb, &obs.state, &z(&control)?).map_err(|e| err(&e))?.chunk;
             let mut breaks = Vec::new();
             for b in &task.breaks {
-                let base = carrier.act(&frame.rgb, &obs.state, &z(&b.instruction)).map_err(|e| err(&e))?.chunk;
+                let base = carrier.act(&frame.rgb, &obs.state, &z(&b.instruction)?).map_err(|e| err(&e))?.chunk;
                 let redirect = Expert::new(&b.goal).act(&ep);
                 breaks.push((b.instruction.clone(), base, redirect));
             }
