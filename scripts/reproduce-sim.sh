@@ -40,10 +40,13 @@ $BAS eval --carrier "$CARRIER" --checkpoint "$CKPT" --task $TASKS --seeds 7 --co
 $BAS eval --carrier "$CARRIER" --checkpoint "$CKPT" --task $TASKS --seeds 7 \
   --conditions clean,illumination,style,clutter,noise_margin,noise_hard,viewpoint,layout,paraphrase,redundant \
   --arms frozen,pres,full --out "$OUT/preserving"
-# 4. Mask corruption on the style shift (pres, 1 seed x 50 per mask).
+# 4. The gate in the 2 x 2 design: meaning kept or changed, with and without a visual shift.
+$BAS eval --carrier "$CARRIER" --checkpoint "$CKPT" --task $TASKS --seeds 7 --conditions clean,style,break,break+style \
+  --arms frozen,pres --out "$OUT/gate-2x2"
+# 5. Mask corruption on the style shift (pres, 1 seed x 50 per mask).
 for m in ground-truth iou:0.7 iou:0.5 missed-target random none; do
   $BAS eval --carrier "$CARRIER" --checkpoint "$CKPT" --task $TASKS --seeds 7 --conditions style --arms pres \
     --mask "$m" --out "$OUT/mask-${m/:/-}"
 done
-for d in swap ablations preserving; do $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md" --plots "$OUT/$d"; done
-echo "reports: $OUT/{swap,ablations,preserving}/report.md; mask study: $OUT/mask-*/campaign.json"
+for d in swap ablations preserving gate-2x2; do $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md" --plots "$OUT/$d"; done
+echo "reports: $OUT/{swap,ablations,preserving,gate-2x2}/report.md; mask study: $OUT/mask-*/campaign.json"

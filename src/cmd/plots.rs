@@ -3,7 +3,7 @@
 //!
 //! - `process.png`: the process side, pooled over the tasks: success per condition and arm with
 //!   Wilson 95% whiskers (under break, Break(clean): the old task still done); the changed-task
-//!   decomposition New / Old / Other under break; mean steps per condition.
+//!   decomposition New / Old / Other when a break was run; mean steps per condition.
 //! - `action-gap.png`: the action side: first-chunk and executed-prefix distances to the clean
 //!   chunk, control ‖U−C‖ against break ‖B−C‖, and the clean-reference gap, per arm.
 
@@ -69,7 +69,8 @@ fn bars(area: &DrawingArea<BitMapBackend, Shift>, b: &Bars) -> Result<()> {
             }
         }
     }
-    let label = ("sans-serif", 13).into_font().color(&BLACK).pos(Pos::new(HPos::Center, VPos::Center));
+    let size = if ng > 6 { 11 } else { 13 };
+    let label = ("sans-serif", size).into_font().color(&BLACK).pos(Pos::new(HPos::Center, VPos::Center));
     chart.draw_series(b.groups.iter().enumerate().map(|(g, name)| Text::new(name.clone(), (g as f64, lowest - 0.06 * b.y_max), label.clone()))).map_err(err)?;
     // The legend: series names with their colours, top left.
     let key = ("sans-serif", 13).into_font().color(&BLACK).pos(Pos::new(HPos::Left, VPos::Center));
@@ -137,11 +138,16 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
     let value = |arm: &ArmSummary, c: &str, f: &dyn Fn(&bas_sim::campaign::ConditionSummary) -> (f64, Option<(f64, f64)>)| arm.conditions.get(c).map_or((0.0, None), f);
     let mut out = Vec::new();
 
-    let (w, h) = (3 * PANEL.0, PANEL.1);
+    // Wider panels for many conditions; the decomposition only when a break was run.
+    let wide = PANEL.0.max(64 * conditions.len() as u32);
+    let with_break = arms.iter().any(|(_, a)| a.conditions.values().any(|c| c.new.is_some()));
+    let mid = if with_break { PANEL.0.max(130 * arms.len() as u32) } else { 0 };
+    let (w, h) = (2 * wide + mid, PANEL.1);
     let mut buf = vec![255u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
-        let panels = root.split_evenly((1, 3));
+        let (first, rest) = root.split_horizontally(wide);
+        let (middle, last) = rest.split_horizontally(mid);
         let success = Bars {
             title: "success (break: old task done)",
             y_label: "% of episodes",
@@ -150,8 +156,10 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
             values: arms.iter().map(|(_, a)| conditions.iter().map(|c| value(a, c, &|s| (100.0 * s.clean_success.rate, Some((100.0 * s.clean_success.lo, 100.0 * s.clean_success.hi))))).collect()).collect(),
             y_max: 100.0,
         };
-        bars(&panels[0], &success)?;
-        decomposition(&panels[1], &arms)?;
+        bars(&first, &success)?;
+        if with_break {
+            decomposition(&middle, &arms)?;
+        }
         let max_steps = arms.iter().flat_map(|(_, a)| a.conditions.values().map(|c| c.mean_steps)).fold(1.0, f64::max);
         let steps = Bars {
             title: "mean steps per episode",
@@ -161,7 +169,7 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
             values: arms.iter().map(|(_, a)| conditions.iter().map(|c| value(a, c, &|s| (s.mean_steps, None))).collect()).collect(),
             y_max: 1.15 * max_steps,
         };
-        bars(&panels[2], &steps)?;
+        bars(&last, &steps)?;
         root.present().map_err(err)?;
     }
     let p = dir.join("process.png");
