@@ -219,8 +219,9 @@ fn cli_run_records_mcap_and_calibrates_through_the_service() {
     let bus = format!("virtual:{name}");
     let dir = std::env::temp_dir().join(format!("bas-piper-run-{}", std::process::id()));
     let _emu = Emulator::start(&name, &[]);
-    // 4 chunks of 10 rows, a slow sweep of joint 1 from a mid-range pose.
-    let chunks: Vec<Vec<[f64; 7]>> = (0..4).map(|k| (0..10).map(|t| [0.005 * (k * 10 + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.035]).collect()).collect();
+    // 4 chunks of 10 rows, a slow sweep of joint 1 from a mid-range pose; each chunk starts where
+    // the 5 rows executed of the one before end (a jump there is refused as too fast).
+    let chunks: Vec<Vec<[f64; 7]>> = (0..4).map(|k| (0..10).map(|t| [0.005 * (k * 5 + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.035]).collect()).collect();
     let file = write_chunks(&dir, &chunks);
     let mcap = dir.join("run.mcap");
     let r = json_of(&bas(&["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap(), "--control-hz", "50", "--execute-rows", "5", "--record", mcap.to_str().unwrap()]));
@@ -263,5 +264,40 @@ fn cli_run_records_mcap_and_calibrates_through_the_service() {
     std::fs::write(dir.join("bad.json"), "[[[0,0,0,0,0,0]]]").unwrap();
     let bad = bas(&["piper", "run", "--bus", &bus, "--chunks", dir.join("bad.json").to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&bad.stderr).contains("chunk 0 row 0 has 6 values, expected 7"), "{}", String::from_utf8_lossy(&bad.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn cli_run_at_its_defaults_never_trips_the_watchdog_and_refuses_bad_plans_before_moving() {
+    // Issue 13 item 3: at --control-hz 10 a target comes every 100 ms, exactly the old fixed
+    // watchdog, which then tripped 1-11 times in a 6 s run while the run still exited 0.
+    let name = bus_name("defaults");
+    let bus = format!("virtual:{name}");
+    let dir = std::env::temp_dir().join(format!("bas-piper-defaults-{}", std::process::id()));
+    let _emu = Emulator::start(&name, &[]);
+    // 3 chunks x 10 rows at 10 Hz: 3 s of motion, 0.02 rad per row (0.2 rad/s).
+    let chunks: Vec<Vec<[f64; 7]>> = (0..3).map(|k| (0..10).map(|t| [0.02 * (k * 10 + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.035]).collect()).collect();
+    let file = write_chunks(&dir, &chunks);
+    let r = json_of(&bas(&["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap()]));
+    assert_eq!(r["commands"], 30, "{r}");
+    assert_eq!(r["watchdog_trips"], 0, "{r}");
+    assert_eq!(r["watchdog_ms"], 300, "three periods at 10 Hz: {r}");
+
+    // A watchdog the control rate cannot hold is refused.
+    let out = bas(&["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap(), "--watchdog-ms", "150"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--watchdog-ms 150 cannot hold") && err.contains("at least 200 ms"), "{err}");
+
+    // One bad row in the last chunk: refused whole, and nothing reaches the bus.
+    let mut bad = chunks.clone();
+    bad[2][7][1] = 4.0;
+    let bad_file = dir.join("bad-row.json");
+    std::fs::write(&bad_file, serde_json::to_string(&bad).unwrap()).unwrap();
+    let mut sniffer = VirtualBus::open(&name).unwrap();
+    let out = bas(&["piper", "run", "--bus", &bus, "--chunks", bad_file.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("refusing the plan before the arm moves: chunk 2 row 7: joint 2 target 4.0000 rad is outside its limits"), "{err}");
+    let sent = wait_for(&mut sniffer, Duration::from_millis(300), |m| matches!(m, Message::Enable { .. } | Message::JointTarget { .. } | Message::Mode(_)));
+    assert!(sent.is_none(), "the refused plan sent an enable or a target");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -233,6 +233,64 @@ fn malformed_requests_get_error_responses_and_the_server_keeps_serving() {
     }
     let info = c.info().unwrap();
     assert!(info["requests_refused"].as_u64().unwrap() >= 10);
+    assert_eq!(info["requests_panicked"].as_u64(), Some(0), "{info}");
+}
+
+#[test]
+fn a_probe_whose_byte_count_wraps_is_refused_and_the_server_keeps_serving() {
+    // Issue 13 item 1: cols x rows fits in 64 bits, x 3 wraps to 26, the image's length. This
+    // request used to pass the size check and abort the server allocating 8 GB.
+    let name = service("probewrap");
+    let _s = Serve::start(&name, &[]);
+    let mut c = client(&name);
+    let mut h = RequestHeader { kind: kind::PROBE, rows: 3_062_868_337, cols: 2_007_567_422, ..Default::default() };
+    h.sections[section::IMAGE] = 26;
+    let r = c.request(h, &[9u8; 26]).unwrap();
+    let m = String::from_utf8_lossy(&r.payload);
+    assert_eq!(r.header.status, status::BAD_REQUEST, "{m}");
+    assert!(m.contains("too many pixels"), "{m}");
+    let img = vec![100u8; 4 * 4 * 3];
+    assert_eq!(c.probe(&img, 4, 4, ProbeMaskArg::None, false).unwrap().len(), 48);
+    let base = chunk(2);
+    assert_eq!(c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action, expected(&inproc(), &base, Mode::Core));
+}
+
+#[test]
+fn a_request_that_computes_longer_than_the_old_resend_interval_is_answered_once() {
+    // Issue 13 item 4: the client used to resend with a new id after 250 ms and abandon the
+    // original, so a request that takes longer to compute (here a 4000 x 4000 probe, ~1 s) could
+    // never succeed while the server computed every abandoned copy in turn.
+    let name = service("slow");
+    let _s = Serve::start(&name, &["--max-request-bytes", "67108864"]);
+    let mut c = Client::connect(&name, ClientOptions { timeout: Duration::from_secs(30), ..ClientOptions::default() }).unwrap();
+    let served = |c: &mut Client| c.info().unwrap()["requests_served"].as_u64().unwrap();
+    let before = served(&mut c);
+    let (w, h) = (4000, 4000);
+    let img: Vec<u8> = (0..w * h * 3).map(|i| ((i * 7919) % 251) as u8).collect();
+    let t = Instant::now();
+    let out = c.probe(&img, w, h, ProbeMaskArg::None, false).unwrap();
+    let took = t.elapsed();
+    eprintln!("a {w} x {h} probe through the service took {took:?}");
+    assert_eq!(out, Probe::default().apply(&img, w, h, ProbeMask::None).unwrap());
+    // The first info, then the probe once: nothing was sent twice.
+    assert_eq!(served(&mut c), before + 2);
+}
+
+#[test]
+fn requests_a_timed_out_client_abandoned_are_not_computed() {
+    let name = service("abandon");
+    let s = Serve::start(&name, &[]);
+    let mut quick = Client::connect(&name, ClientOptions { timeout: Duration::from_millis(300), ..ClientOptions::default() }).unwrap();
+    s.signal("-STOP");
+    let base = chunk(6);
+    let e = quick.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap_err();
+    assert!(matches!(e, ServiceError::Timeout { .. }), "{e}");
+    // `quick` stays connected: its request waits in the server's queue, its answer unwanted.
+    s.signal("-CONT");
+    let mut c = client(&name);
+    let info = c.info().unwrap();
+    assert_eq!(info["requests_served"].as_u64(), Some(0), "{info}");
+    drop(quick);
 }
 
 #[test]

@@ -8,7 +8,7 @@ use bas_piper::CanFrame;
 use bas_piper::bus::{CanBus, SocketCanBus, VirtualBus};
 use bas_piper::codec::{Codec, FirmwareProfile, Message};
 use bas_piper::driver::{self, Driver, DriverConfig};
-use bas_piper::executor::{ChunkExecutor, ExecReport, JointChunk};
+use bas_piper::executor::{ChunkExecutor, ExecReport, JointChunk, PlanLimits};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -122,23 +122,36 @@ pub struct MotionArgs {
     /// Per-step joint velocity limit, rad/s.
     #[arg(long, default_value_t = 1.0)]
     pub max_joint_speed: f64,
-    /// Host watchdog: quick stop when no new target comes for this long.
-    #[arg(long, default_value_t = 100)]
-    pub watchdog_ms: u64,
+    /// Host watchdog: quick stop when no new target comes for this long. Default: three command
+    /// periods of the run (`run`: 1 / --control-hz), at least 100 ms.
+    #[arg(long)]
+    pub watchdog_ms: Option<u64>,
     /// 0x151 speed, percent.
     #[arg(long, default_value_t = 50)]
     pub speed_percent: u8,
 }
 
 impl MotionArgs {
-    fn config(&self) -> Result<DriverConfig> {
+    /// The driver's configuration for targets that come every `target_period`. The watchdog must
+    /// outlast at least two periods, or a target on time would trip it.
+    fn config(&self, target_period: Duration) -> Result<DriverConfig> {
         anyhow::ensure!(self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz), "--rate-hz {}: expected 1..=1000", self.rate_hz);
         anyhow::ensure!(self.max_joint_speed.is_finite() && self.max_joint_speed > 0.0 && self.max_joint_speed <= 3.0, "--max-joint-speed {}: expected (0, 3] rad/s", self.max_joint_speed);
         anyhow::ensure!((1..=100).contains(&self.speed_percent), "--speed-percent {}: expected 1..=100", self.speed_percent);
-        anyhow::ensure!(self.watchdog_ms >= 10, "--watchdog-ms {}: expected at least 10", self.watchdog_ms);
-        Ok(DriverConfig { rate_hz: self.rate_hz, max_joint_speed_rad_s: self.max_joint_speed, watchdog: Duration::from_millis(self.watchdog_ms), speed_percent: self.speed_percent, ..DriverConfig::default() })
+        let watchdog = match self.watchdog_ms {
+            Some(ms) => {
+                let need = 2 * target_period.as_millis();
+                anyhow::ensure!(u128::from(ms) >= need.max(10), "--watchdog-ms {ms} cannot hold: a new target comes every {} ms, so the watchdog needs at least {} ms (two periods); raise it or leave it unset (three periods)", target_period.as_millis(), need.max(10));
+                Duration::from_millis(ms)
+            }
+            None => (3 * target_period).max(Duration::from_millis(100)),
+        };
+        Ok(DriverConfig { rate_hz: self.rate_hz, max_joint_speed_rad_s: self.max_joint_speed, watchdog, speed_percent: self.speed_percent, ..DriverConfig::default() })
     }
 }
+
+/// How often `home` sends its target.
+const HOME_PERIOD: Duration = Duration::from_millis(10);
 
 #[derive(Args, Clone, Debug)]
 pub struct RunArgs {
@@ -268,7 +281,7 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
 
 fn home(bus: &BusArgs, motion: &MotionArgs, pose: &[f64], gripper: f64, tolerance: f64, timeout_s: f64) -> Result<()> {
     let target: [f64; 6] = pose.try_into().map_err(|_| anyhow::anyhow!("--pose: expected 6 joint angles, got {}", pose.len()))?;
-    let d = Driver::start(bus.open()?, motion.config()?)?;
+    let d = Driver::start(bus.open()?, motion.config(HOME_PERIOD)?)?;
     let t0 = Instant::now();
     loop {
         d.set_target(target, gripper)?;
@@ -279,7 +292,7 @@ fn home(bus: &BusArgs, motion: &MotionArgs, pose: &[f64], gripper: f64, toleranc
             break;
         }
         anyhow::ensure!(t0.elapsed().as_secs_f64() < timeout_s, "home not reached in {timeout_s} s: max joint error {err:.4} rad");
-        std::thread::sleep(Duration::from_millis(10));
+        std::thread::sleep(HOME_PERIOD);
     }
     println!("{}", serde_json::to_string_pretty(&d.state())?);
     d.shutdown();
@@ -320,14 +333,20 @@ struct RunReport {
     /// Calibration round trips through the service (empty without --service).
     calibrate_p50_us: f64,
     calibrate_p95_us: f64,
+    /// Quick stops the host watchdog sent (a target came late); any makes the run fail.
     watchdog_trips: u64,
     refusals: u64,
+    watchdog_ms: u64,
 }
 
 fn run_chunks(a: &RunArgs) -> Result<()> {
     let chunks = load_chunks(&a.chunks)?;
-    anyhow::ensure!(a.control_hz.is_finite() && a.control_hz > 0.0 && a.control_hz <= a.motion.rate_hz, "--control-hz {}: expected (0, --rate-hz]", a.control_hz);
+    anyhow::ensure!(a.control_hz.is_finite() && a.control_hz > 0.0 && a.control_hz <= a.motion.rate_hz, "--control-hz {}: expected (0, --rate-hz {}]", a.control_hz, a.motion.rate_hz);
     anyhow::ensure!(a.execute_rows != Some(0), "--execute-rows 0: expected at least one row per chunk");
+    let config = a.motion.config(Duration::from_secs_f64(1.0 / a.control_hz))?;
+    // The whole plan against the project's limits, before anything is enabled.
+    let plan = PlanLimits { joint_limits: config.joint_limits, gripper_range: config.gripper_range, max_joint_speed_rad_s: config.max_joint_speed_rad_s, control_hz: a.control_hz, execute_rows: a.execute_rows };
+    plan.check_plan(&chunks).with_context(|| format!("{}", a.chunks.display()))?;
     let mode: bas_gate::Mode = a.mode.parse()?;
     let calibrate = match &a.service {
         Some(service) => {
@@ -338,7 +357,14 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
         None => None,
     };
     let mut recorder = a.record.as_deref().map(bas_piper::record::PiperRecorder::create).transpose()?;
-    let driver = Driver::start(a.bus.open()?, a.motion.config()?)?;
+    let watchdog_ms = config.watchdog.as_millis() as u64;
+    let driver = Driver::start(a.bus.open()?, config)?;
+    // Again against the arm's own limits (0x473, known once it answered), still before any row.
+    let limits = PlanLimits::of(&driver, plan.max_joint_speed_rad_s, a.control_hz, a.execute_rows);
+    if let Err(e) = limits.check_plan(&chunks) {
+        driver.shutdown();
+        return Err(anyhow::Error::new(e).context(format!("{} (the arm's own limits)", a.chunks.display())));
+    }
     // The producer calibrates the next chunk while the current one runs (a bounded queue of one).
     let (tx, rx) = std::sync::mpsc::sync_channel::<JointChunk>(1);
     let producer = std::thread::spawn(move || -> Result<Vec<f64>> {
@@ -352,7 +378,10 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
                     let call = bas_service::CalibrateCall { mode, chunk_index: k as u64, ..bas_service::CalibrateCall::core(&base, chunk.len(), 7, instruction) };
                     let out = client.calibrate(&call).with_context(|| format!("calibrating chunk {k}"))?;
                     rtt_us.push(t.elapsed().as_secs_f64() * 1e6);
-                    out.action.chunks(7).map(|r| std::array::from_fn(|i| f64::from(r[i]))).collect()
+                    let calibrated: JointChunk = out.action.chunks(7).map(|r| std::array::from_fn(|i| f64::from(r[i]))).collect();
+                    // The arm holds its last target when this stops the run (no mid-motion refusal).
+                    limits.check_chunk(k, &calibrated).with_context(|| format!("calibrated chunk {k} from `bas serve`"))?;
+                    calibrated
                 }
                 None => chunk,
             };
@@ -393,10 +422,13 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
         calibrate_p95_us: cp95,
         watchdog_trips: health.watchdog_trips,
         refusals: health.refusals,
+        watchdog_ms,
     };
     if let Some(p) = &a.report {
         crate::cmd::write_json(p, &report)?;
     }
     println!("{}", serde_json::to_string_pretty(&report)?);
+    anyhow::ensure!(report.watchdog_trips == 0, "the watchdog quick-stopped the arm {} time(s): a target came more than {watchdog_ms} ms late (see command_lateness in the report)", report.watchdog_trips);
+    anyhow::ensure!(report.refusals == 0, "the safety layer refused {} target(s) during the run", report.refusals);
     Ok(())
 }

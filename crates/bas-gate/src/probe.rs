@@ -83,7 +83,8 @@ impl Probe {
 
     /// Writes the probe view into `out` (e.g. a shared-memory loan); same size as `rgb`.
     pub fn apply_into(&self, rgb: &[u8], width: usize, height: usize, mask: ProbeMask<'_>, out: &mut [u8]) -> Result<()> {
-        let n = width.checked_mul(height).filter(|&n| n > 0).ok_or_else(|| GateError::Image(format!("size {width} x {height}: both sides must be >= 1")))?;
+        let n = pixels(width, height)?;
+        // n * 3 fits (pixels checks it), so the comparison cannot wrap into a small number.
         if rgb.len() != n * 3 {
             return Err(GateError::Shape { what: "RGB image".into(), expected: format!("{width} x {height} x 3 = {} bytes", n * 3), got: format!("{} bytes", rgb.len()) });
         }
@@ -102,6 +103,19 @@ impl Probe {
         }
         Ok(())
     }
+}
+
+/// Pixels of a `width` x `height` image, refusing sizes whose RGB buffer (x 3 bytes) or f32
+/// working planes (x 4 bytes each) would overflow `usize`, and empty sizes. Every buffer the
+/// probe allocates is a multiple of this, so callers compare the caller's buffer against it first.
+pub fn pixels(width: usize, height: usize) -> Result<usize> {
+    if width == 0 || height == 0 {
+        return Err(GateError::Image(format!("size {width} x {height}: both sides must be >= 1")));
+    }
+    width
+        .checked_mul(height)
+        .filter(|n| n.checked_mul(3 * std::mem::size_of::<f32>()).is_some())
+        .ok_or_else(|| GateError::Image(format!("size {width} x {height}: too many pixels (width x height x 12 bytes overflows)")))
 }
 
 fn mask_bits(mask: ProbeMask<'_>, n: usize) -> Result<Option<Vec<bool>>> {
@@ -286,6 +300,22 @@ mod tests {
             }
         }
         v
+    }
+
+    #[test]
+    fn sizes_whose_byte_count_wraps_are_refused_not_allocated() {
+        // The adversarial request of issue 13: width x height fits in 64 bits, x 3 wraps to 26,
+        // the length of the image that came with it.
+        let (w, h) = (2_007_567_422usize, 3_062_868_337usize);
+        assert_eq!(w.wrapping_mul(h).wrapping_mul(3), 26);
+        let img = [7u8; 26];
+        for att in [BackgroundAttenuation::default(), BackgroundAttenuation::reference()] {
+            let e = Probe::new(att).apply(&img, w, h, ProbeMask::None).unwrap_err().to_string();
+            assert!(e.contains("too many pixels"), "{e}");
+        }
+        assert!(pixels(usize::MAX, 1).is_err());
+        assert!(pixels(0, 5).is_err());
+        assert_eq!(pixels(224, 224).unwrap(), 224 * 224);
     }
 
     #[test]

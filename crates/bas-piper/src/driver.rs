@@ -29,6 +29,8 @@ pub enum DriverError {
     GripperLimit { value: f64, min: f64, max: f64 },
     #[error("{what} is {value}, expected a finite number")]
     NonFinite { what: String, value: f64 },
+    #[error("refusing the plan before the arm moves: chunk {chunk} row {row}: {problem}")]
+    Plan { chunk: usize, row: usize, problem: String },
     #[error("e-stop is engaged: release it before sending targets")]
     EStopped,
     #[error("refusing to send {0}: it writes the arm's flash (set allow_flash_writes)")]
@@ -242,6 +244,12 @@ impl Driver {
         }
         *self.shared.target.lock().unwrap_or_else(|e| e.into_inner()) = Some((Target { joints, gripper: gripper_m }, Instant::now()));
         Ok(())
+    }
+
+    /// The joint limits (the tighter of the project's and the arm's) and the gripper range that
+    /// every target is checked against.
+    pub fn limits(&self) -> ([(f64, f64); 6], (f64, f64)) {
+        (self.lock_state().limits, self.gripper_range)
     }
 
     /// E-stop: quick stop now and refuse targets until `release_estop`.

@@ -114,6 +114,138 @@ impl ChunkExecutor<'_> {
     }
 }
 
+/// What a plan must respect to be executed as timed.
+#[derive(Clone, Copy, Debug)]
+pub struct PlanLimits {
+    pub joint_limits: [(f64, f64); 6],
+    pub gripper_range: (f64, f64),
+    /// rad/s; consecutive executed rows may not ask for more.
+    pub max_joint_speed_rad_s: f64,
+    pub control_hz: f64,
+    /// Rows executed per chunk (None: all).
+    pub execute_rows: Option<usize>,
+}
+
+impl PlanLimits {
+    /// The limits a driver enforces, with the run's timing.
+    pub fn of(driver: &Driver, max_joint_speed_rad_s: f64, control_hz: f64, execute_rows: Option<usize>) -> Self {
+        let (joint_limits, gripper_range) = driver.limits();
+        Self { joint_limits, gripper_range, max_joint_speed_rad_s, control_hz, execute_rows }
+    }
+
+    /// Checks one chunk's executed rows for what the safety layer would refuse mid-motion:
+    /// non-finite values, joint limits, the gripper range. `index` names the chunk in errors.
+    pub fn check_chunk(&self, index: usize, chunk: &[[f64; 7]]) -> Result<(), DriverError> {
+        let bad = |row: usize, problem: String| DriverError::Plan { chunk: index, row, problem };
+        if chunk.is_empty() {
+            return Err(bad(0, "the chunk has no rows".into()));
+        }
+        for (r, row) in chunk.iter().take(self.rows(chunk)).enumerate() {
+            for (j, &v) in row[..6].iter().enumerate() {
+                let (min, max) = self.joint_limits[j];
+                if !v.is_finite() {
+                    return Err(bad(r, format!("joint {} is {v}, expected a finite angle in rad", j + 1)));
+                }
+                if v < min || v > max {
+                    return Err(bad(r, format!("joint {} target {v:.4} rad is outside its limits [{min:.4}, {max:.4}]", j + 1)));
+                }
+            }
+            let (gmin, gmax) = self.gripper_range;
+            if !row[6].is_finite() || !(gmin..=gmax).contains(&row[6]) {
+                return Err(bad(r, format!("gripper target {} m is outside [{gmin}, {gmax}]", row[6])));
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks a whole plan before the arm moves: every chunk as `check_chunk`, and the speed that
+    /// consecutive executed rows (across chunk boundaries too) ask of each joint at `control_hz`.
+    pub fn check_plan(&self, chunks: &[JointChunk]) -> Result<(), DriverError> {
+        let mut prev: Option<(usize, usize, [f64; 7])> = None;
+        for (c, chunk) in chunks.iter().enumerate() {
+            self.check_chunk(c, chunk)?;
+            for (r, row) in chunk.iter().take(self.rows(chunk)).enumerate() {
+                if let Some((pc, pr, p)) = prev {
+                    for j in 0..6 {
+                        let speed = (row[j] - p[j]).abs() * self.control_hz;
+                        if speed > self.max_joint_speed_rad_s * (1.0 + 1e-9) {
+                            return Err(DriverError::Plan {
+                                chunk: c,
+                                row: r,
+                                problem: format!(
+                                    "joint {} moves {:.4} rad from chunk {pc} row {pr} in one period, {speed:.3} rad/s at --control-hz {}; the limit is {} rad/s (--max-joint-speed)",
+                                    j + 1,
+                                    (row[j] - p[j]).abs(),
+                                    self.control_hz,
+                                    self.max_joint_speed_rad_s
+                                ),
+                            });
+                        }
+                    }
+                }
+                prev = Some((c, r, *row));
+            }
+        }
+        Ok(())
+    }
+
+    fn rows(&self, chunk: &[[f64; 7]]) -> usize {
+        self.execute_rows.map_or(chunk.len(), |n| n.min(chunk.len()))
+    }
+}
+
 fn joints(row: &[f64; 7]) -> [f64; 6] {
     [row[0], row[1], row[2], row[3], row[4], row[5]]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::PiperModel;
+
+    fn limits() -> PlanLimits {
+        let m = PiperModel::piper();
+        PlanLimits { joint_limits: m.joint_limits, gripper_range: m.gripper_range, max_joint_speed_rad_s: 1.0, control_hz: 10.0, execute_rows: Some(5) }
+    }
+
+    fn sweep(chunks: usize, rows: usize, step: f64) -> Vec<JointChunk> {
+        (0..chunks).map(|k| (0..rows).map(|t| [step * (k * rows + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.03]).collect()).collect()
+    }
+
+    #[test]
+    fn a_plan_within_limits_passes() {
+        limits().check_plan(&sweep(4, 5, 0.05)).unwrap();
+    }
+
+    #[test]
+    fn one_bad_row_anywhere_refuses_the_whole_plan_naming_it() {
+        let mut plan = sweep(4, 10, 0.01);
+        plan[3][2][1] = 9.0; // an executed row of the last chunk
+        let e = limits().check_plan(&plan).unwrap_err().to_string();
+        assert!(e.contains("chunk 3 row 2") && e.contains("joint 2") && e.contains("outside its limits"), "{e}");
+        // A row past --execute-rows is never sent, so it is not checked.
+        let mut plan = sweep(2, 10, 0.01);
+        plan[1][7][1] = 9.0;
+        limits().check_plan(&plan).unwrap();
+        let mut plan = sweep(2, 10, 0.01);
+        plan[0][1][4] = f64::NAN;
+        assert!(limits().check_plan(&plan).unwrap_err().to_string().contains("joint 5 is NaN"));
+        let mut plan = sweep(2, 10, 0.01);
+        plan[1][0][6] = 0.5;
+        assert!(limits().check_plan(&plan).unwrap_err().to_string().contains("chunk 1 row 0: gripper target 0.5 m"));
+    }
+
+    #[test]
+    fn rows_faster_than_the_speed_limit_are_refused_across_chunk_boundaries() {
+        // 0.2 rad per row at 10 Hz = 2 rad/s, over 1 rad/s.
+        let e = limits().check_plan(&sweep(2, 5, 0.2)).unwrap_err().to_string();
+        assert!(e.contains("chunk 0 row 1") && e.contains("2.000 rad/s") && e.contains("--max-joint-speed"), "{e}");
+        // Within chunks slow, but the next chunk starts far away.
+        let mut plan = sweep(2, 5, 0.01);
+        for row in &mut plan[1] {
+            row[0] += 0.5;
+        }
+        let e = limits().check_plan(&plan).unwrap_err().to_string();
+        assert!(e.contains("chunk 1 row 0") && e.contains("from chunk 0 row 4"), "{e}");
+    }
 }

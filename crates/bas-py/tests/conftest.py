@@ -54,26 +54,36 @@ def serve(request):
 class StandInOpenPIServer:
     """A stand-in upstream OpenPI policy server (not openpi's code): the same protocol as
     openpi's WebsocketPolicyServer (metadata frame on connect, msgpack-numpy frames, errors as text
-    frames), answering each observation with a fixed float64 [10, 7] chunk, or an error text
-    frame when the prompt is "fail"."""
+    frames, keepalive pings), answering each observation with a fixed float64 [10, 7] chunk plus
+    the observation's `observation/state[0]` (so a reply shows which observation it answers), an
+    error text frame when the prompt is "fail", and closing the connection when it is "close".
+    `ping_interval` / `ping_timeout` are websockets' keepalive (openpi's server: 20 s / 20 s);
+    `delay` holds each answer back, so pings arrive while a request is pending."""
 
-    def __init__(self):
+    def __init__(self, ping_interval=None, ping_timeout=None, delay=0.0):
         from openpi_client import msgpack_numpy
         from websockets.sync.server import serve as ws_serve
 
         self.actions = chunk(5).astype(np.float64)
+        self.connections = 0
         packer = msgpack_numpy.Packer()
 
         def handler(ws):
+            self.connections += 1
             ws.send(packer.pack({"policy": "stand-in", "action_horizon": 10}))
             for msg in ws:
                 obs = msgpack_numpy.unpackb(msg)
                 if obs.get("prompt") == "fail":
                     ws.send("stand-in upstream error: told to fail")
                     continue
-                ws.send(packer.pack({"actions": self.actions, "server_timing": {"infer_ms": 0.0}}))
+                if obs.get("prompt") == "close":
+                    ws.close()
+                    return
+                time.sleep(delay)
+                tag = float(obs["observation/state"][0]) if "observation/state" in obs else 0.0
+                ws.send(packer.pack({"actions": self.actions + tag, "server_timing": {"infer_ms": 0.0}}))
 
-        self.server = ws_serve(handler, "127.0.0.1", 0, compression=None, max_size=None)
+        self.server = ws_serve(handler, "127.0.0.1", 0, compression=None, max_size=None, ping_interval=ping_interval, ping_timeout=ping_timeout)
         self.port = self.server.socket.getsockname()[1]
         threading.Thread(target=self.server.serve_forever, daemon=True).start()
 

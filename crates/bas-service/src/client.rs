@@ -1,25 +1,31 @@
 //! The Rust client: one request at a time, request ids, timeouts, and reconnection when the
-//! server restarts (requests are resent to the new server; responses to old ids are ignored).
+//! server restarts. A request is waited for as long as the server that took it is alive, however
+//! long it computes; it is sent again (to the restarted server) only when that server is gone.
+//! Responses to older ids are ignored.
 
 use crate::error::{Result, ServiceError};
 use crate::ipc::{self, Rpc, Svc, WakeNotifier};
 use crate::wire::{self, RequestHeader, ResponseHeader, WireTrace, kind, mask_kind, section, status};
 use bas_gate::{Mode, VisualFeatures};
 use iceoryx2::port::client::Client as IoxClient;
+use iceoryx2::identifiers::UniqueNodeId;
+use iceoryx2::node::NodeState;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::PortFactory;
 use std::time::{Duration, Instant};
 
 #[derive(Clone, Debug)]
 pub struct ClientOptions {
     /// Longest wait for one answer, reconnection included.
     pub timeout: Duration,
-    /// A request not answered this long is sent again (the server may have restarted).
-    pub resend_after: Duration,
+    /// While waiting, how often to check that the server which took the request is still alive;
+    /// when it is not (killed, crashed), the request goes to the next server on the service.
+    pub liveness_check: Duration,
 }
 
 impl Default for ClientOptions {
     fn default() -> Self {
-        Self { timeout: Duration::from_secs(2), resend_after: Duration::from_millis(250) }
+        Self { timeout: Duration::from_secs(2), liveness_check: Duration::from_millis(100) }
     }
 }
 
@@ -61,10 +67,13 @@ pub struct RawResponse {
 }
 
 struct Connection {
-    _rpc: Rpc,
+    rpc: Rpc,
     _events: ipc::Events,
     port: IoxClient<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
     notifier: Option<WakeNotifier>,
+    /// The nodes of the servers this connection's requests reach, read at the first request that
+    /// found one (the liveness check asks about exactly these).
+    servers: Vec<UniqueNodeId>,
 }
 
 pub struct Client {
@@ -116,7 +125,7 @@ impl Client {
                 })?;
             let events = ipc::open_events(&self.node, &self.service)?;
             let notifier = events.notifier_builder().create().ok();
-            self.conn = Some(Connection { _rpc: rpc, _events: events, port, notifier });
+            self.conn = Some(Connection { rpc: rpc, _events: events, port, notifier, servers: Vec::new() });
         }
         Ok(self.conn.as_mut().expect("connection was just opened"))
     }
@@ -187,13 +196,11 @@ impl Client {
     pub fn request(&mut self, mut header: RequestHeader, payload: &[u8]) -> Result<RawResponse> {
         let start = Instant::now();
         let deadline = start + self.opts.timeout;
-        let resend_after = self.opts.resend_after;
         // A loan needs at least one byte; the sections in the header say how much is real.
         let payload: &[u8] = if payload.is_empty() { &[0] } else { payload };
         loop {
             self.next_id = self.next_id.wrapping_add(1);
             header.request_id = self.next_id;
-            let sent = Instant::now();
             let pending = match self.send(&header, payload) {
                 Ok(Some(p)) => p,
                 Ok(None) | Err(ServiceError::Unavailable(_)) => {
@@ -205,6 +212,7 @@ impl Client {
                 }
                 Err(e) => return Err(e),
             };
+            let mut next_check = Instant::now() + self.opts.liveness_check;
             let mut spins = 0u32;
             loop {
                 match pending.receive() {
@@ -220,8 +228,14 @@ impl Client {
                 if now >= deadline {
                     return Err(ServiceError::Timeout { request_id: header.request_id, ms: (now - start).as_millis() });
                 }
-                if !pending.is_connected() || now - sent >= resend_after {
-                    break; // the server dropped it or went away: send again
+                if !pending.is_connected() {
+                    break; // the server dropped the request or went away cleanly
+                }
+                if now >= next_check {
+                    if !self.server_alive() {
+                        break; // killed or crashed: send to the next server
+                    }
+                    next_check = now + self.opts.liveness_check;
                 }
                 // Spin first (answers come in microseconds), then give the core back.
                 spins += 1;
@@ -238,6 +252,24 @@ impl Client {
         }
     }
 
+    /// Whether a server that took this connection's requests still runs. A server whose process
+    /// died leaves its node behind as dead; that is cleaned up here so a restarted server is seen.
+    fn server_alive(&self) -> bool {
+        let Some(conn) = &self.conn else { return false };
+        let mut alive = false;
+        for id in &conn.servers {
+            match Node::<Svc>::state_of(self.node.config(), *id) {
+                Ok(Some(NodeState::Dead(dead))) => {
+                    let _ = dead.try_remove_stale_resources();
+                }
+                Ok(None) => {}
+                // Alive, or a state this process cannot read: keep waiting (the timeout bounds it).
+                Ok(Some(_)) | Err(_) => alive = true,
+            }
+        }
+        alive
+    }
+
     /// One send; `None` when no server is connected to receive it.
     fn send(&mut self, header: &RequestHeader, payload: &[u8]) -> Result<Option<iceoryx2::pending_response::PendingResponse<Svc, [u8], RequestHeader, [u8], ResponseHeader>>> {
         let conn = self.connection()?;
@@ -246,6 +278,12 @@ impl Client {
         let pending = loan.write_from_slice(payload).send().map_err(|e| ServiceError::Ipc(format!("sending the request: {e:?}")))?;
         if pending.number_of_server_connections() == 0 {
             return Ok(None);
+        }
+        if conn.servers.is_empty() {
+            conn.rpc.dynamic_config().list_servers(|d| {
+                conn.servers.push(d.node_id);
+                CallbackProgression::Continue
+            });
         }
         if let Some(n) = &conn.notifier {
             let _ = n.notify();

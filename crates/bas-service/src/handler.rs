@@ -6,6 +6,7 @@ use crate::stats::LatencyWindow;
 use crate::wire::{self, RequestHeader, ResponseHeader, WireError, WireTrace, kind, mask_kind, section, status};
 use bas_core::ActionChunk;
 use bas_gate::{BackgroundAttenuation, Calibrator, Instruction, Probe, ProbeMask, Request, VisualFeatures};
+use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -31,6 +32,7 @@ pub struct Handler {
     started: Instant,
     served: u64,
     errors: u64,
+    panicked: u64,
     latency: LatencyWindow,
 }
 
@@ -44,6 +46,7 @@ impl Handler {
             started: Instant::now(),
             served: 0,
             errors: 0,
+            panicked: 0,
             latency: LatencyWindow::new(1024),
         }
     }
@@ -69,7 +72,8 @@ impl Handler {
             request_id: h.request_id,
             ..Default::default()
         };
-        let result = wire::check_request_header(h).and_then(|()| {
+        let result = guarded(h, || {
+            wire::check_request_header(h)?;
             if payload.len() > self.info.max_request_bytes {
                 return Err(WireError::new(status::TOO_LARGE, format!("payload of {} bytes exceeds the server's maximum of {}", payload.len(), self.info.max_request_bytes)));
             }
@@ -84,6 +88,9 @@ impl Handler {
                 k => Err(WireError::new(status::BAD_KIND, format!("request kind {k} is unknown, expected 1 (calibrate), 2 (probe) or 3 (info)"))),
             }
         });
+        if matches!(&result, Err(e) if e.status == status::INTERNAL) {
+            self.panicked += 1;
+        }
         match result {
             Ok(()) => {
                 self.served += 1;
@@ -189,7 +196,38 @@ impl Handler {
         v["latency"] = serde_json::json!({ "window": self.latency.len(), "p50_us": p50, "p95_us": p95 });
         v["requests_served"] = self.served.into();
         v["requests_refused"] = self.errors.into();
+        v["requests_panicked"] = self.panicked.into();
         v["uptime_s"] = self.started.elapsed().as_secs_f64().into();
         v
+    }
+}
+
+/// Runs one request's work so that a panic in it (a bug, never expected) becomes an `INTERNAL`
+/// error reply for that request instead of taking the server and every other client down.
+/// Nothing the handler keeps between requests is written before the work succeeds, so the state
+/// after a caught panic is the state before the request.
+fn guarded(h: &RequestHeader, work: impl FnOnce() -> Result<(), WireError>) -> Result<(), WireError> {
+    catch_unwind(AssertUnwindSafe(work)).unwrap_or_else(|panic| {
+        let what = panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_else(|| "a panic without a message".into());
+        tracing::error!(request_id = h.request_id, kind = h.kind, "request panicked: {what}");
+        Err(WireError::new(status::INTERNAL, format!("the server failed on this request ({what}); it was not applied and the server keeps serving")))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panic_in_a_request_becomes_an_internal_error_reply() {
+        let h = RequestHeader { request_id: 42, ..Default::default() };
+        let e = guarded(&h, || panic!("index out of bounds")).unwrap_err();
+        assert_eq!(e.status, status::INTERNAL);
+        assert!(e.message.contains("index out of bounds"), "{}", e.message);
+        let e = guarded(&h, || std::panic::panic_any(format!("owned {}", 7))).unwrap_err();
+        assert!(e.message.contains("owned 7"), "{}", e.message);
+        assert!(guarded(&h, || Ok(())).is_ok());
+        let e = guarded(&h, || Err(WireError::new(status::BAD_REQUEST, "no"))).unwrap_err();
+        assert_eq!(e.status, status::BAD_REQUEST);
     }
 }
