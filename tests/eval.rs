@@ -45,7 +45,7 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     assert_eq!(meta["instruction"]["kind"], "minilm");
     assert!(cache.contains_key("pick up the tomato sauce and place it in the basket"));
     assert!(cache.values().all(|v| v.as_array().unwrap().len() == 384));
-    let carrier = bas_sim::carrier::Carrier::load(&out).unwrap();
+    let carrier = bas_eval::carrier::Carrier::load(&out).unwrap();
     assert_eq!(carrier.config.horizon, 8);
     let z = carrier.instruction_features("pick up the milk and place it in the basket").unwrap();
     assert!((z.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-4, "unit length");
@@ -131,11 +131,11 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
     // drawn in their colours (frozen's mean-steps bars are never empty).
     let plots = d.join("plots");
     ok(&bas(&["report", "--campaign", s(&camp), "--plots", s(&plots)]));
-    let (rgb, w, h) = bas_sim::image::read_png_rgb(plots.join("process.png")).unwrap();
+    let (rgb, w, h) = bas_render::image::read_png_rgb(plots.join("process.png")).unwrap();
     assert_eq!((w, h), (1680, 420));
     let frozen = rgb.chunks(3).filter(|p| *p == [78, 121, 167]).count();
     assert!(frozen > 2000, "{frozen} pixels of frozen's colour");
-    let (rgb, w, h) = bas_sim::image::read_png_rgb(plots.join("action-gap.png")).unwrap();
+    let (rgb, w, h) = bas_render::image::read_png_rgb(plots.join("action-gap.png")).unwrap();
     assert_eq!((w, h), (1120, 420));
     assert!(rgb.chunks(3).filter(|p| *p == [78, 121, 167]).count() > 500, "frozen's action-gap bars");
     std::fs::remove_dir_all(&d).unwrap();

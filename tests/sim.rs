@@ -30,13 +30,13 @@ fn render_writes_images_whose_mask_ids_are_the_scenes_objects() {
         let bytes = std::fs::read(out.join(f)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{f} is a PNG");
     }
-    let (mask, w, h) = bas_sim::image::read_png_rgb(out.join("mask.png")).unwrap();
+    let (mask, w, h) = bas_render::image::read_png_rgb(out.join("mask.png")).unwrap();
     assert_eq!((w, h), (224, 224));
     // Every object's colour in the colourised mask is the colour of its id.
     let colours: std::collections::HashSet<[u8; 3]> = mask.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
     for o in objects {
         let id = o["id"].as_u64().unwrap() as u32;
-        let c = bas_sim::image::colourise_mask(&[id]);
+        let c = bas_render::image::colourise_mask(&[id]);
         assert!(colours.contains(&[c[0], c[1], c[2]]), "object {} (id {id}) is visible in the mask", o["name"]);
     }
     let _ = std::fs::remove_dir_all(&out);

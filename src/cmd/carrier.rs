@@ -4,10 +4,10 @@
 use anyhow::{Context, Result, bail};
 use bas_core::features::BowEncoder;
 use bas_gate::Mode;
-use bas_sim::carrier::{Carrier, CarrierConfig, InstructionFeature, Samples};
+use bas_eval::carrier::{Carrier, CarrierConfig, InstructionFeature, Samples};
 use bas_sim::episode::Outcome;
 use bas_sim::intervention::Condition;
-use bas_sim::rollout::{Demo, MaskSource, carrier_episode, collect_triplets, expert_demo, run_parallel};
+use bas_eval::rollout::{Demo, MaskSource, carrier_episode, collect_triplets, expert_demo, run_parallel};
 use bas_sim::task::{Task, load_dir};
 use bas_sim::view::View;
 use clap::Args;

@@ -116,7 +116,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             checkpoint: "assets/sim-checkpoint".into(),
             backend: super::eval::Backend::Service,
             probe: super::eval::ProbeKind::Reference,
-            mask: bas_sim::rollout::MaskSource::GroundTruth,
+            mask: bas_eval::rollout::MaskSource::GroundTruth,
             serve_config: None,
             workers: 2,
             out: dir.join("campaign"),

@@ -8,7 +8,7 @@
 //!   chunk, control ‖U−C‖ against break ‖B−C‖, and the clean-reference gap, per arm.
 
 use anyhow::{Result, anyhow};
-use bas_sim::campaign::{ArmSummary, Summary, family};
+use bas_eval::campaign::{ArmSummary, Summary, family};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -135,7 +135,7 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
     }
     let conditions: Vec<String> = s.plan.conditions.clone();
     let series: Vec<String> = arms.iter().map(|(n, _)| n.to_string()).collect();
-    let value = |arm: &ArmSummary, c: &str, f: &dyn Fn(&bas_sim::campaign::ConditionSummary) -> (f64, Option<(f64, f64)>)| arm.conditions.get(c).map_or((0.0, None), f);
+    let value = |arm: &ArmSummary, c: &str, f: &dyn Fn(&bas_eval::campaign::ConditionSummary) -> (f64, Option<(f64, f64)>)| arm.conditions.get(c).map_or((0.0, None), f);
     let mut out = Vec::new();
 
     // Wider panels for many conditions; the decomposition only when a break was run.
@@ -173,7 +173,7 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
         root.present().map_err(err)?;
     }
     let p = dir.join("process.png");
-    bas_sim::image::write_png_rgb(&p, w, h, &buf)?;
+    bas_render::image::write_png_rgb(&p, w, h, &buf)?;
     out.push(p);
 
     let with_actions: Vec<(&String, &ArmSummary)> = arms.iter().copied().filter(|(_, a)| a.actions.is_some()).collect();
@@ -184,7 +184,7 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
             let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
             let panels = root.split_evenly((1, 2));
             let d = |a: &ArmSummary| a.actions.clone().expect("filtered");
-            let metrics: [(&str, fn(&bas_sim::campaign::ActionDiagnostics) -> f64); 4] = [("first U-C", |d| d.first_chunk_control), ("first B-C", |d| d.first_chunk_break), ("prefix U-C", |d| d.prefix_control), ("prefix B-C", |d| d.prefix_break)];
+            let metrics: [(&str, fn(&bas_eval::campaign::ActionDiagnostics) -> f64); 4] = [("first U-C", |d| d.first_chunk_control), ("first B-C", |d| d.first_chunk_break), ("prefix U-C", |d| d.prefix_control), ("prefix B-C", |d| d.prefix_break)];
             let max = with_actions.iter().flat_map(|(_, a)| metrics.iter().map(move |(_, f)| f(&d(a)))).fold(0.1, f64::max);
             let distances = Bars {
                 title: "distance to the clean chunk",
@@ -208,7 +208,7 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
             root.present().map_err(err)?;
         }
         let p = dir.join("action-gap.png");
-        bas_sim::image::write_png_rgb(&p, w, h, &buf)?;
+        bas_render::image::write_png_rgb(&p, w, h, &buf)?;
         out.push(p);
     }
     Ok(out)

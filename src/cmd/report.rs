@@ -2,7 +2,7 @@
 //! `--plots` its PNG figures (`plots`).
 
 use anyhow::{Context, Result};
-use bas_sim::campaign::{ArmSummary, Plan, Rate, Row, Summary, family, summarize};
+use bas_eval::campaign::{ArmSummary, Plan, Rate, Row, Summary, family, summarize};
 use clap::Args;
 use std::fmt::Write;
 use std::io::BufRead;
@@ -54,7 +54,7 @@ fn pct(r: &Rate) -> String {
     format!("{:.1} [{:.1}, {:.1}] ({}/{})", 100.0 * r.rate, 100.0 * r.lo, 100.0 * r.hi, r.count, r.n)
 }
 
-fn cell(arm: &ArmSummary, prefix: &str, f: impl Fn(&bas_sim::campaign::ConditionSummary) -> String) -> String {
+fn cell(arm: &ArmSummary, prefix: &str, f: impl Fn(&bas_eval::campaign::ConditionSummary) -> String) -> String {
     arm.conditions.iter().find(|(c, _)| family(c) == prefix).map_or("-".into(), |(_, s)| f(s))
 }
 
@@ -90,7 +90,7 @@ pub fn markdown(s: &Summary) -> String {
         let _ = writeln!(o, "| task | arm | New | Old | Other/timeout |\n|---|---|---|---|---|");
         for t in &scopes {
             for (arm, a) in &s.tasks[*t] {
-                let f = |g: fn(&bas_sim::campaign::ConditionSummary) -> &Option<Rate>| cell(a, "break", |c| g(c).as_ref().map_or("-".into(), pct));
+                let f = |g: fn(&bas_eval::campaign::ConditionSummary) -> &Option<Rate>| cell(a, "break", |c| g(c).as_ref().map_or("-".into(), pct));
                 let _ = writeln!(o, "| {t} | {arm} | {} | {} | {} |", f(|c| &c.new), f(|c| &c.old), f(|c| &c.other));
             }
         }

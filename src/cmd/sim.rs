@@ -4,7 +4,7 @@
 use anyhow::{Context, Result};
 use bas_sim::episode::{Controller, Episode, Outcome};
 use bas_sim::expert::Expert;
-use bas_sim::image::{colourise_mask, contact_sheet, depth_to_gray, write_png_gray, write_png_rgb};
+use bas_render::image::{colourise_mask, contact_sheet, depth_to_gray, write_png_gray, write_png_rgb};
 use bas_sim::intervention::{Condition, Preserving};
 use bas_sim::record::EpisodeRecorder;
 use bas_sim::task::{BreakFamily, Task, load_dir};

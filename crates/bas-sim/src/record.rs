@@ -4,7 +4,7 @@
 //! simulated time (20 Hz control steps) from the Unix epoch, so a rollout plays back at real speed.
 
 use crate::episode::{CONTROL_HZ, Controller, Episode, GoalStatus};
-use crate::image::{colourise_mask, encode_png_rgb};
+use bas_render::image::{colourise_mask, encode_png_rgb};
 use crate::view::{CameraName, View};
 use bas_record::{Channel, RecordError, Recorder, Schema, foxglove};
 use serde::Serialize;

@@ -6,7 +6,7 @@ use crate::catalog::Kind;
 use crate::episode::Episode;
 use crate::intervention::Appearance;
 use crate::physics::{ARM_ID, TABLE_ID};
-use crate::render::{Camera, Draw, Frame, Lighting, Material, Mesh, MeshId, Pattern, RenderError, Renderer};
+use bas_render::{Camera, Draw, Frame, Lighting, Material, Mesh, MeshId, Pattern, RenderError, Renderer};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Mat4, Vec3};
@@ -122,7 +122,7 @@ impl View {
                 if bowl_drawn.insert(id) {
                     let mesh = self.mesh([2, r.to_bits(), h.to_bits(), 0], || Mesh::bowl(r, h, 0.006, 32));
                     let model = w.bodies[body].position().to_mat4() * Mat4::from_translation(Vec3::new(0.0, 0.0, h / 2.0));
-                    out.push(Draw { mesh, model: model.to_cols_array_2d(), material: mat, object_id: id });
+                    out.push(Draw { mesh, model, material: mat, object_id: id });
                 }
                 continue;
             }
@@ -137,7 +137,7 @@ impl View {
             } else {
                 continue;
             };
-            out.push(Draw { mesh, model: model.to_cols_array_2d(), material: mat, object_id: id });
+            out.push(Draw { mesh, model, material: mat, object_id: id });
         }
         out
     }

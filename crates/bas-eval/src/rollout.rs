@@ -3,12 +3,12 @@
 //! service, or the calibrator in process) in one of the paper's modes.
 
 use crate::carrier::{ACTION_DIM, Carrier, CarrierOutput};
-use crate::episode::{Controller, Episode, Outcome};
-use crate::expert::Expert;
-use crate::intervention::Condition;
-use crate::physics::ARM_ID;
-use crate::task::Task;
-use crate::view::{CameraName, View};
+use bas_sim::episode::{Controller, Episode, Outcome};
+use bas_sim::expert::Expert;
+use bas_sim::intervention::Condition;
+use bas_sim::physics::ARM_ID;
+use bas_sim::task::Task;
+use bas_sim::view::{CameraName, View};
 use bas_core::action::ActionChunk;
 use bas_gate::{Instruction, Mode, Request, VisualFeatures};
 use rand::{Rng, SeedableRng};
@@ -45,7 +45,7 @@ pub fn expert_demo(task: &Task, seed: u64, view: &mut View, noise: f32) -> Resul
         demo.actions.push(a);
         obs = ep.step(&executed, Controller::EeDelta)?.observation;
     }
-    demo.success = ep.outcome() == crate::episode::Outcome::Success;
+    demo.success = ep.outcome() == bas_sim::episode::Outcome::Success;
     Ok(demo)
 }
 

@@ -7,7 +7,7 @@
 //! break instruction; every break episode is New, Old or Other/timeout; binary rates carry
 //! Wilson 95% score intervals.
 
-use crate::episode::Outcome;
+use bas_sim::episode::Outcome;
 use crate::rollout::{EpisodeResult, PREFIX_STEPS};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap, HashSet};
