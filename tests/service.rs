@@ -4,7 +4,7 @@
 
 use bas_core::ActionChunk;
 use bas_core::checkpoint::Checkpoint;
-use bas_gate::{Calibrator, GateConfig, Mode, Probe, ProbeMask, Request};
+use bas_gate::{Calibrate, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, ProbeView, Request};
 use bas_service::wire::{self, RequestHeader, kind, section, status};
 use bas_service::{CalibrateCall, Client, ClientOptions, ProbeMaskArg, ServiceError};
 use std::io::{BufRead, BufReader};
@@ -386,4 +386,34 @@ fn sighup_reloads_the_checkpoint_without_dropping_requests_and_sigterm_stops() {
     let mut s = s;
     let code = s.child.wait().unwrap();
     assert!(code.success(), "{code:?}");
+}
+
+#[test]
+fn the_client_and_the_in_process_calibrator_are_the_same_calibrate() {
+    // One interface: whatever calibrates takes a `dyn Calibrate`. Carrier-supplied features go
+    // over the wire too (the evaluation's old service backend dropped them).
+    let name = service("trait");
+    let _s = Serve::start(&name, &[]);
+    let mut remote: Box<dyn Calibrate> = Box::new(client(&name));
+    let mut local: Box<dyn Calibrate> = Box::new(inproc());
+    let base = ActionChunk::new(10, 7, chunk(8)).unwrap();
+    let features: Vec<f32> = (0..25).map(|i| (i as f32 * 0.37).sin()).collect();
+    for instruction in [Instruction::Text(INSTRUCTION), Instruction::Features(&features)] {
+        let req = Request { instruction: Some(instruction), step: 3, chunk_index: 1, ..Request::core(&base, INSTRUCTION) };
+        let (r, l) = (remote.calibrate(&req).unwrap(), local.calibrate(&req).unwrap());
+        assert_eq!(r.action, l.action, "{instruction:?}");
+        assert_eq!((r.trace.mode, r.trace.step, r.trace.chunk_index, r.trace.probe_used), (l.trace.mode, 3, 1, false));
+        assert_eq!((r.trace.residual_norm, r.trace.residual_scale, r.trace.tau), (l.trace.residual_norm, l.trace.residual_scale, l.trace.tau));
+    }
+    let text = remote.calibrate(&Request::core(&base, INSTRUCTION)).unwrap().action;
+    let feat = remote.calibrate(&Request { instruction: Some(Instruction::Features(&features)), ..Request::core(&base, INSTRUCTION) }).unwrap().action;
+    assert_ne!(text, feat, "the features were used, not dropped");
+    let img: Vec<u8> = (0..16 * 12 * 3).map(|i| (i * 37 % 256) as u8).collect();
+    let keep: Vec<u8> = (0..16 * 12).map(|i| u8::from(i % 3 == 0)).collect();
+    for view in [ProbeView::Canonical, ProbeView::Reference] {
+        let mask = ProbeMask::Binary(&keep);
+        assert_eq!(remote.probe(&img, 16, 12, mask, view).unwrap(), local.probe(&img, 16, 12, mask, view).unwrap(), "{view:?}");
+    }
+    let e = remote.calibrate(&Request { instruction: Some(Instruction::Features(&features[..3])), ..Request::core(&base, INSTRUCTION) }).unwrap_err();
+    assert!(e.to_string().contains("25"), "{e}");
 }

@@ -114,7 +114,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             episodes: a.sim_episodes,
             carrier: "assets/carrier".into(),
             checkpoint: "assets/sim-checkpoint".into(),
-            backend: super::eval::Backend::Service,
+            backend: super::eval::BackendKind::Service,
             probe: super::eval::ProbeKind::Reference,
             mask: bas_eval::rollout::MaskSource::GroundTruth,
             serve_config: None,

@@ -4,19 +4,19 @@
 
 use super::serve::load_checkpoint;
 use anyhow::{Context, Result, bail};
-use bas_gate::{BackgroundAttenuation, Calibrator, GateConfig, Mode, Probe, Request};
-use bas_service::{CalibrateCall, Client, ClientOptions, ProbeMaskArg};
+use bas_gate::{Calibrate, Calibrator, GateConfig, Mode, ProbeView};
+use bas_service::{Client, ClientOptions};
 use bas_eval::campaign::{Arm, Plan, Row, Store, summarize};
 use bas_eval::carrier::Carrier;
 use bas_sim::intervention::Condition;
-use bas_eval::rollout::{Calibrated, Calibration, InProcess, MaskSource, carrier_episode, run_parallel};
+use bas_eval::rollout::{Backend, MaskSource, carrier_episode, run_parallel};
+use bas_eval::service::Servers;
 use bas_sim::task::{Task, load_dir};
 use bas_sim::view::View;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -49,7 +49,7 @@ pub struct EvalArgs {
     pub checkpoint: PathBuf,
     /// service: through `bas serve` processes started here; in-process: the calibrator here.
     #[arg(long, value_enum, default_value = "service")]
-    pub backend: Backend,
+    pub backend: BackendKind,
     /// Probe view: reference (the paper's background attenuation) or canonical (bas's).
     #[arg(long, value_enum, default_value = "reference")]
     pub probe: ProbeKind,
@@ -82,7 +82,7 @@ fn gate_of(config: Option<&Path>) -> Result<GateConfig> {
 }
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum, PartialEq)]
-pub enum Backend {
+pub enum BackendKind {
     Service,
     InProcess,
 }
@@ -103,69 +103,6 @@ fn parse_arm(s: &str, default_checkpoint: &Path) -> Result<Arm> {
         _ => Some(ckpt.unwrap_or_else(|| default_checkpoint.to_path_buf())),
     };
     Ok(Arm { name: name.to_string(), mode, checkpoint })
-}
-
-/// `bas serve` children, stopped when the campaign ends.
-struct Servers(Vec<Child>);
-
-impl Drop for Servers {
-    fn drop(&mut self) {
-        for c in &mut self.0 {
-            let _ = Command::new("kill").args(["-TERM", &c.id().to_string()]).status();
-        }
-        for c in &mut self.0 {
-            let _ = c.wait();
-        }
-    }
-}
-
-struct ServiceBackend {
-    client: Client,
-    reference: bool,
-}
-
-impl Calibration for ServiceBackend {
-    fn probe(&mut self, rgb: &[u8], size: usize, keep: Option<&[u8]>) -> Result<Vec<u8>, String> {
-        let mask = keep.map_or(ProbeMaskArg::None, ProbeMaskArg::Binary);
-        self.client.probe(rgb, size, size, mask, self.reference).map_err(|e| e.to_string())
-    }
-    fn calibrate(&mut self, req: &Request<'_>) -> Result<Calibrated, String> {
-        let text = match req.instruction {
-            Some(bas_gate::Instruction::Text(t)) => Some(t),
-            _ => None,
-        };
-        let call = CalibrateCall {
-            mode: req.mode,
-            step: req.step,
-            chunk_index: req.chunk_index,
-            base: req.base.as_slice(),
-            horizon: req.base.horizon(),
-            dim: req.base.dim(),
-            instruction: text,
-            features: None,
-            probe_action: req.probe_action.map(|c| c.as_slice()),
-            visual: req.visual,
-        };
-        let t = Instant::now();
-        let r = self.client.calibrate(&call).map_err(|e| e.to_string())?;
-        Ok(Calibrated { action: r.action, tau: r.trace.tau, residual_norm: r.trace.residual_norm, latency_us: t.elapsed().as_secs_f64() * 1e6 })
-    }
-}
-
-fn spawn_server(checkpoint: &Path, service: &str, config: Option<&Path>) -> Result<Child> {
-    let exe = std::env::current_exe().context("locating the bas executable")?;
-    let mut cmd = Command::new(exe);
-    if let Some(c) = config {
-        cmd.args(["serve", "--config"]).arg(c).arg("--checkpoint");
-    } else {
-        cmd.args(["serve", "--checkpoint"]);
-    }
-    cmd.arg(checkpoint)
-        .args(["--service", service, "--max-clients", "16"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .with_context(|| format!("starting bas serve for {}", checkpoint.display()))
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
@@ -203,18 +140,21 @@ pub fn run(a: EvalArgs) -> Result<()> {
         v.dedup();
         v
     };
-    let mut servers = Servers(Vec::new());
+    let mut servers = Servers::default();
     let mut services: HashMap<PathBuf, String> = HashMap::new();
-    if a.backend == Backend::Service && !todo.is_empty() {
+    if a.backend == BackendKind::Service && !todo.is_empty() {
+        let exe = std::env::current_exe().context("locating the bas executable")?;
         for (k, c) in checkpoints.iter().enumerate() {
             load_checkpoint(Some(c)).with_context(|| format!("checkpoint {}", c.display()))?;
             let service = format!("bas/eval-{}-{k}", std::process::id());
-            servers.0.push(spawn_server(c, &service, a.serve_config.as_deref())?);
+            servers.spawn(&exe, c, &service, a.serve_config.as_deref()).with_context(|| format!("starting bas serve for {}", c.display()))?;
             services.insert(c.clone(), service);
         }
     }
-    let reference = a.probe == ProbeKind::Reference;
-    let attenuation = if reference { BackgroundAttenuation::reference() } else { BackgroundAttenuation::default() };
+    let probe = match a.probe {
+        ProbeKind::Reference => ProbeView::Reference,
+        ProbeKind::Canonical => ProbeView::Canonical,
+    };
     let mask = a.mask;
 
     let stop = Arc::new(AtomicBool::new(false));
@@ -225,20 +165,20 @@ pub fn run(a: EvalArgs) -> Result<()> {
     pb.set_style(ProgressStyle::with_template("eval {bar:30} {pos}/{len} {elapsed} eta {eta} {msg}").expect("static template"));
     pb.set_position(done.len() as u64);
     let started = Instant::now();
-    let init = || -> Result<(Carrier, View, HashMap<String, Box<dyn Calibration>>), String> {
+    let init = || -> Result<(Carrier, View, HashMap<String, Box<dyn Calibrate>>), String> {
         let c = Carrier::load(&a.carrier).map_err(|e| e.to_string())?;
         let v = View::new(size, size).map_err(|e| e.to_string())?;
-        let mut backends: HashMap<String, Box<dyn Calibration>> = HashMap::new();
+        let mut backends: HashMap<String, Box<dyn Calibrate>> = HashMap::new();
         for arm in &arms {
             let Some(ckpt) = &arm.checkpoint else { continue };
-            let b: Box<dyn Calibration> = match a.backend {
-                Backend::Service => {
+            let b: Box<dyn Calibrate> = match a.backend {
+                BackendKind::Service => {
                     let opts = ClientOptions { timeout: Duration::from_secs(20), ..Default::default() };
-                    Box::new(ServiceBackend { client: Client::connect(&services[ckpt], opts).map_err(|e| e.to_string())?, reference })
+                    Box::new(Client::connect(&services[ckpt], opts).map_err(|e| e.to_string())?)
                 }
-                Backend::InProcess => {
+                BackendKind::InProcess => {
                     let (cp, _) = load_checkpoint(Some(ckpt)).map_err(|e| e.to_string())?;
-                    Box::new(InProcess { calibrator: Calibrator::new(cp, None, gate.clone()).map_err(|e| e.to_string())?, probe: Probe::new(attenuation.clone()) })
+                    Box::new(Calibrator::new(cp, None, gate.clone()).map_err(|e| e.to_string())?)
                 }
             };
             backends.insert(arm.name.clone(), b);
@@ -260,7 +200,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         init,
         |(c, v, backends), key| {
             let arm = arms.iter().find(|arm| arm.name == key.arm).expect("keys come from the arms");
-            let backend = backends.get_mut(&arm.name).map(|b| b.as_mut() as &mut dyn Calibration);
+            let backend = backends.get_mut(&arm.name).map(|b| Backend { calibrate: b.as_mut(), probe });
             carrier_episode(&tasks[&key.task], conditions[&key.condition], key.scene_seed(), c, v, arm.mode, backend, mask).map(|result| Row { key: key.clone(), result })
         },
         |_, r| {

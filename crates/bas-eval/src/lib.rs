@@ -7,3 +7,4 @@
 pub mod campaign;
 pub mod carrier;
 pub mod rollout;
+pub mod service;

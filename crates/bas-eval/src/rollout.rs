@@ -10,7 +10,7 @@ use bas_sim::physics::ARM_ID;
 use bas_sim::task::Task;
 use bas_sim::view::{CameraName, View};
 use bas_core::action::ActionChunk;
-use bas_gate::{Instruction, Mode, Request, VisualFeatures};
+use bas_gate::{Calibrate, Instruction, Mode, ProbeMask, ProbeView, Request, VisualFeatures};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -63,40 +63,11 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
     (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
-/// A calibrated chunk as the backend returns it.
-#[derive(Clone, Debug, Default)]
-pub struct Calibrated {
-    pub action: Vec<f32>,
-    pub tau: f32,
-    pub residual_norm: f32,
-    /// Round trip seen by the caller, microseconds.
-    pub latency_us: f64,
-}
-
-/// Where chunks are calibrated: the running `bas serve` (the root command's backend) or the
-/// calibrator in this process.
-pub trait Calibration {
-    /// The probe view phi_sty of an RGB frame; `keep` marks the task's pixels (None: mask-free).
-    fn probe(&mut self, rgb: &[u8], size: usize, keep: Option<&[u8]>) -> Result<Vec<u8>, String>;
-    fn calibrate(&mut self, req: &Request<'_>) -> Result<Calibrated, String>;
-}
-
-/// The calibrator and probe in this process.
-pub struct InProcess {
-    pub calibrator: bas_gate::Calibrator,
-    pub probe: bas_gate::Probe,
-}
-
-impl Calibration for InProcess {
-    fn probe(&mut self, rgb: &[u8], size: usize, keep: Option<&[u8]>) -> Result<Vec<u8>, String> {
-        let mask = keep.map_or(bas_gate::ProbeMask::None, bas_gate::ProbeMask::Binary);
-        self.probe.apply(rgb, size, size, mask).map_err(|e| e.to_string())
-    }
-    fn calibrate(&mut self, req: &Request<'_>) -> Result<Calibrated, String> {
-        let t = Instant::now();
-        let r = self.calibrator.calibrate(req).map_err(|e| e.to_string())?;
-        Ok(Calibrated { action: r.action.into_vec(), tau: r.trace.tau, residual_norm: r.trace.residual_norm, latency_us: t.elapsed().as_secs_f64() * 1e6 })
-    }
+/// Where a rollout's chunks are calibrated (the in-process `Calibrator` or a `bas serve` client),
+/// and which probe view it asks for in the preserving modes.
+pub struct Backend<'a> {
+    pub calibrate: &'a mut dyn Calibrate,
+    pub probe: ProbeView,
 }
 
 /// How the probe's task mask is made; the mask-corruption study degrades the ground truth.
@@ -183,7 +154,7 @@ pub const PREFIX_STEPS: usize = 16;
 /// `mode`. The carrier is queried every `execute` steps on the agent view as the condition makes
 /// it look, with the episode's instruction; in pres/full also on the probe view. Frozen needs no
 /// backend; every other mode does.
-pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &Carrier, view: &mut View, mode: Mode, mut backend: Option<&mut dyn Calibration>, mask: MaskSource) -> Result<EpisodeResult, String> {
+pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &Carrier, view: &mut View, mode: Mode, mut backend: Option<Backend<'_>>, mask: MaskSource) -> Result<EpisodeResult, String> {
     if mode != Mode::Frozen && backend.is_none() {
         return Err(format!("mode {mode} needs a calibration backend (the service or the calibrator in process)"));
     }
@@ -206,7 +177,9 @@ pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &C
         let uses_probe = matches!(mode, Mode::Pres | Mode::Full);
         let probe = if uses_probe {
             let keep = mask.keep(&frame.mask, &keep_ids, target_id, seed ^ ep.steps as u64);
-            let img = backend.as_deref_mut().expect("checked above").probe(&frame.rgb, cfg.image, keep.as_deref())?;
+            let b = backend.as_mut().expect("checked above");
+            let keep = keep.as_deref().map_or(ProbeMask::None, ProbeMask::Binary);
+            let img = b.calibrate.probe(&frame.rgb, cfg.image, cfg.image, keep, b.probe).map_err(|e| err(&e))?;
             let out = carrier.act(&img, &obs.state, &z).map_err(|e| err(&e))?;
             let chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, out.chunk.clone()).map_err(|e| err(&e))?;
             Some((out, chunk))
@@ -227,20 +200,22 @@ pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &C
             let d = |row: &[f32]| row.iter().zip(want).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
             r.probe_closer.push(d(&p.chunk[..ACTION_DIM]) < d(&base.chunk[..ACTION_DIM]));
         }
-        let cal = match backend.as_deref_mut() {
-            Some(b) if mode != Mode::Frozen => b.calibrate(&req)?,
-            _ => Calibrated { action: base.chunk.clone(), ..Default::default() },
+        let (action, tau, residual_norm) = match backend.as_mut() {
+            Some(b) if mode != Mode::Frozen => {
+                let t = Instant::now();
+                let c = b.calibrate.calibrate(&req).map_err(|e| err(&e))?;
+                r.latency_us.push(t.elapsed().as_secs_f64() * 1e6);
+                (c.action.into_vec(), c.trace.tau, c.trace.residual_norm)
+            }
+            _ => (base.chunk.clone(), 0.0, 0.0),
         };
         if r.chunks == 0 {
-            r.first_chunk = cal.action.clone();
+            r.first_chunk = action.clone();
         }
-        r.tau.push(cal.tau);
-        r.residual_norm.push(cal.residual_norm);
-        if mode != Mode::Frozen {
-            r.latency_us.push(cal.latency_us);
-        }
+        r.tau.push(tau);
+        r.residual_norm.push(residual_norm);
         r.chunks += 1;
-        for row in cal.action.chunks(ACTION_DIM).take(cfg.execute) {
+        for row in action.chunks(ACTION_DIM).take(cfg.execute) {
             let a: [f32; 7] = std::array::from_fn(|i| row[i]);
             if r.prefix.len() < PREFIX_STEPS * ACTION_DIM {
                 r.prefix.extend_from_slice(&a);

@@ -141,6 +141,7 @@ pub struct Trace {
     pub timing_ms: Timing,
 }
 
+#[derive(Debug)]
 pub struct CalibrateResult {
     pub action: ActionChunk,
     pub trace: Trace,

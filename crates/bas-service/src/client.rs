@@ -6,7 +6,8 @@
 use crate::error::{Result, ServiceError};
 use crate::ipc::{self, Rpc, Svc, WakeNotifier};
 use crate::wire::{self, RequestHeader, ResponseHeader, WireTrace, kind, mask_kind, section, status};
-use bas_gate::{Mode, VisualFeatures};
+use bas_core::ActionChunk;
+use bas_gate::{BoxError, Calibrate, CalibrateResult, Instruction, Mode, ProbeMask, ProbeView, Request, VisualFeatures};
 use iceoryx2::port::client::Client as IoxClient;
 use iceoryx2::identifiers::UniqueNodeId;
 use iceoryx2::node::NodeState;
@@ -292,12 +293,37 @@ impl Client {
     }
 }
 
-/// Mask argument of `Client::probe`.
-#[derive(Clone, Copy, Debug)]
-pub enum ProbeMaskArg<'a> {
-    None,
-    Binary(&'a [u8]),
-    Ids { ids: &'a [u32], keep: &'a [u32] },
+/// Mask argument of `Client::probe`: the probe's own mask type.
+pub type ProbeMaskArg<'a> = bas_gate::ProbeMask<'a>;
+
+/// The service as a `Calibrate`: the same requests and results as the in-process `Calibrator`.
+impl Calibrate for Client {
+    fn calibrate(&mut self, req: &Request<'_>) -> std::result::Result<CalibrateResult, BoxError> {
+        let (instruction, features) = match req.instruction {
+            Some(Instruction::Text(t)) => (Some(t), None),
+            Some(Instruction::Features(f)) => (None, Some(f)),
+            None => (None, None),
+        };
+        let call = CalibrateCall {
+            mode: req.mode,
+            step: req.step,
+            chunk_index: req.chunk_index,
+            base: req.base.as_slice(),
+            horizon: req.base.horizon(),
+            dim: req.base.dim(),
+            instruction,
+            features,
+            probe_action: req.probe_action.map(|c| c.as_slice()),
+            visual: req.visual,
+        };
+        let r = Client::calibrate(self, &call)?;
+        let trace = r.trace.to_trace(req.step, req.chunk_index).ok_or_else(|| ServiceError::Ipc(format!("the response names mode code {}, which this client does not know", r.trace.mode)))?;
+        Ok(CalibrateResult { action: ActionChunk::new(r.horizon, r.dim, r.action)?, trace })
+    }
+
+    fn probe(&mut self, rgb: &[u8], width: usize, height: usize, mask: ProbeMask<'_>, view: ProbeView) -> std::result::Result<Vec<u8>, BoxError> {
+        Ok(Client::probe(self, rgb, width, height, mask, view == ProbeView::Reference)?)
+    }
 }
 
 /// An error status becomes `ServiceError::Refused` with the server's message.

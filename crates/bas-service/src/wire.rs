@@ -163,6 +163,34 @@ impl From<&bas_gate::Trace> for WireTrace {
     }
 }
 
+impl WireTrace {
+    /// The trace as the in-process calibrator gives it (the request's step and chunk index are not
+    /// on the wire: the caller knows them). Server-side times come back in ms.
+    pub fn to_trace(&self, step: u64, chunk_index: u64) -> Option<bas_gate::Trace> {
+        let [phase, visual, semantic, action] = self.factors;
+        let [gv, gs, ga] = self.gaps;
+        let probe_used = self.probe_used != 0;
+        Some(bas_gate::Trace {
+            mode: mode_from_code(self.mode)?,
+            step,
+            chunk_index,
+            probe_used,
+            fusion_weight: self.fusion_weight,
+            tau: self.tau,
+            factors: probe_used.then_some(bas_gate::GateFactors { phase, visual, semantic, action }),
+            gaps: probe_used.then_some(bas_gate::Gaps { visual: gv, semantic: gs, action: ga }),
+            residual_norm: self.residual_norm,
+            residual_scale: self.residual_scale,
+            timing_ms: bas_gate::calibrator::Timing {
+                calibration: f64::from(self.calibration_us) * 1e-3,
+                gate_fusion: f64::from(self.gate_fusion_us) * 1e-3,
+                end_to_end: f64::from(self.server_us) * 1e-3,
+                ..Default::default()
+            },
+        })
+    }
+}
+
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("bas_ResponseHeader_v1")]
 #[repr(C)]
@@ -246,6 +274,31 @@ pub fn check_request_header(h: &RequestHeader) -> Result<(), WireError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_trace_survives_the_wire() {
+        let t = bas_gate::Trace {
+            mode: bas_gate::Mode::Full,
+            step: 40,
+            chunk_index: 4,
+            probe_used: true,
+            fusion_weight: 0.125,
+            tau: 0.5,
+            factors: Some(bas_gate::GateFactors { phase: 1.0, visual: 0.75, semantic: 0.5, action: 0.25 }),
+            gaps: Some(bas_gate::Gaps { visual: 0.1, semantic: 0.2, action: 0.3 }),
+            residual_norm: 1.5,
+            residual_scale: 1.0,
+            timing_ms: bas_gate::calibrator::Timing { calibration: 0.004, gate_fusion: 0.001, end_to_end: 0.008, ..Default::default() },
+        };
+        let back = WireTrace::from(&t).to_trace(40, 4).unwrap();
+        assert_eq!((back.mode, back.step, back.chunk_index, back.probe_used, back.fusion_weight, back.tau), (t.mode, 40, 4, true, 0.125, 0.5));
+        assert_eq!((back.factors, back.gaps, back.residual_norm), (t.factors, t.gaps, 1.5));
+        assert!((back.timing_ms.calibration - 0.004).abs() < 1e-6 && (back.timing_ms.end_to_end - 0.008).abs() < 1e-6);
+        let core = bas_gate::Trace { mode: bas_gate::Mode::Core, probe_used: false, factors: None, gaps: None, ..t };
+        let back = WireTrace::from(&core).to_trace(0, 0).unwrap();
+        assert_eq!((back.mode, back.factors, back.gaps), (bas_gate::Mode::Core, None, None));
+        assert!(WireTrace { mode: 99, ..WireTrace::from(&core) }.to_trace(0, 0).is_none());
+    }
 
     #[test]
     fn sections_are_checked_before_reading() {
