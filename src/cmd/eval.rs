@@ -238,6 +238,6 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if stop.load(Ordering::Relaxed) {
         println!("stopped by a signal: run the same command again to continue");
     }
-    print!("{}", super::report::markdown(&summary));
+    print!("{}", bas_eval::report::markdown(&summary));
     Ok(())
 }

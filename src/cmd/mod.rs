@@ -6,7 +6,6 @@ pub mod eval;
 pub mod import;
 pub mod info;
 pub mod piper;
-pub mod plots;
 pub mod proxy;
 pub mod report;
 pub mod serve;

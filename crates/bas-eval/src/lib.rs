@@ -6,5 +6,7 @@
 
 pub mod campaign;
 pub mod carrier;
+pub mod plots;
+pub mod report;
 pub mod rollout;
 pub mod service;

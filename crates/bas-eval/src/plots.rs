@@ -1,5 +1,5 @@
-//! `bas report --plots DIR`: PNG figures of a campaign summary (plotters on an RGB buffer, the
-//! embedded DejaVu Sans for labels, PNG from bas-sim's encoder).
+//! PNG figures of a campaign summary (`bas report --plots DIR`): plotters on an RGB buffer, the
+//! embedded DejaVu Sans for labels, PNG from bas-render's encoder.
 //!
 //! - `process.png`: the process side, pooled over the tasks: success per condition and arm with
 //!   Wilson 95% whiskers (under break, Break(clean): the old task still done); the changed-task
@@ -7,14 +7,13 @@
 //! - `action-gap.png`: the action side: first-chunk and executed-prefix distances to the clean
 //!   chunk, control ‖U−C‖ against break ‖B−C‖, and the clean-reference gap, per arm.
 
-use anyhow::{Result, anyhow};
-use bas_eval::campaign::{ArmSummary, Summary, family};
+use crate::campaign::{ArmSummary, Summary, family};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 use std::path::{Path, PathBuf};
 
-const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+const FONT: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
 const PANEL: (u32, u32) = (560, 420);
 /// Arm colours (Tableau 10), in plan order.
 const COLOURS: [RGBColor; 6] = [RGBColor(78, 121, 167), RGBColor(242, 142, 43), RGBColor(89, 161, 79), RGBColor(225, 87, 89), RGBColor(176, 122, 161), RGBColor(118, 183, 178)];
@@ -22,13 +21,30 @@ const NEW: RGBColor = RGBColor(89, 161, 79);
 const OLD: RGBColor = RGBColor(225, 87, 89);
 const OTHER: RGBColor = RGBColor(186, 176, 172);
 
-fn register_font() -> Result<()> {
-    static ONCE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    if *ONCE.get_or_init(|| plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_ok()) { Ok(()) } else { Err(anyhow!("the embedded DejaVu Sans font did not load")) }
+#[derive(Debug, thiserror::Error)]
+pub enum PlotError {
+    #[error("the embedded DejaVu Sans font did not load")]
+    Font,
+    #[error("plotting: {0}")]
+    Draw(String),
+    #[error("creating {}: {source}", path.display())]
+    Dir { path: PathBuf, source: std::io::Error },
+    #[error("the summary has {0} (no episodes yet?)")]
+    Empty(&'static str),
+    #[error(transparent)]
+    Png(#[from] bas_render::image::ImageError),
 }
 
-fn err(e: impl std::fmt::Display) -> anyhow::Error {
-    anyhow!("plotting: {e}")
+type Result<T> = std::result::Result<T, PlotError>;
+
+fn register_font() -> Result<()> {
+    static ONCE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    if *ONCE.get_or_init(|| plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_ok()) { Ok(()) } else { Err(PlotError::Font) }
+}
+
+/// plotters' errors carry the backend's error type; only their text is kept.
+fn err(e: impl std::fmt::Display) -> PlotError {
+    PlotError::Draw(e.to_string())
 }
 
 /// One bar group per label, one bar per series; `values[s][g]` is (value, optional whisker).
@@ -126,16 +142,16 @@ fn decomposition(area: &DrawingArea<BitMapBackend, Shift>, arms: &[(&String, &Ar
 /// Writes the figures into `dir`; returns their paths.
 pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
     register_font()?;
-    std::fs::create_dir_all(dir).map_err(|e| anyhow!("creating {}: {e}", dir.display()))?;
+    std::fs::create_dir_all(dir).map_err(|source| PlotError::Dir { path: dir.to_path_buf(), source })?;
     // Pooled over tasks ("all" when there are several), else the one task's.
-    let pooled = s.tasks.get("all").or_else(|| s.tasks.values().next()).ok_or_else(|| anyhow!("the summary has no results (no episodes yet?)"))?;
+    let pooled = s.tasks.get("all").or_else(|| s.tasks.values().next()).ok_or(PlotError::Empty("no results"))?;
     let arms: Vec<(&String, &ArmSummary)> = s.plan.arms.iter().filter_map(|a| pooled.get_key_value(&a.name)).collect();
     if arms.is_empty() {
-        return Err(anyhow!("the summary has no arm with episodes"));
+        return Err(PlotError::Empty("no arm with episodes"));
     }
     let conditions: Vec<String> = s.plan.conditions.clone();
     let series: Vec<String> = arms.iter().map(|(n, _)| n.to_string()).collect();
-    let value = |arm: &ArmSummary, c: &str, f: &dyn Fn(&bas_eval::campaign::ConditionSummary) -> (f64, Option<(f64, f64)>)| arm.conditions.get(c).map_or((0.0, None), f);
+    let value = |arm: &ArmSummary, c: &str, f: &dyn Fn(&crate::campaign::ConditionSummary) -> (f64, Option<(f64, f64)>)| arm.conditions.get(c).map_or((0.0, None), f);
     let mut out = Vec::new();
 
     // Wider panels for many conditions; the decomposition only when a break was run.
@@ -184,7 +200,7 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
             let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
             let panels = root.split_evenly((1, 2));
             let d = |a: &ArmSummary| a.actions.clone().expect("filtered");
-            let metrics: [(&str, fn(&bas_eval::campaign::ActionDiagnostics) -> f64); 4] = [("first U-C", |d| d.first_chunk_control), ("first B-C", |d| d.first_chunk_break), ("prefix U-C", |d| d.prefix_control), ("prefix B-C", |d| d.prefix_break)];
+            let metrics: [(&str, fn(&crate::campaign::ActionDiagnostics) -> f64); 4] = [("first U-C", |d| d.first_chunk_control), ("first B-C", |d| d.first_chunk_break), ("prefix U-C", |d| d.prefix_control), ("prefix B-C", |d| d.prefix_break)];
             let max = with_actions.iter().flat_map(|(_, a)| metrics.iter().map(move |(_, f)| f(&d(a)))).fold(0.1, f64::max);
             let distances = Bars {
                 title: "distance to the clean chunk",
