@@ -18,8 +18,8 @@ fn service_err(e: ServiceError) -> PyErr {
     match e {
         ServiceError::Unavailable(_) | ServiceError::Limit(_) => PyConnectionError::new_err(e.to_string()),
         ServiceError::Timeout { .. } => PyTimeoutError::new_err(e.to_string()),
-        ServiceError::Refused { .. } | ServiceError::Invalid(_) | ServiceError::Gate(_) | ServiceError::Core(_) => PyValueError::new_err(e.to_string()),
-        ServiceError::Ipc(_) | ServiceError::WebSocket(_) => PyRuntimeError::new_err(e.to_string()),
+        ServiceError::Refused { .. } | ServiceError::Invalid(_) | ServiceError::Config(_) | ServiceError::Gate(_) | ServiceError::Core(_) => PyValueError::new_err(e.to_string()),
+        ServiceError::Ipc(_) | ServiceError::WebSocket(_) | ServiceError::Io { .. } => PyRuntimeError::new_err(e.to_string()),
     }
 }
 

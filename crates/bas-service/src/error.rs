@@ -19,11 +19,18 @@ pub enum ServiceError {
     #[error("invalid request: {0}")]
     Invalid(String),
 
+    /// A setting that cannot work (named, with what was expected).
+    #[error("{0}")]
+    Config(String),
+
     #[error("shared memory transport: {0}")]
     Ipc(String),
 
     #[error("websocket transport: {0}")]
     WebSocket(String),
+
+    #[error("{what}: {source}")]
+    Io { what: String, source: std::io::Error },
 
     #[error(transparent)]
     Gate(#[from] bas_gate::GateError),

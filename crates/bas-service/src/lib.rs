@@ -8,6 +8,7 @@ pub mod error;
 pub mod handler;
 pub mod ipc;
 pub mod msgpack_numpy;
+pub mod proxy;
 pub mod server;
 pub mod stats;
 pub mod websocket;
