@@ -9,6 +9,7 @@ pub mod driver;
 pub mod emulator;
 pub mod executor;
 pub mod frame;
+pub mod kinematics;
 pub mod model;
 pub mod record;
 

@@ -9,7 +9,7 @@
 //! - `Joint`, as on the real arm: six joint targets (rad) and the gripper opening (m).
 
 use crate::intervention::{Applied, Condition};
-use crate::kinematics::rotation_error;
+use bas_piper::kinematics::rotation_error;
 use crate::physics::GRIPPER_MAX;
 use crate::scene::{GoalTracker, Placed, Scene};
 use crate::task::Task;

@@ -5,7 +5,7 @@
 
 use crate::catalog::{Kind, ObjectSpec, Shape};
 use crate::episode::{Episode, toward};
-use crate::kinematics::top_down;
+use bas_piper::kinematics::top_down;
 use crate::physics::GRIPPER_MAX;
 use crate::scene::{Scene, SceneObject, radius};
 use crate::task::{Goal, Predicate};

@@ -7,7 +7,6 @@ pub mod catalog;
 pub mod episode;
 pub mod expert;
 pub mod intervention;
-pub mod kinematics;
 pub mod physics;
 pub mod record;
 pub mod scene;

@@ -4,10 +4,16 @@
 //! dt 1/240 s; Z up; metres, kilograms.
 
 use crate::catalog::{Body, ObjectSpec, Shape};
-use crate::kinematics::{ARM_JOINTS, BASE_HEIGHT, Kinematics, PIPER_URDF};
-use rapier3d::glamx::{Quat, Vec3};
+use bas_piper::kinematics::{ARM_JOINTS, Kinematics};
+use bas_piper::model::DEFAULT_URDF as PIPER_URDF;
+use rapier3d::glamx::{DMat4, DVec3, Quat, Vec3};
 use rapier3d::prelude::*;
 use rapier3d_urdf::{UrdfLoaderOptions, UrdfMultibodyOptions, UrdfRobot};
+
+/// The arm stands on a riser this high above the table top: with its 70-degree wrist pitch
+/// limit a top-down TCP is reachable only from 0.2 m below the base to 0.05 m above it, so the
+/// riser puts the whole table top (and carrying heights) inside that band.
+pub const BASE_HEIGHT: f64 = 0.20;
 
 /// Collider user data: which object (mask id) a collider belongs to.
 pub const TABLE_ID: u32 = 1001;
@@ -162,7 +168,7 @@ impl Arm {
         };
         let joints = ARM_JOINTS.map(find);
         let fingers = [find("joint7"), find("joint8")];
-        let arm = Self { joints, fingers, kinematics: Kinematics::piper(), target_q: READY_Q, target_opening: GRIPPER_MAX, drive_opening: GRIPPER_MAX };
+        let arm = Self { joints, fingers, kinematics: Kinematics::piper().on_base(DMat4::from_translation(DVec3::new(0.0, 0.0, BASE_HEIGHT))), target_q: READY_Q, target_opening: GRIPPER_MAX, drive_opening: GRIPPER_MAX };
         for (k, &h) in arm.joints.iter().enumerate() {
             let (mb, link) = world.multibody_joints.get_mut(h).expect("arm joint");
             let data = &mut mb.link_mut(link).expect("arm link").joint.data;
@@ -269,7 +275,7 @@ fn dof_index(mb: &rapier3d::dynamics::Multibody, h: MultibodyJointHandle) -> usi
 mod tests {
     use super::*;
     use crate::catalog::Kind;
-    use crate::kinematics::top_down;
+    use bas_piper::kinematics::top_down;
     use rapier3d::glamx::DVec3;
 
     fn run(p: &mut Physics, secs: f32) {

@@ -1,18 +1,13 @@
-//! The PiPER's kinematics from the project's URDF (the same file bas-piper takes its limits from):
-//! forward kinematics of the tool centre point (between the finger pads) and a damped-least-squares
-//! IK step over a numerical Jacobian, clamped to the joint limits. f64, independent of the physics
-//! state, so the expert and the controllers plan deterministically.
+//! The PiPER's kinematics from the project's URDF (the file `PiperModel` takes its limits from),
+//! shared by the simulated arm and the driver: forward kinematics of the tool centre point
+//! (between the finger pads) and a damped-least-squares IK over a numerical Jacobian (nalgebra),
+//! clamped to the joint limits. Poses are glam's f64 types (what Rapier speaks, so the simulator
+//! passes them straight through). f64, independent of any physics state, so planning is
+//! deterministic.
 
-use rapier3d::glamx::{DMat3, DMat4, DQuat, DVec3};
-use rapier3d::na::{Matrix6, Vector6};
-use rapier3d_urdf::urdf_rs;
-
-pub const PIPER_URDF: &str = include_str!("../../../assets/piper/piper.urdf");
-
-/// The arm stands on a riser this high above the table top: with its 70-degree wrist pitch
-/// limit a top-down TCP is reachable only from 0.2 m below the base to 0.05 m above it, so the
-/// riser puts the whole table top (and carrying heights) inside that band.
-pub const BASE_HEIGHT: f64 = 0.20;
+use crate::model::DEFAULT_URDF;
+use glam::{DMat3, DMat4, DQuat, DVec3};
+use nalgebra::{Matrix6, Vector6};
 
 /// The arm joints (the fingers are separate).
 pub const ARM_JOINTS: [&str; 6] = ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6"];
@@ -25,6 +20,8 @@ struct Joint {
 
 #[derive(Clone, Debug)]
 pub struct Kinematics {
+    /// World-from-base: where the arm's base stands (identity: poses in the base frame).
+    base: DMat4,
     joints: Vec<Joint>,
     pub lower: [f64; 6],
     pub upper: [f64; 6],
@@ -51,7 +48,12 @@ pub fn rotation_error(from: DQuat, to: DQuat) -> DVec3 {
 
 impl Kinematics {
     pub fn piper() -> Self {
-        Self::from_urdf(PIPER_URDF).expect("the bundled URDF is valid (tested)")
+        Self::from_urdf(DEFAULT_URDF).expect("the bundled URDF is valid (tested)")
+    }
+
+    /// The same arm with its base at `base` in the world (the simulator's riser).
+    pub fn on_base(self, base: DMat4) -> Self {
+        Self { base, ..self }
     }
 
     pub fn from_urdf(text: &str) -> Result<Self, String> {
@@ -66,12 +68,12 @@ impl Kinematics {
         }
         let finger = robot.joints.iter().find(|j| j.name == "joint7").ok_or("URDF has no finger joint joint7")?;
         let tcp = DMat4::from_translation(DVec3::from_array(finger.origin.xyz.0));
-        Ok(Self { joints, lower, upper, tcp })
+        Ok(Self { base: DMat4::IDENTITY, joints, lower, upper, tcp })
     }
 
-    /// World-from-TCP for joint angles `q` (arm base on its riser above the origin).
+    /// World-from-TCP for joint angles `q`.
     pub fn tcp(&self, q: &[f64; 6]) -> DMat4 {
-        let mut t = DMat4::from_translation(DVec3::new(0.0, 0.0, BASE_HEIGHT));
+        let mut t = self.base;
         for (j, &qi) in self.joints.iter().zip(q) {
             t = t * j.origin * DMat4::from_axis_angle(j.axis, qi);
         }
@@ -144,7 +146,10 @@ mod tests {
 
     #[test]
     fn zero_pose_matches_the_urdf_chain_and_ik_reaches_table_targets() {
-        let k = Kinematics::piper();
+        // On the simulator's 0.2 m riser, where the table-top targets below are reachable.
+        const BASE_HEIGHT: f64 = 0.20;
+        assert!((Kinematics::piper().tcp_pose(&[0.0; 6]).0 - DVec3::new(0.191, 0.0, 0.225)).length() < 2e-3, "in the base frame");
+        let k = Kinematics::piper().on_base(DMat4::from_translation(DVec3::new(0.0, 0.0, BASE_HEIGHT)));
         // Computed independently from the URDF numbers (numpy): TCP at the zero pose.
         let (p, _) = k.tcp_pose(&[0.0; 6]);
         assert!((p - DVec3::new(0.191, 0.0, 0.225 + BASE_HEIGHT)).length() < 2e-3, "{p}");
