@@ -7,7 +7,7 @@ use bas_gate::Mode;
 use bas_eval::carrier::{Carrier, CarrierConfig, InstructionFeature, Samples};
 use bas_sim::episode::Outcome;
 use bas_sim::intervention::Condition;
-use bas_eval::rollout::{Demo, MaskSource, carrier_episode, collect_triplets, expert_demo, run_parallel};
+use bas_eval::rollout::{Demo, DemoWordings, MaskSource, carrier_episode, collect_triplets, expert_demo, run_parallel};
 use bas_sim::task::{Task, load_dir};
 use bas_sim::view::View;
 use clap::Args;
@@ -33,6 +33,10 @@ pub struct TrainCarrierArgs {
     /// Weight of the gripper coordinate in the BC loss.
     #[arg(long, default_value_t = 1.0)]
     pub gripper_weight: f32,
+    /// The demos' instructions: clean (LIBERO's regime: one instruction per task) or
+    /// clean-and-control (half of them a control rewording).
+    #[arg(long, value_enum, default_value = "clean-and-control")]
+    pub wordings: Wordings,
     #[arg(long, default_value_t = 25)]
     pub epochs: usize,
     #[arg(long, default_value_t = 64)]
@@ -67,6 +71,21 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     pb
 }
 
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum Wordings {
+    Clean,
+    CleanAndControl,
+}
+
+impl From<Wordings> for DemoWordings {
+    fn from(w: Wordings) -> Self {
+        match w {
+            Wordings::Clean => DemoWordings::Clean,
+            Wordings::CleanAndControl => DemoWordings::CleanAndControl,
+        }
+    }
+}
+
 pub fn run(a: TrainCarrierArgs) -> Result<()> {
     let all = load_dir(&a.tasks)?;
     let tasks: Vec<Task> = all.iter().filter(|t| t.suite == a.suite).cloned().collect();
@@ -91,7 +110,7 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     let pb = bar(jobs.len() as u64, "demos");
     let mut kept: Vec<Vec<(u64, Demo)>> = (0..tasks.len()).map(|_| Vec::new()).collect();
     let mut failed = vec![0usize; tasks.len()];
-    run_parallel(&jobs, a.workers, || View::new(size as u32, size as u32).map_err(|e| e.to_string()), |view, &(t, seed)| expert_demo(&tasks[t], seed, view, a.noise), |i, r| {
+    run_parallel(&jobs, a.workers, || View::new(size as u32, size as u32).map_err(|e| e.to_string()), |view, &(t, seed)| expert_demo(&tasks[t], seed, view, a.noise, a.wordings.into()), |i, r| {
         pb.inc(1);
         let (t, seed) = jobs[i];
         match r {
@@ -167,7 +186,7 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     }
     carrier.config.provenance = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
-        "suite": a.suite, "demos_per_task": a.demos, "val_demos_per_task": a.val_demos, "noise": a.noise, "instruction_feature": a.instruction_feature, "gripper_weight": a.gripper_weight,
+        "suite": a.suite, "demos_per_task": a.demos, "val_demos_per_task": a.val_demos, "noise": a.noise, "wordings": format!("{:?}", DemoWordings::from(a.wordings)), "instruction_feature": a.instruction_feature, "gripper_weight": a.gripper_weight,
         "epochs": a.epochs, "batch": a.batch, "lr": a.lr, "seed": a.seed, "demo_seed_start": DEMO_SEED,
         "demos": per_task, "history": history, "clean_success": success, "clean_success_seed_start": CHECK_SEED,
     });

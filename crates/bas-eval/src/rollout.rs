@@ -25,14 +25,32 @@ pub struct Demo {
     pub success: bool,
 }
 
+/// Which instructions the demos carry.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub enum DemoWordings {
+    /// LIBERO's regime: every demo of a task carries its one instruction.
+    Clean,
+    /// Half the demos (drawn from the seed) carry a control rewording instead, which teaches the
+    /// carrier to read the words that stay (the target noun).
+    #[default]
+    CleanAndControl,
+}
+
+/// The demo's condition and the random stream it continues with. The rewording draw is made in
+/// both regimes, so the rest of the demo (its DART noise) is the same either way.
+fn demo_condition(seed: u64, wordings: DemoWordings) -> (Condition, ChaCha8Rng) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xd3a0);
+    let reworded = rng.random_bool(0.5);
+    let condition = if reworded && wordings == DemoWordings::CleanAndControl { Condition::Control(None) } else { Condition::Clean };
+    (condition, rng)
+}
+
 /// Runs the expert on `task` (clean scene) from `seed`, rendering the agent view at the view's
-/// size before every step. The instruction is the clean one or a control rewording (drawn from
-/// the seed), so the words vary while the layout keeps its target. `noise` (EE-delta units) is
+/// size before every step, under the instruction `wordings` gives. `noise` (EE-delta units) is
 /// added to the executed xyz, not to the recorded action (DART), so the demos show how the
 /// expert recovers from the drift a learned policy will have.
-pub fn expert_demo(task: &Task, seed: u64, view: &mut View, noise: f32) -> Result<Demo, String> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xd3a0);
-    let condition = if rng.random_bool(0.5) { Condition::Clean } else { Condition::Control(None) };
+pub fn expert_demo(task: &Task, seed: u64, view: &mut View, noise: f32, wordings: DemoWordings) -> Result<Demo, String> {
+    let (condition, mut rng) = demo_condition(seed, wordings);
     let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
     let mut expert = Expert::new(&ep.applied.goal.clone());
     let mut demo = Demo { instruction: ep.instruction().to_string(), frames: Vec::new(), states: Vec::new(), actions: Vec::new(), success: false };
@@ -362,6 +380,19 @@ pub fn collect_triplets(task: &Task, seed: u64, carrier: &Carrier, view: &mut Vi
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn libero_regime_demos_carry_only_the_clean_instruction_with_the_same_noise() {
+        let mut reworded = 0;
+        for seed in 0..64 {
+            let (mixed, mut a) = demo_condition(seed, DemoWordings::CleanAndControl);
+            let (clean, mut b) = demo_condition(seed, DemoWordings::Clean);
+            assert_eq!(clean, Condition::Clean);
+            reworded += usize::from(mixed != Condition::Clean);
+            assert_eq!(a.random::<u64>(), b.random::<u64>(), "seed {seed}: the noise stream must not depend on the regime");
+        }
+        assert!((16..=48).contains(&reworded), "about half reworded in the mixed regime: {reworded}/64");
+    }
 
     #[test]
     fn degraded_masks_have_the_asked_overlap_and_refuse_bad_names() {
