@@ -34,8 +34,9 @@ pub struct SynthArgs {
 impl SynthArgs {
     pub fn config(&self) -> Result<SynthConfig> {
         let (h, _) = named_shape(&self.shape).ok_or_else(|| anyhow!("unknown shape `{}`, expected one of: {SHAPES}", self.shape))?;
-        anyhow::ensure!(self.states >= 2, "--states {}: at least 2 (train and val)", self.states);
-        Ok(SynthConfig { states: self.states, horizon: h, seed: self.seed, break_expert: !self.no_break_expert, ..SynthConfig::default() })
+        let cfg = SynthConfig { states: self.states, horizon: h, seed: self.seed, break_expert: !self.no_break_expert, ..SynthConfig::default() };
+        cfg.validate()?;
+        Ok(cfg)
     }
 }
 

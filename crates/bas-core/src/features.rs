@@ -224,18 +224,36 @@ impl InstructionEncoder for HashEncoder {
 }
 
 /// An encoder with a per-instruction-string cache: a deployment repeats a handful of
-/// instructions, so after the first chunk z(x) costs one hash-map lookup.
+/// instructions, so after the first chunk z(x) costs one hash-map lookup. The cache is bounded in
+/// bytes (instructions come from the network through the proxy): texts over `MAX_CACHED_TEXT`
+/// bytes are encoded every time and never kept, and the cache is cleared when keeping one more
+/// entry would pass `CACHE_BYTES` or `CACHE_ENTRIES`.
 pub struct CachedEncoder {
     encoder: Arc<dyn InstructionEncoder>,
-    cache: RwLock<HashMap<String, InstructionFeatures>>,
+    cache: RwLock<Cache>,
 }
 
-/// Distinct instructions kept before the cache is cleared (bounds memory on adversarial input).
-const CACHE_CAPACITY: usize = 4096;
+#[derive(Default)]
+struct Cache {
+    map: HashMap<String, InstructionFeatures>,
+    bytes: usize,
+}
+
+/// Longest instruction kept in the cache, bytes (LIBERO's are under 100).
+pub const MAX_CACHED_TEXT: usize = 4096;
+/// Most bytes the cache holds (texts, features and a per-entry overhead).
+pub const CACHE_BYTES: usize = 16 << 20;
+/// Most distinct instructions the cache holds.
+pub const CACHE_ENTRIES: usize = 4096;
+
+/// What one entry costs: its text, its features and the map's own bookkeeping (approximate).
+fn entry_bytes(text: &str, z: &[f32]) -> usize {
+    text.len() + std::mem::size_of_val(z) + 96
+}
 
 impl CachedEncoder {
     pub fn new(encoder: Arc<dyn InstructionEncoder>) -> Self {
-        Self { encoder, cache: RwLock::new(HashMap::new()) }
+        Self { encoder, cache: RwLock::new(Cache::default()) }
     }
 
     pub fn encoder(&self) -> &Arc<dyn InstructionEncoder> {
@@ -243,26 +261,57 @@ impl CachedEncoder {
     }
 
     pub fn features(&self, text: &str) -> Result<InstructionFeatures> {
-        if let Some(z) = self.cache.read().unwrap_or_else(|e| e.into_inner()).get(text) {
+        if let Some(z) = self.cache.read().unwrap_or_else(|e| e.into_inner()).map.get(text) {
             return Ok(z.clone());
         }
         let z: InstructionFeatures = self.encoder.encode(text)?.into();
-        let mut cache = self.cache.write().unwrap_or_else(|e| e.into_inner());
-        if cache.len() >= CACHE_CAPACITY {
-            cache.clear();
+        if text.len() <= MAX_CACHED_TEXT {
+            let cost = entry_bytes(text, &z);
+            let mut cache = self.cache.write().unwrap_or_else(|e| e.into_inner());
+            if cache.map.len() >= CACHE_ENTRIES || cache.bytes + cost > CACHE_BYTES {
+                cache.map.clear();
+                cache.bytes = 0;
+            }
+            if cache.map.insert(text.to_string(), z.clone()).is_none() {
+                cache.bytes += cost;
+            }
         }
-        cache.insert(text.to_string(), z.clone());
         Ok(z)
     }
 
+    /// Bytes the cache holds now (by `entry_bytes`).
+    pub fn cached_bytes(&self) -> usize {
+        self.cache.read().unwrap_or_else(|e| e.into_inner()).bytes
+    }
+
     pub fn cached(&self) -> usize {
-        self.cache.read().unwrap_or_else(|e| e.into_inner()).len()
+        self.cache.read().unwrap_or_else(|e| e.into_inner()).map.len()
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_cache_is_bounded_in_bytes_not_only_entries() {
+        // Issue 13 item 5: 1,300 distinct 1 MB instructions took the server from 14 to 631 MB.
+        let c = CachedEncoder::new(Arc::new(HashEncoder::new(64).unwrap()));
+        let long = "a".repeat(1 << 20);
+        for k in 0..40 {
+            c.features(&format!("{long} {k}")).unwrap();
+        }
+        assert_eq!((c.cached(), c.cached_bytes()), (0, 0), "megabyte instructions are encoded, not kept");
+        let word = "w".repeat(MAX_CACHED_TEXT - 8);
+        for k in 0..8000 {
+            c.features(&format!("{word} {k:06}")).unwrap();
+            assert!(c.cached_bytes() <= CACHE_BYTES && c.cached() <= CACHE_ENTRIES);
+        }
+        assert!(c.cached() > 0);
+        // A repeated short instruction stays cached and gives the same features.
+        let a = c.features("pick up the milk").unwrap();
+        assert!(Arc::ptr_eq(&a, &c.features("pick up the milk").unwrap()));
+    }
 
     #[test]
     fn tokenizer_matches_reference_rule() {

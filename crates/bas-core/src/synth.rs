@@ -50,6 +50,30 @@ pub struct SynthConfig {
     pub break_expert: bool,
 }
 
+/// The most action rows (states x horizon) one synthetic set may hold: each row is 7 values in
+/// six chunks per record (~170 bytes), so this bounds the set at ~1.7 GB in memory.
+pub const MAX_ROWS: usize = 10_000_000;
+
+impl SynthConfig {
+    /// Refuses sizes that cannot be built (at least 2 states: train and val; at most
+    /// `MAX_ROWS` rows), before anything is allocated.
+    pub fn validate(&self) -> Result<(), crate::CoreError> {
+        if self.states < 2 {
+            return Err(crate::CoreError::Config(format!("--states {}: at least 2 (train and val)", self.states)));
+        }
+        if self.horizon == 0 {
+            return Err(crate::CoreError::Config("horizon 0: expected at least 1 action per chunk".into()));
+        }
+        match self.states.checked_mul(self.horizon) {
+            Some(rows) if rows <= MAX_ROWS => Ok(()),
+            _ => Err(crate::CoreError::Config(format!(
+                "--states {} x horizon {}: more than {MAX_ROWS} action rows (the most a synthetic set holds); use fewer states",
+                self.states, self.horizon
+            ))),
+        }
+    }
+}
+
 impl Default for SynthConfig {
     fn default() -> Self {
         Self {
@@ -180,6 +204,16 @@ pub fn generate(cfg: &SynthConfig) -> Vec<TripletRecord> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sizes_that_cannot_be_built_are_refused_before_allocating() {
+        for states in [usize::MAX, 1_000_000_000] {
+            let e = SynthConfig { states, horizon: 10, ..Default::default() }.validate().unwrap_err().to_string();
+            assert!(e.contains(&format!("--states {states}")) && e.contains("action rows"), "{e}");
+        }
+        assert!(SynthConfig { states: 1, ..Default::default() }.validate().unwrap_err().to_string().contains("at least 2"));
+        SynthConfig { states: 1_000_000, horizon: 10, ..Default::default() }.validate().unwrap();
+    }
 
     #[test]
     fn records_are_valid_seeded_and_stale() {
