@@ -380,6 +380,20 @@ fn sighup_reloads_the_checkpoint_without_dropping_requests_and_sigterm_stops() {
     assert!(changed, "the reloaded checkpoint never answered");
     assert_ne!(c.info().unwrap()["checkpoint"]["id"], id0);
     s.wait_for("checkpoint reloaded", Duration::from_secs(5));
+    assert_eq!(c.info().unwrap()["last_reload"]["ok"], true);
+
+    // A reload that fails (a corrupt file) keeps the previous checkpoint and says so in `info`,
+    // not only in the log (issue 13 item 10).
+    let id1 = c.info().unwrap()["checkpoint"]["id"].clone();
+    let after = c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action;
+    std::fs::write(dir.join("calibrator.json"), "{ not json").unwrap();
+    s.signal("-HUP");
+    s.wait_for("reload failed", Duration::from_secs(5));
+    let info = c.info().unwrap();
+    assert_eq!(info["last_reload"]["ok"], false, "{info}");
+    assert!(info["last_reload"]["error"].as_str().unwrap().contains("calibrator.json"), "{info}");
+    assert_eq!(info["checkpoint"]["id"], id1);
+    assert_eq!(c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action, after);
 
     s.signal("-TERM");
     s.wait_for("stopped", Duration::from_secs(5));

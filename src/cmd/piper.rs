@@ -341,6 +341,8 @@ struct RunReport {
 
 fn run_chunks(a: &RunArgs) -> Result<()> {
     let chunks = load_chunks(&a.chunks)?;
+    // --rate-hz first: --control-hz is checked against it.
+    anyhow::ensure!(a.motion.rate_hz.is_finite() && (1.0..=1000.0).contains(&a.motion.rate_hz), "--rate-hz {}: expected 1..=1000", a.motion.rate_hz);
     anyhow::ensure!(a.control_hz.is_finite() && a.control_hz > 0.0 && a.control_hz <= a.motion.rate_hz, "--control-hz {}: expected (0, --rate-hz {}]", a.control_hz, a.motion.rate_hz);
     anyhow::ensure!(a.execute_rows != Some(0), "--execute-rows 0: expected at least one row per chunk");
     let config = a.motion.config(Duration::from_secs_f64(1.0 / a.control_hz))?;

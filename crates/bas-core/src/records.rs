@@ -93,7 +93,10 @@ impl RecordSet {
             records.push(rec);
         }
         let action_dim = validate(&records)?;
-        Ok(Self { records, sha256: sha256_hex(bytes), action_dim })
+        let set = Self { records, sha256: sha256_hex(bytes), action_dim };
+        // Mixed action spaces are refused here, not first by `train`, so `records check` sees it.
+        set.action_space(None)?;
+        Ok(set)
     }
 
     /// The action space the records declare (all that declare one must agree), checked against
@@ -291,5 +294,12 @@ mod tests {
         let e = parse(serde_json::json!([huge, rec("b", "val", "s1", 2)])).unwrap_err().to_string();
         assert!(e.contains("expert_action") && e.contains("finite f32"), "{e}");
         assert!(parse(serde_json::json!({"records": []})).unwrap_err().to_string().contains("JSON list"));
+        // Mixed action spaces: refused when the file is read (what `records check` runs), not
+        // first by `train` (issue 13 item 10).
+        let (mut a, mut b) = (rec("a", "train", "s0", 3), rec("b", "val", "s1", 3));
+        a["action_space"] = "libero_env".into();
+        b["action_space"] = "bas_sim_ee_delta".into();
+        let e = parse(serde_json::json!([a, b])).unwrap_err().to_string();
+        assert!(e.contains("record b") && e.contains("action_space") && e.contains("disagrees"), "{e}");
     }
 }

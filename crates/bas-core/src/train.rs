@@ -265,11 +265,10 @@ pub fn train(
         Layout::PerStep => cfg.action_dim.unwrap_or(dim),
     };
     if action_dim == 0 || dim % action_dim != 0 || (cfg.layout == Layout::FlattenedChunk && cfg.action_dim.is_some_and(|d| d != dim)) {
-        return Err(CoreError::Dimension {
-            what: format!("row width for the {} layout (records have {dim} values)", cfg.layout),
-            expected: dim,
-            got: action_dim,
-        });
+        return Err(CoreError::Config(match cfg.layout {
+            Layout::FlattenedChunk => format!("--action-dim {action_dim}: the {} layout trains on whole records of {dim} values; leave --action-dim out or give {dim}", cfg.layout),
+            Layout::PerStep => format!("--action-dim {action_dim}: the records hold {dim} values each, which do not split into rows of {action_dim}; give a row width that divides {dim} (7 for LIBERO's end-effector actions)"),
+        }));
     }
     let cache = CachedEncoder::new(encoder.clone());
     let train_recs = records.split(Split::Train);

@@ -33,6 +33,8 @@ pub struct Handler {
     served: u64,
     errors: u64,
     panicked: u64,
+    /// The outcome of the last SIGHUP reload (None: none yet).
+    last_reload: Option<serde_json::Value>,
     latency: LatencyWindow,
 }
 
@@ -47,6 +49,7 @@ impl Handler {
             served: 0,
             errors: 0,
             panicked: 0,
+            last_reload: None,
             latency: LatencyWindow::new(1024),
         }
     }
@@ -55,6 +58,12 @@ impl Handler {
     pub fn replace(&mut self, calibrator: Arc<Calibrator>, checkpoint_info: serde_json::Value) {
         self.calibrator = calibrator;
         self.info.checkpoint = checkpoint_info;
+        self.last_reload = Some(serde_json::json!({"ok": true, "at_uptime_s": self.started.elapsed().as_secs_f64()}));
+    }
+
+    /// Records a reload that failed (the previous checkpoint keeps serving), for `info`.
+    pub fn reload_failed(&mut self, error: &str) {
+        self.last_reload = Some(serde_json::json!({"ok": false, "error": error, "at_uptime_s": self.started.elapsed().as_secs_f64()}));
     }
 
     pub fn info(&self) -> &ServerInfo {
@@ -197,6 +206,7 @@ impl Handler {
         v["requests_served"] = self.served.into();
         v["requests_refused"] = self.errors.into();
         v["requests_panicked"] = self.panicked.into();
+        v["last_reload"] = self.last_reload.clone().unwrap_or_default();
         v["uptime_s"] = self.started.elapsed().as_secs_f64().into();
         v
     }

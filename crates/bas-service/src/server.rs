@@ -155,7 +155,10 @@ impl Server {
                         self.handler.replace(cal, info);
                         tracing::info!("checkpoint reloaded");
                     }
-                    Err(e) => tracing::error!("reload failed, still serving the previous checkpoint: {e}"),
+                    Err(e) => {
+                        tracing::error!("reload failed, still serving the previous checkpoint: {e}");
+                        self.handler.reload_failed(&e);
+                    }
                 }
             }
             let served = self.drain();
