@@ -19,7 +19,7 @@ pub enum PhaseUnit {
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct GateConfig {
     pub horizon: f32,
     pub start: u64,

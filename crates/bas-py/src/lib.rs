@@ -269,6 +269,29 @@ impl PyCalibrator {
     }
 }
 
+/// `bas_py.train`'s keyword options, each read with its type checked: a value of the wrong type
+/// or range is an error naming the option, never a silent default.
+struct Options<'a>(&'a serde_json::Map<String, serde_json::Value>);
+
+impl Options<'_> {
+    fn get(&self, k: &str) -> Option<&serde_json::Value> {
+        self.0.get(k).filter(|v| !v.is_null())
+    }
+
+    fn string(&self, k: &str) -> Result<Option<String>, String> {
+        self.get(k).map(|v| v.as_str().map(str::to_string).ok_or_else(|| format!("`{k}` is {v}, expected a string"))).transpose()
+    }
+
+    fn number(&self, k: &str) -> Result<Option<f64>, String> {
+        self.get(k).map(|v| v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| format!("`{k}` is {v}, expected a finite number"))).transpose()
+    }
+
+    /// A whole number >= `min` (True, 2.7, "5" and -1 are refused).
+    fn count(&self, k: &str, min: u64) -> Result<Option<u64>, String> {
+        self.get(k).map(|v| v.as_u64().filter(|&n| n >= min).ok_or_else(|| format!("`{k}` is {v}, expected a whole number >= {min}"))).transpose()
+    }
+}
+
 /// Trains from reference-format records (JSON bytes) into `out`; `config` is a JSON object of
 /// `bas train`'s options. Returns the results summary as JSON.
 #[pyfunction]
@@ -279,10 +302,6 @@ fn train(py: Python<'_>, records_json: &[u8], out: PathBuf, config: &str) -> PyR
     py.detach(move || -> Result<String, String> {
         use bas_core::train::{TrainConfig, fit_encoder, save_outcome};
         let c: serde_json::Map<String, serde_json::Value> = serde_json::from_str(&config).map_err(|e| format!("config: {e}"))?;
-        let s = |k: &str| c.get(k).and_then(|v| v.as_str()).map(str::to_string);
-        let n = |k: &str| c.get(k).and_then(serde_json::Value::as_f64);
-        let preset: bas_core::objective::Preset = s("preset").unwrap_or_else(|| "paper_three_component".into()).parse().map_err(|e: bas_core::CoreError| e.to_string())?;
-        let mut cfg = TrainConfig::preset(preset);
         const KNOWN: [&str; 24] = [
             "preset", "encoder", "layout", "seed", "action_dim", "hash_dim", "minilm_dir", "lr", "epochs", "batch_size", "hidden_dim", "delta_scale", "margin",
             "squared_error_reduction", "lambda_imitation", "lambda_consistency", "lambda_margin", "lambda_expert_margin", "lambda_anchor", "lambda_redirect",
@@ -291,38 +310,46 @@ fn train(py: Python<'_>, records_json: &[u8], out: PathBuf, config: &str) -> PyR
         if let Some(k) = c.keys().find(|k| !KNOWN.contains(&k.as_str())) {
             return Err(format!("unknown training option `{k}`, expected one of: {}", KNOWN.join(", ")));
         }
+        let opts = Options(&c);
+        let preset: bas_core::objective::Preset = opts.string("preset")?.unwrap_or_else(|| "paper_three_component".into()).parse().map_err(|e: bas_core::CoreError| e.to_string())?;
+        let mut cfg = TrainConfig::preset(preset);
         let o = &mut cfg.objective;
-        if let Some(r) = s("squared_error_reduction") {
+        if let Some(r) = opts.string("squared_error_reduction")? {
             o.squared_error_reduction = r.parse().map_err(|e: bas_core::CoreError| e.to_string())?;
         }
         for (k, slot) in [("lambda_imitation", &mut o.lambda_imitation), ("lambda_consistency", &mut o.lambda_consistency), ("lambda_margin", &mut o.lambda_margin), ("lambda_expert_margin", &mut o.lambda_expert_margin), ("lambda_anchor", &mut o.lambda_anchor), ("lambda_redirect", &mut o.lambda_redirect), ("margin", &mut o.margin)] {
-            if let Some(v) = n(k) {
+            if let Some(v) = opts.number(k)? {
                 *slot = v;
             }
         }
         for (k, slot) in [("lr", &mut cfg.lr), ("delta_scale", &mut cfg.delta_scale)] {
-            if let Some(v) = n(k) {
+            if let Some(v) = opts.number(k)? {
                 *slot = v;
             }
         }
         for (k, slot) in [("epochs", &mut cfg.epochs), ("batch_size", &mut cfg.batch_size), ("hidden_dim", &mut cfg.hidden_dim)] {
-            if let Some(v) = c.get(k).and_then(serde_json::Value::as_u64) {
+            if let Some(v) = opts.count(k, 1)? {
                 *slot = v as usize;
             }
         }
-        if let Some(v) = c.get("seed").and_then(serde_json::Value::as_u64) {
+        if let Some(v) = opts.count("seed", 0)? {
             cfg.seed = v;
         }
-        if let Some(l) = s("layout") {
+        if let Some(l) = opts.string("layout")? {
             cfg.layout = l.parse().map_err(|e: bas_core::CoreError| e.to_string())?;
         }
-        cfg.action_dim = c.get("action_dim").and_then(serde_json::Value::as_u64).map(|v| v as usize);
+        cfg.action_dim = opts.count("action_dim", 1)?.map(|v| v as usize);
+        let hash_dim = opts.count("hash_dim", 1)?.map_or(bas_core::features::DEFAULT_HASH_DIM, |v| v as usize);
+        let encoder = opts.string("encoder")?.unwrap_or_else(|| "bow".into());
+        let (space, normalization, carrier, minilm) = (opts.string("action_space")?, opts.string("action_normalization")?, opts.string("carrier")?, opts.string("minilm_dir")?.map(PathBuf::from));
+        if let Some(v) = c.get("quiet").filter(|v| !v.is_boolean() && !v.is_null()) {
+            return Err(format!("`quiet` is {v}, expected True or False"));
+        }
         let records = bas_core::records::RecordSet::from_json_bytes(&records_json).map_err(|e| e.to_string())?;
-        let space = records.action_space(s("action_space").as_deref()).map_err(|e| e.to_string())?;
-        let minilm = s("minilm_dir").map(PathBuf::from);
-        let enc = fit_encoder(&records, &s("encoder").unwrap_or_else(|| "bow".into()), c.get("hash_dim").and_then(serde_json::Value::as_u64).map_or(bas_core::features::DEFAULT_HASH_DIM, |v| v as usize), minilm.as_deref()).map_err(|e| e.to_string())?;
+        let space = records.action_space(space.as_deref()).map_err(|e| e.to_string())?;
+        let enc = fit_encoder(&records, &encoder, hash_dim, minilm.as_deref()).map_err(|e| e.to_string())?;
         let outcome = bas_core::train::train(&records, enc, &cfg, &mut |_| {}).map_err(|e| e.to_string())?;
-        save_outcome(&out, &outcome, &cfg, &records, &space, &s("action_normalization").unwrap_or_else(|| "none".into()), s("carrier"), "bas_py.train").map_err(|e| e.to_string())?;
+        save_outcome(&out, &outcome, &cfg, &records, &space, &normalization.unwrap_or_else(|| "none".into()), carrier, "bas_py.train").map_err(|e| e.to_string())?;
         Ok(serde_json::json!({
             "best_epoch": outcome.best_epoch,
             "best_val_loss_total": outcome.best_val_loss_total,

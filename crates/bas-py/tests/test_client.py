@@ -46,6 +46,19 @@ def test_a_service_that_is_down_raises_connection_error_after_the_timeout():
         bas_py.Client("x", timeout=-1)
 
 
+def test_a_server_that_dies_gives_connection_error_not_timeout_error(serve):
+    # Issue 13 item 10: the README promises ConnectionError for a service that is down; a killed
+    # server used to look alive to the client until the timeout (TimeoutError).
+    client = bas_py.Client(serve.service, timeout=1.0)
+    assert client.calibrate(chunk(0), INSTRUCTION).action.shape == (10, 7)
+    serve.proc.kill()
+    serve.proc.wait()
+    t = time.perf_counter()
+    with pytest.raises(ConnectionError):
+        client.calibrate(chunk(1), INSTRUCTION)
+    assert time.perf_counter() - t < 3
+
+
 def test_the_gil_is_released_while_waiting():
     # While one thread waits on a service that is not there, Python code keeps running.
     counter = {"n": 0}

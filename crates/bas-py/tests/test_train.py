@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import bas_py
-from conftest import chunk
+from conftest import CHECKPOINT, chunk
 
 OBJECTS = ["milk", "ketchup", "butter", "orange juice"]
 
@@ -69,3 +69,23 @@ def test_training_errors_name_what_was_wrong(tmp_path):
     with pytest.raises(ValueError, match="expert_action has 2 values, expected 3"):
         bas_py.triplet_record(case_id="c", family="f", split="train", clean_instruction="a", control_instruction="b", break_instruction="c",
                               clean_base_action=np.zeros(3), control_base_action=np.zeros(3), break_base_action=np.zeros(3), expert_action=np.zeros(2))
+
+
+@pytest.mark.parametrize("option,value,expected", [
+    ("epochs", -1, "whole number >= 1"), ("epochs", "5", "whole number >= 1"), ("epochs", 2.7, "whole number >= 1"), ("epochs", True, "whole number >= 1"),
+    ("batch_size", -5, "whole number >= 1"), ("hidden_dim", -3, "whole number >= 1"), ("seed", -1, "whole number >= 0"),
+    ("lambda_margin", "x", "finite number"), ("lr", None, None), ("encoder", 5, "expected a string"), ("quiet", "yes", "True or False"),
+])
+def test_options_of_the_wrong_type_or_range_are_refused_not_defaulted(tmp_path, option, value, expected):
+    # Issue 13 item 8: these used to fall back to the defaults without a word.
+    if expected is None:  # None means "not given": the default applies
+        bas_py.train(records(), tmp_path / "ok", epochs=2, **{option: value})
+        return
+    with pytest.raises(ValueError, match=f"`{option}` is .*{expected}"):
+        bas_py.train(records(), tmp_path / "x", **{option: value})
+
+
+def test_unknown_gate_keys_are_refused_like_serve_config():
+    with pytest.raises(ValueError, match="bogus"):
+        bas_py.Calibrator.load(CHECKPOINT, gate={"bogus": 1})
+    assert bas_py.Calibrator.load(CHECKPOINT, gate={"alpha": 0.5}) is not None
