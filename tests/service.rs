@@ -431,3 +431,20 @@ fn the_client_and_the_in_process_calibrator_are_the_same_calibrate() {
     let e = remote.calibrate(&Request { instruction: Some(Instruction::Features(&features[..3])), ..Request::core(&base, INSTRUCTION) }).unwrap_err();
     assert!(e.to_string().contains("25"), "{e}");
 }
+
+#[test]
+fn an_instruction_with_no_known_word_is_flagged_in_the_trace() {
+    // Issue 13 item 9: whitespace, "xyzzy" or another script under bow are calibrated with
+    // all-zero features; the trace now says so, in process and over the service.
+    let name = service("unknown");
+    let _s = Serve::start(&name, &[]);
+    let mut c = client(&name);
+    let base = chunk(3);
+    let local = inproc();
+    for (text, unknown) in [("xyzzy", true), ("   ", true), ("牛乳をバスケットに入れて", true), (INSTRUCTION, false)] {
+        let r = c.calibrate(&CalibrateCall::core(&base, 10, 7, text)).unwrap();
+        assert_eq!(r.trace.instruction_unknown != 0, unknown, "{text:?} over the service");
+        let b = ActionChunk::new(10, 7, base.clone()).unwrap();
+        assert_eq!(local.calibrate(&Request::core(&b, text)).unwrap().trace.instruction_unknown, unknown, "{text:?} in process");
+    }
+}

@@ -138,6 +138,11 @@ pub struct Trace {
     /// ||anchor - a0|| over the whole chunk (the residual the core applied).
     pub residual_norm: f32,
     pub residual_scale: f32,
+    /// The instruction's features z(x) are all zero: no word of it is in the encoder's
+    /// vocabulary (whitespace, an unknown word, another script under bow), so the core treats it
+    /// as no instruction at all. Worth a warning to whoever sends it.
+    #[serde(default)]
+    pub instruction_unknown: bool,
     pub timing_ms: Timing,
 }
 
@@ -217,9 +222,11 @@ impl Calibrator {
         let t0 = Instant::now();
         let base = req.base;
         let mode = req.mode;
+        let mut instruction_unknown = false;
         let anchor = if mode.uses_core() {
             let core = self.core.as_ref().ok_or(GateError::MissingInput { mode: mode.as_str(), what: "a trained checkpoint (this calibrator is preserving-only)" })?;
             let z = self.features(core, req.instruction)?;
+            instruction_unknown = z.iter().all(|&v| v == 0.0);
             let a_br = core.checkpoint.calibrator.calibrate(base, &z, self.residual_scale)?;
             if mode == Mode::Random {
                 let seed = self.random_seed ^ req.chunk_index.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ req.step;
@@ -244,6 +251,7 @@ impl Calibrator {
             gaps: None,
             residual_norm,
             residual_scale: self.residual_scale,
+            instruction_unknown,
             timing_ms: Timing::default(),
         };
         let action = if mode.uses_gate() {

@@ -77,6 +77,7 @@ fn trace_dict<'py>(py: Python<'py>, t: &bas_service::wire::WireTrace, mode: Mode
     d.set_item("gaps", [("visual", t.gaps[0]), ("semantic", t.gaps[1]), ("action", t.gaps[2])].into_py_dict(py)?)?;
     d.set_item("residual_norm", t.residual_norm)?;
     d.set_item("residual_scale", t.residual_scale)?;
+    d.set_item("instruction_unknown", t.instruction_unknown != 0)?;
     d.set_item("timing_us", [("calibration", t.calibration_us), ("gate_fusion", t.gate_fusion_us), ("server", t.server_us)].into_py_dict(py)?)?;
     Ok(d)
 }

@@ -123,7 +123,7 @@ impl Default for RequestHeader {
 
 /// The trace of a calibrated chunk, fixed-size so it needs no parsing.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("bas_WireTrace_v1")]
+#[type_name("bas_WireTrace_v2")]
 #[repr(C)]
 pub struct WireTrace {
     pub mode: u32,
@@ -141,6 +141,8 @@ pub struct WireTrace {
     pub gate_fusion_us: f32,
     /// From taking the request to sending the response, on the server.
     pub server_us: f32,
+    /// 1: z(x) was all zero (no known word in the instruction).
+    pub instruction_unknown: u32,
 }
 
 impl From<&bas_gate::Trace> for WireTrace {
@@ -159,6 +161,7 @@ impl From<&bas_gate::Trace> for WireTrace {
             calibration_us: (t.timing_ms.calibration * 1e3) as f32,
             gate_fusion_us: (t.timing_ms.gate_fusion * 1e3) as f32,
             server_us: (t.timing_ms.end_to_end * 1e3) as f32,
+            instruction_unknown: u32::from(t.instruction_unknown),
         }
     }
 }
@@ -181,6 +184,7 @@ impl WireTrace {
             gaps: probe_used.then_some(bas_gate::Gaps { visual: gv, semantic: gs, action: ga }),
             residual_norm: self.residual_norm,
             residual_scale: self.residual_scale,
+            instruction_unknown: self.instruction_unknown != 0,
             timing_ms: bas_gate::calibrator::Timing {
                 calibration: f64::from(self.calibration_us) * 1e-3,
                 gate_fusion: f64::from(self.gate_fusion_us) * 1e-3,
@@ -192,7 +196,7 @@ impl WireTrace {
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("bas_ResponseHeader_v1")]
+#[type_name("bas_ResponseHeader_v2")]
 #[repr(C)]
 pub struct ResponseHeader {
     pub magic: u32,
@@ -288,11 +292,12 @@ mod tests {
             gaps: Some(bas_gate::Gaps { visual: 0.1, semantic: 0.2, action: 0.3 }),
             residual_norm: 1.5,
             residual_scale: 1.0,
+            instruction_unknown: true,
             timing_ms: bas_gate::calibrator::Timing { calibration: 0.004, gate_fusion: 0.001, end_to_end: 0.008, ..Default::default() },
         };
         let back = WireTrace::from(&t).to_trace(40, 4).unwrap();
         assert_eq!((back.mode, back.step, back.chunk_index, back.probe_used, back.fusion_weight, back.tau), (t.mode, 40, 4, true, 0.125, 0.5));
-        assert_eq!((back.factors, back.gaps, back.residual_norm), (t.factors, t.gaps, 1.5));
+        assert_eq!((back.factors, back.gaps, back.residual_norm, back.instruction_unknown), (t.factors, t.gaps, 1.5, true));
         assert!((back.timing_ms.calibration - 0.004).abs() < 1e-6 && (back.timing_ms.end_to_end - 0.008).abs() < 1e-6);
         let core = bas_gate::Trace { mode: bas_gate::Mode::Core, probe_used: false, factors: None, gaps: None, ..t };
         let back = WireTrace::from(&core).to_trace(0, 0).unwrap();
