@@ -140,8 +140,11 @@ fn bad_inputs_give_clear_errors() {
     // Checkpoint / request mismatches name both values.
     let e = fails(&["calibrate", "--checkpoint", s(&ck), "--records", s(&rec), "--encoder", "minilm", "--out", s(&t.join("o.json"))]);
     assert!(e.contains("encoder mismatch") && e.contains("`bow`") && e.contains("`minilm`"), "{e}");
+    // Every record in another action space (a file that mixes spaces is refused when read).
     let mut v = json(&rec);
-    v[0]["action_space"] = "oft_pre_process_action".into();
+    for r in v.as_array_mut().unwrap() {
+        r["action_space"] = "oft_pre_process_action".into();
+    }
     let other = t.join("other-space.json");
     std::fs::write(&other, v.to_string()).unwrap();
     let e = fails(&["calibrate", "--checkpoint", s(&ck), "--records", s(&other), "--out", s(&t.join("o.json"))]);
