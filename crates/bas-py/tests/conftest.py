@@ -20,20 +20,22 @@ def chunk(seed: int = 0, h: int = 10, d: int = 7) -> np.ndarray:
     return (np.sin((np.arange(h * d, dtype=np.float32) + 1) * (seed + 3) * 0.137) * 0.8).astype(np.float32).reshape(h, d)
 
 
-class Serve:
-    def __init__(self, service: str, *extra: str):
+class BasProcess:
+    """A `bas` subcommand running in the background: started, waited for until its log says
+    `ready`, its log kept in `lines`, terminated by `stop`."""
+
+    def __init__(self, args, ready: str, env=None):
         assert BAS.exists(), f"{BAS} not built (cargo build --release)"
-        self.service = service
-        self.proc = subprocess.Popen([str(BAS), "serve", "--service", service, *extra], stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen([str(BAS), *args], stderr=subprocess.PIPE, text=True, env=env)
         self.lines = []
         deadline = time.time() + 20
         while time.time() < deadline:
             line = self.proc.stderr.readline()
             self.lines.append(line)
-            if "serving" in line:
+            if ready in line:
                 threading.Thread(target=self._drain, daemon=True).start()
                 return
-        raise RuntimeError("bas serve did not start:\n" + "".join(self.lines))
+        raise RuntimeError(f"bas {args[0]} did not start:\n" + "".join(self.lines))
 
     def _drain(self):
         for line in self.proc.stderr:
@@ -42,6 +44,12 @@ class Serve:
     def stop(self):
         self.proc.terminate()
         self.proc.wait(timeout=10)
+
+
+class Serve(BasProcess):
+    def __init__(self, service: str, *extra: str):
+        self.service = service
+        super().__init__(["serve", "--service", service, *extra], "serving")
 
 
 @pytest.fixture

@@ -1,5 +1,4 @@
 import subprocess
-import threading
 import time
 
 import numpy as np
@@ -8,7 +7,7 @@ import websockets
 from openpi_client import websocket_client_policy
 
 import bas_py
-from conftest import BAS, CHECKPOINT, INSTRUCTION, StandInOpenPIServer
+from conftest import BAS, CHECKPOINT, INSTRUCTION, BasProcess, StandInOpenPIServer
 
 
 def free_port():
@@ -21,30 +20,12 @@ def free_port():
     return port
 
 
-class Proxy:
-    """A running `bas proxy` in front of `upstream`; its log is kept in `lines`."""
+class Proxy(BasProcess):
+    """A running `bas proxy` in front of `upstream`."""
 
     def __init__(self, upstream, *extra, env=None):
         self.port = free_port()
-        args = [str(BAS), "proxy", "--upstream", f"ws://127.0.0.1:{upstream.port}", "--listen", f"127.0.0.1:{self.port}", "--checkpoint", str(CHECKPOINT), *extra]
-        self.proc = subprocess.Popen(args, stderr=subprocess.PIPE, text=True, env=env)
-        self.lines = []
-        deadline = time.time() + 20
-        while time.time() < deadline:
-            line = self.proc.stderr.readline()
-            self.lines.append(line)
-            if "proxying" in line:
-                threading.Thread(target=self._drain, daemon=True).start()
-                return
-        raise RuntimeError("bas proxy did not start:\n" + "".join(self.lines))
-
-    def _drain(self):
-        for line in self.proc.stderr:
-            self.lines.append(line)
-
-    def stop(self):
-        self.proc.terminate()
-        self.proc.wait(timeout=10)
+        super().__init__(["proxy", "--upstream", f"ws://127.0.0.1:{upstream.port}", "--listen", f"127.0.0.1:{self.port}", "--checkpoint", str(CHECKPOINT), *extra], "proxying", env)
 
 
 @pytest.fixture
