@@ -22,14 +22,6 @@ impl Servers {
         self.children.push(child);
         Ok(())
     }
-
-    pub fn len(&self) -> usize {
-        self.children.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.children.is_empty()
-    }
 }
 
 impl Drop for Servers {

@@ -103,18 +103,26 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
             refuse_busy(stream, max_clients);
             continue;
         }
-        let s = shared.clone();
+        // The slot is given back when the thread ends, however it ends (a panic included).
+        let slot = Slot(shared.clone());
         let spawned = std::thread::Builder::new().name("proxy-client".into()).spawn(move || {
             let peer = stream.peer_addr().ok();
-            if let Err(e) = connection(stream, &s) {
+            if let Err(e) = connection(stream, &slot.0) {
                 tracing::info!(?peer, "connection closed: {e}");
             }
-            s.clients.fetch_sub(1, Ordering::AcqRel);
         });
         if let Err(e) = spawned {
-            shared.clients.fetch_sub(1, Ordering::AcqRel);
             tracing::warn!("no thread for a new client: {e}");
         }
+    }
+}
+
+/// One of the `--max-clients` slots, held by a client's thread.
+struct Slot(Arc<Shared>);
+
+impl Drop for Slot {
+    fn drop(&mut self) {
+        self.0.clients.fetch_sub(1, Ordering::AcqRel);
     }
 }
 
@@ -183,12 +191,17 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 /// Longest wait for the upstream's answer (a policy's first inference can compile for a while).
 const UPSTREAM_TIMEOUT: Duration = Duration::from_secs(120);
 
+/// Longest wait for a client's WebSocket handshake.
+const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+
 /// How often an idle client's connection stops waiting to answer the upstream's pings.
 const IDLE_POLL: Duration = Duration::from_millis(200);
 
 /// One client, until it closes; the error says why it ended otherwise.
 fn connection(stream: TcpStream, sh: &Shared) -> std::result::Result<(), String> {
     stream.set_nodelay(true).map_err(|e| e.to_string())?;
+    // A client that never finishes its handshake must not hold a slot for ever.
+    stream.set_read_timeout(Some(HANDSHAKE_TIMEOUT)).map_err(|e| e.to_string())?;
     let token = sh.token.as_deref();
     let mut client = tungstenite::accept_hdr_with_config(stream, |req: &HttpRequest, resp: HttpResponse| authorize(token, req).map(|()| resp), Some(sh.ws_config)).map_err(|e| format!("websocket handshake with the client: {e}"))?;
     let mut up = UpstreamConnection::default();
