@@ -34,12 +34,13 @@ fn rows(campaign: &Path) -> Vec<serde_json::Value> {
 fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     let d = dir("train");
     let out = d.join("carrier");
-    let stdout = ok(&bas(&["sim", "train-carrier", "--demos", "2", "--val-demos", "1", "--epochs", "1", "--eval-episodes", "1", "--out", s(&out)]));
+    let stdout = ok(&bas(&["sim", "train-carrier", "--demos", "2", "--val-demos", "1", "--epochs", "2", "--language-free-epochs", "1", "--z-dropout", "0.5", "--eval-episodes", "1", "--out", s(&out)]));
     assert!(stdout.contains("clean success of the frozen carrier"), "{stdout}");
     let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("carrier.json")).unwrap()).unwrap();
     let success = meta["provenance"]["clean_success"].as_object().unwrap();
     assert_eq!(success.len(), 10, "one entry per LIBERO-Object task");
-    assert_eq!(meta["provenance"]["history"].as_array().unwrap().len(), 1);
+    assert_eq!(meta["provenance"]["history"].as_array().unwrap().len(), 2);
+    assert_eq!((meta["provenance"]["z_dropout"].as_f64(), meta["provenance"]["language_free_epochs"].as_u64()), (Some(0.5), Some(1)));
     // z(x) is MiniLM's, cached for every instruction of the task files, breaks included.
     let cache = meta["instruction"]["cache"].as_object().unwrap();
     assert_eq!(meta["instruction"]["kind"], "minilm");
@@ -54,6 +55,28 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--val-demos 2"));
     let e = bas(&["sim", "train-carrier", "--suite", "nope", "--out", s(&out)]);
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("no task of suite `nope`"));
+    let e = bas(&["sim", "train-carrier", "--z-dropout", "1", "--out", s(&out)]);
+    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("z dropout 1, expected 0 <= p < 1"));
+    let e = bas(&["sim", "train-carrier", "--epochs", "3", "--language-free-epochs", "3", "--out", s(&out)]);
+    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("3 language-free epochs of 3"));
+
+    // The carrier's properties: every task's clean and control cell and each of its breaks,
+    // every break episode counted once as New, Old or Other.
+    let json = d.join("properties.json");
+    let stdout = ok(&bas(&["sim", "carrier-report", "--carrier", s(&out), "--episodes", "1", "--json", s(&json)]));
+    assert!(stdout.contains("| object_milk |") && stdout.contains("target_object: pick up the tomato sauce"), "{stdout}");
+    let p: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let tasks = p["tasks"].as_array().unwrap();
+    assert_eq!(tasks.len(), 10);
+    for t in tasks {
+        assert_eq!((t["clean"]["n"].as_u64(), t["control"]["n"].as_u64()), (Some(1), Some(1)), "{t}");
+        let breaks = t["breaks"].as_array().unwrap();
+        assert!(!breaks.is_empty(), "{t}");
+        for b in breaks {
+            let sum: u64 = ["new", "old", "other"].iter().map(|k| b[k]["count"].as_u64().unwrap()).sum();
+            assert_eq!(sum, 1, "{b}");
+        }
+    }
     std::fs::remove_dir_all(&d).unwrap();
 }
 

@@ -3,16 +3,14 @@
 
 use anyhow::{Context, Result, bail};
 use bas_core::features::BowEncoder;
-use bas_gate::Mode;
-use bas_eval::carrier::{Carrier, CarrierConfig, InstructionFeature, Samples};
-use bas_sim::episode::Outcome;
-use bas_sim::intervention::Condition;
-use bas_eval::rollout::{Demo, DemoWordings, MaskSource, carrier_episode, collect_triplets, expert_demo, run_parallel};
+use bas_eval::carrier::{Carrier, CarrierConfig, FitOptions, InstructionFeature};
+use bas_eval::rollout::{DemoWordings, collect_triplets, run_parallel};
+use bas_eval::training::{CHECK_SEED, DEMO_SEED, DemoOptions, DemoSet, Measure, collect_demos, measure};
 use bas_sim::task::{Task, load_dir};
 use bas_sim::view::View;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainCarrierArgs {
@@ -39,6 +37,13 @@ pub struct TrainCarrierArgs {
     pub wordings: Wordings,
     #[arg(long, default_value_t = 25)]
     pub epochs: usize,
+    /// Conditioning dropout: the probability that a training sample's z(x) is the null feature.
+    #[arg(long, default_value_t = 0.0)]
+    pub z_dropout: f32,
+    /// A first stage of this many epochs with every z(x) dropped (the visual pathway learns the
+    /// demos before the instruction is given).
+    #[arg(long, default_value_t = 0)]
+    pub language_free_epochs: usize,
     #[arg(long, default_value_t = 64)]
     pub batch: usize,
     #[arg(long, default_value_t = 1e-3)]
@@ -59,11 +64,6 @@ pub struct TrainCarrierArgs {
     #[arg(long)]
     pub out: PathBuf,
 }
-
-/// Demo seeds start here, far from the campaigns' episode seeds.
-const DEMO_SEED: u64 = 1_000_000;
-/// The carrier's clean-success check uses seeds from here.
-const CHECK_SEED: u64 = 2_000_000;
 
 fn bar(len: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len);
@@ -86,12 +86,19 @@ impl From<Wordings> for DemoWordings {
     }
 }
 
-pub fn run(a: TrainCarrierArgs) -> Result<()> {
-    let all = load_dir(&a.tasks)?;
-    let tasks: Vec<Task> = all.iter().filter(|t| t.suite == a.suite).cloned().collect();
+fn suite_tasks(dir: &Path, suite: &str) -> Result<(Vec<Task>, Vec<Task>)> {
+    let all = load_dir(dir)?;
+    let tasks: Vec<Task> = all.iter().filter(|t| t.suite == suite).cloned().collect();
     if tasks.is_empty() {
-        bail!("no task of suite `{}` in {}", a.suite, a.tasks.display());
+        bail!("no task of suite `{suite}` in {}", dir.display());
     }
+    Ok((all, tasks))
+}
+
+pub fn run(a: TrainCarrierArgs) -> Result<()> {
+    let (all, tasks) = suite_tasks(&a.tasks, &a.suite)?;
+    let fit = FitOptions { epochs: a.epochs, batch: a.batch, lr: a.lr, gripper_weight: a.gripper_weight, seed: a.seed, z_dropout: a.z_dropout, language_free_epochs: a.language_free_epochs };
+    fit.validate()?;
     if a.val_demos == 0 || a.val_demos >= a.demos {
         bail!("--val-demos {}: expected at least 1 and fewer than --demos {}", a.val_demos, a.demos);
     }
@@ -102,46 +109,15 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
         _ => InstructionFeature::minilm(texts, a.minilm_dir.as_deref())?,
     };
     let config = CarrierConfig::new(instruction);
-    let size = config.image;
-
-    // Demos: attempts in seed order per task, the first `demos` successes kept.
-    let attempts = 2 * a.demos + 4;
-    let jobs: Vec<(usize, u64)> = (0..tasks.len()).flat_map(|t| (0..attempts as u64).map(move |k| (t, DEMO_SEED + 1000 * t as u64 + k))).collect();
-    let pb = bar(jobs.len() as u64, "demos");
-    let mut kept: Vec<Vec<(u64, Demo)>> = (0..tasks.len()).map(|_| Vec::new()).collect();
-    let mut failed = vec![0usize; tasks.len()];
-    run_parallel(&jobs, a.workers, || View::new(size as u32, size as u32).map_err(|e| e.to_string()), |view, &(t, seed)| expert_demo(&tasks[t], seed, view, a.noise, a.wordings.into()), |i, r| {
-        pb.inc(1);
-        let (t, seed) = jobs[i];
-        match r {
-            Ok(d) if d.success => kept[t].push((seed, d)),
-            Ok(_) => failed[t] += 1,
-            Err(e) => tracing::warn!("demo {} seed {seed}: {e}", tasks[t].name),
-        }
-        true
-    })
-    .map_err(anyhow::Error::msg)?;
+    let demo_options = DemoOptions { demos: a.demos, val_demos: a.val_demos, noise: a.noise, wordings: a.wordings.into(), workers: a.workers };
+    let pb = bar((tasks.len() * (2 * a.demos + 4)) as u64, "demos");
+    let DemoSet { train, val, per_task } = collect_demos(&tasks, &demo_options, config.image, config.horizon, || pb.inc(1))?;
     pb.finish();
-    let mut train = Samples::new(size, config.horizon);
-    let mut val = Samples::new(size, config.horizon);
-    let mut per_task = serde_json::Map::new();
-    for (t, demos) in kept.iter_mut().enumerate() {
-        demos.sort_by_key(|(s, _)| *s);
-        if demos.len() < a.demos {
-            bail!("task {}: only {} of {attempts} expert demos succeeded, {} wanted", tasks[t].name, demos.len(), a.demos);
-        }
-        for (k, (_, d)) in demos.iter().take(a.demos).enumerate() {
-            let into = if k < a.demos - a.val_demos { &mut train } else { &mut val };
-            into.push_demo(&d.instruction, &d.frames, &d.states, &d.actions);
-        }
-        per_task.insert(tasks[t].name.clone(), serde_json::json!({"kept": a.demos, "failed_attempts": failed[t]}));
-    }
     tracing::info!("{} train and {} val samples from {} demos", train.len(), val.len(), a.demos * tasks.len());
 
     let mut carrier = Carrier::new(config, a.seed)?;
-    let batches = train.len().div_ceil(a.batch) as u64;
-    let pb = bar(batches * a.epochs as u64, "train");
-    let history = carrier.fit(&train, &val, a.epochs, a.batch, a.lr, a.gripper_weight, a.seed, |_, row| match row {
+    let pb = bar(train.len().div_ceil(a.batch) as u64 * a.epochs as u64, "train");
+    let history = carrier.fit(&train, &val, &fit, |_, row| match row {
         None => pb.inc(1),
         Some(r) => {
             pb.set_message(format!("epoch {} train {:.4} val {:.4}", r.epoch, r.train_mse, r.val_mse));
@@ -152,46 +128,67 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     drop((train, val));
 
     // Clean success of the frozen carrier, per task.
-    let dir = a.out.clone();
-    carrier.save(&dir)?;
-    let jobs: Vec<(usize, u64)> = (0..tasks.len()).flat_map(|t| (0..a.eval_episodes as u64).map(move |k| (t, CHECK_SEED + k))).collect();
-    let pb = bar(jobs.len() as u64, "check");
-    let mut wins = vec![0usize; tasks.len()];
-    run_parallel(
-        &jobs,
-        a.workers,
-        || {
-            let c = Carrier::load(&dir).map_err(|e| e.to_string())?;
-            let v = View::new(size as u32, size as u32).map_err(|e| e.to_string())?;
-            Ok((c, v))
-        },
-        |(c, v), &(t, seed)| carrier_episode(&tasks[t], Condition::Clean, seed, c, v, Mode::Frozen, None, MaskSource::None),
-        |i, r| {
-            pb.inc(1);
-            match r {
-                Ok(r) if r.outcome == Outcome::Success => wins[jobs[i].0] += 1,
-                Ok(_) => {}
-                Err(e) => tracing::warn!("check episode: {e}"),
-            }
-            true
-        },
-    )
-    .map_err(anyhow::Error::msg)?;
+    carrier.save(&a.out)?;
+    let pb = bar((tasks.len() * a.eval_episodes) as u64, "check");
+    let check = measure(&tasks, &a.out, a.eval_episodes, Measure::Clean, a.workers, || pb.inc(1))?;
     pb.finish();
-    let success: serde_json::Map<String, serde_json::Value> = tasks.iter().zip(&wins).map(|(t, w)| (t.name.clone(), serde_json::json!({"success": w, "episodes": a.eval_episodes}))).collect();
-    let total: usize = wins.iter().sum();
-    println!("clean success of the frozen carrier: {total}/{} ({:.1}%)", jobs.len(), 100.0 * total as f64 / jobs.len().max(1) as f64);
-    for (t, w) in tasks.iter().zip(&wins) {
-        println!("  {:<28} {w}/{}", t.name, a.eval_episodes);
+    let total: usize = check.tasks.iter().map(|t| t.clean.count).sum();
+    let n = tasks.len() * a.eval_episodes;
+    println!("clean success of the frozen carrier: {total}/{n} ({:.1}%)", 100.0 * total as f64 / n.max(1) as f64);
+    for t in &check.tasks {
+        println!("  {:<28} {}/{}", t.task, t.clean.count, t.clean.n);
     }
+    let success: serde_json::Map<String, serde_json::Value> = check.tasks.iter().map(|t| (t.task.clone(), serde_json::json!({"success": t.clean.count, "episodes": t.clean.n}))).collect();
+    let per_task: serde_json::Map<String, serde_json::Value> = per_task.iter().map(|d| (d.task.clone(), serde_json::json!({"kept": d.kept, "failed_attempts": d.failed_attempts}))).collect();
     carrier.config.provenance = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
         "suite": a.suite, "demos_per_task": a.demos, "val_demos_per_task": a.val_demos, "noise": a.noise, "wordings": format!("{:?}", DemoWordings::from(a.wordings)), "instruction_feature": a.instruction_feature, "gripper_weight": a.gripper_weight,
-        "epochs": a.epochs, "batch": a.batch, "lr": a.lr, "seed": a.seed, "demo_seed_start": DEMO_SEED,
+        "epochs": a.epochs, "batch": a.batch, "lr": a.lr, "seed": a.seed, "z_dropout": a.z_dropout, "language_free_epochs": a.language_free_epochs, "demo_seed_start": DEMO_SEED,
         "demos": per_task, "history": history, "clean_success": success, "clean_success_seed_start": CHECK_SEED,
     });
     carrier.save(&a.out).with_context(|| format!("writing {}", a.out.display()))?;
     println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+#[derive(Args, Clone, Debug)]
+pub struct CarrierReportArgs {
+    #[arg(long, default_value = "assets/tasks")]
+    pub tasks: PathBuf,
+    #[arg(long, default_value = "libero_object")]
+    pub suite: String,
+    #[arg(long, default_value = "assets/carrier")]
+    pub carrier: PathBuf,
+    /// Episodes per cell (task x clean / control / each break).
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Also write the properties as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `bas sim carrier-report`: what the frozen carrier is (clean and control success per task, New
+/// / Old / Other under each break), against the LIBERO-regime target.
+pub fn report(a: CarrierReportArgs) -> Result<()> {
+    let (_, tasks) = suite_tasks(&a.tasks, &a.suite)?;
+    if a.episodes == 0 {
+        bail!("--episodes 0: expected at least 1 per cell");
+    }
+    let cells: usize = tasks.iter().map(|t| 2 + t.breaks.len()).sum();
+    let pb = bar((cells * a.episodes) as u64, "episodes");
+    let started = std::time::Instant::now();
+    let p = measure(&tasks, &a.carrier, a.episodes, Measure::All, a.workers, || pb.inc(1))?;
+    pb.finish();
+    println!("carrier {} on {} ({} episodes per cell, seeds from {}, {:.0} s)\n", a.carrier.display(), a.suite, a.episodes, p.seed_start, started.elapsed().as_secs_f64());
+    println!("{}", p.markdown());
+    let (clean_ok, stale) = p.against_target();
+    println!("target (clean >= 85% on every task, Old >= 70% under a target swap on >= 3 tasks): clean {}, stale swaps on {stale} task(s)", if clean_ok { "met" } else { "not met" });
+    if let Some(path) = &a.json {
+        std::fs::write(path, serde_json::to_string_pretty(&p)?).with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
+    }
     Ok(())
 }
 

@@ -28,6 +28,8 @@ pub enum SimCommand {
     TrainCarrier(super::carrier::TrainCarrierArgs),
     /// Triplet records (reference format) from the frozen carrier at states along expert rollouts.
     Collect(super::carrier::CollectArgs),
+    /// The frozen carrier's properties: clean and control success per task, New / Old / Other under each break.
+    CarrierReport(super::carrier::CarrierReportArgs),
 }
 
 #[derive(Args, Clone, Debug)]
@@ -178,6 +180,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         SimCommand::Sheet(a) => sheet(&a)?,
         SimCommand::TrainCarrier(a) => super::carrier::run(a)?,
         SimCommand::Collect(a) => super::carrier::collect(a)?,
+        SimCommand::CarrierReport(a) => super::carrier::report(a)?,
     }
     Ok(())
 }

@@ -252,6 +252,46 @@ pub struct EpochLoss {
     pub val_mse: f64,
 }
 
+/// How [`Carrier::fit`] trains.
+#[derive(Clone, Debug, Serialize)]
+pub struct FitOptions {
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f64,
+    /// Weight of the gripper coordinate in the BC loss.
+    pub gripper_weight: f32,
+    pub seed: u64,
+    /// Probability that a training sample's z(x) is replaced by the null feature (0: never).
+    pub z_dropout: f32,
+    /// Epochs at the start with every z(x) dropped: the visual pathway learns the demos first.
+    pub language_free_epochs: usize,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        Self { epochs: 25, batch: 64, lr: 1e-3, gripper_weight: 1.0, seed: 0, z_dropout: 0.0, language_free_epochs: 0 }
+    }
+}
+
+impl FitOptions {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |what: String| Err(CarrierError::Input(what));
+        if self.epochs == 0 || self.batch == 0 {
+            return bad(format!("{} epochs of batch {}, expected both at least 1", self.epochs, self.batch));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) || !(self.gripper_weight.is_finite() && self.gripper_weight >= 0.0) {
+            return bad(format!("learning rate {} and gripper weight {}, expected a positive rate and a weight >= 0", self.lr, self.gripper_weight));
+        }
+        if !(0.0..1.0).contains(&self.z_dropout) {
+            return bad(format!("z dropout {}, expected 0 <= p < 1", self.z_dropout));
+        }
+        if self.language_free_epochs >= self.epochs {
+            return bad(format!("{} language-free epochs of {}, expected fewer, so z(x) is trained too", self.language_free_epochs, self.epochs));
+        }
+        Ok(())
+    }
+}
+
 impl Carrier {
     /// A fresh network, initialised from `seed` (Kaiming-uniform weights, zero biases).
     pub fn new(config: CarrierConfig, seed: u64) -> Result<Carrier> {
@@ -345,13 +385,14 @@ impl Carrier {
     }
 
     /// A batch; with `shift`, each image is translated by a random offset of up to `SHIFT_PX`
-    /// (edge pixels repeated), the augmentation that keeps a BC policy from keying on exact pixels.
-    fn batch(&self, s: &Samples, idx: &[usize], z_table: &[Vec<f32>], mut shift: Option<&mut ChaCha8Rng>) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
+    /// (edge pixels repeated), the augmentation that keeps a BC policy from keying on exact pixels;
+    /// where `keep_z` is false the sample's z(x) is the null feature (conditioning dropout).
+    fn batch(&self, s: &Samples, idx: &[usize], z_table: &[Vec<f32>], mut shift: Option<&mut ChaCha8Rng>, keep_z: Option<&[bool]>) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
         let px = s.image * s.image * 3;
         let hd = s.horizon * ACTION_DIM;
         let mut images = Vec::with_capacity(idx.len() * px);
         let (mut state, mut z, mut target) = (Vec::new(), Vec::new(), Vec::new());
-        for &i in idx {
+        for (j, &i) in idx.iter().enumerate() {
             let img = &s.images[i * px..(i + 1) * px];
             match shift.as_deref_mut() {
                 None => images.extend_from_slice(img),
@@ -370,7 +411,11 @@ impl Carrier {
                 }
             }
             state.extend_from_slice(&s.states[i * STATE_DIM..(i + 1) * STATE_DIM]);
-            z.extend_from_slice(&z_table[s.instructions[i]]);
+            let zi = &z_table[s.instructions[i]];
+            match keep_z.is_none_or(|k| k[j]) {
+                true => z.extend_from_slice(zi),
+                false => z.extend(std::iter::repeat_n(0.0, zi.len())),
+            }
             target.extend_from_slice(&s.targets[i * hd..(i + 1) * hd]);
         }
         let n = idx.len();
@@ -382,10 +427,14 @@ impl Carrier {
         ))
     }
 
-    /// Behaviour cloning: MSE on the chunk (the gripper weighted by `gripper_weight`), AdamW with a cosine-decayed learning rate, `epochs`
-    /// passes over `train` in shuffled, randomly shifted batches; `val` is evaluated (unshifted)
-    /// after each epoch. `progress` is called once per batch.
-    pub fn fit(&mut self, train: &Samples, val: &Samples, epochs: usize, batch: usize, lr: f64, gripper_weight: f32, seed: u64, mut progress: impl FnMut(usize, Option<&EpochLoss>)) -> Result<Vec<EpochLoss>> {
+    /// Behaviour cloning: MSE on the chunk (the gripper weighted by `o.gripper_weight`), AdamW
+    /// with a cosine-decayed learning rate, `o.epochs` passes over `train` in shuffled, randomly
+    /// shifted batches; `val` is evaluated (unshifted, with every z(x) given) after each epoch.
+    /// Conditioning dropout replaces a sample's z(x) with the null feature (zeros); the first
+    /// `o.language_free_epochs` drop every z(x) (a task-agnostic pretraining stage on the same
+    /// demos). `progress` is called once per batch.
+    pub fn fit(&mut self, train: &Samples, val: &Samples, o: &FitOptions, mut progress: impl FnMut(usize, Option<&EpochLoss>)) -> Result<Vec<EpochLoss>> {
+        o.validate()?;
         if train.is_empty() || val.is_empty() {
             return Err(CarrierError::Input(format!("{} train and {} val samples, expected both non-empty", train.len(), val.len())));
         }
@@ -396,23 +445,26 @@ impl Carrier {
         }
         let table = |s: &Samples| s.texts.iter().map(|t| self.instruction_features(t)).collect::<Result<Vec<_>>>();
         let (z_train, z_val) = (table(train)?, table(val)?);
-        let mut opt = candle_nn::AdamW::new(self.varmap.all_vars(), candle_nn::ParamsAdamW { lr, weight_decay: 1e-4, ..Default::default() })?;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut opt = candle_nn::AdamW::new(self.varmap.all_vars(), candle_nn::ParamsAdamW { lr: o.lr, weight_decay: 1e-4, ..Default::default() })?;
+        let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
         let mut order: Vec<usize> = (0..train.len()).collect();
         let mut history = Vec::new();
-        let mut aug = ChaCha8Rng::seed_from_u64(seed ^ 0xa06);
-        let weights = self.loss_weights(gripper_weight)?;
-        let total_steps = epochs * train.len().div_ceil(batch);
+        let mut aug = ChaCha8Rng::seed_from_u64(o.seed ^ 0xa06);
+        let mut drop_rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0xd20);
+        let weights = self.loss_weights(o.gripper_weight)?;
+        let total_steps = o.epochs * train.len().div_ceil(o.batch);
         let mut step = 0;
-        for epoch in 0..epochs {
+        for epoch in 0..o.epochs {
             order.shuffle(&mut rng);
+            let p_drop = if epoch < o.language_free_epochs { 1.0 } else { o.z_dropout };
             let (mut sum, mut count) = (0.0, 0usize);
-            for idx in order.chunks(batch) {
+            for idx in order.chunks(o.batch) {
                 // Cosine decay of the learning rate over the whole run.
                 let done = step as f64 / total_steps as f64;
-                opt.set_learning_rate(lr * 0.5 * (1.0 + (std::f64::consts::PI * done).cos()));
+                opt.set_learning_rate(o.lr * 0.5 * (1.0 + (std::f64::consts::PI * done).cos()));
                 step += 1;
-                let (x, st, z, y) = self.batch(train, idx, &z_train, Some(&mut aug))?;
+                let keep: Vec<bool> = idx.iter().map(|_| p_drop <= 0.0 || drop_rng.random::<f32>() >= p_drop).collect();
+                let (x, st, z, y) = self.batch(train, idx, &z_train, Some(&mut aug), Some(&keep))?;
                 let (pred, _, _) = self.net.forward(&x, &st, &z)?;
                 let loss = weighted_mse(&pred, &y, &weights)?;
                 opt.backward_step(&loss)?;
@@ -420,7 +472,7 @@ impl Carrier {
                 count += idx.len();
                 progress(idx.len(), None);
             }
-            let val_mse = self.mse(val, &z_val, batch, gripper_weight)?;
+            let val_mse = self.mse(val, &z_val, o.batch, o.gripper_weight)?;
             let row = EpochLoss { epoch, train_mse: sum / count as f64, val_mse };
             progress(0, Some(&row));
             history.push(row);
@@ -440,7 +492,7 @@ impl Carrier {
         let idx: Vec<usize> = (0..s.len()).collect();
         let mut sum = 0.0;
         for b in idx.chunks(batch) {
-            let (x, st, z, y) = self.batch(s, b, z_table, None)?;
+            let (x, st, z, y) = self.batch(s, b, z_table, None, None)?;
             let (pred, _, _) = self.net.forward(&x, &st, &z)?;
             sum += f64::from(weighted_mse(&pred, &y, &weights)?.to_scalar::<f32>()?) * b.len() as f64;
         }
@@ -504,6 +556,30 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    #[test]
+    fn dropped_instructions_are_the_null_feature_and_bad_fit_options_are_refused() {
+        let c = Carrier::new(CarrierConfig::new(vocab()), 3).unwrap();
+        let mut s = Samples::new(64, 8);
+        for w in ["pick up the milk", "pick up the ketchup"] {
+            s.push_demo(w, &[vec![0u8; 64 * 64 * 3]], &[[0.0; 8]], &[[0.0; 7]]);
+        }
+        let table: Vec<Vec<f32>> = s.texts.iter().map(|t| c.instruction_features(t).unwrap()).collect();
+        let (_, _, z, _) = c.batch(&s, &[0, 1], &table, None, Some(&[false, true])).unwrap();
+        assert_eq!(z.to_vec2::<f32>().unwrap(), vec![vec![0.0; 5], vec![1.0, 1.0, 1.0, 0.0, 1.0]]);
+        let (_, _, z, _) = c.batch(&s, &[0, 1], &table, None, None).unwrap();
+        assert_eq!(z.to_vec2::<f32>().unwrap()[0], vec![1.0, 1.0, 1.0, 1.0, 0.0]);
+        for (o, msg) in [
+            (FitOptions { z_dropout: 1.0, ..Default::default() }, "z dropout 1"),
+            (FitOptions { z_dropout: f32::NAN, ..Default::default() }, "z dropout NaN"),
+            (FitOptions { epochs: 4, language_free_epochs: 4, ..Default::default() }, "4 language-free epochs of 4"),
+            (FitOptions { batch: 0, ..Default::default() }, "batch 0"),
+            (FitOptions { lr: -1.0, ..Default::default() }, "learning rate -1"),
+        ] {
+            let e = o.validate().unwrap_err().to_string();
+            assert!(e.contains(msg), "{e}");
+        }
+    }
+
     /// BC drives the loss down on a learnable mapping: the target chunk is the instruction's word
     /// (milk -> +0.5, ketchup -> -0.5) on x, and where a bright patch is in the image on y.
     #[test]
@@ -531,7 +607,7 @@ mod tests {
             s
         };
         let (train, val) = (make(256), make(64));
-        let history = c.fit(&train, &val, 30, 32, 3e-3, 1.0, 2, |_, _| {}).unwrap();
+        let history = c.fit(&train, &val, &FitOptions { epochs: 30, batch: 32, lr: 3e-3, seed: 2, ..Default::default() }, |_, _| {}).unwrap();
         let (first, last) = (&history[0], history.last().unwrap());
         assert!(last.val_mse < 0.2 * first.val_mse && last.val_mse < 0.01, "{history:?}");
         let z = c.instruction_features("pick up the ketchup").unwrap();

@@ -10,3 +10,4 @@ pub mod plots;
 pub mod report;
 pub mod rollout;
 pub mod service;
+pub mod training;

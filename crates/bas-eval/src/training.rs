@@ -1,0 +1,211 @@
+//! Making a reference carrier and measuring what it is: scripted-expert demos per task (the
+//! behaviour-cloning data), and the frozen carrier's properties (clean success per task; New /
+//! Old / Other under every break of its tasks, the staleness the paper's method is for).
+
+use crate::campaign::Rate;
+use crate::carrier::{Carrier, Samples};
+use crate::rollout::{Demo, DemoWordings, MaskSource, carrier_episode, expert_demo, run_parallel};
+use bas_gate::Mode;
+use bas_sim::episode::Outcome;
+use bas_sim::intervention::Condition;
+use bas_sim::task::{BreakFamily, Task};
+use bas_sim::view::View;
+use serde::Serialize;
+use std::path::Path;
+
+/// Demo seeds start here, far from the campaigns' episode seeds (task t uses DEMO_SEED + 1000 t + k).
+pub const DEMO_SEED: u64 = 1_000_000;
+/// The carrier's properties are measured on seeds from here.
+pub const CHECK_SEED: u64 = 2_000_000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainingError {
+    #[error("task {task}: only {kept} of {attempts} expert demos succeeded, {wanted} wanted")]
+    TooFewDemos { task: String, kept: usize, attempts: usize, wanted: usize },
+    #[error("{0}")]
+    Options(String),
+    #[error("{0}")]
+    Simulation(String),
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct DemoOptions {
+    /// Successful expert demos per task (failed attempts are dropped and replaced).
+    pub demos: usize,
+    /// Of those, held out for validation.
+    pub val_demos: usize,
+    /// DART noise on the executed xyz (EE-delta units; the recorded action stays the expert's).
+    pub noise: f32,
+    pub wordings: DemoWordings,
+    pub workers: usize,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TaskDemos {
+    pub task: String,
+    pub kept: usize,
+    pub failed_attempts: usize,
+}
+
+pub struct DemoSet {
+    pub train: Samples,
+    pub val: Samples,
+    pub per_task: Vec<TaskDemos>,
+}
+
+/// The first `o.demos` successful expert demos of each task, in seed order, rendered at
+/// `image` px; the last `o.val_demos` of each task go to the val split. `tick` is called per attempt.
+pub fn collect_demos(tasks: &[Task], o: &DemoOptions, image: usize, horizon: usize, mut tick: impl FnMut()) -> Result<DemoSet, TrainingError> {
+    if o.val_demos == 0 || o.val_demos >= o.demos {
+        return Err(TrainingError::Options(format!("{} val demos of {}: expected at least 1 and fewer than the demos", o.val_demos, o.demos)));
+    }
+    let attempts = 2 * o.demos + 4;
+    let jobs: Vec<(usize, u64)> = (0..tasks.len()).flat_map(|t| (0..attempts as u64).map(move |k| (t, DEMO_SEED + 1000 * t as u64 + k))).collect();
+    let mut kept: Vec<Vec<(u64, Demo)>> = (0..tasks.len()).map(|_| Vec::new()).collect();
+    let mut failed = vec![0usize; tasks.len()];
+    run_parallel(&jobs, o.workers, || View::new(image as u32, image as u32).map_err(|e| e.to_string()), |view, &(t, seed)| expert_demo(&tasks[t], seed, view, o.noise, o.wordings), |i, r| {
+        tick();
+        let (t, seed) = jobs[i];
+        match r {
+            Ok(d) if d.success => kept[t].push((seed, d)),
+            Ok(_) => failed[t] += 1,
+            Err(e) => tracing::warn!("demo {} seed {seed}: {e}", tasks[t].name),
+        }
+        true
+    })
+    .map_err(TrainingError::Simulation)?;
+    let mut set = DemoSet { train: Samples::new(image, horizon), val: Samples::new(image, horizon), per_task: Vec::new() };
+    for (t, demos) in kept.iter_mut().enumerate() {
+        demos.sort_by_key(|(s, _)| *s);
+        if demos.len() < o.demos {
+            return Err(TrainingError::TooFewDemos { task: tasks[t].name.clone(), kept: demos.len(), attempts, wanted: o.demos });
+        }
+        for (k, (_, d)) in demos.iter().take(o.demos).enumerate() {
+            let into = if k < o.demos - o.val_demos { &mut set.train } else { &mut set.val };
+            into.push_demo(&d.instruction, &d.frames, &d.states, &d.actions);
+        }
+        set.per_task.push(TaskDemos { task: tasks[t].name.clone(), kept: o.demos, failed_attempts: failed[t] });
+    }
+    Ok(set)
+}
+
+/// One break of a task as the frozen carrier handles it: every episode is New (the break's goal
+/// met), Old (the clean goal met instead: the carrier did not hear the change) or Other/timeout.
+#[derive(Clone, Debug, Serialize)]
+pub struct BreakProperties {
+    pub family: BreakFamily,
+    pub instruction: String,
+    pub new: Rate,
+    pub old: Rate,
+    pub other: Rate,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TaskProperties {
+    pub task: String,
+    pub clean: Rate,
+    /// Success under a control rewording (a seeded one per episode): a stale carrier keeps it.
+    pub control: Rate,
+    pub breaks: Vec<BreakProperties>,
+}
+
+/// What `bas sim carrier-report` measures: per task clean and control success, and New / Old /
+/// Other under each of its breaks, frozen, `episodes` scene seeds from `CHECK_SEED` per cell.
+#[derive(Clone, Debug, Serialize)]
+pub struct CarrierProperties {
+    pub episodes: usize,
+    pub seed_start: u64,
+    pub tasks: Vec<TaskProperties>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Measure {
+    /// Clean success only (what `train-carrier` checks).
+    Clean,
+    /// Clean, control and every break.
+    All,
+}
+
+/// Runs the frozen carrier saved in `carrier_dir` on `tasks` (each worker loads its own copy).
+pub fn measure(tasks: &[Task], carrier_dir: &Path, episodes: usize, measure: Measure, workers: usize, mut tick: impl FnMut()) -> Result<CarrierProperties, TrainingError> {
+    let image = Carrier::load(carrier_dir).map_err(|e| TrainingError::Simulation(e.to_string()))?.config.image as u32;
+    // (task, condition) cells; a break cell per break of the task.
+    let mut cells: Vec<(usize, Condition)> = Vec::new();
+    for (t, task) in tasks.iter().enumerate() {
+        cells.push((t, Condition::Clean));
+        if measure == Measure::All {
+            cells.push((t, Condition::Control(None)));
+            cells.extend(task.breaks.iter().map(|b| (t, Condition::Break(Some(b.family)))));
+        }
+    }
+    let jobs: Vec<(usize, u64)> = (0..cells.len()).flat_map(|c| (0..episodes as u64).map(move |k| (c, CHECK_SEED + k))).collect();
+    let mut counts = vec![[0usize; 4]; cells.len()];
+    let mut errors = 0usize;
+    run_parallel(
+        &jobs,
+        workers,
+        || {
+            let c = Carrier::load(carrier_dir).map_err(|e| e.to_string())?;
+            Ok((c, View::new(image, image).map_err(|e| e.to_string())?))
+        },
+        |(c, v), &(cell, seed)| {
+            let (t, condition) = cells[cell];
+            carrier_episode(&tasks[t], condition, seed, c, v, Mode::Frozen, None, MaskSource::None)
+        },
+        |i, r| {
+            tick();
+            match r {
+                Ok(r) => counts[jobs[i].0][r.outcome as usize] += 1,
+                Err(e) => {
+                    errors += 1;
+                    tracing::warn!("carrier episode: {e}");
+                }
+            }
+            true
+        },
+    )
+    .map_err(TrainingError::Simulation)?;
+    if errors > 0 {
+        return Err(TrainingError::Simulation(format!("{errors} of {} episodes failed to run (see the warnings)", jobs.len())));
+    }
+    let at = |o: Outcome, cell: usize| Rate::new(counts[cell][o as usize], episodes);
+    let mut out = CarrierProperties { episodes, seed_start: CHECK_SEED, tasks: Vec::new() };
+    for (cell, (t, condition)) in cells.iter().enumerate() {
+        match condition {
+            Condition::Clean => out.tasks.push(TaskProperties { task: tasks[*t].name.clone(), clean: at(Outcome::Success, cell), control: Rate::new(0, 0), breaks: Vec::new() }),
+            Condition::Control(_) => out.tasks.last_mut().expect("clean cell first").control = at(Outcome::Success, cell),
+            Condition::Break(Some(family)) => {
+                let b = tasks[*t].breaks.iter().find(|b| b.family == *family).expect("a break of the task");
+                out.tasks.last_mut().expect("clean cell first").breaks.push(BreakProperties { family: *family, instruction: b.instruction.clone(), new: at(Outcome::New, cell), old: at(Outcome::Old, cell), other: at(Outcome::OtherOrTimeout, cell) });
+            }
+            _ => unreachable!("only clean, control and break cells are made above"),
+        }
+    }
+    Ok(out)
+}
+
+impl CarrierProperties {
+    /// The target for a carrier in LIBERO's regime: clean success >= 85% on every task and
+    /// Old >= 70% under target swaps on at least 3 tasks. Returns (clean ok, tasks with a stale swap).
+    pub fn against_target(&self) -> (bool, usize) {
+        let clean = self.tasks.iter().all(|t| t.clean.rate >= 0.85);
+        let stale = self.tasks.iter().filter(|t| t.breaks.iter().any(|b| b.family == BreakFamily::TargetObject && b.old.rate >= 0.70)).count();
+        (clean, stale)
+    }
+
+    /// A Markdown table: task, clean, control, then per break its family and New / Old / Other.
+    pub fn markdown(&self) -> String {
+        let r = |x: &Rate| format!("{:.0}% ({}/{})", 100.0 * x.rate, x.count, x.n);
+        let mut s = String::from("| task | clean | control | break | New | Old | Other/timeout |\n|---|---|---|---|---|---|---|\n");
+        for t in &self.tasks {
+            if t.breaks.is_empty() {
+                s.push_str(&format!("| {} | {} | {} | | | | |\n", t.task, r(&t.clean), if t.control.n > 0 { r(&t.control) } else { String::new() }));
+            }
+            for (i, b) in t.breaks.iter().enumerate() {
+                let (clean, control) = if i == 0 { (r(&t.clean), r(&t.control)) } else { (String::new(), String::new()) };
+                s.push_str(&format!("| {} | {clean} | {control} | {}: {} | {} | {} | {} |\n", t.task, b.family.name(), b.instruction, r(&b.new), r(&b.old), r(&b.other)));
+            }
+        }
+        s
+    }
+}
