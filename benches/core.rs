@@ -10,7 +10,10 @@ use bas_core::synth::{SynthConfig, generate};
 use bas_core::train::{TrainConfig, fit_encoder, train};
 use bas_core::{ActionChunk, Layout, ResidualCalibrator};
 use bas_gate::gate::{Gaps, factors, fuse};
-use bas_gate::{BackgroundAttenuation, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures};
+use bas_gate::{
+    BackgroundAttenuation, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request,
+    VisualFeatures,
+};
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
 use std::sync::Arc;
@@ -21,12 +24,28 @@ const INSTRUCTION: &str = "pick up the alphabet soup and place it in the basket"
 fn calibrator(feature_dim: usize) -> ResidualCalibrator {
     let shape = MlpShape { input: 7 + feature_dim, hidden: 64, output: 7 };
     let params = (0..shape.num_params()).map(|i| ((i as f32) * 0.618).sin() * 0.1).collect();
-    ResidualCalibrator::from_mlp(Layout::PerStep, 7, feature_dim, 0.35, Mlp::from_params(shape, params).unwrap()).unwrap()
+    ResidualCalibrator::from_mlp(
+        Layout::PerStep,
+        7,
+        feature_dim,
+        0.35,
+        Mlp::from_params(shape, params).unwrap(),
+    )
+    .unwrap()
 }
 
 fn encoders() -> Vec<(&'static str, Arc<dyn InstructionEncoder>)> {
-    let bow = BowEncoder::fit(bas_core::synth::OBJECTS.iter().map(|o| format!("pick up the {o} and place it in the basket")).collect::<Vec<_>>().iter().map(String::as_str)).unwrap();
-    let mut v: Vec<(&'static str, Arc<dyn InstructionEncoder>)> = vec![("bow", Arc::new(bow)), ("hash", Arc::new(HashEncoder::new(256).unwrap()))];
+    let bow = BowEncoder::fit(
+        bas_core::synth::OBJECTS
+            .iter()
+            .map(|o| format!("pick up the {o} and place it in the basket"))
+            .collect::<Vec<_>>()
+            .iter()
+            .map(String::as_str),
+    )
+    .unwrap();
+    let mut v: Vec<(&'static str, Arc<dyn InstructionEncoder>)> =
+        vec![("bow", Arc::new(bow)), ("hash", Arc::new(HashEncoder::new(256).unwrap()))];
     match bas_core::minilm::MiniLmEncoder::load(None) {
         Ok(m) => v.push(("minilm", Arc::new(m))),
         Err(e) => eprintln!("minilm rows left out: {e}"),
@@ -41,7 +60,9 @@ fn core_forward(c: &mut Criterion) {
         cached.features(INSTRUCTION).unwrap();
         let cal = calibrator(enc.dim());
         for (h, label) in [(10, "10x7"), (8, "8x7"), (50, "50x7")] {
-            let base = ActionChunk::new(h, 7, (0..h * 7).map(|i| (i as f32 * 0.1).sin() * 0.5).collect()).unwrap();
+            let base =
+                ActionChunk::new(h, 7, (0..h * 7).map(|i| (i as f32 * 0.1).sin() * 0.5).collect())
+                    .unwrap();
             // Feature lookup (cache hit) + r_theta forward, what a served chunk costs.
             g.bench_function(BenchmarkId::new(name, label), |b| {
                 b.iter(|| {
@@ -57,8 +78,16 @@ fn core_forward(c: &mut Criterion) {
 fn calibrator_core_mode(c: &mut Criterion) {
     let enc = encoders().remove(0).1;
     let spec: EncoderSpec = enc.spec();
-    let prov = Provenance { source: "bench".into(), records_sha256: None, record_count: None, seed: None, carrier: None, bas_version: "bench".into() };
-    let ckpt = Checkpoint::new(calibrator(enc.dim()), spec, "libero_env", "none", None, prov, None).unwrap();
+    let prov = Provenance {
+        source: "bench".into(),
+        records_sha256: None,
+        record_count: None,
+        seed: None,
+        carrier: None,
+        bas_version: "bench".into(),
+    };
+    let ckpt = Checkpoint::new(calibrator(enc.dim()), spec, "libero_env", "none", None, prov, None)
+        .unwrap();
     let cal = Calibrator::new(ckpt, None, GateConfig::default()).unwrap();
     let base = ActionChunk::new(10, 7, vec![0.1; 70]).unwrap();
     let probe = ActionChunk::new(10, 7, vec![0.2; 70]).unwrap();
@@ -67,7 +96,15 @@ fn calibrator_core_mode(c: &mut Criterion) {
     let vis = VisualFeatures { mid: &mid, late: &late, probe_mid: &pmid, probe_late: &plate };
     let mut g = c.benchmark_group("calibrator_10x7_bow");
     for mode in [Mode::Frozen, Mode::Core, Mode::Pres, Mode::Full] {
-        let req = Request { mode, step: 0, chunk_index: 0, base: &base, instruction: Some(Instruction::Text(INSTRUCTION)), probe_action: Some(&probe), visual: Some(vis) };
+        let req = Request {
+            mode,
+            step: 0,
+            chunk_index: 0,
+            base: &base,
+            instruction: Some(Instruction::Text(INSTRUCTION)),
+            probe_action: Some(&probe),
+            visual: Some(vis),
+        };
         g.bench_function(mode.as_str(), |b| b.iter(|| cal.calibrate(black_box(&req)).unwrap()));
     }
     g.finish();
@@ -90,15 +127,24 @@ fn probe(c: &mut Criterion) {
     for size in [224usize, 256] {
         let n = size * size;
         let img: Vec<u8> = (0..3 * n).map(|i| ((i * 2654435761) >> 7) as u8).collect();
-        let mask: Vec<u8> = (0..n).map(|i| u8::from((i % size) > size / 3 && (i / size) > size / 2)).collect();
+        let mask: Vec<u8> =
+            (0..n).map(|i| u8::from((i % size) > size / 3 && (i / size) > size / 2)).collect();
         let mut out = vec![0u8; 3 * n];
-        for (att_name, att) in [("canonical", BackgroundAttenuation::default()), ("reference", BackgroundAttenuation::reference())] {
+        for (att_name, att) in [
+            ("canonical", BackgroundAttenuation::default()),
+            ("reference", BackgroundAttenuation::reference()),
+        ] {
             let p = Probe::new(att);
             g.bench_function(BenchmarkId::new(format!("{att_name}/mask-free"), size), |b| {
-                b.iter(|| p.apply_into(black_box(&img), size, size, ProbeMask::None, &mut out).unwrap())
+                b.iter(|| {
+                    p.apply_into(black_box(&img), size, size, ProbeMask::None, &mut out).unwrap()
+                })
             });
             g.bench_function(BenchmarkId::new(format!("{att_name}/mask"), size), |b| {
-                b.iter(|| p.apply_into(black_box(&img), size, size, ProbeMask::Binary(&mask), &mut out).unwrap())
+                b.iter(|| {
+                    p.apply_into(black_box(&img), size, size, ProbeMask::Binary(&mask), &mut out)
+                        .unwrap()
+                })
             });
         }
     }
@@ -109,15 +155,22 @@ fn training_epoch(c: &mut Criterion) {
     let recs = generate(&SynthConfig { states: 10_000, ..Default::default() });
     let set = RecordSet::from_json_bytes(serde_json::to_string(&recs).unwrap().as_bytes()).unwrap();
     let enc = fit_encoder(&set, "bow", 0, None).unwrap();
-    let cfg = TrainConfig { epochs: 1, ..TrainConfig::preset(bas_core::objective::Preset::PaperThreeComponent) };
+    let cfg = TrainConfig {
+        epochs: 1,
+        ..TrainConfig::preset(bas_core::objective::Preset::PaperThreeComponent)
+    };
     let mut g = c.benchmark_group("training");
     g.sample_size(10);
-    g.bench_function("one_epoch_10000_records_1x7_bow", |b| b.iter(|| train(&set, enc.clone(), &cfg, &mut |_| {}).unwrap()));
+    g.bench_function("one_epoch_10000_records_1x7_bow", |b| {
+        b.iter(|| train(&set, enc.clone(), &cfg, &mut |_| {}).unwrap())
+    });
     g.finish();
 }
 
 fn config() -> Criterion {
-    Criterion::default().warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(2))
+    Criterion::default()
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(2))
 }
 
 criterion_group! { name = benches; config = config(); targets = core_forward, calibrator_core_mode, probe, training_epoch }

@@ -14,13 +14,36 @@ fn ipc_round_trip(c: &mut Criterion) {
     let mut g = c.benchmark_group("ipc_round_trip");
     for wait in ["hybrid", "spin", "event"] {
         let service = format!("bas/bench-ipc-{}-{wait}", std::process::id());
-        let mut server = Command::new(env!("CARGO_BIN_EXE_bas")).args(["serve", "--service", &service, "--wait", wait]).stderr(Stdio::null()).spawn().unwrap();
-        let mut client = Client::connect(&service, ClientOptions { timeout: Duration::from_secs(20), ..ClientOptions::default() }).unwrap();
+        let mut server = Command::new(env!("CARGO_BIN_EXE_bas"))
+            .args(["serve", "--service", &service, "--wait", wait])
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut client = Client::connect(
+            &service,
+            ClientOptions { timeout: Duration::from_secs(20), ..ClientOptions::default() },
+        )
+        .unwrap();
         g.bench_function(format!("core_10x7/{wait}"), |b| {
-            b.iter(|| client.calibrate(black_box(&CalibrateCall::core(&base, 10, 7, "pick up the milk and place it in the basket"))).unwrap())
+            b.iter(|| {
+                client
+                    .calibrate(black_box(&CalibrateCall::core(
+                        &base,
+                        10,
+                        7,
+                        "pick up the milk and place it in the basket",
+                    )))
+                    .unwrap()
+            })
         });
         if wait == "hybrid" {
-            g.bench_function("probe_224/hybrid", |b| b.iter(|| client.probe(black_box(&image), 224, 224, ProbeMaskArg::Binary(&mask), false).unwrap()));
+            g.bench_function("probe_224/hybrid", |b| {
+                b.iter(|| {
+                    client
+                        .probe(black_box(&image), 224, 224, ProbeMaskArg::Binary(&mask), false)
+                        .unwrap()
+                })
+            });
         }
         drop(client);
         let _ = Command::new("kill").args(["-TERM", &server.id().to_string()]).status();

@@ -1,8 +1,8 @@
 //! Criterion bench of the PiPER codec: encode + decode of one frame (the per-frame budget of a
 //! 200 Hz loop that sends 5 frames and receives ~15 per cycle).
 
-use bas_piper::codec::{Codec, GripperCtrl, GripperEnable, Message, ModeCtrl};
 use bas_piper::CanFrame;
+use bas_piper::codec::{Codec, GripperCtrl, GripperEnable, Message, ModeCtrl};
 use criterion::{Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
 use std::time::Duration;
@@ -22,14 +22,30 @@ fn codec(c: &mut Criterion) {
         Message::JointTarget { pair: 0, a: 0.1, b: 0.2 },
         Message::JointTarget { pair: 1, a: -0.3, b: 0.4 },
         Message::JointTarget { pair: 2, a: 0.5, b: -0.6 },
-        Message::GripperCtrl(GripperCtrl { stroke_m: 0.03, torque_nm: 1.0, enable: GripperEnable::Enable, set_zero: false }),
+        Message::GripperCtrl(GripperCtrl {
+            stroke_m: 0.03,
+            torque_nm: 1.0,
+            enable: GripperEnable::Enable,
+            set_zero: false,
+        }),
     ];
-    let feedback: Vec<CanFrame> = ["2A1#0101010000000000", "2A5#0001E240FFF6050F", "2A8#0001117003E84000", "251#03E8FC1800002710", "261#01E0002D284003E8", "473#0105DCFA24012C00"]
-        .iter()
-        .map(|s| CanFrame::parse(s).unwrap())
-        .collect();
-    c.bench_function("piper/encode 5-frame command cycle", |b| b.iter(|| cycle.iter().map(|m| codec.encode(black_box(m)).unwrap()).count()));
-    c.bench_function("piper/decode 6 feedback frames", |b| b.iter(|| feedback.iter().map(|f| codec.decode(black_box(f)).unwrap()).count()));
+    let feedback: Vec<CanFrame> = [
+        "2A1#0101010000000000",
+        "2A5#0001E240FFF6050F",
+        "2A8#0001117003E84000",
+        "251#03E8FC1800002710",
+        "261#01E0002D284003E8",
+        "473#0105DCFA24012C00",
+    ]
+    .iter()
+    .map(|s| CanFrame::parse(s).unwrap())
+    .collect();
+    c.bench_function("piper/encode 5-frame command cycle", |b| {
+        b.iter(|| cycle.iter().map(|m| codec.encode(black_box(m)).unwrap()).count())
+    });
+    c.bench_function("piper/decode 6 feedback frames", |b| {
+        b.iter(|| feedback.iter().map(|f| codec.decode(black_box(f)).unwrap()).count())
+    });
 }
 
 criterion_group! { name = benches; config = Criterion::default().warm_up_time(Duration::from_millis(300)).measurement_time(Duration::from_secs(2)); targets = codec }

@@ -9,7 +9,9 @@ use bas_sim::view::{CameraName, View};
 use criterion::{Criterion, criterion_group, criterion_main};
 
 fn scene() -> Episode {
-    let tasks = load_dir(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tasks"))).expect("tasks");
+    let tasks =
+        load_dir(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tasks")))
+            .expect("tasks");
     let t = tasks.iter().find(|t| t.name == "object_milk").expect("object_milk");
     Episode::reset(t, Condition::Clean, 7).expect("reset").0
 }
@@ -24,7 +26,9 @@ fn render(c: &mut Criterion) {
     let ep = scene();
     for size in [224u32, 256] {
         let mut view = View::new(size, size).expect("renderer");
-        c.bench_function(&format!("sim/render_{size}"), |b| b.iter(|| view.render(&ep, CameraName::Agent).expect("render")));
+        c.bench_function(&format!("sim/render_{size}"), |b| {
+            b.iter(|| view.render(&ep, CameraName::Agent).expect("render"))
+        });
     }
 }
 

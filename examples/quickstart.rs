@@ -7,24 +7,46 @@ use bas_core::records::RecordSet;
 use bas_core::synth::{SynthConfig, generate};
 use bas_core::train::{TrainConfig, fit_encoder, train};
 use bas_core::{ActionChunk, objective::Preset};
-use bas_gate::{Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures};
+use bas_gate::{
+    Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures,
+};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     // 1. Records and a trained core (in memory; `bas train` writes the same checkpoint to disk).
     let recs = generate(&SynthConfig { states: 200, horizon: 10, ..Default::default() });
     let set = RecordSet::from_json_bytes(serde_json::to_string(&recs)?.as_bytes())?;
     let encoder = fit_encoder(&set, "bow", 0, None)?;
-    let cfg = TrainConfig { action_dim: Some(7), ..TrainConfig::preset(Preset::PaperThreeComponent) };
+    let cfg =
+        TrainConfig { action_dim: Some(7), ..TrainConfig::preset(Preset::PaperThreeComponent) };
     let out = train(&set, encoder.clone(), &cfg, &mut |_| {})?;
-    let provenance = Provenance { source: "examples/quickstart".into(), records_sha256: Some(set.sha256.clone()), record_count: Some(recs.len()), seed: Some(cfg.seed), carrier: None, bas_version: env!("CARGO_PKG_VERSION").into() };
-    let ckpt = Checkpoint::new(out.calibrator, encoder.spec(), "libero_env", "none", None, provenance, None)?;
+    let provenance = Provenance {
+        source: "examples/quickstart".into(),
+        records_sha256: Some(set.sha256.clone()),
+        record_count: Some(recs.len()),
+        seed: Some(cfg.seed),
+        carrier: None,
+        bas_version: env!("CARGO_PKG_VERSION").into(),
+    };
+    let ckpt = Checkpoint::new(
+        out.calibrator,
+        encoder.spec(),
+        "libero_env",
+        "none",
+        None,
+        provenance,
+        None,
+    )?;
     let calibrator = Calibrator::new(ckpt, None, GateConfig::default())?;
 
     // 2. The carrier's chunk for a changed instruction: core mode moves it.
     let r = &recs[0];
     let base = ActionChunk::new(10, 7, r.break_base_action.iter().map(|&v| v as f32).collect())?;
     let core = calibrator.calibrate(&Request::core(&base, &r.break_instruction))?;
-    println!("core: residual norm {:.4}, {:.1} us", core.trace.residual_norm, core.trace.timing_ms.end_to_end * 1e3);
+    println!(
+        "core: residual norm {:.4}, {:.1} us",
+        core.trace.residual_norm,
+        core.trace.timing_ms.end_to_end * 1e3
+    );
 
     // 3. Preserving mode: the probe view of the camera image, the carrier's action and features
     //    on it (here made up), and the gate decides how much to blend in.
@@ -42,7 +64,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         base: &base,
         instruction: Some(Instruction::Text(&r.clean_instruction)),
         probe_action: Some(&probe_action),
-        visual: Some(VisualFeatures { mid: &mid, late: &late, probe_mid: &probe_mid, probe_late: &late }),
+        visual: Some(VisualFeatures {
+            mid: &mid,
+            late: &late,
+            probe_mid: &probe_mid,
+            probe_late: &late,
+        }),
     })?;
     println!("pres: {}", serde_json::to_string(&pres.trace)?);
     Ok(())

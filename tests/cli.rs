@@ -44,15 +44,36 @@ fn imported_reference_checkpoints_calibrate_to_reference_numbers() {
     for dir in ["step", "chunk"] {
         let t = tmp(&format!("import-{dir}"));
         let f = fixture(dir);
-        ok(&["import-reference", "--checkpoint", s(&f.join("residual_adapter.pt")), "--metadata", s(&f.join("adapter_metadata.json")),
-            "--vocab", s(&f.join("vocab.json")), "--out", s(&t.join("ckpt"))]);
-        ok(&["calibrate", "--checkpoint", s(&t.join("ckpt")), "--records", s(&f.join("records.json")), "--out", s(&t.join("out.json"))]);
+        ok(&[
+            "import-reference",
+            "--checkpoint",
+            s(&f.join("residual_adapter.pt")),
+            "--metadata",
+            s(&f.join("adapter_metadata.json")),
+            "--vocab",
+            s(&f.join("vocab.json")),
+            "--out",
+            s(&t.join("ckpt")),
+        ]);
+        ok(&[
+            "calibrate",
+            "--checkpoint",
+            s(&t.join("ckpt")),
+            "--records",
+            s(&f.join("records.json")),
+            "--out",
+            s(&t.join("out.json")),
+        ]);
         let got = json(&t.join("out.json"));
         let want = json(&f.join("expected_calibrated.json"));
         let mut max = 0f64;
-        for (g, w) in got["records"].as_array().unwrap().iter().zip(want["records"].as_array().unwrap()) {
+        for (g, w) in
+            got["records"].as_array().unwrap().iter().zip(want["records"].as_array().unwrap())
+        {
             assert_eq!(g["record_id"], w["record_id"]);
-            for k in ["clean_calibrated_action", "control_calibrated_action", "break_calibrated_action"] {
+            for k in
+                ["clean_calibrated_action", "control_calibrated_action", "break_calibrated_action"]
+            {
                 for (a, b) in g[k].as_array().unwrap().iter().zip(w[k].as_array().unwrap()) {
                     max = max.max((a.as_f64().unwrap() - b.as_f64().unwrap()).abs());
                 }
@@ -70,9 +91,29 @@ fn synth_train_calibrate_round_trip() {
     ok(&["records", "synth", "--out", s(&rec), "--states", "120", "--shape", "oft"]);
     assert!(ok(&["records", "check", s(&rec)]).contains("120 records"));
     let ck = t.join("ckpt");
-    ok(&["train", "--records", s(&rec), "--out", s(&ck), "--epochs", "5", "--action-dim", "7", "--encoder", "hash", "--hash-dim", "64",
-        "--preset", "legacy", "--lambda-redirect", "0.5", "--quiet"]);
-    for f in ["calibrator.json", "calibrator.safetensors", "history.csv", "history.json", "results.json"] {
+    ok(&[
+        "train",
+        "--records",
+        s(&rec),
+        "--out",
+        s(&ck),
+        "--epochs",
+        "5",
+        "--action-dim",
+        "7",
+        "--encoder",
+        "hash",
+        "--hash-dim",
+        "64",
+        "--preset",
+        "legacy",
+        "--lambda-redirect",
+        "0.5",
+        "--quiet",
+    ]);
+    for f in
+        ["calibrator.json", "calibrator.safetensors", "history.csv", "history.json", "results.json"]
+    {
         assert!(ck.join(f).is_file(), "{f} missing");
     }
     let meta = json(&ck.join("calibrator.json"));
@@ -83,13 +124,25 @@ fn synth_train_calibrate_round_trip() {
     assert_eq!(json(&ck.join("history.json")).as_array().unwrap().len(), 5);
     for mode in ["frozen", "core", "random"] {
         let out = t.join(format!("{mode}.json"));
-        ok(&["calibrate", "--checkpoint", s(&ck), "--records", s(&rec), "--mode", mode, "--out", s(&out)]);
+        ok(&[
+            "calibrate",
+            "--checkpoint",
+            s(&ck),
+            "--records",
+            s(&rec),
+            "--mode",
+            mode,
+            "--out",
+            s(&out),
+        ]);
         let v = json(&out);
         assert_eq!(v["records"].as_array().unwrap().len(), 120);
         assert_eq!(v["records"][0]["break_calibrated_action"].as_array().unwrap().len(), 56);
         if mode == "frozen" {
-            assert_eq!(v["records"][0]["clean_calibrated_action"][0].as_f64().unwrap() as f32,
-                json(&rec)[0]["clean_base_action"][0].as_f64().unwrap() as f32);
+            assert_eq!(
+                v["records"][0]["clean_calibrated_action"][0].as_f64().unwrap() as f32,
+                json(&rec)[0]["clean_base_action"][0].as_f64().unwrap() as f32
+            );
         }
     }
 }
@@ -129,16 +182,40 @@ fn bad_inputs_give_clear_errors() {
     // Wrong dims for the checkpoint.
     let mut v = json(&rec);
     for r in v.as_array_mut().unwrap() {
-        for k in ["clean_base_action", "control_base_action", "break_base_action", "expert_action", "break_expert_action"] {
+        for k in [
+            "clean_base_action",
+            "control_base_action",
+            "break_base_action",
+            "expert_action",
+            "break_expert_action",
+        ] {
             r[k].as_array_mut().unwrap().pop();
         }
     }
     let short = t.join("short.json");
     std::fs::write(&short, v.to_string()).unwrap();
-    let e = fails(&["calibrate", "--checkpoint", s(&ck), "--records", s(&short), "--out", s(&t.join("o.json"))]);
+    let e = fails(&[
+        "calibrate",
+        "--checkpoint",
+        s(&ck),
+        "--records",
+        s(&short),
+        "--out",
+        s(&t.join("o.json")),
+    ]);
     assert!(e.contains("expected 7") && e.contains("record synth-0"), "{e}");
     // Checkpoint / request mismatches name both values.
-    let e = fails(&["calibrate", "--checkpoint", s(&ck), "--records", s(&rec), "--encoder", "minilm", "--out", s(&t.join("o.json"))]);
+    let e = fails(&[
+        "calibrate",
+        "--checkpoint",
+        s(&ck),
+        "--records",
+        s(&rec),
+        "--encoder",
+        "minilm",
+        "--out",
+        s(&t.join("o.json")),
+    ]);
     assert!(e.contains("encoder mismatch") && e.contains("`bow`") && e.contains("`minilm`"), "{e}");
     // Every record in another action space (a file that mixes spaces is refused when read).
     let mut v = json(&rec);
@@ -147,11 +224,51 @@ fn bad_inputs_give_clear_errors() {
     }
     let other = t.join("other-space.json");
     std::fs::write(&other, v.to_string()).unwrap();
-    let e = fails(&["calibrate", "--checkpoint", s(&ck), "--records", s(&other), "--out", s(&t.join("o.json"))]);
-    assert!(e.contains("action space mismatch") && e.contains("libero_env") && e.contains("oft_pre_process_action"), "{e}");
-    assert!(fails(&["calibrate", "--checkpoint", s(&ck), "--records", s(&rec), "--mode", "pres", "--out", s(&t.join("o.json"))]).contains("frozen, core or random"));
-    assert!(fails(&["calibrate", "--checkpoint", s(&t.join("none")), "--records", s(&rec), "--out", s(&t.join("o.json"))]).contains("calibrator.json"));
-    assert!(fails(&["records", "synth", "--out", s(&t.join("r.json")), "--shape", "huge"]).contains("pi05 (10x7)"));
+    let e = fails(&[
+        "calibrate",
+        "--checkpoint",
+        s(&ck),
+        "--records",
+        s(&other),
+        "--out",
+        s(&t.join("o.json")),
+    ]);
+    assert!(
+        e.contains("action space mismatch")
+            && e.contains("libero_env")
+            && e.contains("oft_pre_process_action"),
+        "{e}"
+    );
+    assert!(
+        fails(&[
+            "calibrate",
+            "--checkpoint",
+            s(&ck),
+            "--records",
+            s(&rec),
+            "--mode",
+            "pres",
+            "--out",
+            s(&t.join("o.json"))
+        ])
+        .contains("frozen, core or random")
+    );
+    assert!(
+        fails(&[
+            "calibrate",
+            "--checkpoint",
+            s(&t.join("none")),
+            "--records",
+            s(&rec),
+            "--out",
+            s(&t.join("o.json"))
+        ])
+        .contains("calibrator.json")
+    );
+    assert!(
+        fails(&["records", "synth", "--out", s(&t.join("r.json")), "--shape", "huge"])
+            .contains("pi05 (10x7)")
+    );
 }
 
 #[test]
@@ -159,14 +276,29 @@ fn demo_prints_the_table() {
     let t = tmp("demo");
     let out = ok(&["demo", "--out", s(&t), "--states", "160", "--sim-episodes", "2"]);
     // The simulated campaign through `bas serve`: 3 conditions x 3 modes x 2 episodes.
-    for row in ["| frozen |", "| core |", "| random |", "| core + redirect |", "18 of 18 episodes", "| object_milk | core |", "Calibration latency"] {
+    for row in [
+        "| frozen |",
+        "| core |",
+        "| random |",
+        "| core + redirect |",
+        "18 of 18 episodes",
+        "| object_milk | core |",
+        "Calibration latency",
+    ] {
         assert!(out.contains(row), "{row} missing from:\n{out}");
     }
 }
 
 #[test]
 fn every_subcommand_has_help() {
-    for sub in [&["train"][..], &["calibrate"], &["import-reference"], &["records", "synth"], &["records", "check"], &["demo"]] {
+    for sub in [
+        &["train"][..],
+        &["calibrate"],
+        &["import-reference"],
+        &["records", "synth"],
+        &["records", "check"],
+        &["demo"],
+    ] {
         let mut a = sub.to_vec();
         a.push("--help");
         assert!(ok(&a).contains("Usage"), "{sub:?}");
@@ -177,11 +309,26 @@ fn every_subcommand_has_help() {
 fn latency_bench_writes_the_protocol_json() {
     let t = tmp("latency");
     let out = t.join("lat.json");
-    let table = ok(&["bench", "latency", "--transport", "inproc,ipc,websocket,openpi", "--chunks", "20", "--passes", "1", "--warmup", "2", "--json", s(&out)]);
+    let table = ok(&[
+        "bench",
+        "latency",
+        "--transport",
+        "inproc,ipc,websocket,openpi",
+        "--chunks",
+        "20",
+        "--passes",
+        "1",
+        "--warmup",
+        "2",
+        "--json",
+        s(&out),
+    ]);
     assert!(table.contains("| ipc | end_to_end |"), "{table}");
     let v = json(&out);
     assert!(v["end_to_end"]["p50_us"].as_f64().unwrap() > 0.0);
-    assert!(v["end_to_end"]["p95_us"].as_f64().unwrap() >= v["end_to_end"]["p50_us"].as_f64().unwrap());
+    assert!(
+        v["end_to_end"]["p95_us"].as_f64().unwrap() >= v["end_to_end"]["p50_us"].as_f64().unwrap()
+    );
     for t in ["inproc", "ipc", "websocket", "openpi"] {
         assert_eq!(v["transports"][t]["end_to_end"]["n"], 20, "{t}");
     }
@@ -190,21 +337,58 @@ fn latency_bench_writes_the_protocol_json() {
     assert_eq!(v["protocol"]["complete"], false);
     // pres mode sends a probe request per chunk.
     let pres = t.join("pres.json");
-    ok(&["bench", "latency", "--transport", "ipc", "--mode", "pres", "--chunks", "5", "--passes", "1", "--warmup", "1", "--image", "64", "--json", s(&pres)]);
+    ok(&[
+        "bench",
+        "latency",
+        "--transport",
+        "ipc",
+        "--mode",
+        "pres",
+        "--chunks",
+        "5",
+        "--passes",
+        "1",
+        "--warmup",
+        "1",
+        "--image",
+        "64",
+        "--json",
+        s(&pres),
+    ]);
     assert!(json(&pres)["transports"]["ipc"]["probe"]["p50_us"].as_f64().unwrap() > 0.0);
-    assert!(fails(&["bench", "latency", "--transport", "carrier-pigeon"]).contains("unknown transport"));
+    assert!(
+        fails(&["bench", "latency", "--transport", "carrier-pigeon"]).contains("unknown transport")
+    );
 }
 
 #[test]
 fn piper_frames_decode_and_encode_like_can_utils() {
-    let out = ok(&["piper", "decode", "2A5#0001E240FFF6050F", "471#0702000000000000", "2A1#EEEEEEEEEEEEFFFF"]);
+    let out = ok(&[
+        "piper",
+        "decode",
+        "2A5#0001E240FFF6050F",
+        "471#0702000000000000",
+        "2A1#EEEEEEEEEEEEFFFF",
+    ]);
     assert!(out.contains("\"Joints\"") && out.contains("\"pair\":0"), "{out}");
     assert!(out.contains("\"Enable\":{\"motor\":7,\"enable\":true}"), "{out}");
     assert!(out.contains("\"Unknown\":238"), "unknown enum values decode: {out}");
-    let enc = ok(&["piper", "encode", r#"{"Enable":{"motor":7,"enable":true}}"#, r#"{"JointTarget":{"pair":0,"a":0.2154574,"b":-0.0000174533}}"#]);
+    let enc = ok(&[
+        "piper",
+        "encode",
+        r#"{"Enable":{"motor":7,"enable":true}}"#,
+        r#"{"JointTarget":{"pair":0,"a":0.2154574,"b":-0.0000174533}}"#,
+    ]);
     assert_eq!(enc.lines().collect::<Vec<_>>(), ["471#0702000000000000", "155#00003039FFFFFFFF"]);
     assert!(fails(&["piper", "decode", "2A5#0001"]).contains("2 data bytes, expected 8"));
-    assert!(fails(&["piper", "encode", r#"{"GripperCtrl":{"stroke_m":0.5,"torque_nm":1,"enable":"Enable","set_zero":false}}"#]).contains("gripper stroke = 0.5"));
+    assert!(
+        fails(&[
+            "piper",
+            "encode",
+            r#"{"GripperCtrl":{"stroke_m":0.5,"torque_nm":1,"enable":"Enable","set_zero":false}}"#
+        ])
+        .contains("gripper stroke = 0.5")
+    );
     assert!(fails(&["piper", "encode", "{nope}"]).contains("is not a message"));
     assert!(fails(&["piper", "decode", "--firmware", "x", "2A5#00"]).contains("firmware `x`"));
 }

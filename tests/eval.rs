@@ -7,11 +7,20 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 fn bas(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_bas")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_bas"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .output()
+        .unwrap()
 }
 
 fn ok(out: &Output) -> String {
-    assert!(out.status.success(), "bas failed: {}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "bas failed: {}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
@@ -27,20 +36,48 @@ fn s(p: &Path) -> &str {
 }
 
 fn rows(campaign: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(campaign.join("episodes.jsonl")).unwrap_or_default().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    std::fs::read_to_string(campaign.join("episodes.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
 }
 
 #[test]
 fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     let d = dir("train");
     let out = d.join("carrier");
-    let stdout = ok(&bas(&["sim", "train-carrier", "--demos", "2", "--val-demos", "1", "--epochs", "2", "--language-free-epochs", "1", "--z-dropout", "0.5", "--eval-episodes", "1", "--out", s(&out)]));
+    let stdout = ok(&bas(&[
+        "sim",
+        "train-carrier",
+        "--demos",
+        "2",
+        "--val-demos",
+        "1",
+        "--epochs",
+        "2",
+        "--language-free-epochs",
+        "1",
+        "--z-dropout",
+        "0.5",
+        "--eval-episodes",
+        "1",
+        "--out",
+        s(&out),
+    ]));
     assert!(stdout.contains("clean success of the frozen carrier"), "{stdout}");
-    let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("carrier.json")).unwrap()).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("carrier.json")).unwrap()).unwrap();
     let success = meta["provenance"]["clean_success"].as_object().unwrap();
     assert_eq!(success.len(), 10, "one entry per LIBERO-Object task");
     assert_eq!(meta["provenance"]["history"].as_array().unwrap().len(), 2);
-    assert_eq!((meta["provenance"]["z_dropout"].as_f64(), meta["provenance"]["language_free_epochs"].as_u64()), (Some(0.5), Some(1)));
+    assert_eq!(
+        (
+            meta["provenance"]["z_dropout"].as_f64(),
+            meta["provenance"]["language_free_epochs"].as_u64()
+        ),
+        (Some(0.5), Some(1))
+    );
     // z(x) is MiniLM's, cached for every instruction of the task files, breaks included.
     let cache = meta["instruction"]["cache"].as_object().unwrap();
     assert_eq!(meta["instruction"]["kind"], "minilm");
@@ -54,26 +91,62 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     let e = bas(&["sim", "train-carrier", "--demos", "2", "--val-demos", "2", "--out", s(&out)]);
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--val-demos 2"));
     let e = bas(&["sim", "train-carrier", "--suite", "nope", "--out", s(&out)]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("no task of suite `nope`"));
+    assert!(
+        !e.status.success()
+            && String::from_utf8_lossy(&e.stderr).contains("no task of suite `nope`")
+    );
     let e = bas(&["sim", "train-carrier", "--z-dropout", "1", "--out", s(&out)]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("z dropout 1, expected 0 <= p < 1"));
-    let e = bas(&["sim", "train-carrier", "--epochs", "3", "--language-free-epochs", "3", "--out", s(&out)]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("3 language-free epochs of 3"));
+    assert!(
+        !e.status.success()
+            && String::from_utf8_lossy(&e.stderr).contains("z dropout 1, expected 0 <= p < 1")
+    );
+    let e = bas(&[
+        "sim",
+        "train-carrier",
+        "--epochs",
+        "3",
+        "--language-free-epochs",
+        "3",
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        !e.status.success()
+            && String::from_utf8_lossy(&e.stderr).contains("3 language-free epochs of 3")
+    );
 
     // The carrier's properties: every task's clean and control cell and each of its breaks,
     // every break episode counted once as New, Old or Other.
     let json = d.join("properties.json");
-    let stdout = ok(&bas(&["sim", "carrier-report", "--carrier", s(&out), "--episodes", "1", "--json", s(&json)]));
-    assert!(stdout.contains("| object_milk |") && stdout.contains("target_object: pick up the tomato sauce"), "{stdout}");
+    let stdout = ok(&bas(&[
+        "sim",
+        "carrier-report",
+        "--carrier",
+        s(&out),
+        "--episodes",
+        "1",
+        "--json",
+        s(&json),
+    ]));
+    assert!(
+        stdout.contains("| object_milk |")
+            && stdout.contains("target_object: pick up the tomato sauce"),
+        "{stdout}"
+    );
     let p: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let tasks = p["tasks"].as_array().unwrap();
     assert_eq!(tasks.len(), 10);
     for t in tasks {
-        assert_eq!((t["clean"]["n"].as_u64(), t["control"]["n"].as_u64()), (Some(1), Some(1)), "{t}");
+        assert_eq!(
+            (t["clean"]["n"].as_u64(), t["control"]["n"].as_u64()),
+            (Some(1), Some(1)),
+            "{t}"
+        );
         let breaks = t["breaks"].as_array().unwrap();
         assert!(!breaks.is_empty(), "{t}");
         for b in breaks {
-            let sum: u64 = ["new", "old", "other"].iter().map(|k| b[k]["count"].as_u64().unwrap()).sum();
+            let sum: u64 =
+                ["new", "old", "other"].iter().map(|k| b[k]["count"].as_u64().unwrap()).sum();
             assert_eq!(sum, 1, "{b}");
         }
     }
@@ -84,43 +157,106 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
 fn collect_train_evaluate_through_the_service_resume_and_report() {
     let d = dir("pipeline");
     let records = d.join("records.json");
-    let stdout = ok(&bas(&["sim", "collect", "--task", "object_milk", "--rollouts", "4", "--val-every", "2", "--out", s(&records)]));
+    let stdout = ok(&bas(&[
+        "sim",
+        "collect",
+        "--task",
+        "object_milk",
+        "--rollouts",
+        "4",
+        "--val-every",
+        "2",
+        "--out",
+        s(&records),
+    ]));
     assert!(stdout.contains("records from 4 rollouts"), "{stdout}");
     let set = bas_core::records::RecordSet::load(&records).unwrap();
     let r = &set.records[0];
-    assert_eq!((r.clean_base_action.len(), r.expert_action.len()), (56, 56), "flattened 8 x 7 chunks");
+    assert_eq!(
+        (r.clean_base_action.len(), r.expert_action.len()),
+        (56, 56),
+        "flattened 8 x 7 chunks"
+    );
     assert_eq!(r.action_space.as_deref(), Some("bas_sim_ee_delta"));
     assert_eq!(r.break_instruction, "pick up the tomato sauce and place it in the basket");
     assert!(r.break_expert_action.as_ref().is_some_and(|b| b.len() == 56));
-    assert!(!set.split(bas_core::records::Split::Val).is_empty() && !set.split(bas_core::records::Split::Train).is_empty());
+    assert!(
+        !set.split(bas_core::records::Split::Val).is_empty()
+            && !set.split(bas_core::records::Split::Train).is_empty()
+    );
 
     let ckpt = d.join("checkpoint");
-    ok(&bas(&["train", "--records", s(&records), "--out", s(&ckpt), "--action-dim", "7", "--epochs", "5"]));
+    ok(&bas(&[
+        "train",
+        "--records",
+        s(&records),
+        "--out",
+        s(&ckpt),
+        "--action-dim",
+        "7",
+        "--epochs",
+        "5",
+    ]));
 
     // A campaign through `bas serve`, stopped by SIGTERM part way, then resumed.
     let camp = d.join("campaign");
-    let args = ["eval", "--task", "object_milk", "--conditions", "clean,control,break", "--arms", "frozen,core,random", "--seeds", "7", "--episodes", "3", "--checkpoint", s(&ckpt), "--out", s(&camp)];
-    let child = Command::new(env!("CARGO_BIN_EXE_bas")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let args = [
+        "eval",
+        "--task",
+        "object_milk",
+        "--conditions",
+        "clean,control,break",
+        "--arms",
+        "frozen,core,random",
+        "--seeds",
+        "7",
+        "--episodes",
+        "3",
+        "--checkpoint",
+        s(&ckpt),
+        "--out",
+        s(&camp),
+    ];
+    let child = Command::new(env!("CARGO_BIN_EXE_bas"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
     let t = Instant::now();
     while rows(&camp).len() < 4 && t.elapsed() < Duration::from_secs(120) {
         std::thread::sleep(Duration::from_millis(50));
     }
-    assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+    assert!(
+        Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success()
+    );
     let first = child.wait_with_output().unwrap();
     let partial = rows(&camp).len();
-    assert!(first.status.success() && (4..27).contains(&partial), "stopped after {partial} episodes: {}", String::from_utf8_lossy(&first.stdout));
+    assert!(
+        first.status.success() && (4..27).contains(&partial),
+        "stopped after {partial} episodes: {}",
+        String::from_utf8_lossy(&first.stdout)
+    );
     assert!(String::from_utf8_lossy(&first.stdout).contains("run the same command again"));
     let stdout = ok(&bas(&args));
     assert!(stdout.contains("27 of 27 episodes"), "{stdout}");
     let served = rows(&camp);
-    let keys: std::collections::HashSet<String> = served.iter().map(|r| format!("{}/{}/{}/{}", r["condition"], r["arm"], r["seed"], r["episode"])).collect();
+    let keys: std::collections::HashSet<String> = served
+        .iter()
+        .map(|r| format!("{}/{}/{}/{}", r["condition"], r["arm"], r["seed"], r["episode"]))
+        .collect();
     assert_eq!((served.len(), keys.len()), (27, 27), "every episode once");
 
-    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(camp.join("campaign.json")).unwrap()).unwrap();
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(camp.join("campaign.json")).unwrap()).unwrap();
     let arm = |a: &str| &summary["tasks"]["object_milk"][a];
     assert_eq!(arm("frozen")["conditions"]["clean"]["mean_residual_norm"], 0.0);
     assert!(arm("core")["conditions"]["break"]["mean_residual_norm"].as_f64().unwrap() > 0.0);
-    assert!(arm("core")["latency_us"]["p50"].as_f64().unwrap() > 0.0 && arm("frozen")["latency_us"].is_null());
+    assert!(
+        arm("core")["latency_us"]["p50"].as_f64().unwrap() > 0.0
+            && arm("frozen")["latency_us"].is_null()
+    );
     let b = &arm("core")["conditions"]["break"];
     let n: u64 = ["new", "old", "other"].iter().map(|k| b[k]["count"].as_u64().unwrap()).sum();
     assert_eq!(n, 3, "every break episode is exactly one of New / Old / Other");
@@ -134,7 +270,8 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
     args2.extend(["--backend", "in-process"]);
     ok(&bas(&args2));
     let key = |r: &serde_json::Value| format!("{}/{}/{}", r["condition"], r["arm"], r["episode"]);
-    let by_key: std::collections::HashMap<String, &serde_json::Value> = served.iter().map(|r| (key(r), r)).collect();
+    let by_key: std::collections::HashMap<String, &serde_json::Value> =
+        served.iter().map(|r| (key(r), r)).collect();
     for r in rows(&local) {
         let o = by_key[&key(&r)];
         for f in ["outcome", "steps", "first_chunk", "prefix"] {
@@ -143,11 +280,34 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
     }
 
     // Another plan in the same directory is refused.
-    let e = bas(&["eval", "--task", "object_milk", "--episodes", "4", "--seeds", "7", "--checkpoint", s(&ckpt), "--out", s(&camp)]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("another plan"), "{}", String::from_utf8_lossy(&e.stderr));
+    let e = bas(&[
+        "eval",
+        "--task",
+        "object_milk",
+        "--episodes",
+        "4",
+        "--seeds",
+        "7",
+        "--checkpoint",
+        s(&ckpt),
+        "--out",
+        s(&camp),
+    ]);
+    assert!(
+        !e.status.success() && String::from_utf8_lossy(&e.stderr).contains("another plan"),
+        "{}",
+        String::from_utf8_lossy(&e.stderr)
+    );
 
     let report = ok(&bas(&["report", "--campaign", s(&camp)]));
-    for needle in ["Breaking results", "| object_milk | frozen |", "| object_milk | random |", "New / Old / Other-timeout", "Action-space diagnostics", "Calibration latency"] {
+    for needle in [
+        "Breaking results",
+        "| object_milk | frozen |",
+        "| object_milk | random |",
+        "New / Old / Other-timeout",
+        "Action-space diagnostics",
+        "Calibration latency",
+    ] {
         assert!(report.contains(needle), "report lacks {needle}:\n{report}");
     }
     // The figures: process.png (three panels) and action-gap.png (two), with the arms' bars
@@ -160,6 +320,9 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
     assert!(frozen > 2000, "{frozen} pixels of frozen's colour");
     let (rgb, w, h) = bas_render::image::read_png_rgb(plots.join("action-gap.png")).unwrap();
     assert_eq!((w, h), (1120, 420));
-    assert!(rgb.chunks(3).filter(|p| *p == [78, 121, 167]).count() > 500, "frozen's action-gap bars");
+    assert!(
+        rgb.chunks(3).filter(|p| *p == [78, 121, 167]).count() > 500,
+        "frozen's action-gap bars"
+    );
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -14,7 +14,13 @@ struct Emulator(Child);
 
 impl Emulator {
     fn start(bus: &str, extra: &[&str]) -> Emulator {
-        let mut c = Command::new(env!("CARGO_BIN_EXE_bas")).args(["piper", "emulate", "--bus", bus]).args(extra).env("RUST_LOG", "info").stderr(Stdio::piped()).spawn().unwrap();
+        let mut c = Command::new(env!("CARGO_BIN_EXE_bas"))
+            .args(["piper", "emulate", "--bus", bus])
+            .args(extra)
+            .env("RUST_LOG", "info")
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
         let mut lines = BufReader::new(c.stderr.take().unwrap()).lines();
         assert!(lines.any(|l| l.is_ok_and(|l| l.contains("emulating"))), "emulator did not start");
         std::thread::spawn(move || for _ in lines {});
@@ -34,7 +40,11 @@ fn bus_name(test: &str) -> String {
 }
 
 /// Waits on `sniffer` for a frame matching `pred`; returns when it came.
-fn wait_for(sniffer: &mut VirtualBus, timeout: Duration, pred: impl Fn(&Message) -> bool) -> Option<Instant> {
+fn wait_for(
+    sniffer: &mut VirtualBus,
+    timeout: Duration,
+    pred: impl Fn(&Message) -> bool,
+) -> Option<Instant> {
     let codec = Codec::default();
     let deadline = Instant::now() + timeout;
     while Instant::now() < deadline {
@@ -56,7 +66,8 @@ fn start_up_streaming_watchdog_and_refusals() {
     let name = bus_name("main");
     let _emu = Emulator::start(&name, &[]);
     let mut sniffer = VirtualBus::open(&name).unwrap();
-    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default()).expect("start-up");
+    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
+        .expect("start-up");
     let s = driver.state();
     assert_eq!(s.firmware.as_deref(), Some("S-V1.8-2"));
     // The arm reports 0.1-degree steps: its 179.9 deg is tighter than the project's 3.14 rad and wins.
@@ -72,31 +83,58 @@ fn start_up_streaming_watchdog_and_refusals() {
     }
     let s = driver.state();
     for j in 0..6 {
-        assert!((s.joints_rad[j] - goal[j]).abs() < 1e-2, "joint {}: {} vs {}", j + 1, s.joints_rad[j], goal[j]);
+        assert!(
+            (s.joints_rad[j] - goal[j]).abs() < 1e-2,
+            "joint {}: {} vs {}",
+            j + 1,
+            s.joints_rad[j],
+            goal[j]
+        );
     }
     assert!(s.enabled.iter().all(|&e| e) && s.joints_age_s.unwrap() < 0.05);
     let mut late = s.lateness_us.clone();
     late.sort_by(f64::total_cmp);
-    eprintln!("200 Hz loop lateness p50 {:.0} us, p99 {:.0} us over {} cycles", late[late.len() / 2], late[late.len() * 99 / 100], late.len());
+    eprintln!(
+        "200 Hz loop lateness p50 {:.0} us, p99 {:.0} us over {} cycles",
+        late[late.len() / 2],
+        late[late.len() * 99 / 100],
+        late.len()
+    );
 
     // Limits, NaN and the gripper range are refused with the reason.
-    assert!(matches!(driver.set_target([0.0, -0.5, -0.5, 0.0, 0.0, 0.0], 0.0), Err(DriverError::Limit { joint: 2, .. })));
-    assert!(matches!(driver.set_target([f64::NAN, 0.5, -0.5, 0.0, 0.0, 0.0], 0.0), Err(DriverError::NonFinite { .. })));
+    assert!(matches!(
+        driver.set_target([0.0, -0.5, -0.5, 0.0, 0.0, 0.0], 0.0),
+        Err(DriverError::Limit { joint: 2, .. })
+    ));
+    assert!(matches!(
+        driver.set_target([f64::NAN, 0.5, -0.5, 0.0, 0.0, 0.0], 0.0),
+        Err(DriverError::NonFinite { .. })
+    ));
     assert!(matches!(driver.set_target(goal, 0.1), Err(DriverError::GripperLimit { .. })));
     assert!(driver.state().health.refusals >= 3);
 
     // Watchdog: no new target -> quick stop within twice its 100 ms.
     let last = Instant::now();
     driver.set_target(goal, 0.02).unwrap();
-    let stop_at = wait_for(&mut sniffer, Duration::from_secs(1), quick_stop).expect("watchdog quick stop");
+    let stop_at =
+        wait_for(&mut sniffer, Duration::from_secs(1), quick_stop).expect("watchdog quick stop");
     let after = stop_at.saturating_duration_since(last);
-    eprintln!("watchdog quick stop {} ms after the last target (timeout 100 ms)", after.as_millis());
+    eprintln!(
+        "watchdog quick stop {} ms after the last target (timeout 100 ms)",
+        after.as_millis()
+    );
     assert!(after >= Duration::from_millis(100), "quick stop came before the timeout: {after:?}");
     assert!(driver.state().quick_stopped && driver.state().health.watchdog_trips == 1);
 
     // A new target resumes (re-enable, then streaming).
     driver.set_target(goal, 0.02).unwrap();
-    assert!(wait_for(&mut sniffer, Duration::from_millis(500), |m| matches!(m, Message::Enable { motor: 7, enable: true })).is_some());
+    assert!(
+        wait_for(&mut sniffer, Duration::from_millis(500), |m| matches!(
+            m,
+            Message::Enable { motor: 7, enable: true }
+        ))
+        .is_some()
+    );
 
     // E-stop: quick stop and refusal.
     driver.estop();
@@ -110,24 +148,37 @@ fn start_up_streaming_watchdog_and_refusals() {
 fn bus_off_is_recovered() {
     let name = bus_name("busoff");
     let _emu = Emulator::start(&name, &[]);
-    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default()).expect("start-up");
+    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
+        .expect("start-up");
     let out = bas(&["piper", "inject", "--bus", &format!("virtual:{name}"), "bus-off"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     std::thread::sleep(Duration::from_millis(300));
     let s = driver.state();
     assert!(s.health.bus_off_recoveries >= 1, "{:?}", s.health);
-    assert!(s.joints_age_s.unwrap() < 0.1, "feedback flows again after the restart (age {:?})", s.joints_age_s);
+    assert!(
+        s.joints_age_s.unwrap() < 0.1,
+        "feedback flows again after the restart (age {:?})",
+        s.joints_age_s
+    );
 }
 
 #[test]
 fn start_up_refuses_nonsense_limits_and_a_silent_bus() {
     let name = bus_name("nonsense");
     let _emu = Emulator::start(&name, &["--nonsense-limits"]);
-    let e = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default()).err().expect("must refuse");
-    assert!(matches!(e, DriverError::NonsenseLimits(_)) && e.to_string().contains("ex-leader"), "{e}");
+    let e = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
+        .err()
+        .expect("must refuse");
+    assert!(
+        matches!(e, DriverError::NonsenseLimits(_)) && e.to_string().contains("ex-leader"),
+        "{e}"
+    );
     let silent = bus_name("silent");
-    let cfg = DriverConfig { feedback_timeout: Duration::from_millis(200), ..DriverConfig::default() };
-    let e = Driver::start(Box::new(VirtualBus::open(&silent).unwrap()), cfg).err().expect("no feedback");
+    let cfg =
+        DriverConfig { feedback_timeout: Duration::from_millis(200), ..DriverConfig::default() };
+    let e = Driver::start(Box::new(VirtualBus::open(&silent).unwrap()), cfg)
+        .err()
+        .expect("no feedback");
     assert!(matches!(e, DriverError::NoFeedback { .. }) && e.to_string().contains("leader"), "{e}");
 }
 
@@ -136,8 +187,11 @@ fn chunk_executor_plays_chunks_and_counts_underruns() {
     use bas_piper::executor::{ChunkExecutor, ExecReport, JointChunk};
     let name = bus_name("exec");
     let _emu = Emulator::start(&name, &[]);
-    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default()).expect("start-up");
-    let chunk = |k: usize| -> JointChunk { (0..10).map(|t| [0.01 * (k * 10 + t) as f64, 0.5, -0.5, 0.0, 0.0, 0.0, 0.02]).collect() };
+    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
+        .expect("start-up");
+    let chunk = |k: usize| -> JointChunk {
+        (0..10).map(|t| [0.01 * (k * 10 + t) as f64, 0.5, -0.5, 0.0, 0.0, 0.0, 0.02]).collect()
+    };
     // All chunks ready: no underrun, 5 of 10 rows each.
     let (tx, rx) = std::sync::mpsc::channel();
     for k in 0..4 {
@@ -161,7 +215,11 @@ fn chunk_executor_plays_chunks_and_counts_underruns() {
     producer.join().unwrap();
     assert_eq!((r.chunks, r.underruns), (3, 2));
     assert!(r.chunk_wait_us.iter().all(|&w| w > 50_000.0), "{:?}", r.chunk_wait_us);
-    assert_eq!(driver.state().health.watchdog_trips, 0, "holding the last target keeps the watchdog quiet");
+    assert_eq!(
+        driver.state().health.watchdog_trips,
+        0,
+        "holding the last target keeps the watchdog quiet"
+    );
 }
 
 fn bas(args: &[&str]) -> std::process::Output {
@@ -170,7 +228,8 @@ fn bas(args: &[&str]) -> std::process::Output {
 
 fn json_of(out: &std::process::Output) -> serde_json::Value {
     assert!(out.status.success(), "bas failed: {}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
 }
 
 fn enabled(v: &serde_json::Value) -> Vec<bool> {
@@ -184,26 +243,51 @@ fn cli_status_enable_disable_home() {
     let _emu = Emulator::start(&name, &[]);
     let s = json_of(&bas(&["piper", "status", "--bus", &bus]));
     assert_eq!(s["state"]["firmware"], "S-V1.8-2");
-    let lim: Vec<f64> = s["arm_limits"][0].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
-    assert!((lim[0] + 2.618).abs() < 2e-3 && (lim[1] - 2.618).abs() < 2e-3, "the arm's own 0x473 reply, in 0.1 degree steps: {lim:?}");
+    let lim: Vec<f64> =
+        s["arm_limits"][0].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!(
+        (lim[0] + 2.618).abs() < 2e-3 && (lim[1] - 2.618).abs() < 2e-3,
+        "the arm's own 0x473 reply, in 0.1 degree steps: {lim:?}"
+    );
     assert!(s["state"]["joints_age_s"].as_f64().unwrap() < 0.1, "{s}");
     assert_eq!(enabled(&s["state"]), [false; 6], "status does not enable");
 
     let e = json_of(&bas(&["piper", "enable", "--bus", &bus]));
     assert_eq!(enabled(&e), [true; 6]);
     let refused = bas(&["piper", "disable", "--bus", &bus]);
-    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("--arm-is-supported"));
-    assert_eq!(enabled(&json_of(&bas(&["piper", "status", "--bus", &bus]))["state"]), [true; 6], "a refused disable sends nothing");
+    assert!(
+        !refused.status.success()
+            && String::from_utf8_lossy(&refused.stderr).contains("--arm-is-supported")
+    );
+    assert_eq!(
+        enabled(&json_of(&bas(&["piper", "status", "--bus", &bus]))["state"]),
+        [true; 6],
+        "a refused disable sends nothing"
+    );
     let d = json_of(&bas(&["piper", "disable", "--bus", &bus, "--arm-is-supported"]));
     assert_eq!(enabled(&d), [false; 6]);
 
-    let h = json_of(&bas(&["piper", "home", "--bus", &bus, "--pose", "0.2,0.5,-0.4,0,0.1,0", "--tolerance", "0.005"]));
-    let j: Vec<f64> = h["joints_rad"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let h = json_of(&bas(&[
+        "piper",
+        "home",
+        "--bus",
+        &bus,
+        "--pose",
+        "0.2,0.5,-0.4,0,0.1,0",
+        "--tolerance",
+        "0.005",
+    ]));
+    let j: Vec<f64> =
+        h["joints_rad"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
     for (a, b) in j.iter().zip([0.2, 0.5, -0.4, 0.0, 0.1, 0.0]) {
         assert!((a - b).abs() <= 0.006, "{j:?}");
     }
     let bad = bas(&["piper", "home", "--bus", &bus, "--pose", "0,9,0,0,0,0"]);
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("joint 2 target 9"), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("joint 2 target 9"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
 }
 
 fn write_chunks(dir: &std::path::Path, chunks: &[Vec<[f64; 7]>]) -> std::path::PathBuf {
@@ -221,15 +305,37 @@ fn cli_run_records_mcap_and_calibrates_through_the_service() {
     let _emu = Emulator::start(&name, &[]);
     // 4 chunks of 10 rows, a slow sweep of joint 1 from a mid-range pose; each chunk starts where
     // the 5 rows executed of the one before end (a jump there is refused as too fast).
-    let chunks: Vec<Vec<[f64; 7]>> = (0..4).map(|k| (0..10).map(|t| [0.005 * (k * 5 + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.035]).collect()).collect();
+    let chunks: Vec<Vec<[f64; 7]>> = (0..4)
+        .map(|k| {
+            (0..10).map(|t| [0.005 * (k * 5 + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.035]).collect()
+        })
+        .collect();
     let file = write_chunks(&dir, &chunks);
     let mcap = dir.join("run.mcap");
-    let r = json_of(&bas(&["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap(), "--control-hz", "50", "--execute-rows", "5", "--record", mcap.to_str().unwrap()]));
-    assert_eq!((r["chunks"].as_u64(), r["commands"].as_u64(), r["underruns"].as_u64()), (Some(4), Some(20), Some(0)), "{r}");
+    let r = json_of(&bas(&[
+        "piper",
+        "run",
+        "--bus",
+        &bus,
+        "--chunks",
+        file.to_str().unwrap(),
+        "--control-hz",
+        "50",
+        "--execute-rows",
+        "5",
+        "--record",
+        mcap.to_str().unwrap(),
+    ]));
+    assert_eq!(
+        (r["chunks"].as_u64(), r["commands"].as_u64(), r["underruns"].as_u64()),
+        (Some(4), Some(20), Some(0)),
+        "{r}"
+    );
     assert_eq!(r["watchdog_trips"], 0);
     let msgs = bas_record::read_json(&mcap).unwrap();
     let topic = |t: &str| msgs.iter().filter(|m| m.0 == t).collect::<Vec<_>>();
-    let (cmds, states, timing) = (topic("/piper/command"), topic("/piper/joint_states"), topic("/piper/timing"));
+    let (cmds, states, timing) =
+        (topic("/piper/command"), topic("/piper/joint_states"), topic("/piper/timing"));
     assert_eq!((cmds.len(), states.len(), timing.len()), (20, 20, 20));
     assert_eq!(states[0].1, "foxglove.JointStates");
     // Command 7 is chunk 1's row 2 (5 rows executed per chunk), exactly as in the file.
@@ -242,12 +348,34 @@ fn cli_run_records_mcap_and_calibrates_through_the_service() {
 
     // The same chunks, each calibrated through a real `bas serve` (the embedded checkpoint).
     let service = format!("bastest/{}/piper", std::process::id());
-    let mut serve = Command::new(env!("CARGO_BIN_EXE_bas")).args(["serve", "--service", &service, "--residual-scale", "0.05"]).env("RUST_LOG", "info").stderr(Stdio::piped()).spawn().unwrap();
+    let mut serve = Command::new(env!("CARGO_BIN_EXE_bas"))
+        .args(["serve", "--service", &service, "--residual-scale", "0.05"])
+        .env("RUST_LOG", "info")
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     let mut lines = BufReader::new(serve.stderr.take().unwrap()).lines();
     assert!(lines.any(|l| l.is_ok_and(|l| l.contains("serving"))), "bas serve did not start");
     std::thread::spawn(move || for _ in lines {});
     let mcap2 = dir.join("calibrated.mcap");
-    let out = bas(&["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap(), "--control-hz", "50", "--execute-rows", "5", "--record", mcap2.to_str().unwrap(), "--service", &service, "--instruction", "pick up the milk and place it in the basket"]);
+    let out = bas(&[
+        "piper",
+        "run",
+        "--bus",
+        &bus,
+        "--chunks",
+        file.to_str().unwrap(),
+        "--control-hz",
+        "50",
+        "--execute-rows",
+        "5",
+        "--record",
+        mcap2.to_str().unwrap(),
+        "--service",
+        &service,
+        "--instruction",
+        "pick up the milk and place it in the basket",
+    ]);
     let _ = serve.kill();
     let _ = serve.wait();
     let r = json_of(&out);
@@ -255,15 +383,33 @@ fn cli_run_records_mcap_and_calibrates_through_the_service() {
     assert!(r["calibrate_p50_us"].as_f64().unwrap() > 0.0, "{r}");
     let cal = bas_record::read_json(&mcap2).unwrap();
     let cal_cmds: Vec<_> = cal.iter().filter(|m| m.0 == "/piper/command").collect();
-    let moved = cal_cmds.iter().zip(&cmds).filter(|(a, b)| a.3["joints_rad"] != b.3["joints_rad"]).count();
+    let moved =
+        cal_cmds.iter().zip(&cmds).filter(|(a, b)| a.3["joints_rad"] != b.3["joints_rad"]).count();
     assert!(moved > 0, "calibration changed the commands");
-    let max_change = cal_cmds.iter().zip(&cmds).flat_map(|(a, b)| (0..6).map(move |j| (a.3["joints_rad"][j].as_f64().unwrap() - b.3["joints_rad"][j].as_f64().unwrap()).abs())).fold(0.0, f64::max);
-    assert!(max_change <= 0.35 * 0.05 + 1e-6, "bounded by delta_scale x residual_scale: {max_change}");
+    let max_change = cal_cmds
+        .iter()
+        .zip(&cmds)
+        .flat_map(|(a, b)| {
+            (0..6).map(move |j| {
+                (a.3["joints_rad"][j].as_f64().unwrap() - b.3["joints_rad"][j].as_f64().unwrap())
+                    .abs()
+            })
+        })
+        .fold(0.0, f64::max);
+    assert!(
+        max_change <= 0.35 * 0.05 + 1e-6,
+        "bounded by delta_scale x residual_scale: {max_change}"
+    );
 
     // Bad files are refused before the arm moves, naming what is wrong.
     std::fs::write(dir.join("bad.json"), "[[[0,0,0,0,0,0]]]").unwrap();
-    let bad = bas(&["piper", "run", "--bus", &bus, "--chunks", dir.join("bad.json").to_str().unwrap()]);
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("chunk 0 row 0 has 6 values, expected 7"), "{}", String::from_utf8_lossy(&bad.stderr));
+    let bad =
+        bas(&["piper", "run", "--bus", &bus, "--chunks", dir.join("bad.json").to_str().unwrap()]);
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("chunk 0 row 0 has 6 values, expected 7"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -276,7 +422,11 @@ fn cli_run_at_its_defaults_never_trips_the_watchdog_and_refuses_bad_plans_before
     let dir = std::env::temp_dir().join(format!("bas-piper-defaults-{}", std::process::id()));
     let _emu = Emulator::start(&name, &[]);
     // 3 chunks x 10 rows at 10 Hz: 3 s of motion, 0.02 rad per row (0.2 rad/s).
-    let chunks: Vec<Vec<[f64; 7]>> = (0..3).map(|k| (0..10).map(|t| [0.02 * (k * 10 + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.035]).collect()).collect();
+    let chunks: Vec<Vec<[f64; 7]>> = (0..3)
+        .map(|k| {
+            (0..10).map(|t| [0.02 * (k * 10 + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.035]).collect()
+        })
+        .collect();
     let file = write_chunks(&dir, &chunks);
     let r = json_of(&bas(&["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap()]));
     assert_eq!(r["commands"], 30, "{r}");
@@ -284,9 +434,23 @@ fn cli_run_at_its_defaults_never_trips_the_watchdog_and_refuses_bad_plans_before
     assert_eq!(r["watchdog_ms"], 300, "three periods at 10 Hz: {r}");
 
     // A watchdog the control rate cannot hold is refused.
-    let out = bas(&["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap(), "--watchdog-ms", "150"]);
+    let out = bas(&[
+        "piper",
+        "run",
+        "--bus",
+        &bus,
+        "--chunks",
+        file.to_str().unwrap(),
+        "--watchdog-ms",
+        "150",
+    ]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("--watchdog-ms 150 cannot hold") && err.contains("at least 200 ms"), "{err}");
+    assert!(
+        !out.status.success()
+            && err.contains("--watchdog-ms 150 cannot hold")
+            && err.contains("at least 200 ms"),
+        "{err}"
+    );
 
     // One bad row in the last chunk: refused whole, and nothing reaches the bus.
     let mut bad = chunks.clone();
@@ -297,7 +461,9 @@ fn cli_run_at_its_defaults_never_trips_the_watchdog_and_refuses_bad_plans_before
     let out = bas(&["piper", "run", "--bus", &bus, "--chunks", bad_file.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("refusing the plan before the arm moves: chunk 2 row 7: joint 2 target 4.0000 rad is outside its limits"), "{err}");
-    let sent = wait_for(&mut sniffer, Duration::from_millis(300), |m| matches!(m, Message::Enable { .. } | Message::JointTarget { .. } | Message::Mode(_)));
+    let sent = wait_for(&mut sniffer, Duration::from_millis(300), |m| {
+        matches!(m, Message::Enable { .. } | Message::JointTarget { .. } | Message::Mode(_))
+    });
     assert!(sent.is_none(), "the refused plan sent an enable or a target");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -4,7 +4,9 @@
 
 use bas_core::ActionChunk;
 use bas_core::checkpoint::Checkpoint;
-use bas_gate::{Calibrate, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, ProbeView, Request};
+use bas_gate::{
+    Calibrate, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, ProbeView, Request,
+};
 use bas_service::wire::{self, RequestHeader, kind, section, status};
 use bas_service::{CalibrateCall, Client, ClientOptions, ProbeMaskArg, ServiceError};
 use std::io::{BufRead, BufReader};
@@ -63,7 +65,13 @@ impl Serve {
     }
 
     fn signal(&self, sig: &str) {
-        assert!(Command::new("kill").args([sig, &self.child.id().to_string()]).status().unwrap().success());
+        assert!(
+            Command::new("kill")
+                .args([sig, &self.child.id().to_string()])
+                .status()
+                .unwrap()
+                .success()
+        );
     }
 }
 
@@ -75,7 +83,11 @@ impl Drop for Serve {
 }
 
 fn client(service: &str) -> Client {
-    Client::connect(service, ClientOptions { timeout: Duration::from_secs(5), ..ClientOptions::default() }).expect("connect")
+    Client::connect(
+        service,
+        ClientOptions { timeout: Duration::from_secs(5), ..ClientOptions::default() },
+    )
+    .expect("connect")
 }
 
 fn default_checkpoint_dir() -> PathBuf {
@@ -83,7 +95,12 @@ fn default_checkpoint_dir() -> PathBuf {
 }
 
 fn inproc() -> Calibrator {
-    Calibrator::new(Checkpoint::load(&default_checkpoint_dir()).unwrap(), None, GateConfig::default()).unwrap()
+    Calibrator::new(
+        Checkpoint::load(&default_checkpoint_dir()).unwrap(),
+        None,
+        GateConfig::default(),
+    )
+    .unwrap()
 }
 
 fn chunk(seed: u64) -> Vec<f32> {
@@ -103,7 +120,9 @@ fn served_results_equal_the_in_process_calibrator() {
     let cal = inproc();
     for (seed, mode) in [(1, Mode::Core), (2, Mode::Frozen), (3, Mode::Random), (4, Mode::Core)] {
         let base = chunk(seed);
-        let r = c.calibrate(&CalibrateCall { mode, ..CalibrateCall::core(&base, 10, 7, INSTRUCTION) }).unwrap();
+        let r = c
+            .calibrate(&CalibrateCall { mode, ..CalibrateCall::core(&base, 10, 7, INSTRUCTION) })
+            .unwrap();
         assert_eq!(r.action, expected(&cal, &base, mode), "{mode}");
         assert_eq!(r.trace.mode, wire::mode_code(mode));
     }
@@ -115,7 +134,12 @@ fn served_results_equal_the_in_process_calibrator() {
     assert_eq!(view, Probe::default().apply(&image, w, h, ProbeMask::Binary(&mask)).unwrap());
     let ids: Vec<u32> = (0..(w * h) as u32).map(|i| i % 5).collect();
     let by_ids = c.probe(&image, w, h, ProbeMaskArg::Ids { ids: &ids, keep: &[2] }, true).unwrap();
-    assert_eq!(by_ids, Probe::new(bas_gate::BackgroundAttenuation::reference()).apply(&image, w, h, ProbeMask::Ids { ids: &ids, keep: &[2] }).unwrap());
+    assert_eq!(
+        by_ids,
+        Probe::new(bas_gate::BackgroundAttenuation::reference())
+            .apply(&image, w, h, ProbeMask::Ids { ids: &ids, keep: &[2] })
+            .unwrap()
+    );
     let base = chunk(5);
     let probe_action: Vec<f32> = base.iter().map(|v| v + 0.05).collect();
     let (mid, pmid, late) = (vec![0.0f32; 32], vec![0.1f32; 32], vec![0.3f32; 32]);
@@ -123,7 +147,12 @@ fn served_results_equal_the_in_process_calibrator() {
         .calibrate(&CalibrateCall {
             mode: Mode::Pres,
             probe_action: Some(&probe_action),
-            visual: Some(bas_gate::VisualFeatures { mid: &mid, late: &late, probe_mid: &pmid, probe_late: &late }),
+            visual: Some(bas_gate::VisualFeatures {
+                mid: &mid,
+                late: &late,
+                probe_mid: &pmid,
+                probe_late: &late,
+            }),
             ..CalibrateCall::core(&base, 10, 7, INSTRUCTION)
         })
         .unwrap();
@@ -143,12 +172,18 @@ fn served_results_equal_the_in_process_calibrator() {
 fn client_worker() {
     let Ok(name) = std::env::var("BAS_TEST_WORKER_SERVICE") else { return };
     let id: u64 = std::env::var("BAS_TEST_WORKER_ID").unwrap().parse().unwrap();
-    let requests: u64 = std::env::var("BAS_TEST_WORKER_REQUESTS").map_or(200, |v| v.parse().unwrap());
+    let requests: u64 =
+        std::env::var("BAS_TEST_WORKER_REQUESTS").map_or(200, |v| v.parse().unwrap());
     let cal = inproc();
     let mut c = client(&name);
     for k in 0..requests {
         let base = chunk(id * 1000 + k);
-        let r = c.calibrate(&CalibrateCall { chunk_index: k, ..CalibrateCall::core(&base, 10, 7, INSTRUCTION) }).unwrap();
+        let r = c
+            .calibrate(&CalibrateCall {
+                chunk_index: k,
+                ..CalibrateCall::core(&base, 10, 7, INSTRUCTION)
+            })
+            .unwrap();
         assert_eq!(r.action, expected(&cal, &base, Mode::Core), "worker {id}, request {k}");
     }
 }
@@ -173,7 +208,12 @@ fn many_client_processes_get_exactly_their_own_responses() {
     for (i, w) in workers.into_iter().enumerate() {
         let out = w.wait_with_output().unwrap();
         let text = String::from_utf8_lossy(&out.stdout);
-        assert!(out.status.success() && text.contains("1 passed"), "worker {}:\n{text}\n{}", i + 1, String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success() && text.contains("1 passed"),
+            "worker {}:\n{text}\n{}",
+            i + 1,
+            String::from_utf8_lossy(&out.stderr)
+        );
     }
 }
 
@@ -183,8 +223,13 @@ fn clients_beyond_the_maximum_are_refused_clearly() {
     let _s = Serve::start(&name, &["--max-clients", "2"]);
     let a = client(&name);
     let b = client(&name);
-    let e = Client::connect(&name, ClientOptions::default()).err().expect("third client must be refused");
-    assert!(matches!(e, ServiceError::Limit(_)) && e.to_string().contains("maximum number of clients"), "{e}");
+    let e = Client::connect(&name, ClientOptions::default())
+        .err()
+        .expect("third client must be refused");
+    assert!(
+        matches!(e, ServiceError::Limit(_)) && e.to_string().contains("maximum number of clients"),
+        "{e}"
+    );
     drop((a, b));
     // A freed slot can be taken again.
     let mut c = client(&name);
@@ -201,7 +246,13 @@ fn malformed_requests_get_error_responses_and_the_server_keeps_serving() {
     wire::put_f32s(&mut good, &base);
     let text = INSTRUCTION.as_bytes();
     let header = |f: &dyn Fn(&mut RequestHeader)| {
-        let mut h = RequestHeader { kind: kind::CALIBRATE, mode: 1, rows: 10, cols: 7, ..Default::default() };
+        let mut h = RequestHeader {
+            kind: kind::CALIBRATE,
+            mode: 1,
+            rows: 10,
+            cols: 7,
+            ..Default::default()
+        };
         h.sections[section::BASE] = 280;
         h.sections[section::INSTRUCTION] = text.len() as u32;
         f(&mut h);
@@ -217,10 +268,34 @@ fn malformed_requests_get_error_responses_and_the_server_keeps_serving() {
         ("dims", header(&|h| h.cols = 6), payload(&good), status::BAD_REQUEST, "10 x 6"),
         ("nan", header(&|_| {}), payload(&nan), status::BAD_REQUEST, "NaN"),
         ("mode", header(&|h| h.mode = 9), payload(&good), status::BAD_REQUEST, "mode code 9"),
-        ("truncated", header(&|_| {}), payload(&good)[..200].to_vec(), status::TRUNCATED, "payload has 200"),
-        ("oversized", header(&|h| h.sections[section::FEATURES] = 8192), [payload(&good), vec![0u8; 8192]].concat(), status::TOO_LARGE, "maximum of 4096"),
-        ("utf8", header(&|h| h.sections[section::INSTRUCTION] = 2), [good.clone(), vec![0xff, 0xfe]].concat(), status::BAD_REQUEST, "UTF-8"),
-        ("pres without probe", header(&|h| h.mode = 3), payload(&good), status::BAD_REQUEST, "probe_action"),
+        (
+            "truncated",
+            header(&|_| {}),
+            payload(&good)[..200].to_vec(),
+            status::TRUNCATED,
+            "payload has 200",
+        ),
+        (
+            "oversized",
+            header(&|h| h.sections[section::FEATURES] = 8192),
+            [payload(&good), vec![0u8; 8192]].concat(),
+            status::TOO_LARGE,
+            "maximum of 4096",
+        ),
+        (
+            "utf8",
+            header(&|h| h.sections[section::INSTRUCTION] = 2),
+            [good.clone(), vec![0xff, 0xfe]].concat(),
+            status::BAD_REQUEST,
+            "UTF-8",
+        ),
+        (
+            "pres without probe",
+            header(&|h| h.mode = 3),
+            payload(&good),
+            status::BAD_REQUEST,
+            "probe_action",
+        ),
     ];
     for (what, h, p, want, msg) in cases {
         let r = c.request(h, &p).unwrap();
@@ -243,7 +318,12 @@ fn a_probe_whose_byte_count_wraps_is_refused_and_the_server_keeps_serving() {
     let name = service("probewrap");
     let _s = Serve::start(&name, &[]);
     let mut c = client(&name);
-    let mut h = RequestHeader { kind: kind::PROBE, rows: 3_062_868_337, cols: 2_007_567_422, ..Default::default() };
+    let mut h = RequestHeader {
+        kind: kind::PROBE,
+        rows: 3_062_868_337,
+        cols: 2_007_567_422,
+        ..Default::default()
+    };
     h.sections[section::IMAGE] = 26;
     let r = c.request(h, &[9u8; 26]).unwrap();
     let m = String::from_utf8_lossy(&r.payload);
@@ -252,7 +332,10 @@ fn a_probe_whose_byte_count_wraps_is_refused_and_the_server_keeps_serving() {
     let img = vec![100u8; 4 * 4 * 3];
     assert_eq!(c.probe(&img, 4, 4, ProbeMaskArg::None, false).unwrap().len(), 48);
     let base = chunk(2);
-    assert_eq!(c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action, expected(&inproc(), &base, Mode::Core));
+    assert_eq!(
+        c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action,
+        expected(&inproc(), &base, Mode::Core)
+    );
 }
 
 #[test]
@@ -262,7 +345,11 @@ fn a_request_that_computes_longer_than_the_old_resend_interval_is_answered_once(
     // never succeed while the server computed every abandoned copy in turn.
     let name = service("slow");
     let _s = Serve::start(&name, &["--max-request-bytes", "67108864"]);
-    let mut c = Client::connect(&name, ClientOptions { timeout: Duration::from_secs(30), ..ClientOptions::default() }).unwrap();
+    let mut c = Client::connect(
+        &name,
+        ClientOptions { timeout: Duration::from_secs(30), ..ClientOptions::default() },
+    )
+    .unwrap();
     let served = |c: &mut Client| c.info().unwrap()["requests_served"].as_u64().unwrap();
     let before = served(&mut c);
     let (w, h) = (4000, 4000);
@@ -280,7 +367,11 @@ fn a_request_that_computes_longer_than_the_old_resend_interval_is_answered_once(
 fn requests_a_timed_out_client_abandoned_are_not_computed() {
     let name = service("abandon");
     let s = Serve::start(&name, &[]);
-    let mut quick = Client::connect(&name, ClientOptions { timeout: Duration::from_millis(300), ..ClientOptions::default() }).unwrap();
+    let mut quick = Client::connect(
+        &name,
+        ClientOptions { timeout: Duration::from_millis(300), ..ClientOptions::default() },
+    )
+    .unwrap();
     s.signal("-STOP");
     let base = chunk(6);
     let e = quick.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap_err();
@@ -294,7 +385,10 @@ fn requests_a_timed_out_client_abandoned_are_not_computed() {
     // more: nothing resends it.
     assert!(info["requests_served"].as_u64().unwrap() <= 1, "{info}");
     let base = chunk(7);
-    assert_eq!(c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action, expected(&inproc(), &base, Mode::Core));
+    assert_eq!(
+        c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action,
+        expected(&inproc(), &base, Mode::Core)
+    );
     drop(quick);
 }
 
@@ -313,7 +407,10 @@ fn a_client_killed_mid_request_does_not_wedge_the_server() {
     let mut a = client(&name);
     let mut b = client(&name);
     let base = chunk(3);
-    assert_eq!(a.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action, expected(&inproc(), &base, Mode::Core));
+    assert_eq!(
+        a.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action,
+        expected(&inproc(), &base, Mode::Core)
+    );
     assert!(b.info().is_ok());
 }
 
@@ -340,7 +437,10 @@ fn clients_reconnect_within_a_second_after_a_server_restart() {
 fn a_second_server_on_the_same_service_is_refused() {
     let name = service("second");
     let _s = Serve::start(&name, &[]);
-    let out = Command::new(env!("CARGO_BIN_EXE_bas")).args(["serve", "--service", &name]).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_bas"))
+        .args(["serve", "--service", &name])
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("already being served by another `bas serve`"), "{err}");
@@ -364,9 +464,43 @@ fn sighup_reloads_the_checkpoint_without_dropping_requests_and_sigterm_stops() {
     // A different checkpoint (other records, few epochs) replaces the files in place.
     let records = dir.join("records.json");
     let bas = env!("CARGO_BIN_EXE_bas");
-    assert!(Command::new(bas).args(["records", "synth", "--out", records.to_str().unwrap(), "--states", "80", "--shape", "pi05", "--seed", "3"]).status().unwrap().success());
+    assert!(
+        Command::new(bas)
+            .args([
+                "records",
+                "synth",
+                "--out",
+                records.to_str().unwrap(),
+                "--states",
+                "80",
+                "--shape",
+                "pi05",
+                "--seed",
+                "3"
+            ])
+            .status()
+            .unwrap()
+            .success()
+    );
     let other = dir.join("other");
-    assert!(Command::new(bas).args(["train", "--records", records.to_str().unwrap(), "--out", other.to_str().unwrap(), "--action-dim", "7", "--epochs", "3", "--quiet"]).status().unwrap().success());
+    assert!(
+        Command::new(bas)
+            .args([
+                "train",
+                "--records",
+                records.to_str().unwrap(),
+                "--out",
+                other.to_str().unwrap(),
+                "--action-dim",
+                "7",
+                "--epochs",
+                "3",
+                "--quiet"
+            ])
+            .status()
+            .unwrap()
+            .success()
+    );
     for f in ["calibrator.json", "calibrator.safetensors"] {
         std::fs::copy(other.join(f), dir.join(format!("{f}.new"))).unwrap();
         std::fs::rename(dir.join(format!("{f}.new")), dir.join(f)).unwrap();
@@ -376,7 +510,10 @@ fn sighup_reloads_the_checkpoint_without_dropping_requests_and_sigterm_stops() {
     let deadline = Instant::now() + Duration::from_secs(10);
     let mut changed = false;
     while Instant::now() < deadline {
-        let now = c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).expect("no request may fail during a reload").action;
+        let now = c
+            .calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION))
+            .expect("no request may fail during a reload")
+            .action;
         if now != before {
             changed = true;
             break;
@@ -418,22 +555,48 @@ fn the_client_and_the_in_process_calibrator_are_the_same_calibrate() {
     let base = ActionChunk::new(10, 7, chunk(8)).unwrap();
     let features: Vec<f32> = (0..25).map(|i| (i as f32 * 0.37).sin()).collect();
     for instruction in [Instruction::Text(INSTRUCTION), Instruction::Features(&features)] {
-        let req = Request { instruction: Some(instruction), step: 3, chunk_index: 1, ..Request::core(&base, INSTRUCTION) };
+        let req = Request {
+            instruction: Some(instruction),
+            step: 3,
+            chunk_index: 1,
+            ..Request::core(&base, INSTRUCTION)
+        };
         let (r, l) = (remote.calibrate(&req).unwrap(), local.calibrate(&req).unwrap());
         assert_eq!(r.action, l.action, "{instruction:?}");
-        assert_eq!((r.trace.mode, r.trace.step, r.trace.chunk_index, r.trace.probe_used), (l.trace.mode, 3, 1, false));
-        assert_eq!((r.trace.residual_norm, r.trace.residual_scale, r.trace.tau), (l.trace.residual_norm, l.trace.residual_scale, l.trace.tau));
+        assert_eq!(
+            (r.trace.mode, r.trace.step, r.trace.chunk_index, r.trace.probe_used),
+            (l.trace.mode, 3, 1, false)
+        );
+        assert_eq!(
+            (r.trace.residual_norm, r.trace.residual_scale, r.trace.tau),
+            (l.trace.residual_norm, l.trace.residual_scale, l.trace.tau)
+        );
     }
     let text = remote.calibrate(&Request::core(&base, INSTRUCTION)).unwrap().action;
-    let feat = remote.calibrate(&Request { instruction: Some(Instruction::Features(&features)), ..Request::core(&base, INSTRUCTION) }).unwrap().action;
+    let feat = remote
+        .calibrate(&Request {
+            instruction: Some(Instruction::Features(&features)),
+            ..Request::core(&base, INSTRUCTION)
+        })
+        .unwrap()
+        .action;
     assert_ne!(text, feat, "the features were used, not dropped");
     let img: Vec<u8> = (0..16 * 12 * 3).map(|i| (i * 37 % 256) as u8).collect();
     let keep: Vec<u8> = (0..16 * 12).map(|i| u8::from(i % 3 == 0)).collect();
     for view in [ProbeView::Canonical, ProbeView::Reference] {
         let mask = ProbeMask::Binary(&keep);
-        assert_eq!(remote.probe(&img, 16, 12, mask, view).unwrap(), local.probe(&img, 16, 12, mask, view).unwrap(), "{view:?}");
+        assert_eq!(
+            remote.probe(&img, 16, 12, mask, view).unwrap(),
+            local.probe(&img, 16, 12, mask, view).unwrap(),
+            "{view:?}"
+        );
     }
-    let e = remote.calibrate(&Request { instruction: Some(Instruction::Features(&features[..3])), ..Request::core(&base, INSTRUCTION) }).unwrap_err();
+    let e = remote
+        .calibrate(&Request {
+            instruction: Some(Instruction::Features(&features[..3])),
+            ..Request::core(&base, INSTRUCTION)
+        })
+        .unwrap_err();
     assert!(e.to_string().contains("25"), "{e}");
 }
 
@@ -446,10 +609,16 @@ fn an_instruction_with_no_known_word_is_flagged_in_the_trace() {
     let mut c = client(&name);
     let base = chunk(3);
     let local = inproc();
-    for (text, unknown) in [("xyzzy", true), ("   ", true), ("牛乳をバスケットに入れて", true), (INSTRUCTION, false)] {
+    for (text, unknown) in
+        [("xyzzy", true), ("   ", true), ("牛乳をバスケットに入れて", true), (INSTRUCTION, false)]
+    {
         let r = c.calibrate(&CalibrateCall::core(&base, 10, 7, text)).unwrap();
         assert_eq!(r.trace.instruction_unknown != 0, unknown, "{text:?} over the service");
         let b = ActionChunk::new(10, 7, base.clone()).unwrap();
-        assert_eq!(local.calibrate(&Request::core(&b, text)).unwrap().trace.instruction_unknown, unknown, "{text:?} in process");
+        assert_eq!(
+            local.calibrate(&Request::core(&b, text)).unwrap().trace.instruction_unknown,
+            unknown,
+            "{text:?} in process"
+        );
     }
 }

@@ -4,7 +4,11 @@
 use std::process::Command;
 
 fn bas(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_bas")).args(args).env("XDG_RUNTIME_DIR", std::env::temp_dir()).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_bas"))
+        .args(args)
+        .env("XDG_RUNTIME_DIR", std::env::temp_dir())
+        .output()
+        .unwrap()
 }
 
 fn ok(out: &std::process::Output) -> String {
@@ -21,11 +25,31 @@ fn dir(name: &str) -> std::path::PathBuf {
 #[test]
 fn render_writes_images_whose_mask_ids_are_the_scenes_objects() {
     let out = dir("render");
-    ok(&bas(&["sim", "render", "--task", "object_milk", "--condition", "clutter", "--seed", "11", "--size", "224", "--out", out.to_str().unwrap()]));
-    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("info.json")).unwrap()).unwrap();
+    ok(&bas(&[
+        "sim",
+        "render",
+        "--task",
+        "object_milk",
+        "--condition",
+        "clutter",
+        "--seed",
+        "11",
+        "--size",
+        "224",
+        "--out",
+        out.to_str().unwrap(),
+    ]));
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("info.json")).unwrap()).unwrap();
     let objects = info["objects"].as_array().unwrap();
-    assert!(objects.iter().any(|o| o["name"].as_str().unwrap().starts_with("clutter_")), "clutter objects are in the scene");
-    assert!(!info["applied"]["changes"].as_array().unwrap().is_empty(), "the intervention says what it changed");
+    assert!(
+        objects.iter().any(|o| o["name"].as_str().unwrap().starts_with("clutter_")),
+        "clutter objects are in the scene"
+    );
+    assert!(
+        !info["applied"]["changes"].as_array().unwrap().is_empty(),
+        "the intervention says what it changed"
+    );
     for f in ["rgb.png", "mask.png", "depth.png"] {
         let bytes = std::fs::read(out.join(f)).unwrap();
         assert_eq!(&bytes[1..4], b"PNG", "{f} is a PNG");
@@ -33,11 +57,16 @@ fn render_writes_images_whose_mask_ids_are_the_scenes_objects() {
     let (mask, w, h) = bas_render::image::read_png_rgb(out.join("mask.png")).unwrap();
     assert_eq!((w, h), (224, 224));
     // Every object's colour in the colourised mask is the colour of its id.
-    let colours: std::collections::HashSet<[u8; 3]> = mask.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let colours: std::collections::HashSet<[u8; 3]> =
+        mask.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
     for o in objects {
         let id = o["id"].as_u64().unwrap() as u32;
         let c = bas_render::image::colourise_mask(&[id]);
-        assert!(colours.contains(&[c[0], c[1], c[2]]), "object {} (id {id}) is visible in the mask", o["name"]);
+        assert!(
+            colours.contains(&[c[0], c[1], c[2]]),
+            "object {} (id {id}) is visible in the mask",
+            o["name"]
+        );
     }
     let _ = std::fs::remove_dir_all(&out);
 }
@@ -46,7 +75,16 @@ fn render_writes_images_whose_mask_ids_are_the_scenes_objects() {
 fn record_writes_an_mcap_of_a_successful_expert_episode() {
     let out = dir("record");
     let mcap = out.join("milk.mcap");
-    let text = ok(&bas(&["sim", "record", "--task", "object_milk", "--size", "64", "--out", mcap.to_str().unwrap()]));
+    let text = ok(&bas(&[
+        "sim",
+        "record",
+        "--task",
+        "object_milk",
+        "--size",
+        "64",
+        "--out",
+        mcap.to_str().unwrap(),
+    ]));
     assert!(text.contains("Success"), "{text}");
     let msgs = bas_record::read_json(&mcap).unwrap();
     let count = |topic: &str| msgs.iter().filter(|m| m.0 == topic).count();
@@ -66,10 +104,24 @@ fn record_writes_an_mcap_of_a_successful_expert_episode() {
 #[test]
 fn bad_tasks_and_conditions_are_named() {
     let e = bas(&["sim", "render", "--task", "object_soda", "--out", "/tmp/x"]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("no task `object_soda`"));
+    assert!(
+        !e.status.success() && String::from_utf8_lossy(&e.stderr).contains("no task `object_soda`")
+    );
     let e = bas(&["sim", "render", "--condition", "break:colour", "--out", "/tmp/x"]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("unknown break family `colour`"));
-    let e = bas(&["sim", "render", "--task", "object_milk", "--condition", "break:subgoal_order", "--out", "/tmp/x"]);
+    assert!(
+        !e.status.success()
+            && String::from_utf8_lossy(&e.stderr).contains("unknown break family `colour`")
+    );
+    let e = bas(&[
+        "sim",
+        "render",
+        "--task",
+        "object_milk",
+        "--condition",
+        "break:subgoal_order",
+        "--out",
+        "/tmp/x",
+    ]);
     assert!(String::from_utf8_lossy(&e.stderr).contains("no subgoal_order break"));
 }
 
@@ -77,7 +129,18 @@ fn bad_tasks_and_conditions_are_named() {
 fn expert_reports_success_per_task() {
     let out = dir("expert");
     let json = out.join("expert.json");
-    let text = ok(&bas(&["sim", "expert", "--task", "object_butter", "--task", "spatial_bowl_next_to_ramekin_on_plate", "--episodes", "2", "--json", json.to_str().unwrap()]));
+    let text = ok(&bas(&[
+        "sim",
+        "expert",
+        "--task",
+        "object_butter",
+        "--task",
+        "spatial_bowl_next_to_ramekin_on_plate",
+        "--episodes",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+    ]));
     assert!(text.contains("object_butter") && text.contains("all:"), "{text}");
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     assert_eq!(v["episodes"], 4);

@@ -4,7 +4,9 @@
 
 use super::serve::load_checkpoint;
 use anyhow::{Context, Result, bail};
-use bas_gate::{Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures};
+use bas_gate::{
+    Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures,
+};
 use bas_service::stats::percentile;
 use bas_service::{CalibrateCall, Client, ClientOptions, ProbeMaskArg};
 use clap::{Args, Subcommand};
@@ -76,7 +78,12 @@ struct Workload {
 
 impl Workload {
     fn new(a: &LatencyArgs) -> Result<Self> {
-        let (h, d) = a.shape.split_once('x').and_then(|(h, d)| Some((h.parse().ok()?, d.parse().ok()?))).filter(|&(h, d): &(usize, usize)| h > 0 && d > 0).context("--shape must look like 10x7")?;
+        let (h, d) = a
+            .shape
+            .split_once('x')
+            .and_then(|(h, d)| Some((h.parse().ok()?, d.parse().ok()?)))
+            .filter(|&(h, d): &(usize, usize)| h > 0 && d > 0)
+            .context("--shape must look like 10x7")?;
         let base: Vec<f32> = (0..h * d).map(|i| ((i as f32) * 0.37).sin() * 0.5).collect();
         let side = a.image;
         Ok(Self {
@@ -87,8 +94,12 @@ impl Workload {
             mid: (0..2048).map(|i| ((i as f32) * 0.01).cos()).collect(),
             late: (0..2048).map(|i| ((i as f32) * 0.02).sin()).collect(),
             probe_mid: (0..2048).map(|i| ((i as f32) * 0.01).cos() + 0.01).collect(),
-            image: (0..side * side * 3).map(|i| (i.wrapping_mul(2_654_435_761) >> 11) as u8).collect(),
-            mask: (0..side * side).map(|i| u8::from(i % side > side / 3 && i / side > side / 2)).collect(),
+            image: (0..side * side * 3)
+                .map(|i| (i.wrapping_mul(2_654_435_761) >> 11) as u8)
+                .collect(),
+            mask: (0..side * side)
+                .map(|i| u8::from(i % side > side / 3 && i / side > side / 2))
+                .collect(),
             side,
             instruction: "pick up the milk and place it in the basket",
             mode: a.mode.parse()?,
@@ -98,7 +109,12 @@ impl Workload {
         matches!(self.mode, Mode::Pres | Mode::Full)
     }
     fn visual(&self) -> VisualFeatures<'_> {
-        VisualFeatures { mid: &self.mid, late: &self.late, probe_mid: &self.probe_mid, probe_late: &self.late }
+        VisualFeatures {
+            mid: &self.mid,
+            late: &self.late,
+            probe_mid: &self.probe_mid,
+            probe_late: &self.late,
+        }
     }
 }
 
@@ -164,25 +180,53 @@ fn websocket(w: &Workload, c: &mut bas_service::websocket::WsClient) -> Result<S
     let t0 = Instant::now();
     let r = c.calibrate(&w.base, w.h, w.d, w.instruction, w.mode)?;
     let e2e = t0.elapsed().as_secs_f64() * 1e6;
-    Ok(Sample::from([("end_to_end", e2e), ("server", r.server_us), ("calibration", r.calibration_us), ("transport", e2e - r.server_us)]))
+    Ok(Sample::from([
+        ("end_to_end", e2e),
+        ("server", r.server_us),
+        ("calibration", r.calibration_us),
+        ("transport", e2e - r.server_us),
+    ]))
 }
 
 /// openpi-client (Python) against the WebSocket server at `addr`: the script runs the same
 /// protocol and returns its samples.
 fn openpi_client(a: &LatencyArgs, w: &Workload, addr: &str) -> Result<serde_json::Value> {
-    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/openpi_client_baseline.py");
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/openpi_client_baseline.py");
     let out = std::process::Command::new("python3")
         .arg(&script)
-        .args(["--url", &format!("ws://{addr}"), "--chunks", &a.chunks.to_string(), "--passes", &a.passes.to_string(), "--warmup", &a.warmup.to_string()])
+        .args([
+            "--url",
+            &format!("ws://{addr}"),
+            "--chunks",
+            &a.chunks.to_string(),
+            "--passes",
+            &a.passes.to_string(),
+            "--warmup",
+            &a.warmup.to_string(),
+        ])
         .args(["--horizon", &w.h.to_string(), "--dim", &w.d.to_string(), "--mode", w.mode.as_str()])
         .output()
         .with_context(|| format!("running {}", script.display()))?;
     if !out.status.success() {
-        bail!("{} failed (is openpi-client installed? pip install openpi-client):\n{}", script.display(), String::from_utf8_lossy(&out.stderr));
+        bail!(
+            "{} failed (is openpi-client installed? pip install openpi-client):\n{}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
     }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("openpi baseline output")?;
-    let get = |k: &str| v[k].as_array().map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect::<Vec<f64>>()).unwrap_or_default();
-    let samples: Vec<Sample> = get("end_to_end").into_iter().zip(get("server")).map(|(e, s)| Sample::from([("end_to_end", e), ("server", s), ("transport", e - s)])).collect();
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).context("openpi baseline output")?;
+    let get = |k: &str| {
+        v[k].as_array()
+            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect::<Vec<f64>>())
+            .unwrap_or_default()
+    };
+    let samples: Vec<Sample> = get("end_to_end")
+        .into_iter()
+        .zip(get("server"))
+        .map(|(e, s)| Sample::from([("end_to_end", e), ("server", s), ("transport", e - s)]))
+        .collect();
     Ok(summarize(&samples))
 }
 
@@ -202,7 +246,8 @@ fn protocol(a: &LatencyArgs, mut one: impl FnMut() -> Result<Sample>) -> Result<
 
 fn summarize(samples: &[Sample]) -> serde_json::Value {
     let mut out = serde_json::Map::new();
-    let stages: std::collections::BTreeSet<&str> = samples.iter().flat_map(|s| s.keys().copied()).collect();
+    let stages: std::collections::BTreeSet<&str> =
+        samples.iter().flat_map(|s| s.keys().copied()).collect();
     for stage in stages {
         let v: Vec<f64> = samples.iter().filter_map(|s| s.get(stage).copied()).collect();
         out.insert(
@@ -223,21 +268,31 @@ fn cpu_seconds(pid: u32) -> Result<f64> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))?;
     let after = stat.rsplit_once(')').map(|(_, r)| r).context("unexpected /proc stat format")?;
     let f: Vec<&str> = after.split_whitespace().collect();
-    let ticks: f64 = f.get(11).and_then(|u| u.parse::<f64>().ok()).unwrap_or(0.0) + f.get(12).and_then(|s| s.parse::<f64>().ok()).unwrap_or(0.0);
-    let hz = std::process::Command::new("getconf").arg("CLK_TCK").output().ok().and_then(|o| String::from_utf8(o.stdout).ok()).and_then(|s| s.trim().parse::<f64>().ok()).unwrap_or(100.0);
+    let ticks: f64 = f.get(11).and_then(|u| u.parse::<f64>().ok()).unwrap_or(0.0)
+        + f.get(12).and_then(|s| s.parse::<f64>().ok()).unwrap_or(0.0);
+    let hz = std::process::Command::new("getconf")
+        .arg("CLK_TCK")
+        .output()
+        .ok()
+        .and_then(|o| String::from_utf8(o.stdout).ok())
+        .and_then(|s| s.trim().parse::<f64>().ok())
+        .unwrap_or(100.0);
     Ok(ticks / hz)
 }
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
     let BenchCommand::Latency(a) = cmd;
     if a.chunks < 200 || a.passes < 3 {
-        tracing::warn!("fewer than 200 chunks x 3 passes: not a complete run of the reference's protocol");
+        tracing::warn!(
+            "fewer than 200 chunks x 3 passes: not a complete run of the reference's protocol"
+        );
     }
     let w = Workload::new(&a)?;
     let (ckpt, _) = load_checkpoint(a.checkpoint.as_deref())?;
     let cal = Arc::new(Calibrator::new(ckpt, None, GateConfig::default())?);
     let mut transports = serde_json::Map::new();
-    let names: Vec<String> = a.transport.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
+    let names: Vec<String> =
+        a.transport.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
     for name in &names {
         let summary = match name.as_str() {
             "inproc" => summarize(&protocol(&a, || inproc(&w, &cal))?),
@@ -245,13 +300,20 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                 let service = format!("bas/bench-{}", std::process::id());
                 let exe = std::env::current_exe()?;
                 let mut cmd = std::process::Command::new(exe);
-                cmd.args(["serve", "--service", &service, "--wait", &a.wait]).stderr(std::process::Stdio::null());
+                cmd.args(["serve", "--service", &service, "--wait", &a.wait])
+                    .stderr(std::process::Stdio::null());
                 if let Some(c) = &a.checkpoint {
                     cmd.arg("--checkpoint").arg(c);
                 }
                 let mut child = cmd.spawn().context("starting bas serve")?;
                 let result = (|| -> Result<serde_json::Value> {
-                    let mut client = Client::connect(&service, ClientOptions { timeout: Duration::from_secs(20), ..ClientOptions::default() })?;
+                    let mut client = Client::connect(
+                        &service,
+                        ClientOptions {
+                            timeout: Duration::from_secs(20),
+                            ..ClientOptions::default()
+                        },
+                    )?;
                     let mut s = summarize(&protocol(&a, || ipc(&w, &mut client))?);
                     s["wait"] = a.wait.clone().into();
                     if a.idle_secs > 0.0 {
@@ -263,20 +325,29 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                     }
                     Ok(s)
                 })();
-                let _ = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+                let _ = std::process::Command::new("kill")
+                    .args(["-TERM", &child.id().to_string()])
+                    .status();
                 let _ = child.wait();
                 result?
             }
             "websocket" | "openpi" => {
                 if w.needs_probe() {
-                    bail!("the websocket baseline serves frozen, core and random (no probe path); use --mode core");
+                    bail!(
+                        "the websocket baseline serves frozen, core and random (no probe path); use --mode core"
+                    );
                 }
                 let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
                 let addr = listener.local_addr()?.to_string();
                 let stop = Arc::new(AtomicBool::new(false));
                 let (cal2, stop2) = (cal.clone(), stop.clone());
-                let meta = rmpv::Value::Map(vec![(rmpv::Value::from("server"), rmpv::Value::from("bas websocket baseline"))]);
-                let server = std::thread::spawn(move || bas_service::websocket::serve(listener, cal2, meta, stop2));
+                let meta = rmpv::Value::Map(vec![(
+                    rmpv::Value::from("server"),
+                    rmpv::Value::from("bas websocket baseline"),
+                )]);
+                let server = std::thread::spawn(move || {
+                    bas_service::websocket::serve(listener, cal2, meta, stop2)
+                });
                 let s = if name == "websocket" {
                     (|| -> Result<serde_json::Value> {
                         let mut client = bas_service::websocket::WsClient::connect(&addr)?;
@@ -289,7 +360,9 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
                 let _ = server.join();
                 s?
             }
-            other => bail!("unknown transport `{other}`, expected inproc, ipc, websocket or openpi"),
+            other => {
+                bail!("unknown transport `{other}`, expected inproc, ipc, websocket or openpi")
+            }
         };
         transports.insert(name.clone(), summary);
     }
@@ -314,7 +387,11 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     println!("|---|---|---|---|");
     for (name, t) in report["transports"].as_object().into_iter().flatten() {
         for (stage, v) in t.as_object().into_iter().flatten().filter(|(_, v)| v.is_object()) {
-            println!("| {name} | {stage} | {:.1} | {:.1} |", v["p50_us"].as_f64().unwrap_or(f64::NAN), v["p95_us"].as_f64().unwrap_or(f64::NAN));
+            println!(
+                "| {name} | {stage} | {:.1} | {:.1} |",
+                v["p50_us"].as_f64().unwrap_or(f64::NAN),
+                v["p95_us"].as_f64().unwrap_or(f64::NAN)
+            );
         }
         if let Some(c) = t.get("idle_cpu_percent") {
             println!("| {name} | idle CPU | {c:.2}% | |");

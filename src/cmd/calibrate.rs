@@ -49,14 +49,20 @@ pub struct CalibrateOutput {
 
 pub fn run(args: CalibrateArgs) -> Result<()> {
     let mode: Mode = args.mode.parse()?;
-    anyhow::ensure!(matches!(mode, Mode::Frozen | Mode::Core | Mode::Random), "bas calibrate takes --mode frozen, core or random (pres and full need images and a carrier)");
+    anyhow::ensure!(
+        matches!(mode, Mode::Frozen | Mode::Core | Mode::Random),
+        "bas calibrate takes --mode frozen, core or random (pres and full need images and a carrier)"
+    );
     let ckpt = Checkpoint::load(&args.checkpoint)?;
     let records = RecordSet::load(&args.records)?;
     ckpt.check_request(args.encoder.as_deref(), None)?;
     for (i, r) in records.records.iter().enumerate() {
-        ckpt.check_request(None, r.action_space.as_deref()).with_context(|| format!("record {}", r.name(i)))?;
+        ckpt.check_request(None, r.action_space.as_deref())
+            .with_context(|| format!("record {}", r.name(i)))?;
     }
-    let cal = Calibrator::new(ckpt, args.minilm_dir.as_deref(), GateConfig::default())?.with_residual_scale(args.residual_scale)?.with_random_seed(args.seed);
+    let cal = Calibrator::new(ckpt, args.minilm_dir.as_deref(), GateConfig::default())?
+        .with_residual_scale(args.residual_scale)?
+        .with_random_seed(args.seed);
     let out = calibrate_records(&cal, &records.records, mode)?;
     super::write_json(&args.out, &out)?;
     eprintln!(
@@ -70,7 +76,11 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
 }
 
 /// Calibrates clean, control and break of every record with one mode.
-pub fn calibrate_records(cal: &Calibrator, records: &[TripletRecord], mode: Mode) -> Result<CalibrateOutput> {
+pub fn calibrate_records(
+    cal: &Calibrator,
+    records: &[TripletRecord],
+    mode: Mode,
+) -> Result<CalibrateOutput> {
     let core = cal.core().context("a checkpoint is needed")?;
     let c = &core.checkpoint.calibrator;
     let mut out = Vec::with_capacity(records.len());
@@ -80,10 +90,20 @@ pub fn calibrate_records(cal: &Calibrator, records: &[TripletRecord], mode: Mode
         let one = |base: &[f64], text: &str| -> Result<Vec<f32>> {
             let flat: Vec<f32> = base.iter().map(|&v| v as f32).collect();
             let chunk = match c.layout() {
-                Layout::PerStep if flat.len() % c.action_dim() == 0 => ActionChunk::new(flat.len() / c.action_dim(), c.action_dim(), flat)?,
+                Layout::PerStep if flat.len() % c.action_dim() == 0 => {
+                    ActionChunk::new(flat.len() / c.action_dim(), c.action_dim(), flat)?
+                }
                 _ => ActionChunk::new(1, flat.len(), flat)?,
             };
-            let req = Request { mode, step: 0, chunk_index: i as u64, base: &chunk, instruction: Some(Instruction::Text(text)), probe_action: None, visual: None };
+            let req = Request {
+                mode,
+                step: 0,
+                chunk_index: i as u64,
+                base: &chunk,
+                instruction: Some(Instruction::Text(text)),
+                probe_action: None,
+                visual: None,
+            };
             Ok(cal.calibrate(&req).with_context(|| format!("record {name}"))?.action.into_vec())
         };
         let rec = CalibratedRecord {
@@ -93,7 +113,14 @@ pub fn calibrate_records(cal: &Calibrator, records: &[TripletRecord], mode: Mode
             break_calibrated_action: one(&r.break_base_action, &r.break_instruction)?,
         };
         let expert: Vec<f32> = r.expert_action.iter().map(|&v| v as f32).collect();
-        metrics.push(RecordMetrics::new(name, r.case_id.clone(), &rec.clean_calibrated_action, &rec.control_calibrated_action, &rec.break_calibrated_action, &expert));
+        metrics.push(RecordMetrics::new(
+            name,
+            r.case_id.clone(),
+            &rec.clean_calibrated_action,
+            &rec.control_calibrated_action,
+            &rec.break_calibrated_action,
+            &expert,
+        ));
         out.push(rec);
     }
     Ok(CalibrateOutput { mode, records: out, summary: Summary::of(&metrics) })

@@ -5,7 +5,9 @@ use anyhow::{Context, Result, bail};
 use bas_core::features::BowEncoder;
 use bas_eval::carrier::{Carrier, CarrierConfig, FitOptions, InstructionFeature};
 use bas_eval::rollout::{DemoWordings, collect_triplets, run_parallel};
-use bas_eval::training::{CHECK_SEED, DEMO_SEED, DemoOptions, DemoSet, Measure, collect_demos, measure};
+use bas_eval::training::{
+    CHECK_SEED, DEMO_SEED, DemoOptions, DemoSet, Measure, collect_demos, measure,
+};
 use bas_sim::task::{Task, load_dir};
 use bas_sim::view::View;
 use clap::Args;
@@ -67,7 +69,12 @@ pub struct TrainCarrierArgs {
 
 fn bar(len: u64, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len);
-    pb.set_style(ProgressStyle::with_template(&format!("{what} {{bar:30}} {{pos}}/{{len}} {{elapsed}} eta {{eta}} {{msg}}")).expect("static template"));
+    pb.set_style(
+        ProgressStyle::with_template(&format!(
+            "{what} {{bar:30}} {{pos}}/{{len}} {{elapsed}} eta {{eta}} {{msg}}"
+        ))
+        .expect("static template"),
+    );
     pb
 }
 
@@ -97,31 +104,73 @@ fn suite_tasks(dir: &Path, suite: &str) -> Result<(Vec<Task>, Vec<Task>)> {
 
 pub fn run(a: TrainCarrierArgs) -> Result<()> {
     let (all, tasks) = suite_tasks(&a.tasks, &a.suite)?;
-    let fit = FitOptions { epochs: a.epochs, batch: a.batch, lr: a.lr, gripper_weight: a.gripper_weight, seed: a.seed, z_dropout: a.z_dropout, language_free_epochs: a.language_free_epochs };
+    let fit = FitOptions {
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr,
+        gripper_weight: a.gripper_weight,
+        seed: a.seed,
+        z_dropout: a.z_dropout,
+        language_free_epochs: a.language_free_epochs,
+    };
     fit.validate()?;
     if a.val_demos == 0 || a.val_demos >= a.demos {
-        bail!("--val-demos {}: expected at least 1 and fewer than --demos {}", a.val_demos, a.demos);
+        bail!(
+            "--val-demos {}: expected at least 1 and fewer than --demos {}",
+            a.val_demos,
+            a.demos
+        );
     }
     // z(x) covers every wording of every task, breaks included: the carrier can see the words.
-    let texts: Vec<&str> = all.iter().flat_map(|t| std::iter::once(t.instructions.clean.as_str()).chain(t.instructions.control.iter().map(String::as_str)).chain(t.instructions.redundant.iter().map(String::as_str)).chain(t.breaks.iter().map(|b| b.instruction.as_str()))).collect();
+    let texts: Vec<&str> = all
+        .iter()
+        .flat_map(|t| {
+            std::iter::once(t.instructions.clean.as_str())
+                .chain(t.instructions.control.iter().map(String::as_str))
+                .chain(t.instructions.redundant.iter().map(String::as_str))
+                .chain(t.breaks.iter().map(|b| b.instruction.as_str()))
+        })
+        .collect();
     let instruction = match a.instruction_feature.as_str() {
-        "bow" => InstructionFeature::Bow { vocabulary: BowEncoder::fit(texts)?.vocabulary().to_vec() },
+        "bow" => {
+            InstructionFeature::Bow { vocabulary: BowEncoder::fit(texts)?.vocabulary().to_vec() }
+        }
         _ => InstructionFeature::minilm(texts, a.minilm_dir.as_deref())?,
     };
     let config = CarrierConfig::new(instruction);
-    let demo_options = DemoOptions { demos: a.demos, val_demos: a.val_demos, noise: a.noise, wordings: a.wordings.into(), workers: a.workers };
+    let demo_options = DemoOptions {
+        demos: a.demos,
+        val_demos: a.val_demos,
+        noise: a.noise,
+        wordings: a.wordings.into(),
+        workers: a.workers,
+    };
     let pb = bar((tasks.len() * (2 * a.demos + 4)) as u64, "demos");
-    let DemoSet { train, val, per_task } = collect_demos(&tasks, &demo_options, config.image, config.horizon, || pb.inc(1))?;
+    let DemoSet { train, val, per_task } =
+        collect_demos(&tasks, &demo_options, config.image, config.horizon, || pb.inc(1))?;
     pb.finish();
-    tracing::info!("{} train and {} val samples from {} demos", train.len(), val.len(), a.demos * tasks.len());
+    tracing::info!(
+        "{} train and {} val samples from {} demos",
+        train.len(),
+        val.len(),
+        a.demos * tasks.len()
+    );
 
     let mut carrier = Carrier::new(config, a.seed)?;
     let pb = bar(train.len().div_ceil(a.batch) as u64 * a.epochs as u64, "train");
     let history = carrier.fit(&train, &val, &fit, |_, row| match row {
         None => pb.inc(1),
         Some(r) => {
-            pb.set_message(format!("epoch {} train {:.4} val {:.4}", r.epoch, r.train_mse, r.val_mse));
-            tracing::info!("epoch {} train mse {:.5} val mse {:.5}", r.epoch, r.train_mse, r.val_mse);
+            pb.set_message(format!(
+                "epoch {} train {:.4} val {:.4}",
+                r.epoch, r.train_mse, r.val_mse
+            ));
+            tracing::info!(
+                "epoch {} train mse {:.5} val mse {:.5}",
+                r.epoch,
+                r.train_mse,
+                r.val_mse
+            );
         }
     })?;
     pb.finish();
@@ -134,12 +183,29 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     pb.finish();
     let total: usize = check.tasks.iter().map(|t| t.clean.count).sum();
     let n = tasks.len() * a.eval_episodes;
-    println!("clean success of the frozen carrier: {total}/{n} ({:.1}%)", 100.0 * total as f64 / n.max(1) as f64);
+    println!(
+        "clean success of the frozen carrier: {total}/{n} ({:.1}%)",
+        100.0 * total as f64 / n.max(1) as f64
+    );
     for t in &check.tasks {
         println!("  {:<28} {}/{}", t.task, t.clean.count, t.clean.n);
     }
-    let success: serde_json::Map<String, serde_json::Value> = check.tasks.iter().map(|t| (t.task.clone(), serde_json::json!({"success": t.clean.count, "episodes": t.clean.n}))).collect();
-    let per_task: serde_json::Map<String, serde_json::Value> = per_task.iter().map(|d| (d.task.clone(), serde_json::json!({"kept": d.kept, "failed_attempts": d.failed_attempts}))).collect();
+    let success: serde_json::Map<String, serde_json::Value> = check
+        .tasks
+        .iter()
+        .map(|t| {
+            (t.task.clone(), serde_json::json!({"success": t.clean.count, "episodes": t.clean.n}))
+        })
+        .collect();
+    let per_task: serde_json::Map<String, serde_json::Value> = per_task
+        .iter()
+        .map(|d| {
+            (
+                d.task.clone(),
+                serde_json::json!({"kept": d.kept, "failed_attempts": d.failed_attempts}),
+            )
+        })
+        .collect();
     carrier.config.provenance = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
         "suite": a.suite, "demos_per_task": a.demos, "val_demos_per_task": a.val_demos, "noise": a.noise, "wordings": format!("{:?}", DemoWordings::from(a.wordings)), "instruction_feature": a.instruction_feature, "gripper_weight": a.gripper_weight,
@@ -181,12 +247,23 @@ pub fn report(a: CarrierReportArgs) -> Result<()> {
     let started = std::time::Instant::now();
     let p = measure(&tasks, &a.carrier, a.episodes, Measure::All, a.workers, || pb.inc(1))?;
     pb.finish();
-    println!("carrier {} on {} ({} episodes per cell, seeds from {}, {:.0} s)\n", a.carrier.display(), a.suite, a.episodes, p.seed_start, started.elapsed().as_secs_f64());
+    println!(
+        "carrier {} on {} ({} episodes per cell, seeds from {}, {:.0} s)\n",
+        a.carrier.display(),
+        a.suite,
+        a.episodes,
+        p.seed_start,
+        started.elapsed().as_secs_f64()
+    );
     println!("{}", p.markdown());
     let (clean_ok, stale) = p.against_target();
-    println!("target (clean >= 85% on every task, Old >= 70% under a target swap on >= 3 tasks): clean {}, stale swaps on {stale} task(s)", if clean_ok { "met" } else { "not met" });
+    println!(
+        "target (clean >= 85% on every task, Old >= 70% under a target swap on >= 3 tasks): clean {}, stale swaps on {stale} task(s)",
+        if clean_ok { "met" } else { "not met" }
+    );
     if let Some(path) = &a.json {
-        std::fs::write(path, serde_json::to_string_pretty(&p)?).with_context(|| format!("writing {}", path.display()))?;
+        std::fs::write(path, serde_json::to_string_pretty(&p)?)
+            .with_context(|| format!("writing {}", path.display()))?;
         println!("wrote {}", path.display());
     }
     Ok(())
@@ -224,26 +301,49 @@ const COLLECT_SEED: u64 = 3_000_000;
 
 pub fn collect(a: CollectArgs) -> Result<()> {
     let all = load_dir(&a.tasks)?;
-    let tasks: Vec<Task> = a.task.iter().map(|n| all.iter().find(|t| &t.name == n).cloned().with_context(|| format!("no task `{n}` in {}", a.tasks.display()))).collect::<Result<_>>()?;
+    let tasks: Vec<Task> = a
+        .task
+        .iter()
+        .map(|n| {
+            all.iter()
+                .find(|t| &t.name == n)
+                .cloned()
+                .with_context(|| format!("no task `{n}` in {}", a.tasks.display()))
+        })
+        .collect::<Result<_>>()?;
     if let Some(t) = tasks.iter().find(|t| t.breaks.is_empty()) {
         bail!("task {} has no break instructions to collect triplets for", t.name);
     }
     if a.val_every < 2 || a.rollouts < a.val_every {
-        bail!("--val-every {} with --rollouts {}: expected 2 <= val-every <= rollouts, so both splits get rollouts", a.val_every, a.rollouts);
+        bail!(
+            "--val-every {} with --rollouts {}: expected 2 <= val-every <= rollouts, so both splits get rollouts",
+            a.val_every,
+            a.rollouts
+        );
     }
     let carrier = Carrier::load(&a.carrier)?;
     let stride = a.stride.unwrap_or(carrier.config.execute).max(1);
     let size = carrier.config.image as u32;
-    let jobs: Vec<(usize, u64)> = (0..tasks.len()).flat_map(|t| (0..a.rollouts as u64).map(move |k| (t, k))).collect();
+    let jobs: Vec<(usize, u64)> =
+        (0..tasks.len()).flat_map(|t| (0..a.rollouts as u64).map(move |k| (t, k))).collect();
     let pb = bar(jobs.len() as u64, "collect");
     let mut records = Vec::new();
     let dir = a.carrier.clone();
     run_parallel(
         &jobs,
         a.workers,
-        || Ok((Carrier::load(&dir).map_err(|e| e.to_string())?, View::new(size, size).map_err(|e| e.to_string())?)),
+        || {
+            Ok((
+                Carrier::load(&dir).map_err(|e| e.to_string())?,
+                View::new(size, size).map_err(|e| e.to_string())?,
+            ))
+        },
         |(c, v), &(t, k)| {
-            let split = if (k as usize + 1) % a.val_every == 0 { bas_core::records::Split::Val } else { bas_core::records::Split::Train };
+            let split = if (k as usize + 1) % a.val_every == 0 {
+                bas_core::records::Split::Val
+            } else {
+                bas_core::records::Split::Train
+            };
             collect_triplets(&tasks[t], COLLECT_SEED + k, c, v, stride, a.noise, split)
         },
         |i, r| {
@@ -261,6 +361,12 @@ pub fn collect(a: CollectArgs) -> Result<()> {
     let records: Vec<_> = records.into_iter().flat_map(|(_, r)| r).collect();
     bas_core::records::validate(&records)?;
     bas_core::records::save(&records, &a.out)?;
-    println!("{} records from {} rollouts of {} -> {}", records.len(), jobs.len(), a.task.join(", "), a.out.display());
+    println!(
+        "{} records from {} rollouts of {} -> {}",
+        records.len(),
+        jobs.len(),
+        a.task.join(", "),
+        a.out.display()
+    );
     Ok(())
 }

@@ -25,12 +25,26 @@ pub struct DemoArgs {
 }
 
 pub fn run(a: DemoArgs) -> Result<()> {
-    let dir = a.out.clone().unwrap_or_else(|| std::env::temp_dir().join(format!("bas-demo-{}", std::process::id())));
+    let dir = a
+        .out
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join(format!("bas-demo-{}", std::process::id())));
     std::fs::create_dir_all(&dir)?;
-    let synth = super::synth::SynthArgs { out: dir.join("records.json"), states: a.states, shape: a.shape.clone(), seed: 7, no_break_expert: false };
+    let synth = super::synth::SynthArgs {
+        out: dir.join("records.json"),
+        states: a.states,
+        shape: a.shape.clone(),
+        seed: 7,
+        no_break_expert: false,
+    };
     let cfg = synth.config()?;
     records::save(&generate(&cfg), &synth.out)?;
-    println!("1. synthetic records of a stale carrier ({} states, chunk {}x7): {}", a.states, cfg.horizon, synth.out.display());
+    println!(
+        "1. synthetic records of a stale carrier ({} states, chunk {}x7): {}",
+        a.states,
+        cfg.horizon,
+        synth.out.display()
+    );
 
     let ckpt_dir = dir.join("checkpoint");
     let train = TrainArgs {
@@ -63,20 +77,43 @@ pub fn run(a: DemoArgs) -> Result<()> {
     };
     let t = std::time::Instant::now();
     let outcome = train_to(&train)?;
-    println!("2. trained r_theta (paper_three_component, bow, per_step) in {:.2} s, best epoch {}: {}", t.elapsed().as_secs_f64(), outcome.best_epoch, ckpt_dir.display());
+    println!(
+        "2. trained r_theta (paper_three_component, bow, per_step) in {:.2} s, best epoch {}: {}",
+        t.elapsed().as_secs_f64(),
+        outcome.best_epoch,
+        ckpt_dir.display()
+    );
 
     let redirect_dir = dir.join("checkpoint-redirect");
-    train_to(&TrainArgs { out: redirect_dir.clone(), lambda_redirect: Some(1.0), quiet: true, ..train.clone() })?;
-    println!("   and the same with the redirect term (lambda_redirect 1, toward break_expert_action): {}", redirect_dir.display());
+    train_to(&TrainArgs {
+        out: redirect_dir.clone(),
+        lambda_redirect: Some(1.0),
+        quiet: true,
+        ..train.clone()
+    })?;
+    println!(
+        "   and the same with the redirect term (lambda_redirect 1, toward break_expert_action): {}",
+        redirect_dir.display()
+    );
 
     let set = RecordSet::load(&synth.out)?;
     let test: Vec<_> = set.split(Split::Test).into_iter().cloned().collect();
     let cal = Calibrator::new(Checkpoint::load(&ckpt_dir)?, None, GateConfig::default())?;
-    println!("3. held-out test split ({} records), calibrated through bas-gate's Calibrator:\n", test.len());
-    println!("| mode | break farther than control | gap ‖B−C‖ − ‖U−C‖ | control drift ‖U−C‖ | clean MSE to expert | ‖B − E_new‖ |");
+    println!(
+        "3. held-out test split ({} records), calibrated through bas-gate's Calibrator:\n",
+        test.len()
+    );
+    println!(
+        "| mode | break farther than control | gap ‖B−C‖ − ‖U−C‖ | control drift ‖U−C‖ | clean MSE to expert | ‖B − E_new‖ |"
+    );
     println!("|---|---|---|---|---|---|");
     let redirect = Calibrator::new(Checkpoint::load(&redirect_dir)?, None, GateConfig::default())?;
-    for (label, cal, mode) in [("frozen", &cal, Mode::Frozen), ("core", &cal, Mode::Core), ("random", &cal, Mode::Random), ("core + redirect", &redirect, Mode::Core)] {
+    for (label, cal, mode) in [
+        ("frozen", &cal, Mode::Frozen),
+        ("core", &cal, Mode::Core),
+        ("random", &cal, Mode::Random),
+        ("core + redirect", &redirect, Mode::Core),
+    ] {
         let out = calibrate_records(cal, &test, mode)?;
         let s = &out.summary;
         // Distance of the calibrated break action to the changed task's expert action.
@@ -84,7 +121,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
             .records
             .iter()
             .zip(&test)
-            .filter_map(|(c, r)| r.break_expert_action.as_ref().map(|e| l2(&c.break_calibrated_action, e)))
+            .filter_map(|(c, r)| {
+                r.break_expert_action.as_ref().map(|e| l2(&c.break_calibrated_action, e))
+            })
             .sum::<f64>()
             / test.len().max(1) as f64;
         println!(
@@ -96,15 +135,21 @@ pub fn run(a: DemoArgs) -> Result<()> {
             to_new
         );
     }
-    println!("\n(a synthetic stale carrier, not a VLA: the demo shows the mechanics, not the paper's numbers)");
+    println!(
+        "\n(a synthetic stale carrier, not a VLA: the demo shows the mechanics, not the paper's numbers)"
+    );
     if a.sim_episodes > 0 {
         // The campaign renders on the CPU (lavapipe); a machine without a Vulkan/GL driver gets
         // the first three parts and a pointer to what is missing.
         if let Err(e) = bas_sim::view::View::new(64, 64) {
-            println!("\n4. (skipped: no renderer for the simulated campaign: {e}; `apt-get install mesa-vulkan-drivers` or run scripts/test.sh, which installs it)");
+            println!(
+                "\n4. (skipped: no renderer for the simulated campaign: {e}; `apt-get install mesa-vulkan-drivers` or run scripts/test.sh, which installs it)"
+            );
             return Ok(());
         }
-        println!("\n4. in simulation: the learned reference carrier (assets/carrier) on object_milk, its chunks calibrated through a `bas serve` started for assets/sim-checkpoint");
+        println!(
+            "\n4. in simulation: the learned reference carrier (assets/carrier) on object_milk, its chunks calibrated through a `bas serve` started for assets/sim-checkpoint"
+        );
         let eval = super::eval::EvalArgs {
             tasks_dir: "assets/tasks".into(),
             tasks: vec!["object_milk".into()],
@@ -122,7 +167,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
             out: dir.join("campaign"),
         };
         super::eval::run(eval)?;
-        println!("(a small simulated learned carrier, not pi0.5; README: \"Reproducing the paper in simulation\" for the full campaign)");
+        println!(
+            "(a small simulated learned carrier, not pi0.5; README: \"Reproducing the paper in simulation\" for the full campaign)"
+        );
     }
     Ok(())
 }

@@ -4,13 +4,13 @@
 
 use super::serve::load_checkpoint;
 use anyhow::{Context, Result, bail};
-use bas_gate::{Calibrate, Calibrator, GateConfig, Mode, ProbeView};
-use bas_service::{Client, ClientOptions};
 use bas_eval::campaign::{Arm, Plan, Row, Store, summarize};
 use bas_eval::carrier::Carrier;
-use bas_sim::intervention::Condition;
 use bas_eval::rollout::{Backend, MaskSource, carrier_episode, run_parallel};
 use bas_eval::service::Servers;
+use bas_gate::{Calibrate, Calibrator, GateConfig, Mode, ProbeView};
+use bas_service::{Client, ClientOptions};
+use bas_sim::intervention::Condition;
 use bas_sim::task::{Task, load_dir};
 use bas_sim::view::View;
 use clap::Args;
@@ -76,7 +76,8 @@ fn gate_of(config: Option<&Path>) -> Result<GateConfig> {
     }
     let Some(p) = config else { return Ok(GateConfig::default()) };
     let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-    let f: File = toml::from_str(&text).with_context(|| format!("{}: invalid serve config", p.display()))?;
+    let f: File =
+        toml::from_str(&text).with_context(|| format!("{}: invalid serve config", p.display()))?;
     f.gate.validate()?;
     Ok(f.gate)
 }
@@ -93,11 +94,13 @@ pub enum ProbeKind {
     Canonical,
 }
 
-
 fn parse_arm(s: &str, default_checkpoint: &Path) -> Result<Arm> {
     let (name, rest) = s.split_once('=').unwrap_or((s, s));
-    let (mode, ckpt) = rest.split_once('@').map_or((rest, None), |(m, c)| (m, Some(PathBuf::from(c))));
-    let mode: Mode = mode.parse().with_context(|| format!("arm `{s}`: expected MODE, NAME=MODE or NAME=MODE@CHECKPOINT"))?;
+    let (mode, ckpt) =
+        rest.split_once('@').map_or((rest, None), |(m, c)| (m, Some(PathBuf::from(c))));
+    let mode: Mode = mode
+        .parse()
+        .with_context(|| format!("arm `{s}`: expected MODE, NAME=MODE or NAME=MODE@CHECKPOINT"))?;
     let checkpoint = match mode {
         Mode::Frozen => None,
         _ => Some(ckpt.unwrap_or_else(|| default_checkpoint.to_path_buf())),
@@ -109,7 +112,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let all = load_dir(&a.tasks_dir)?;
     let mut tasks: HashMap<String, Task> = HashMap::new();
     for name in &a.tasks {
-        let t = all.iter().find(|t| &t.name == name).with_context(|| format!("no task `{name}` in {}", a.tasks_dir.display()))?;
+        let t = all
+            .iter()
+            .find(|t| &t.name == name)
+            .with_context(|| format!("no task `{name}` in {}", a.tasks_dir.display()))?;
         tasks.insert(name.clone(), t.clone());
     }
     for c in &a.conditions {
@@ -118,20 +124,29 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if a.seeds.is_empty() || a.episodes == 0 {
         bail!("--seeds and --episodes must not be empty or 0");
     }
-    let arms: Vec<Arm> = a.arms.iter().map(|s| parse_arm(s, &a.checkpoint)).collect::<Result<_>>()?;
+    let arms: Vec<Arm> =
+        a.arms.iter().map(|s| parse_arm(s, &a.checkpoint)).collect::<Result<_>>()?;
     let mut names = std::collections::HashSet::new();
     if let Some(dup) = arms.iter().find(|arm| !names.insert(arm.name.clone())) {
         bail!("arm `{}` is named twice", dup.name);
     }
     let gate = gate_of(a.serve_config.as_deref())?;
     let settings = serde_json::json!({"carrier": a.carrier, "probe": format!("{:?}", a.probe), "mask": a.mask, "gate": &gate});
-    let plan = Plan { tasks: a.tasks.clone(), conditions: a.conditions.clone(), arms: arms.clone(), seeds: a.seeds.clone(), episodes: a.episodes, settings };
+    let plan = Plan {
+        tasks: a.tasks.clone(),
+        conditions: a.conditions.clone(),
+        arms: arms.clone(),
+        seeds: a.seeds.clone(),
+        episodes: a.episodes,
+        settings,
+    };
     let carrier = Carrier::load(&a.carrier)?;
     let size = carrier.config.image as u32;
     let mut store = Store::open(&a.out, &plan)?;
     let done = store.done();
     let todo: Vec<_> = plan.keys().into_iter().filter(|k| !done.contains(k)).collect();
-    let conditions: HashMap<String, Condition> = a.conditions.iter().map(|c| (c.clone(), c.parse().expect("checked above"))).collect();
+    let conditions: HashMap<String, Condition> =
+        a.conditions.iter().map(|c| (c.clone(), c.parse().expect("checked above"))).collect();
 
     // One calibrator (in process) or one server per checkpoint.
     let checkpoints: Vec<PathBuf> = {
@@ -147,7 +162,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
         for (k, c) in checkpoints.iter().enumerate() {
             load_checkpoint(Some(c)).with_context(|| format!("checkpoint {}", c.display()))?;
             let service = format!("bas/eval-{}-{k}", std::process::id());
-            servers.spawn(&exe, c, &service, a.serve_config.as_deref()).with_context(|| format!("starting bas serve for {}", c.display()))?;
+            servers
+                .spawn(&exe, c, &service, a.serve_config.as_deref())
+                .with_context(|| format!("starting bas serve for {}", c.display()))?;
             services.insert(c.clone(), service);
         }
     }
@@ -162,7 +179,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
         signal_hook::flag::register(sig, stop.clone())?;
     }
     let pb = ProgressBar::new(plan.keys().len() as u64);
-    pb.set_style(ProgressStyle::with_template("eval {bar:30} {pos}/{len} {elapsed} eta {eta} {msg}").expect("static template"));
+    pb.set_style(
+        ProgressStyle::with_template("eval {bar:30} {pos}/{len} {elapsed} eta {eta} {msg}")
+            .expect("static template"),
+    );
     pb.set_position(done.len() as u64);
     let started = Instant::now();
     let init = || -> Result<(Carrier, View, HashMap<String, Box<dyn Calibrate>>), String> {
@@ -173,7 +193,8 @@ pub fn run(a: EvalArgs) -> Result<()> {
             let Some(ckpt) = &arm.checkpoint else { continue };
             let b: Box<dyn Calibrate> = match a.backend {
                 BackendKind::Service => {
-                    let opts = ClientOptions { timeout: Duration::from_secs(20), ..Default::default() };
+                    let opts =
+                        ClientOptions { timeout: Duration::from_secs(20), ..Default::default() };
                     Box::new(Client::connect(&services[ckpt], opts).map_err(|e| e.to_string())?)
                 }
                 BackendKind::InProcess => {
@@ -200,8 +221,19 @@ pub fn run(a: EvalArgs) -> Result<()> {
         init,
         |(c, v, backends), key| {
             let arm = arms.iter().find(|arm| arm.name == key.arm).expect("keys come from the arms");
-            let backend = backends.get_mut(&arm.name).map(|b| Backend { calibrate: b.as_mut(), probe });
-            carrier_episode(&tasks[&key.task], conditions[&key.condition], key.scene_seed(), c, v, arm.mode, backend, mask).map(|result| Row { key: key.clone(), result })
+            let backend =
+                backends.get_mut(&arm.name).map(|b| Backend { calibrate: b.as_mut(), probe });
+            carrier_episode(
+                &tasks[&key.task],
+                conditions[&key.condition],
+                key.scene_seed(),
+                c,
+                v,
+                arm.mode,
+                backend,
+                mask,
+            )
+            .map(|result| Row { key: key.clone(), result })
         },
         |_, r| {
             match r {
@@ -214,7 +246,8 @@ pub fn run(a: EvalArgs) -> Result<()> {
                     since_summary += 1;
                     if since_summary >= 100 {
                         since_summary = 0;
-                        let s = summarize(&plan, &store.rows, meta(started.elapsed().as_secs_f64()));
+                        let s =
+                            summarize(&plan, &store.rows, meta(started.elapsed().as_secs_f64()));
                         let _ = super::write_json(&store.dir().join("campaign.json"), &s);
                     }
                 }
@@ -232,9 +265,20 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let summary = summarize(&plan, &store.rows, meta(started.elapsed().as_secs_f64()));
     super::write_json(&store.dir().join("campaign.json"), &summary)?;
     if let Some(e) = failure {
-        bail!("campaign stopped: {e} ({} of {} episodes are in {})", summary.episodes_done, summary.episodes_planned, store.dir().display());
+        bail!(
+            "campaign stopped: {e} ({} of {} episodes are in {})",
+            summary.episodes_done,
+            summary.episodes_planned,
+            store.dir().display()
+        );
     }
-    println!("{} of {} episodes in {} ({:.0} s this run)", summary.episodes_done, summary.episodes_planned, store.dir().display(), started.elapsed().as_secs_f64());
+    println!(
+        "{} of {} episodes in {} ({:.0} s this run)",
+        summary.episodes_done,
+        summary.episodes_planned,
+        store.dir().display(),
+        started.elapsed().as_secs_f64()
+    );
     if stop.load(Ordering::Relaxed) {
         println!("stopped by a signal: run the same command again to continue");
     }

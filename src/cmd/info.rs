@@ -13,7 +13,10 @@ pub struct InfoArgs {
 }
 
 pub fn run(a: InfoArgs) -> Result<()> {
-    let opts = ClientOptions { timeout: Duration::from_secs_f64(a.timeout.max(0.001)), ..ClientOptions::default() };
+    let opts = ClientOptions {
+        timeout: Duration::from_secs_f64(a.timeout.max(0.001)),
+        ..ClientOptions::default()
+    };
     let mut c = Client::connect(&a.service, opts)?;
     println!("{}", serde_json::to_string_pretty(&c.info()?)?);
     Ok(())

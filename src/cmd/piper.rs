@@ -48,7 +48,12 @@ pub enum PiperCommand {
         #[command(flatten)]
         motion: MotionArgs,
         /// Six joint angles in rad, comma separated.
-        #[arg(long, value_delimiter = ',', default_value = "0,0,0,0,0,0", allow_negative_numbers = true)]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "0,0,0,0,0,0",
+            allow_negative_numbers = true
+        )]
         pose: Vec<f64>,
         /// Gripper opening, m.
         #[arg(long, default_value_t = 0.0)]
@@ -108,7 +113,10 @@ impl BusArgs {
         Ok(match self.bus.split_once(':') {
             Some(("socketcan", iface)) => Box::new(SocketCanBus::open(iface)?),
             Some(("virtual", name)) => Box::new(VirtualBus::open(name)?),
-            Some((kind, _)) => anyhow::bail!("bus `{}`: unknown kind `{kind}`, expected socketcan:IFACE or virtual:NAME", self.bus),
+            Some((kind, _)) => anyhow::bail!(
+                "bus `{}`: unknown kind `{kind}`, expected socketcan:IFACE or virtual:NAME",
+                self.bus
+            ),
             None => Box::new(VirtualBus::open(&self.bus)?),
         })
     }
@@ -135,18 +143,43 @@ impl MotionArgs {
     /// The driver's configuration for targets that come every `target_period`. The watchdog must
     /// outlast at least two periods, or a target on time would trip it.
     fn config(&self, target_period: Duration) -> Result<DriverConfig> {
-        anyhow::ensure!(self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz), "--rate-hz {}: expected 1..=1000", self.rate_hz);
-        anyhow::ensure!(self.max_joint_speed.is_finite() && self.max_joint_speed > 0.0 && self.max_joint_speed <= 3.0, "--max-joint-speed {}: expected (0, 3] rad/s", self.max_joint_speed);
-        anyhow::ensure!((1..=100).contains(&self.speed_percent), "--speed-percent {}: expected 1..=100", self.speed_percent);
+        anyhow::ensure!(
+            self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz),
+            "--rate-hz {}: expected 1..=1000",
+            self.rate_hz
+        );
+        anyhow::ensure!(
+            self.max_joint_speed.is_finite()
+                && self.max_joint_speed > 0.0
+                && self.max_joint_speed <= 3.0,
+            "--max-joint-speed {}: expected (0, 3] rad/s",
+            self.max_joint_speed
+        );
+        anyhow::ensure!(
+            (1..=100).contains(&self.speed_percent),
+            "--speed-percent {}: expected 1..=100",
+            self.speed_percent
+        );
         let watchdog = match self.watchdog_ms {
             Some(ms) => {
                 let need = 2 * target_period.as_millis();
-                anyhow::ensure!(u128::from(ms) >= need.max(10), "--watchdog-ms {ms} cannot hold: a new target comes every {} ms, so the watchdog needs at least {} ms (two periods); raise it or leave it unset (three periods)", target_period.as_millis(), need.max(10));
+                anyhow::ensure!(
+                    u128::from(ms) >= need.max(10),
+                    "--watchdog-ms {ms} cannot hold: a new target comes every {} ms, so the watchdog needs at least {} ms (two periods); raise it or leave it unset (three periods)",
+                    target_period.as_millis(),
+                    need.max(10)
+                );
                 Duration::from_millis(ms)
             }
             None => (3 * target_period).max(Duration::from_millis(100)),
         };
-        Ok(DriverConfig { rate_hz: self.rate_hz, max_joint_speed_rad_s: self.max_joint_speed, watchdog, speed_percent: self.speed_percent, ..DriverConfig::default() })
+        Ok(DriverConfig {
+            rate_hz: self.rate_hz,
+            max_joint_speed_rad_s: self.max_joint_speed,
+            watchdog,
+            speed_percent: self.speed_percent,
+            ..DriverConfig::default()
+        })
     }
 }
 
@@ -213,8 +246,14 @@ pub struct CodecArgs {
 
 impl CodecArgs {
     fn codec(&self) -> Result<Codec> {
-        let firmware = FirmwareProfile::from_version(&self.firmware).with_context(|| format!("firmware `{}`: expected a version like S-V1.8-2", self.firmware))?;
-        anyhow::ensure!(matches!(self.offset, 0 | 0x10 | 0x20), "offset {}: expected 0, 16 or 32", self.offset);
+        let firmware = FirmwareProfile::from_version(&self.firmware).with_context(|| {
+            format!("firmware `{}`: expected a version like S-V1.8-2", self.firmware)
+        })?;
+        anyhow::ensure!(
+            matches!(self.offset, 0 | 0x10 | 0x20),
+            "offset {}: expected 0, 16 or 32",
+            self.offset
+        );
         Ok(Codec { offset: self.offset, firmware })
     }
 }
@@ -228,30 +267,51 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
                 signal_hook::flag::register(sig, stop.clone())?;
             }
             let bus = BusArgs { bus: a.bus.clone() }.open()?;
-            let cfg = EmulatorConfig { firmware: a.firmware, enable_after: a.enable_after, nonsense_limits: a.nonsense_limits, ..EmulatorConfig::default() };
+            let cfg = EmulatorConfig {
+                firmware: a.firmware,
+                enable_after: a.enable_after,
+                nonsense_limits: a.nonsense_limits,
+                ..EmulatorConfig::default()
+            };
             tracing::info!(bus = %a.bus, "emulating a PiPER (virtual arm)");
             Emulator::new(bus, cfg).run(&stop)?;
         }
         PiperCommand::Status { bus, listen_ms } => {
-            let (obs, _) = driver::observe(bus.open()?, Duration::from_millis(listen_ms), Duration::from_secs(1))?;
+            let (obs, _) = driver::observe(
+                bus.open()?,
+                Duration::from_millis(listen_ms),
+                Duration::from_secs(1),
+            )?;
             println!("{}", serde_json::to_string_pretty(&obs)?);
         }
         PiperCommand::Enable { bus, timeout_ms } => {
-            let cfg = DriverConfig { enable_timeout: Duration::from_millis(timeout_ms), ..DriverConfig::default() };
+            let cfg = DriverConfig {
+                enable_timeout: Duration::from_millis(timeout_ms),
+                ..DriverConfig::default()
+            };
             let (state, _) = driver::enable(bus.open()?, &cfg)?;
             tracing::info!("enabled; the arm holds in joint-streaming mode");
             println!("{}", serde_json::to_string_pretty(&state)?);
         }
         PiperCommand::Disable { bus, arm_is_supported, timeout_ms } => {
-            anyhow::ensure!(arm_is_supported, "refusing to disable: the arm falls when its torque goes off; support it and pass --arm-is-supported");
+            anyhow::ensure!(
+                arm_is_supported,
+                "refusing to disable: the arm falls when its torque goes off; support it and pass --arm-is-supported"
+            );
             let (state, _) = driver::disable(bus.open()?, Duration::from_millis(timeout_ms))?;
             println!("{}", serde_json::to_string_pretty(&state)?);
         }
-        PiperCommand::Home { bus, motion, pose, gripper, tolerance, timeout_s } => home(&bus, &motion, &pose, gripper, tolerance, timeout_s)?,
+        PiperCommand::Home { bus, motion, pose, gripper, tolerance, timeout_s } => {
+            home(&bus, &motion, &pose, gripper, tolerance, timeout_s)?
+        }
         PiperCommand::Run(a) => run_chunks(&a)?,
         PiperCommand::Inject { bus, fault } => {
             let name = bus.bus.strip_prefix("virtual:").unwrap_or(&bus.bus);
-            anyhow::ensure!(!name.contains(':'), "bus `{}`: faults can only be injected on a virtual bus", bus.bus);
+            anyhow::ensure!(
+                !name.contains(':'),
+                "bus `{}`: faults can only be injected on a virtual bus",
+                bus.bus
+            );
             let b = VirtualBus::open(name)?;
             match fault {
                 Fault::BusOff => b.inject_bus_off()?,
@@ -271,7 +331,9 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
         PiperCommand::Encode { messages, codec } => {
             let c = codec.codec()?;
             for s in messages {
-                let m: Message = serde_json::from_str(&s).with_context(|| format!("`{s}` is not a message (see `bas piper decode` output for the shape)"))?;
+                let m: Message = serde_json::from_str(&s).with_context(|| {
+                    format!("`{s}` is not a message (see `bas piper decode` output for the shape)")
+                })?;
                 println!("{}", c.encode(&m).with_context(|| format!("encoding {s}"))?);
             }
         }
@@ -279,8 +341,17 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
     Ok(())
 }
 
-fn home(bus: &BusArgs, motion: &MotionArgs, pose: &[f64], gripper: f64, tolerance: f64, timeout_s: f64) -> Result<()> {
-    let target: [f64; 6] = pose.try_into().map_err(|_| anyhow::anyhow!("--pose: expected 6 joint angles, got {}", pose.len()))?;
+fn home(
+    bus: &BusArgs,
+    motion: &MotionArgs,
+    pose: &[f64],
+    gripper: f64,
+    tolerance: f64,
+    timeout_s: f64,
+) -> Result<()> {
+    let target: [f64; 6] = pose
+        .try_into()
+        .map_err(|_| anyhow::anyhow!("--pose: expected 6 joint angles, got {}", pose.len()))?;
     let d = Driver::start(bus.open()?, motion.config(HOME_PERIOD)?)?;
     let t0 = Instant::now();
     loop {
@@ -288,10 +359,16 @@ fn home(bus: &BusArgs, motion: &MotionArgs, pose: &[f64], gripper: f64, toleranc
         let (j, _) = d.joints();
         let err = j.iter().zip(target).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
         if err <= tolerance {
-            tracing::info!("home reached in {:.2} s (max joint error {err:.4} rad)", t0.elapsed().as_secs_f64());
+            tracing::info!(
+                "home reached in {:.2} s (max joint error {err:.4} rad)",
+                t0.elapsed().as_secs_f64()
+            );
             break;
         }
-        anyhow::ensure!(t0.elapsed().as_secs_f64() < timeout_s, "home not reached in {timeout_s} s: max joint error {err:.4} rad");
+        anyhow::ensure!(
+            t0.elapsed().as_secs_f64() < timeout_s,
+            "home not reached in {timeout_s} s: max joint error {err:.4} rad"
+        );
         std::thread::sleep(HOME_PERIOD);
     }
     println!("{}", serde_json::to_string_pretty(&d.state())?);
@@ -301,8 +378,14 @@ fn home(bus: &BusArgs, motion: &MotionArgs, pose: &[f64], gripper: f64, toleranc
 
 /// Reads a chunk file: an array of chunks, each rows of 7 finite numbers.
 pub fn load_chunks(path: &std::path::Path) -> Result<Vec<JointChunk>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let raw: Vec<Vec<Vec<f64>>> = serde_json::from_str(&text).with_context(|| format!("{}: expected a JSON array of chunks, each an array of rows of 7 numbers", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let raw: Vec<Vec<Vec<f64>>> = serde_json::from_str(&text).with_context(|| {
+        format!(
+            "{}: expected a JSON array of chunks, each an array of rows of 7 numbers",
+            path.display()
+        )
+    })?;
     anyhow::ensure!(!raw.is_empty(), "{}: no chunks", path.display());
     raw.into_iter()
         .enumerate()
@@ -342,30 +425,58 @@ struct RunReport {
 fn run_chunks(a: &RunArgs) -> Result<()> {
     let chunks = load_chunks(&a.chunks)?;
     // --rate-hz first: --control-hz is checked against it.
-    anyhow::ensure!(a.motion.rate_hz.is_finite() && (1.0..=1000.0).contains(&a.motion.rate_hz), "--rate-hz {}: expected 1..=1000", a.motion.rate_hz);
-    anyhow::ensure!(a.control_hz.is_finite() && a.control_hz > 0.0 && a.control_hz <= a.motion.rate_hz, "--control-hz {}: expected (0, --rate-hz {}]", a.control_hz, a.motion.rate_hz);
-    anyhow::ensure!(a.execute_rows != Some(0), "--execute-rows 0: expected at least one row per chunk");
+    anyhow::ensure!(
+        a.motion.rate_hz.is_finite() && (1.0..=1000.0).contains(&a.motion.rate_hz),
+        "--rate-hz {}: expected 1..=1000",
+        a.motion.rate_hz
+    );
+    anyhow::ensure!(
+        a.control_hz.is_finite() && a.control_hz > 0.0 && a.control_hz <= a.motion.rate_hz,
+        "--control-hz {}: expected (0, --rate-hz {}]",
+        a.control_hz,
+        a.motion.rate_hz
+    );
+    anyhow::ensure!(
+        a.execute_rows != Some(0),
+        "--execute-rows 0: expected at least one row per chunk"
+    );
     let config = a.motion.config(Duration::from_secs_f64(1.0 / a.control_hz))?;
     // The whole plan against the project's limits, before anything is enabled.
-    let plan = PlanLimits { joint_limits: config.joint_limits, gripper_range: config.gripper_range, max_joint_speed_rad_s: config.max_joint_speed_rad_s, control_hz: a.control_hz, execute_rows: a.execute_rows };
+    let plan = PlanLimits {
+        joint_limits: config.joint_limits,
+        gripper_range: config.gripper_range,
+        max_joint_speed_rad_s: config.max_joint_speed_rad_s,
+        control_hz: a.control_hz,
+        execute_rows: a.execute_rows,
+    };
     plan.check_plan(&chunks).with_context(|| format!("{}", a.chunks.display()))?;
     let mode: bas_gate::Mode = a.mode.parse()?;
     let calibrate = match &a.service {
         Some(service) => {
-            let instruction = a.instruction.clone().context("--service needs --instruction (the text the chunks were made for)")?;
-            let client = bas_service::Client::connect(service, bas_service::ClientOptions::default()).with_context(|| format!("connecting to the calibration service `{service}`"))?;
+            let instruction = a
+                .instruction
+                .clone()
+                .context("--service needs --instruction (the text the chunks were made for)")?;
+            let client =
+                bas_service::Client::connect(service, bas_service::ClientOptions::default())
+                    .with_context(|| {
+                        format!("connecting to the calibration service `{service}`")
+                    })?;
             Some((client, instruction))
         }
         None => None,
     };
-    let mut recorder = a.record.as_deref().map(bas_piper::record::PiperRecorder::create).transpose()?;
+    let mut recorder =
+        a.record.as_deref().map(bas_piper::record::PiperRecorder::create).transpose()?;
     let watchdog_ms = config.watchdog.as_millis() as u64;
     let driver = Driver::start(a.bus.open()?, config)?;
     // Again against the arm's own limits (0x473, known once it answered), still before any row.
     let limits = PlanLimits::of(&driver, plan.max_joint_speed_rad_s, a.control_hz, a.execute_rows);
     if let Err(e) = limits.check_plan(&chunks) {
         driver.shutdown();
-        return Err(anyhow::Error::new(e).context(format!("{} (the arm's own limits)", a.chunks.display())));
+        return Err(
+            anyhow::Error::new(e).context(format!("{} (the arm's own limits)", a.chunks.display()))
+        );
     }
     // The producer calibrates the next chunk while the current one runs (a bounded queue of one).
     let (tx, rx) = std::sync::mpsc::sync_channel::<JointChunk>(1);
@@ -377,12 +488,24 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
                 Some((client, instruction)) => {
                     let base: Vec<f32> = chunk.iter().flatten().map(|&v| v as f32).collect();
                     let t = Instant::now();
-                    let call = bas_service::CalibrateCall { mode, chunk_index: k as u64, ..bas_service::CalibrateCall::core(&base, chunk.len(), 7, instruction) };
-                    let out = client.calibrate(&call).with_context(|| format!("calibrating chunk {k}"))?;
+                    let call = bas_service::CalibrateCall {
+                        mode,
+                        chunk_index: k as u64,
+                        ..bas_service::CalibrateCall::core(&base, chunk.len(), 7, instruction)
+                    };
+                    let out = client
+                        .calibrate(&call)
+                        .with_context(|| format!("calibrating chunk {k}"))?;
                     rtt_us.push(t.elapsed().as_secs_f64() * 1e6);
-                    let calibrated: JointChunk = out.action.chunks(7).map(|r| std::array::from_fn(|i| f64::from(r[i]))).collect();
+                    let calibrated: JointChunk = out
+                        .action
+                        .chunks(7)
+                        .map(|r| std::array::from_fn(|i| f64::from(r[i])))
+                        .collect();
                     // The arm holds its last target when this stops the run (no mid-motion refusal).
-                    limits.check_chunk(k, &calibrated).with_context(|| format!("calibrated chunk {k} from `bas serve`"))?;
+                    limits
+                        .check_chunk(k, &calibrated)
+                        .with_context(|| format!("calibrated chunk {k} from `bas serve`"))?;
                     calibrated
                 }
                 None => chunk,
@@ -393,7 +516,8 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
         }
         Ok(rtt_us)
     });
-    let exec = ChunkExecutor { driver: &driver, control_hz: a.control_hz, execute_rows: a.execute_rows };
+    let exec =
+        ChunkExecutor { driver: &driver, control_hz: a.control_hz, execute_rows: a.execute_rows };
     let result = exec.run_observed(&rx, |sent| {
         if let Some(r) = recorder.as_mut() {
             let (joints, gripper) = driver.joints();
@@ -430,7 +554,15 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
         crate::cmd::write_json(p, &report)?;
     }
     println!("{}", serde_json::to_string_pretty(&report)?);
-    anyhow::ensure!(report.watchdog_trips == 0, "the watchdog quick-stopped the arm {} time(s): a target came more than {watchdog_ms} ms late (see command_lateness in the report)", report.watchdog_trips);
-    anyhow::ensure!(report.refusals == 0, "the safety layer refused {} target(s) during the run", report.refusals);
+    anyhow::ensure!(
+        report.watchdog_trips == 0,
+        "the watchdog quick-stopped the arm {} time(s): a target came more than {watchdog_ms} ms late (see command_lateness in the report)",
+        report.watchdog_trips
+    );
+    anyhow::ensure!(
+        report.refusals == 0,
+        "the safety layer refused {} target(s) during the run",
+        report.refusals
+    );
     Ok(())
 }

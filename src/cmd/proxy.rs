@@ -38,7 +38,14 @@ pub struct ProxyArgs {
 }
 
 pub fn run(a: ProxyArgs) -> Result<()> {
-    let cfg = ProxyConfig { upstream: a.upstream, listen: a.listen, mode: a.mode.parse()?, max_clients: a.max_clients, max_message_mib: a.max_message_mib, token: a.token };
+    let cfg = ProxyConfig {
+        upstream: a.upstream,
+        listen: a.listen,
+        mode: a.mode.parse()?,
+        max_clients: a.max_clients,
+        max_message_mib: a.max_message_mib,
+        token: a.token,
+    };
     let (ckpt, info) = load_checkpoint(a.checkpoint.as_deref())?;
     let calibrator = Calibrator::new(ckpt, a.minilm_dir.as_deref(), GateConfig::default())?;
     Ok(proxy::serve(cfg, calibrator, info)?)

@@ -24,9 +24,14 @@ pub struct ReportArgs {
 
 pub fn run(a: ReportArgs) -> Result<()> {
     let plan_path = a.campaign.join("plan.json");
-    let plan: Plan = serde_json::from_str(&std::fs::read_to_string(&plan_path).with_context(|| format!("reading {}", plan_path.display()))?).with_context(|| format!("{}: not a campaign plan", plan_path.display()))?;
+    let plan: Plan = serde_json::from_str(
+        &std::fs::read_to_string(&plan_path)
+            .with_context(|| format!("reading {}", plan_path.display()))?,
+    )
+    .with_context(|| format!("{}: not a campaign plan", plan_path.display()))?;
     let rows_path = a.campaign.join("episodes.jsonl");
-    let f = std::fs::File::open(&rows_path).with_context(|| format!("reading {}", rows_path.display()))?;
+    let f = std::fs::File::open(&rows_path)
+        .with_context(|| format!("reading {}", rows_path.display()))?;
     let mut rows = Vec::new();
     for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
         let line = line?;
@@ -35,7 +40,11 @@ pub fn run(a: ReportArgs) -> Result<()> {
             Err(e) => tracing::warn!("{} line {}: {e} (skipped)", rows_path.display(), i + 1),
         }
     }
-    let meta = std::fs::read_to_string(a.campaign.join("campaign.json")).ok().and_then(|t| serde_json::from_str::<Summary>(&t).ok()).map(|s| s.meta).unwrap_or_default();
+    let meta = std::fs::read_to_string(a.campaign.join("campaign.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<Summary>(&t).ok())
+        .map(|s| s.meta)
+        .unwrap_or_default();
     let summary = summarize(&plan, &rows, meta);
     let text = markdown(&summary);
     if let Some(dir) = &a.plots {

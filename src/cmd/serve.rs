@@ -10,7 +10,8 @@ use std::time::Duration;
 
 /// The embedded default checkpoint (assets/default-checkpoint; README says how it was made).
 const DEFAULT_META: &[u8] = include_bytes!("../../assets/default-checkpoint/calibrator.json");
-const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../../assets/default-checkpoint/calibrator.safetensors");
+const DEFAULT_WEIGHTS: &[u8] =
+    include_bytes!("../../assets/default-checkpoint/calibrator.safetensors");
 pub const DEFAULT_SERVICE: &str = "bas/calibrate";
 
 #[derive(Args, Clone, Debug, Default)]
@@ -76,24 +77,41 @@ impl ServeArgs {
     pub fn settings(&self) -> Result<ServeSettings> {
         let file: ServeFile = match &self.config {
             Some(p) => {
-                let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-                toml::from_str(&text).with_context(|| format!("{}: invalid serve config", p.display()))?
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading {}", p.display()))?;
+                toml::from_str(&text)
+                    .with_context(|| format!("{}: invalid serve config", p.display()))?
             }
             None => ServeFile::default(),
         };
-        let wait: WaitStrategy = self.wait.clone().or(file.wait).unwrap_or_else(|| "hybrid".into()).parse()?;
+        let wait: WaitStrategy =
+            self.wait.clone().or(file.wait).unwrap_or_else(|| "hybrid".into()).parse()?;
         let max_clients = self.max_clients.or(file.max_clients).unwrap_or(16);
-        anyhow::ensure!((1..=256).contains(&max_clients), "max_clients {max_clients}: expected 1..=256");
+        anyhow::ensure!(
+            (1..=256).contains(&max_clients),
+            "max_clients {max_clients}: expected 1..=256"
+        );
         Ok(ServeSettings {
             checkpoint: self.checkpoint.clone().or(file.checkpoint),
             server: ServerConfig {
-                service: self.service.clone().or(file.service).unwrap_or_else(|| DEFAULT_SERVICE.into()),
+                service: self
+                    .service
+                    .clone()
+                    .or(file.service)
+                    .unwrap_or_else(|| DEFAULT_SERVICE.into()),
                 max_clients,
                 wait,
-                spin_window: Duration::from_micros(self.spin_window_us.or(file.spin_window_us).unwrap_or(500)),
-                poll_interval: Duration::from_millis(self.poll_ms.or(file.poll_ms).unwrap_or(100).max(1)),
+                spin_window: Duration::from_micros(
+                    self.spin_window_us.or(file.spin_window_us).unwrap_or(500),
+                ),
+                poll_interval: Duration::from_millis(
+                    self.poll_ms.or(file.poll_ms).unwrap_or(100).max(1),
+                ),
             },
-            max_request_bytes: self.max_request_bytes.or(file.max_request_bytes).unwrap_or(16 << 20),
+            max_request_bytes: self
+                .max_request_bytes
+                .or(file.max_request_bytes)
+                .unwrap_or(16 << 20),
             residual_scale: self.residual_scale.or(file.residual_scale).unwrap_or(1.0),
             minilm_dir: self.minilm_dir.clone().or(file.minilm_dir),
             gate: file.gate.unwrap_or_default(),
@@ -105,10 +123,15 @@ impl ServeArgs {
 pub fn load_checkpoint(dir: Option<&Path>) -> Result<(Checkpoint, serde_json::Value)> {
     let (meta, ckpt, source) = match dir {
         Some(d) => {
-            let meta = std::fs::read(d.join(bas_core::checkpoint::META_FILE)).with_context(|| format!("reading {}", d.display()))?;
+            let meta = std::fs::read(d.join(bas_core::checkpoint::META_FILE))
+                .with_context(|| format!("reading {}", d.display()))?;
             (meta, Checkpoint::load(d)?, d.display().to_string())
         }
-        None => (DEFAULT_META.to_vec(), Checkpoint::from_bytes(DEFAULT_META, DEFAULT_WEIGHTS, Path::new("<embedded default>"))?, "embedded default".to_string()),
+        None => (
+            DEFAULT_META.to_vec(),
+            Checkpoint::from_bytes(DEFAULT_META, DEFAULT_WEIGHTS, Path::new("<embedded default>"))?,
+            "embedded default".to_string(),
+        ),
     };
     let m = &ckpt.meta;
     let info = serde_json::json!({
@@ -129,7 +152,8 @@ pub fn load_checkpoint(dir: Option<&Path>) -> Result<(Checkpoint, serde_json::Va
 
 pub fn calibrator(s: &ServeSettings) -> Result<(Arc<Calibrator>, serde_json::Value)> {
     let (ckpt, info) = load_checkpoint(s.checkpoint.as_deref())?;
-    let cal = Calibrator::new(ckpt, s.minilm_dir.as_deref(), s.gate.clone())?.with_residual_scale(s.residual_scale)?;
+    let cal = Calibrator::new(ckpt, s.minilm_dir.as_deref(), s.gate.clone())?
+        .with_residual_scale(s.residual_scale)?;
     Ok((Arc::new(cal), info))
 }
 
@@ -150,11 +174,14 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let mut server = Server::start(s.server.clone(), Handler::new(cal, info))?;
     let control = Control::default();
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, control.shutdown.clone()).context("installing the stop signal handler")?;
+        signal_hook::flag::register(sig, control.shutdown.clone())
+            .context("installing the stop signal handler")?;
     }
-    signal_hook::flag::register(signal_hook::consts::SIGHUP, control.reload.clone()).context("installing the SIGHUP handler")?;
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, control.reload.clone())
+        .context("installing the SIGHUP handler")?;
     let reload_settings = s.clone();
-    let reloader: bas_service::server::Reloader = Arc::new(move || calibrator(&reload_settings).map_err(|e| format!("{e:#}")));
+    let reloader: bas_service::server::Reloader =
+        Arc::new(move || calibrator(&reload_settings).map_err(|e| format!("{e:#}")));
     server.run(&control, Some(reloader))?;
     Ok(())
 }

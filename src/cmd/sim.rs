@@ -2,9 +2,11 @@
 //! recordings of scripted-expert episodes, and the expert's success rate per task.
 
 use anyhow::{Context, Result};
+use bas_render::image::{
+    colourise_mask, contact_sheet, depth_to_gray, write_png_gray, write_png_rgb,
+};
 use bas_sim::episode::{Controller, Episode, Outcome};
 use bas_sim::expert::Expert;
-use bas_render::image::{colourise_mask, contact_sheet, depth_to_gray, write_png_gray, write_png_rgb};
 use bas_sim::intervention::{Condition, Preserving};
 use bas_sim::record::EpisodeRecorder;
 use bas_sim::task::{BreakFamily, Task, load_dir};
@@ -114,11 +116,18 @@ pub struct SheetArgs {
 }
 
 fn tasks(dir: &Path) -> Result<Vec<Task>> {
-    load_dir(dir).with_context(|| format!("loading tasks from {} (run from the repository root or pass --tasks)", dir.display()))
+    load_dir(dir).with_context(|| {
+        format!(
+            "loading tasks from {} (run from the repository root or pass --tasks)",
+            dir.display()
+        )
+    })
 }
 
 fn find<'a>(all: &'a [Task], name: &str) -> Result<&'a Task> {
-    all.iter().find(|t| t.name == name).with_context(|| format!("no task `{name}`; `bas sim tasks` lists them"))
+    all.iter()
+        .find(|t| t.name == name)
+        .with_context(|| format!("no task `{name}`; `bas sim tasks` lists them"))
 }
 
 fn start(a: &EpisodeArgs) -> Result<(Episode, Expert)> {
@@ -135,7 +144,14 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         SimCommand::Tasks(a) => {
             for t in tasks(&a.tasks)? {
                 let fams: Vec<&str> = t.breaks.iter().map(|b| b.family.name()).collect();
-                println!("{:46} {:15} {:4} steps  {:?}  breaks: {}", t.name, t.suite, t.max_steps, t.instructions.clean, fams.join(", "));
+                println!(
+                    "{:46} {:15} {:4} steps  {:?}  breaks: {}",
+                    t.name,
+                    t.suite,
+                    t.max_steps,
+                    t.instructions.clean,
+                    fams.join(", ")
+                );
             }
         }
         SimCommand::Render(a) => {
@@ -153,14 +169,29 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 CameraArg::Wrist => CameraName::Wrist,
             };
             let f = view.render(&ep, cam)?;
-            std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+            std::fs::create_dir_all(&a.out)
+                .with_context(|| format!("creating {}", a.out.display()))?;
             write_png_rgb(a.out.join("rgb.png"), f.width, f.height, &f.rgb)?;
             write_png_rgb(a.out.join("mask.png"), f.width, f.height, &colourise_mask(&f.mask))?;
-            write_png_gray(a.out.join("depth.png"), f.width, f.height, &depth_to_gray(&f.depth, 0.2, 2.0))?;
-            let ids: Vec<_> = ep.scene.objects.iter().map(|o| serde_json::json!({"id": o.id, "name": o.name, "kind": o.spec.kind})).collect();
+            write_png_gray(
+                a.out.join("depth.png"),
+                f.width,
+                f.height,
+                &depth_to_gray(&f.depth, 0.2, 2.0),
+            )?;
+            let ids: Vec<_> = ep
+                .scene
+                .objects
+                .iter()
+                .map(|o| serde_json::json!({"id": o.id, "name": o.name, "kind": o.spec.kind}))
+                .collect();
             let info = serde_json::json!({"task": ep.task.name, "seed": ep.seed, "applied": ep.applied, "placed": ep.placed, "objects": ids, "step": ep.steps, "adapter": view.adapter_info()});
             crate::cmd::write_json(&a.out.join("info.json"), &info)?;
-            println!("wrote {}/{{rgb,mask,depth}}.png and info.json ({})", a.out.display(), view.adapter_info());
+            println!(
+                "wrote {}/{{rgb,mask,depth}}.png and info.json ({})",
+                a.out.display(),
+                view.adapter_info()
+            );
         }
         SimCommand::Record(a) => {
             let (mut ep, mut ex) = start(&a.episode)?;
@@ -171,10 +202,17 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             while !ep.done {
                 let act = ex.act(&ep);
                 let s = ep.step(&act, Controller::EeDelta).map_err(anyhow::Error::msg)?;
-                rec.frame(&ep, &mut view, Some((&act, Controller::EeDelta)), s.goals).map_err(anyhow::Error::msg)?;
+                rec.frame(&ep, &mut view, Some((&act, Controller::EeDelta)), s.goals)
+                    .map_err(anyhow::Error::msg)?;
             }
             let n = rec.finish()?;
-            println!("{}: {:?} after {} steps; {n} messages in {}", ep.task.name, ep.outcome(), ep.steps, a.out.display());
+            println!(
+                "{}: {:?} after {} steps; {n} messages in {}",
+                ep.task.name,
+                ep.outcome(),
+                ep.steps,
+                a.out.display()
+            );
         }
         SimCommand::Expert(a) => expert(&a)?,
         SimCommand::Sheet(a) => sheet(&a)?,
@@ -188,7 +226,11 @@ pub fn run(cmd: SimCommand) -> Result<()> {
 fn expert(a: &ExpertArgs) -> Result<()> {
     let all = tasks(&a.tasks.tasks)?;
     let c: Condition = a.condition.parse().map_err(anyhow::Error::msg)?;
-    let chosen: Vec<&Task> = if a.task.is_empty() { all.iter().collect() } else { a.task.iter().map(|n| find(&all, n)).collect::<Result<_>>()? };
+    let chosen: Vec<&Task> = if a.task.is_empty() {
+        all.iter().collect()
+    } else {
+        a.task.iter().map(|n| find(&all, n)).collect::<Result<_>>()?
+    };
     let bar = indicatif::ProgressBar::new(chosen.len() as u64 * a.episodes);
     let mut rows = Vec::new();
     let (mut total, mut ok) = (0u64, 0u64);
@@ -209,16 +251,30 @@ fn expert(a: &ExpertArgs) -> Result<()> {
         }
         total += a.episodes;
         ok += success;
-        let mean_steps = if steps.is_empty() { f64::NAN } else { steps.iter().sum::<usize>() as f64 / steps.len() as f64 };
+        let mean_steps = if steps.is_empty() {
+            f64::NAN
+        } else {
+            steps.iter().sum::<usize>() as f64 / steps.len() as f64
+        };
         rows.push(serde_json::json!({"task": t.name, "suite": t.suite, "success": success, "episodes": a.episodes, "rate": success as f64 / a.episodes as f64, "mean_steps": mean_steps, "failed_seeds": failed}));
     }
     bar.finish_and_clear();
     for r in &rows {
-        println!("{:46} {:3}/{:3}  {:5.1}%  mean steps {:5.1}", r["task"].as_str().unwrap_or(""), r["success"], r["episodes"], 100.0 * r["rate"].as_f64().unwrap_or(0.0), r["mean_steps"].as_f64().unwrap_or(f64::NAN));
+        println!(
+            "{:46} {:3}/{:3}  {:5.1}%  mean steps {:5.1}",
+            r["task"].as_str().unwrap_or(""),
+            r["success"],
+            r["episodes"],
+            100.0 * r["rate"].as_f64().unwrap_or(0.0),
+            r["mean_steps"].as_f64().unwrap_or(f64::NAN)
+        );
     }
     println!("all: {ok}/{total} ({:.1}%)", 100.0 * ok as f64 / total.max(1) as f64);
     if let Some(p) = &a.json {
-        crate::cmd::write_json(p, &serde_json::json!({"condition": a.condition, "first_seed": a.first_seed, "tasks": rows, "success": ok, "episodes": total}))?;
+        crate::cmd::write_json(
+            p,
+            &serde_json::json!({"condition": a.condition, "first_seed": a.first_seed, "tasks": rows, "success": ok, "episodes": total}),
+        )?;
     }
     Ok(())
 }
@@ -230,11 +286,15 @@ fn sheet(a: &SheetArgs) -> Result<()> {
     let mut view = View::new(a.size, a.size)?;
     let mut tiles: Vec<Vec<u8>> = Vec::new();
     let mut legend = Vec::new();
-    for name in ["object_milk", "spatial_bowl_next_to_ramekin_on_plate", "family_executability_drawer"] {
+    for name in
+        ["object_milk", "spatial_bowl_next_to_ramekin_on_plate", "family_executability_drawer"]
+    {
         let t = find(&all, name)?;
         let mut conditions = vec![Condition::Clean];
         if name != "family_executability_drawer" {
-            conditions.extend(Preserving::ALL.iter().filter(|p| p.is_visual()).map(|&p| Condition::Preserve(p)));
+            conditions.extend(
+                Preserving::ALL.iter().filter(|p| p.is_visual()).map(|&p| Condition::Preserve(p)),
+            );
         }
         conditions.extend(t.breaks.iter().map(|b| Condition::Break(Some(b.family))));
         for c in conditions {
@@ -248,13 +308,19 @@ fn sheet(a: &SheetArgs) -> Result<()> {
             }
         }
     }
-    let refs: Vec<(&[u8], u32, u32)> = tiles.iter().map(|t| (t.as_slice(), a.size, a.size)).collect();
+    let refs: Vec<(&[u8], u32, u32)> =
+        tiles.iter().map(|t| (t.as_slice(), a.size, a.size)).collect();
     let (img, w, h) = contact_sheet(&refs, 8, 4);
     if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
     write_png_rgb(&a.out, w, h, &img)?;
     crate::cmd::write_json(&a.out.with_extension("json"), &legend)?;
-    println!("wrote {} ({} tiles, legend in {})", a.out.display(), tiles.len(), a.out.with_extension("json").display());
+    println!(
+        "wrote {} ({} tiles, legend in {})",
+        a.out.display(),
+        tiles.len(),
+        a.out.with_extension("json").display()
+    );
     Ok(())
 }

@@ -9,9 +9,7 @@ pub enum RecordsCommand {
     /// Synthetic triplet records of a stale carrier (see bas_core::synth for the model).
     Synth(SynthArgs),
     /// Validate a records file and print its shape and sha256.
-    Check {
-        path: PathBuf,
-    },
+    Check { path: PathBuf },
 }
 
 #[derive(Args, Clone, Debug)]
@@ -33,8 +31,15 @@ pub struct SynthArgs {
 
 impl SynthArgs {
     pub fn config(&self) -> Result<SynthConfig> {
-        let (h, _) = named_shape(&self.shape).ok_or_else(|| anyhow!("unknown shape `{}`, expected one of: {SHAPES}", self.shape))?;
-        let cfg = SynthConfig { states: self.states, horizon: h, seed: self.seed, break_expert: !self.no_break_expert, ..SynthConfig::default() };
+        let (h, _) = named_shape(&self.shape)
+            .ok_or_else(|| anyhow!("unknown shape `{}`, expected one of: {SHAPES}", self.shape))?;
+        let cfg = SynthConfig {
+            states: self.states,
+            horizon: h,
+            seed: self.seed,
+            break_expert: !self.no_break_expert,
+            ..SynthConfig::default()
+        };
         cfg.validate()?;
         Ok(cfg)
     }
@@ -45,7 +50,12 @@ pub fn run(c: RecordsCommand) -> Result<()> {
         RecordsCommand::Synth(a) => {
             let recs = generate(&a.config()?);
             records::save(&recs, &a.out)?;
-            eprintln!("wrote {} records ({} values each) to {}", recs.len(), recs[0].clean_base_action.len(), a.out.display());
+            eprintln!(
+                "wrote {} records ({} values each) to {}",
+                recs.len(),
+                recs[0].clean_base_action.len(),
+                a.out.display()
+            );
         }
         RecordsCommand::Check { path } => {
             let set = records::RecordSet::load(&path)?;

@@ -1,9 +1,9 @@
 use anyhow::Result;
+use bas_core::Layout;
 use bas_core::features::DEFAULT_HASH_DIM;
 use bas_core::objective::{Preset, Reduction};
 use bas_core::records::RecordSet;
 use bas_core::train::{TrainConfig, TrainOutcome, fit_encoder, save_outcome, train};
-use bas_core::Layout;
 use clap::Args;
 use std::path::PathBuf;
 
@@ -131,7 +131,10 @@ pub fn train_to(args: &TrainArgs) -> Result<TrainOutcome> {
     let encoder = fit_encoder(&records, &args.encoder, args.hash_dim, args.minilm_dir.as_deref())?;
     let bar = (!args.quiet).then(|| {
         let b = indicatif::ProgressBar::new(cfg.epochs as u64);
-        b.set_style(indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} epochs  {msg}").expect("static template"));
+        b.set_style(
+            indicatif::ProgressStyle::with_template("train {bar:30} {pos}/{len} epochs  {msg}")
+                .expect("static template"),
+        );
         b
     });
     let outcome = train(&records, encoder.clone(), &cfg, &mut |row| {
@@ -143,6 +146,15 @@ pub fn train_to(args: &TrainArgs) -> Result<TrainOutcome> {
     if let Some(b) = bar {
         b.finish_and_clear();
     }
-    save_outcome(&args.out, &outcome, &cfg, &records, &space, &args.action_normalization, args.carrier.clone(), "bas train")?;
+    save_outcome(
+        &args.out,
+        &outcome,
+        &cfg,
+        &records,
+        &space,
+        &args.action_normalization,
+        args.carrier.clone(),
+        "bas train",
+    )?;
     Ok(outcome)
 }

@@ -122,7 +122,9 @@ pub(crate) fn check_len(what: &str, expected: usize, got: usize) -> Result<()> {
 
 pub(crate) fn check_finite(what: &str, xs: &[f32]) -> Result<()> {
     match xs.iter().position(|x| !x.is_finite()) {
-        Some(index) => Err(CoreError::NonFinite { what: what.to_string(), index, value: xs[index] }),
+        Some(index) => {
+            Err(CoreError::NonFinite { what: what.to_string(), index, value: xs[index] })
+        }
         None => Ok(()),
     }
 }
@@ -154,6 +156,8 @@ mod tests {
         for l in [Layout::PerStep, Layout::FlattenedChunk] {
             assert_eq!(l.as_str().parse::<Layout>().unwrap(), l);
         }
-        assert!("rows".parse::<Layout>().unwrap_err().to_string().contains("per_step, flattened_chunk"));
+        assert!(
+            "rows".parse::<Layout>().unwrap_err().to_string().contains("per_step, flattened_chunk")
+        );
     }
 }

@@ -89,10 +89,22 @@ impl ResidualCalibrator {
     ) -> Result<Self> {
         let shape = MlpShape { input: action_dim + feature_dim, hidden, output: action_dim };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        Self::from_mlp(layout, action_dim, feature_dim, delta_scale, Mlp::new_identity(shape, &mut rng))
+        Self::from_mlp(
+            layout,
+            action_dim,
+            feature_dim,
+            delta_scale,
+            Mlp::new_identity(shape, &mut rng),
+        )
     }
 
-    pub fn from_mlp(layout: Layout, action_dim: usize, feature_dim: usize, delta_scale: f32, mlp: Mlp<f32>) -> Result<Self> {
+    pub fn from_mlp(
+        layout: Layout,
+        action_dim: usize,
+        feature_dim: usize,
+        delta_scale: f32,
+        mlp: Mlp<f32>,
+    ) -> Result<Self> {
         let s = mlp.shape();
         if action_dim == 0 || s.hidden == 0 {
             return Err(CoreError::Config(format!(
@@ -107,7 +119,9 @@ impl ResidualCalibrator {
             )));
         }
         if !(delta_scale.is_finite() && delta_scale > 0.0) {
-            return Err(CoreError::Config(format!("delta_scale {delta_scale}: expected a finite number > 0")));
+            return Err(CoreError::Config(format!(
+                "delta_scale {delta_scale}: expected a finite number > 0"
+            )));
         }
         if let Some(i) = mlp.params().iter().position(|v| !v.is_finite()) {
             return Err(CoreError::Config(format!("calibrator weight {i} is not finite")));
@@ -140,35 +154,59 @@ impl ResidualCalibrator {
     pub fn check_chunk(&self, base: &ActionChunk) -> Result<()> {
         match self.layout {
             Layout::PerStep if base.dim() != self.action_dim => Err(CoreError::Dimension {
-                what: format!("each step of the {}x{} chunk (per_step layout)", base.horizon(), base.dim()),
+                what: format!(
+                    "each step of the {}x{} chunk (per_step layout)",
+                    base.horizon(),
+                    base.dim()
+                ),
                 expected: self.action_dim,
                 got: base.dim(),
             }),
-            Layout::FlattenedChunk if base.as_slice().len() != self.action_dim => Err(CoreError::Dimension {
-                what: format!("the flattened {}x{} chunk (flattened_chunk layout)", base.horizon(), base.dim()),
-                expected: self.action_dim,
-                got: base.as_slice().len(),
-            }),
+            Layout::FlattenedChunk if base.as_slice().len() != self.action_dim => {
+                Err(CoreError::Dimension {
+                    what: format!(
+                        "the flattened {}x{} chunk (flattened_chunk layout)",
+                        base.horizon(),
+                        base.dim()
+                    ),
+                    expected: self.action_dim,
+                    got: base.as_slice().len(),
+                })
+            }
             _ => Ok(()),
         }
     }
 
     fn check_features(&self, z: &[f32]) -> Result<()> {
         if z.len() != self.feature_dim {
-            return Err(CoreError::FeatureDim { encoder: "checkpoint".into(), expected: self.feature_dim, got: z.len() });
+            return Err(CoreError::FeatureDim {
+                encoder: "checkpoint".into(),
+                expected: self.feature_dim,
+                got: z.len(),
+            });
         }
         check_finite("instruction features", z)
     }
 
     /// Eq. 1 for one chunk.
-    pub fn calibrate(&self, base: &ActionChunk, z: &[f32], residual_scale: f32) -> Result<ActionChunk> {
+    pub fn calibrate(
+        &self,
+        base: &ActionChunk,
+        z: &[f32],
+        residual_scale: f32,
+    ) -> Result<ActionChunk> {
         self.check_chunk(base)?;
         let mut out = self.calibrate_many(base.as_slice(), z, 1, residual_scale)?;
         Ok(ActionChunk::from_trusted(base.horizon(), base.dim(), std::mem::take(&mut out)))
     }
 
     /// Eq. 1 for a batch of chunks, each with its own instruction features.
-    pub fn calibrate_batch(&self, bases: &[ActionChunk], zs: &[&[f32]], residual_scale: f32) -> Result<Vec<ActionChunk>> {
+    pub fn calibrate_batch(
+        &self,
+        bases: &[ActionChunk],
+        zs: &[&[f32]],
+        residual_scale: f32,
+    ) -> Result<Vec<ActionChunk>> {
         check_len("feature vectors in the batch (one per chunk)", bases.len(), zs.len())?;
         let Some(first) = bases.first() else { return Ok(Vec::new()) };
         let mut flat = Vec::with_capacity(bases.len() * first.as_slice().len());
@@ -178,7 +216,10 @@ impl ResidualCalibrator {
             if (b.horizon(), b.dim()) != (first.horizon(), first.dim()) {
                 return Err(CoreError::Config(format!(
                     "batched chunks must share one shape: {}x{} and {}x{}",
-                    first.horizon(), first.dim(), b.horizon(), b.dim()
+                    first.horizon(),
+                    first.dim(),
+                    b.horizon(),
+                    b.dim()
                 )));
             }
             self.check_features(z)?;
@@ -187,13 +228,19 @@ impl ResidualCalibrator {
         }
         let out = self.calibrate_many(&flat, &zflat, bases.len(), residual_scale)?;
         let n = first.as_slice().len();
-        Ok(out.chunks_exact(n).map(|c| ActionChunk::from_trusted(first.horizon(), first.dim(), c.to_vec())).collect())
+        Ok(out
+            .chunks_exact(n)
+            .map(|c| ActionChunk::from_trusted(first.horizon(), first.dim(), c.to_vec()))
+            .collect())
     }
 
     /// A flat action vector as the triplet records hold it (length a multiple of action_dim for
     /// per_step, exactly action_dim for flattened_chunk).
     pub fn calibrate_flat(&self, base: &[f32], z: &[f32], residual_scale: f32) -> Result<Vec<f32>> {
-        if base.is_empty() || base.len() % self.action_dim != 0 || (self.layout == Layout::FlattenedChunk && base.len() != self.action_dim) {
+        if base.is_empty()
+            || base.len() % self.action_dim != 0
+            || (self.layout == Layout::FlattenedChunk && base.len() != self.action_dim)
+        {
             return Err(CoreError::Dimension {
                 what: format!("flat action ({} layout, a multiple of the row width)", self.layout),
                 expected: self.action_dim,
@@ -205,9 +252,17 @@ impl ResidualCalibrator {
     }
 
     /// `groups` chunks (concatenated in `base`), features concatenated in `zs`.
-    fn calibrate_many(&self, base: &[f32], zs: &[f32], groups: usize, residual_scale: f32) -> Result<Vec<f32>> {
+    fn calibrate_many(
+        &self,
+        base: &[f32],
+        zs: &[f32],
+        groups: usize,
+        residual_scale: f32,
+    ) -> Result<Vec<f32>> {
         if !(residual_scale.is_finite() && residual_scale >= 0.0) {
-            return Err(CoreError::Config(format!("residual_scale {residual_scale}: expected a finite number >= 0")));
+            return Err(CoreError::Config(format!(
+                "residual_scale {residual_scale}: expected a finite number >= 0"
+            )));
         }
         if groups == 1 {
             self.check_features(zs)?;
@@ -221,7 +276,11 @@ impl ResidualCalibrator {
             base.iter().zip(&t).map(|(&a, &t)| a + residual_scale * ((a + d * t) - a)).collect()
         };
         if let Some(i) = out.iter().position(|v| !v.is_finite()) {
-            return Err(CoreError::NonFinite { what: "calibrated action".into(), index: i, value: out[i] });
+            return Err(CoreError::NonFinite {
+                what: "calibrated action".into(),
+                index: i,
+                value: out[i],
+            });
         }
         Ok(out)
     }
@@ -263,10 +322,21 @@ impl ResidualCalibrator {
 mod tests {
     use super::*;
 
-    fn random_calibrator(layout: Layout, action_dim: usize, feature_dim: usize) -> ResidualCalibrator {
+    fn random_calibrator(
+        layout: Layout,
+        action_dim: usize,
+        feature_dim: usize,
+    ) -> ResidualCalibrator {
         let shape = MlpShape { input: action_dim + feature_dim, hidden: 16, output: action_dim };
         let params = (0..shape.num_params()).map(|i| ((i as f32) * 0.7311).sin() * 0.3).collect();
-        ResidualCalibrator::from_mlp(layout, action_dim, feature_dim, 0.35, Mlp::from_params(shape, params).unwrap()).unwrap()
+        ResidualCalibrator::from_mlp(
+            layout,
+            action_dim,
+            feature_dim,
+            0.35,
+            Mlp::from_params(shape, params).unwrap(),
+        )
+        .unwrap()
     }
 
     #[test]
@@ -275,7 +345,8 @@ mod tests {
         let c = random_calibrator(Layout::PerStep, 3, 2);
         let a = [0.1f32, 0.2, 0.3, -0.4, 0.5, 0.0];
         let z = [1.0f32, 0.5];
-        let x: Vec<f32> = a.chunks(3).flat_map(|r| r.iter().chain(&z).copied().collect::<Vec<_>>()).collect();
+        let x: Vec<f32> =
+            a.chunks(3).flat_map(|r| r.iter().chain(&z).copied().collect::<Vec<_>>()).collect();
         let want = c.mlp().forward(&x, 2).out;
         let got = c.residual_tanh(&a, &z, 1);
         close(&got, &want);
@@ -328,14 +399,22 @@ mod tests {
     #[test]
     fn wrong_dims_are_named() {
         let c = random_calibrator(Layout::PerStep, 7, 3);
-        let e = c.calibrate(&ActionChunk::new(10, 6, vec![0.0; 60]).unwrap(), &[0.0; 3], 1.0).unwrap_err();
+        let e = c
+            .calibrate(&ActionChunk::new(10, 6, vec![0.0; 60]).unwrap(), &[0.0; 3], 1.0)
+            .unwrap_err();
         assert!(e.to_string().contains("expected 7") && e.to_string().contains("per_step"), "{e}");
-        let e = c.calibrate(&ActionChunk::new(1, 7, vec![0.0; 7]).unwrap(), &[0.0; 4], 1.0).unwrap_err();
+        let e = c
+            .calibrate(&ActionChunk::new(1, 7, vec![0.0; 7]).unwrap(), &[0.0; 4], 1.0)
+            .unwrap_err();
         assert!(e.to_string().contains("4 dims, expected 3"), "{e}");
-        let e = c.calibrate(&ActionChunk::new(1, 7, vec![0.0; 7]).unwrap(), &[0.0, f32::NAN, 0.0], 1.0).unwrap_err();
+        let e = c
+            .calibrate(&ActionChunk::new(1, 7, vec![0.0; 7]).unwrap(), &[0.0, f32::NAN, 0.0], 1.0)
+            .unwrap_err();
         assert!(e.to_string().contains("NaN"), "{e}");
         let f = random_calibrator(Layout::FlattenedChunk, 56, 3);
-        let e = f.calibrate(&ActionChunk::new(10, 7, vec![0.0; 70]).unwrap(), &[0.0; 3], 1.0).unwrap_err();
+        let e = f
+            .calibrate(&ActionChunk::new(10, 7, vec![0.0; 70]).unwrap(), &[0.0; 3], 1.0)
+            .unwrap_err();
         assert!(e.to_string().contains("expected 56"), "{e}");
         assert!(c.calibrate_flat(&[0.0; 10], &[0.0; 3], 1.0).is_err());
     }

@@ -17,7 +17,8 @@ use std::sync::Arc;
 pub const FORMAT_VERSION: u32 = 1;
 pub const WEIGHTS_FILE: &str = "calibrator.safetensors";
 pub const META_FILE: &str = "calibrator.json";
-const TENSOR_NAMES: [&str; 6] = ["net.0.weight", "net.0.bias", "net.2.weight", "net.2.bias", "net.4.weight", "net.4.bias"];
+const TENSOR_NAMES: [&str; 6] =
+    ["net.0.weight", "net.0.bias", "net.2.weight", "net.2.bias", "net.4.weight", "net.4.bias"];
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Provenance {
@@ -104,23 +105,36 @@ impl Checkpoint {
         std::fs::create_dir_all(dir).map_err(|e| CoreError::io(dir, e))?;
         let layers = self.calibrator.mlp().layers();
         let s = self.calibrator.mlp().shape();
-        let shapes = [vec![s.hidden, s.input], vec![s.hidden], vec![s.hidden, s.hidden], vec![s.hidden], vec![s.output, s.hidden], vec![s.output]];
-        let bytes: Vec<Vec<u8>> = layers.iter().map(|l| l.iter().flat_map(|v| v.to_le_bytes()).collect()).collect();
+        let shapes = [
+            vec![s.hidden, s.input],
+            vec![s.hidden],
+            vec![s.hidden, s.hidden],
+            vec![s.hidden],
+            vec![s.output, s.hidden],
+            vec![s.output],
+        ];
+        let bytes: Vec<Vec<u8>> =
+            layers.iter().map(|l| l.iter().flat_map(|v| v.to_le_bytes()).collect()).collect();
         let mut views = Vec::new();
         for k in 0..6 {
-            let v = TensorView::new(Dtype::F32, shapes[k].clone(), &bytes[k]).map_err(|e| CoreError::checkpoint(dir, e.to_string()))?;
+            let v = TensorView::new(Dtype::F32, shapes[k].clone(), &bytes[k])
+                .map_err(|e| CoreError::checkpoint(dir, e.to_string()))?;
             views.push((TENSOR_NAMES[k], v));
         }
         let info = HashMap::from([("format".to_string(), "bas-calibrator".to_string())]);
         // Write both files next to their final names, then rename: a crash never leaves a
         // half-written checkpoint under the real names.
         let tmp_w = dir.join(format!("{WEIGHTS_FILE}.tmp"));
-        safetensors::serialize_to_file(views, Some(info), &tmp_w).map_err(|e| CoreError::checkpoint(&tmp_w, e.to_string()))?;
-        let json = serde_json::to_string_pretty(&self.meta).map_err(|source| CoreError::Json { path: dir.join(META_FILE), source })?;
+        safetensors::serialize_to_file(views, Some(info), &tmp_w)
+            .map_err(|e| CoreError::checkpoint(&tmp_w, e.to_string()))?;
+        let json = serde_json::to_string_pretty(&self.meta)
+            .map_err(|source| CoreError::Json { path: dir.join(META_FILE), source })?;
         let tmp_m = dir.join(format!("{META_FILE}.tmp"));
         std::fs::write(&tmp_m, json).map_err(|e| CoreError::io(&tmp_m, e))?;
-        std::fs::rename(&tmp_w, dir.join(WEIGHTS_FILE)).map_err(|e| CoreError::io(dir.join(WEIGHTS_FILE), e))?;
-        std::fs::rename(&tmp_m, dir.join(META_FILE)).map_err(|e| CoreError::io(dir.join(META_FILE), e))?;
+        std::fs::rename(&tmp_w, dir.join(WEIGHTS_FILE))
+            .map_err(|e| CoreError::io(dir.join(WEIGHTS_FILE), e))?;
+        std::fs::rename(&tmp_m, dir.join(META_FILE))
+            .map_err(|e| CoreError::io(dir.join(META_FILE), e))?;
         Ok(())
     }
 
@@ -137,33 +151,66 @@ impl Checkpoint {
     pub fn from_bytes(meta_json: &[u8], weights: &[u8], origin: &Path) -> Result<Self> {
         let meta_path = origin.join(META_FILE);
         let w_path = origin.join(WEIGHTS_FILE);
-        let text = std::str::from_utf8(meta_json).map_err(|e| CoreError::checkpoint(&meta_path, format!("not UTF-8: {e}")))?;
-        let meta: CheckpointMeta = serde_json::from_str(&text).map_err(|source| CoreError::Json { path: meta_path.clone(), source })?;
+        let text = std::str::from_utf8(meta_json)
+            .map_err(|e| CoreError::checkpoint(&meta_path, format!("not UTF-8: {e}")))?;
+        let meta: CheckpointMeta = serde_json::from_str(&text)
+            .map_err(|source| CoreError::Json { path: meta_path.clone(), source })?;
         if meta.format_version != FORMAT_VERSION {
-            return Err(CoreError::checkpoint(&meta_path, format!("format_version {} is not supported, expected {FORMAT_VERSION}", meta.format_version)));
+            return Err(CoreError::checkpoint(
+                &meta_path,
+                format!(
+                    "format_version {} is not supported, expected {FORMAT_VERSION}",
+                    meta.format_version
+                ),
+            ));
         }
-        if meta.encoder.dim() != meta.feature_dim || meta.input_dim != meta.action_dim + meta.feature_dim || meta.output_dim != meta.action_dim {
+        if meta.encoder.dim() != meta.feature_dim
+            || meta.input_dim != meta.action_dim + meta.feature_dim
+            || meta.output_dim != meta.action_dim
+        {
             return Err(CoreError::checkpoint(
                 &meta_path,
                 format!(
                     "inconsistent dims: input {} = action {} + feature {} (encoder {} gives {}), output {}",
-                    meta.input_dim, meta.action_dim, meta.feature_dim, meta.encoder.id(), meta.encoder.dim(), meta.output_dim
+                    meta.input_dim,
+                    meta.action_dim,
+                    meta.feature_dim,
+                    meta.encoder.id(),
+                    meta.encoder.dim(),
+                    meta.output_dim
                 ),
             ));
         }
-        let st = SafeTensors::deserialize(weights).map_err(|e| CoreError::checkpoint(&w_path, e.to_string()))?;
-        let shape = MlpShape { input: meta.input_dim, hidden: meta.hidden_dim, output: meta.output_dim };
+        let st = SafeTensors::deserialize(weights)
+            .map_err(|e| CoreError::checkpoint(&w_path, e.to_string()))?;
+        let shape =
+            MlpShape { input: meta.input_dim, hidden: meta.hidden_dim, output: meta.output_dim };
         let mut params = Vec::with_capacity(shape.num_params());
         for (k, name) in TENSOR_NAMES.iter().enumerate() {
-            let t = st.tensor(name).map_err(|e| CoreError::checkpoint(&w_path, format!("{name}: {e}")))?;
+            let t = st
+                .tensor(name)
+                .map_err(|e| CoreError::checkpoint(&w_path, format!("{name}: {e}")))?;
             let expected = expected_shape(shape, k);
             if t.dtype() != Dtype::F32 || t.shape() != expected.as_slice() {
-                return Err(CoreError::checkpoint(&w_path, format!("{name} is {:?} {:?}, expected F32 {expected:?}", t.dtype(), t.shape())));
+                return Err(CoreError::checkpoint(
+                    &w_path,
+                    format!("{name} is {:?} {:?}, expected F32 {expected:?}", t.dtype(), t.shape()),
+                ));
             }
-            params.extend(t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])));
+            params.extend(
+                t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+            );
         }
-        let mlp = Mlp::from_params(shape, params).ok_or_else(|| CoreError::checkpoint(&w_path, "weight count does not match the dims"))?;
-        let calibrator = ResidualCalibrator::from_mlp(meta.layout, meta.action_dim, meta.feature_dim, meta.delta_scale, mlp)?;
+        let mlp = Mlp::from_params(shape, params).ok_or_else(|| {
+            CoreError::checkpoint(&w_path, "weight count does not match the dims")
+        })?;
+        let calibrator = ResidualCalibrator::from_mlp(
+            meta.layout,
+            meta.action_dim,
+            meta.feature_dim,
+            meta.delta_scale,
+            mlp,
+        )?;
         Ok(Self { meta, calibrator })
     }
 
@@ -173,15 +220,27 @@ impl Checkpoint {
     }
 
     /// Refuses a request whose encoder or action space disagrees with the checkpoint.
-    pub fn check_request(&self, encoder_id: Option<&str>, action_space: Option<&str>) -> Result<()> {
+    pub fn check_request(
+        &self,
+        encoder_id: Option<&str>,
+        action_space: Option<&str>,
+    ) -> Result<()> {
         if let Some(e) = encoder_id {
             if e != self.meta.encoder.id() {
-                return Err(CoreError::Mismatch { what: "encoder", checkpoint: self.meta.encoder.id().into(), request: e.into() });
+                return Err(CoreError::Mismatch {
+                    what: "encoder",
+                    checkpoint: self.meta.encoder.id().into(),
+                    request: e.into(),
+                });
             }
         }
         if let Some(a) = action_space {
             if a != self.meta.action_space {
-                return Err(CoreError::Mismatch { what: "action space", checkpoint: self.meta.action_space.clone(), request: a.into() });
+                return Err(CoreError::Mismatch {
+                    what: "action space",
+                    checkpoint: self.meta.action_space.clone(),
+                    request: a.into(),
+                });
             }
         }
         Ok(())
@@ -194,17 +253,28 @@ impl Checkpoint {
             serde_json::from_str(&text).map_err(|source| CoreError::Json { path: p.into(), source })
         };
         let md = read_json(metadata)?;
-        let vocab_map: HashMap<String, usize> =
-            serde_json::from_value(read_json(vocab)?).map_err(|source| CoreError::Json { path: vocab.into(), source })?;
+        let vocab_map: HashMap<String, usize> = serde_json::from_value(read_json(vocab)?)
+            .map_err(|source| CoreError::Json { path: vocab.into(), source })?;
         let bad = |m: String| CoreError::checkpoint(metadata, m);
         let field = |k: &str| md.get(k).or_else(|| md.get("provenance").and_then(|p| p.get(k)));
-        let num = |k: &str| field(k).and_then(serde_json::Value::as_u64).map(|v| v as usize).ok_or_else(|| bad(format!("missing integer `{k}`")));
-        let text = |k: &str, default: &str| field(k).and_then(serde_json::Value::as_str).unwrap_or(default).to_string();
-        let (input, hidden, output, vocab_size) = (num("input_dim")?, num("hidden_dim")?, num("output_dim")?, num("vocab_size")?);
-        for (k, expected) in [("feature_type", "bow"), ("feature_normalization", "binary_presence")] {
+        let num = |k: &str| {
+            field(k)
+                .and_then(serde_json::Value::as_u64)
+                .map(|v| v as usize)
+                .ok_or_else(|| bad(format!("missing integer `{k}`")))
+        };
+        let text = |k: &str, default: &str| {
+            field(k).and_then(serde_json::Value::as_str).unwrap_or(default).to_string()
+        };
+        let (input, hidden, output, vocab_size) =
+            (num("input_dim")?, num("hidden_dim")?, num("output_dim")?, num("vocab_size")?);
+        for (k, expected) in [("feature_type", "bow"), ("feature_normalization", "binary_presence")]
+        {
             let got = text(k, expected);
             if got != expected {
-                return Err(bad(format!("`{k}` is `{got}`, expected `{expected}` (the only reference features)")));
+                return Err(bad(format!(
+                    "`{k}` is `{got}`, expected `{expected}` (the only reference features)"
+                )));
             }
         }
         if vocab_size != vocab_map.len() || input != output + vocab_size {
@@ -213,21 +283,30 @@ impl Checkpoint {
                 vocab_map.len()
             )));
         }
-        let delta = field("delta_scale").and_then(serde_json::Value::as_f64).ok_or_else(|| bad("missing `delta_scale`".into()))? as f32;
+        let delta = field("delta_scale")
+            .and_then(serde_json::Value::as_f64)
+            .ok_or_else(|| bad("missing `delta_scale`".into()))? as f32;
         let layout: Layout = text("action_layout", "per_step").parse()?;
         let bow = BowEncoder::from_token_map(&vocab_map)?;
 
         let tensors: HashMap<String, candle_core::Tensor> = candle_core::pickle::read_all(pt)
-            .map_err(|e| CoreError::checkpoint(pt, format!("not a readable PyTorch state_dict: {e}")))?
+            .map_err(|e| {
+                CoreError::checkpoint(pt, format!("not a readable PyTorch state_dict: {e}"))
+            })?
             .into_iter()
             .collect();
         let shape = MlpShape { input, hidden, output };
         let mut params = Vec::with_capacity(shape.num_params());
         for (k, name) in TENSOR_NAMES.iter().enumerate() {
-            let t = tensors.get(*name).ok_or_else(|| CoreError::checkpoint(pt, format!("state_dict has no `{name}`")))?;
+            let t = tensors
+                .get(*name)
+                .ok_or_else(|| CoreError::checkpoint(pt, format!("state_dict has no `{name}`")))?;
             let expected = expected_shape(shape, k);
             if t.dims() != expected.as_slice() {
-                return Err(CoreError::checkpoint(pt, format!("`{name}` has shape {:?}, expected {expected:?}", t.dims())));
+                return Err(CoreError::checkpoint(
+                    pt,
+                    format!("`{name}` has shape {:?}, expected {expected:?}", t.dims()),
+                ));
             }
             let v = t
                 .to_dtype(candle_core::DType::F32)
@@ -236,7 +315,8 @@ impl Checkpoint {
                 .map_err(|e| CoreError::checkpoint(pt, format!("`{name}`: {e}")))?;
             params.extend(v); // Linear weights are [out, in] row-major, as ours.
         }
-        let mlp = Mlp::from_params(shape, params).ok_or_else(|| CoreError::checkpoint(pt, "weight count does not match the dims"))?;
+        let mlp = Mlp::from_params(shape, params)
+            .ok_or_else(|| CoreError::checkpoint(pt, "weight count does not match the dims"))?;
         let calibrator = ResidualCalibrator::from_mlp(layout, output, vocab_size, delta, mlp)?;
         let provenance = Provenance {
             source: format!("import-reference {}", pt.display()),

@@ -24,7 +24,14 @@ pub struct RecordMetrics {
 }
 
 impl RecordMetrics {
-    pub fn new(record_id: String, case_id: String, c: &[f32], u: &[f32], b: &[f32], e: &[f32]) -> Self {
+    pub fn new(
+        record_id: String,
+        case_id: String,
+        c: &[f32],
+        u: &[f32],
+        b: &[f32],
+        e: &[f32],
+    ) -> Self {
         Self {
             record_id,
             case_id,
@@ -39,7 +46,8 @@ impl RecordMetrics {
 }
 
 fn mse(a: &[f32], b: &[f32]) -> f64 {
-    a.iter().zip(b).map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2)).sum::<f64>() / a.len() as f64
+    a.iter().zip(b).map(|(&x, &y)| (f64::from(x) - f64::from(y)).powi(2)).sum::<f64>()
+        / a.len() as f64
 }
 
 pub(crate) fn l2(a: &[f32], b: &[f32]) -> f64 {
@@ -81,7 +89,8 @@ impl Summary {
     fn flat(rows: &[RecordMetrics]) -> Self {
         let n = rows.len().max(1) as f64;
         let mean = |f: &dyn Fn(&RecordMetrics) -> f64| rows.iter().map(f).sum::<f64>() / n;
-        let rate = |f: &dyn Fn(&RecordMetrics) -> bool| rows.iter().filter(|r| f(r)).count() as f64 / n;
+        let rate =
+            |f: &dyn Fn(&RecordMetrics) -> bool| rows.iter().filter(|r| f(r)).count() as f64 / n;
         Self {
             num_records: rows.len(),
             mean_clean_mse: mean(&|r| r.clean_mse),
@@ -105,8 +114,18 @@ mod tests {
 
     #[test]
     fn rates_and_gaps() {
-        let a = RecordMetrics::new("a".into(), "x".into(), &[0.0, 0.0], &[0.0, 1.0], &[3.0, 4.0], &[0.0, 0.0]);
-        assert_eq!((a.break_clean_l2, a.control_clean_l2, a.clean_mse, a.control_mse), (5.0, 1.0, 0.0, 0.5));
+        let a = RecordMetrics::new(
+            "a".into(),
+            "x".into(),
+            &[0.0, 0.0],
+            &[0.0, 1.0],
+            &[3.0, 4.0],
+            &[0.0, 0.0],
+        );
+        assert_eq!(
+            (a.break_clean_l2, a.control_clean_l2, a.clean_mse, a.control_mse),
+            (5.0, 1.0, 0.0, 0.5)
+        );
         let b = RecordMetrics::new("b".into(), "y".into(), &[0.0], &[2.0], &[1.0], &[0.0]);
         let s = Summary::of(&[a, b]);
         assert_eq!(s.break_gt_control_rate_clean_ref, 0.5);

@@ -55,7 +55,9 @@ impl EncoderSpec {
     /// (see `minilm::resolve_model_dir` for the search order).
     pub fn build(&self, minilm_dir: Option<&Path>) -> Result<Arc<dyn InstructionEncoder>> {
         Ok(match self {
-            EncoderSpec::Bow { vocabulary } => Arc::new(BowEncoder::from_vocabulary(vocabulary.clone())?),
+            EncoderSpec::Bow { vocabulary } => {
+                Arc::new(BowEncoder::from_vocabulary(vocabulary.clone())?)
+            }
             EncoderSpec::Hash { dim } => Arc::new(HashEncoder::new(*dim)?),
             EncoderSpec::Minilm { model, dim } => {
                 let enc = MiniLmEncoder::load(minilm_dir)?;
@@ -301,7 +303,11 @@ mod tests {
         for k in 0..40 {
             c.features(&format!("{long} {k}")).unwrap();
         }
-        assert_eq!((c.cached(), c.cached_bytes()), (0, 0), "megabyte instructions are encoded, not kept");
+        assert_eq!(
+            (c.cached(), c.cached_bytes()),
+            (0, 0),
+            "megabyte instructions are encoded, not kept"
+        );
         let word = "w".repeat(MAX_CACHED_TEXT - 8);
         for k in 0..8000 {
             c.features(&format!("{word} {k:06}")).unwrap();
@@ -315,9 +321,10 @@ mod tests {
 
     #[test]
     fn tokenizer_matches_reference_rule() {
-        assert_eq!(tokenize("Pick up the BBQ sauce, and place it in basket_2!"), [
-            "pick", "up", "the", "bbq", "sauce", "and", "place", "it", "in", "basket", "2"
-        ]);
+        assert_eq!(
+            tokenize("Pick up the BBQ sauce, and place it in basket_2!"),
+            ["pick", "up", "the", "bbq", "sauce", "and", "place", "it", "in", "basket", "2"]
+        );
         assert!(tokenize("  ,,, ").is_empty());
     }
 

@@ -18,6 +18,6 @@ pub mod train;
 
 pub use action::{ActionChunk, Layout};
 pub use calibrator::ResidualCalibrator;
+pub use checkpoint::Checkpoint;
 pub use error::{CoreError, Result};
 pub use features::{CachedEncoder, EncoderSpec, InstructionEncoder, InstructionFeatures};
-pub use checkpoint::Checkpoint;

@@ -75,7 +75,14 @@ fn linear<T: Real>(x: MatRef<'_, T>, w: MatRef<'_, T>, b: &[T], y: &mut [T]) {
         row.copy_from_slice(b);
     }
     let n = y.len() / o;
-    faer::linalg::matmul::matmul(view_mut(y, n, o), Accum::Add, x, w.transpose(), T::one(), Par::Seq);
+    faer::linalg::matmul::matmul(
+        view_mut(y, n, o),
+        Accum::Add,
+        x,
+        w.transpose(),
+        T::one(),
+        Par::Seq,
+    );
 }
 
 /// tanh(x) = 1 - 2 / (exp(2x) + 1): exp is several times cheaper than libm's tanh and this form
@@ -153,10 +160,13 @@ impl<T: Real> Mlp<T> {
         let mut grad = vec![T::zero(); s.num_params()];
 
         // Through tanh: d pre3 = d_out * (1 - t^2).
-        let d3: Vec<T> = d_out.iter().zip(&tape.out).map(|(&g, &t)| g * (T::one() - t * t)).collect();
-        let d2 = self.layer_grad(&mut grad[off[4]..off[6]], &d3, &tape.h2, w3, n, s.output, s.hidden);
+        let d3: Vec<T> =
+            d_out.iter().zip(&tape.out).map(|(&g, &t)| g * (T::one() - t * t)).collect();
+        let d2 =
+            self.layer_grad(&mut grad[off[4]..off[6]], &d3, &tape.h2, w3, n, s.output, s.hidden);
         let d2 = mask_relu(d2, &tape.h2);
-        let d1 = self.layer_grad(&mut grad[off[2]..off[4]], &d2, &tape.h1, w2, n, s.hidden, s.hidden);
+        let d1 =
+            self.layer_grad(&mut grad[off[2]..off[4]], &d2, &tape.h1, w2, n, s.hidden, s.hidden);
         let d1 = mask_relu(d1, &tape.h1);
         // First layer: no gradient w.r.t. the input is needed.
         let (gw, gb) = grad[off[0]..off[2]].split_at_mut(s.hidden * s.input);
@@ -166,17 +176,48 @@ impl<T: Real> Mlp<T> {
 
     /// Fills dW = d^T input, db = colsum(d) into `g` ([w | b]); returns d(input) = d W.
     #[allow(clippy::too_many_arguments)]
-    fn layer_grad(&self, g: &mut [T], d: &[T], input: &[T], w: &[T], n: usize, o: usize, i: usize) -> Vec<T> {
+    fn layer_grad(
+        &self,
+        g: &mut [T],
+        d: &[T],
+        input: &[T],
+        w: &[T],
+        n: usize,
+        o: usize,
+        i: usize,
+    ) -> Vec<T> {
         let (gw, gb) = g.split_at_mut(o * i);
         weight_grad(gw, gb, d, input, n, o, i);
         let mut d_in = vec![T::zero(); n * i];
-        faer::linalg::matmul::matmul(view_mut(&mut d_in, n, i), Accum::Replace, view(d, n, o), view(w, o, i), T::one(), Par::Seq);
+        faer::linalg::matmul::matmul(
+            view_mut(&mut d_in, n, i),
+            Accum::Replace,
+            view(d, n, o),
+            view(w, o, i),
+            T::one(),
+            Par::Seq,
+        );
         d_in
     }
 }
 
-fn weight_grad<T: Real>(gw: &mut [T], gb: &mut [T], d: &[T], input: &[T], n: usize, o: usize, i: usize) {
-    faer::linalg::matmul::matmul(view_mut(gw, o, i), Accum::Replace, view(d, n, o).transpose(), view(input, n, i), T::one(), Par::Seq);
+fn weight_grad<T: Real>(
+    gw: &mut [T],
+    gb: &mut [T],
+    d: &[T],
+    input: &[T],
+    n: usize,
+    o: usize,
+    i: usize,
+) {
+    faer::linalg::matmul::matmul(
+        view_mut(gw, o, i),
+        Accum::Replace,
+        view(d, n, o).transpose(),
+        view(input, n, i),
+        T::one(),
+        Par::Seq,
+    );
     gb.iter_mut().for_each(|v| *v = T::zero());
     for row in d.chunks_exact(o) {
         for (b, &v) in gb.iter_mut().zip(row) {

@@ -30,7 +30,11 @@ impl FromStr for Reduction {
         match s {
             "mean" => Ok(Reduction::Mean),
             "sum_last_mean" => Ok(Reduction::SumLastMean),
-            _ => Err(CoreError::Unknown { kind: "squared-error reduction", got: s.into(), expected: "mean, sum_last_mean".into() }),
+            _ => Err(CoreError::Unknown {
+                kind: "squared-error reduction",
+                got: s.into(),
+                expected: "mean, sum_last_mean".into(),
+            }),
         }
     }
 }
@@ -44,7 +48,8 @@ pub enum Preset {
     PaperWithoutSeparation,
 }
 
-pub const PRESETS: &str = "legacy, paper_three_component, paper_without_consistency, paper_without_separation";
+pub const PRESETS: &str =
+    "legacy, paper_three_component, paper_without_consistency, paper_without_separation";
 
 impl Preset {
     pub fn as_str(self) -> &'static str {
@@ -71,7 +76,11 @@ impl FromStr for Preset {
             "paper_three_component" => Ok(Preset::PaperThreeComponent),
             "paper_without_consistency" => Ok(Preset::PaperWithoutConsistency),
             "paper_without_separation" => Ok(Preset::PaperWithoutSeparation),
-            _ => Err(CoreError::Unknown { kind: "objective preset", got: s.into(), expected: PRESETS.into() }),
+            _ => Err(CoreError::Unknown {
+                kind: "objective preset",
+                got: s.into(),
+                expected: PRESETS.into(),
+            }),
         }
     }
 }
@@ -128,11 +137,16 @@ impl ObjectiveConfig {
             ("lambda_redirect", self.lambda_redirect),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(CoreError::Config(format!("{name} = {v}: expected a finite number >= 0")));
+                return Err(CoreError::Config(format!(
+                    "{name} = {v}: expected a finite number >= 0"
+                )));
             }
         }
         if !(self.margin.is_finite() && self.margin > 0.0) {
-            return Err(CoreError::Config(format!("margin = {}: expected a finite number > 0", self.margin)));
+            return Err(CoreError::Config(format!(
+                "margin = {}: expected a finite number > 0",
+                self.margin
+            )));
         }
         Ok(())
     }
@@ -154,11 +168,28 @@ pub struct Terms {
 }
 
 impl Terms {
-    pub const NAMES: [&'static str; 8] =
-        ["total", "clean_mse", "control_mse", "consistency", "margin_clean", "margin_expert", "anchor", "redirect"];
+    pub const NAMES: [&'static str; 8] = [
+        "total",
+        "clean_mse",
+        "control_mse",
+        "consistency",
+        "margin_clean",
+        "margin_expert",
+        "anchor",
+        "redirect",
+    ];
 
     pub fn values(&self) -> [f64; 8] {
-        [self.total, self.clean_mse, self.control_mse, self.consistency, self.margin_clean, self.margin_expert, self.anchor, self.redirect]
+        [
+            self.total,
+            self.clean_mse,
+            self.control_mse,
+            self.consistency,
+            self.margin_clean,
+            self.margin_expert,
+            self.anchor,
+            self.redirect,
+        ]
     }
 
     pub(crate) fn add_scaled(&mut self, o: &Terms, w: f64) {
@@ -196,11 +227,17 @@ pub struct Grads<T> {
 }
 
 fn norm<T: Real>(a: &[T], b: &[T]) -> T {
-    num_traits::Float::sqrt(a.iter().zip(b).map(|(&x, &y)| (x - y) * (x - y)).fold(T::zero(), |s, v| s + v))
+    num_traits::Float::sqrt(
+        a.iter().zip(b).map(|(&x, &y)| (x - y) * (x - y)).fold(T::zero(), |s, v| s + v),
+    )
 }
 
 /// Evaluates every term and, if `want_grad`, the gradient.
-pub fn evaluate<T: Real>(cfg: &ObjectiveConfig, b: &Batch<'_, T>, want_grad: bool) -> (Terms, Option<Grads<T>>) {
+pub fn evaluate<T: Real>(
+    cfg: &ObjectiveConfig,
+    b: &Batch<'_, T>,
+    want_grad: bool,
+) -> (Terms, Option<Grads<T>>) {
     let (n, l) = (b.n, b.len);
     let of = T::of;
     let f = |v: T| num_traits::ToPrimitive::to_f64(&v).unwrap_or(f64::NAN);
@@ -209,21 +246,34 @@ pub fn evaluate<T: Real>(cfg: &ObjectiveConfig, b: &Batch<'_, T>, want_grad: boo
         Reduction::SumLastMean => n as f64,
     };
     let mse_den = (n * l) as f64;
-    let mut g = want_grad.then(|| Grads { clean: vec![T::zero(); n * l], control: vec![T::zero(); n * l], brk: vec![T::zero(); n * l] });
+    let mut g = want_grad.then(|| Grads {
+        clean: vec![T::zero(); n * l],
+        control: vec![T::zero(); n * l],
+        brk: vec![T::zero(); n * l],
+    });
     let mut t = Terms::default();
 
     // Split the optional gradient borrows so each term can add into them.
-    let (mut gc, mut gu, mut gb): (Option<&mut [T]>, Option<&mut [T]>, Option<&mut [T]>) = match g.as_mut() {
-        Some(g) => (Some(&mut g.clean), Some(&mut g.control), Some(&mut g.brk)),
-        None => (None, None, None),
-    };
+    let (mut gc, mut gu, mut gb): (Option<&mut [T]>, Option<&mut [T]>, Option<&mut [T]>) =
+        match g.as_mut() {
+            Some(g) => (Some(&mut g.clean), Some(&mut g.control), Some(&mut g.brk)),
+            None => (None, None, None),
+        };
     let sq = sq_sum::<T>;
     t.clean_mse = sq(b.clean, b.expert, cfg.lambda_imitation, se_den, gc.as_deref_mut(), None);
     t.control_mse = sq(b.control, b.expert, cfg.lambda_imitation, se_den, gu.as_deref_mut(), None);
-    t.consistency = sq(b.control, b.clean, cfg.lambda_consistency, se_den, gu.as_deref_mut(), gc.as_deref_mut());
+    t.consistency = sq(
+        b.control,
+        b.clean,
+        cfg.lambda_consistency,
+        se_den,
+        gu.as_deref_mut(),
+        gc.as_deref_mut(),
+    );
     t.anchor = sq(b.clean, b.clean_base, cfg.lambda_anchor, mse_den, gc.as_deref_mut(), None)
         + sq(b.control, b.control_base, cfg.lambda_anchor, mse_den, gu.as_deref_mut(), None)
-        + 0.25 * sq(b.brk, b.break_base, 0.25 * cfg.lambda_anchor, mse_den, gb.as_deref_mut(), None);
+        + 0.25
+            * sq(b.brk, b.break_base, 0.25 * cfg.lambda_anchor, mse_den, gb.as_deref_mut(), None);
 
     // Redirect: SE(B, E_break) over the records that carry a break expert action.
     let with_redirect: Vec<usize> = (0..n).filter(|&r| b.break_expert[r].is_some()).collect();
@@ -246,7 +296,8 @@ pub fn evaluate<T: Real>(cfg: &ObjectiveConfig, b: &Batch<'_, T>, want_grad: boo
     let w_exp = cfg.lambda_margin * cfg.lambda_expert_margin;
     for r in 0..n {
         let s = r * l..(r + 1) * l;
-        let (c, u, bb, e) = (&b.clean[s.clone()], &b.control[s.clone()], &b.brk[s.clone()], &b.expert[s.clone()]);
+        let (c, u, bb, e) =
+            (&b.clean[s.clone()], &b.control[s.clone()], &b.brk[s.clone()], &b.expert[s.clone()]);
         for (reference, w, is_clean) in [(c, w_sep, true), (e, w_exp, false)] {
             let nb = norm(bb, reference);
             let nu = norm(u, reference);
@@ -289,7 +340,14 @@ pub fn evaluate<T: Real>(cfg: &ObjectiveConfig, b: &Batch<'_, T>, want_grad: boo
 }
 
 /// sum((x - y)^2) / den, adding its gradient (weight `w`) into `gx` (+) and `gy` (-).
-fn sq_sum<T: Real>(x: &[T], y: &[T], w: f64, den: f64, gx: Option<&mut [T]>, gy: Option<&mut [T]>) -> f64 {
+fn sq_sum<T: Real>(
+    x: &[T],
+    y: &[T],
+    w: f64,
+    den: f64,
+    gx: Option<&mut [T]>,
+    gy: Option<&mut [T]>,
+) -> f64 {
     let mut s = T::zero();
     for (&a, &c) in x.iter().zip(y) {
         s = s + (a - c) * (a - c);
@@ -310,8 +368,25 @@ fn sq_sum<T: Real>(x: &[T], y: &[T], w: f64, den: f64, gx: Option<&mut [T]>, gy:
 mod tests {
     use super::*;
 
-    fn batch<'a>(c: &'a [f64], u: &'a [f64], b: &'a [f64], e: &'a [f64], none: &'a [Option<&'a [f64]>]) -> Batch<'a, f64> {
-        Batch { n: 1, len: c.len(), clean: c, control: u, brk: b, clean_base: c, control_base: u, break_base: b, expert: e, break_expert: none }
+    fn batch<'a>(
+        c: &'a [f64],
+        u: &'a [f64],
+        b: &'a [f64],
+        e: &'a [f64],
+        none: &'a [Option<&'a [f64]>],
+    ) -> Batch<'a, f64> {
+        Batch {
+            n: 1,
+            len: c.len(),
+            clean: c,
+            control: u,
+            brk: b,
+            clean_base: c,
+            control_base: u,
+            break_base: b,
+            expert: e,
+            break_expert: none,
+        }
     }
 
     #[test]
@@ -319,7 +394,11 @@ mod tests {
         // Identity calibrator, C = [1,2], U = [2,3], B = [1,2], E = [0,0], paper_three_component:
         // total = 18 + 0.5 * 2 + (0.15 + sqrt 2).
         let cfg = ObjectiveConfig::preset(Preset::PaperThreeComponent);
-        let (t, _) = evaluate(&cfg, &batch(&[1.0, 2.0], &[2.0, 3.0], &[1.0, 2.0], &[0.0, 0.0], &[None]), false);
+        let (t, _) = evaluate(
+            &cfg,
+            &batch(&[1.0, 2.0], &[2.0, 3.0], &[1.0, 2.0], &[0.0, 0.0], &[None]),
+            false,
+        );
         let expected = 18.0 + 0.5 * 2.0 + (0.15 + 2f64.sqrt());
         assert!((t.total - expected).abs() < 1e-12, "{} vs {expected}", t.total);
         assert_eq!((t.clean_mse, t.control_mse, t.consistency), (5.0, 13.0, 2.0));
@@ -327,8 +406,16 @@ mod tests {
 
     #[test]
     fn mean_reduction_divides_by_elements() {
-        let cfg = ObjectiveConfig { lambda_expert_margin: 0.0, lambda_anchor: 0.0, ..ObjectiveConfig::preset(Preset::Legacy) };
-        let (t, _) = evaluate(&cfg, &batch(&[1.0, 2.0], &[2.0, 3.0], &[1.0, 2.0], &[0.0, 0.0], &[None]), false);
+        let cfg = ObjectiveConfig {
+            lambda_expert_margin: 0.0,
+            lambda_anchor: 0.0,
+            ..ObjectiveConfig::preset(Preset::Legacy)
+        };
+        let (t, _) = evaluate(
+            &cfg,
+            &batch(&[1.0, 2.0], &[2.0, 3.0], &[1.0, 2.0], &[0.0, 0.0], &[None]),
+            false,
+        );
         assert!((t.total - (9.0 + 0.5 * 1.0 + 0.15 + 2f64.sqrt())).abs() < 1e-12);
     }
 
@@ -336,7 +423,10 @@ mod tests {
     fn presets_have_reference_weights() {
         let p = |s: &str| ObjectiveConfig::preset(s.parse().unwrap());
         let l = p("legacy");
-        assert_eq!((l.lambda_expert_margin, l.lambda_anchor, l.squared_error_reduction), (1.0, 0.2, Reduction::Mean));
+        assert_eq!(
+            (l.lambda_expert_margin, l.lambda_anchor, l.squared_error_reduction),
+            (1.0, 0.2, Reduction::Mean)
+        );
         assert_eq!(p("paper_without_consistency").lambda_consistency, 0.0);
         assert_eq!(p("paper_without_separation").lambda_margin, 0.0);
         assert_eq!(p("paper_three_component").squared_error_reduction, Reduction::SumLastMean);

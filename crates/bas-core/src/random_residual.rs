@@ -22,7 +22,13 @@ impl RandomResidual {
     }
 
     /// `seed` picks the direction (pass a different one per chunk, e.g. from episode and step).
-    pub fn calibrate(&self, base: &ActionChunk, z: &[f32], residual_scale: f32, seed: u64) -> Result<ActionChunk> {
+    pub fn calibrate(
+        &self,
+        base: &ActionChunk,
+        z: &[f32],
+        residual_scale: f32,
+        seed: u64,
+    ) -> Result<ActionChunk> {
         let trained = self.calibrator.calibrate(base, z, residual_scale)?;
         Ok(randomize(base, &trained, self.low, self.high, seed))
     }
@@ -30,7 +36,13 @@ impl RandomResidual {
 
 /// Per row t: n_t = ||ref_t[..D-1] - base_t[..D-1]||, out_t[..D-1] = clip(base + n_t u_t),
 /// u_t uniform on the unit sphere (normalised Gaussian), out_t[D-1] = base_t[D-1].
-pub fn randomize(base: &ActionChunk, reference: &ActionChunk, low: f32, high: f32, seed: u64) -> ActionChunk {
+pub fn randomize(
+    base: &ActionChunk,
+    reference: &ActionChunk,
+    low: f32,
+    high: f32,
+    seed: u64,
+) -> ActionChunk {
     let d = base.dim();
     let cont = d.saturating_sub(1).max(1).min(d);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -38,7 +50,8 @@ pub fn randomize(base: &ActionChunk, reference: &ActionChunk, low: f32, high: f3
     for t in 0..base.horizon() {
         let b = base.row(t);
         let r = reference.row(t);
-        let n = b[..cont].iter().zip(&r[..cont]).map(|(x, y)| (y - x) * (y - x)).sum::<f32>().sqrt();
+        let n =
+            b[..cont].iter().zip(&r[..cont]).map(|(x, y)| (y - x) * (y - x)).sum::<f32>().sqrt();
         let mut u: Vec<f32> = (0..cont).map(|_| gaussian(&mut rng)).collect();
         let un = u.iter().map(|v| v * v).sum::<f32>().sqrt().max(f32::MIN_POSITIVE);
         u.iter_mut().for_each(|v| *v /= un);
@@ -63,7 +76,8 @@ mod tests {
     #[test]
     fn matches_norm_keeps_gripper_and_is_seeded() {
         let base = ActionChunk::new(2, 4, vec![0.0, 0.1, 0.2, 1.0, 0.3, 0.2, 0.1, -1.0]).unwrap();
-        let reference = ActionChunk::new(2, 4, vec![0.1, 0.1, 0.2, 0.0, 0.3, 0.0, 0.1, 0.5]).unwrap();
+        let reference =
+            ActionChunk::new(2, 4, vec![0.1, 0.1, 0.2, 0.0, 0.3, 0.0, 0.1, 0.5]).unwrap();
         let out = randomize(&base, &reference, -1.0, 1.0, 42);
         for (t, n) in [(0, 0.1f32), (1, 0.2)] {
             let got = (0..3).map(|j| (out.row(t)[j] - base.row(t)[j]).powi(2)).sum::<f32>().sqrt();

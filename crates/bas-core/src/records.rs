@@ -78,11 +78,13 @@ impl RecordSet {
     }
 
     pub fn from_json_bytes(bytes: &[u8]) -> Result<Self> {
-        let values: Vec<serde_json::Value> = serde_json::from_slice(bytes)
-            .map_err(|e| CoreError::Records(format!("expected a JSON list of triplet records: {e}")))?;
+        let values: Vec<serde_json::Value> = serde_json::from_slice(bytes).map_err(|e| {
+            CoreError::Records(format!("expected a JSON list of triplet records: {e}"))
+        })?;
         let mut records = Vec::with_capacity(values.len());
         for (i, v) in values.into_iter().enumerate() {
-            let name = v.get("record_id").and_then(|s| s.as_str()).map_or(format!("#{i}"), str::to_string);
+            let name =
+                v.get("record_id").and_then(|s| s.as_str()).map_or(format!("#{i}"), str::to_string);
             let field = bad_field(&v);
             let rec: TripletRecord = serde_json::from_value(v).map_err(|e| CoreError::Record {
                 record: name,
@@ -107,14 +109,21 @@ impl RecordSet {
             if let Some(a) = r.action_space.as_deref() {
                 match declared {
                     Some(d) if d != a => {
-                        return Err(CoreError::Record { record: r.name(i), index: i, field: "action_space".into(), message: format!("`{a}` disagrees with earlier records' `{d}`") });
+                        return Err(CoreError::Record {
+                            record: r.name(i),
+                            index: i,
+                            field: "action_space".into(),
+                            message: format!("`{a}` disagrees with earlier records' `{d}`"),
+                        });
                     }
                     _ => declared = Some(a),
                 }
             }
         }
         match (declared, requested) {
-            (Some(d), Some(f)) if d != f => Err(CoreError::Config(format!("requested action space `{f}` disagrees with the records' action_space `{d}`"))),
+            (Some(d), Some(f)) if d != f => Err(CoreError::Config(format!(
+                "requested action space `{f}` disagrees with the records' action_space `{d}`"
+            ))),
             (_, Some(f)) => Ok(f.to_string()),
             (Some(d), None) => Ok(d.to_string()),
             (None, None) => Ok("libero_env".into()),
@@ -161,7 +170,10 @@ fn bad_field(v: &serde_json::Value) -> Option<String> {
     if !obj.contains_key("expert_action") {
         return Some("expert_action".into());
     }
-    optional.into_iter().find(|(k, ok)| obj.get(*k).is_some_and(|x| !x.is_null() && !ok(x))).map(|(k, _)| k.to_string())
+    optional
+        .into_iter()
+        .find(|(k, ok)| obj.get(*k).is_some_and(|x| !x.is_null() && !ok(x)))
+        .map(|(k, _)| k.to_string())
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -200,21 +212,44 @@ pub fn validate(records: &[TripletRecord]) -> Result<usize> {
         }
         for (field, xs) in fields {
             if xs.len() != dim || dim == 0 {
-                return Err(rec_err(r, i, field, format!("has {} values, expected {dim} (the first record's dimension, >= 1)", xs.len())));
+                return Err(rec_err(
+                    r,
+                    i,
+                    field,
+                    format!(
+                        "has {} values, expected {dim} (the first record's dimension, >= 1)",
+                        xs.len()
+                    ),
+                ));
             }
             if let Some(k) = xs.iter().position(|x| !x.is_finite() || x.abs() > f32::MAX as f64) {
-                return Err(rec_err(r, i, field, format!("value {k} is {}, expected a finite f32", xs[k])));
+                return Err(rec_err(
+                    r,
+                    i,
+                    field,
+                    format!("value {k} is {}, expected a finite f32", xs[k]),
+                ));
             }
         }
         if let Some(id) = &r.record_id {
             if !ids.insert(id.as_str()) {
-                return Err(rec_err(r, i, "record_id", format!("`{id}` is used by an earlier record")));
+                return Err(rec_err(
+                    r,
+                    i,
+                    "record_id",
+                    format!("`{id}` is used by an earlier record"),
+                ));
             }
         }
         if let Some(s) = &r.source_state_id {
             match state_split.insert(s.as_str(), r.split) {
                 Some(prev) if prev != r.split => {
-                    return Err(rec_err(r, i, "source_state_id", format!("`{s}` appears in both the {prev:?} and {:?} splits", r.split)));
+                    return Err(rec_err(
+                        r,
+                        i,
+                        "source_state_id",
+                        format!("`{s}` appears in both the {prev:?} and {:?} splits", r.split),
+                    ));
                 }
                 _ => {}
             }
@@ -222,14 +257,17 @@ pub fn validate(records: &[TripletRecord]) -> Result<usize> {
     }
     for need in [Split::Train, Split::Val] {
         if !records.iter().any(|r| r.split == need) {
-            return Err(CoreError::Records(format!("no {need:?} records: both train and val splits are required")));
+            return Err(CoreError::Records(format!(
+                "no {need:?} records: both train and val splits are required"
+            )));
         }
     }
     Ok(dim)
 }
 
 pub fn save(records: &[TripletRecord], path: &Path) -> Result<()> {
-    let text = serde_json::to_string_pretty(records).map_err(|source| CoreError::Json { path: path.into(), source })?;
+    let text = serde_json::to_string_pretty(records)
+        .map_err(|source| CoreError::Json { path: path.into(), source })?;
     std::fs::write(path, text).map_err(|e| CoreError::io(path, e))
 }
 
@@ -271,9 +309,21 @@ mod tests {
     #[test]
     fn every_rule_names_record_and_field() {
         let cases = [
-            (serde_json::json!([rec("a", "train", "s0", 3), rec("b", "val", "s1", 4)]), "b", "clean_base_action"),
-            (serde_json::json!([rec("a", "train", "s0", 3), rec("a", "val", "s1", 3)]), "a", "record_id"),
-            (serde_json::json!([rec("a", "train", "s0", 3), rec("b", "val", "s0", 3)]), "b", "source_state_id"),
+            (
+                serde_json::json!([rec("a", "train", "s0", 3), rec("b", "val", "s1", 4)]),
+                "b",
+                "clean_base_action",
+            ),
+            (
+                serde_json::json!([rec("a", "train", "s0", 3), rec("a", "val", "s1", 3)]),
+                "a",
+                "record_id",
+            ),
+            (
+                serde_json::json!([rec("a", "train", "s0", 3), rec("b", "val", "s0", 3)]),
+                "b",
+                "source_state_id",
+            ),
         ];
         for (v, record, field) in cases {
             let e = parse(v).unwrap_err().to_string();
@@ -281,7 +331,8 @@ mod tests {
         }
         let mut missing = rec("m", "train", "s0", 3);
         missing.as_object_mut().unwrap().remove("expert_action");
-        let e = parse(serde_json::json!([missing, rec("b", "val", "s1", 3)])).unwrap_err().to_string();
+        let e =
+            parse(serde_json::json!([missing, rec("b", "val", "s1", 3)])).unwrap_err().to_string();
         assert!(e.contains("record m") && e.contains("expert_action"), "{e}");
         let mut bad_split = rec("x", "train", "s0", 3);
         bad_split["split"] = "holdout".into();
@@ -293,13 +344,21 @@ mod tests {
         huge["expert_action"] = serde_json::json!([1e300, 0.0]);
         let e = parse(serde_json::json!([huge, rec("b", "val", "s1", 2)])).unwrap_err().to_string();
         assert!(e.contains("expert_action") && e.contains("finite f32"), "{e}");
-        assert!(parse(serde_json::json!({"records": []})).unwrap_err().to_string().contains("JSON list"));
+        assert!(
+            parse(serde_json::json!({"records": []}))
+                .unwrap_err()
+                .to_string()
+                .contains("JSON list")
+        );
         // Mixed action spaces: refused when the file is read (what `records check` runs), not
         // first by `train` (issue 13 item 10).
         let (mut a, mut b) = (rec("a", "train", "s0", 3), rec("b", "val", "s1", 3));
         a["action_space"] = "libero_env".into();
         b["action_space"] = "bas_sim_ee_delta".into();
         let e = parse(serde_json::json!([a, b])).unwrap_err().to_string();
-        assert!(e.contains("record b") && e.contains("action_space") && e.contains("disagrees"), "{e}");
+        assert!(
+            e.contains("record b") && e.contains("action_space") && e.contains("disagrees"),
+            "{e}"
+        );
     }
 }

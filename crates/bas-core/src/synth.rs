@@ -16,12 +16,25 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 pub const OBJECTS: [&str; 10] = [
-    "alphabet soup", "cream cheese", "salad dressing", "bbq sauce", "ketchup",
-    "tomato sauce", "butter", "milk", "chocolate pudding", "orange juice",
+    "alphabet soup",
+    "cream cheese",
+    "salad dressing",
+    "bbq sauce",
+    "ketchup",
+    "tomato sauce",
+    "butter",
+    "milk",
+    "chocolate pudding",
+    "orange juice",
 ];
 
 /// Target-object swap cases (clean target, break target), after the reference's easy swaps.
-pub const CASES: [(&str, &str); 4] = [("milk", "orange juice"), ("ketchup", "tomato sauce"), ("butter", "cream cheese"), ("alphabet soup", "bbq sauce")];
+pub const CASES: [(&str, &str); 4] = [
+    ("milk", "orange juice"),
+    ("ketchup", "tomato sauce"),
+    ("butter", "cream cheese"),
+    ("alphabet soup", "bbq sauce"),
+];
 
 const CLEAN: &str = "pick up the {} and place it in the basket";
 const CONTROLS: [&str; 4] = [
@@ -59,10 +72,15 @@ impl SynthConfig {
     /// `MAX_ROWS` rows), before anything is allocated.
     pub fn validate(&self) -> Result<(), crate::CoreError> {
         if self.states < 2 {
-            return Err(crate::CoreError::Config(format!("--states {}: at least 2 (train and val)", self.states)));
+            return Err(crate::CoreError::Config(format!(
+                "--states {}: at least 2 (train and val)",
+                self.states
+            )));
         }
         if self.horizon == 0 {
-            return Err(crate::CoreError::Config("horizon 0: expected at least 1 action per chunk".into()));
+            return Err(crate::CoreError::Config(
+                "horizon 0: expected at least 1 action per chunk".into(),
+            ));
         }
         match self.states.checked_mul(self.horizon) {
             Some(rows) if rows <= MAX_ROWS => Ok(()),
@@ -144,20 +162,34 @@ pub fn generate(cfg: &SynthConfig) -> Vec<TripletRecord> {
     let mut out = Vec::with_capacity(cfg.states);
     for s in 0..cfg.states {
         let (clean_obj, break_obj) = CASES[s % CASES.len()];
-        let pos = |rng: &mut rand_chacha::ChaCha8Rng| [rng.random_range(-0.25..0.25), rng.random_range(-0.25..0.25), 0.05];
+        let pos = |rng: &mut rand_chacha::ChaCha8Rng| {
+            [rng.random_range(-0.25..0.25), rng.random_range(-0.25..0.25), 0.05]
+        };
         let positions: Vec<[f64; 3]> = OBJECTS.iter().map(|_| pos(&mut rng)).collect();
         let at = |name: &str| positions[OBJECTS.iter().position(|o| *o == name).unwrap_or(0)];
-        let ee = [rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(0.15..0.3)];
+        let ee =
+            [rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(0.15..0.3)];
         let expert = expert_chunk(ee, at(clean_obj), h);
         let break_expert = expert_chunk(ee, at(break_obj), h);
         let clean_i = CLEAN.replace("{}", clean_obj);
         let control_i = CONTROLS[rng.random_range(0..CONTROLS.len())].replace("{}", clean_obj);
-        let break_i = if rng.random_bool(0.5) { CLEAN } else { CONTROLS[rng.random_range(0..CONTROLS.len())] }.replace("{}", break_obj);
+        let break_i = if rng.random_bool(0.5) {
+            CLEAN
+        } else {
+            CONTROLS[rng.random_range(0..CONTROLS.len())]
+        }
+        .replace("{}", break_obj);
         let state_err: Vec<f64> = (0..len).map(|_| cfg.state_noise * normal(&mut rng)).collect();
         let carrier = |text: &str, rng: &mut rand_chacha::ChaCha8Rng| -> Vec<f64> {
             let w = wording_offset(text, len);
             (0..len)
-                .map(|k| (expert[k] + state_err[k] + cfg.condition_noise * normal(rng) + cfg.wording_sensitivity * w[k]).clamp(-1.0, 1.0))
+                .map(|k| {
+                    (expert[k]
+                        + state_err[k]
+                        + cfg.condition_noise * normal(rng)
+                        + cfg.wording_sensitivity * w[k])
+                        .clamp(-1.0, 1.0)
+                })
                 .collect()
         };
         let clean_base_action = carrier(&clean_i, &mut rng);
@@ -208,10 +240,19 @@ mod tests {
     #[test]
     fn sizes_that_cannot_be_built_are_refused_before_allocating() {
         for states in [usize::MAX, 1_000_000_000] {
-            let e = SynthConfig { states, horizon: 10, ..Default::default() }.validate().unwrap_err().to_string();
+            let e = SynthConfig { states, horizon: 10, ..Default::default() }
+                .validate()
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(&format!("--states {states}")) && e.contains("action rows"), "{e}");
         }
-        assert!(SynthConfig { states: 1, ..Default::default() }.validate().unwrap_err().to_string().contains("at least 2"));
+        assert!(
+            SynthConfig { states: 1, ..Default::default() }
+                .validate()
+                .unwrap_err()
+                .to_string()
+                .contains("at least 2")
+        );
         SynthConfig { states: 1_000_000, horizon: 10, ..Default::default() }.validate().unwrap();
     }
 
@@ -224,12 +265,18 @@ mod tests {
         assert_ne!(recs, generate(&SynthConfig { seed: 8, ..cfg.clone() }));
         // Stale: the break base action is about as close to clean as the control one is,
         // while the break expert is far.
-        let l2 = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
-        let mean = |f: &dyn Fn(&TripletRecord) -> f64| recs.iter().map(f).sum::<f64>() / recs.len() as f64;
+        let l2 = |a: &[f64], b: &[f64]| {
+            a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt()
+        };
+        let mean =
+            |f: &dyn Fn(&TripletRecord) -> f64| recs.iter().map(f).sum::<f64>() / recs.len() as f64;
         let brk = mean(&|r| l2(&r.break_base_action, &r.clean_base_action));
         let ctl = mean(&|r| l2(&r.control_base_action, &r.clean_base_action));
         let want = mean(&|r| l2(r.break_expert_action.as_ref().unwrap(), &r.expert_action));
-        assert!(brk < 2.0 * ctl && want > 5.0 * brk, "break {brk}, control {ctl}, expert gap {want}");
+        assert!(
+            brk < 2.0 * ctl && want > 5.0 * brk,
+            "break {brk}, control {ctl}, expert gap {want}"
+        );
         assert!(recs.iter().all(|r| r.expert_action.iter().all(|v| (-1.0..=1.0).contains(v))));
     }
 }

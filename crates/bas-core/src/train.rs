@@ -3,10 +3,10 @@
 
 use crate::action::Layout;
 use crate::calibrator::{DEFAULT_DELTA_SCALE, DEFAULT_HIDDEN, ResidualCalibrator};
-use crate::mlp::MlpShape;
 use crate::diagnostics::{RecordMetrics, Summary};
 use crate::error::{CoreError, Result};
 use crate::features::{BowEncoder, CachedEncoder, InstructionEncoder};
+use crate::mlp::MlpShape;
 use crate::mlp::{Mlp, Real};
 use crate::objective::{Batch, ObjectiveConfig, Preset, Terms, evaluate};
 use crate::records::{RecordSet, Split, TripletRecord, to_f32};
@@ -49,10 +49,16 @@ impl TrainConfig {
         self.objective.validate()?;
         for (name, v) in [("lr", self.lr), ("delta_scale", self.delta_scale)] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(CoreError::Config(format!("{name} = {v}: expected a finite number > 0")));
+                return Err(CoreError::Config(format!(
+                    "{name} = {v}: expected a finite number > 0"
+                )));
             }
         }
-        for (name, v) in [("epochs", self.epochs), ("batch_size", self.batch_size), ("hidden_dim", self.hidden_dim)] {
+        for (name, v) in [
+            ("epochs", self.epochs),
+            ("batch_size", self.batch_size),
+            ("hidden_dim", self.hidden_dim),
+        ] {
             if v == 0 {
                 return Err(CoreError::Config(format!("{name} = 0: expected >= 1")));
             }
@@ -168,9 +174,19 @@ pub fn loss_and_grad<T: Real>(
     let outs: Vec<T> = base.iter().flatten().zip(&tape.out).map(|(&a, &t)| a + d * t).collect();
     let (c, rest) = outs.split_at(n * l);
     let (u, b) = rest.split_at(n * l);
-    let expert: Vec<T> = idx.iter().flat_map(|&i| data.rows[i].expert.iter().map(|&v| T::of(f64::from(v)))).collect();
-    let be_store: Vec<Option<Vec<T>>> =
-        idx.iter().map(|&i| data.rows[i].break_expert.as_ref().map(|v| v.iter().map(|&x| T::of(f64::from(x))).collect())).collect();
+    let expert: Vec<T> = idx
+        .iter()
+        .flat_map(|&i| data.rows[i].expert.iter().map(|&v| T::of(f64::from(v))))
+        .collect();
+    let be_store: Vec<Option<Vec<T>>> = idx
+        .iter()
+        .map(|&i| {
+            data.rows[i]
+                .break_expert
+                .as_ref()
+                .map(|v| v.iter().map(|&x| T::of(f64::from(x))).collect())
+        })
+        .collect();
     let be: Vec<Option<&[T]>> = be_store.iter().map(|o| o.as_deref()).collect();
     let batch = Batch {
         n,
@@ -186,10 +202,12 @@ pub fn loss_and_grad<T: Real>(
     };
     let (terms, g) = evaluate(cfg, &batch, want_grad);
     // Training steps only need the gradient; evaluations need the calibrated actions.
-    let calibrated = if want_grad { Default::default() } else { [c.to_vec(), u.to_vec(), b.to_vec()] };
+    let calibrated =
+        if want_grad { Default::default() } else { [c.to_vec(), u.to_vec(), b.to_vec()] };
     let grad = g.map(|g| {
         // d(out)/d(tanh) = delta_scale.
-        let d_out: Vec<T> = g.clean.iter().chain(&g.control).chain(&g.brk).map(|&v| v * d).collect();
+        let d_out: Vec<T> =
+            g.clean.iter().chain(&g.control).chain(&g.brk).map(|&v| v * d).collect();
         mlp.backward(&x, &tape, &d_out)
     });
     (terms, grad, calibrated)
@@ -217,7 +235,10 @@ impl EpochRow {
             }
         }
         out.push(("val_mean_clean_ref_gap".into(), self.val_mean_clean_ref_gap));
-        out.push(("val_break_gt_control_rate_clean_ref".into(), self.val_break_gt_control_rate_clean_ref));
+        out.push((
+            "val_break_gt_control_rate_clean_ref".into(),
+            self.val_break_gt_control_rate_clean_ref,
+        ));
         out.push(("val_mean_clean_mse".into(), self.val_mean_clean_mse));
         out.push(("val_mean_control_mse".into(), self.val_mean_control_mse));
         out
@@ -237,17 +258,32 @@ pub struct TrainOutcome {
 
 /// The encoder to train with: `bow` is fitted on the TRAIN split (clean, control, break of each
 /// record, in file order), the others are built as given.
-pub fn fit_encoder(records: &RecordSet, encoder: &str, hash_dim: usize, minilm_dir: Option<&std::path::Path>) -> Result<Arc<dyn InstructionEncoder>> {
+pub fn fit_encoder(
+    records: &RecordSet,
+    encoder: &str,
+    hash_dim: usize,
+    minilm_dir: Option<&std::path::Path>,
+) -> Result<Arc<dyn InstructionEncoder>> {
     Ok(match encoder {
         "bow" => {
             let train = records.split(Split::Train);
-            let texts = train.iter().flat_map(|r| [r.clean_instruction.as_str(), r.control_instruction.as_str(), r.break_instruction.as_str()]);
+            let texts = train.iter().flat_map(|r| {
+                [
+                    r.clean_instruction.as_str(),
+                    r.control_instruction.as_str(),
+                    r.break_instruction.as_str(),
+                ]
+            });
             Arc::new(BowEncoder::fit(texts)?)
         }
         "hash" => Arc::new(crate::features::HashEncoder::new(hash_dim)?),
         "minilm" => Arc::new(crate::minilm::MiniLmEncoder::load(minilm_dir)?),
         other => {
-            return Err(CoreError::Unknown { kind: "encoder", got: other.into(), expected: crate::features::ENCODER_IDS.into() });
+            return Err(CoreError::Unknown {
+                kind: "encoder",
+                got: other.into(),
+                expected: crate::features::ENCODER_IDS.into(),
+            });
         }
     })
 }
@@ -264,10 +300,18 @@ pub fn train(
         Layout::FlattenedChunk => dim,
         Layout::PerStep => cfg.action_dim.unwrap_or(dim),
     };
-    if action_dim == 0 || dim % action_dim != 0 || (cfg.layout == Layout::FlattenedChunk && cfg.action_dim.is_some_and(|d| d != dim)) {
+    if action_dim == 0
+        || dim % action_dim != 0
+        || (cfg.layout == Layout::FlattenedChunk && cfg.action_dim.is_some_and(|d| d != dim))
+    {
         return Err(CoreError::Config(match cfg.layout {
-            Layout::FlattenedChunk => format!("--action-dim {action_dim}: the {} layout trains on whole records of {dim} values; leave --action-dim out or give {dim}", cfg.layout),
-            Layout::PerStep => format!("--action-dim {action_dim}: the records hold {dim} values each, which do not split into rows of {action_dim}; give a row width that divides {dim} (7 for LIBERO's end-effector actions)"),
+            Layout::FlattenedChunk => format!(
+                "--action-dim {action_dim}: the {} layout trains on whole records of {dim} values; leave --action-dim out or give {dim}",
+                cfg.layout
+            ),
+            Layout::PerStep => format!(
+                "--action-dim {action_dim}: the records hold {dim} values each, which do not split into rows of {action_dim}; give a row width that divides {dim} (7 for LIBERO's end-effector actions)"
+            ),
         }));
     }
     let cache = CachedEncoder::new(encoder.clone());
@@ -280,8 +324,10 @@ pub fn train(
     let train_data = Prepared::new(&train_recs, &cache)?;
     let val_data = Prepared::new(&val_recs, &cache)?;
 
-    let shape = MlpShape { input: action_dim + encoder.dim(), hidden: cfg.hidden_dim, output: action_dim };
-    let mut mlp = Mlp::<f32>::new_identity(shape, &mut rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed));
+    let shape =
+        MlpShape { input: action_dim + encoder.dim(), hidden: cfg.hidden_dim, output: action_dim };
+    let mut mlp =
+        Mlp::<f32>::new_identity(shape, &mut rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed));
     // Shuffling uses its own stream so the order does not depend on the network size.
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_5eed);
     let mut adam = Adam::new(mlp.params().len(), cfg.lr);
@@ -295,14 +341,33 @@ pub fn train(
         let batches = order.chunks(cfg.batch_size);
         let nb = batches.len() as f64;
         for idx in batches {
-            let (terms, grad, _) = loss_and_grad(&mlp, cfg.delta_scale, action_dim, &train_data, idx, &cfg.objective, true);
+            let (terms, grad, _) = loss_and_grad(
+                &mlp,
+                cfg.delta_scale,
+                action_dim,
+                &train_data,
+                idx,
+                &cfg.objective,
+                true,
+            );
             train_terms.add_scaled(&terms, 1.0 / nb);
             let grad = grad.unwrap_or_default();
             adam.step(mlp.params_mut(), &grad);
         }
-        let (val_terms, _, cal) = loss_and_grad(&mlp, cfg.delta_scale, action_dim, &val_data, &val_idx, &cfg.objective, false);
+        let (val_terms, _, cal) = loss_and_grad(
+            &mlp,
+            cfg.delta_scale,
+            action_dim,
+            &val_data,
+            &val_idx,
+            &cfg.objective,
+            false,
+        );
         if !val_terms.total.is_finite() {
-            return Err(CoreError::Config(format!("training diverged at epoch {epoch} (val loss {}); lower lr", val_terms.total)));
+            return Err(CoreError::Config(format!(
+                "training diverged at epoch {epoch} (val loss {}); lower lr",
+                val_terms.total
+            )));
         }
         let vs = summarize(&val_data, &val_idx, &cal);
         let row = EpochRow {
@@ -320,20 +385,28 @@ pub fn train(
             best = Some((val_terms.total, epoch, mlp.params().to_vec()));
         }
     }
-    let (best_val, best_epoch, params) = best.ok_or_else(|| CoreError::Config("no epochs ran".into()))?;
+    let (best_val, best_epoch, params) =
+        best.ok_or_else(|| CoreError::Config("no epochs ran".into()))?;
     mlp.params_mut().copy_from_slice(&params);
 
     let metrics = |recs: &[&TripletRecord]| -> Result<Summary> {
         let data = Prepared::new(recs, &cache)?;
         let idx: Vec<usize> = (0..data.len_records()).collect();
-        let (_, _, cal) = loss_and_grad(&mlp, cfg.delta_scale, action_dim, &data, &idx, &cfg.objective, false);
+        let (_, _, cal) =
+            loss_and_grad(&mlp, cfg.delta_scale, action_dim, &data, &idx, &cfg.objective, false);
         Ok(summarize(&data, &idx, &cal))
     };
     Ok(TrainOutcome {
         train_metrics: metrics(&train_recs)?,
         val_metrics: metrics(&val_recs)?,
         test_metrics: if test_recs.is_empty() { None } else { Some(metrics(&test_recs)?) },
-        calibrator: ResidualCalibrator::from_mlp(cfg.layout, action_dim, encoder.dim(), cfg.delta_scale as f32, mlp)?,
+        calibrator: ResidualCalibrator::from_mlp(
+            cfg.layout,
+            action_dim,
+            encoder.dim(),
+            cfg.delta_scale as f32,
+            mlp,
+        )?,
         encoder,
         history,
         best_epoch,
@@ -349,7 +422,14 @@ fn summarize(data: &Prepared, idx: &[usize], cal: &[Vec<f32>; 3]) -> Summary {
         .map(|(k, &i)| {
             let s = k * l..(k + 1) * l;
             let r = &data.rows[i];
-            RecordMetrics::new(r.id.clone(), r.case_id.clone(), &cal[0][s.clone()], &cal[1][s.clone()], &cal[2][s], &r.expert)
+            RecordMetrics::new(
+                r.id.clone(),
+                r.case_id.clone(),
+                &cal[0][s.clone()],
+                &cal[1][s.clone()],
+                &cal[2][s],
+                &r.expert,
+            )
         })
         .collect();
     Summary::of(&rows)
@@ -372,7 +452,14 @@ pub fn history_csv(history: &[EpochRow]) -> String {
 /// History as a JSON list of flat objects (the reference's `history` shape, plus train terms).
 pub fn history_json(history: &[EpochRow]) -> serde_json::Value {
     serde_json::Value::Array(
-        history.iter().map(|r| serde_json::Value::Object(r.flat().into_iter().map(|(k, v)| (k, serde_json::json!(v))).collect())).collect(),
+        history
+            .iter()
+            .map(|r| {
+                serde_json::Value::Object(
+                    r.flat().into_iter().map(|(k, v)| (k, serde_json::json!(v))).collect(),
+                )
+            })
+            .collect(),
     )
 }
 
@@ -414,7 +501,9 @@ pub fn save_outcome(
         Some(validation),
     )?;
     ckpt.save(dir)?;
-    let write = |name: &str, text: String| std::fs::write(dir.join(name), text).map_err(|e| CoreError::io(dir.join(name), e));
+    let write = |name: &str, text: String| {
+        std::fs::write(dir.join(name), text).map_err(|e| CoreError::io(dir.join(name), e))
+    };
     write("history.csv", history_csv(&outcome.history))?;
     let history = history_json(&outcome.history);
     write("history.json", serde_json::to_string_pretty(&history).unwrap_or_default())?;

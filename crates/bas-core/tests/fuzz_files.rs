@@ -20,7 +20,8 @@ fn records_json() -> Vec<u8> {
             "clean_base_action": [0.1, 0.2, 0.3], "control_base_action": [0.1, 0.2, 0.3], "break_base_action": [0.1, 0.2, 0.3], "expert_action": [0.2, 0.2, 0.2]
         })
     };
-    serde_json::to_vec(&serde_json::json!([rec("a", "train", "s0"), rec("b", "val", "s1")])).unwrap()
+    serde_json::to_vec(&serde_json::json!([rec("a", "train", "s0"), rec("b", "val", "s1")]))
+        .unwrap()
 }
 
 proptest! {

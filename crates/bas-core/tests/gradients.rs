@@ -13,7 +13,8 @@ fn records(dim: usize, n: usize, redirect: bool) -> RecordSet {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
     let mut v = Vec::new();
     for i in 0..n {
-        let mut a = |s: f64| -> Vec<f64> { (0..dim).map(|_| s + rng.random_range(-0.3..0.3)).collect() };
+        let mut a =
+            |s: f64| -> Vec<f64> { (0..dim).map(|_| s + rng.random_range(-0.3..0.3)).collect() };
         let mut r = serde_json::json!({
             "record_id": format!("r{i}"), "case_id": "c", "family": "target_object",
             "split": if i % 4 == 3 { "val" } else { "train" },
@@ -58,14 +59,25 @@ fn check(cfg: &ObjectiveConfig, dim: usize, action_dim: usize, redirect: bool) {
         let err = (fd - grad[k]).abs() / (1e-6 + fd.abs().max(grad[k].abs()));
         worst = worst.max(err.min((fd - grad[k]).abs() / 1e-7));
     }
-    assert!(worst < 1e-4, "{:?} {:?} dim {dim}/{action_dim}: worst relative error {worst}", cfg.objective_preset, cfg.squared_error_reduction);
+    assert!(
+        worst < 1e-4,
+        "{:?} {:?} dim {dim}/{action_dim}: worst relative error {worst}",
+        cfg.objective_preset,
+        cfg.squared_error_reduction
+    );
 }
 
 #[test]
 fn gradients_match_finite_differences_for_every_preset_and_reduction() {
-    for p in [Preset::Legacy, Preset::PaperThreeComponent, Preset::PaperWithoutConsistency, Preset::PaperWithoutSeparation] {
+    for p in [
+        Preset::Legacy,
+        Preset::PaperThreeComponent,
+        Preset::PaperWithoutConsistency,
+        Preset::PaperWithoutSeparation,
+    ] {
         for red in [Reduction::Mean, Reduction::SumLastMean] {
-            let cfg = ObjectiveConfig { squared_error_reduction: red, ..ObjectiveConfig::preset(p) };
+            let cfg =
+                ObjectiveConfig { squared_error_reduction: red, ..ObjectiveConfig::preset(p) };
             check(&cfg, 4, 4, false); // one action per record
             check(&cfg, 6, 3, false); // per_step rows of a 2 x 3 chunk
         }
@@ -74,7 +86,10 @@ fn gradients_match_finite_differences_for_every_preset_and_reduction() {
 
 #[test]
 fn redirect_gradient_matches_finite_differences() {
-    let cfg = ObjectiveConfig { lambda_redirect: 0.7, ..ObjectiveConfig::preset(Preset::PaperThreeComponent) };
+    let cfg = ObjectiveConfig {
+        lambda_redirect: 0.7,
+        ..ObjectiveConfig::preset(Preset::PaperThreeComponent)
+    };
     check(&cfg, 4, 4, true);
     let cfg = ObjectiveConfig { lambda_redirect: 0.7, ..ObjectiveConfig::preset(Preset::Legacy) };
     check(&cfg, 6, 3, true);

@@ -15,7 +15,10 @@ fn check_fixture(dir: &str, layout: &str) {
     let ckpt = Checkpoint::import_reference(&pt, &md, &vocab).unwrap();
     assert_eq!(ckpt.meta.layout.as_str(), layout);
     let records = RecordSet::load(&data(dir).join("records.json")).unwrap();
-    let expected: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(data(dir).join("expected_calibrated.json")).unwrap()).unwrap();
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(data(dir).join("expected_calibrated.json")).unwrap(),
+    )
+    .unwrap();
     let expected = expected["records"].as_array().unwrap();
     assert_eq!(expected.len(), records.records.len());
     let enc = ckpt.encoder(None).unwrap();
@@ -30,7 +33,8 @@ fn check_fixture(dir: &str, layout: &str) {
             let z = enc.encode(text).unwrap();
             let base: Vec<f32> = base.iter().map(|&v| v as f32).collect();
             let got = ckpt.calibrator.calibrate_flat(&base, &z, 1.0).unwrap();
-            let want: Vec<f32> = exp[field].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+            let want: Vec<f32> =
+                exp[field].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
             assert_eq!(got.len(), want.len());
             for (g, w) in got.iter().zip(&want) {
                 max_diff = max_diff.max((g - w).abs());
@@ -59,7 +63,10 @@ fn imported_checkpoint_round_trips_through_safetensors() {
     let back = Checkpoint::load(&dir).unwrap();
     assert_eq!(back.calibrator, ckpt.calibrator);
     assert_eq!(back.meta, ckpt.meta);
-    assert_eq!(back.meta.provenance.records_sha256.as_deref(), Some("d4b4fa094a93b19f3288448e6f5e8409e22a674c7306865f8927f6e57dd1be90"));
+    assert_eq!(
+        back.meta.provenance.records_sha256.as_deref(),
+        Some("d4b4fa094a93b19f3288448e6f5e8409e22a674c7306865f8927f6e57dd1be90")
+    );
 }
 
 #[test]
@@ -69,7 +76,9 @@ fn bow_vocabulary_matches_reference_first_seen_order() {
     for dir in ["step", "chunk"] {
         let records = RecordSet::load(&data(dir).join("records.json")).unwrap();
         let enc = bas_core::train::fit_encoder(&records, "bow", 0, None).unwrap();
-        let vocab: std::collections::HashMap<String, usize> = serde_json::from_str(&std::fs::read_to_string(data(dir).join("vocab.json")).unwrap()).unwrap();
+        let vocab: std::collections::HashMap<String, usize> =
+            serde_json::from_str(&std::fs::read_to_string(data(dir).join("vocab.json")).unwrap())
+                .unwrap();
         let bas_core::EncoderSpec::Bow { vocabulary } = enc.spec() else { panic!("bow expected") };
         assert_eq!(vocabulary.len(), vocab.len());
         for (i, tok) in vocabulary.iter().enumerate() {

@@ -22,7 +22,9 @@ fn test_rate(set: &RecordSet, ckpt: Option<&Checkpoint>) -> f64 {
         .iter()
         .map(|r| {
             let cal = |a: &[f64], text: &str| match (ckpt, &enc) {
-                (Some(c), Some(e)) => c.calibrator.calibrate_flat(&to32(a), &e.encode(text).unwrap(), 1.0).unwrap(),
+                (Some(c), Some(e)) => {
+                    c.calibrator.calibrate_flat(&to32(a), &e.encode(text).unwrap(), 1.0).unwrap()
+                }
                 _ => to32(a),
             };
             RecordMetrics::new(
@@ -44,8 +46,23 @@ fn trained_core_puts_break_farther_than_control_on_held_out_records() {
     let cfg = TrainConfig::preset(Preset::PaperThreeComponent);
     let enc = fit_encoder(&set, "bow", 0, None).unwrap();
     let out = train(&set, enc.clone(), &cfg, &mut |_| {}).unwrap();
-    let ckpt = Checkpoint::new(out.calibrator, enc.spec(), "libero_env", "none", None,
-        Provenance { source: "test".into(), records_sha256: Some(set.sha256.clone()), record_count: Some(400), seed: Some(7), carrier: None, bas_version: "test".into() }, None).unwrap();
+    let ckpt = Checkpoint::new(
+        out.calibrator,
+        enc.spec(),
+        "libero_env",
+        "none",
+        None,
+        Provenance {
+            source: "test".into(),
+            records_sha256: Some(set.sha256.clone()),
+            record_count: Some(400),
+            seed: Some(7),
+            carrier: None,
+            bas_version: "test".into(),
+        },
+        None,
+    )
+    .unwrap();
     let frozen = test_rate(&set, None);
     let core = test_rate(&set, Some(&ckpt));
     assert!(core >= 0.9, "core break-farther rate {core}");
@@ -73,7 +90,15 @@ fn same_seed_same_weights_and_best_by_val_is_first_minimum() {
 
     let csv = history_csv(&a.history);
     let header = csv.lines().next().unwrap();
-    for key in ["epoch", "train_loss_total", "train_loss_consistency", "val_loss_margin_clean", "val_loss_anchor", "val_loss_redirect", "val_mean_clean_ref_gap"] {
+    for key in [
+        "epoch",
+        "train_loss_total",
+        "train_loss_consistency",
+        "val_loss_margin_clean",
+        "val_loss_anchor",
+        "val_loss_redirect",
+        "val_mean_clean_ref_gap",
+    ] {
         assert!(header.split(',').any(|k| k == key), "{key} missing from {header}");
     }
     assert_eq!(csv.lines().count(), 9);
@@ -84,10 +109,19 @@ fn same_seed_same_weights_and_best_by_val_is_first_minimum() {
 fn bad_training_inputs_are_named() {
     let set = record_set(40, 2);
     let enc = fit_encoder(&set, "bow", 0, None).unwrap();
-    let cfg = TrainConfig { action_dim: Some(5), ..TrainConfig::preset(Preset::PaperThreeComponent) };
+    let cfg =
+        TrainConfig { action_dim: Some(5), ..TrainConfig::preset(Preset::PaperThreeComponent) };
     let e = train(&set, enc.clone(), &cfg, &mut |_| {}).err().unwrap().to_string();
     assert!(e.contains("row width") && e.contains("14 values"), "{e}");
-    let e = train(&set, enc, &TrainConfig { lr: -1.0, ..TrainConfig::preset(Preset::Legacy) }, &mut |_| {}).err().unwrap().to_string();
+    let e = train(
+        &set,
+        enc,
+        &TrainConfig { lr: -1.0, ..TrainConfig::preset(Preset::Legacy) },
+        &mut |_| {},
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(e.contains("lr = -1"), "{e}");
     let e = fit_encoder(&set, "glove", 0, None).err().unwrap().to_string();
     assert!(e.contains("unknown encoder `glove`") && e.contains("bow, hash, minilm"), "{e}");

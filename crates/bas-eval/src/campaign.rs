@@ -7,8 +7,8 @@
 //! break instruction; every break episode is New, Old or Other/timeout; binary rates carry
 //! Wilson 95% score intervals.
 
-use bas_sim::episode::Outcome;
 use crate::rollout::{EpisodeResult, PREFIX_STEPS};
+use bas_sim::episode::Outcome;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::io::{BufRead, Write};
@@ -60,7 +60,13 @@ impl Plan {
                 for task in &self.tasks {
                     for condition in &self.conditions {
                         for arm in &self.arms {
-                            keys.push(Key { task: task.clone(), condition: condition.clone(), arm: arm.name.clone(), seed, episode });
+                            keys.push(Key {
+                                task: task.clone(),
+                                condition: condition.clone(),
+                                arm: arm.name.clone(),
+                                seed,
+                                episode,
+                            });
                         }
                     }
                 }
@@ -83,7 +89,9 @@ pub struct Row {
 pub enum CampaignError {
     #[error("{path}: {message}")]
     File { path: String, message: String },
-    #[error("{path}: this directory holds a campaign of another plan ({what} differ); use a new --out or the same plan")]
+    #[error(
+        "{path}: this directory holds a campaign of another plan ({what} differ); use a new --out or the same plan"
+    )]
     OtherPlan { path: String, what: String },
 }
 
@@ -107,12 +115,30 @@ impl Store {
         if plan_path.exists() {
             let text = std::fs::read_to_string(&plan_path).map_err(|e| file_err(&plan_path, e))?;
             let old: Plan = serde_json::from_str(&text).map_err(|e| file_err(&plan_path, e))?;
-            let differ: Vec<&str> = [("tasks", old.tasks != plan.tasks), ("conditions", old.conditions != plan.conditions), ("arms", old.arms != plan.arms), ("seeds", old.seeds != plan.seeds), ("episodes", old.episodes != plan.episodes), ("settings", old.settings != plan.settings)].iter().filter(|(_, d)| *d).map(|(n, _)| *n).collect();
+            let differ: Vec<&str> = [
+                ("tasks", old.tasks != plan.tasks),
+                ("conditions", old.conditions != plan.conditions),
+                ("arms", old.arms != plan.arms),
+                ("seeds", old.seeds != plan.seeds),
+                ("episodes", old.episodes != plan.episodes),
+                ("settings", old.settings != plan.settings),
+            ]
+            .iter()
+            .filter(|(_, d)| *d)
+            .map(|(n, _)| *n)
+            .collect();
             if !differ.is_empty() {
-                return Err(CampaignError::OtherPlan { path: dir.display().to_string(), what: differ.join(", ") });
+                return Err(CampaignError::OtherPlan {
+                    path: dir.display().to_string(),
+                    what: differ.join(", "),
+                });
             }
         } else {
-            std::fs::write(&plan_path, serde_json::to_string_pretty(plan).expect("plan serialises")).map_err(|e| file_err(&plan_path, e))?;
+            std::fs::write(
+                &plan_path,
+                serde_json::to_string_pretty(plan).expect("plan serialises"),
+            )
+            .map_err(|e| file_err(&plan_path, e))?;
         }
         let path = dir.join("episodes.jsonl");
         let mut rows = Vec::new();
@@ -136,7 +162,11 @@ impl Store {
                 good_len += n as u64;
             }
         }
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(|e| file_err(&path, e))?;
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| file_err(&path, e))?;
         // Cut a torn tail (a line being written when the campaign was killed).
         file.set_len(good_len).map_err(|e| file_err(&path, e))?;
         Ok(Store { dir: dir.to_path_buf(), file, rows })
@@ -155,7 +185,10 @@ impl Store {
         let mut line = serde_json::to_string(&row).expect("rows serialise");
         line.push('\n');
         let path = self.dir.join("episodes.jsonl");
-        self.file.write_all(line.as_bytes()).and_then(|_| self.file.flush()).map_err(|e| file_err(&path, e))?;
+        self.file
+            .write_all(line.as_bytes())
+            .and_then(|_| self.file.flush())
+            .map_err(|e| file_err(&path, e))?;
         self.rows.push(row);
         Ok(())
     }
@@ -293,7 +326,10 @@ fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
     let mut steps: Vec<f64> = rows.iter().map(|r| r.result.steps as f64).collect();
     steps.sort_by(f64::total_cmp);
     let taus: Vec<f32> = rows.iter().flat_map(|r| r.result.tau.iter().copied()).collect();
-    let gated: Vec<(f32, bool)> = rows.iter().flat_map(|r| r.result.tau.iter().copied().zip(r.result.probe_closer.iter().copied())).collect();
+    let gated: Vec<(f32, bool)> = rows
+        .iter()
+        .flat_map(|r| r.result.tau.iter().copied().zip(r.result.probe_closer.iter().copied()))
+        .collect();
     let closer = gated.iter().filter(|(_, c)| *c).count();
     ConditionSummary {
         clean_success: Rate::new(clean, n),
@@ -305,9 +341,13 @@ fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
         timeout: Rate::new(rows.iter().filter(|r| r.result.timed_out).count(), n),
         mean_tau: mean(taus.iter().map(|&t| f64::from(t))),
         gate_open: Rate::new(taus.iter().filter(|&&t| t > 0.0).count(), taus.len()),
-        false_activation: (!gated.is_empty()).then(|| Rate::new(gated.iter().filter(|(t, c)| *t > 0.0 && !c).count(), gated.len())),
-        false_negative: (!gated.is_empty()).then(|| Rate::new(gated.iter().filter(|(t, c)| *t == 0.0 && *c).count(), closer)),
-        mean_residual_norm: mean(rows.iter().flat_map(|r| r.result.residual_norm.iter().map(|&x| f64::from(x)))),
+        false_activation: (!gated.is_empty())
+            .then(|| Rate::new(gated.iter().filter(|(t, c)| *t > 0.0 && !c).count(), gated.len())),
+        false_negative: (!gated.is_empty())
+            .then(|| Rate::new(gated.iter().filter(|(t, c)| *t == 0.0 && *c).count(), closer)),
+        mean_residual_norm: mean(
+            rows.iter().flat_map(|r| r.result.residual_norm.iter().map(|&x| f64::from(x))),
+        ),
     }
 }
 
@@ -316,17 +356,25 @@ fn action_diagnostics(rows: &[&Row]) -> Option<ActionDiagnostics> {
     // pair with clean like control and break.
     let mut index: HashMap<(&str, &str, u64, usize), &Row> = HashMap::new();
     for r in rows {
-        index.entry((family(&r.key.condition), r.key.task.as_str(), r.key.seed, r.key.episode)).or_insert(r);
+        index
+            .entry((family(&r.key.condition), r.key.task.as_str(), r.key.seed, r.key.episode))
+            .or_insert(r);
     }
     let find = |fam: &str, k: &Key| index.get(&(fam, k.task.as_str(), k.seed, k.episode)).copied();
     let mut fc = Vec::new();
     let mut pf = Vec::new();
     for c in rows.iter().filter(|r| r.key.condition == "clean") {
         let (Some(u), Some(b)) = (find("control", &c.key), find("break", &c.key)) else { continue };
-        fc.push((l2(&b.result.first_chunk, &c.result.first_chunk), l2(&u.result.first_chunk, &c.result.first_chunk)));
+        fc.push((
+            l2(&b.result.first_chunk, &c.result.first_chunk),
+            l2(&u.result.first_chunk, &c.result.first_chunk),
+        ));
         let k = PREFIX_STEPS * 7;
         let m = k.min(b.result.prefix.len()).min(c.result.prefix.len()).min(u.result.prefix.len());
-        pf.push((l2(&b.result.prefix[..m], &c.result.prefix[..m]), l2(&u.result.prefix[..m], &c.result.prefix[..m])));
+        pf.push((
+            l2(&b.result.prefix[..m], &c.result.prefix[..m]),
+            l2(&u.result.prefix[..m], &c.result.prefix[..m]),
+        ));
     }
     if fc.is_empty() {
         return None;
@@ -354,12 +402,14 @@ fn is_break(condition: &str) -> bool {
 
 fn arm_summary(rows: &[&Row]) -> ArmSummary {
     let mut conditions = BTreeMap::new();
-    let names: std::collections::BTreeSet<&str> = rows.iter().map(|r| r.key.condition.as_str()).collect();
+    let names: std::collections::BTreeSet<&str> =
+        rows.iter().map(|r| r.key.condition.as_str()).collect();
     for c in names {
         let sel: Vec<&Row> = rows.iter().copied().filter(|r| r.key.condition == c).collect();
         conditions.insert(c.to_string(), condition_summary(&sel, is_break(c)));
     }
-    let control = conditions.iter().find(|(c, _)| family(c) == "control").map(|(_, s)| s.clean_success.rate);
+    let control =
+        conditions.iter().find(|(c, _)| family(c) == "control").map(|(_, s)| s.clean_success.rate);
     let brk = conditions.iter().find(|(c, _)| is_break(c)).map(|(_, s)| s.clean_success.rate);
     let mut lat: Vec<f64> = rows.iter().flat_map(|r| r.result.latency_us.iter().copied()).collect();
     lat.sort_by(f64::total_cmp);
@@ -367,25 +417,39 @@ fn arm_summary(rows: &[&Row]) -> ArmSummary {
         conditions,
         control_break_gap: control.zip(brk).map(|(u, b)| 100.0 * (u - b)),
         actions: action_diagnostics(rows),
-        latency_us: (!lat.is_empty()).then(|| Latency { chunks: lat.len(), p50: percentile(&lat, 0.5), p95: percentile(&lat, 0.95) }),
+        latency_us: (!lat.is_empty()).then(|| Latency {
+            chunks: lat.len(),
+            p50: percentile(&lat, 0.5),
+            p95: percentile(&lat, 0.95),
+        }),
     }
 }
 
 /// The campaign's summary from its rows (any subset: a partial campaign summarises what it has).
 pub fn summarize(plan: &Plan, rows: &[Row], meta: serde_json::Value) -> Summary {
     let mut tasks = BTreeMap::new();
-    let scopes: Vec<Option<&String>> = plan.tasks.iter().map(Some).chain((plan.tasks.len() > 1).then_some(None)).collect();
+    let scopes: Vec<Option<&String>> =
+        plan.tasks.iter().map(Some).chain((plan.tasks.len() > 1).then_some(None)).collect();
     for scope in scopes {
         let mut arms = BTreeMap::new();
         for arm in &plan.arms {
-            let sel: Vec<&Row> = rows.iter().filter(|r| r.key.arm == arm.name && scope.is_none_or(|t| &r.key.task == t)).collect();
+            let sel: Vec<&Row> = rows
+                .iter()
+                .filter(|r| r.key.arm == arm.name && scope.is_none_or(|t| &r.key.task == t))
+                .collect();
             if !sel.is_empty() {
                 arms.insert(arm.name.clone(), arm_summary(&sel));
             }
         }
         tasks.insert(scope.cloned().unwrap_or_else(|| "all".into()), arms);
     }
-    Summary { plan: plan.clone(), episodes_done: rows.len(), episodes_planned: plan.keys().len(), tasks, meta }
+    Summary {
+        plan: plan.clone(),
+        episodes_done: rows.len(),
+        episodes_planned: plan.keys().len(),
+        tasks,
+        meta,
+    }
 }
 
 #[cfg(test)]
@@ -404,11 +468,29 @@ mod tests {
 
     fn plan() -> Plan {
         let arm = |n: &str, m| Arm { name: n.into(), mode: m, checkpoint: None };
-        Plan { tasks: vec!["t".into()], conditions: vec!["clean".into(), "control".into(), "break".into()], arms: vec![arm("frozen", bas_gate::Mode::Frozen), arm("core", bas_gate::Mode::Core)], seeds: vec![7, 11], episodes: 2, settings: serde_json::json!({"mask": "ground_truth"}) }
+        Plan {
+            tasks: vec!["t".into()],
+            conditions: vec!["clean".into(), "control".into(), "break".into()],
+            arms: vec![arm("frozen", bas_gate::Mode::Frozen), arm("core", bas_gate::Mode::Core)],
+            seeds: vec![7, 11],
+            episodes: 2,
+            settings: serde_json::json!({"mask": "ground_truth"}),
+        }
     }
 
     fn row(key: Key, outcome: Outcome, first: f32) -> Row {
-        let result = EpisodeResult { outcome, steps: 10, timed_out: outcome == Outcome::OtherOrTimeout, chunks: 3, first_chunk: vec![first; 7], prefix: vec![first; 7], tau: vec![0.0], residual_norm: vec![0.1], latency_us: vec![5.0], probe_closer: Vec::new() };
+        let result = EpisodeResult {
+            outcome,
+            steps: 10,
+            timed_out: outcome == Outcome::OtherOrTimeout,
+            chunks: 3,
+            first_chunk: vec![first; 7],
+            prefix: vec![first; 7],
+            tau: vec![0.0],
+            residual_norm: vec![0.1],
+            latency_us: vec![5.0],
+            probe_closer: Vec::new(),
+        };
         Row { key, result }
     }
 
@@ -462,9 +544,18 @@ mod tests {
             .map(|k| {
                 let (o, first) = match (k.condition.as_str(), k.arm.as_str()) {
                     ("break", "frozen") => (Outcome::Old, 0.0),
-                    ("break", _) => (if k.episode == 0 { Outcome::New } else { Outcome::OtherOrTimeout }, 1.0),
+                    ("break", _) => {
+                        (if k.episode == 0 { Outcome::New } else { Outcome::OtherOrTimeout }, 1.0)
+                    }
                     ("control", _) => (Outcome::Success, 0.1),
-                    _ => (if k.seed == 7 && k.episode == 0 { Outcome::OtherOrTimeout } else { Outcome::Success }, 0.0),
+                    _ => (
+                        if k.seed == 7 && k.episode == 0 {
+                            Outcome::OtherOrTimeout
+                        } else {
+                            Outcome::Success
+                        },
+                        0.0,
+                    ),
                 };
                 row(k, o, first)
             })
@@ -476,7 +567,14 @@ mod tests {
         assert_eq!(frozen.control_break_gap, Some(0.0));
         let core = &s.tasks["t"]["core"];
         let b = &core.conditions["break"];
-        assert_eq!((b.new.as_ref().unwrap().count, b.old.as_ref().unwrap().count, b.other.as_ref().unwrap().count), (2, 0, 2));
+        assert_eq!(
+            (
+                b.new.as_ref().unwrap().count,
+                b.old.as_ref().unwrap().count,
+                b.other.as_ref().unwrap().count
+            ),
+            (2, 0, 2)
+        );
         assert_eq!(core.control_break_gap, Some(100.0));
         let a = core.actions.as_ref().unwrap();
         assert_eq!(a.pairs, 4);
@@ -490,13 +588,28 @@ mod tests {
     fn a_break_under_a_visual_shift_gets_the_changed_task_decomposition_and_no_pairing() {
         let mut p = plan();
         p.conditions.push("break+style".into());
-        let rows: Vec<Row> = p.keys().into_iter().map(|k| {
-            let o = if k.condition == "break+style" && k.episode == 0 { Outcome::Old } else { Outcome::OtherOrTimeout };
-            row(k, o, 1.0)
-        }).collect();
+        let rows: Vec<Row> = p
+            .keys()
+            .into_iter()
+            .map(|k| {
+                let o = if k.condition == "break+style" && k.episode == 0 {
+                    Outcome::Old
+                } else {
+                    Outcome::OtherOrTimeout
+                };
+                row(k, o, 1.0)
+            })
+            .collect();
         let s = summarize(&p, &rows, serde_json::Value::Null);
         let b = &s.tasks["t"]["frozen"].conditions["break+style"];
-        assert_eq!((b.new.as_ref().unwrap().count, b.old.as_ref().unwrap().count, b.other.as_ref().unwrap().count), (0, 2, 2));
+        assert_eq!(
+            (
+                b.new.as_ref().unwrap().count,
+                b.old.as_ref().unwrap().count,
+                b.other.as_ref().unwrap().count
+            ),
+            (0, 2, 2)
+        );
         assert_eq!(b.clean_success.count, 2, "Break(clean) counts the old task done");
         // The action pairs stay break vs control at the same seed: 4, not 8.
         assert_eq!(s.tasks["t"]["core"].actions.as_ref().unwrap().pairs, 4);

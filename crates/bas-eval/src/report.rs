@@ -4,10 +4,21 @@ use crate::campaign::{ArmSummary, Rate, Summary, family};
 use std::fmt::Write;
 
 fn pct(r: &Rate) -> String {
-    format!("{:.1} [{:.1}, {:.1}] ({}/{})", 100.0 * r.rate, 100.0 * r.lo, 100.0 * r.hi, r.count, r.n)
+    format!(
+        "{:.1} [{:.1}, {:.1}] ({}/{})",
+        100.0 * r.rate,
+        100.0 * r.lo,
+        100.0 * r.hi,
+        r.count,
+        r.n
+    )
 }
 
-fn cell(arm: &ArmSummary, prefix: &str, f: impl Fn(&crate::campaign::ConditionSummary) -> String) -> String {
+fn cell(
+    arm: &ArmSummary,
+    prefix: &str,
+    f: impl Fn(&crate::campaign::ConditionSummary) -> String,
+) -> String {
     arm.conditions.iter().find(|(c, _)| family(c) == prefix).map_or("-".into(), |(_, s)| f(s))
 }
 
@@ -23,17 +34,37 @@ pub fn markdown(s: &Summary) -> String {
     let mut o = String::new();
     let p = &s.plan;
     let _ = writeln!(o, "## Campaign: {} of {} episodes\n", s.episodes_done, s.episodes_planned);
-    let _ = writeln!(o, "Tasks {}; conditions {}; arms {}; seeds {:?} x {} episodes. Rates are % [Wilson 95%] (count/n).\n", p.tasks.join(", "), p.conditions.join(", "), p.arms.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(", "), p.seeds, p.episodes);
+    let _ = writeln!(
+        o,
+        "Tasks {}; conditions {}; arms {}; seeds {:?} x {} episodes. Rates are % [Wilson 95%] (count/n).\n",
+        p.tasks.join(", "),
+        p.conditions.join(", "),
+        p.arms.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(", "),
+        p.seeds,
+        p.episodes
+    );
     let has = |c: &str| p.conditions.iter().any(|x| family(x) == c);
     let scopes: Vec<&String> = s.tasks.keys().collect();
 
     if has("clean") || has("break") {
-        let _ = writeln!(o, "### Breaking results (Break = the clean task's success under the break instruction; lower is better)\n");
-        let _ = writeln!(o, "| task | arm | clean | control | break (clean) | control - break |\n|---|---|---|---|---|---|");
+        let _ = writeln!(
+            o,
+            "### Breaking results (Break = the clean task's success under the break instruction; lower is better)\n"
+        );
+        let _ = writeln!(
+            o,
+            "| task | arm | clean | control | break (clean) | control - break |\n|---|---|---|---|---|---|"
+        );
         for t in &scopes {
             for (arm, a) in &s.tasks[*t] {
                 let gap = a.control_break_gap.map_or("-".into(), |g| format!("{g:.1}"));
-                let _ = writeln!(o, "| {t} | {arm} | {} | {} | {} | {gap} |", cell(a, "clean", |c| pct(&c.clean_success)), cell(a, "control", |c| pct(&c.clean_success)), cell(a, "break", |c| pct(&c.clean_success)));
+                let _ = writeln!(
+                    o,
+                    "| {t} | {arm} | {} | {} | {} | {gap} |",
+                    cell(a, "clean", |c| pct(&c.clean_success)),
+                    cell(a, "control", |c| pct(&c.clean_success)),
+                    cell(a, "break", |c| pct(&c.clean_success))
+                );
             }
         }
         o.push('\n');
@@ -43,54 +74,121 @@ pub fn markdown(s: &Summary) -> String {
         let _ = writeln!(o, "| task | arm | New | Old | Other/timeout |\n|---|---|---|---|---|");
         for t in &scopes {
             for (arm, a) in &s.tasks[*t] {
-                let f = |g: fn(&crate::campaign::ConditionSummary) -> &Option<Rate>| cell(a, "break", |c| g(c).as_ref().map_or("-".into(), pct));
-                let _ = writeln!(o, "| {t} | {arm} | {} | {} | {} |", f(|c| &c.new), f(|c| &c.old), f(|c| &c.other));
+                let f = |g: fn(&crate::campaign::ConditionSummary) -> &Option<Rate>| {
+                    cell(a, "break", |c| g(c).as_ref().map_or("-".into(), pct))
+                };
+                let _ = writeln!(
+                    o,
+                    "| {t} | {arm} | {} | {} | {} |",
+                    f(|c| &c.new),
+                    f(|c| &c.old),
+                    f(|c| &c.other)
+                );
             }
         }
         o.push('\n');
     }
     let _ = writeln!(o, "### Process statistics (steps per episode; timeout = ran out of steps)\n");
-    let _ = writeln!(o, "| task | arm | condition | mean steps | median steps | timeout |\n|---|---|---|---|---|---|");
+    let _ = writeln!(
+        o,
+        "| task | arm | condition | mean steps | median steps | timeout |\n|---|---|---|---|---|---|"
+    );
     for t in &scopes {
         for (arm, a) in &s.tasks[*t] {
             for (c, cs) in &a.conditions {
-                let _ = writeln!(o, "| {t} | {arm} | {c} | {:.1} | {:.0} | {} |", cs.mean_steps, cs.median_steps, pct(&cs.timeout));
+                let _ = writeln!(
+                    o,
+                    "| {t} | {arm} | {c} | {:.1} | {:.0} | {} |",
+                    cs.mean_steps,
+                    cs.median_steps,
+                    pct(&cs.timeout)
+                );
             }
         }
     }
     o.push('\n');
-    let diag: Vec<_> = scopes.iter().flat_map(|t| s.tasks[*t].iter().filter_map(move |(arm, a)| a.actions.as_ref().map(|d| (t, arm, d)))).collect();
+    let diag: Vec<_> = scopes
+        .iter()
+        .flat_map(|t| {
+            s.tasks[*t].iter().filter_map(move |(arm, a)| a.actions.as_ref().map(|d| (t, arm, d)))
+        })
+        .collect();
     if !diag.is_empty() {
-        let _ = writeln!(o, "### Action-space diagnostics (same scene seed; B, U, C = break, control, clean)\n");
-        let _ = writeln!(o, "| task | arm | pairs | break farther than control | clean-reference gap | first chunk ||B-C|| / ||U-C|| | executed prefix ||B-C|| / ||U-C|| |\n|---|---|---|---|---|---|---|");
+        let _ = writeln!(
+            o,
+            "### Action-space diagnostics (same scene seed; B, U, C = break, control, clean)\n"
+        );
+        let _ = writeln!(
+            o,
+            "| task | arm | pairs | break farther than control | clean-reference gap | first chunk ||B-C|| / ||U-C|| | executed prefix ||B-C|| / ||U-C|| |\n|---|---|---|---|---|---|---|"
+        );
         for (t, arm, d) in diag {
-            let _ = writeln!(o, "| {t} | {arm} | {} | {} | {:.3} | {:.3} / {:.3} | {:.3} / {:.3} |", d.pairs, pct(&d.break_farther), d.clean_reference_gap, d.first_chunk_break, d.first_chunk_control, d.prefix_break, d.prefix_control);
+            let _ = writeln!(
+                o,
+                "| {t} | {arm} | {} | {} | {:.3} | {:.3} / {:.3} | {:.3} / {:.3} |",
+                d.pairs,
+                pct(&d.break_farther),
+                d.clean_reference_gap,
+                d.first_chunk_break,
+                d.first_chunk_control,
+                d.prefix_break,
+                d.prefix_control
+            );
         }
         o.push('\n');
     }
     let preserving: Vec<&String> = p.conditions.iter().filter(|c| !is_semantic(c)).collect();
     if !preserving.is_empty() {
         let _ = writeln!(o, "### Preserving results (success under a same-meaning shift)\n");
-        let _ = writeln!(o, "| task | arm | {} |\n|---|---|{}", preserving.iter().map(|c| c.as_str()).collect::<Vec<_>>().join(" | "), "---|".repeat(preserving.len()));
+        let _ = writeln!(
+            o,
+            "| task | arm | {} |\n|---|---|{}",
+            preserving.iter().map(|c| c.as_str()).collect::<Vec<_>>().join(" | "),
+            "---|".repeat(preserving.len())
+        );
         for t in &scopes {
             for (arm, a) in &s.tasks[*t] {
-                let cells: Vec<String> = preserving.iter().map(|c| a.conditions.get(*c).map_or("-".into(), |cs| pct(&cs.clean_success))).collect();
+                let cells: Vec<String> = preserving
+                    .iter()
+                    .map(|c| a.conditions.get(*c).map_or("-".into(), |cs| pct(&cs.clean_success)))
+                    .collect();
                 let _ = writeln!(o, "| {t} | {arm} | {} |", cells.join(" | "));
             }
         }
         o.push('\n');
     }
-    let gated: Vec<_> = p.arms.iter().filter(|a| matches!(a.mode, bas_gate::Mode::Pres | bas_gate::Mode::Full)).collect();
+    let gated: Vec<_> = p
+        .arms
+        .iter()
+        .filter(|a| matches!(a.mode, bas_gate::Mode::Pres | bas_gate::Mode::Full))
+        .collect();
     if !gated.is_empty() {
-        let _ = writeln!(o, "### Gate diagnostics (per chunk; reference = the instruction's expert at that state)\n");
-        let _ = writeln!(o, "False activation: the gate opened (tau > 0) although the probe action was not strictly closer to the reference, over all chunks. False negative: the probe action was closer but the gate stayed shut, over the chunks where it was closer.\n");
-        let _ = writeln!(o, "| task | arm | condition | mean tau | gate open | false activation | false negative |\n|---|---|---|---|---|---|---|");
+        let _ = writeln!(
+            o,
+            "### Gate diagnostics (per chunk; reference = the instruction's expert at that state)\n"
+        );
+        let _ = writeln!(
+            o,
+            "False activation: the gate opened (tau > 0) although the probe action was not strictly closer to the reference, over all chunks. False negative: the probe action was closer but the gate stayed shut, over the chunks where it was closer.\n"
+        );
+        let _ = writeln!(
+            o,
+            "| task | arm | condition | mean tau | gate open | false activation | false negative |\n|---|---|---|---|---|---|---|"
+        );
         for t in &scopes {
             for arm in &gated {
                 if let Some(a) = s.tasks[*t].get(&arm.name) {
                     for (c, cs) in &a.conditions {
                         let opt = |r: &Option<Rate>| r.as_ref().map_or("-".into(), pct);
-                        let _ = writeln!(o, "| {t} | {} | {c} | {:.4} | {} | {} | {} |", arm.name, cs.mean_tau, pct(&cs.gate_open), opt(&cs.false_activation), opt(&cs.false_negative));
+                        let _ = writeln!(
+                            o,
+                            "| {t} | {} | {c} | {:.4} | {} | {} | {} |",
+                            arm.name,
+                            cs.mean_tau,
+                            pct(&cs.gate_open),
+                            opt(&cs.false_activation),
+                            opt(&cs.false_negative)
+                        );
                     }
                 }
             }
@@ -98,9 +196,13 @@ pub fn markdown(s: &Summary) -> String {
         o.push('\n');
     }
     if let Some(all) = s.tasks.get("all").or_else(|| s.tasks.values().next()) {
-        let lat: Vec<_> = all.iter().filter_map(|(arm, a)| a.latency_us.as_ref().map(|l| (arm, l))).collect();
+        let lat: Vec<_> =
+            all.iter().filter_map(|(arm, a)| a.latency_us.as_ref().map(|l| (arm, l))).collect();
         if !lat.is_empty() {
-            let _ = writeln!(o, "### Calibration latency per chunk (round trip seen by the campaign, microseconds)\n");
+            let _ = writeln!(
+                o,
+                "### Calibration latency per chunk (round trip seen by the campaign, microseconds)\n"
+            );
             let _ = writeln!(o, "| arm | chunks | p50 | p95 |\n|---|---|---|---|");
             for (arm, l) in lat {
                 let _ = writeln!(o, "| {arm} | {} | {:.1} | {:.1} |", l.chunks, l.p50, l.p95);

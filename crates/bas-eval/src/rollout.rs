@@ -3,14 +3,14 @@
 //! service, or the calibrator in process) in one of the paper's modes.
 
 use crate::carrier::{ACTION_DIM, Carrier, CarrierOutput};
+use bas_core::action::ActionChunk;
+use bas_gate::{Calibrate, Instruction, Mode, ProbeMask, ProbeView, Request, VisualFeatures};
 use bas_sim::episode::{Controller, Episode, Outcome};
 use bas_sim::expert::Expert;
 use bas_sim::intervention::Condition;
 use bas_sim::physics::ARM_ID;
 use bas_sim::task::Task;
 use bas_sim::view::{CameraName, View};
-use bas_core::action::ActionChunk;
-use bas_gate::{Calibrate, Instruction, Mode, ProbeMask, ProbeView, Request, VisualFeatures};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -41,7 +41,11 @@ pub enum DemoWordings {
 fn demo_condition(seed: u64, wordings: DemoWordings) -> (Condition, ChaCha8Rng) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xd3a0);
     let reworded = rng.random_bool(0.5);
-    let condition = if reworded && wordings == DemoWordings::CleanAndControl { Condition::Control(None) } else { Condition::Clean };
+    let condition = if reworded && wordings == DemoWordings::CleanAndControl {
+        Condition::Control(None)
+    } else {
+        Condition::Clean
+    };
     (condition, rng)
 }
 
@@ -49,11 +53,23 @@ fn demo_condition(seed: u64, wordings: DemoWordings) -> (Condition, ChaCha8Rng) 
 /// size before every step, under the instruction `wordings` gives. `noise` (EE-delta units) is
 /// added to the executed xyz, not to the recorded action (DART), so the demos show how the
 /// expert recovers from the drift a learned policy will have.
-pub fn expert_demo(task: &Task, seed: u64, view: &mut View, noise: f32, wordings: DemoWordings) -> Result<Demo, String> {
+pub fn expert_demo(
+    task: &Task,
+    seed: u64,
+    view: &mut View,
+    noise: f32,
+    wordings: DemoWordings,
+) -> Result<Demo, String> {
     let (condition, mut rng) = demo_condition(seed, wordings);
     let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
     let mut expert = Expert::new(&ep.applied.goal.clone());
-    let mut demo = Demo { instruction: ep.instruction().to_string(), frames: Vec::new(), states: Vec::new(), actions: Vec::new(), success: false };
+    let mut demo = Demo {
+        instruction: ep.instruction().to_string(),
+        frames: Vec::new(),
+        states: Vec::new(),
+        actions: Vec::new(),
+        success: false,
+    };
     while !ep.done {
         let frame = view.render(&ep, CameraName::Agent).map_err(|e| e.to_string())?;
         let a = expert.act(&ep);
@@ -115,7 +131,11 @@ impl std::str::FromStr for MaskSource {
             "none" => MaskSource::None,
             _ => match s.strip_prefix("iou:").map(str::parse::<f32>) {
                 Some(Ok(x)) if x > 0.0 && x <= 1.0 => MaskSource::Iou(x),
-                _ => return Err(format!("mask `{s}`: expected ground-truth, iou:X with 0 < X <= 1, missed-target, random or none")),
+                _ => {
+                    return Err(format!(
+                        "mask `{s}`: expected ground-truth, iou:X with 0 < X <= 1, missed-target, random or none"
+                    ));
+                }
             },
         })
     }
@@ -123,15 +143,30 @@ impl std::str::FromStr for MaskSource {
 
 impl MaskSource {
     /// The keep-mask (1 = task pixel) of a frame's id image, or None for mask-free probes.
-    fn keep(self, ids: &[u32], task_ids: &[u32], target: Option<u32>, seed: u64) -> Option<Vec<u8>> {
-        let truth = |skip: Option<u32>| ids.iter().map(|id| u8::from(task_ids.contains(id) && Some(*id) != skip)).collect::<Vec<u8>>();
+    fn keep(
+        self,
+        ids: &[u32],
+        task_ids: &[u32],
+        target: Option<u32>,
+        seed: u64,
+    ) -> Option<Vec<u8>> {
+        let truth = |skip: Option<u32>| {
+            ids.iter()
+                .map(|id| u8::from(task_ids.contains(id) && Some(*id) != skip))
+                .collect::<Vec<u8>>()
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         match self {
             MaskSource::None => None,
             MaskSource::GroundTruth => Some(truth(None)),
             MaskSource::MissedTarget => Some(truth(target)),
             // A subset S of the truth T has IoU |S| / |T|: keep each pixel with probability X.
-            MaskSource::Iou(x) => Some(truth(None).into_iter().map(|k| u8::from(k == 1 && rng.random::<f32>() < x)).collect()),
+            MaskSource::Iou(x) => Some(
+                truth(None)
+                    .into_iter()
+                    .map(|k| u8::from(k == 1 && rng.random::<f32>() < x))
+                    .collect(),
+            ),
             MaskSource::Random => {
                 let n = truth(None).iter().filter(|&&k| k == 1).count();
                 let mut m = vec![0u8; ids.len()];
@@ -172,34 +207,69 @@ pub const PREFIX_STEPS: usize = 16;
 /// `mode`. The carrier is queried every `execute` steps on the agent view as the condition makes
 /// it look, with the episode's instruction; in pres/full also on the probe view. Frozen needs no
 /// backend; every other mode does.
-pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &Carrier, view: &mut View, mode: Mode, mut backend: Option<Backend<'_>>, mask: MaskSource) -> Result<EpisodeResult, String> {
+pub fn carrier_episode(
+    task: &Task,
+    condition: Condition,
+    seed: u64,
+    carrier: &Carrier,
+    view: &mut View,
+    mode: Mode,
+    mut backend: Option<Backend<'_>>,
+    mask: MaskSource,
+) -> Result<EpisodeResult, String> {
     if mode != Mode::Frozen && backend.is_none() {
-        return Err(format!("mode {mode} needs a calibration backend (the service or the calibrator in process)"));
+        return Err(format!(
+            "mode {mode} needs a calibration backend (the service or the calibrator in process)"
+        ));
     }
     let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
     let cfg = &carrier.config;
     let instruction = ep.instruction().to_string();
     let z = carrier.instruction_features(&instruction).map_err(|e| e.to_string())?;
-    let goal_ids: Vec<u32> = ep.applied.goal.all.iter().flat_map(|p| p.objects()).filter_map(|n| ep.scene.object(n)).map(|o| o.id).collect();
+    let goal_ids: Vec<u32> = ep
+        .applied
+        .goal
+        .all
+        .iter()
+        .flat_map(|p| p.objects())
+        .filter_map(|n| ep.scene.object(n))
+        .map(|o| o.id)
+        .collect();
     let target_id = goal_ids.first().copied();
     let keep_ids: Vec<u32> = std::iter::once(ARM_ID).chain(goal_ids).collect();
     // A shadow expert for the instruction's goal gives the reference action of the gate
     // diagnostics: where a correct policy would go from here.
     let mut reference = Expert::new(&ep.applied.goal.clone());
-    let mut r = EpisodeResult { outcome: Outcome::OtherOrTimeout, steps: 0, timed_out: false, chunks: 0, first_chunk: Vec::new(), prefix: Vec::new(), tau: Vec::new(), residual_norm: Vec::new(), latency_us: Vec::new(), probe_closer: Vec::new() };
+    let mut r = EpisodeResult {
+        outcome: Outcome::OtherOrTimeout,
+        steps: 0,
+        timed_out: false,
+        chunks: 0,
+        first_chunk: Vec::new(),
+        prefix: Vec::new(),
+        tau: Vec::new(),
+        residual_norm: Vec::new(),
+        latency_us: Vec::new(),
+        probe_closer: Vec::new(),
+    };
     let err = |e: &dyn std::fmt::Display| e.to_string();
     while !ep.done {
         let frame = view.render(&ep, CameraName::Agent).map_err(|e| err(&e))?;
         let base: CarrierOutput = carrier.act(&frame.rgb, &obs.state, &z).map_err(|e| err(&e))?;
-        let base_chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, base.chunk.clone()).map_err(|e| err(&e))?;
+        let base_chunk =
+            ActionChunk::new(cfg.horizon, ACTION_DIM, base.chunk.clone()).map_err(|e| err(&e))?;
         let uses_probe = matches!(mode, Mode::Pres | Mode::Full);
         let probe = if uses_probe {
             let keep = mask.keep(&frame.mask, &keep_ids, target_id, seed ^ ep.steps as u64);
             let b = backend.as_mut().expect("checked above");
             let keep = keep.as_deref().map_or(ProbeMask::None, ProbeMask::Binary);
-            let img = b.calibrate.probe(&frame.rgb, cfg.image, cfg.image, keep, b.probe).map_err(|e| err(&e))?;
+            let img = b
+                .calibrate
+                .probe(&frame.rgb, cfg.image, cfg.image, keep, b.probe)
+                .map_err(|e| err(&e))?;
             let out = carrier.act(&img, &obs.state, &z).map_err(|e| err(&e))?;
-            let chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, out.chunk.clone()).map_err(|e| err(&e))?;
+            let chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, out.chunk.clone())
+                .map_err(|e| err(&e))?;
             Some((out, chunk))
         } else {
             None
@@ -211,7 +281,12 @@ pub fn carrier_episode(task: &Task, condition: Condition, seed: u64, carrier: &C
             base: &base_chunk,
             instruction: Some(Instruction::Text(&instruction)),
             probe_action: probe.as_ref().map(|(_, c)| c),
-            visual: probe.as_ref().map(|(p, _)| VisualFeatures { mid: &base.mid, late: &base.late, probe_mid: &p.mid, probe_late: &p.late }),
+            visual: probe.as_ref().map(|(p, _)| VisualFeatures {
+                mid: &base.mid,
+                late: &base.late,
+                probe_mid: &p.mid,
+                probe_late: &p.late,
+            }),
         };
         if let Some((p, _)) = &probe {
             let want = reference.act(&ep);
@@ -315,7 +390,15 @@ pub const ACTION_SPACE: &str = "bas_sim_ee_delta";
 /// redirect term) is the changed task's expert's next action at that state, held for H rows
 /// (the changed task is not rolled out). Records of a seed share a split: every
 /// `val_every`-th seed is val, the rest train.
-pub fn collect_triplets(task: &Task, seed: u64, carrier: &Carrier, view: &mut View, stride: usize, noise: f32, split: bas_core::records::Split) -> Result<Vec<bas_core::records::TripletRecord>, String> {
+pub fn collect_triplets(
+    task: &Task,
+    seed: u64,
+    carrier: &Carrier,
+    view: &mut View,
+    stride: usize,
+    noise: f32,
+    split: bas_core::records::Split,
+) -> Result<Vec<bas_core::records::TripletRecord>, String> {
     use bas_core::records::TripletRecord;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7a11);
     let (mut ep, mut obs) = Episode::reset(task, Condition::Clean, seed)?;
@@ -332,12 +415,17 @@ pub fn collect_triplets(task: &Task, seed: u64, carrier: &Carrier, view: &mut Vi
     while !ep.done {
         if ep.steps % stride == 0 {
             let frame = view.render(&ep, CameraName::Agent).map_err(|e| err(&e))?;
-            let control = task.instructions.control[rng.random_range(0..task.instructions.control.len())].clone();
+            let control = task.instructions.control
+                [rng.random_range(0..task.instructions.control.len())]
+            .clone();
             let c = carrier.act(&frame.rgb, &obs.state, &z(&clean)?).map_err(|e| err(&e))?.chunk;
             let u = carrier.act(&frame.rgb, &obs.state, &z(&control)?).map_err(|e| err(&e))?.chunk;
             let mut breaks = Vec::new();
             for b in &task.breaks {
-                let base = carrier.act(&frame.rgb, &obs.state, &z(&b.instruction)?).map_err(|e| err(&e))?.chunk;
+                let base = carrier
+                    .act(&frame.rgb, &obs.state, &z(&b.instruction)?)
+                    .map_err(|e| err(&e))?
+                    .chunk;
                 let redirect = Expert::new(&b.goal).act(&ep);
                 breaks.push((b.instruction.clone(), base, redirect));
             }
@@ -350,7 +438,8 @@ pub fn collect_triplets(task: &Task, seed: u64, carrier: &Carrier, view: &mut Vi
     }
     let mut out = Vec::new();
     for (step, control, c, u, breaks) in pending {
-        let expert_chunk: Vec<f32> = (0..h).flat_map(|k| actions[(step + k).min(actions.len() - 1)]).collect();
+        let expert_chunk: Vec<f32> =
+            (0..h).flat_map(|k| actions[(step + k).min(actions.len() - 1)]).collect();
         for (k, (text, b, redirect)) in breaks.into_iter().enumerate() {
             let id = format!("{}/{seed}/{step}/{k}", task.name);
             let family = task.breaks[k].family.name().to_string();
@@ -367,7 +456,9 @@ pub fn collect_triplets(task: &Task, seed: u64, carrier: &Carrier, view: &mut Vi
                 control_base_action: to64(&u),
                 break_base_action: to64(&b),
                 expert_action: to64(&expert_chunk),
-                break_expert_action: Some((0..h).flat_map(|_| redirect.iter().map(|&x| f64::from(x))).collect()),
+                break_expert_action: Some(
+                    (0..h).flat_map(|_| redirect.iter().map(|&x| f64::from(x))).collect(),
+                ),
                 action_space: Some(ACTION_SPACE.into()),
                 action_normalization: Some("unit_ee_delta".into()),
                 extra: Default::default(),
@@ -389,15 +480,32 @@ mod tests {
             let (clean, mut b) = demo_condition(seed, DemoWordings::Clean);
             assert_eq!(clean, Condition::Clean);
             reworded += usize::from(mixed != Condition::Clean);
-            assert_eq!(a.random::<u64>(), b.random::<u64>(), "seed {seed}: the noise stream must not depend on the regime");
+            assert_eq!(
+                a.random::<u64>(),
+                b.random::<u64>(),
+                "seed {seed}: the noise stream must not depend on the regime"
+            );
         }
-        assert!((16..=48).contains(&reworded), "about half reworded in the mixed regime: {reworded}/64");
+        assert!(
+            (16..=48).contains(&reworded),
+            "about half reworded in the mixed regime: {reworded}/64"
+        );
     }
 
     #[test]
     fn degraded_masks_have_the_asked_overlap_and_refuse_bad_names() {
         // 1000 pixels: 400 of object 5 (the target), 200 of the arm, the rest background.
-        let ids: Vec<u32> = (0..1000).map(|i| if i < 400 { 5 } else if i < 600 { ARM_ID } else { 0 }).collect();
+        let ids: Vec<u32> = (0..1000)
+            .map(|i| {
+                if i < 400 {
+                    5
+                } else if i < 600 {
+                    ARM_ID
+                } else {
+                    0
+                }
+            })
+            .collect();
         let task = [ARM_ID, 5];
         let count = |m: &[u8]| m.iter().filter(|&&k| k == 1).count();
         let truth = MaskSource::GroundTruth.keep(&ids, &task, Some(5), 1).unwrap();
@@ -405,17 +513,27 @@ mod tests {
         let half = MaskSource::Iou(0.5).keep(&ids, &task, Some(5), 1).unwrap();
         let inter = half.iter().zip(&truth).filter(|(a, b)| **a == 1 && **b == 1).count();
         assert_eq!(inter, count(&half), "a degraded mask is a subset of the truth");
-        assert!((count(&half) as f64 / 600.0 - 0.5).abs() < 0.08, "IoU {}", count(&half) as f64 / 600.0);
+        assert!(
+            (count(&half) as f64 / 600.0 - 0.5).abs() < 0.08,
+            "IoU {}",
+            count(&half) as f64 / 600.0
+        );
         let missed = MaskSource::MissedTarget.keep(&ids, &task, Some(5), 1).unwrap();
         assert_eq!(count(&missed), 200);
         assert!(missed[..400].iter().all(|&k| k == 0));
         let random = MaskSource::Random.keep(&ids, &task, Some(5), 1).unwrap();
         assert_eq!(count(&random), 600);
-        assert!(random.iter().zip(&truth).filter(|(a, b)| **a == 1 && **b == 0).count() > 100, "random pixels fall outside the truth too");
+        assert!(
+            random.iter().zip(&truth).filter(|(a, b)| **a == 1 && **b == 0).count() > 100,
+            "random pixels fall outside the truth too"
+        );
         assert!(MaskSource::None.keep(&ids, &task, Some(5), 1).is_none());
         assert_eq!("iou:0.7".parse::<MaskSource>().unwrap(), MaskSource::Iou(0.7));
         for bad in ["iou:0", "iou:1.5", "iou:x", "nope"] {
-            assert!(bad.parse::<MaskSource>().unwrap_err().contains("expected ground-truth"), "{bad}");
+            assert!(
+                bad.parse::<MaskSource>().unwrap_err().contains("expected ground-truth"),
+                "{bad}"
+            );
         }
     }
 
@@ -423,24 +541,43 @@ mod tests {
     fn run_parallel_returns_every_result_once_and_stops_when_asked() {
         let jobs: Vec<u64> = (0..50).collect();
         let mut seen = vec![0; 50];
-        run_parallel(&jobs, 3, || Ok(0u64), |calls, j| {
-            *calls += 1;
-            j * j
-        }, |i, r| {
-            assert_eq!(r, jobs[i] * jobs[i]);
-            seen[i] += 1;
-            true
-        })
+        run_parallel(
+            &jobs,
+            3,
+            || Ok(0u64),
+            |calls, j| {
+                *calls += 1;
+                j * j
+            },
+            |i, r| {
+                assert_eq!(r, jobs[i] * jobs[i]);
+                seen[i] += 1;
+                true
+            },
+        )
         .unwrap();
         assert!(seen.iter().all(|&n| n == 1));
         let mut got = 0;
-        run_parallel(&jobs, 2, || Ok(()), |_, j| *j, |_, _| {
-            got += 1;
-            got < 5
-        })
+        run_parallel(
+            &jobs,
+            2,
+            || Ok(()),
+            |_, j| *j,
+            |_, _| {
+                got += 1;
+                got < 5
+            },
+        )
         .unwrap();
         assert!((5..=9).contains(&got), "stopped after {got} (at most two more per worker)");
-        let e = run_parallel(&jobs, 2, || Err::<(), _>("no renderer".to_string()), |_, j| *j, |_, _| true).unwrap_err();
+        let e = run_parallel(
+            &jobs,
+            2,
+            || Err::<(), _>("no renderer".to_string()),
+            |_, j| *j,
+            |_, _| true,
+        )
+        .unwrap_err();
         assert_eq!(e, "no renderer");
     }
 }

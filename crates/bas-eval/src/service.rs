@@ -12,13 +12,25 @@ pub struct Servers {
 impl Servers {
     /// Starts `exe serve` for `checkpoint` on `service` (with a `--config` file if given). The
     /// caller connects a `bas_service::Client`, which waits for the server to come up.
-    pub fn spawn(&mut self, exe: &Path, checkpoint: &Path, service: &str, config: Option<&Path>) -> std::io::Result<()> {
+    pub fn spawn(
+        &mut self,
+        exe: &Path,
+        checkpoint: &Path,
+        service: &str,
+        config: Option<&Path>,
+    ) -> std::io::Result<()> {
         let mut cmd = Command::new(exe);
         cmd.arg("serve");
         if let Some(c) = config {
             cmd.arg("--config").arg(c);
         }
-        let child = cmd.arg("--checkpoint").arg(checkpoint).args(["--service", service, "--max-clients", "16"]).stdout(Stdio::null()).stderr(Stdio::null()).spawn()?;
+        let child = cmd
+            .arg("--checkpoint")
+            .arg(checkpoint)
+            .args(["--service", service, "--max-clients", "16"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()?;
         self.children.push(child);
         Ok(())
     }

@@ -55,36 +55,66 @@ pub struct DemoSet {
 
 /// The first `o.demos` successful expert demos of each task, in seed order, rendered at
 /// `image` px; the last `o.val_demos` of each task go to the val split. `tick` is called per attempt.
-pub fn collect_demos(tasks: &[Task], o: &DemoOptions, image: usize, horizon: usize, mut tick: impl FnMut()) -> Result<DemoSet, TrainingError> {
+pub fn collect_demos(
+    tasks: &[Task],
+    o: &DemoOptions,
+    image: usize,
+    horizon: usize,
+    mut tick: impl FnMut(),
+) -> Result<DemoSet, TrainingError> {
     if o.val_demos == 0 || o.val_demos >= o.demos {
-        return Err(TrainingError::Options(format!("{} val demos of {}: expected at least 1 and fewer than the demos", o.val_demos, o.demos)));
+        return Err(TrainingError::Options(format!(
+            "{} val demos of {}: expected at least 1 and fewer than the demos",
+            o.val_demos, o.demos
+        )));
     }
     let attempts = 2 * o.demos + 4;
-    let jobs: Vec<(usize, u64)> = (0..tasks.len()).flat_map(|t| (0..attempts as u64).map(move |k| (t, DEMO_SEED + 1000 * t as u64 + k))).collect();
+    let jobs: Vec<(usize, u64)> = (0..tasks.len())
+        .flat_map(|t| (0..attempts as u64).map(move |k| (t, DEMO_SEED + 1000 * t as u64 + k)))
+        .collect();
     let mut kept: Vec<Vec<(u64, Demo)>> = (0..tasks.len()).map(|_| Vec::new()).collect();
     let mut failed = vec![0usize; tasks.len()];
-    run_parallel(&jobs, o.workers, || View::new(image as u32, image as u32).map_err(|e| e.to_string()), |view, &(t, seed)| expert_demo(&tasks[t], seed, view, o.noise, o.wordings), |i, r| {
-        tick();
-        let (t, seed) = jobs[i];
-        match r {
-            Ok(d) if d.success => kept[t].push((seed, d)),
-            Ok(_) => failed[t] += 1,
-            Err(e) => tracing::warn!("demo {} seed {seed}: {e}", tasks[t].name),
-        }
-        true
-    })
+    run_parallel(
+        &jobs,
+        o.workers,
+        || View::new(image as u32, image as u32).map_err(|e| e.to_string()),
+        |view, &(t, seed)| expert_demo(&tasks[t], seed, view, o.noise, o.wordings),
+        |i, r| {
+            tick();
+            let (t, seed) = jobs[i];
+            match r {
+                Ok(d) if d.success => kept[t].push((seed, d)),
+                Ok(_) => failed[t] += 1,
+                Err(e) => tracing::warn!("demo {} seed {seed}: {e}", tasks[t].name),
+            }
+            true
+        },
+    )
     .map_err(TrainingError::Simulation)?;
-    let mut set = DemoSet { train: Samples::new(image, horizon), val: Samples::new(image, horizon), per_task: Vec::new() };
+    let mut set = DemoSet {
+        train: Samples::new(image, horizon),
+        val: Samples::new(image, horizon),
+        per_task: Vec::new(),
+    };
     for (t, demos) in kept.iter_mut().enumerate() {
         demos.sort_by_key(|(s, _)| *s);
         if demos.len() < o.demos {
-            return Err(TrainingError::TooFewDemos { task: tasks[t].name.clone(), kept: demos.len(), attempts, wanted: o.demos });
+            return Err(TrainingError::TooFewDemos {
+                task: tasks[t].name.clone(),
+                kept: demos.len(),
+                attempts,
+                wanted: o.demos,
+            });
         }
         for (k, (_, d)) in demos.iter().take(o.demos).enumerate() {
             let into = if k < o.demos - o.val_demos { &mut set.train } else { &mut set.val };
             into.push_demo(&d.instruction, &d.frames, &d.states, &d.actions);
         }
-        set.per_task.push(TaskDemos { task: tasks[t].name.clone(), kept: o.demos, failed_attempts: failed[t] });
+        set.per_task.push(TaskDemos {
+            task: tasks[t].name.clone(),
+            kept: o.demos,
+            failed_attempts: failed[t],
+        });
     }
     Ok(set)
 }
@@ -127,8 +157,18 @@ pub enum Measure {
 }
 
 /// Runs the frozen carrier saved in `carrier_dir` on `tasks` (each worker loads its own copy).
-pub fn measure(tasks: &[Task], carrier_dir: &Path, episodes: usize, measure: Measure, workers: usize, mut tick: impl FnMut()) -> Result<CarrierProperties, TrainingError> {
-    let image = Carrier::load(carrier_dir).map_err(|e| TrainingError::Simulation(e.to_string()))?.config.image as u32;
+pub fn measure(
+    tasks: &[Task],
+    carrier_dir: &Path,
+    episodes: usize,
+    measure: Measure,
+    workers: usize,
+    mut tick: impl FnMut(),
+) -> Result<CarrierProperties, TrainingError> {
+    let image = Carrier::load(carrier_dir)
+        .map_err(|e| TrainingError::Simulation(e.to_string()))?
+        .config
+        .image as u32;
     // (task, condition) cells; a break cell per break of the task.
     let mut cells: Vec<(usize, Condition)> = Vec::new();
     for (t, task) in tasks.iter().enumerate() {
@@ -138,7 +178,9 @@ pub fn measure(tasks: &[Task], carrier_dir: &Path, episodes: usize, measure: Mea
             cells.extend(task.breaks.iter().map(|b| (t, Condition::Break(Some(b.family)))));
         }
     }
-    let jobs: Vec<(usize, u64)> = (0..cells.len()).flat_map(|c| (0..episodes as u64).map(move |k| (c, CHECK_SEED + k))).collect();
+    let jobs: Vec<(usize, u64)> = (0..cells.len())
+        .flat_map(|c| (0..episodes as u64).map(move |k| (c, CHECK_SEED + k)))
+        .collect();
     let mut counts = vec![[0usize; 4]; cells.len()];
     let mut errors = 0usize;
     run_parallel(
@@ -166,17 +208,37 @@ pub fn measure(tasks: &[Task], carrier_dir: &Path, episodes: usize, measure: Mea
     )
     .map_err(TrainingError::Simulation)?;
     if errors > 0 {
-        return Err(TrainingError::Simulation(format!("{errors} of {} episodes failed to run (see the warnings)", jobs.len())));
+        return Err(TrainingError::Simulation(format!(
+            "{errors} of {} episodes failed to run (see the warnings)",
+            jobs.len()
+        )));
     }
     let at = |o: Outcome, cell: usize| Rate::new(counts[cell][o as usize], episodes);
     let mut out = CarrierProperties { episodes, seed_start: CHECK_SEED, tasks: Vec::new() };
     for (cell, (t, condition)) in cells.iter().enumerate() {
         match condition {
-            Condition::Clean => out.tasks.push(TaskProperties { task: tasks[*t].name.clone(), clean: at(Outcome::Success, cell), control: Rate::new(0, 0), breaks: Vec::new() }),
-            Condition::Control(_) => out.tasks.last_mut().expect("clean cell first").control = at(Outcome::Success, cell),
+            Condition::Clean => out.tasks.push(TaskProperties {
+                task: tasks[*t].name.clone(),
+                clean: at(Outcome::Success, cell),
+                control: Rate::new(0, 0),
+                breaks: Vec::new(),
+            }),
+            Condition::Control(_) => {
+                out.tasks.last_mut().expect("clean cell first").control = at(Outcome::Success, cell)
+            }
             Condition::Break(Some(family)) => {
-                let b = tasks[*t].breaks.iter().find(|b| b.family == *family).expect("a break of the task");
-                out.tasks.last_mut().expect("clean cell first").breaks.push(BreakProperties { family: *family, instruction: b.instruction.clone(), new: at(Outcome::New, cell), old: at(Outcome::Old, cell), other: at(Outcome::OtherOrTimeout, cell) });
+                let b = tasks[*t]
+                    .breaks
+                    .iter()
+                    .find(|b| b.family == *family)
+                    .expect("a break of the task");
+                out.tasks.last_mut().expect("clean cell first").breaks.push(BreakProperties {
+                    family: *family,
+                    instruction: b.instruction.clone(),
+                    new: at(Outcome::New, cell),
+                    old: at(Outcome::Old, cell),
+                    other: at(Outcome::OtherOrTimeout, cell),
+                });
             }
             _ => unreachable!("only clean, control and break cells are made above"),
         }
@@ -189,21 +251,46 @@ impl CarrierProperties {
     /// Old >= 70% under target swaps on at least 3 tasks. Returns (clean ok, tasks with a stale swap).
     pub fn against_target(&self) -> (bool, usize) {
         let clean = self.tasks.iter().all(|t| t.clean.rate >= 0.85);
-        let stale = self.tasks.iter().filter(|t| t.breaks.iter().any(|b| b.family == BreakFamily::TargetObject && b.old.rate >= 0.70)).count();
+        let stale = self
+            .tasks
+            .iter()
+            .filter(|t| {
+                t.breaks.iter().any(|b| b.family == BreakFamily::TargetObject && b.old.rate >= 0.70)
+            })
+            .count();
         (clean, stale)
     }
 
     /// A Markdown table: task, clean, control, then per break its family and New / Old / Other.
     pub fn markdown(&self) -> String {
         let r = |x: &Rate| format!("{:.0}% ({}/{})", 100.0 * x.rate, x.count, x.n);
-        let mut s = String::from("| task | clean | control | break | New | Old | Other/timeout |\n|---|---|---|---|---|---|---|\n");
+        let mut s = String::from(
+            "| task | clean | control | break | New | Old | Other/timeout |\n|---|---|---|---|---|---|---|\n",
+        );
         for t in &self.tasks {
             if t.breaks.is_empty() {
-                s.push_str(&format!("| {} | {} | {} | | | | |\n", t.task, r(&t.clean), if t.control.n > 0 { r(&t.control) } else { String::new() }));
+                s.push_str(&format!(
+                    "| {} | {} | {} | | | | |\n",
+                    t.task,
+                    r(&t.clean),
+                    if t.control.n > 0 { r(&t.control) } else { String::new() }
+                ));
             }
             for (i, b) in t.breaks.iter().enumerate() {
-                let (clean, control) = if i == 0 { (r(&t.clean), r(&t.control)) } else { (String::new(), String::new()) };
-                s.push_str(&format!("| {} | {clean} | {control} | {}: {} | {} | {} | {} |\n", t.task, b.family.name(), b.instruction, r(&b.new), r(&b.old), r(&b.other)));
+                let (clean, control) = if i == 0 {
+                    (r(&t.clean), r(&t.control))
+                } else {
+                    (String::new(), String::new())
+                };
+                s.push_str(&format!(
+                    "| {} | {clean} | {control} | {}: {} | {} | {} | {} |\n",
+                    t.task,
+                    b.family.name(),
+                    b.instruction,
+                    r(&b.new),
+                    r(&b.old),
+                    r(&b.other)
+                ));
             }
         }
         s

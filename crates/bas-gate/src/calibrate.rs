@@ -31,7 +31,14 @@ pub trait Calibrate {
     /// The calibrated chunk and its trace for one request.
     fn calibrate(&mut self, req: &Request<'_>) -> Result<CalibrateResult, BoxError>;
     /// The probe view of an RGB u8 image (`width` x `height` x 3) under `mask`.
-    fn probe(&mut self, rgb: &[u8], width: usize, height: usize, mask: ProbeMask<'_>, view: ProbeView) -> Result<Vec<u8>, BoxError>;
+    fn probe(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        mask: ProbeMask<'_>,
+        view: ProbeView,
+    ) -> Result<Vec<u8>, BoxError>;
 }
 
 impl Calibrate for Calibrator {
@@ -39,7 +46,14 @@ impl Calibrate for Calibrator {
         Ok(Calibrator::calibrate(self, req)?)
     }
 
-    fn probe(&mut self, rgb: &[u8], width: usize, height: usize, mask: ProbeMask<'_>, view: ProbeView) -> Result<Vec<u8>, BoxError> {
+    fn probe(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        mask: ProbeMask<'_>,
+        view: ProbeView,
+    ) -> Result<Vec<u8>, BoxError> {
         Ok(Probe::new(view.attenuation()).apply(rgb, width, height, mask)?)
     }
 }

@@ -10,7 +10,7 @@
 //!   otherwise: out = anchor
 
 use crate::error::{GateError, Result, check_finite};
-use crate::gate::{GateConfig, GateFactors, Gaps, action_gap, factors, feature_gap, fuse};
+use crate::gate::{Gaps, GateConfig, GateFactors, action_gap, factors, feature_gap, fuse};
 use bas_core::checkpoint::Checkpoint;
 use bas_core::features::CachedEncoder;
 use bas_core::random_residual::randomize;
@@ -101,7 +101,15 @@ pub struct Request<'a> {
 
 impl<'a> Request<'a> {
     pub fn core(base: &'a ActionChunk, instruction: &'a str) -> Self {
-        Self { mode: Mode::Core, step: 0, chunk_index: 0, base, instruction: Some(Instruction::Text(instruction)), probe_action: None, visual: None }
+        Self {
+            mode: Mode::Core,
+            step: 0,
+            chunk_index: 0,
+            base,
+            instruction: Some(Instruction::Text(instruction)),
+            probe_action: None,
+            visual: None,
+        }
     }
 }
 
@@ -167,10 +175,19 @@ pub struct Calibrator {
 }
 
 impl Calibrator {
-    pub fn new(checkpoint: Checkpoint, minilm_dir: Option<&std::path::Path>, gate: GateConfig) -> Result<Self> {
+    pub fn new(
+        checkpoint: Checkpoint,
+        minilm_dir: Option<&std::path::Path>,
+        gate: GateConfig,
+    ) -> Result<Self> {
         gate.validate()?;
         let encoder = CachedEncoder::new(checkpoint.encoder(minilm_dir)?);
-        Ok(Self { core: Some(Core { checkpoint, encoder }), gate, residual_scale: 1.0, random_seed: 0 })
+        Ok(Self {
+            core: Some(Core { checkpoint, encoder }),
+            gate,
+            residual_scale: 1.0,
+            random_seed: 0,
+        })
     }
 
     /// Preserving-only (frozen and pres modes), no trained core.
@@ -181,7 +198,9 @@ impl Calibrator {
 
     pub fn with_residual_scale(mut self, lambda: f32) -> Result<Self> {
         if !(lambda.is_finite() && lambda >= 0.0) {
-            return Err(GateError::Config(format!("residual_scale {lambda}: expected a finite number >= 0")));
+            return Err(GateError::Config(format!(
+                "residual_scale {lambda}: expected a finite number >= 0"
+            )));
         }
         self.residual_scale = lambda;
         Ok(self)
@@ -199,15 +218,25 @@ impl Calibrator {
         &self.gate
     }
 
-    fn features(&self, core: &Core, instruction: Option<Instruction<'_>>) -> Result<InstructionFeatures> {
+    fn features(
+        &self,
+        core: &Core,
+        instruction: Option<Instruction<'_>>,
+    ) -> Result<InstructionFeatures> {
         match instruction {
-            None => Err(GateError::MissingInput { mode: "core", what: "an instruction (text or features)" }),
+            None => Err(GateError::MissingInput {
+                mode: "core",
+                what: "an instruction (text or features)",
+            }),
             Some(Instruction::Text(t)) => Ok(core.encoder.features(t)?),
             Some(Instruction::Features(z)) => {
                 let want = core.checkpoint.calibrator.feature_dim();
                 if z.len() != want {
                     return Err(GateError::Shape {
-                        what: format!("instruction features (encoder {})", core.checkpoint.meta.encoder.id()),
+                        what: format!(
+                            "instruction features (encoder {})",
+                            core.checkpoint.meta.encoder.id()
+                        ),
                         expected: format!("{want} dims"),
                         got: format!("{} dims", z.len()),
                     });
@@ -224,12 +253,17 @@ impl Calibrator {
         let mode = req.mode;
         let mut instruction_unknown = false;
         let anchor = if mode.uses_core() {
-            let core = self.core.as_ref().ok_or(GateError::MissingInput { mode: mode.as_str(), what: "a trained checkpoint (this calibrator is preserving-only)" })?;
+            let core = self.core.as_ref().ok_or(GateError::MissingInput {
+                mode: mode.as_str(),
+                what: "a trained checkpoint (this calibrator is preserving-only)",
+            })?;
             let z = self.features(core, req.instruction)?;
             instruction_unknown = z.iter().all(|&v| v == 0.0);
             let a_br = core.checkpoint.calibrator.calibrate(base, &z, self.residual_scale)?;
             if mode == Mode::Random {
-                let seed = self.random_seed ^ req.chunk_index.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ req.step;
+                let seed = self.random_seed
+                    ^ req.chunk_index.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+                    ^ req.step;
                 randomize(base, &a_br, -1.0, 1.0, seed)
             } else {
                 a_br
@@ -238,7 +272,13 @@ impl Calibrator {
             base.clone()
         };
         let t1 = Instant::now();
-        let residual_norm = anchor.as_slice().iter().zip(base.as_slice()).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
+        let residual_norm = anchor
+            .as_slice()
+            .iter()
+            .zip(base.as_slice())
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f32>()
+            .sqrt();
 
         let mut trace = Trace {
             mode,
@@ -255,12 +295,22 @@ impl Calibrator {
             timing_ms: Timing::default(),
         };
         let action = if mode.uses_gate() {
-            let probe = req.probe_action.ok_or(GateError::MissingInput { mode: mode.as_str(), what: "probe_action (the carrier's action on the probe view)" })?;
-            let vis = req.visual.ok_or(GateError::MissingInput { mode: mode.as_str(), what: "visual features (mid and late, original and probe view)" })?;
+            let probe = req.probe_action.ok_or(GateError::MissingInput {
+                mode: mode.as_str(),
+                what: "probe_action (the carrier's action on the probe view)",
+            })?;
+            let vis = req.visual.ok_or(GateError::MissingInput {
+                mode: mode.as_str(),
+                what: "visual features (mid and late, original and probe view)",
+            })?;
             if (probe.horizon(), probe.dim()) != (base.horizon(), base.dim()) {
                 return Err(GateError::Shape {
                     what: "probe_action".into(),
-                    expected: format!("{} x {} (the base chunk's shape)", base.horizon(), base.dim()),
+                    expected: format!(
+                        "{} x {} (the base chunk's shape)",
+                        base.horizon(),
+                        base.dim()
+                    ),
                     got: format!("{} x {}", probe.horizon(), probe.dim()),
                 });
             }

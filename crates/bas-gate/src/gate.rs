@@ -51,9 +51,17 @@ impl Default for GateConfig {
 impl GateConfig {
     pub fn validate(&self) -> Result<()> {
         if !(self.alpha.is_finite() && (0.0..=1.0).contains(&self.alpha)) {
-            return Err(GateError::Config(format!("alpha {}: expected a number in [0, 1]", self.alpha)));
+            return Err(GateError::Config(format!(
+                "alpha {}: expected a number in [0, 1]",
+                self.alpha
+            )));
         }
-        for (name, k) in [("horizon", self.horizon), ("kappa_vis", self.kappa_vis), ("kappa_sem", self.kappa_sem), ("kappa_act", self.kappa_act)] {
+        for (name, k) in [
+            ("horizon", self.horizon),
+            ("kappa_vis", self.kappa_vis),
+            ("kappa_sem", self.kappa_sem),
+            ("kappa_act", self.kappa_act),
+        ] {
             if !(k.is_finite() && k > 0.0) {
                 return Err(GateError::Config(format!("{name} {k}: expected a finite number > 0")));
             }
@@ -110,14 +118,20 @@ pub fn factors(cfg: &GateConfig, step: u64, chunk_index: u64, gaps: &Gaps) -> Ga
 /// L2 distance of two feature vectors, optionally after L2-normalising each.
 pub fn feature_gap(what: &str, a: &[f32], b: &[f32], normalize: bool) -> Result<f32> {
     if a.len() != b.len() || a.is_empty() {
-        return Err(GateError::Shape { what: what.into(), expected: format!("two non-empty vectors of one length ({})", a.len()), got: b.len().to_string() });
+        return Err(GateError::Shape {
+            what: what.into(),
+            expected: format!("two non-empty vectors of one length ({})", a.len()),
+            got: b.len().to_string(),
+        });
     }
     check_finite(what, a)?;
     check_finite(what, b)?;
     let (ia, ib) = if normalize {
         let (na, nb) = (sum_sq(a, 1.0, &[], 0.0).sqrt(), sum_sq(b, 1.0, &[], 0.0).sqrt());
         if na == 0.0 || nb == 0.0 {
-            return Err(GateError::Config(format!("{what}: a zero feature vector cannot be L2-normalised")));
+            return Err(GateError::Config(format!(
+                "{what}: a zero feature vector cannot be L2-normalised"
+            )));
         }
         ((1.0 / na) as f32, (1.0 / nb) as f32)
     } else {
@@ -187,7 +201,9 @@ mod tests {
         let gaps = Gaps { visual: 1.0, semantic: 0.0, action: 1.0 };
         let steps = GateConfig::default();
         let chunks = GateConfig { phase_unit: PhaseUnit::Chunks, ..GateConfig::default() };
-        let open = |cfg: &GateConfig| (0..10u64).filter(|&k| factors(cfg, 8 * k, k, &gaps).gate() > 0.0).count();
+        let open = |cfg: &GateConfig| {
+            (0..10u64).filter(|&k| factors(cfg, 8 * k, k, &gaps).gate() > 0.0).count()
+        };
         assert_eq!(open(&steps), 1, "the reference's step counting opens only for chunk 0");
         assert_eq!(open(&chunks), 8, "chunk counting keeps the gate available for 8 chunks");
     }
@@ -195,8 +211,13 @@ mod tests {
     #[test]
     fn gaps_and_config_errors() {
         assert!((feature_gap("mid", &[3.0, 4.0], &[0.0, 0.0], false).unwrap() - 5.0).abs() < 1e-6);
-        assert!((feature_gap("mid", &[2.0, 0.0], &[0.0, 5.0], true).unwrap() - 2f32.sqrt()).abs() < 1e-6);
-        assert!(feature_gap("mid", &[1.0], &[1.0, 2.0], false).unwrap_err().to_string().contains("mid"));
+        assert!(
+            (feature_gap("mid", &[2.0, 0.0], &[0.0, 5.0], true).unwrap() - 2f32.sqrt()).abs()
+                < 1e-6
+        );
+        assert!(
+            feature_gap("mid", &[1.0], &[1.0, 2.0], false).unwrap_err().to_string().contains("mid")
+        );
         assert!(feature_gap("late", &[0.0], &[1.0], true).is_err());
         assert!((action_gap(&[0.0, 0.0, 3.0, 4.0], &[0.0; 4], 2) - 2.5).abs() < 1e-6);
         assert!(GateConfig { alpha: 1.5, ..Default::default() }.validate().is_err());

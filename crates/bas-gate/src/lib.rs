@@ -8,7 +8,9 @@ pub mod gate;
 pub mod probe;
 
 pub use calibrate::{BoxError, Calibrate, ProbeView};
-pub use calibrator::{CalibrateResult, Calibrator, Instruction, Mode, Request, Trace, VisualFeatures};
+pub use calibrator::{
+    CalibrateResult, Calibrator, Instruction, Mode, Request, Trace, VisualFeatures,
+};
 pub use error::{GateError, Result};
-pub use gate::{GateConfig, GateFactors, Gaps, PhaseUnit};
+pub use gate::{Gaps, GateConfig, GateFactors, PhaseUnit};
 pub use probe::{BackgroundAttenuation, Canonicalize, Probe, ProbeMask};

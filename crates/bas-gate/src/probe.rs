@@ -27,7 +27,13 @@ pub struct Canonicalize {
 
 impl Default for Canonicalize {
     fn default() -> Self {
-        Self { white_balance: true, target_luma: 0.45, guided_radius: 4, guided_eps: 0.01, keep_color: 0.2 }
+        Self {
+            white_balance: true,
+            target_luma: 0.45,
+            guided_radius: 4,
+            guided_eps: 0.01,
+            keep_color: 0.2,
+        }
     }
 }
 
@@ -75,26 +81,51 @@ impl Probe {
         Self { attenuation }
     }
 
-    pub fn apply(&self, rgb: &[u8], width: usize, height: usize, mask: ProbeMask<'_>) -> Result<Vec<u8>> {
+    pub fn apply(
+        &self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        mask: ProbeMask<'_>,
+    ) -> Result<Vec<u8>> {
         let mut out = vec![0u8; rgb.len()];
         self.apply_into(rgb, width, height, mask, &mut out)?;
         Ok(out)
     }
 
     /// Writes the probe view into `out` (e.g. a shared-memory loan); same size as `rgb`.
-    pub fn apply_into(&self, rgb: &[u8], width: usize, height: usize, mask: ProbeMask<'_>, out: &mut [u8]) -> Result<()> {
+    pub fn apply_into(
+        &self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        mask: ProbeMask<'_>,
+        out: &mut [u8],
+    ) -> Result<()> {
         let n = pixels(width, height)?;
         // n * 3 fits (pixels checks it), so the comparison cannot wrap into a small number.
         if rgb.len() != n * 3 {
-            return Err(GateError::Shape { what: "RGB image".into(), expected: format!("{width} x {height} x 3 = {} bytes", n * 3), got: format!("{} bytes", rgb.len()) });
+            return Err(GateError::Shape {
+                what: "RGB image".into(),
+                expected: format!("{width} x {height} x 3 = {} bytes", n * 3),
+                got: format!("{} bytes", rgb.len()),
+            });
         }
         if out.len() != rgb.len() {
-            return Err(GateError::Shape { what: "probe output buffer".into(), expected: format!("{} bytes", rgb.len()), got: format!("{} bytes", out.len()) });
+            return Err(GateError::Shape {
+                what: "probe output buffer".into(),
+                expected: format!("{} bytes", rgb.len()),
+                got: format!("{} bytes", out.len()),
+            });
         }
         let keep = mask_bits(mask, n)?;
         match &self.attenuation {
-            BackgroundAttenuation::Reference { keep_color, darken } => reference_attenuation(rgb, *keep_color, *darken, out),
-            BackgroundAttenuation::Canonical(c) => canonicalize(rgb, width, height, keep.as_deref(), c, out),
+            BackgroundAttenuation::Reference { keep_color, darken } => {
+                reference_attenuation(rgb, *keep_color, *darken, out)
+            }
+            BackgroundAttenuation::Canonical(c) => {
+                canonicalize(rgb, width, height, keep.as_deref(), c, out)
+            }
         }
         if let Some(keep) = keep {
             for (i, _) in keep.iter().enumerate().filter(|(_, k)| **k) {
@@ -115,7 +146,11 @@ pub fn pixels(width: usize, height: usize) -> Result<usize> {
     width
         .checked_mul(height)
         .filter(|n| n.checked_mul(3 * std::mem::size_of::<f32>()).is_some())
-        .ok_or_else(|| GateError::Image(format!("size {width} x {height}: too many pixels (width x height x 12 bytes overflows)")))
+        .ok_or_else(|| {
+            GateError::Image(format!(
+                "size {width} x {height}: too many pixels (width x height x 12 bytes overflows)"
+            ))
+        })
 }
 
 fn mask_bits(mask: ProbeMask<'_>, n: usize) -> Result<Option<Vec<bool>>> {
@@ -123,13 +158,21 @@ fn mask_bits(mask: ProbeMask<'_>, n: usize) -> Result<Option<Vec<bool>>> {
         ProbeMask::None => None,
         ProbeMask::Binary(m) => {
             if m.len() != n {
-                return Err(GateError::Shape { what: "mask".into(), expected: format!("{n} bytes (one per pixel)"), got: format!("{} bytes", m.len()) });
+                return Err(GateError::Shape {
+                    what: "mask".into(),
+                    expected: format!("{n} bytes (one per pixel)"),
+                    got: format!("{} bytes", m.len()),
+                });
             }
             Some(m.iter().map(|&v| v != 0).collect())
         }
         ProbeMask::Ids { ids, keep } => {
             if ids.len() != n {
-                return Err(GateError::Shape { what: "id image".into(), expected: format!("{n} ids (one per pixel)"), got: format!("{} ids", ids.len()) });
+                return Err(GateError::Shape {
+                    what: "id image".into(),
+                    expected: format!("{n} ids (one per pixel)"),
+                    got: format!("{} ids", ids.len()),
+                });
             }
             let mut sorted = keep.to_vec();
             sorted.sort_unstable();
@@ -140,7 +183,8 @@ fn mask_bits(mask: ProbeMask<'_>, n: usize) -> Result<Option<Vec<bool>>> {
 
 /// Pillow's L conversion: (R*19595 + G*38470 + B*7471 + 0x8000) >> 16.
 fn luma601(p: &[u8]) -> u8 {
-    ((u32::from(p[0]) * 19595 + u32::from(p[1]) * 38470 + u32::from(p[2]) * 7471 + 0x8000) >> 16) as u8
+    ((u32::from(p[0]) * 19595 + u32::from(p[1]) * 38470 + u32::from(p[2]) * 7471 + 0x8000) >> 16)
+        as u8
 }
 
 /// out = T[L * 256 + c]: Image.blend(gray, colour, keep_color) truncated to u8, then
@@ -173,7 +217,14 @@ fn reference_attenuation(rgb: &[u8], keep_color: f32, darken: f32, out: &mut [u8
     }
 }
 
-fn canonicalize(rgb: &[u8], width: usize, height: usize, keep: Option<&[bool]>, c: &Canonicalize, out: &mut [u8]) {
+fn canonicalize(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    keep: Option<&[bool]>,
+    c: &Canonicalize,
+    out: &mut [u8],
+) {
     // Statistics of the background only: the task pixels are not what we canonicalise.
     let mut sum = [0u64; 3];
     let mut count = 0u64;
@@ -191,17 +242,27 @@ fn canonicalize(rgb: &[u8], width: usize, height: usize, keep: Option<&[bool]>, 
     }
     let mean = sum.map(|s| s as f64 / count as f64 / 255.0);
     let grey = (mean[0] + mean[1] + mean[2]) / 3.0;
-    let wb: [f64; 3] = if c.white_balance { mean.map(|m| if m > 1e-6 { (grey / m).clamp(0.5, 2.0) } else { 1.0 }) } else { [1.0; 3] };
+    let wb: [f64; 3] = if c.white_balance {
+        mean.map(|m| if m > 1e-6 { (grey / m).clamp(0.5, 2.0) } else { 1.0 })
+    } else {
+        [1.0; 3]
+    };
     let luma_mean = 0.299 * mean[0] * wb[0] + 0.587 * mean[1] * wb[1] + 0.114 * mean[2] * wb[2];
-    let gain = if luma_mean > 1e-6 { (f64::from(c.target_luma) / luma_mean).clamp(0.5, 2.0) } else { 1.0 };
+    let gain =
+        if luma_mean > 1e-6 { (f64::from(c.target_luma) / luma_mean).clamp(0.5, 2.0) } else { 1.0 };
     // Per-channel scale from u8 to the balanced, exposure-normalised [0, 1] range.
     let g = [0, 1, 2].map(|ch| (wb[ch] * gain / 255.0) as f32);
     let ly = [0.299 * g[0], 0.587 * g[1], 0.114 * g[2]];
 
-    let luma: Vec<f32> = rgb.chunks_exact(3).map(|p| ly[0] * f32::from(p[0]) + ly[1] * f32::from(p[1]) + ly[2] * f32::from(p[2])).collect();
+    let luma: Vec<f32> = rgb
+        .chunks_exact(3)
+        .map(|p| ly[0] * f32::from(p[0]) + ly[1] * f32::from(p[1]) + ly[2] * f32::from(p[2]))
+        .collect();
     let smooth = guided_filter_self(&luma, width, height, c.guided_radius, c.guided_eps);
     let k = c.keep_color;
-    for ((o, p), (&y, &q)) in out.chunks_exact_mut(3).zip(rgb.chunks_exact(3)).zip(luma.iter().zip(&smooth)) {
+    for ((o, p), (&y, &q)) in
+        out.chunks_exact_mut(3).zip(rgb.chunks_exact(3)).zip(luma.iter().zip(&smooth))
+    {
         for ch in 0..3 {
             // Smoothed luminance plus the kept fraction of chroma; `as u8` saturates.
             let v = q + k * (g[ch] * f32::from(p[ch]) - y);
@@ -234,7 +295,8 @@ fn guided_filter_self(img: &[f32], w: usize, h: usize, r: usize, eps: f32) -> Ve
 /// eight independent sums overlap instead of one long dependency chain). f32 is enough: values
 /// are O(1), windows small, and the result is quantised to 1/255.
 fn box_mean_pair(p: &mut [f32], q: &mut [f32], w: usize, h: usize, r: usize) {
-    let inv_cols: Vec<f32> = (0..w).map(|x| 1.0 / ((x + r + 1).min(w) - x.saturating_sub(r)) as f32).collect();
+    let inv_cols: Vec<f32> =
+        (0..w).map(|x| 1.0 / ((x + r + 1).min(w) - x.saturating_sub(r)) as f32).collect();
     let mut acc = vec![0f32; w];
     for img in [p, q] {
         vertical_box(img, w, h, r, &mut acc);
@@ -338,14 +400,20 @@ mod tests {
         let (w, h) = (8, 8);
         let img = image(w, h, |x, _| [200, (x * 20) as u8, 10]);
         let ids: Vec<u32> = (0..64).map(|i| (i % 4) as u32).collect();
-        let out = Probe::default().apply(&img, w, h, ProbeMask::Ids { ids: &ids, keep: &[3, 1] }).unwrap();
+        let out = Probe::default()
+            .apply(&img, w, h, ProbeMask::Ids { ids: &ids, keep: &[3, 1] })
+            .unwrap();
         for i in 0..64 {
             let kept = &out[3 * i..3 * i + 3] == &img[3 * i..3 * i + 3];
             if ids[i] == 1 || ids[i] == 3 {
                 assert!(kept);
             }
         }
-        assert!((0..64).filter(|i| ids[*i] == 0).any(|i| out[3 * i..3 * i + 3] != img[3 * i..3 * i + 3]));
+        assert!(
+            (0..64)
+                .filter(|i| ids[*i] == 0)
+                .any(|i| out[3 * i..3 * i + 3] != img[3 * i..3 * i + 3])
+        );
     }
 
     #[test]
@@ -353,7 +421,9 @@ mod tests {
         // (R, G, B) = (200, 100, 50): L = (200*19595 + 100*38470 + 50*7471 + 32768) >> 16 = 124.
         // Blend 0.2: R = trunc(124 + 0.2*76) = 139, G = trunc(124 - 4.8) = 119, B = trunc(124 - 14.8) = 109.
         // x0.72 truncated: 100, 85, 78.
-        let out = Probe::new(BackgroundAttenuation::reference()).apply(&[200, 100, 50], 1, 1, ProbeMask::None).unwrap();
+        let out = Probe::new(BackgroundAttenuation::reference())
+            .apply(&[200, 100, 50], 1, 1, ProbeMask::None)
+            .unwrap();
         assert_eq!(out, [100, 85, 78]);
     }
 
@@ -364,17 +434,27 @@ mod tests {
             let v = if (x / 12 + y / 12) % 2 == 0 { 0.7 } else { 0.3 };
             [v, v * 0.9, v * 0.8]
         };
-        let render = |tint: [f32; 3], light: f32| image(w, h, |x, y| {
-            let s = scene(x, y);
-            [0, 1, 2].map(|c| (s[c] * tint[c] * light * 255.0).clamp(0.0, 255.0) as u8)
-        });
+        let render = |tint: [f32; 3], light: f32| {
+            image(w, h, |x, y| {
+                let s = scene(x, y);
+                [0, 1, 2].map(|c| (s[c] * tint[c] * light * 255.0).clamp(0.0, 255.0) as u8)
+            })
+        };
         let a = render([1.0, 1.0, 1.0], 1.0);
         let b = render([1.2, 0.9, 0.7], 0.6); // warm, dim light
         let p = Probe::default();
         let pa = p.apply(&a, w, h, ProbeMask::None).unwrap();
         let pb = p.apply(&b, w, h, ProbeMask::None).unwrap();
-        let dist = |u: &[u8], v: &[u8]| u.iter().zip(v).map(|(&x, &y)| (f64::from(x) - f64::from(y)).abs()).sum::<f64>() / u.len() as f64;
-        assert!(dist(&pa, &pb) < 0.25 * dist(&a, &b), "probe gap {} vs raw gap {}", dist(&pa, &pb), dist(&a, &b));
+        let dist = |u: &[u8], v: &[u8]| {
+            u.iter().zip(v).map(|(&x, &y)| (f64::from(x) - f64::from(y)).abs()).sum::<f64>()
+                / u.len() as f64
+        };
+        assert!(
+            dist(&pa, &pb) < 0.25 * dist(&a, &b),
+            "probe gap {} vs raw gap {}",
+            dist(&pa, &pb),
+            dist(&a, &b)
+        );
         // Deterministic.
         assert_eq!(pa, p.apply(&a, w, h, ProbeMask::None).unwrap());
     }
@@ -383,10 +463,12 @@ mod tests {
     fn guided_filter_flattens_texture_keeps_edges() {
         let (w, h) = (40, 20);
         // Left half dark, right half bright, plus fine +-0.02 texture.
-        let img: Vec<f32> = (0..w * h).map(|i| {
-            let (x, y) = (i % w, i / w);
-            (if x < w / 2 { 0.2 } else { 0.8 }) + if (x + y) % 2 == 0 { 0.02 } else { -0.02 }
-        }).collect();
+        let img: Vec<f32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                (if x < w / 2 { 0.2 } else { 0.8 }) + if (x + y) % 2 == 0 { 0.02 } else { -0.02 }
+            })
+            .collect();
         let q = guided_filter_self(&img, w, h, 3, 0.01);
         let row = &q[10 * w..11 * w];
         assert!((row[5] - row[6]).abs() < 0.01, "texture flattened: {} vs {}", row[5], row[6]);
@@ -418,9 +500,24 @@ mod tests {
     #[test]
     fn bad_inputs_are_named() {
         let p = Probe::default();
-        assert!(p.apply(&[0; 10], 2, 2, ProbeMask::None).unwrap_err().to_string().contains("2 x 2 x 3 = 12 bytes"));
-        assert!(p.apply(&[0; 12], 2, 2, ProbeMask::Binary(&[1; 3])).unwrap_err().to_string().contains("mask"));
-        assert!(p.apply(&[0; 12], 2, 2, ProbeMask::Ids { ids: &[1; 5], keep: &[1] }).unwrap_err().to_string().contains("id image"));
+        assert!(
+            p.apply(&[0; 10], 2, 2, ProbeMask::None)
+                .unwrap_err()
+                .to_string()
+                .contains("2 x 2 x 3 = 12 bytes")
+        );
+        assert!(
+            p.apply(&[0; 12], 2, 2, ProbeMask::Binary(&[1; 3]))
+                .unwrap_err()
+                .to_string()
+                .contains("mask")
+        );
+        assert!(
+            p.apply(&[0; 12], 2, 2, ProbeMask::Ids { ids: &[1; 5], keep: &[1] })
+                .unwrap_err()
+                .to_string()
+                .contains("id image")
+        );
         assert!(p.apply(&[], 0, 2, ProbeMask::None).is_err());
     }
 }

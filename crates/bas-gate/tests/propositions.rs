@@ -15,7 +15,9 @@ use bas_core::features::EncoderSpec;
 use bas_core::mlp::{Mlp, MlpShape};
 use bas_core::{ActionChunk, Layout, ResidualCalibrator};
 use bas_gate::gate::{Gaps, factors};
-use bas_gate::{Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures};
+use bas_gate::{
+    Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures,
+};
 use proptest::prelude::*;
 
 const D: usize = 7;
@@ -25,8 +27,24 @@ fn checkpoint(params: Vec<f32>, hidden: usize) -> Checkpoint {
     let shape = MlpShape { input: D + VOCAB.len(), hidden, output: D };
     let mlp = Mlp::from_params(shape, params).unwrap();
     let cal = ResidualCalibrator::from_mlp(Layout::PerStep, D, VOCAB.len(), 0.35, mlp).unwrap();
-    let prov = Provenance { source: "proptest".into(), records_sha256: None, record_count: None, seed: None, carrier: None, bas_version: "test".into() };
-    Checkpoint::new(cal, EncoderSpec::Bow { vocabulary: VOCAB.iter().map(|s| s.to_string()).collect() }, "libero_env", "none", None, prov, None).unwrap()
+    let prov = Provenance {
+        source: "proptest".into(),
+        records_sha256: None,
+        record_count: None,
+        seed: None,
+        carrier: None,
+        bas_version: "test".into(),
+    };
+    Checkpoint::new(
+        cal,
+        EncoderSpec::Bow { vocabulary: VOCAB.iter().map(|s| s.to_string()).collect() },
+        "libero_env",
+        "none",
+        None,
+        prov,
+        None,
+    )
+    .unwrap()
 }
 
 fn n_params(hidden: usize) -> usize {
@@ -41,8 +59,22 @@ fn weights(hidden: usize) -> impl Strategy<Value = Vec<f32>> {
     prop::collection::vec(-2.0f32..2.0, n_params(hidden))
 }
 
-fn request<'a>(mode: Mode, step: u64, base: &'a ActionChunk, probe: &'a ActionChunk, vis: VisualFeatures<'a>) -> Request<'a> {
-    Request { mode, step, chunk_index: step / 8, base, instruction: Some(Instruction::Text("pick up the ketchup")), probe_action: Some(probe), visual: Some(vis) }
+fn request<'a>(
+    mode: Mode,
+    step: u64,
+    base: &'a ActionChunk,
+    probe: &'a ActionChunk,
+    vis: VisualFeatures<'a>,
+) -> Request<'a> {
+    Request {
+        mode,
+        step,
+        chunk_index: step / 8,
+        base,
+        instruction: Some(Instruction::Text("pick up the ketchup")),
+        probe_action: Some(probe),
+        visual: Some(vis),
+    }
 }
 
 fn l2(a: &[f32], b: &[f32]) -> f32 {
@@ -142,11 +174,19 @@ proptest! {
 
 #[test]
 fn reference_attenuation_matches_pillow_output() {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/reference_attenuation.json")).unwrap();
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/reference_attenuation.json"
+    ))
+    .unwrap();
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let bytes = |k: &str| v[k].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u8).collect::<Vec<u8>>();
+    let bytes = |k: &str| {
+        v[k].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as u8).collect::<Vec<u8>>()
+    };
     let (w, h) = (v["width"].as_u64().unwrap() as usize, v["height"].as_u64().unwrap() as usize);
-    let out = Probe::new(bas_gate::BackgroundAttenuation::reference()).apply(&bytes("input"), w, h, ProbeMask::None).unwrap();
+    let out = Probe::new(bas_gate::BackgroundAttenuation::reference())
+        .apply(&bytes("input"), w, h, ProbeMask::None)
+        .unwrap();
     assert_eq!(out, bytes("expected"));
 }
 
@@ -170,27 +210,52 @@ fn modes_need_their_inputs_and_name_what_is_missing() {
     req.visual = Some(VisualFeatures { mid: &f, late: &f, probe_mid: &short, probe_late: &f });
     assert!(cal.calibrate(&req).err().unwrap().to_string().contains("mid-level visual features"));
     let z = [0.0f32; 5];
-    let e = cal.calibrate(&Request { instruction: Some(Instruction::Features(&z)), ..Request::core(&base, "") }).err().unwrap().to_string();
+    let e = cal
+        .calibrate(&Request {
+            instruction: Some(Instruction::Features(&z)),
+            ..Request::core(&base, "")
+        })
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("expected 6 dims, got 5 dims") && e.contains("bow"), "{e}");
     let z = [0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0];
-    assert!(cal.calibrate(&Request { instruction: Some(Instruction::Features(&z)), ..Request::core(&base, "") }).is_err());
+    assert!(
+        cal.calibrate(&Request {
+            instruction: Some(Instruction::Features(&z)),
+            ..Request::core(&base, "")
+        })
+        .is_err()
+    );
     let pres_only = Calibrator::preserving_only(GateConfig::default()).unwrap();
     let e = pres_only.calibrate(&Request::core(&base, "x")).err().unwrap().to_string();
     assert!(e.contains("mode core needs a trained checkpoint"), "{e}");
-    assert!("fast".parse::<Mode>().unwrap_err().to_string().contains("frozen, core, random, pres, full"));
+    assert!(
+        "fast"
+            .parse::<Mode>()
+            .unwrap_err()
+            .to_string()
+            .contains("frozen, core, random, pres, full")
+    );
 }
 
 #[test]
 fn random_mode_matches_core_norm_with_another_direction() {
     let params: Vec<f32> = (0..n_params(8)).map(|i| ((i as f32) * 0.618).sin()).collect();
     let cal = Calibrator::new(checkpoint(params, 8), None, GateConfig::default()).unwrap();
-    let base = ActionChunk::new(3, D, (0..3 * D).map(|i| (i as f32 * 0.1).sin() * 0.5).collect()).unwrap();
+    let base =
+        ActionChunk::new(3, D, (0..3 * D).map(|i| (i as f32 * 0.1).sin() * 0.5).collect()).unwrap();
     let core = cal.calibrate(&Request::core(&base, "pick up the ketchup")).unwrap();
-    let random = cal.calibrate(&Request { mode: Mode::Random, ..Request::core(&base, "pick up the ketchup") }).unwrap();
+    let random = cal
+        .calibrate(&Request { mode: Mode::Random, ..Request::core(&base, "pick up the ketchup") })
+        .unwrap();
     assert_ne!(random.action, core.action);
     for t in 0..3 {
         let n = |a: &ActionChunk| l2(&a.row(t)[..6], &base.row(t)[..6]);
-        assert!((n(&core.action) - n(&random.action)).abs() < 1e-4 || random.action.row(t)[..6].iter().any(|v| v.abs() == 1.0));
+        assert!(
+            (n(&core.action) - n(&random.action)).abs() < 1e-4
+                || random.action.row(t)[..6].iter().any(|v| v.abs() == 1.0)
+        );
         assert_eq!(random.action.row(t)[6], base.row(t)[6]);
     }
     assert!(core.trace.residual_norm > 0.0);

@@ -63,8 +63,12 @@ impl VirtualBus {
     pub fn open(name: &str) -> Result<Self, BusError> {
         let io = |m: String| BusError::Io { name: name.into(), message: m };
         set_log_level(LogLevel::Error);
-        let node = NodeBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<Svc>().map_err(|e| io(format!("node: {e:?}")))?;
-        let sname = ServiceName::new(&format!("bas/vcan/{name}")).map_err(|e| io(format!("name: {e:?}")))?;
+        let node = NodeBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| io(format!("node: {e:?}")))?;
+        let sname = ServiceName::new(&format!("bas/vcan/{name}"))
+            .map_err(|e| io(format!("name: {e:?}")))?;
         let svc = node
             .service_builder(&sname)
             .publish_subscribe::<WireFrame>()
@@ -74,16 +78,28 @@ impl VirtualBus {
             .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|e| io(format!("service: {e:?}")))?;
-        let publisher = svc.publisher_builder().create().map_err(|e| io(format!("publisher: {e:?}")))?;
-        let subscriber = svc.subscriber_builder().create().map_err(|e| io(format!("subscriber: {e:?}")))?;
+        let publisher =
+            svc.publisher_builder().create().map_err(|e| io(format!("publisher: {e:?}")))?;
+        let subscriber =
+            svc.subscriber_builder().create().map_err(|e| io(format!("subscriber: {e:?}")))?;
         static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
-        let me = (u64::from(std::process::id()) << 32) | COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let me = (u64::from(std::process::id()) << 32)
+            | COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         Ok(Self { name: name.into(), me, _node: node, publisher, subscriber, bus_off: false })
     }
 
     fn publish(&self, kind: u32, frame: &CanFrame) -> Result<(), BusError> {
-        let w = WireFrame { sender: self.me, kind, id: u32::from(frame.id), len: u32::from(frame.len), data: frame.data };
-        self.publisher.send_copy(w).map(|_| ()).map_err(|e| BusError::Io { name: self.name.clone(), message: format!("send: {e:?}") })
+        let w = WireFrame {
+            sender: self.me,
+            kind,
+            id: u32::from(frame.id),
+            len: u32::from(frame.len),
+            data: frame.data,
+        };
+        self.publisher
+            .send_copy(w)
+            .map(|_| ())
+            .map_err(|e| BusError::Io { name: self.name.clone(), message: format!("send: {e:?}") })
     }
 
     /// Fault injection: every other endpoint on the bus goes bus-off until it restarts.
@@ -118,7 +134,16 @@ impl CanBus for VirtualBus {
                         continue;
                     }
                     match w.kind {
-                        0 => return Ok(Some(Received { frame: CanFrame { id: w.id as u16, len: w.len.min(8) as u8, data: w.data }, at: Instant::now() })),
+                        0 => {
+                            return Ok(Some(Received {
+                                frame: CanFrame {
+                                    id: w.id as u16,
+                                    len: w.len.min(8) as u8,
+                                    data: w.data,
+                                },
+                                at: Instant::now(),
+                            }));
+                        }
                         1 => {
                             self.bus_off = true;
                             return Err(BusError::BusOff);
@@ -127,7 +152,12 @@ impl CanBus for VirtualBus {
                     }
                 }
                 Ok(None) => {}
-                Err(e) => return Err(BusError::Io { name: self.name.clone(), message: format!("receive: {e:?}") }),
+                Err(e) => {
+                    return Err(BusError::Io {
+                        name: self.name.clone(),
+                        message: format!("receive: {e:?}"),
+                    });
+                }
             }
             let now = Instant::now();
             if now >= deadline {
@@ -168,8 +198,14 @@ impl SocketCanBus {
 
     fn socket(iface: &str) -> Result<socketcan::CanSocket, BusError> {
         use socketcan::{Socket, SocketOptions};
-        let io = |what: &str, e: std::io::Error| BusError::Io { name: iface.into(), message: format!("{what}: {e} (is the interface up? `ip link set {iface} up type can bitrate 1000000`)") };
-        let s = socketcan::CanSocket::open(iface).map_err(|e| io("opening the SocketCAN interface", e))?;
+        let io = |what: &str, e: std::io::Error| BusError::Io {
+            name: iface.into(),
+            message: format!(
+                "{what}: {e} (is the interface up? `ip link set {iface} up type can bitrate 1000000`)"
+            ),
+        };
+        let s = socketcan::CanSocket::open(iface)
+            .map_err(|e| io("opening the SocketCAN interface", e))?;
         s.set_error_filter_accept_all().map_err(|e| io("error filter", e))?;
         s.set_recv_timestamp(true).map_err(|e| io("receive timestamps", e))?;
         s.set_nonblocking(true).map_err(|e| io("non-blocking mode", e))?;
@@ -180,7 +216,11 @@ impl SocketCanBus {
         BusError::Io { name: self.iface.clone(), message: format!("{what}: {e}") }
     }
 
-    fn convert(&mut self, f: socketcan::CanFrame, at: Instant) -> Result<Option<Received>, BusError> {
+    fn convert(
+        &mut self,
+        f: socketcan::CanFrame,
+        at: Instant,
+    ) -> Result<Option<Received>, BusError> {
         use socketcan::{EmbeddedFrame, Frame};
         match f {
             socketcan::CanFrame::Data(d) => {
@@ -189,7 +229,10 @@ impl SocketCanBus {
                 }
                 let mut data = [0u8; 8];
                 data[..d.data().len()].copy_from_slice(d.data());
-                Ok(Some(Received { frame: CanFrame { id: d.raw_id() as u16, len: d.dlc() as u8, data }, at }))
+                Ok(Some(Received {
+                    frame: CanFrame { id: d.raw_id() as u16, len: d.dlc() as u8, data },
+                    at,
+                }))
             }
             socketcan::CanFrame::Remote(_) => Ok(None),
             socketcan::CanFrame::Error(e) => {
@@ -212,8 +255,10 @@ impl CanBus for SocketCanBus {
         if self.bus_off {
             return Err(BusError::BusOff);
         }
-        let id = StandardId::new(frame.id).ok_or_else(|| self.io("send", format!("id {:#x} is not an 11-bit id", frame.id)))?;
-        let f = socketcan::CanFrame::new(id, &frame.data[..usize::from(frame.len.min(8))]).ok_or_else(|| self.io("send", "more than 8 data bytes"))?;
+        let id = StandardId::new(frame.id)
+            .ok_or_else(|| self.io("send", format!("id {:#x} is not an 11-bit id", frame.id)))?;
+        let f = socketcan::CanFrame::new(id, &frame.data[..usize::from(frame.len.min(8))])
+            .ok_or_else(|| self.io("send", "more than 8 data bytes"))?;
         // A full transmit queue (ENOBUFS/EAGAIN) is an error for this frame; the next cycle sends anew.
         self.socket.write_frame(&f).map_err(|e| self.io("send", e))
     }
@@ -248,7 +293,14 @@ impl CanBus for SocketCanBus {
                     Some(r) => return Ok(Some(r)),
                     None => continue,
                 },
-                Err(e) if matches!(e.kind(), std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock) => return Ok(None),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
+                    ) =>
+                {
+                    return Ok(None);
+                }
                 Err(e) => return Err(self.io("receive", e)),
             }
         }
@@ -258,7 +310,10 @@ impl CanBus for SocketCanBus {
         if self.bus_off {
             match socketcan::CanInterface::open(&self.iface).and_then(|i| i.restart()) {
                 Ok(()) => tracing::info!("{}: controller restarted after bus-off", self.iface),
-                Err(e) => tracing::warn!("{}: cannot restart the controller ({e}); relying on the interface's restart-ms", self.iface),
+                Err(e) => tracing::warn!(
+                    "{}: cannot restart the controller ({e}); relying on the interface's restart-ms",
+                    self.iface
+                ),
             }
         }
         self.socket = Self::socket(&self.iface)?;
@@ -283,7 +338,10 @@ mod tests {
         let f = CanFrame::new(0x155, [1, 2, 3, 4, 5, 6, 7, 8]);
         a.send(&f).unwrap();
         assert_eq!(b.recv_timeout(Duration::from_millis(100)).unwrap().unwrap().frame, f);
-        assert!(a.recv_timeout(Duration::from_millis(10)).unwrap().is_none(), "own frames are not echoed");
+        assert!(
+            a.recv_timeout(Duration::from_millis(10)).unwrap().is_none(),
+            "own frames are not echoed"
+        );
         a.inject_bus_off().unwrap();
         assert_eq!(b.recv_timeout(Duration::from_millis(100)).unwrap_err(), BusError::BusOff);
         assert_eq!(b.send(&f).unwrap_err(), BusError::BusOff);

@@ -138,7 +138,9 @@ pub fn parse_version(v: &str) -> Option<(u32, u32, u32)> {
     let rest = &v[v.find("S-V")? + 3..];
     let (mm, patch) = rest.split_once('-')?;
     let (major, minor) = mm.split_once('.')?;
-    let digits = |s: &str| s.chars().take_while(char::is_ascii_digit).collect::<String>().parse::<u32>().ok();
+    let digits = |s: &str| {
+        s.chars().take_while(char::is_ascii_digit).collect::<String>().parse::<u32>().ok()
+    };
     Some((digits(major)?, digits(minor)?, digits(patch)?))
 }
 
@@ -257,7 +259,14 @@ pub struct ModeCtrl {
 impl ModeCtrl {
     /// The joint streaming recipe: [01 01 spd 00 00 00 00 00].
     pub fn joint_streaming(speed_percent: u8) -> Self {
-        Self { ctrl_mode: CtrlMode::Can, move_mode: MoveMode::J, speed_percent, mit_flag: MitFlag::PositionVelocity, residence_time: 0, install_position: 0 }
+        Self {
+            ctrl_mode: CtrlMode::Can,
+            move_mode: MoveMode::J,
+            speed_percent,
+            mit_flag: MitFlag::PositionVelocity,
+            residence_time: 0,
+            install_position: 0,
+        }
     }
 }
 
@@ -297,35 +306,76 @@ pub struct JointConfig {
 pub enum Message {
     // --- feedback, arm -> host
     Status(ArmStatus),
-    EndPose { part: PosePart, a: f64, b: f64 },
+    EndPose {
+        part: PosePart,
+        a: f64,
+        b: f64,
+    },
     /// Joints 2*pair+1 and 2*pair+2, rad.
-    Joints { pair: u8, a: f64, b: f64 },
+    Joints {
+        pair: u8,
+        a: f64,
+        b: f64,
+    },
     Gripper(GripperFeedback),
     DriverFast(DriverFast),
     DriverSlow(DriverSlow),
     MotorLimitsReply(MotorLimits),
-    MotorMaxAccReply { motor: u8, max_acc_rad_s2: f64 },
+    MotorMaxAccReply {
+        motor: u8,
+        max_acc_rad_s2: f64,
+    },
     /// B1: 01 zero-set succeeded, 00 not (kept raw).
-    SetAck { acked_id_low: u8, zero_set: u8 },
+    SetAck {
+        acked_id_low: u8,
+        zero_set: u8,
+    },
     /// One 0x4AF reply frame; concatenate them (`FirmwareAssembler`).
     FirmwareChunk([u8; 8]),
     // --- commands, host -> arm
-    MotionCtrl1 { stop: StopAction, track_ctrl: u8, drag_teach: u8 },
+    MotionCtrl1 {
+        stop: StopAction,
+        track_ctrl: u8,
+        drag_teach: u8,
+    },
     Mode(ModeCtrl),
-    PoseTarget { part: PosePart, a: f64, b: f64 },
-    JointTarget { pair: u8, a: f64, b: f64 },
+    PoseTarget {
+        part: PosePart,
+        a: f64,
+        b: f64,
+    },
+    JointTarget {
+        pair: u8,
+        a: f64,
+        b: f64,
+    },
     GripperCtrl(GripperCtrl),
     Mit(MitCtrl),
     /// 0x470, stored in flash.
-    LeaderFollower { role: u8, offsets: [u8; 3] },
-    Enable { motor: u8, enable: bool },
-    Query { motor: u8, kind: u8 },
+    LeaderFollower {
+        role: u8,
+        offsets: [u8; 3],
+    },
+    Enable {
+        motor: u8,
+        enable: bool,
+    },
+    Query {
+        motor: u8,
+        kind: u8,
+    },
     /// 0x474, written to flash.
     SetLimits(MotorLimits),
     JointConfig(JointConfig),
     /// 0x477: B0 query (01 end-effector limits, 02 collision level, 04 gripper params), B1
     /// setting, B2 0x48x feedback request, B3 0xAE = end-load setting valid, B4 end load 0-3.
-    ParamQuery { query: u8, setting: u8, feedback_0x48x: u8, load_setting_valid: bool, end_load: u8 },
+    ParamQuery {
+        query: u8,
+        setting: u8,
+        feedback_0x48x: u8,
+        load_setting_valid: bool,
+        end_load: u8,
+    },
     FirmwareRequest,
     /// An id the sheet does not describe (kept as is).
     Unknown(CanFrame),
@@ -394,7 +444,11 @@ fn raw(what: &'static str, v: f64, scale: f64, min: i64, max: i64) -> Result<i64
     }
     let r = (v * scale).round();
     if r < min as f64 || r > max as f64 {
-        return Err(CodecError::Range { what, value: v, range: format!("{} to {}", min as f64 / scale, max as f64 / scale) });
+        return Err(CodecError::Range {
+            what,
+            value: v,
+            range: format!("{} to {}", min as f64 / scale, max as f64 / scale),
+        });
     }
     Ok(r as i64)
 }
@@ -439,7 +493,10 @@ impl Codec {
             if (1..=6).contains(&m) || (all && m == 7) {
                 Ok(())
             } else {
-                Err(CodecError::Invalid(format!("motor {m}: expected 1-6{}", if all { " or 7 (all)" } else { "" })))
+                Err(CodecError::Invalid(format!(
+                    "motor {m}: expected 1-6{}",
+                    if all { " or 7 (all)" } else { "" }
+                )))
             }
         };
         let id = match *m {
@@ -456,40 +513,74 @@ impl Codec {
             }
             Message::EndPose { part, a, b } | Message::PoseTarget { part, a, b } => {
                 let (la, lb) = part.lengths();
-                d[..4].copy_from_slice(&raw_i32("pose value a", a, if la { UM_PER_M } else { MDEG_PER_RAD })?);
-                d[4..].copy_from_slice(&raw_i32("pose value b", b, if lb { UM_PER_M } else { MDEG_PER_RAD })?);
-                let base = if matches!(m, Message::EndPose { .. }) { id::END_POSE } else { id::POSE_TARGET };
+                d[..4].copy_from_slice(&raw_i32(
+                    "pose value a",
+                    a,
+                    if la { UM_PER_M } else { MDEG_PER_RAD },
+                )?);
+                d[4..].copy_from_slice(&raw_i32(
+                    "pose value b",
+                    b,
+                    if lb { UM_PER_M } else { MDEG_PER_RAD },
+                )?);
+                let base = if matches!(m, Message::EndPose { .. }) {
+                    id::END_POSE
+                } else {
+                    id::POSE_TARGET
+                };
                 self.shifted(base + part.index())
             }
             Message::Joints { pair, a, b } | Message::JointTarget { pair, a, b } => {
                 if pair > 2 {
-                    return Err(CodecError::Invalid(format!("joint pair {pair}: expected 0 (J1, J2), 1 (J3, J4) or 2 (J5, J6)")));
+                    return Err(CodecError::Invalid(format!(
+                        "joint pair {pair}: expected 0 (J1, J2), 1 (J3, J4) or 2 (J5, J6)"
+                    )));
                 }
                 d[..4].copy_from_slice(&raw_i32("joint angle", a, MDEG_PER_RAD)?);
                 d[4..].copy_from_slice(&raw_i32("joint angle", b, MDEG_PER_RAD)?);
-                let base = if matches!(m, Message::Joints { .. }) { id::JOINTS } else { id::JOINT_TARGET };
+                let base =
+                    if matches!(m, Message::Joints { .. }) { id::JOINTS } else { id::JOINT_TARGET };
                 self.shifted(base + u16::from(pair))
             }
             Message::Gripper(g) => {
                 d[..4].copy_from_slice(&raw_i32("gripper stroke", g.stroke_m, UM_PER_M)?);
-                d[4..6].copy_from_slice(&(raw("gripper torque", g.torque_nm, 1000.0, i64::from(i16::MIN), i64::from(i16::MAX))? as i16).to_be_bytes());
+                d[4..6].copy_from_slice(
+                    &(raw(
+                        "gripper torque",
+                        g.torque_nm,
+                        1000.0,
+                        i64::from(i16::MIN),
+                        i64::from(i16::MAX),
+                    )? as i16)
+                        .to_be_bytes(),
+                );
                 d[6] = g.status;
                 self.shifted(id::GRIPPER)
             }
             Message::DriverFast(f) => {
                 motor_ok(f.motor, false)?;
-                d[..2].copy_from_slice(&(raw("joint speed", f.speed_rad_s, 1000.0, -32768, 32767)? as i16).to_be_bytes());
-                d[2..4].copy_from_slice(&(raw("motor current", f.current_a, 1000.0, -32768, 32767)? as i16).to_be_bytes());
+                d[..2].copy_from_slice(
+                    &(raw("joint speed", f.speed_rad_s, 1000.0, -32768, 32767)? as i16)
+                        .to_be_bytes(),
+                );
+                d[2..4].copy_from_slice(
+                    &(raw("motor current", f.current_a, 1000.0, -32768, 32767)? as i16)
+                        .to_be_bytes(),
+                );
                 d[4..].copy_from_slice(&raw_i32("motor position", f.position_rad, 1000.0)?);
                 id::DRIVER_FAST + u16::from(f.motor) - 1
             }
             Message::DriverSlow(s) => {
                 motor_ok(s.motor, false)?;
-                d[..2].copy_from_slice(&(raw("driver voltage", s.voltage_v, 10.0, 0, 65535)? as u16).to_be_bytes());
+                d[..2].copy_from_slice(
+                    &(raw("driver voltage", s.voltage_v, 10.0, 0, 65535)? as u16).to_be_bytes(),
+                );
                 d[2..4].copy_from_slice(&s.driver_temp_c.to_be_bytes());
                 d[4] = s.motor_temp_c as u8;
                 d[5] = s.status;
-                d[6..].copy_from_slice(&(raw("bus current", s.bus_current_a, 1000.0, 0, 65535)? as u16).to_be_bytes());
+                d[6..].copy_from_slice(
+                    &(raw("bus current", s.bus_current_a, 1000.0, 0, 65535)? as u16).to_be_bytes(),
+                );
                 id::DRIVER_SLOW + u16::from(s.motor) - 1
             }
             Message::MotorLimitsReply(l) | Message::SetLimits(l) => {
@@ -508,13 +599,22 @@ impl Codec {
                 d[3..5].copy_from_slice(&angle("min angle", l.min_angle_rad)?);
                 d[5..7].copy_from_slice(&match l.max_speed_rad_s {
                     None => 0x7FFFu16.to_be_bytes(),
-                    Some(v) => (raw("max speed", v, 1.0 / fw.speed_unit, 0, 65535)? as u16).to_be_bytes(),
+                    Some(v) => {
+                        (raw("max speed", v, 1.0 / fw.speed_unit, 0, 65535)? as u16).to_be_bytes()
+                    }
                 });
-                if matches!(m, Message::MotorLimitsReply(_)) { id::LIMITS_REPLY } else { id::SET_LIMITS }
+                if matches!(m, Message::MotorLimitsReply(_)) {
+                    id::LIMITS_REPLY
+                } else {
+                    id::SET_LIMITS
+                }
             }
             Message::MotorMaxAccReply { motor, max_acc_rad_s2 } => {
                 d[0] = motor;
-                d[1..3].copy_from_slice(&(raw("max acceleration", max_acc_rad_s2, 100.0, 0, 65535)? as u16).to_be_bytes());
+                d[1..3].copy_from_slice(
+                    &(raw("max acceleration", max_acc_rad_s2, 100.0, 0, 65535)? as u16)
+                        .to_be_bytes(),
+                );
                 id::MAX_ACC_REPLY
             }
             Message::SetAck { acked_id_low, zero_set } => {
@@ -534,7 +634,11 @@ impl Codec {
             }
             Message::Mode(c) => {
                 if c.speed_percent > 100 {
-                    return Err(CodecError::Range { what: "speed percent", value: f64::from(c.speed_percent), range: "0 to 100".into() });
+                    return Err(CodecError::Range {
+                        what: "speed percent",
+                        value: f64::from(c.speed_percent),
+                        range: "0 to 100".into(),
+                    });
                 }
                 d[0] = c.ctrl_mode.to_u8();
                 d[1] = c.move_mode.to_u8(fw);
@@ -545,8 +649,12 @@ impl Codec {
                 self.shifted(id::MODE_CTRL)
             }
             Message::GripperCtrl(g) => {
-                d[..4].copy_from_slice(&(raw("gripper stroke", g.stroke_m, UM_PER_M, 0, 70_000)? as i32).to_be_bytes());
-                d[4..6].copy_from_slice(&(raw("gripper torque", g.torque_nm, 1000.0, 0, 5000)? as u16).to_be_bytes());
+                d[..4].copy_from_slice(
+                    &(raw("gripper stroke", g.stroke_m, UM_PER_M, 0, 70_000)? as i32).to_be_bytes(),
+                );
+                d[4..6].copy_from_slice(
+                    &(raw("gripper torque", g.torque_nm, 1000.0, 0, 5000)? as u16).to_be_bytes(),
+                );
                 d[6] = g.enable.to_u8();
                 d[7] = if g.set_zero { 0xAE } else { 0x00 };
                 self.shifted(id::GRIPPER_CTRL)
@@ -592,7 +700,9 @@ impl Codec {
             Message::Query { motor, kind } => {
                 motor_ok(motor, true)?;
                 if !(1..=2).contains(&kind) {
-                    return Err(CodecError::Invalid(format!("query kind {kind}: expected 1 (angle/speed limits) or 2 (max acceleration)")));
+                    return Err(CodecError::Invalid(format!(
+                        "query kind {kind}: expected 1 (angle/speed limits) or 2 (max acceleration)"
+                    )));
                 }
                 d[0] = motor;
                 d[1] = kind;
@@ -603,11 +713,20 @@ impl Codec {
                 d[0] = c.motor;
                 d[1] = if c.set_zero { 0xAE } else { 0 };
                 d[2] = if c.apply_acceleration { 0xAE } else { 0 };
-                d[3..5].copy_from_slice(&(raw("max acceleration", c.max_acc_rad_s2, 100.0, 0, 65535)? as u16).to_be_bytes());
+                d[3..5].copy_from_slice(
+                    &(raw("max acceleration", c.max_acc_rad_s2, 100.0, 0, 65535)? as u16)
+                        .to_be_bytes(),
+                );
                 d[5] = if c.clear_error { 0xAE } else { 0 };
                 id::JOINT_CONFIG
             }
-            Message::ParamQuery { query, setting, feedback_0x48x, load_setting_valid, end_load } => {
+            Message::ParamQuery {
+                query,
+                setting,
+                feedback_0x48x,
+                load_setting_valid,
+                end_load,
+            } => {
                 d[0] = query;
                 d[1] = setting;
                 d[2] = feedback_0x48x;
@@ -621,7 +740,9 @@ impl Codec {
             }
             Message::Unknown(f) => {
                 if f.id == id::FIRMWARE_UPGRADE {
-                    return Err(CodecError::Invalid("0x422 (firmware upgrade silent mode) is never sent".into()));
+                    return Err(CodecError::Invalid(
+                        "0x422 (firmware upgrade silent mode) is never sent".into(),
+                    ));
                 }
                 return Ok(f);
             }
@@ -654,37 +775,62 @@ impl Codec {
             i if (self.shifted(id::END_POSE)..self.shifted(id::END_POSE) + 3).contains(&i) => {
                 let part = PosePart::from_index(rel(id::END_POSE));
                 let (la, lb) = part.lengths();
-                Message::EndPose { part, a: f64::from(be_i32(&d[..4])) / if la { UM_PER_M } else { MDEG_PER_RAD }, b: f64::from(be_i32(&d[4..])) / if lb { UM_PER_M } else { MDEG_PER_RAD } }
+                Message::EndPose {
+                    part,
+                    a: f64::from(be_i32(&d[..4])) / if la { UM_PER_M } else { MDEG_PER_RAD },
+                    b: f64::from(be_i32(&d[4..])) / if lb { UM_PER_M } else { MDEG_PER_RAD },
+                }
             }
             i if (self.shifted(id::JOINTS)..self.shifted(id::JOINTS) + 3).contains(&i) => {
-                Message::Joints { pair: rel(id::JOINTS) as u8, a: f64::from(be_i32(&d[..4])) / MDEG_PER_RAD, b: f64::from(be_i32(&d[4..])) / MDEG_PER_RAD }
+                Message::Joints {
+                    pair: rel(id::JOINTS) as u8,
+                    a: f64::from(be_i32(&d[..4])) / MDEG_PER_RAD,
+                    b: f64::from(be_i32(&d[4..])) / MDEG_PER_RAD,
+                }
             }
-            i if i == self.shifted(id::GRIPPER) => Message::Gripper(GripperFeedback { stroke_m: f64::from(be_i32(&d[..4])) / UM_PER_M, torque_nm: f64::from(be_i16(&d[4..6])) / 1000.0, status: d[6] }),
-            i if (id::DRIVER_FAST..id::DRIVER_FAST + 6).contains(&i) => Message::DriverFast(DriverFast {
-                motor: (i - id::DRIVER_FAST) as u8 + 1,
-                speed_rad_s: f64::from(be_i16(&d[..2])) / 1000.0,
-                current_a: f64::from(be_i16(&d[2..4])) / 1000.0,
-                position_rad: f64::from(be_i32(&d[4..])) / 1000.0,
+            i if i == self.shifted(id::GRIPPER) => Message::Gripper(GripperFeedback {
+                stroke_m: f64::from(be_i32(&d[..4])) / UM_PER_M,
+                torque_nm: f64::from(be_i16(&d[4..6])) / 1000.0,
+                status: d[6],
             }),
-            i if (id::DRIVER_SLOW..id::DRIVER_SLOW + 6).contains(&i) => Message::DriverSlow(DriverSlow {
-                motor: (i - id::DRIVER_SLOW) as u8 + 1,
-                voltage_v: f64::from(be_u16(&d[..2])) / 10.0,
-                driver_temp_c: be_i16(&d[2..4]),
-                motor_temp_c: d[4] as i8,
-                status: d[5],
-                bus_current_a: f64::from(be_u16(&d[6..])) / 1000.0,
-            }),
+            i if (id::DRIVER_FAST..id::DRIVER_FAST + 6).contains(&i) => {
+                Message::DriverFast(DriverFast {
+                    motor: (i - id::DRIVER_FAST) as u8 + 1,
+                    speed_rad_s: f64::from(be_i16(&d[..2])) / 1000.0,
+                    current_a: f64::from(be_i16(&d[2..4])) / 1000.0,
+                    position_rad: f64::from(be_i32(&d[4..])) / 1000.0,
+                })
+            }
+            i if (id::DRIVER_SLOW..id::DRIVER_SLOW + 6).contains(&i) => {
+                Message::DriverSlow(DriverSlow {
+                    motor: (i - id::DRIVER_SLOW) as u8 + 1,
+                    voltage_v: f64::from(be_u16(&d[..2])) / 10.0,
+                    driver_temp_c: be_i16(&d[2..4]),
+                    motor_temp_c: d[4] as i8,
+                    status: d[5],
+                    bus_current_a: f64::from(be_u16(&d[6..])) / 1000.0,
+                })
+            }
             id::LIMITS_REPLY | id::SET_LIMITS => {
-                let angle = |b: &[u8]| (be_i16(b) != 0x7FFF).then(|| f64::from(be_i16(b)) * PI / 1800.0);
+                let angle =
+                    |b: &[u8]| (be_i16(b) != 0x7FFF).then(|| f64::from(be_i16(b)) * PI / 1800.0);
                 let l = MotorLimits {
                     motor: d[0],
                     max_angle_rad: angle(&d[1..3]),
                     min_angle_rad: angle(&d[3..5]),
-                    max_speed_rad_s: (be_u16(&d[5..7]) != 0x7FFF).then(|| f64::from(be_u16(&d[5..7])) * fw.speed_unit),
+                    max_speed_rad_s: (be_u16(&d[5..7]) != 0x7FFF)
+                        .then(|| f64::from(be_u16(&d[5..7])) * fw.speed_unit),
                 };
-                if f.id == id::LIMITS_REPLY { Message::MotorLimitsReply(l) } else { Message::SetLimits(l) }
+                if f.id == id::LIMITS_REPLY {
+                    Message::MotorLimitsReply(l)
+                } else {
+                    Message::SetLimits(l)
+                }
             }
-            id::MAX_ACC_REPLY => Message::MotorMaxAccReply { motor: d[0], max_acc_rad_s2: f64::from(be_u16(&d[1..3])) / 100.0 },
+            id::MAX_ACC_REPLY => Message::MotorMaxAccReply {
+                motor: d[0],
+                max_acc_rad_s2: f64::from(be_u16(&d[1..3])) / 100.0,
+            },
             id::SET_ACK => Message::SetAck { acked_id_low: d[0], zero_set: d[1] },
             id::FIRMWARE => {
                 if f.len >= 1 && d[0] == 0x01 && d[1..].iter().all(|&b| b == 0) {
@@ -693,7 +839,11 @@ impl Codec {
                     Message::FirmwareChunk(*d)
                 }
             }
-            i if i == self.shifted(id::MOTION_CTRL_1) => Message::MotionCtrl1 { stop: StopAction::from_u8(d[0]), track_ctrl: d[1], drag_teach: d[2] },
+            i if i == self.shifted(id::MOTION_CTRL_1) => Message::MotionCtrl1 {
+                stop: StopAction::from_u8(d[0]),
+                track_ctrl: d[1],
+                drag_teach: d[2],
+            },
             i if i == self.shifted(id::MODE_CTRL) => Message::Mode(ModeCtrl {
                 ctrl_mode: CtrlMode::from_u8(d[0]),
                 move_mode: MoveMode::from_u8(d[1], fw),
@@ -702,13 +852,25 @@ impl Codec {
                 residence_time: d[4],
                 install_position: d[5],
             }),
-            i if (self.shifted(id::POSE_TARGET)..self.shifted(id::POSE_TARGET) + 3).contains(&i) => {
+            i if (self.shifted(id::POSE_TARGET)..self.shifted(id::POSE_TARGET) + 3)
+                .contains(&i) =>
+            {
                 let part = PosePart::from_index(rel(id::POSE_TARGET));
                 let (la, lb) = part.lengths();
-                Message::PoseTarget { part, a: f64::from(be_i32(&d[..4])) / if la { UM_PER_M } else { MDEG_PER_RAD }, b: f64::from(be_i32(&d[4..])) / if lb { UM_PER_M } else { MDEG_PER_RAD } }
+                Message::PoseTarget {
+                    part,
+                    a: f64::from(be_i32(&d[..4])) / if la { UM_PER_M } else { MDEG_PER_RAD },
+                    b: f64::from(be_i32(&d[4..])) / if lb { UM_PER_M } else { MDEG_PER_RAD },
+                }
             }
-            i if (self.shifted(id::JOINT_TARGET)..self.shifted(id::JOINT_TARGET) + 3).contains(&i) => {
-                Message::JointTarget { pair: rel(id::JOINT_TARGET) as u8, a: f64::from(be_i32(&d[..4])) / MDEG_PER_RAD, b: f64::from(be_i32(&d[4..])) / MDEG_PER_RAD }
+            i if (self.shifted(id::JOINT_TARGET)..self.shifted(id::JOINT_TARGET) + 3)
+                .contains(&i) =>
+            {
+                Message::JointTarget {
+                    pair: rel(id::JOINT_TARGET) as u8,
+                    a: f64::from(be_i32(&d[..4])) / MDEG_PER_RAD,
+                    b: f64::from(be_i32(&d[4..])) / MDEG_PER_RAD,
+                }
             }
             i if i == self.shifted(id::GRIPPER_CTRL) => Message::GripperCtrl(GripperCtrl {
                 stroke_m: f64::from(be_i32(&d[..4])) / UM_PER_M,
@@ -722,8 +884,18 @@ impl Codec {
                 let kp = ((u32::from(d[3]) & 0xF) << 8) | u32::from(d[4]);
                 let kd = (u32::from(d[5]) << 4) | (u32::from(d[6]) >> 4);
                 let torque = match fw.mit {
-                    MitLayout::V2 => dequantise(((u32::from(d[6]) & 0xF) << 4) | (u32::from(d[7]) >> 4), -8.0, 8.0, 8),
-                    MitLayout::V3 => dequantise(((u32::from(d[6]) & 0xF) << 8) | u32::from(d[7]), -16.0, 16.0, 12),
+                    MitLayout::V2 => dequantise(
+                        ((u32::from(d[6]) & 0xF) << 4) | (u32::from(d[7]) >> 4),
+                        -8.0,
+                        8.0,
+                        8,
+                    ),
+                    MitLayout::V3 => dequantise(
+                        ((u32::from(d[6]) & 0xF) << 8) | u32::from(d[7]),
+                        -16.0,
+                        16.0,
+                        12,
+                    ),
                 };
                 Message::Mit(MitCtrl {
                     motor: rel(id::MIT) as u8 + 1,
@@ -734,11 +906,25 @@ impl Codec {
                     torque_nm: torque,
                 })
             }
-            id::LEADER_FOLLOWER => Message::LeaderFollower { role: d[0], offsets: [d[1], d[2], d[3]] },
+            id::LEADER_FOLLOWER => {
+                Message::LeaderFollower { role: d[0], offsets: [d[1], d[2], d[3]] }
+            }
             id::ENABLE => Message::Enable { motor: d[0], enable: d[1] == 0x02 },
             id::QUERY => Message::Query { motor: d[0], kind: d[1] },
-            id::JOINT_CONFIG => Message::JointConfig(JointConfig { motor: d[0], set_zero: d[1] == 0xAE, apply_acceleration: d[2] == 0xAE, max_acc_rad_s2: f64::from(be_u16(&d[3..5])) / 100.0, clear_error: d[5] == 0xAE }),
-            id::PARAM_QUERY => Message::ParamQuery { query: d[0], setting: d[1], feedback_0x48x: d[2], load_setting_valid: d[3] == 0xAE, end_load: d[4] },
+            id::JOINT_CONFIG => Message::JointConfig(JointConfig {
+                motor: d[0],
+                set_zero: d[1] == 0xAE,
+                apply_acceleration: d[2] == 0xAE,
+                max_acc_rad_s2: f64::from(be_u16(&d[3..5])) / 100.0,
+                clear_error: d[5] == 0xAE,
+            }),
+            id::PARAM_QUERY => Message::ParamQuery {
+                query: d[0],
+                setting: d[1],
+                feedback_0x48x: d[2],
+                load_setting_valid: d[3] == 0xAE,
+                end_load: d[4],
+            },
             _ => Message::Unknown(*f),
         })
     }
@@ -746,7 +932,12 @@ impl Codec {
     fn known(&self, i: u16) -> bool {
         let s = |b: u16, n: u16| (self.shifted(b)..self.shifted(b) + n).contains(&i);
         let fixed = |b: u16, n: u16| (b..b + n).contains(&i);
-        s(id::STATUS, 8) || fixed(id::DRIVER_FAST, 6) || fixed(id::DRIVER_SLOW, 6) || s(id::MOTION_CTRL_1, 16) || (0x470..=0x47C).contains(&i) || i == id::FIRMWARE
+        s(id::STATUS, 8)
+            || fixed(id::DRIVER_FAST, 6)
+            || fixed(id::DRIVER_SLOW, 6)
+            || s(id::MOTION_CTRL_1, 16)
+            || (0x470..=0x47C).contains(&i)
+            || i == id::FIRMWARE
     }
 }
 
@@ -807,10 +998,32 @@ mod tests {
             Message::Joints { pair: 0, a: deg(-12_345), b: deg(i32::MIN) },
             Message::Joints { pair: 2, a: deg(0), b: deg(179_999) },
             Message::Gripper(GripperFeedback { stroke_m: 0.035, torque_nm: -1.5, status: 0xC0 }),
-            Message::DriverFast(DriverFast { motor: 4, speed_rad_s: -2.5, current_a: 1.25, position_rad: -3.0 }),
-            Message::DriverSlow(DriverSlow { motor: 6, voltage_v: 24.5, driver_temp_c: -5, motor_temp_c: 41, status: 0x40, bus_current_a: 2.0 }),
-            Message::MotorLimitsReply(MotorLimits { motor: 1, max_angle_rad: Some(1500.0 * PI / 1800.0), min_angle_rad: Some(-1500.0 * PI / 1800.0), max_speed_rad_s: Some(3.0) }),
-            Message::SetLimits(MotorLimits { motor: 2, max_angle_rad: None, min_angle_rad: Some(0.0), max_speed_rad_s: None }),
+            Message::DriverFast(DriverFast {
+                motor: 4,
+                speed_rad_s: -2.5,
+                current_a: 1.25,
+                position_rad: -3.0,
+            }),
+            Message::DriverSlow(DriverSlow {
+                motor: 6,
+                voltage_v: 24.5,
+                driver_temp_c: -5,
+                motor_temp_c: 41,
+                status: 0x40,
+                bus_current_a: 2.0,
+            }),
+            Message::MotorLimitsReply(MotorLimits {
+                motor: 1,
+                max_angle_rad: Some(1500.0 * PI / 1800.0),
+                min_angle_rad: Some(-1500.0 * PI / 1800.0),
+                max_speed_rad_s: Some(3.0),
+            }),
+            Message::SetLimits(MotorLimits {
+                motor: 2,
+                max_angle_rad: None,
+                min_angle_rad: Some(0.0),
+                max_speed_rad_s: None,
+            }),
             Message::MotorMaxAccReply { motor: 3, max_acc_rad_s2: 5.0 },
             Message::SetAck { acked_id_low: 0x71, zero_set: 1 },
             Message::FirmwareChunk(*b"S-V1.8-2"),
@@ -818,12 +1031,29 @@ mod tests {
             Message::Mode(ModeCtrl::joint_streaming(30)),
             Message::PoseTarget { part: PosePart::ZRx, a: 0.3, b: deg(45_000) },
             Message::JointTarget { pair: 1, a: deg(-1), b: deg(1) },
-            Message::GripperCtrl(GripperCtrl { stroke_m: 0.07, torque_nm: 1.0, enable: GripperEnable::Enable, set_zero: false }),
+            Message::GripperCtrl(GripperCtrl {
+                stroke_m: 0.07,
+                torque_nm: 1.0,
+                enable: GripperEnable::Enable,
+                set_zero: false,
+            }),
             Message::LeaderFollower { role: 0xFC, offsets: [0, 0, 0] },
             Message::Enable { motor: 7, enable: true },
             Message::Query { motor: 5, kind: 2 },
-            Message::JointConfig(JointConfig { motor: 7, set_zero: false, apply_acceleration: true, max_acc_rad_s2: 10.0, clear_error: true }),
-            Message::ParamQuery { query: 0x04, setting: 2, feedback_0x48x: 2, load_setting_valid: true, end_load: 2 },
+            Message::JointConfig(JointConfig {
+                motor: 7,
+                set_zero: false,
+                apply_acceleration: true,
+                max_acc_rad_s2: 10.0,
+                clear_error: true,
+            }),
+            Message::ParamQuery {
+                query: 0x04,
+                setting: 2,
+                feedback_0x48x: 2,
+                load_setting_valid: true,
+                end_load: 2,
+            },
             Message::FirmwareRequest,
             Message::Unknown(CanFrame::new(0x123, [1, 2, 3, 4, 5, 6, 7, 8])),
         ];
@@ -839,11 +1069,25 @@ mod tests {
         assert_eq!(hex(Message::Mode(ModeCtrl::joint_streaming(50))), "151#0101320000000000");
         assert_eq!(hex(Message::Enable { motor: 7, enable: true }), "471#0702000000000000");
         assert_eq!(hex(Message::FirmwareRequest), "4AF#0100000000000000");
-        assert_eq!(hex(Message::MotionCtrl1 { stop: StopAction::QuickStop, track_ctrl: 0, drag_teach: 0 }), "150#0100000000000000");
+        assert_eq!(
+            hex(Message::MotionCtrl1 { stop: StopAction::QuickStop, track_ctrl: 0, drag_teach: 0 }),
+            "150#0100000000000000"
+        );
         // Start-up gripper enable: stroke 0, torque 1000 (1 N m), B6 = 01.
-        assert_eq!(hex(Message::GripperCtrl(GripperCtrl { stroke_m: 0.0, torque_nm: 1.0, enable: GripperEnable::Enable, set_zero: false })), "159#0000000003E80100");
+        assert_eq!(
+            hex(Message::GripperCtrl(GripperCtrl {
+                stroke_m: 0.0,
+                torque_nm: 1.0,
+                enable: GripperEnable::Enable,
+                set_zero: false
+            })),
+            "159#0000000003E80100"
+        );
         // 12.345 deg = 12345 = 0x3039 millidegrees, big-endian.
-        assert_eq!(hex(Message::JointTarget { pair: 0, a: deg(12_345), b: deg(-1) }), "155#00003039FFFFFFFF");
+        assert_eq!(
+            hex(Message::JointTarget { pair: 0, a: deg(12_345), b: deg(-1) }),
+            "155#00003039FFFFFFFF"
+        );
     }
 
     #[test]
@@ -851,7 +1095,15 @@ mod tests {
         let c = Codec::default();
         let f = CanFrame::new(0x2A1, [0xEE, 0xEE, 0xEE, 0xEE, 0xEE, 0xEE, 0xFF, 0xFF]);
         let Message::Status(s) = c.decode(&f).unwrap() else { panic!() };
-        assert_eq!((s.ctrl_mode, s.arm_state, s.move_mode, s.motion_status), (CtrlMode::Unknown(0xEE), ArmState::Unknown(0xEE), MoveMode::Unknown(0xEE), MotionStatus::Unknown(0xEE)));
+        assert_eq!(
+            (s.ctrl_mode, s.arm_state, s.move_mode, s.motion_status),
+            (
+                CtrlMode::Unknown(0xEE),
+                ArmState::Unknown(0xEE),
+                MoveMode::Unknown(0xEE),
+                MotionStatus::Unknown(0xEE)
+            )
+        );
         assert_eq!(s.angle_limit, [true; 6]);
         assert_eq!(c.encode(&Message::Status(s)).unwrap(), f);
     }
@@ -863,12 +1115,35 @@ mod tests {
         short.len = 3;
         assert_eq!(c.decode(&short).unwrap_err(), CodecError::Length { id: 0x2A5, len: 3 });
         assert!(matches!(c.decode(&CanFrame::new(0x7FF, [9; 8])).unwrap(), Message::Unknown(_)));
-        let e = c.encode(&Message::GripperCtrl(GripperCtrl { stroke_m: 0.08, torque_nm: 1.0, enable: GripperEnable::Enable, set_zero: false })).unwrap_err();
-        assert!(e.to_string().contains("gripper stroke = 0.08") && e.to_string().contains("0 to 0.07"), "{e}");
-        assert!(matches!(c.encode(&Message::JointTarget { pair: 0, a: f64::NAN, b: 0.0 }), Err(CodecError::NonFinite { .. })));
+        let e = c
+            .encode(&Message::GripperCtrl(GripperCtrl {
+                stroke_m: 0.08,
+                torque_nm: 1.0,
+                enable: GripperEnable::Enable,
+                set_zero: false,
+            }))
+            .unwrap_err();
+        assert!(
+            e.to_string().contains("gripper stroke = 0.08") && e.to_string().contains("0 to 0.07"),
+            "{e}"
+        );
+        assert!(matches!(
+            c.encode(&Message::JointTarget { pair: 0, a: f64::NAN, b: 0.0 }),
+            Err(CodecError::NonFinite { .. })
+        ));
         assert!(c.encode(&Message::JointTarget { pair: 0, a: 1e9, b: 0.0 }).is_err());
-        assert!(c.encode(&Message::JointTarget { pair: 3, a: 0.0, b: 0.0 }).unwrap_err().to_string().contains("joint pair 3"));
-        assert!(c.encode(&Message::Enable { motor: 9, enable: true }).unwrap_err().to_string().contains("motor 9"));
+        assert!(
+            c.encode(&Message::JointTarget { pair: 3, a: 0.0, b: 0.0 })
+                .unwrap_err()
+                .to_string()
+                .contains("joint pair 3")
+        );
+        assert!(
+            c.encode(&Message::Enable { motor: 9, enable: true })
+                .unwrap_err()
+                .to_string()
+                .contains("motor 9")
+        );
         assert!(c.encode(&Message::Query { motor: 1, kind: 3 }).is_err());
         let e = c.encode(&Message::Unknown(CanFrame::new(0x422, [0; 8]))).unwrap_err();
         assert!(e.to_string().contains("never sent"), "{e}");
@@ -898,21 +1173,38 @@ mod tests {
 
     #[test]
     fn mit_frames_follow_the_firmware_layout() {
-        let cmd = MitCtrl { motor: 2, pos_rad: 1.0, vel_rad_s: -3.0, kp: 10.0, kd: 0.8, torque_nm: 2.0 };
+        let cmd =
+            MitCtrl { motor: 2, pos_rad: 1.0, vel_rad_s: -3.0, kp: 10.0, kd: 0.8, torque_nm: 2.0 };
         for fw in ["S-V1.8-2", "S-V1.8-8"] {
             let c = Codec { offset: 0, firmware: FirmwareProfile::from_version(fw).unwrap() };
             let f = c.encode(&Message::Mit(cmd)).unwrap();
             assert_eq!(f.id, 0x15B);
             if c.firmware.mit == MitLayout::V2 {
-                assert_eq!(f.data[7] & 0x0F, f.data[..7].iter().fold(0, |a, b| a ^ b) & 0x0F, "CRC nibble");
+                assert_eq!(
+                    f.data[7] & 0x0F,
+                    f.data[..7].iter().fold(0, |a, b| a ^ b) & 0x0F,
+                    "CRC nibble"
+                );
             }
             let Message::Mit(back) = c.decode(&f).unwrap() else { panic!() };
             // Within one quantisation step of each field.
-            assert!((back.pos_rad - 1.0).abs() <= 25.0 / 65535.0 && (back.vel_rad_s + 3.0).abs() <= 90.0 / 4095.0);
-            assert!((back.kp - 10.0).abs() <= 500.0 / 4095.0 && (back.kd - 0.8).abs() <= 10.0 / 4095.0 && (back.torque_nm - 2.0).abs() <= 32.0 / 255.0);
+            assert!(
+                (back.pos_rad - 1.0).abs() <= 25.0 / 65535.0
+                    && (back.vel_rad_s + 3.0).abs() <= 90.0 / 4095.0
+            );
+            assert!(
+                (back.kp - 10.0).abs() <= 500.0 / 4095.0
+                    && (back.kd - 0.8).abs() <= 10.0 / 4095.0
+                    && (back.torque_nm - 2.0).abs() <= 32.0 / 255.0
+            );
         }
         let c = Codec::default();
-        assert!(c.encode(&Message::Mit(MitCtrl { torque_nm: 9.0, ..cmd })).unwrap_err().to_string().contains("MIT torque"));
+        assert!(
+            c.encode(&Message::Mit(MitCtrl { torque_nm: 9.0, ..cmd }))
+                .unwrap_err()
+                .to_string()
+                .contains("MIT torque")
+        );
     }
 
     #[test]
@@ -922,6 +1214,9 @@ mod tests {
         assert_eq!(c.encode(&Message::JointTarget { pair: 2, a: 0.0, b: 0.0 }).unwrap().id, 0x167);
         assert!(matches!(c.decode(&CanFrame::new(0x2B1, [0; 8])).unwrap(), Message::Status(_)));
         assert!(matches!(c.decode(&CanFrame::new(0x2A1, [0; 8])).unwrap(), Message::Unknown(_)));
-        assert!(matches!(c.decode(&CanFrame::new(0x251, [0; 8])).unwrap(), Message::DriverFast(DriverFast { motor: 1, .. })));
+        assert!(matches!(
+            c.decode(&CanFrame::new(0x251, [0; 8])).unwrap(),
+            Message::DriverFast(DriverFast { motor: 1, .. })
+        ));
     }
 }

@@ -15,7 +15,9 @@ use std::time::{Duration, Instant};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DriverError {
-    #[error("no feedback from the arm on {bus} within {ms} ms: is it powered, on this bus, and not configured as a leader?")]
+    #[error(
+        "no feedback from the arm on {bus} within {ms} ms: is it powered, on this bus, and not configured as a leader?"
+    )]
     NoFeedback { bus: String, ms: u128 },
     #[error("the arm did not report all six joints enabled within {ms} ms (enabled: {enabled:?})")]
     EnableTimeout { ms: u128, enabled: [bool; 6] },
@@ -206,11 +208,28 @@ impl Driver {
         let up = start_up(&mut link, &cfg)?;
         let bus_name = link.bus.name().to_string();
         tracing::info!(bus = %bus_name, firmware = ?up.firmware, "PiPER enabled, streaming at {} Hz", cfg.rate_hz);
-        let state = ArmState { firmware: up.firmware, limits: up.limits, health: up.health, ..ArmState::default() };
-        let shared = Arc::new(Shared { rx: Mutex::new(up.rx), lateness_us: Mutex::new(std::collections::VecDeque::with_capacity(LATENESS_KEPT)), target: Mutex::new(None), state: Mutex::new(state), estop: AtomicBool::new(false), stop: AtomicBool::new(false) });
+        let state = ArmState {
+            firmware: up.firmware,
+            limits: up.limits,
+            health: up.health,
+            ..ArmState::default()
+        };
+        let shared = Arc::new(Shared {
+            rx: Mutex::new(up.rx),
+            lateness_us: Mutex::new(std::collections::VecDeque::with_capacity(LATENESS_KEPT)),
+            target: Mutex::new(None),
+            state: Mutex::new(state),
+            estop: AtomicBool::new(false),
+            stop: AtomicBool::new(false),
+        });
         let s2 = shared.clone();
         let gripper_range = cfg.gripper_range;
-        let thread = std::thread::Builder::new().name("piper-stream".into()).spawn(move || stream(link, cfg, s2)).map_err(|e| DriverError::Bus(BusError::Io { name: bus_name, message: e.to_string() }))?;
+        let thread = std::thread::Builder::new()
+            .name("piper-stream".into())
+            .spawn(move || stream(link, cfg, s2))
+            .map_err(|e| {
+                DriverError::Bus(BusError::Io { name: bus_name, message: e.to_string() })
+            })?;
         Ok(Self { gripper_range, shared, thread: Some(thread) })
     }
 
@@ -228,7 +247,10 @@ impl Driver {
         let limits = self.lock_state().limits;
         for (j, &v) in joints.iter().enumerate() {
             if !v.is_finite() {
-                return refuse(DriverError::NonFinite { what: format!("joint {} target", j + 1), value: v });
+                return refuse(DriverError::NonFinite {
+                    what: format!("joint {} target", j + 1),
+                    value: v,
+                });
             }
             let (min, max) = limits[j];
             if v < min || v > max {
@@ -236,13 +258,17 @@ impl Driver {
             }
         }
         if !gripper_m.is_finite() {
-            return refuse(DriverError::NonFinite { what: "gripper target".into(), value: gripper_m });
+            return refuse(DriverError::NonFinite {
+                what: "gripper target".into(),
+                value: gripper_m,
+            });
         }
         let (gmin, gmax) = self.gripper_range;
         if !(gmin..=gmax).contains(&gripper_m) {
             return refuse(DriverError::GripperLimit { value: gripper_m, min: gmin, max: gmax });
         }
-        *self.shared.target.lock().unwrap_or_else(|e| e.into_inner()) = Some((Target { joints, gripper: gripper_m }, Instant::now()));
+        *self.shared.target.lock().unwrap_or_else(|e| e.into_inner()) =
+            Some((Target { joints, gripper: gripper_m }, Instant::now()));
         Ok(())
     }
 
@@ -265,7 +291,14 @@ impl Driver {
         let base = self.lock_state().clone();
         let mut s = snapshot(&self.shared.rx.lock().unwrap_or_else(|e| e.into_inner()), base);
         s.estop = self.shared.estop.load(Ordering::Relaxed);
-        s.lateness_us = self.shared.lateness_us.lock().unwrap_or_else(|e| e.into_inner()).iter().copied().collect();
+        s.lateness_us = self
+            .shared
+            .lateness_us
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .copied()
+            .collect();
         s
     }
 
@@ -312,12 +345,25 @@ fn start_up(link: &mut Link, cfg: &DriverConfig) -> Result<StartUp, DriverError>
     let (arm_limits, firmware) = query_limits_and_firmware(link, &mut rx, &mut health)?;
     let limits = combine_limits(&cfg.joint_limits, &arm_limits)?;
     set_enabled(link, true, cfg.enable_timeout, &mut rx, &mut health)?;
-    link.send(&Message::GripperCtrl(GripperCtrl { stroke_m: 0.0, torque_nm: cfg.gripper_torque_nm, enable: GripperEnable::Enable, set_zero: false }), &mut health)?;
+    link.send(
+        &Message::GripperCtrl(GripperCtrl {
+            stroke_m: 0.0,
+            torque_nm: cfg.gripper_torque_nm,
+            enable: GripperEnable::Enable,
+            set_zero: false,
+        }),
+        &mut health,
+    )?;
     link.send(&Message::Mode(ModeCtrl::joint_streaming(cfg.speed_percent)), &mut health)?;
     Ok(StartUp { rx, health, limits, firmware })
 }
 
-fn recv_into(link: &mut Link, wait: Duration, rx: &mut Received, health: &mut Health) -> Result<Option<Message>, DriverError> {
+fn recv_into(
+    link: &mut Link,
+    wait: Duration,
+    rx: &mut Received,
+    health: &mut Health,
+) -> Result<Option<Message>, DriverError> {
     let Some(r) = link.bus.recv_timeout(wait)? else { return Ok(None) };
     health.frames_rx += 1;
     match link.codec.decode(&r.frame) {
@@ -332,7 +378,12 @@ fn recv_into(link: &mut Link, wait: Duration, rx: &mut Received, health: &mut He
     }
 }
 
-fn wait_for_feedback(link: &mut Link, timeout: Duration, rx: &mut Received, health: &mut Health) -> Result<(), DriverError> {
+fn wait_for_feedback(
+    link: &mut Link,
+    timeout: Duration,
+    rx: &mut Received,
+    health: &mut Health,
+) -> Result<(), DriverError> {
     let t0 = Instant::now();
     while t0.elapsed() <= timeout {
         if let Some(Message::Status(_)) = recv_into(link, Duration::from_millis(10), rx, health)? {
@@ -344,7 +395,11 @@ fn wait_for_feedback(link: &mut Link, timeout: Duration, rx: &mut Received, heal
 
 /// 0x472 limit queries (-> 0x473) and the firmware request (-> 0x4AF); both only read. The codec
 /// switches to the layouts of the firmware the arm reports.
-fn query_limits_and_firmware(link: &mut Link, rx: &mut Received, health: &mut Health) -> Result<([Option<(f64, f64)>; 6], Option<String>), DriverError> {
+fn query_limits_and_firmware(
+    link: &mut Link,
+    rx: &mut Received,
+    health: &mut Health,
+) -> Result<([Option<(f64, f64)>; 6], Option<String>), DriverError> {
     for motor in 1..=6u8 {
         link.send(&Message::Query { motor, kind: 1 }, health)?;
     }
@@ -352,7 +407,9 @@ fn query_limits_and_firmware(link: &mut Link, rx: &mut Received, health: &mut He
     let mut arm_limits: [Option<(f64, f64)>; 6] = [None; 6];
     let mut fw = FirmwareAssembler::default();
     let t1 = Instant::now();
-    while t1.elapsed() < Duration::from_millis(300) && (arm_limits.iter().any(Option::is_none) || fw.software_version().is_none()) {
+    while t1.elapsed() < Duration::from_millis(300)
+        && (arm_limits.iter().any(Option::is_none) || fw.software_version().is_none())
+    {
         match recv_into(link, Duration::from_millis(5), rx, health)? {
             Some(Message::MotorLimitsReply(l)) if (1..=6).contains(&l.motor) => {
                 if let (Some(hi), Some(lo)) = (l.max_angle_rad, l.min_angle_rad) {
@@ -366,14 +423,22 @@ fn query_limits_and_firmware(link: &mut Link, rx: &mut Received, health: &mut He
     let version = fw.software_version();
     match version.as_deref().and_then(FirmwareProfile::from_version) {
         Some(p) => link.codec.firmware = p,
-        None => tracing::warn!("no firmware version from the arm; assuming S-V1.8-2 layouts (MIT frames are not sent)"),
+        None => tracing::warn!(
+            "no firmware version from the arm; assuming S-V1.8-2 layouts (MIT frames are not sent)"
+        ),
     }
     Ok((arm_limits, version))
 }
 
 /// Sends enable (or disable) requests every 10 ms until all six joints report it in fresh
 /// driver frames, or `timeout`.
-fn set_enabled(link: &mut Link, enable: bool, timeout: Duration, rx: &mut Received, health: &mut Health) -> Result<(), DriverError> {
+fn set_enabled(
+    link: &mut Link,
+    enable: bool,
+    timeout: Duration,
+    rx: &mut Received,
+    health: &mut Health,
+) -> Result<(), DriverError> {
     let t2 = Instant::now();
     let mut last = t2 - Duration::from_secs(1);
     loop {
@@ -382,7 +447,11 @@ fn set_enabled(link: &mut Link, enable: bool, timeout: Duration, rx: &mut Receiv
             return Ok(());
         }
         if t2.elapsed() > timeout {
-            return Err(if enable { DriverError::EnableTimeout { ms: timeout.as_millis(), enabled: rx.enabled } } else { DriverError::DisableTimeout { ms: timeout.as_millis(), enabled: rx.enabled } });
+            return Err(if enable {
+                DriverError::EnableTimeout { ms: timeout.as_millis(), enabled: rx.enabled }
+            } else {
+                DriverError::DisableTimeout { ms: timeout.as_millis(), enabled: rx.enabled }
+            });
         }
         if last.elapsed() >= Duration::from_millis(10) {
             link.send(&Message::Enable { motor: 7, enable }, health)?;
@@ -401,7 +470,11 @@ pub struct Observation {
     pub arm_limits: [Option<(f64, f64)>; 6],
 }
 
-pub fn observe(bus: Box<dyn CanBus>, listen: Duration, feedback_timeout: Duration) -> Result<(Observation, Box<dyn CanBus>), DriverError> {
+pub fn observe(
+    bus: Box<dyn CanBus>,
+    listen: Duration,
+    feedback_timeout: Duration,
+) -> Result<(Observation, Box<dyn CanBus>), DriverError> {
     let mut link = Link { bus, codec: Codec::default(), allow_flash: false };
     let mut rx = Received::default();
     let mut health = Health::default();
@@ -411,7 +484,15 @@ pub fn observe(bus: Box<dyn CanBus>, listen: Duration, feedback_timeout: Duratio
     while t0.elapsed() < listen {
         recv_into(&mut link, Duration::from_millis(5), &mut rx, &mut health)?;
     }
-    let mut state = snapshot(&rx, ArmState { firmware, limits: PiperModel::piper().joint_limits, health, ..ArmState::default() });
+    let mut state = snapshot(
+        &rx,
+        ArmState {
+            firmware,
+            limits: PiperModel::piper().joint_limits,
+            health,
+            ..ArmState::default()
+        },
+    );
     if let Ok(l) = combine_limits(&state.limits, &arm_limits) {
         state.limits = l;
     }
@@ -419,16 +500,30 @@ pub fn observe(bus: Box<dyn CanBus>, listen: Duration, feedback_timeout: Duratio
 }
 
 /// Enables the arm (the start-up sequence) and leaves it holding in joint mode, for `bas piper enable`.
-pub fn enable(bus: Box<dyn CanBus>, cfg: &DriverConfig) -> Result<(ArmState, Box<dyn CanBus>), DriverError> {
+pub fn enable(
+    bus: Box<dyn CanBus>,
+    cfg: &DriverConfig,
+) -> Result<(ArmState, Box<dyn CanBus>), DriverError> {
     let mut link = Link { bus, codec: Codec::default(), allow_flash: cfg.allow_flash_writes };
     let up = start_up(&mut link, cfg)?;
-    let state = snapshot(&up.rx, ArmState { firmware: up.firmware, limits: up.limits, health: up.health, ..ArmState::default() });
+    let state = snapshot(
+        &up.rx,
+        ArmState {
+            firmware: up.firmware,
+            limits: up.limits,
+            health: up.health,
+            ..ArmState::default()
+        },
+    );
     Ok((state, link.bus))
 }
 
 /// Takes the torque off all joints (0x471 [07 01]) until every joint reports disabled. The arm
 /// FALLS unless it is supported; callers must make sure it is.
-pub fn disable(bus: Box<dyn CanBus>, timeout: Duration) -> Result<(ArmState, Box<dyn CanBus>), DriverError> {
+pub fn disable(
+    bus: Box<dyn CanBus>,
+    timeout: Duration,
+) -> Result<(ArmState, Box<dyn CanBus>), DriverError> {
     let mut link = Link { bus, codec: Codec::default(), allow_flash: false };
     let mut rx = Received::default();
     let mut health = Health::default();
@@ -442,30 +537,50 @@ pub fn disable(bus: Box<dyn CanBus>, timeout: Duration) -> Result<(ArmState, Box
 fn snapshot(rx: &Received, mut s: ArmState) -> ArmState {
     let age = |t: Option<Instant>| t.map(|t| t.elapsed().as_secs_f64());
     s.joints_rad = rx.joints;
-    s.joints_age_s = rx.joints_at.iter().map(|t| age(*t)).try_fold(0.0f64, |a, b| b.map(|b| a.max(b)));
+    s.joints_age_s =
+        rx.joints_at.iter().map(|t| age(*t)).try_fold(0.0f64, |a, b| b.map(|b| a.max(b)));
     s.gripper_m = rx.gripper;
     s.gripper_age_s = age(rx.gripper_at);
     s.status = rx.status;
     s.status_age_s = age(rx.status_at);
     s.enabled = rx.enabled;
-    s.enabled_age_s = rx.enabled_at.iter().map(|t| age(*t)).try_fold(0.0f64, |a, b| b.map(|b| a.max(b)));
+    s.enabled_age_s =
+        rx.enabled_at.iter().map(|t| age(*t)).try_fold(0.0f64, |a, b| b.map(|b| a.max(b)));
     s
 }
 
 /// The tighter of the project's and the arm's limits; nonsense from the arm refuses start-up.
-fn combine_limits(ours: &[(f64, f64); 6], arm: &[Option<(f64, f64)>; 6]) -> Result<[(f64, f64); 6], DriverError> {
+fn combine_limits(
+    ours: &[(f64, f64); 6],
+    arm: &[Option<(f64, f64)>; 6],
+) -> Result<[(f64, f64); 6], DriverError> {
     let mut out = *ours;
     for (j, (o, a)) in ours.iter().zip(arm).enumerate() {
         let Some((lo, hi)) = *a else {
-            tracing::warn!("joint {}: no limit reply from the arm; using the project's limits", j + 1);
+            tracing::warn!(
+                "joint {}: no limit reply from the arm; using the project's limits",
+                j + 1
+            );
             continue;
         };
-        if !(lo.is_finite() && hi.is_finite()) || lo >= hi || lo < -2.0 * std::f64::consts::PI || hi > 2.0 * std::f64::consts::PI {
-            return Err(DriverError::NonsenseLimits(format!("joint {} reports [{lo:.3}, {hi:.3}] rad (an ex-leader arm?)", j + 1)));
+        if !(lo.is_finite() && hi.is_finite())
+            || lo >= hi
+            || lo < -2.0 * std::f64::consts::PI
+            || hi > 2.0 * std::f64::consts::PI
+        {
+            return Err(DriverError::NonsenseLimits(format!(
+                "joint {} reports [{lo:.3}, {hi:.3}] rad (an ex-leader arm?)",
+                j + 1
+            )));
         }
         out[j] = (o.0.max(lo), o.1.min(hi));
         if out[j].0 >= out[j].1 {
-            return Err(DriverError::NonsenseLimits(format!("joint {}: the arm's [{lo:.3}, {hi:.3}] and the project's [{:.3}, {:.3}] do not overlap", j + 1, o.0, o.1)));
+            return Err(DriverError::NonsenseLimits(format!(
+                "joint {}: the arm's [{lo:.3}, {hi:.3}] and the project's [{:.3}, {:.3}] do not overlap",
+                j + 1,
+                o.0,
+                o.1
+            )));
         }
     }
     Ok(out)
@@ -478,7 +593,8 @@ fn stream(mut link: Link, cfg: DriverConfig, shared: Arc<Shared>) -> Box<dyn Can
     let mut commanded: Option<[f64; 6]> = None;
     let mut stopped_sent = false;
     let mut last_target_at: Option<Instant> = None;
-    let mut health = std::mem::take(&mut shared.state.lock().unwrap_or_else(|e| e.into_inner()).health);
+    let mut health =
+        std::mem::take(&mut shared.state.lock().unwrap_or_else(|e| e.into_inner()).health);
     while !shared.stop.load(Ordering::Relaxed) {
         let late = Instant::now().saturating_duration_since(next);
         {
@@ -521,11 +637,21 @@ fn stream(mut link: Link, cfg: DriverConfig, shared: Arc<Shared>) -> Box<dyn Can
             if !stopped_sent && (estop || target.is_some()) {
                 if !estop {
                     health.watchdog_trips += 1;
-                    tracing::warn!("watchdog: no new target for {} ms, quick stop", cfg.watchdog.as_millis());
+                    tracing::warn!(
+                        "watchdog: no new target for {} ms, quick stop",
+                        cfg.watchdog.as_millis()
+                    );
                 } else {
                     tracing::warn!("e-stop: quick stop");
                 }
-                let _ = link.send(&Message::MotionCtrl1 { stop: StopAction::QuickStop, track_ctrl: 0, drag_teach: 0 }, &mut health);
+                let _ = link.send(
+                    &Message::MotionCtrl1 {
+                        stop: StopAction::QuickStop,
+                        track_ctrl: 0,
+                        drag_teach: 0,
+                    },
+                    &mut health,
+                );
                 stopped_sent = true;
             }
         } else if let Some((t, at)) = fresh {
@@ -537,18 +663,31 @@ fn stream(mut link: Link, cfg: DriverConfig, shared: Arc<Shared>) -> Box<dyn Can
                     let _ = link.send(&Message::Enable { motor: 7, enable: true }, &mut health);
                     stopped_sent = false;
                 }
-                let from = commanded.unwrap_or(shared.rx.lock().unwrap_or_else(|e| e.into_inner()).joints);
+                let from =
+                    commanded.unwrap_or(shared.rx.lock().unwrap_or_else(|e| e.into_inner()).joints);
                 let mut c = from;
                 for j in 0..6 {
                     c[j] += (t.joints[j] - from[j]).clamp(-max_step, max_step);
                 }
                 commanded = Some(c);
-                let _ = link.send(&Message::Mode(ModeCtrl::joint_streaming(cfg.speed_percent)), &mut health);
+                let _ = link.send(
+                    &Message::Mode(ModeCtrl::joint_streaming(cfg.speed_percent)),
+                    &mut health,
+                );
                 for pair in 0..3u8 {
                     let i = usize::from(pair) * 2;
-                    let _ = link.send(&Message::JointTarget { pair, a: c[i], b: c[i + 1] }, &mut health);
+                    let _ = link
+                        .send(&Message::JointTarget { pair, a: c[i], b: c[i + 1] }, &mut health);
                 }
-                let _ = link.send(&Message::GripperCtrl(GripperCtrl { stroke_m: t.gripper, torque_nm: cfg.gripper_torque_nm, enable: GripperEnable::Enable, set_zero: false }), &mut health);
+                let _ = link.send(
+                    &Message::GripperCtrl(GripperCtrl {
+                        stroke_m: t.gripper,
+                        torque_nm: cfg.gripper_torque_nm,
+                        enable: GripperEnable::Enable,
+                        set_zero: false,
+                    }),
+                    &mut health,
+                );
             }
         }
         if fresh.is_some() {
@@ -570,7 +709,10 @@ fn stream(mut link: Link, cfg: DriverConfig, shared: Arc<Shared>) -> Box<dyn Can
         }
     }
     // Clean shutdown: damped stop, never a disable (the arm would fall).
-    let _ = link.send(&Message::MotionCtrl1 { stop: StopAction::QuickStop, track_ctrl: 0, drag_teach: 0 }, &mut health);
+    let _ = link.send(
+        &Message::MotionCtrl1 { stop: StopAction::QuickStop, track_ctrl: 0, drag_teach: 0 },
+        &mut health,
+    );
     link.bus
 }
 
@@ -580,7 +722,14 @@ mod tests {
 
     #[test]
     fn tighter_limits_win_and_nonsense_refuses() {
-        let arm = [Some((-1.0, 1.0)), None, Some((-3.0, 0.0)), Some((-1.745, 1.745)), Some((-1.22, 1.22)), Some((-2.094, 2.094))];
+        let arm = [
+            Some((-1.0, 1.0)),
+            None,
+            Some((-3.0, 0.0)),
+            Some((-1.745, 1.745)),
+            Some((-1.22, 1.22)),
+            Some((-2.094, 2.094)),
+        ];
         let ours = PiperModel::piper().joint_limits;
         let l = combine_limits(&ours, &arm).unwrap();
         assert_eq!(l[0], (-1.0, 1.0));
@@ -595,7 +744,12 @@ mod tests {
 
     #[test]
     fn flash_writes_are_recognised() {
-        assert!(writes_flash(&Message::SetLimits(MotorLimits { motor: 1, max_angle_rad: None, min_angle_rad: None, max_speed_rad_s: None })));
+        assert!(writes_flash(&Message::SetLimits(MotorLimits {
+            motor: 1,
+            max_angle_rad: None,
+            min_angle_rad: None,
+            max_speed_rad_s: None
+        })));
         assert!(writes_flash(&Message::LeaderFollower { role: 0xFC, offsets: [0; 3] }));
         assert!(!writes_flash(&Message::Enable { motor: 7, enable: true }));
     }

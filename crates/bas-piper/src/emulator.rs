@@ -10,7 +10,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 /// Joint limits of the sheet (rad), as the arm reports them in 0x473.
-pub const SHEET_LIMITS: [(f64, f64); 6] = [(-2.618, 2.618), (0.0, 3.14), (-2.967, 0.0), (-1.745, 1.745), (-1.22, 1.22), (-2.094, 2.094)];
+pub const SHEET_LIMITS: [(f64, f64); 6] =
+    [(-2.618, 2.618), (0.0, 3.14), (-2.967, 0.0), (-1.745, 1.745), (-1.22, 1.22), (-2.094, 2.094)];
 
 #[derive(Clone, Debug)]
 pub struct EmulatorConfig {
@@ -27,7 +28,14 @@ pub struct EmulatorConfig {
 
 impl Default for EmulatorConfig {
     fn default() -> Self {
-        Self { firmware: "S-V1.8-2".into(), enable_after: 2, period: Duration::from_millis(5), slow_every: 5, max_speed_rad_s: 3.0, nonsense_limits: false }
+        Self {
+            firmware: "S-V1.8-2".into(),
+            enable_after: 2,
+            period: Duration::from_millis(5),
+            slow_every: 5,
+            max_speed_rad_s: 3.0,
+            nonsense_limits: false,
+        }
     }
 }
 
@@ -54,9 +62,14 @@ pub struct Emulator {
 
 impl Emulator {
     pub fn new(bus: Box<dyn CanBus>, cfg: EmulatorConfig) -> Self {
-        let firmware = FirmwareProfile::from_version(&cfg.firmware).unwrap_or_else(FirmwareProfile::default_current);
+        let firmware = FirmwareProfile::from_version(&cfg.firmware)
+            .unwrap_or_else(FirmwareProfile::default_current);
         // A resting pose inside the limits.
-        let st = State { joints: [0.0, 0.3, -0.3, 0.0, 0.0, 0.0], target: [0.0, 0.3, -0.3, 0.0, 0.0, 0.0], ..State::default() };
+        let st = State {
+            joints: [0.0, 0.3, -0.3, 0.0, 0.0, 0.0],
+            target: [0.0, 0.3, -0.3, 0.0, 0.0, 0.0],
+            ..State::default()
+        };
         Self { bus, codec: Codec { offset: 0, firmware }, cfg, st }
     }
 
@@ -133,7 +146,8 @@ impl Emulator {
             }
             Message::GripperCtrl(g) => {
                 st.gripper_target = g.stroke_m;
-                st.gripper_enabled = matches!(g.enable, GripperEnable::Enable | GripperEnable::EnableClearError);
+                st.gripper_enabled =
+                    matches!(g.enable, GripperEnable::Enable | GripperEnable::EnableClearError);
             }
             Message::MotionCtrl1 { stop: StopAction::QuickStop, .. } => st.quick_stopped = true,
             Message::MotionCtrl1 { stop: StopAction::Resume, .. } => {
@@ -147,7 +161,12 @@ impl Emulator {
                     let (lo, hi) = SHEET_LIMITS[usize::from(m - 1)];
                     let (lo, hi) = if self.cfg.nonsense_limits { (hi, lo) } else { (lo, hi) };
                     let reply = if kind == 1 {
-                        Message::MotorLimitsReply(MotorLimits { motor: m, max_angle_rad: Some(hi), min_angle_rad: Some(lo), max_speed_rad_s: Some(self.cfg.max_speed_rad_s) })
+                        Message::MotorLimitsReply(MotorLimits {
+                            motor: m,
+                            max_angle_rad: Some(hi),
+                            min_angle_rad: Some(lo),
+                            max_speed_rad_s: Some(self.cfg.max_speed_rad_s),
+                        })
                     } else {
                         Message::MotorMaxAccReply { motor: m, max_acc_rad_s2: 5.0 }
                     };
@@ -171,7 +190,8 @@ impl Emulator {
 
     fn step(&mut self, dt: f64) {
         let st = &mut self.st;
-        let moving = st.enabled && !st.quick_stopped && st.can_mode && st.move_mode == Some(MoveMode::J);
+        let moving =
+            st.enabled && !st.quick_stopped && st.can_mode && st.move_mode == Some(MoveMode::J);
         if moving {
             let max = self.cfg.max_speed_rad_s * dt;
             for (j, t) in st.joints.iter_mut().zip(st.target) {
@@ -202,13 +222,29 @@ impl Emulator {
             let i = usize::from(pair) * 2;
             self.send(Message::Joints { pair, a: st.joints[i], b: st.joints[i + 1] })?;
         }
-        self.send(Message::Gripper(GripperFeedback { stroke_m: st.gripper, torque_nm: 0.0, status: if st.gripper_enabled { 0x40 } else { 0 } }))?;
+        self.send(Message::Gripper(GripperFeedback {
+            stroke_m: st.gripper,
+            torque_nm: 0.0,
+            status: if st.gripper_enabled { 0x40 } else { 0 },
+        }))?;
         for m in 1..=6u8 {
-            self.send(Message::DriverFast(DriverFast { motor: m, speed_rad_s: 0.0, current_a: 0.0, position_rad: st.joints[usize::from(m - 1)] }))?;
+            self.send(Message::DriverFast(DriverFast {
+                motor: m,
+                speed_rad_s: 0.0,
+                current_a: 0.0,
+                position_rad: st.joints[usize::from(m - 1)],
+            }))?;
         }
         if cycle % self.cfg.slow_every == 0 {
             for m in 1..=6u8 {
-                self.send(Message::DriverSlow(DriverSlow { motor: m, voltage_v: 24.0, driver_temp_c: 35, motor_temp_c: 30, status: if st.enabled { 0x40 } else { 0 }, bus_current_a: 0.5 }))?;
+                self.send(Message::DriverSlow(DriverSlow {
+                    motor: m,
+                    voltage_v: 24.0,
+                    driver_temp_c: 35,
+                    motor_temp_c: 30,
+                    status: if st.enabled { 0x40 } else { 0 },
+                    bus_current_a: 0.5,
+                }))?;
             }
         }
         Ok(())

@@ -59,7 +59,11 @@ impl ChunkExecutor<'_> {
     }
 
     /// `run`, telling `observe` about every command as it is sent (for recording).
-    pub fn run_observed(&self, chunks: &Receiver<JointChunk>, mut observe: impl FnMut(&Sent)) -> Result<ExecReport, DriverError> {
+    pub fn run_observed(
+        &self,
+        chunks: &Receiver<JointChunk>,
+        mut observe: impl FnMut(&Sent),
+    ) -> Result<ExecReport, DriverError> {
         let period = Duration::from_secs_f64(1.0 / self.control_hz);
         let mut report = ExecReport::default();
         let mut next = Instant::now();
@@ -101,10 +105,16 @@ impl ChunkExecutor<'_> {
                 if next > now {
                     std::thread::sleep(next - now);
                 }
-                let lateness_us = Instant::now().saturating_duration_since(next).as_secs_f64() * 1e6;
+                let lateness_us =
+                    Instant::now().saturating_duration_since(next).as_secs_f64() * 1e6;
                 report.lateness_us.push(lateness_us);
                 self.driver.set_target(joints(row), row[6])?;
-                observe(&Sent { chunk: report.chunks - 1, row: *row, lateness_us, at: std::time::SystemTime::now() });
+                observe(&Sent {
+                    chunk: report.chunks - 1,
+                    row: *row,
+                    lateness_us,
+                    at: std::time::SystemTime::now(),
+                });
                 report.commands += 1;
                 last = Some(*row);
                 next += period;
@@ -128,7 +138,12 @@ pub struct PlanLimits {
 
 impl PlanLimits {
     /// The limits a driver enforces, with the run's timing.
-    pub fn of(driver: &Driver, max_joint_speed_rad_s: f64, control_hz: f64, execute_rows: Option<usize>) -> Self {
+    pub fn of(
+        driver: &Driver,
+        max_joint_speed_rad_s: f64,
+        control_hz: f64,
+        execute_rows: Option<usize>,
+    ) -> Self {
         let (joint_limits, gripper_range) = driver.limits();
         Self { joint_limits, gripper_range, max_joint_speed_rad_s, control_hz, execute_rows }
     }
@@ -144,15 +159,27 @@ impl PlanLimits {
             for (j, &v) in row[..6].iter().enumerate() {
                 let (min, max) = self.joint_limits[j];
                 if !v.is_finite() {
-                    return Err(bad(r, format!("joint {} is {v}, expected a finite angle in rad", j + 1)));
+                    return Err(bad(
+                        r,
+                        format!("joint {} is {v}, expected a finite angle in rad", j + 1),
+                    ));
                 }
                 if v < min || v > max {
-                    return Err(bad(r, format!("joint {} target {v:.4} rad is outside its limits [{min:.4}, {max:.4}]", j + 1)));
+                    return Err(bad(
+                        r,
+                        format!(
+                            "joint {} target {v:.4} rad is outside its limits [{min:.4}, {max:.4}]",
+                            j + 1
+                        ),
+                    ));
                 }
             }
             let (gmin, gmax) = self.gripper_range;
             if !row[6].is_finite() || !(gmin..=gmax).contains(&row[6]) {
-                return Err(bad(r, format!("gripper target {} m is outside [{gmin}, {gmax}]", row[6])));
+                return Err(bad(
+                    r,
+                    format!("gripper target {} m is outside [{gmin}, {gmax}]", row[6]),
+                ));
             }
         }
         Ok(())
@@ -205,11 +232,23 @@ mod tests {
 
     fn limits() -> PlanLimits {
         let m = PiperModel::piper();
-        PlanLimits { joint_limits: m.joint_limits, gripper_range: m.gripper_range, max_joint_speed_rad_s: 1.0, control_hz: 10.0, execute_rows: Some(5) }
+        PlanLimits {
+            joint_limits: m.joint_limits,
+            gripper_range: m.gripper_range,
+            max_joint_speed_rad_s: 1.0,
+            control_hz: 10.0,
+            execute_rows: Some(5),
+        }
     }
 
     fn sweep(chunks: usize, rows: usize, step: f64) -> Vec<JointChunk> {
-        (0..chunks).map(|k| (0..rows).map(|t| [step * (k * rows + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.03]).collect()).collect()
+        (0..chunks)
+            .map(|k| {
+                (0..rows)
+                    .map(|t| [step * (k * rows + t) as f64, 1.2, -1.2, 0.0, 0.0, 0.0, 0.03])
+                    .collect()
+            })
+            .collect()
     }
 
     #[test]
@@ -222,7 +261,12 @@ mod tests {
         let mut plan = sweep(4, 10, 0.01);
         plan[3][2][1] = 9.0; // an executed row of the last chunk
         let e = limits().check_plan(&plan).unwrap_err().to_string();
-        assert!(e.contains("chunk 3 row 2") && e.contains("joint 2") && e.contains("outside its limits"), "{e}");
+        assert!(
+            e.contains("chunk 3 row 2")
+                && e.contains("joint 2")
+                && e.contains("outside its limits"),
+            "{e}"
+        );
         // A row past --execute-rows is never sent, so it is not checked.
         let mut plan = sweep(2, 10, 0.01);
         plan[1][7][1] = 9.0;
@@ -232,14 +276,25 @@ mod tests {
         assert!(limits().check_plan(&plan).unwrap_err().to_string().contains("joint 5 is NaN"));
         let mut plan = sweep(2, 10, 0.01);
         plan[1][0][6] = 0.5;
-        assert!(limits().check_plan(&plan).unwrap_err().to_string().contains("chunk 1 row 0: gripper target 0.5 m"));
+        assert!(
+            limits()
+                .check_plan(&plan)
+                .unwrap_err()
+                .to_string()
+                .contains("chunk 1 row 0: gripper target 0.5 m")
+        );
     }
 
     #[test]
     fn rows_faster_than_the_speed_limit_are_refused_across_chunk_boundaries() {
         // 0.2 rad per row at 10 Hz = 2 rad/s, over 1 rad/s.
         let e = limits().check_plan(&sweep(2, 5, 0.2)).unwrap_err().to_string();
-        assert!(e.contains("chunk 0 row 1") && e.contains("2.000 rad/s") && e.contains("--max-joint-speed"), "{e}");
+        assert!(
+            e.contains("chunk 0 row 1")
+                && e.contains("2.000 rad/s")
+                && e.contains("--max-joint-speed"),
+            "{e}"
+        );
         // Within chunks slow, but the next chunk starts far away.
         let mut plan = sweep(2, 5, 0.01);
         for row in &mut plan[1] {

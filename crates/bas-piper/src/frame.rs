@@ -21,8 +21,11 @@ impl CanFrame {
 
     /// can-utils' `ID#HEX` notation, e.g. `155#0000303900000000`.
     pub fn parse(s: &str) -> Result<Self, String> {
-        let (id, hex) = s.split_once('#').ok_or_else(|| format!("`{s}`: expected ID#HEX, e.g. 155#0000303900000000"))?;
-        let id = u16::from_str_radix(id, 16).map_err(|e| format!("`{id}`: not a hex CAN id ({e})"))?;
+        let (id, hex) = s
+            .split_once('#')
+            .ok_or_else(|| format!("`{s}`: expected ID#HEX, e.g. 155#0000303900000000"))?;
+        let id =
+            u16::from_str_radix(id, 16).map_err(|e| format!("`{id}`: not a hex CAN id ({e})"))?;
         if id > 0x7FF {
             return Err(format!("id {id:#x} is not an 11-bit standard id (max 0x7FF)"));
         }
@@ -33,7 +36,8 @@ impl CanFrame {
         let mut data = [0u8; 8];
         for (i, pair) in hex.as_bytes().chunks(2).enumerate() {
             let p = std::str::from_utf8(pair).map_err(|e| e.to_string())?;
-            data[i] = u8::from_str_radix(p, 16).map_err(|e| format!("`{p}`: not a hex byte ({e})"))?;
+            data[i] =
+                u8::from_str_radix(p, 16).map_err(|e| format!("`{p}`: not a hex byte ({e})"))?;
         }
         Ok(Self { id, len: (hex.len() / 2) as u8, data })
     }

@@ -61,12 +61,20 @@ impl Kinematics {
         let mut joints = Vec::new();
         let (mut lower, mut upper) = ([0.0; 6], [0.0; 6]);
         for (i, name) in ARM_JOINTS.iter().enumerate() {
-            let j = robot.joints.iter().find(|j| j.name == *name).ok_or_else(|| format!("URDF has no joint {name}"))?;
+            let j = robot
+                .joints
+                .iter()
+                .find(|j| j.name == *name)
+                .ok_or_else(|| format!("URDF has no joint {name}"))?;
             joints.push(Joint { origin: origin(&j.origin), axis: DVec3::from_array(j.axis.xyz.0) });
             lower[i] = j.limit.lower;
             upper[i] = j.limit.upper;
         }
-        let finger = robot.joints.iter().find(|j| j.name == "joint7").ok_or("URDF has no finger joint joint7")?;
+        let finger = robot
+            .joints
+            .iter()
+            .find(|j| j.name == "joint7")
+            .ok_or("URDF has no finger joint joint7")?;
         let tcp = DMat4::from_translation(DVec3::from_array(finger.origin.xyz.0));
         Ok(Self { base: DMat4::IDENTITY, joints, lower, upper, tcp })
     }
@@ -148,14 +156,26 @@ mod tests {
     fn zero_pose_matches_the_urdf_chain_and_ik_reaches_table_targets() {
         // On the simulator's 0.2 m riser, where the table-top targets below are reachable.
         const BASE_HEIGHT: f64 = 0.20;
-        assert!((Kinematics::piper().tcp_pose(&[0.0; 6]).0 - DVec3::new(0.191, 0.0, 0.225)).length() < 2e-3, "in the base frame");
-        let k = Kinematics::piper().on_base(DMat4::from_translation(DVec3::new(0.0, 0.0, BASE_HEIGHT)));
+        assert!(
+            (Kinematics::piper().tcp_pose(&[0.0; 6]).0 - DVec3::new(0.191, 0.0, 0.225)).length()
+                < 2e-3,
+            "in the base frame"
+        );
+        let k =
+            Kinematics::piper().on_base(DMat4::from_translation(DVec3::new(0.0, 0.0, BASE_HEIGHT)));
         // Computed independently from the URDF numbers (numpy): TCP at the zero pose.
         let (p, _) = k.tcp_pose(&[0.0; 6]);
         assert!((p - DVec3::new(0.191, 0.0, 0.225 + BASE_HEIGHT)).length() < 2e-3, "{p}");
         let seed = [0.0, 1.2, -0.6, 0.0, 1.0, 0.0];
         // Grasp heights on the table up to carrying heights, across the table.
-        for (x, y, z, yaw) in [(0.30, 0.0, 0.10, 0.0), (0.25, 0.15, 0.05, 0.5), (0.35, -0.15, 0.22, -0.3), (0.22, 0.0, 0.02, 1.2), (0.42, 0.2, 0.03, 0.0), (0.15, -0.2, 0.2, 0.8)] {
+        for (x, y, z, yaw) in [
+            (0.30, 0.0, 0.10, 0.0),
+            (0.25, 0.15, 0.05, 0.5),
+            (0.35, -0.15, 0.22, -0.3),
+            (0.22, 0.0, 0.02, 1.2),
+            (0.42, 0.2, 0.03, 0.0),
+            (0.15, -0.2, 0.2, 0.8),
+        ] {
             let target = top_down(yaw);
             let (q, err) = k.ik(DVec3::new(x, y, z), target, seed, 200);
             assert!(err < 1e-3, "({x},{y},{z}) unreachable: {err}");

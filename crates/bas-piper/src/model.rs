@@ -34,15 +34,22 @@ impl PiperModel {
     }
 
     pub fn from_urdf(text: &str) -> Result<Self, ModelError> {
-        let robot = urdf_rs::read_from_string(text).map_err(|e| ModelError::Parse(e.to_string()))?;
+        let robot =
+            urdf_rs::read_from_string(text).map_err(|e| ModelError::Parse(e.to_string()))?;
         let mut joint_limits = [(0.0, 0.0); 6];
         let mut velocity_limits = [0.0; 6];
         for (k, name) in ARM_JOINTS.iter().enumerate() {
-            let j = robot.joints.iter().find(|j| j.name == *name && j.joint_type == urdf_rs::JointType::Revolute).ok_or(ModelError::MissingJoint(name))?;
+            let j = robot
+                .joints
+                .iter()
+                .find(|j| j.name == *name && j.joint_type == urdf_rs::JointType::Revolute)
+                .ok_or(ModelError::MissingJoint(name))?;
             let (lo, hi, v) = (j.limit.lower, j.limit.upper, j.limit.velocity);
             let bad = |m: String| ModelError::BadLimit { joint: name.to_string(), message: m };
             if !(lo.is_finite() && hi.is_finite()) || lo >= hi || lo < -2.0 * PI || hi > 2.0 * PI {
-                return Err(bad(format!("limits [{lo}, {hi}] rad: expected lower < upper within one turn")));
+                return Err(bad(format!(
+                    "limits [{lo}, {hi}] rad: expected lower < upper within one turn"
+                )));
             }
             if !(v.is_finite() && v > 0.0) {
                 return Err(bad(format!("velocity limit {v}: expected > 0")));
@@ -53,10 +60,19 @@ impl PiperModel {
         // Two prismatic fingers; the opening is the sum of their strokes.
         let stroke: f64 = ["joint7", "joint8"]
             .iter()
-            .filter_map(|n| robot.joints.iter().find(|j| j.name == *n && j.joint_type == urdf_rs::JointType::Prismatic))
+            .filter_map(|n| {
+                robot
+                    .joints
+                    .iter()
+                    .find(|j| j.name == *n && j.joint_type == urdf_rs::JointType::Prismatic)
+            })
             .map(|j| j.limit.upper - j.limit.lower)
             .sum();
-        Ok(Self { joint_limits, velocity_limits, gripper_range: (0.0, if stroke > 0.0 { stroke } else { 0.07 }) })
+        Ok(Self {
+            joint_limits,
+            velocity_limits,
+            gripper_range: (0.0, if stroke > 0.0 { stroke } else { 0.07 }),
+        })
     }
 }
 
@@ -74,11 +90,15 @@ mod tests {
 
     #[test]
     fn broken_urdfs_are_refused_with_the_joint_named() {
-        let swapped = DEFAULT_URDF.replace(r#"lower="0" upper="3.14""#, r#"lower="3.14" upper="0""#);
+        let swapped =
+            DEFAULT_URDF.replace(r#"lower="0" upper="3.14""#, r#"lower="3.14" upper="0""#);
         let e = PiperModel::from_urdf(&swapped).unwrap_err().to_string();
         assert!(e.contains("joint2") && e.contains("lower < upper"), "{e}");
         let missing = DEFAULT_URDF.replace(r#"name="joint4""#, r#"name="wrist""#);
-        assert_eq!(PiperModel::from_urdf(&missing).unwrap_err(), ModelError::MissingJoint("joint4"));
+        assert_eq!(
+            PiperModel::from_urdf(&missing).unwrap_err(),
+            ModelError::MissingJoint("joint4")
+        );
         assert!(matches!(PiperModel::from_urdf("<robot"), Err(ModelError::Parse(_))));
     }
 }

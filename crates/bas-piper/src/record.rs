@@ -6,7 +6,8 @@ use bas_record::{Channel, RecordError, Recorder, Schema, foxglove};
 use serde::Serialize;
 use std::path::Path;
 
-pub const JOINT_NAMES: [&str; 7] = ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper"];
+pub const JOINT_NAMES: [&str; 7] =
+    ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "gripper"];
 
 pub const COMMAND: Schema = Schema {
     name: "bas.PiperCommand",
@@ -64,8 +65,29 @@ impl PiperRecorder {
         let r = self
             .rec
             .log(self.joints, t, &foxglove::JointStates::positions(t, &JOINT_NAMES, &pos))
-            .and_then(|()| self.rec.log(self.command, t, &Command { timestamp: t.into(), chunk: sent.chunk, joints_rad, gripper_m: sent.row[6] }))
-            .and_then(|()| self.rec.log(self.timing, t, &Timing { timestamp: t.into(), chunk: sent.chunk, lateness_us: sent.lateness_us }));
+            .and_then(|()| {
+                self.rec.log(
+                    self.command,
+                    t,
+                    &Command {
+                        timestamp: t.into(),
+                        chunk: sent.chunk,
+                        joints_rad,
+                        gripper_m: sent.row[6],
+                    },
+                )
+            })
+            .and_then(|()| {
+                self.rec.log(
+                    self.timing,
+                    t,
+                    &Timing {
+                        timestamp: t.into(),
+                        chunk: sent.chunk,
+                        lateness_us: sent.lateness_us,
+                    },
+                )
+            });
         if let Err(e) = r {
             tracing::error!("recording stopped: {e}");
             self.error = Some(e);

@@ -8,8 +8,14 @@ use bas_piper::codec::{Codec, FirmwareProfile};
 use proptest::prelude::*;
 
 fn codec() -> impl Strategy<Value = Codec> {
-    (prop_oneof![Just("S-V1.6-3"), Just("S-V1.7-4"), Just("S-V1.8-2")], prop_oneof![Just(0u16), Just(0x10), Just(0x20)])
-        .prop_map(|(v, offset)| Codec { offset, firmware: FirmwareProfile::from_version(v).expect("known versions") })
+    (
+        prop_oneof![Just("S-V1.6-3"), Just("S-V1.7-4"), Just("S-V1.8-2")],
+        prop_oneof![Just(0u16), Just(0x10), Just(0x20)],
+    )
+        .prop_map(|(v, offset)| Codec {
+            offset,
+            firmware: FirmwareProfile::from_version(v).expect("known versions"),
+        })
 }
 
 proptest! {

@@ -2,15 +2,19 @@
 //! parser produce the vectors (`piper_sdk_vectors.py`, run here; `scripts/test.sh` installs the
 //! package), this codec must produce and read the same bytes for every frame both implement.
 
-use bas_piper::codec::*;
 use bas_piper::CanFrame;
+use bas_piper::codec::*;
 use serde_json::Value;
 use std::f64::consts::PI;
 
 fn vectors() -> Value {
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/piper_sdk_vectors.py");
     let out = std::process::Command::new("python3").arg(script).output().expect("python3");
-    assert!(out.status.success(), "{script} failed (pip install piper-sdk==0.6.2):\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{script} failed (pip install piper-sdk==0.6.2):\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
@@ -39,7 +43,11 @@ fn message(c: &Value) -> Option<Message> {
         _ => 2,
     };
     Some(match name {
-        "motion_ctrl_1" => Message::MotionCtrl1 { stop: StopAction::from_u8(g("emergency_stop") as u8), track_ctrl: g("track_ctrl") as u8, drag_teach: g("grag_teach_ctrl") as u8 },
+        "motion_ctrl_1" => Message::MotionCtrl1 {
+            stop: StopAction::from_u8(g("emergency_stop") as u8),
+            track_ctrl: g("track_ctrl") as u8,
+            drag_teach: g("grag_teach_ctrl") as u8,
+        },
         "motion_ctrl_2" => Message::Mode(ModeCtrl {
             ctrl_mode: CtrlMode::from_u8(g("ctrl_mode") as u8),
             move_mode: MoveMode::from_u8(g("move_mode") as u8, &FirmwareProfile::default_current()),
@@ -57,10 +65,19 @@ fn message(c: &Value) -> Option<Message> {
             };
             Message::PoseTarget { part, a, b }
         }
-        n if n.starts_with("joint_ctrl_") => Message::JointTarget { pair: pair(n), a: deg(g("a")), b: deg(g("b")) },
-        "gripper_ctrl" => Message::GripperCtrl(GripperCtrl { stroke_m: um(g("grippers_angle")), torque_nm: g("grippers_effort") as f64 / 1000.0, enable: GripperEnable::from_u8(g("status_code") as u8), set_zero: g("set_zero") == 0xAE }),
+        n if n.starts_with("joint_ctrl_") => {
+            Message::JointTarget { pair: pair(n), a: deg(g("a")), b: deg(g("b")) }
+        }
+        "gripper_ctrl" => Message::GripperCtrl(GripperCtrl {
+            stroke_m: um(g("grippers_angle")),
+            torque_nm: g("grippers_effort") as f64 / 1000.0,
+            enable: GripperEnable::from_u8(g("status_code") as u8),
+            set_zero: g("set_zero") == 0xAE,
+        }),
         "mit_ctrl" => {
-            let dq = |q: i64, min: f64, max: f64, bits: u32| q as f64 * (max - min) / f64::from((1u32 << bits) - 1) + min;
+            let dq = |q: i64, min: f64, max: f64, bits: u32| {
+                q as f64 * (max - min) / f64::from((1u32 << bits) - 1) + min
+            };
             Message::Mit(MitCtrl {
                 motor: g("motor_num") as u8,
                 pos_rad: dq(g("pos_ref"), -12.5, 12.5, 16),
@@ -70,16 +87,28 @@ fn message(c: &Value) -> Option<Message> {
                 torque_nm: dq(g("t_ref"), -8.0, 8.0, 8),
             })
         }
-        "master_slave_config" => Message::LeaderFollower { role: g("linkage_config") as u8, offsets: [g("feedback_offset") as u8, g("ctrl_offset") as u8, g("linkage_offset") as u8] },
-        "motor_enable" => Message::Enable { motor: g("motor_num") as u8, enable: g("enable_flag") == 2 },
-        "search_motor_max_angle_spd_acc_limit" => Message::Query { motor: g("motor_num") as u8, kind: g("search_content") as u8 },
+        "master_slave_config" => Message::LeaderFollower {
+            role: g("linkage_config") as u8,
+            offsets: [
+                g("feedback_offset") as u8,
+                g("ctrl_offset") as u8,
+                g("linkage_offset") as u8,
+            ],
+        },
+        "motor_enable" => {
+            Message::Enable { motor: g("motor_num") as u8, enable: g("enable_flag") == 2 }
+        }
+        "search_motor_max_angle_spd_acc_limit" => {
+            Message::Query { motor: g("motor_num") as u8, kind: g("search_content") as u8 }
+        }
         "motor_angle_limit_max_spd_set" => {
             let angle = |v: i64| (v != 0x7FFF).then(|| v as f64 * PI / 1800.0);
             Message::SetLimits(MotorLimits {
                 motor: g("motor_num") as u8,
                 max_angle_rad: angle(g("max_angle_limit")),
                 min_angle_rad: angle(g("min_angle_limit")),
-                max_speed_rad_s: (g("max_joint_spd") != 0x7FFF).then(|| g("max_joint_spd") as f64 * 0.01),
+                max_speed_rad_s: (g("max_joint_spd") != 0x7FFF)
+                    .then(|| g("max_joint_spd") as f64 * 0.01),
             })
         }
         "joint_config" => Message::JointConfig(JointConfig {
@@ -110,7 +139,8 @@ fn encodes_exactly_what_piper_sdk_encodes() {
             continue; // values the SDK's own message classes refuse
         }
         let Some(m) = message(c) else { continue };
-        let want = CanFrame::new(c["id"].as_u64().unwrap() as u16, hex(c["data"].as_str().unwrap()));
+        let want =
+            CanFrame::new(c["id"].as_u64().unwrap() as u16, hex(c["data"].as_str().unwrap()));
         match codec.encode(&m) {
             Ok(got) => {
                 assert_eq!(got, want, "{}: {}", c["frame"], c["note"]);
@@ -120,13 +150,22 @@ fn encodes_exactly_what_piper_sdk_encodes() {
             // outside 0-0.07 m, MIT fields wider than their bits (the SDK masks them silently).
             Err(e) => {
                 let motor_ff = c["frame"] == "motor_enable" && c["fields"]["motor_num"] == 255;
-                assert!(c["frame"] == "gripper_ctrl" || c["frame"] == "mit_ctrl" || motor_ff, "{}: {e}", c["frame"]);
+                assert!(
+                    c["frame"] == "gripper_ctrl" || c["frame"] == "mit_ctrl" || motor_ff,
+                    "{}: {e}",
+                    c["frame"]
+                );
                 refused.push(e.to_string());
             }
         }
     }
     assert!(same >= 45, "only {same} frames compared");
-    assert!(refused.iter().all(|e| e.contains("gripper stroke") || e.contains("MIT") || e.contains("motor 255")), "{refused:?}");
+    assert!(
+        refused
+            .iter()
+            .all(|e| e.contains("gripper stroke") || e.contains("MIT") || e.contains("motor 255")),
+        "{refused:?}"
+    );
 }
 
 #[test]
@@ -135,12 +174,21 @@ fn decodes_what_piper_sdk_decodes() {
     let codec = Codec::default();
     let mut compared = 0;
     for c in v["decode"].as_array().unwrap() {
-        let frame = CanFrame::new(c["id"].as_u64().unwrap() as u16, hex(c["data"].as_str().unwrap()));
+        let frame =
+            CanFrame::new(c["id"].as_u64().unwrap() as u16, hex(c["data"].as_str().unwrap()));
         let m = codec.decode(&frame).unwrap();
         let g = |k: &str| f(c, k);
-        let close = |ours: f64, raw: i64, k: &str| assert_eq!(ours.round() as i64, raw, "{} {k} ({frame})", c["frame"]);
+        let close = |ours: f64, raw: i64, k: &str| {
+            assert_eq!(ours.round() as i64, raw, "{} {k} ({frame})", c["frame"])
+        };
         // Enum bytes the SDK does not know it reports as 0xFF; this codec keeps the byte.
-        let byte = |ours: u8, sdk: i64, k: &str| assert!(sdk == i64::from(ours) || (sdk == 0xFF && ours != 0xFF), "{} {k}: {ours} vs {sdk}", c["frame"]);
+        let byte = |ours: u8, sdk: i64, k: &str| {
+            assert!(
+                sdk == i64::from(ours) || (sdk == 0xFF && ours != 0xFF),
+                "{} {k}: {ours} vs {sdk}",
+                c["frame"]
+            )
+        };
         match (c["frame"].as_str().unwrap(), m) {
             ("arm_status", Message::Status(s)) => {
                 byte(s.ctrl_mode.to_u8(), g("ctrl_mode"), "ctrl_mode");
@@ -150,7 +198,11 @@ fn decodes_what_piper_sdk_decodes() {
                 byte(s.motion_status.to_u8(), g("motion_status"), "motion_status");
                 assert_eq!(i64::from(s.trajectory), g("trajectory_num"));
                 let enc = codec.encode(&Message::Status(s)).unwrap();
-                assert_eq!((i64::from(enc.data[6]) << 8) | i64::from(enc.data[7]), g("err_code"), "err_code = B6 << 8 | B7");
+                assert_eq!(
+                    (i64::from(enc.data[6]) << 8) | i64::from(enc.data[7]),
+                    g("err_code"),
+                    "err_code = B6 << 8 | B7"
+                );
             }
             (n, Message::EndPose { part, a, b }) if n.starts_with("end_pose_") => {
                 let (la, lb) = match part {
@@ -161,7 +213,9 @@ fn decodes_what_piper_sdk_decodes() {
                 close(a * la, g("a"), "a");
                 close(b * lb, g("b"), "b");
             }
-            (n, Message::Joints { a, b, .. } | Message::JointTarget { a, b, .. }) if n.starts_with("joint_") => {
+            (n, Message::Joints { a, b, .. } | Message::JointTarget { a, b, .. })
+                if n.starts_with("joint_") =>
+            {
                 close(a * MDEG_PER_RAD, g("a"), "a");
                 close(b * MDEG_PER_RAD, g("b"), "b");
             }
@@ -177,14 +231,29 @@ fn decodes_what_piper_sdk_decodes() {
             }
             ("low_speed_feedback", Message::DriverSlow(d)) => {
                 close(d.voltage_v * 10.0, g("vol"), "vol");
-                assert_eq!((i64::from(d.driver_temp_c), i64::from(d.motor_temp_c), i64::from(d.status)), (g("foc_temp"), g("motor_temp"), g("foc_status")));
+                assert_eq!(
+                    (i64::from(d.driver_temp_c), i64::from(d.motor_temp_c), i64::from(d.status)),
+                    (g("foc_temp"), g("motor_temp"), g("foc_status"))
+                );
                 close(d.bus_current_a * 1000.0, g("bus_current"), "bus current");
             }
             ("motor_limit_feedback", Message::MotorLimitsReply(l)) => {
                 assert_eq!(i64::from(l.motor), g("motor_num"));
-                close(l.max_angle_rad.map_or(32767.0, |r| r * 1800.0 / PI), g("max_angle_limit"), "max angle");
-                close(l.min_angle_rad.map_or(32767.0, |r| r * 1800.0 / PI), g("min_angle_limit"), "min angle");
-                close(l.max_speed_rad_s.map_or(32767.0, |r| r / 0.01), g("max_joint_spd"), "max speed");
+                close(
+                    l.max_angle_rad.map_or(32767.0, |r| r * 1800.0 / PI),
+                    g("max_angle_limit"),
+                    "max angle",
+                );
+                close(
+                    l.min_angle_rad.map_or(32767.0, |r| r * 1800.0 / PI),
+                    g("min_angle_limit"),
+                    "min angle",
+                );
+                close(
+                    l.max_speed_rad_s.map_or(32767.0, |r| r / 0.01),
+                    g("max_joint_spd"),
+                    "max speed",
+                );
             }
             ("motor_max_acc_feedback", Message::MotorMaxAccReply { motor, max_acc_rad_s2 }) => {
                 assert_eq!(i64::from(motor), g("motor_num"));

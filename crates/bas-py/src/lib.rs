@@ -5,10 +5,15 @@
 
 use bas_core::ActionChunk;
 use bas_core::checkpoint::Checkpoint;
-use bas_gate::{BackgroundAttenuation, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures};
+use bas_gate::{
+    BackgroundAttenuation, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request,
+    VisualFeatures,
+};
 use bas_service::{CalibrateCall, Client, ClientOptions, ProbeMaskArg, ServiceError};
 use pyo3::buffer::{Element, PyBuffer};
-use pyo3::exceptions::{PyConnectionError, PyRuntimeError, PyTimeoutError, PyTypeError, PyValueError};
+use pyo3::exceptions::{
+    PyConnectionError, PyRuntimeError, PyTimeoutError, PyTypeError, PyValueError,
+};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
 use std::path::PathBuf;
@@ -16,10 +21,18 @@ use std::time::Duration;
 
 fn service_err(e: ServiceError) -> PyErr {
     match e {
-        ServiceError::Unavailable(_) | ServiceError::Limit(_) => PyConnectionError::new_err(e.to_string()),
+        ServiceError::Unavailable(_) | ServiceError::Limit(_) => {
+            PyConnectionError::new_err(e.to_string())
+        }
         ServiceError::Timeout { .. } => PyTimeoutError::new_err(e.to_string()),
-        ServiceError::Refused { .. } | ServiceError::Invalid(_) | ServiceError::Config(_) | ServiceError::Gate(_) | ServiceError::Core(_) => PyValueError::new_err(e.to_string()),
-        ServiceError::Ipc(_) | ServiceError::WebSocket(_) | ServiceError::Io { .. } => PyRuntimeError::new_err(e.to_string()),
+        ServiceError::Refused { .. }
+        | ServiceError::Invalid(_)
+        | ServiceError::Config(_)
+        | ServiceError::Gate(_)
+        | ServiceError::Core(_) => PyValueError::new_err(e.to_string()),
+        ServiceError::Ipc(_) | ServiceError::WebSocket(_) | ServiceError::Io { .. } => {
+            PyRuntimeError::new_err(e.to_string())
+        }
     }
 }
 
@@ -31,7 +44,9 @@ fn value_err(e: impl std::fmt::Display) -> PyErr {
 fn read<T: Element + Copy>(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<T>, Vec<usize>)> {
     let buf = PyBuffer::<T>::get(obj).map_err(|e| PyTypeError::new_err(format!("{what}: {e}")))?;
     if !buf.is_c_contiguous() {
-        return Err(PyTypeError::new_err(format!("{what} must be C-contiguous (numpy.ascontiguousarray)")));
+        return Err(PyTypeError::new_err(format!(
+            "{what} must be C-contiguous (numpy.ascontiguousarray)"
+        )));
     }
     Ok((buf.to_vec(obj.py())?, buf.shape().to_vec()))
 }
@@ -57,7 +72,12 @@ fn f32_bytes<'py>(py: Python<'py>, xs: &[f32]) -> PyResult<Bound<'py, PyBytes>> 
 /// Image, optional u8 mask, optional id image, ids to keep, read from Python buffers.
 type ProbeArgs = (Vec<u8>, Option<Vec<u8>>, Option<Vec<u32>>, Vec<u32>);
 
-fn probe_args(image: &Bound<'_, PyAny>, mask: Option<&Bound<'_, PyAny>>, id_image: Option<&Bound<'_, PyAny>>, keep: Option<Vec<u32>>) -> PyResult<ProbeArgs> {
+fn probe_args(
+    image: &Bound<'_, PyAny>,
+    mask: Option<&Bound<'_, PyAny>>,
+    id_image: Option<&Bound<'_, PyAny>>,
+    keep: Option<Vec<u32>>,
+) -> PyResult<ProbeArgs> {
     Ok((
         read::<u8>(image, "image")?.0,
         mask.map(|m| read::<u8>(m, "mask")).transpose()?.map(|(v, _)| v),
@@ -67,18 +87,42 @@ fn probe_args(image: &Bound<'_, PyAny>, mask: Option<&Bound<'_, PyAny>>, id_imag
 }
 
 /// Fixed-size trace as a dict.
-fn trace_dict<'py>(py: Python<'py>, t: &bas_service::wire::WireTrace, mode: Mode) -> PyResult<Bound<'py, PyDict>> {
+fn trace_dict<'py>(
+    py: Python<'py>,
+    t: &bas_service::wire::WireTrace,
+    mode: Mode,
+) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("mode", mode.as_str())?;
     d.set_item("probe_used", t.probe_used != 0)?;
     d.set_item("tau", t.tau)?;
     d.set_item("fusion_weight", t.fusion_weight)?;
-    d.set_item("factors", [("phase", t.factors[0]), ("visual", t.factors[1]), ("semantic", t.factors[2]), ("action", t.factors[3])].into_py_dict(py)?)?;
-    d.set_item("gaps", [("visual", t.gaps[0]), ("semantic", t.gaps[1]), ("action", t.gaps[2])].into_py_dict(py)?)?;
+    d.set_item(
+        "factors",
+        [
+            ("phase", t.factors[0]),
+            ("visual", t.factors[1]),
+            ("semantic", t.factors[2]),
+            ("action", t.factors[3]),
+        ]
+        .into_py_dict(py)?,
+    )?;
+    d.set_item(
+        "gaps",
+        [("visual", t.gaps[0]), ("semantic", t.gaps[1]), ("action", t.gaps[2])].into_py_dict(py)?,
+    )?;
     d.set_item("residual_norm", t.residual_norm)?;
     d.set_item("residual_scale", t.residual_scale)?;
     d.set_item("instruction_unknown", t.instruction_unknown != 0)?;
-    d.set_item("timing_us", [("calibration", t.calibration_us), ("gate_fusion", t.gate_fusion_us), ("server", t.server_us)].into_py_dict(py)?)?;
+    d.set_item(
+        "timing_us",
+        [
+            ("calibration", t.calibration_us),
+            ("gate_fusion", t.gate_fusion_us),
+            ("server", t.server_us),
+        ]
+        .into_py_dict(py)?,
+    )?;
     Ok(d)
 }
 
@@ -94,18 +138,39 @@ struct Inputs {
     visual: Option<[Vec<f32>; 4]>,
 }
 
-fn inputs(base: &Bound<'_, PyAny>, features: Option<&Bound<'_, PyAny>>, probe_action: Option<&Bound<'_, PyAny>>, visual: Option<[Bound<'_, PyAny>; 4]>) -> PyResult<Inputs> {
+fn inputs(
+    base: &Bound<'_, PyAny>,
+    features: Option<&Bound<'_, PyAny>>,
+    probe_action: Option<&Bound<'_, PyAny>>,
+    visual: Option<[Bound<'_, PyAny>; 4]>,
+) -> PyResult<Inputs> {
     let (b, shape) = read::<f32>(base, "base")?;
     let (horizon, dim) = match shape.as_slice() {
         [d] => (1, *d),
         [h, d] => (*h, *d),
-        s => return Err(PyValueError::new_err(format!("base must be [H, D] or [D], got shape {s:?}"))),
+        s => {
+            return Err(PyValueError::new_err(format!(
+                "base must be [H, D] or [D], got shape {s:?}"
+            )));
+        }
     };
     let visual = match visual {
         None => None,
-        Some([a, b2, c, d]) => Some([read::<f32>(&a, "visual mid")?.0, read::<f32>(&b2, "visual late")?.0, read::<f32>(&c, "visual probe mid")?.0, read::<f32>(&d, "visual probe late")?.0]),
+        Some([a, b2, c, d]) => Some([
+            read::<f32>(&a, "visual mid")?.0,
+            read::<f32>(&b2, "visual late")?.0,
+            read::<f32>(&c, "visual probe mid")?.0,
+            read::<f32>(&d, "visual probe late")?.0,
+        ]),
     };
-    Ok(Inputs { base: b, horizon, dim, features: opt_f32(features, "features")?, probe_action: opt_f32(probe_action, "probe_action")?, visual })
+    Ok(Inputs {
+        base: b,
+        horizon,
+        dim,
+        features: opt_f32(features, "features")?,
+        probe_action: opt_f32(probe_action, "probe_action")?,
+        visual,
+    })
 }
 
 /// Client of a running `bas serve` (shared memory).
@@ -120,9 +185,12 @@ impl PyClient {
     #[pyo3(signature = (service = "bas/calibrate", timeout = 2.0))]
     fn new(py: Python<'_>, service: &str, timeout: f64) -> PyResult<Self> {
         if !(timeout.is_finite() && timeout > 0.0) {
-            return Err(PyValueError::new_err(format!("timeout must be a positive number of seconds, got {timeout}")));
+            return Err(PyValueError::new_err(format!(
+                "timeout must be a positive number of seconds, got {timeout}"
+            )));
         }
-        let opts = ClientOptions { timeout: Duration::from_secs_f64(timeout), ..ClientOptions::default() };
+        let opts =
+            ClientOptions { timeout: Duration::from_secs_f64(timeout), ..ClientOptions::default() };
         let service = service.to_string();
         let inner = py.detach(move || Client::connect(&service, opts)).map_err(service_err)?;
         Ok(Self { inner })
@@ -159,7 +227,12 @@ impl PyClient {
                     instruction,
                     features: x.features.as_deref(),
                     probe_action: x.probe_action.as_deref(),
-                    visual: v.map(|v| VisualFeatures { mid: &v[0], late: &v[1], probe_mid: &v[2], probe_late: &v[3] }),
+                    visual: v.map(|v| VisualFeatures {
+                        mid: &v[0],
+                        late: &v[1],
+                        probe_mid: &v[2],
+                        probe_late: &v[3],
+                    }),
                 };
                 client.calibrate(&call)
             })
@@ -170,7 +243,17 @@ impl PyClient {
     /// The probe view (bytes, H x W x 3).
     #[pyo3(signature = (image, width, height, mask = None, id_image = None, keep = None, reference = false))]
     #[allow(clippy::too_many_arguments)]
-    fn probe<'py>(&mut self, py: Python<'py>, image: &Bound<'py, PyAny>, width: usize, height: usize, mask: Option<&Bound<'py, PyAny>>, id_image: Option<&Bound<'py, PyAny>>, keep: Option<Vec<u32>>, reference: bool) -> PyResult<Bound<'py, PyBytes>> {
+    fn probe<'py>(
+        &mut self,
+        py: Python<'py>,
+        image: &Bound<'py, PyAny>,
+        width: usize,
+        height: usize,
+        mask: Option<&Bound<'py, PyAny>>,
+        id_image: Option<&Bound<'py, PyAny>>,
+        keep: Option<Vec<u32>>,
+        reference: bool,
+    ) -> PyResult<Bound<'py, PyBytes>> {
         let (img, mask, ids, keep) = probe_args(image, mask, id_image, keep)?;
         let client = &mut self.inner;
         let out = py
@@ -203,15 +286,24 @@ struct PyCalibrator {
 impl PyCalibrator {
     #[staticmethod]
     #[pyo3(signature = (path, minilm_dir = None, residual_scale = 1.0, gate = None))]
-    fn load(py: Python<'_>, path: PathBuf, minilm_dir: Option<PathBuf>, residual_scale: f32, gate: Option<String>) -> PyResult<Self> {
+    fn load(
+        py: Python<'_>,
+        path: PathBuf,
+        minilm_dir: Option<PathBuf>,
+        residual_scale: f32,
+        gate: Option<String>,
+    ) -> PyResult<Self> {
         let gate: GateConfig = match gate {
-            Some(json) => serde_json::from_str(&json).map_err(|e| PyValueError::new_err(format!("gate config: {e}")))?,
+            Some(json) => serde_json::from_str(&json)
+                .map_err(|e| PyValueError::new_err(format!("gate config: {e}")))?,
             None => GateConfig::default(),
         };
         let inner = py
             .detach(|| -> Result<Calibrator, String> {
                 let ckpt = Checkpoint::load(&path).map_err(|e| e.to_string())?;
-                Calibrator::new(ckpt, minilm_dir.as_deref(), gate).and_then(|c| c.with_residual_scale(residual_scale)).map_err(|e| e.to_string())
+                Calibrator::new(ckpt, minilm_dir.as_deref(), gate)
+                    .and_then(|c| c.with_residual_scale(residual_scale))
+                    .map_err(|e| e.to_string())
             })
             .map_err(PyValueError::new_err)?;
         Ok(Self { inner })
@@ -234,15 +326,34 @@ impl PyCalibrator {
         let mode = parse_mode(mode)?;
         let x = inputs(base, features, probe_action, visual)?;
         let base = ActionChunk::new(x.horizon, x.dim, x.base).map_err(value_err)?;
-        let probe = x.probe_action.map(|p| ActionChunk::new(x.horizon, x.dim, p)).transpose().map_err(|e| PyValueError::new_err(format!("probe_action: {e}")))?;
+        let probe = x
+            .probe_action
+            .map(|p| ActionChunk::new(x.horizon, x.dim, p))
+            .transpose()
+            .map_err(|e| PyValueError::new_err(format!("probe_action: {e}")))?;
         let instruction = match (instruction, x.features.as_deref()) {
-            (Some(_), Some(_)) => return Err(PyValueError::new_err("give either instruction or features, not both")),
+            (Some(_), Some(_)) => {
+                return Err(PyValueError::new_err("give either instruction or features, not both"));
+            }
             (Some(t), None) => Some(Instruction::Text(t)),
             (None, Some(z)) => Some(Instruction::Features(z)),
             (None, None) => None,
         };
         let v = x.visual.as_ref();
-        let req = Request { mode, step, chunk_index, base: &base, instruction, probe_action: probe.as_ref(), visual: v.map(|v| VisualFeatures { mid: &v[0], late: &v[1], probe_mid: &v[2], probe_late: &v[3] }) };
+        let req = Request {
+            mode,
+            step,
+            chunk_index,
+            base: &base,
+            instruction,
+            probe_action: probe.as_ref(),
+            visual: v.map(|v| VisualFeatures {
+                mid: &v[0],
+                late: &v[1],
+                probe_mid: &v[2],
+                probe_late: &v[3],
+            }),
+        };
         let r = self.inner.calibrate(&req).map_err(value_err)?;
         let wt = bas_service::wire::WireTrace::from(&r.trace);
         let bytes = f32_bytes(py, r.action.as_slice())?;
@@ -251,9 +362,23 @@ impl PyCalibrator {
 
     #[pyo3(signature = (image, width, height, mask = None, id_image = None, keep = None, reference = false))]
     #[allow(clippy::too_many_arguments)]
-    fn probe<'py>(&self, py: Python<'py>, image: &Bound<'py, PyAny>, width: usize, height: usize, mask: Option<&Bound<'py, PyAny>>, id_image: Option<&Bound<'py, PyAny>>, keep: Option<Vec<u32>>, reference: bool) -> PyResult<Bound<'py, PyBytes>> {
+    fn probe<'py>(
+        &self,
+        py: Python<'py>,
+        image: &Bound<'py, PyAny>,
+        width: usize,
+        height: usize,
+        mask: Option<&Bound<'py, PyAny>>,
+        id_image: Option<&Bound<'py, PyAny>>,
+        keep: Option<Vec<u32>>,
+        reference: bool,
+    ) -> PyResult<Bound<'py, PyBytes>> {
         let (img, mask, ids, keep) = probe_args(image, mask, id_image, keep)?;
-        let p = Probe::new(if reference { BackgroundAttenuation::reference() } else { BackgroundAttenuation::default() });
+        let p = Probe::new(if reference {
+            BackgroundAttenuation::reference()
+        } else {
+            BackgroundAttenuation::default()
+        });
         let m = match (&mask, &ids) {
             (Some(m), _) => ProbeMask::Binary(m),
             (None, Some(ids)) => ProbeMask::Ids { ids, keep: &keep },
@@ -280,16 +405,34 @@ impl Options<'_> {
     }
 
     fn string(&self, k: &str) -> Result<Option<String>, String> {
-        self.get(k).map(|v| v.as_str().map(str::to_string).ok_or_else(|| format!("`{k}` is {v}, expected a string"))).transpose()
+        self.get(k)
+            .map(|v| {
+                v.as_str()
+                    .map(str::to_string)
+                    .ok_or_else(|| format!("`{k}` is {v}, expected a string"))
+            })
+            .transpose()
     }
 
     fn number(&self, k: &str) -> Result<Option<f64>, String> {
-        self.get(k).map(|v| v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| format!("`{k}` is {v}, expected a finite number"))).transpose()
+        self.get(k)
+            .map(|v| {
+                v.as_f64()
+                    .filter(|x| x.is_finite())
+                    .ok_or_else(|| format!("`{k}` is {v}, expected a finite number"))
+            })
+            .transpose()
     }
 
     /// A whole number >= `min` (True, 2.7, "5" and -1 are refused).
     fn count(&self, k: &str, min: u64) -> Result<Option<u64>, String> {
-        self.get(k).map(|v| v.as_u64().filter(|&n| n >= min).ok_or_else(|| format!("`{k}` is {v}, expected a whole number >= {min}"))).transpose()
+        self.get(k)
+            .map(|v| {
+                v.as_u64()
+                    .filter(|&n| n >= min)
+                    .ok_or_else(|| format!("`{k}` is {v}, expected a whole number >= {min}"))
+            })
+            .transpose()
     }
 }
 
@@ -302,23 +445,61 @@ fn train(py: Python<'_>, records_json: &[u8], out: PathBuf, config: &str) -> PyR
     let config = config.to_string();
     py.detach(move || -> Result<String, String> {
         use bas_core::train::{TrainConfig, fit_encoder, save_outcome};
-        let c: serde_json::Map<String, serde_json::Value> = serde_json::from_str(&config).map_err(|e| format!("config: {e}"))?;
+        let c: serde_json::Map<String, serde_json::Value> =
+            serde_json::from_str(&config).map_err(|e| format!("config: {e}"))?;
         const KNOWN: [&str; 24] = [
-            "preset", "encoder", "layout", "seed", "action_dim", "hash_dim", "minilm_dir", "lr", "epochs", "batch_size", "hidden_dim", "delta_scale", "margin",
-            "squared_error_reduction", "lambda_imitation", "lambda_consistency", "lambda_margin", "lambda_expert_margin", "lambda_anchor", "lambda_redirect",
-            "action_space", "action_normalization", "carrier", "quiet",
+            "preset",
+            "encoder",
+            "layout",
+            "seed",
+            "action_dim",
+            "hash_dim",
+            "minilm_dir",
+            "lr",
+            "epochs",
+            "batch_size",
+            "hidden_dim",
+            "delta_scale",
+            "margin",
+            "squared_error_reduction",
+            "lambda_imitation",
+            "lambda_consistency",
+            "lambda_margin",
+            "lambda_expert_margin",
+            "lambda_anchor",
+            "lambda_redirect",
+            "action_space",
+            "action_normalization",
+            "carrier",
+            "quiet",
         ];
         if let Some(k) = c.keys().find(|k| !KNOWN.contains(&k.as_str())) {
-            return Err(format!("unknown training option `{k}`, expected one of: {}", KNOWN.join(", ")));
+            return Err(format!(
+                "unknown training option `{k}`, expected one of: {}",
+                KNOWN.join(", ")
+            ));
         }
         let opts = Options(&c);
-        let preset: bas_core::objective::Preset = opts.string("preset")?.unwrap_or_else(|| "paper_three_component".into()).parse().map_err(|e: bas_core::CoreError| e.to_string())?;
+        let preset: bas_core::objective::Preset = opts
+            .string("preset")?
+            .unwrap_or_else(|| "paper_three_component".into())
+            .parse()
+            .map_err(|e: bas_core::CoreError| e.to_string())?;
         let mut cfg = TrainConfig::preset(preset);
         let o = &mut cfg.objective;
         if let Some(r) = opts.string("squared_error_reduction")? {
-            o.squared_error_reduction = r.parse().map_err(|e: bas_core::CoreError| e.to_string())?;
+            o.squared_error_reduction =
+                r.parse().map_err(|e: bas_core::CoreError| e.to_string())?;
         }
-        for (k, slot) in [("lambda_imitation", &mut o.lambda_imitation), ("lambda_consistency", &mut o.lambda_consistency), ("lambda_margin", &mut o.lambda_margin), ("lambda_expert_margin", &mut o.lambda_expert_margin), ("lambda_anchor", &mut o.lambda_anchor), ("lambda_redirect", &mut o.lambda_redirect), ("margin", &mut o.margin)] {
+        for (k, slot) in [
+            ("lambda_imitation", &mut o.lambda_imitation),
+            ("lambda_consistency", &mut o.lambda_consistency),
+            ("lambda_margin", &mut o.lambda_margin),
+            ("lambda_expert_margin", &mut o.lambda_expert_margin),
+            ("lambda_anchor", &mut o.lambda_anchor),
+            ("lambda_redirect", &mut o.lambda_redirect),
+            ("margin", &mut o.margin),
+        ] {
             if let Some(v) = opts.number(k)? {
                 *slot = v;
             }
@@ -328,7 +509,11 @@ fn train(py: Python<'_>, records_json: &[u8], out: PathBuf, config: &str) -> PyR
                 *slot = v;
             }
         }
-        for (k, slot) in [("epochs", &mut cfg.epochs), ("batch_size", &mut cfg.batch_size), ("hidden_dim", &mut cfg.hidden_dim)] {
+        for (k, slot) in [
+            ("epochs", &mut cfg.epochs),
+            ("batch_size", &mut cfg.batch_size),
+            ("hidden_dim", &mut cfg.hidden_dim),
+        ] {
             if let Some(v) = opts.count(k, 1)? {
                 *slot = v as usize;
             }
@@ -340,17 +525,36 @@ fn train(py: Python<'_>, records_json: &[u8], out: PathBuf, config: &str) -> PyR
             cfg.layout = l.parse().map_err(|e: bas_core::CoreError| e.to_string())?;
         }
         cfg.action_dim = opts.count("action_dim", 1)?.map(|v| v as usize);
-        let hash_dim = opts.count("hash_dim", 1)?.map_or(bas_core::features::DEFAULT_HASH_DIM, |v| v as usize);
+        let hash_dim =
+            opts.count("hash_dim", 1)?.map_or(bas_core::features::DEFAULT_HASH_DIM, |v| v as usize);
         let encoder = opts.string("encoder")?.unwrap_or_else(|| "bow".into());
-        let (space, normalization, carrier, minilm) = (opts.string("action_space")?, opts.string("action_normalization")?, opts.string("carrier")?, opts.string("minilm_dir")?.map(PathBuf::from));
+        let (space, normalization, carrier, minilm) = (
+            opts.string("action_space")?,
+            opts.string("action_normalization")?,
+            opts.string("carrier")?,
+            opts.string("minilm_dir")?.map(PathBuf::from),
+        );
         if let Some(v) = c.get("quiet").filter(|v| !v.is_boolean() && !v.is_null()) {
             return Err(format!("`quiet` is {v}, expected True or False"));
         }
-        let records = bas_core::records::RecordSet::from_json_bytes(&records_json).map_err(|e| e.to_string())?;
+        let records = bas_core::records::RecordSet::from_json_bytes(&records_json)
+            .map_err(|e| e.to_string())?;
         let space = records.action_space(space.as_deref()).map_err(|e| e.to_string())?;
-        let enc = fit_encoder(&records, &encoder, hash_dim, minilm.as_deref()).map_err(|e| e.to_string())?;
-        let outcome = bas_core::train::train(&records, enc, &cfg, &mut |_| {}).map_err(|e| e.to_string())?;
-        save_outcome(&out, &outcome, &cfg, &records, &space, &normalization.unwrap_or_else(|| "none".into()), carrier, "bas_py.train").map_err(|e| e.to_string())?;
+        let enc = fit_encoder(&records, &encoder, hash_dim, minilm.as_deref())
+            .map_err(|e| e.to_string())?;
+        let outcome =
+            bas_core::train::train(&records, enc, &cfg, &mut |_| {}).map_err(|e| e.to_string())?;
+        save_outcome(
+            &out,
+            &outcome,
+            &cfg,
+            &records,
+            &space,
+            &normalization.unwrap_or_else(|| "none".into()),
+            carrier,
+            "bas_py.train",
+        )
+        .map_err(|e| e.to_string())?;
         Ok(serde_json::json!({
             "best_epoch": outcome.best_epoch,
             "best_val_loss_total": outcome.best_val_loss_total,

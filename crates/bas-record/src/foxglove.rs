@@ -24,7 +24,18 @@ pub const TIME_SCHEMA: &str = r#"{"type":"object","title":"time","properties":{"
 
 macro_rules! schema {
     ($name:literal, $props:literal, $required:literal) => {
-        Schema { name: $name, json: concat!(r#"{"title":""#, $name, r#"","type":"object","properties":{"#, $props, r#"},"required":["#, $required, "]}") }
+        Schema {
+            name: $name,
+            json: concat!(
+                r#"{"title":""#,
+                $name,
+                r#"","type":"object","properties":{"#,
+                $props,
+                r#"},"required":["#,
+                $required,
+                "]}"
+            ),
+        }
     };
 }
 
@@ -65,9 +76,25 @@ pub struct RawImage {
 }
 
 impl RawImage {
-    fn new(t: SystemTime, frame_id: &str, width: u32, height: u32, encoding: &'static str, bytes_per_pixel: u32, data: &[u8]) -> Self {
+    fn new(
+        t: SystemTime,
+        frame_id: &str,
+        width: u32,
+        height: u32,
+        encoding: &'static str,
+        bytes_per_pixel: u32,
+        data: &[u8],
+    ) -> Self {
         debug_assert_eq!(data.len(), (width * height * bytes_per_pixel) as usize);
-        Self { timestamp: t.into(), frame_id: frame_id.into(), width, height, encoding, step: width * bytes_per_pixel, data: base64::engine::general_purpose::STANDARD.encode(data) }
+        Self {
+            timestamp: t.into(),
+            frame_id: frame_id.into(),
+            width,
+            height,
+            encoding,
+            step: width * bytes_per_pixel,
+            data: base64::engine::general_purpose::STANDARD.encode(data),
+        }
     }
 
     pub fn rgb8(t: SystemTime, frame_id: &str, width: u32, height: u32, data: &[u8]) -> Self {
@@ -79,8 +106,20 @@ impl RawImage {
     }
 
     /// Depth in millimetres, little-endian u16 (`16UC1`; 0 = no return), as depth cameras send it.
-    pub fn depth_mm(t: SystemTime, frame_id: &str, width: u32, height: u32, depth_m: &[f32]) -> Self {
-        let bytes: Vec<u8> = depth_m.iter().flat_map(|&v| (if v.is_finite() { (v * 1000.0).round().clamp(0.0, 65535.0) as u16 } else { 0 }).to_le_bytes()).collect();
+    pub fn depth_mm(
+        t: SystemTime,
+        frame_id: &str,
+        width: u32,
+        height: u32,
+        depth_m: &[f32],
+    ) -> Self {
+        let bytes: Vec<u8> = depth_m
+            .iter()
+            .flat_map(|&v| {
+                (if v.is_finite() { (v * 1000.0).round().clamp(0.0, 65535.0) as u16 } else { 0 })
+                    .to_le_bytes()
+            })
+            .collect();
         Self::new(t, frame_id, width, height, "16UC1", 2, &bytes)
     }
 }
@@ -97,7 +136,12 @@ pub struct CompressedImage {
 
 impl CompressedImage {
     pub fn png(t: SystemTime, frame_id: &str, png_bytes: &[u8]) -> Self {
-        Self { timestamp: t.into(), frame_id: frame_id.into(), data: base64::engine::general_purpose::STANDARD.encode(png_bytes), format: "png" }
+        Self {
+            timestamp: t.into(),
+            frame_id: frame_id.into(),
+            data: base64::engine::general_purpose::STANDARD.encode(png_bytes),
+            format: "png",
+        }
     }
 }
 
@@ -115,7 +159,14 @@ pub struct JointStates {
 
 impl JointStates {
     pub fn positions(t: SystemTime, names: &[&str], positions: &[f64]) -> Self {
-        Self { timestamp: t.into(), joints: names.iter().zip(positions).map(|(n, &p)| JointState { name: (*n).into(), position: p }).collect() }
+        Self {
+            timestamp: t.into(),
+            joints: names
+                .iter()
+                .zip(positions)
+                .map(|(n, &p)| JointState { name: (*n).into(), position: p })
+                .collect(),
+        }
     }
 }
 
@@ -140,6 +191,13 @@ pub struct Log {
 
 impl Log {
     pub fn new(t: SystemTime, level: Level, name: &str, message: String) -> Self {
-        Self { timestamp: t.into(), level: level as u8, message, name: name.into(), file: String::new(), line: 0 }
+        Self {
+            timestamp: t.into(),
+            level: level as u8,
+            message,
+            name: name.into(),
+            file: String::new(),
+            line: 0,
+        }
     }
 }

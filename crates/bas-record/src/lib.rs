@@ -45,10 +45,15 @@ impl Recorder {
     pub fn create(path: &Path) -> Result<Self, RecordError> {
         let io = |m: String| RecordError::Io { path: path.to_path_buf(), message: m };
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| io(format!("creating {}: {e}", dir.display())))?;
+            std::fs::create_dir_all(dir)
+                .map_err(|e| io(format!("creating {}: {e}", dir.display())))?;
         }
         let file = File::create(path).map_err(|e| io(e.to_string()))?;
-        let writer = mcap::WriteOptions::new().compression(None).library("bas-record").create(BufWriter::new(file)).map_err(|e| io(e.to_string()))?;
+        let writer = mcap::WriteOptions::new()
+            .compression(None)
+            .library("bas-record")
+            .create(BufWriter::new(file))
+            .map_err(|e| io(e.to_string()))?;
         Ok(Self { path: path.to_path_buf(), writer, sequence: HashMap::new(), messages: 0 })
     }
 
@@ -57,16 +62,33 @@ impl Recorder {
     }
 
     pub fn channel(&mut self, topic: &str, schema: Schema) -> Result<Channel, RecordError> {
-        let sid = self.writer.add_schema(schema.name, "jsonschema", schema.json.as_bytes()).map_err(|e| self.io(e))?;
-        let id = self.writer.add_channel(sid, topic, "json", &BTreeMap::new()).map_err(|e| self.io(e))?;
+        let sid = self
+            .writer
+            .add_schema(schema.name, "jsonschema", schema.json.as_bytes())
+            .map_err(|e| self.io(e))?;
+        let id = self
+            .writer
+            .add_channel(sid, topic, "json", &BTreeMap::new())
+            .map_err(|e| self.io(e))?;
         self.sequence.insert(id, 0);
         Ok(Channel(id))
     }
 
-    pub fn log<T: serde::Serialize>(&mut self, channel: Channel, time: SystemTime, message: &T) -> Result<(), RecordError> {
+    pub fn log<T: serde::Serialize>(
+        &mut self,
+        channel: Channel,
+        time: SystemTime,
+        message: &T,
+    ) -> Result<(), RecordError> {
         let data = serde_json::to_vec(message).map_err(|e| self.io(e))?;
-        let seq = self.sequence.get_mut(&channel.0).ok_or(RecordError::UnknownChannel(channel.0))?;
-        let header = mcap::records::MessageHeader { channel_id: channel.0, sequence: *seq, log_time: nanos(time), publish_time: nanos(time) };
+        let seq =
+            self.sequence.get_mut(&channel.0).ok_or(RecordError::UnknownChannel(channel.0))?;
+        let header = mcap::records::MessageHeader {
+            channel_id: channel.0,
+            sequence: *seq,
+            log_time: nanos(time),
+            publish_time: nanos(time),
+        };
         *seq += 1;
         self.writer.write_to_known_channel(&header, &data).map_err(|e| self.io(e))?;
         self.messages += 1;
@@ -81,14 +103,17 @@ impl Recorder {
 }
 
 /// Every message of an MCAP file as (topic, schema name, log time ns, JSON), for tests and tools.
-pub fn read_json(path: &Path) -> Result<Vec<(String, String, u64, serde_json::Value)>, RecordError> {
+pub fn read_json(
+    path: &Path,
+) -> Result<Vec<(String, String, u64, serde_json::Value)>, RecordError> {
     let io = |m: String| RecordError::Io { path: path.to_path_buf(), message: m };
     let bytes = std::fs::read(path).map_err(|e| io(e.to_string()))?;
     let mut out = Vec::new();
     for m in mcap::MessageStream::new(&bytes).map_err(|e| io(e.to_string()))? {
         let m = m.map_err(|e| io(e.to_string()))?;
         let schema = m.channel.schema.as_ref().map_or(String::new(), |s| s.name.clone());
-        let v = serde_json::from_slice(&m.data).map_err(|e| io(format!("message on {}: {e}", m.channel.topic)))?;
+        let v = serde_json::from_slice(&m.data)
+            .map_err(|e| io(format!("message on {}: {e}", m.channel.topic)))?;
         out.push((m.channel.topic.clone(), schema, m.log_time, v));
     }
     Ok(out)
@@ -108,13 +133,21 @@ mod tests {
         let t = UNIX_EPOCH + std::time::Duration::from_nanos(1_700_000_000_123_456_789);
         r.log(img, t, &foxglove::RawImage::rgb8(t, "cam", 2, 1, &[255, 0, 0, 0, 255, 0])).unwrap();
         for k in 0..3 {
-            r.log(joints, t, &foxglove::JointStates::positions(t, &["j1", "j2"], &[0.1 * k as f64, -0.2])).unwrap();
+            r.log(
+                joints,
+                t,
+                &foxglove::JointStates::positions(t, &["j1", "j2"], &[0.1 * k as f64, -0.2]),
+            )
+            .unwrap();
         }
         assert_eq!(r.finish().unwrap(), 4);
         let msgs = read_json(&path).unwrap();
         assert_eq!(msgs.len(), 4);
         let (topic, schema, time, v) = &msgs[0];
-        assert_eq!((topic.as_str(), schema.as_str(), *time), ("/camera/rgb", "foxglove.RawImage", 1_700_000_000_123_456_789));
+        assert_eq!(
+            (topic.as_str(), schema.as_str(), *time),
+            ("/camera/rgb", "foxglove.RawImage", 1_700_000_000_123_456_789)
+        );
         assert_eq!(v["timestamp"]["sec"], 1_700_000_000u64);
         assert_eq!(v["timestamp"]["nsec"], 123_456_789u64);
         assert_eq!(v["data"], "/wAAAP8A", "rgb8 bytes as standard base64");
@@ -122,7 +155,9 @@ mod tests {
         assert_eq!(msgs[3].3["joints"][0]["position"], 0.2);
         assert_eq!(msgs[3].3["joints"][1]["name"], "j2");
         // Every schema is valid JSON with the title Foxglove keys on.
-        for s in [foxglove::RAW_IMAGE, foxglove::COMPRESSED_IMAGE, foxglove::JOINT_STATES, foxglove::LOG] {
+        for s in
+            [foxglove::RAW_IMAGE, foxglove::COMPRESSED_IMAGE, foxglove::JOINT_STATES, foxglove::LOG]
+        {
             let v: serde_json::Value = serde_json::from_str(s.json).unwrap();
             assert_eq!(v["title"], s.name);
         }

@@ -86,6 +86,11 @@ pub struct Lighting {
 impl Default for Lighting {
     /// White light from above, slightly front-left of a camera at -X or -Y looking at the table.
     fn default() -> Lighting {
-        Lighting { ambient: [0.3; 3], direction: [0.35, 0.45, -0.82], color: [1.0; 3], intensity: 0.8 }
+        Lighting {
+            ambient: [0.3; 3],
+            direction: [0.35, 0.45, -0.82],
+            color: [1.0; 3],
+            intensity: 0.8,
+        }
     }
 }

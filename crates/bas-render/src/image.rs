@@ -14,19 +14,31 @@ pub enum ImageError {
     Encode { path: PathBuf, source: png::EncodingError },
     #[error("{path}: PNG decoding failed: {source}")]
     Decode { path: PathBuf, source: png::DecodingError },
-    #[error("{path}: {len} bytes of pixel data for a {width}x{height} image with {channels} channel(s)")]
+    #[error(
+        "{path}: {len} bytes of pixel data for a {width}x{height} image with {channels} channel(s)"
+    )]
     Size { path: PathBuf, len: usize, width: u32, height: u32, channels: usize },
     #[error("{path}: unsupported PNG colour type {color:?}")]
     Unsupported { path: PathBuf, color: png::ColorType },
 }
 
 /// Writes an 8-bit RGB PNG (`data.len() == w * h * 3`).
-pub fn write_png_rgb(path: impl AsRef<Path>, w: u32, h: u32, data: &[u8]) -> Result<(), ImageError> {
+pub fn write_png_rgb(
+    path: impl AsRef<Path>,
+    w: u32,
+    h: u32,
+    data: &[u8],
+) -> Result<(), ImageError> {
     write_png(path.as_ref(), w, h, data, png::ColorType::Rgb, 3)
 }
 
 /// Writes an 8-bit greyscale PNG (`data.len() == w * h`).
-pub fn write_png_gray(path: impl AsRef<Path>, w: u32, h: u32, data: &[u8]) -> Result<(), ImageError> {
+pub fn write_png_gray(
+    path: impl AsRef<Path>,
+    w: u32,
+    h: u32,
+    data: &[u8],
+) -> Result<(), ImageError> {
     write_png(path.as_ref(), w, h, data, png::ColorType::Grayscale, 1)
 }
 
@@ -49,9 +61,23 @@ pub fn encode_png_rgb(w: u32, h: u32, data: &[u8]) -> Result<Vec<u8>, ImageError
     Ok(out)
 }
 
-fn encode(path: &Path, sink: impl std::io::Write, w: u32, h: u32, data: &[u8], color: png::ColorType, channels: usize) -> Result<(), ImageError> {
+fn encode(
+    path: &Path,
+    sink: impl std::io::Write,
+    w: u32,
+    h: u32,
+    data: &[u8],
+    color: png::ColorType,
+    channels: usize,
+) -> Result<(), ImageError> {
     if data.len() != w as usize * h as usize * channels {
-        return Err(ImageError::Size { path: path.into(), len: data.len(), width: w, height: h, channels });
+        return Err(ImageError::Size {
+            path: path.into(),
+            len: data.len(),
+            width: w,
+            height: h,
+            channels,
+        });
     }
     let encode = |source| ImageError::Encode { path: path.into(), source };
     let mut encoder = png::Encoder::new(sink, w, h);
@@ -81,9 +107,13 @@ pub fn read_png_rgb(path: impl AsRef<Path>) -> Result<(Vec<u8>, u32, u32), Image
         png::ColorType::Rgb => buf,
         png::ColorType::Rgba => buf.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
         png::ColorType::Grayscale => buf.iter().flat_map(|&g| [g, g, g]).collect(),
-        png::ColorType::GrayscaleAlpha => buf.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
+        png::ColorType::GrayscaleAlpha => {
+            buf.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect()
+        }
         // EXPAND turns palettes into RGB(A), so Indexed cannot reach here from a valid file.
-        png::ColorType::Indexed => return Err(ImageError::Unsupported { path: path.into(), color }),
+        png::ColorType::Indexed => {
+            return Err(ImageError::Unsupported { path: path.into(), color });
+        }
     };
     Ok((rgb, w, h))
 }

@@ -3,7 +3,6 @@
 
 use glam::Vec3;
 
-
 /// Triangle mesh in object space. `uvs` are surface coordinates in metres (not 0..1), so procedural
 /// patterns have the same physical size on every object. Triangles are counter-clockwise seen from
 /// outside (back faces are culled).
@@ -36,7 +35,8 @@ impl Mesh {
             let (dn, du, dv) = (extent(n), extent(u), extent(v));
             let base = mesh.positions.len() as u32;
             for (su, sv) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
-                mesh.positions.push(std::array::from_fn(|k| n[k] * dn + u[k] * su * du + v[k] * sv * dv));
+                mesh.positions
+                    .push(std::array::from_fn(|k| n[k] * dn + u[k] * su * du + v[k] * sv * dv));
                 mesh.normals.push(n);
                 mesh.uvs.push([su * du, sv * dv]);
             }
@@ -150,4 +150,3 @@ fn lathe(strips: &[&[ProfilePoint]], segments: u32) -> Mesh {
 /// Handle to a mesh uploaded with [`Renderer::add_mesh`]; valid only for that renderer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct MeshId(pub(crate) usize);
-

@@ -125,13 +125,14 @@ impl Renderer {
 
         let scope_device = device.clone(); // the closure takes `device` into the renderer
         scoped(&scope_device, "creating the pipeline", move || {
-            let bind_group_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some("bas-sim uniforms"),
-                entries: &[
-                    uniform_entry(0, false, size_of::<FrameUniform>()),
-                    uniform_entry(1, true, size_of::<DrawUniform>()),
-                ],
-            });
+            let bind_group_layout =
+                device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                    label: Some("bas-sim uniforms"),
+                    entries: &[
+                        uniform_entry(0, false, size_of::<FrameUniform>()),
+                        uniform_entry(1, true, size_of::<DrawUniform>()),
+                    ],
+                });
             let frame_uniform = device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("bas-sim frame uniform"),
                 size: size_of::<FrameUniform>() as u64,
@@ -141,7 +142,12 @@ impl Renderer {
             let draw_uniforms = create_draw_buffer(&device, INITIAL_DRAW_SLOTS);
             Renderer {
                 pipeline: create_pipeline(&device, &bind_group_layout),
-                bind_group: create_bind_group(&device, &bind_group_layout, &frame_uniform, &draw_uniforms),
+                bind_group: create_bind_group(
+                    &device,
+                    &bind_group_layout,
+                    &frame_uniform,
+                    &draw_uniforms,
+                ),
                 targets: Targets::new(&device, width, height),
                 bind_group_layout,
                 frame_uniform,
@@ -172,8 +178,9 @@ impl Renderer {
             return Ok(());
         }
         check_size(&self.device, width, height)?;
-        self.targets =
-            scoped(&self.device, "resizing the targets", || Targets::new(&self.device, width, height))?;
+        self.targets = scoped(&self.device, "resizing the targets", || {
+            Targets::new(&self.device, width, height)
+        })?;
         Ok(())
     }
 
@@ -191,7 +198,11 @@ impl Renderer {
         assert!(mesh.indices.len().is_multiple_of(3), "mesh: index count is not a multiple of 3");
         assert!(mesh.indices.iter().all(|&i| (i as usize) < n), "mesh: index out of range");
         let vertices: Vec<Vertex> = (0..n)
-            .map(|i| Vertex { position: mesh.positions[i], normal: mesh.normals[i], uv: mesh.uvs[i] })
+            .map(|i| Vertex {
+                position: mesh.positions[i],
+                normal: mesh.normals[i],
+                uv: mesh.uvs[i],
+            })
             .collect();
         let buffer = |label, contents, usage| {
             self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -201,7 +212,11 @@ impl Renderer {
             })
         };
         self.meshes.push(GpuMesh {
-            vertices: buffer("bas-sim vertices", bytemuck::cast_slice(&vertices), wgpu::BufferUsages::VERTEX),
+            vertices: buffer(
+                "bas-sim vertices",
+                bytemuck::cast_slice(&vertices),
+                wgpu::BufferUsages::VERTEX,
+            ),
             indices: buffer(
                 "bas-sim indices",
                 bytemuck::cast_slice(&mesh.indices),
@@ -273,7 +288,12 @@ impl Renderer {
             let device = &self.device;
             let (buffer, group) = scoped(device, "growing the draw uniforms", || {
                 let buffer = create_draw_buffer(device, capacity);
-                let group = create_bind_group(device, &self.bind_group_layout, &self.frame_uniform, &buffer);
+                let group = create_bind_group(
+                    device,
+                    &self.bind_group_layout,
+                    &self.frame_uniform,
+                    &buffer,
+                );
                 (buffer, group)
             })?;
             (self.draw_uniforms, self.bind_group, self.draw_capacity) = (buffer, group, capacity);
@@ -281,7 +301,8 @@ impl Renderer {
         self.draw_bytes.clear();
         self.draw_bytes.resize(draws.len() * DRAW_SLOT as usize, 0);
         for (slot, d) in self.draw_bytes.chunks_exact_mut(DRAW_SLOT as usize).zip(draws) {
-            slot[..size_of::<DrawUniform>()].copy_from_slice(bytemuck::bytes_of(&DrawUniform::new(d)));
+            slot[..size_of::<DrawUniform>()]
+                .copy_from_slice(bytemuck::bytes_of(&DrawUniform::new(d)));
         }
         self.queue.write_buffer(&self.draw_uniforms, 0, &self.draw_bytes);
         Ok(())
@@ -294,9 +315,9 @@ impl Renderer {
         frame: &mut Frame,
     ) -> Result<(), RenderError> {
         let t = &self.targets;
-        let mut encoder = self
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("bas-sim frame") });
+        let mut encoder = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("bas-sim frame"),
+        });
         {
             let [r, g, b] = background.map(f64::from);
             let clears = [
@@ -373,12 +394,16 @@ impl Renderer {
             // The receiver outlives the wait below; a send error cannot happen.
             let _ = tx.send(result);
         });
-        self.device.poll(wgpu::PollType::Wait { submission_index: Some(submission), timeout: None })?;
+        self.device
+            .poll(wgpu::PollType::Wait { submission_index: Some(submission), timeout: None })?;
         rx.try_recv()
             .map_err(|_| RenderError::Readback("the map callback did not run".into()))?
             .map_err(|e| RenderError::Readback(e.to_string()))?;
         let read = {
-            let view = t.readback.get_mapped_range(..).map_err(|e| RenderError::Readback(e.to_string()))?;
+            let view = t
+                .readback
+                .get_mapped_range(..)
+                .map_err(|e| RenderError::Readback(e.to_string()))?;
             unpack(t, &view, frame);
             Ok(())
         };
@@ -420,7 +445,8 @@ fn unpack(t: &Targets, data: &[u8], frame: &mut Frame) {
 /// Picks the adapter on the backends `WGPU_BACKEND` names (all by default): a CPU (fallback)
 /// adapter if there is one, else any.
 fn request_adapter() -> Result<wgpu::Adapter, RenderError> {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let instance =
+        wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
     let request = |force_fallback_adapter| {
         let options = wgpu::RequestAdapterOptions { force_fallback_adapter, ..Default::default() };
         pollster::block_on(instance.request_adapter(&options))
@@ -443,7 +469,11 @@ fn check_size(device: &wgpu::Device, width: u32, height: u32) -> Result<(), Rend
 
 /// Runs `f` inside validation and out-of-memory error scopes and turns a caught error into
 /// [`RenderError::Gpu`] (wgpu reports these asynchronously rather than from the call itself).
-fn scoped<T>(device: &wgpu::Device, stage: &'static str, f: impl FnOnce() -> T) -> Result<T, RenderError> {
+fn scoped<T>(
+    device: &wgpu::Device,
+    stage: &'static str,
+    f: impl FnOnce() -> T,
+) -> Result<T, RenderError> {
     let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
     let validation = device.push_error_scope(wgpu::ErrorFilter::Validation);
     let out = f();
@@ -552,4 +582,3 @@ fn create_pipeline(device: &wgpu::Device, layout: &wgpu::BindGroupLayout) -> wgp
         cache: None,
     })
 }
-

@@ -9,12 +9,22 @@ fn renderer(width: u32, height: u32) -> Renderer {
 }
 
 fn translation(t: [f32; 3]) -> Mat4 {
-    Mat4::from_cols_array_2d(&[[1., 0., 0., 0.], [0., 1., 0., 0.], [0., 0., 1., 0.], [t[0], t[1], t[2], 1.]])
+    Mat4::from_cols_array_2d(&[
+        [1., 0., 0., 0.],
+        [0., 1., 0., 0.],
+        [0., 0., 1., 0.],
+        [t[0], t[1], t[2], 1.],
+    ])
 }
 
 fn rotation_z(angle: f32, t: [f32; 3]) -> Mat4 {
     let (s, c) = angle.sin_cos();
-    Mat4::from_cols_array_2d(&[[c, s, 0., 0.], [-s, c, 0., 0.], [0., 0., 1., 0.], [t[0], t[1], t[2], 1.]])
+    Mat4::from_cols_array_2d(&[
+        [c, s, 0., 0.],
+        [-s, c, 0., 0.],
+        [0., 0., 1., 0.],
+        [t[0], t[1], t[2], 1.],
+    ])
 }
 
 /// Camera 2 m in front of the origin (at -Y) looking along +Y, Z up.
@@ -56,7 +66,10 @@ fn meshes_face_outwards_and_have_consistent_attributes() {
             assert!(face.dot(face) > 0.0, "{name}: degenerate triangle {tri:?}");
             // CCW-from-outside winding: the geometric normal agrees with the vertex normals.
             for &i in tri {
-                assert!(face.dot(Vec3::from(m.normals[i as usize])) > 0.0, "{name}: triangle {tri:?} faces inwards");
+                assert!(
+                    face.dot(Vec3::from(m.normals[i as usize])) > 0.0,
+                    "{name}: triangle {tri:?} faces inwards"
+                );
             }
         }
     }
@@ -65,10 +78,12 @@ fn meshes_face_outwards_and_have_consistent_attributes() {
     assert_eq!((cuboid.positions.len(), cuboid.indices.len()), (24, 36));
     assert_eq!([0, 1, 2].map(|k| extent(cuboid, k)), [0.1, 0.2, 0.3]);
     assert!(
-        (extent(&meshes[1].1, 0) - 0.05).abs() < 1e-6 && (extent(&meshes[1].1, 2) - 0.1).abs() < 1e-6
+        (extent(&meshes[1].1, 0) - 0.05).abs() < 1e-6
+            && (extent(&meshes[1].1, 2) - 0.1).abs() < 1e-6
     );
     assert!(
-        (extent(&meshes[2].1, 0) - 0.08).abs() < 1e-6 && (extent(&meshes[2].1, 2) - 0.025).abs() < 1e-6
+        (extent(&meshes[2].1, 0) - 0.08).abs() < 1e-6
+            && (extent(&meshes[2].1, 2) - 0.025).abs() < 1e-6
     );
     let sphere = &meshes[3].1;
     assert!(sphere.positions.iter().all(|p| (Vec3::from(*p).length() - 0.04).abs() < 1e-6));
@@ -110,7 +125,11 @@ fn two_cuboids_mask_depth_and_colour() {
         let front = [centre[0], centre[1] - 0.1, centre[2]];
         let i = at(&f, &cam, front);
         assert_eq!(f.mask[i], id);
-        assert!((f.depth[i] - depth).abs() < 0.01, "id {id}: depth {} expected {depth}", f.depth[i]);
+        assert!(
+            (f.depth[i] - depth).abs() < 0.01,
+            "id {id}: depth {} expected {depth}",
+            f.depth[i]
+        );
         let [r, g, b] = [0, 1, 2].map(|k| f.rgb[3 * i + k] as i32);
         match id {
             3 => assert!(r > 2 * g && r > 2 * b, "red cube looks {r},{g},{b}"),
@@ -246,7 +265,8 @@ fn many_draws_grow_the_uniform_buffer_and_unknown_meshes_are_errors() {
         .collect();
     let mut frame = Frame::default();
     r.render_into(&cam, &Lighting::default(), &draws, [0.0; 3], &mut frame).unwrap();
-    let ids: std::collections::BTreeSet<u32> = frame.mask.iter().copied().filter(|&id| id != 0).collect();
+    let ids: std::collections::BTreeSet<u32> =
+        frame.mask.iter().copied().filter(|&id| id != 0).collect();
     assert_eq!(ids.len(), 40);
     let bad = Draw { mesh: MeshId(99), ..draws[0] };
     assert!(matches!(
@@ -254,4 +274,3 @@ fn many_draws_grow_the_uniform_buffer_and_unknown_meshes_are_errors() {
         Err(RenderError::UnknownMesh(99))
     ));
 }
-

@@ -5,12 +5,17 @@
 
 use crate::error::{Result, ServiceError};
 use crate::ipc::{self, Rpc, Svc, WakeNotifier};
-use crate::wire::{self, RequestHeader, ResponseHeader, WireTrace, kind, mask_kind, section, status};
+use crate::wire::{
+    self, RequestHeader, ResponseHeader, WireTrace, kind, mask_kind, section, status,
+};
 use bas_core::ActionChunk;
-use bas_gate::{BoxError, Calibrate, CalibrateResult, Instruction, Mode, ProbeMask, ProbeView, Request, VisualFeatures};
-use iceoryx2::port::client::Client as IoxClient;
+use bas_gate::{
+    BoxError, Calibrate, CalibrateResult, Instruction, Mode, ProbeMask, ProbeView, Request,
+    VisualFeatures,
+};
 use iceoryx2::identifiers::UniqueNodeId;
 use iceoryx2::node::NodeState;
+use iceoryx2::port::client::Client as IoxClient;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::PortFactory;
 use std::time::{Duration, Instant};
@@ -48,7 +53,18 @@ pub struct CalibrateCall<'a> {
 
 impl<'a> CalibrateCall<'a> {
     pub fn core(base: &'a [f32], horizon: usize, dim: usize, instruction: &'a str) -> Self {
-        Self { mode: Mode::Core, step: 0, chunk_index: 0, base, horizon, dim, instruction: Some(instruction), features: None, probe_action: None, visual: None }
+        Self {
+            mode: Mode::Core,
+            step: 0,
+            chunk_index: 0,
+            base,
+            horizon,
+            dim,
+            instruction: Some(instruction),
+            features: None,
+            probe_action: None,
+            visual: None,
+        }
     }
 }
 
@@ -91,9 +107,18 @@ impl Client {
     pub fn connect(service: &str, opts: ClientOptions) -> Result<Self> {
         let node = ipc::node(&format!("bas-client-{}", std::process::id()))?;
         // Request ids start from a per-process value so two clients' ids rarely coincide.
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos());
         let next_id = (u64::from(std::process::id()) << 32) | u64::from(nanos & 0xffff) << 16;
-        let mut c = Self { node, service: service.into(), opts, conn: None, next_id, buf: Vec::with_capacity(ipc::INITIAL_SLICE) };
+        let mut c = Self {
+            node,
+            service: service.into(),
+            opts,
+            conn: None,
+            next_id,
+            buf: Vec::with_capacity(ipc::INITIAL_SLICE),
+        };
         let deadline = Instant::now() + c.opts.timeout;
         loop {
             match c.connection() {
@@ -126,16 +151,30 @@ impl Client {
                 })?;
             let events = ipc::open_events(&self.node, &self.service)?;
             let notifier = events.notifier_builder().create().ok();
-            self.conn = Some(Connection { rpc: rpc, _events: events, port, notifier, servers: Vec::new() });
+            self.conn =
+                Some(Connection { rpc: rpc, _events: events, port, notifier, servers: Vec::new() });
         }
         Ok(self.conn.as_mut().expect("connection was just opened"))
     }
 
     pub fn calibrate(&mut self, call: &CalibrateCall<'_>) -> Result<Calibrated> {
         if call.horizon == 0 || call.dim == 0 || call.base.len() != call.horizon * call.dim {
-            return Err(ServiceError::Invalid(format!("base holds {} values, expected {} x {}", call.base.len(), call.horizon, call.dim)));
+            return Err(ServiceError::Invalid(format!(
+                "base holds {} values, expected {} x {}",
+                call.base.len(),
+                call.horizon,
+                call.dim
+            )));
         }
-        let mut h = RequestHeader { kind: kind::CALIBRATE, mode: wire::mode_code(call.mode), step: call.step, chunk_index: call.chunk_index, rows: call.horizon as u32, cols: call.dim as u32, ..Default::default() };
+        let mut h = RequestHeader {
+            kind: kind::CALIBRATE,
+            mode: wire::mode_code(call.mode),
+            step: call.step,
+            chunk_index: call.chunk_index,
+            rows: call.horizon as u32,
+            cols: call.dim as u32,
+            ..Default::default()
+        };
         let mut payload = std::mem::take(&mut self.buf);
         payload.clear();
         let mut put = |k: usize, bytes: &mut dyn FnMut(&mut Vec<u8>)| {
@@ -144,7 +183,9 @@ impl Client {
             h.sections[k] = (payload.len() - before) as u32;
         };
         put(section::BASE, &mut |p| wire::put_f32s(p, call.base));
-        put(section::INSTRUCTION, &mut |p| p.extend_from_slice(call.instruction.unwrap_or("").as_bytes()));
+        put(section::INSTRUCTION, &mut |p| {
+            p.extend_from_slice(call.instruction.unwrap_or("").as_bytes())
+        });
         put(section::FEATURES, &mut |p| wire::put_f32s(p, call.features.unwrap_or(&[])));
         put(section::PROBE_ACTION, &mut |p| wire::put_f32s(p, call.probe_action.unwrap_or(&[])));
         let v = call.visual;
@@ -155,17 +196,36 @@ impl Client {
         let r = self.request(h, &payload);
         self.buf = payload;
         let r = ok(r?)?;
-        let action = wire::f32s("response action", &r.payload).map_err(|e| ServiceError::Ipc(e.message))?;
+        let action =
+            wire::f32s("response action", &r.payload).map_err(|e| ServiceError::Ipc(e.message))?;
         if action.len() != call.horizon * call.dim {
-            return Err(ServiceError::Ipc(format!("response holds {} values, expected {} x {}", action.len(), call.horizon, call.dim)));
+            return Err(ServiceError::Ipc(format!(
+                "response holds {} values, expected {} x {}",
+                action.len(),
+                call.horizon,
+                call.dim
+            )));
         }
         Ok(Calibrated { action, horizon: call.horizon, dim: call.dim, trace: r.header.trace })
     }
 
     /// The probe view of an RGB u8 image (width x height x 3). `reference` picks the reference
     /// attenuation instead of the default canonicaliser.
-    pub fn probe(&mut self, image: &[u8], width: usize, height: usize, mask: ProbeMaskArg<'_>, reference: bool) -> Result<Vec<u8>> {
-        let mut h = RequestHeader { kind: kind::PROBE, rows: height as u32, cols: width as u32, attenuation: u32::from(reference), ..Default::default() };
+    pub fn probe(
+        &mut self,
+        image: &[u8],
+        width: usize,
+        height: usize,
+        mask: ProbeMaskArg<'_>,
+        reference: bool,
+    ) -> Result<Vec<u8>> {
+        let mut h = RequestHeader {
+            kind: kind::PROBE,
+            rows: height as u32,
+            cols: width as u32,
+            attenuation: u32::from(reference),
+            ..Default::default()
+        };
         let mut payload = Vec::with_capacity(image.len() * 2);
         payload.extend_from_slice(image);
         h.sections[section::IMAGE] = image.len() as u32;
@@ -189,7 +249,8 @@ impl Client {
 
     pub fn info(&mut self) -> Result<serde_json::Value> {
         let r = ok(self.request(RequestHeader { kind: kind::INFO, ..Default::default() }, &[])?)?;
-        serde_json::from_slice(&r.payload).map_err(|e| ServiceError::Ipc(format!("info is not JSON: {e}")))
+        serde_json::from_slice(&r.payload)
+            .map_err(|e| ServiceError::Ipc(format!("info is not JSON: {e}")))
     }
 
     /// Sends any header and payload (the request id is set here) and returns the raw answer;
@@ -206,7 +267,11 @@ impl Client {
                 Ok(Some(p)) => p,
                 Ok(None) | Err(ServiceError::Unavailable(_)) => {
                     if Instant::now() >= deadline {
-                        return Err(ServiceError::Unavailable(format!("no server answered on `{}` within {} ms", self.service, self.opts.timeout.as_millis())));
+                        return Err(ServiceError::Unavailable(format!(
+                            "no server answered on `{}` within {} ms",
+                            self.service,
+                            self.opts.timeout.as_millis()
+                        )));
                     }
                     std::thread::sleep(Duration::from_millis(5));
                     continue;
@@ -219,15 +284,23 @@ impl Client {
                 match pending.receive() {
                     Ok(Some(resp)) => {
                         if resp.user_header().request_id == header.request_id {
-                            return Ok(RawResponse { header: *resp.user_header(), payload: resp.payload().to_vec() });
+                            return Ok(RawResponse {
+                                header: *resp.user_header(),
+                                payload: resp.payload().to_vec(),
+                            });
                         }
                     }
                     Ok(None) => {}
-                    Err(e) => return Err(ServiceError::Ipc(format!("receiving the response: {e:?}"))),
+                    Err(e) => {
+                        return Err(ServiceError::Ipc(format!("receiving the response: {e:?}")));
+                    }
                 }
                 let now = Instant::now();
                 if now >= deadline {
-                    return Err(ServiceError::Timeout { request_id: header.request_id, ms: (now - start).as_millis() });
+                    return Err(ServiceError::Timeout {
+                        request_id: header.request_id,
+                        ms: (now - start).as_millis(),
+                    });
                 }
                 if !pending.is_connected() {
                     break; // the server dropped the request or went away cleanly
@@ -272,11 +345,30 @@ impl Client {
     }
 
     /// One send; `None` when no server is connected to receive it.
-    fn send(&mut self, header: &RequestHeader, payload: &[u8]) -> Result<Option<iceoryx2::pending_response::PendingResponse<Svc, [u8], RequestHeader, [u8], ResponseHeader>>> {
+    fn send(
+        &mut self,
+        header: &RequestHeader,
+        payload: &[u8],
+    ) -> Result<
+        Option<
+            iceoryx2::pending_response::PendingResponse<
+                Svc,
+                [u8],
+                RequestHeader,
+                [u8],
+                ResponseHeader,
+            >,
+        >,
+    > {
         let conn = self.connection()?;
-        let mut loan = conn.port.loan_slice_uninit(payload.len()).map_err(|e| ServiceError::Ipc(format!("loaning {} bytes of shared memory: {e:?}", payload.len())))?;
+        let mut loan = conn.port.loan_slice_uninit(payload.len()).map_err(|e| {
+            ServiceError::Ipc(format!("loaning {} bytes of shared memory: {e:?}", payload.len()))
+        })?;
         *loan.user_header_mut() = *header;
-        let pending = loan.write_from_slice(payload).send().map_err(|e| ServiceError::Ipc(format!("sending the request: {e:?}")))?;
+        let pending = loan
+            .write_from_slice(payload)
+            .send()
+            .map_err(|e| ServiceError::Ipc(format!("sending the request: {e:?}")))?;
         if pending.number_of_server_connections() == 0 {
             return Ok(None);
         }
@@ -317,11 +409,23 @@ impl Calibrate for Client {
             visual: req.visual,
         };
         let r = Client::calibrate(self, &call)?;
-        let trace = r.trace.to_trace(req.step, req.chunk_index).ok_or_else(|| ServiceError::Ipc(format!("the response names mode code {}, which this client does not know", r.trace.mode)))?;
+        let trace = r.trace.to_trace(req.step, req.chunk_index).ok_or_else(|| {
+            ServiceError::Ipc(format!(
+                "the response names mode code {}, which this client does not know",
+                r.trace.mode
+            ))
+        })?;
         Ok(CalibrateResult { action: ActionChunk::new(r.horizon, r.dim, r.action)?, trace })
     }
 
-    fn probe(&mut self, rgb: &[u8], width: usize, height: usize, mask: ProbeMask<'_>, view: ProbeView) -> std::result::Result<Vec<u8>, BoxError> {
+    fn probe(
+        &mut self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        mask: ProbeMask<'_>,
+        view: ProbeView,
+    ) -> std::result::Result<Vec<u8>, BoxError> {
         Ok(Client::probe(self, rgb, width, height, mask, view == ProbeView::Reference)?)
     }
 }
@@ -331,6 +435,10 @@ fn ok(r: RawResponse) -> Result<RawResponse> {
     if r.header.status == status::OK {
         Ok(r)
     } else {
-        Err(ServiceError::Refused { status: r.header.status, status_name: status::name(r.header.status), message: String::from_utf8_lossy(&r.payload).into_owned() })
+        Err(ServiceError::Refused {
+            status: r.header.status,
+            status_name: status::name(r.header.status),
+            message: String::from_utf8_lossy(&r.payload).into_owned(),
+        })
     }
 }

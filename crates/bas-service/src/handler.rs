@@ -3,9 +3,13 @@
 //! Every failure becomes an error response; nothing here panics on request data.
 
 use crate::stats::LatencyWindow;
-use crate::wire::{self, RequestHeader, ResponseHeader, WireError, WireTrace, kind, mask_kind, section, status};
+use crate::wire::{
+    self, RequestHeader, ResponseHeader, WireError, WireTrace, kind, mask_kind, section, status,
+};
 use bas_core::ActionChunk;
-use bas_gate::{BackgroundAttenuation, Calibrator, Instruction, Probe, ProbeMask, Request, VisualFeatures};
+use bas_gate::{
+    BackgroundAttenuation, Calibrator, Instruction, Probe, ProbeMask, Request, VisualFeatures,
+};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
 use std::time::Instant;
@@ -58,12 +62,16 @@ impl Handler {
     pub fn replace(&mut self, calibrator: Arc<Calibrator>, checkpoint_info: serde_json::Value) {
         self.calibrator = calibrator;
         self.info.checkpoint = checkpoint_info;
-        self.last_reload = Some(serde_json::json!({"ok": true, "at_uptime_s": self.started.elapsed().as_secs_f64()}));
+        self.last_reload = Some(
+            serde_json::json!({"ok": true, "at_uptime_s": self.started.elapsed().as_secs_f64()}),
+        );
     }
 
     /// Records a reload that failed (the previous checkpoint keeps serving), for `info`.
     pub fn reload_failed(&mut self, error: &str) {
-        self.last_reload = Some(serde_json::json!({"ok": false, "error": error, "at_uptime_s": self.started.elapsed().as_secs_f64()}));
+        self.last_reload = Some(
+            serde_json::json!({"ok": false, "error": error, "at_uptime_s": self.started.elapsed().as_secs_f64()}),
+        );
     }
 
     pub fn info(&self) -> &ServerInfo {
@@ -71,7 +79,12 @@ impl Handler {
     }
 
     /// Handles one request; the response payload goes into `out` (cleared first).
-    pub fn handle(&mut self, h: &RequestHeader, payload: &[u8], out: &mut Vec<u8>) -> ResponseHeader {
+    pub fn handle(
+        &mut self,
+        h: &RequestHeader,
+        payload: &[u8],
+        out: &mut Vec<u8>,
+    ) -> ResponseHeader {
         let t0 = Instant::now();
         out.clear();
         let mut resp = ResponseHeader {
@@ -84,7 +97,14 @@ impl Handler {
         let result = guarded(h, || {
             wire::check_request_header(h)?;
             if payload.len() > self.info.max_request_bytes {
-                return Err(WireError::new(status::TOO_LARGE, format!("payload of {} bytes exceeds the server's maximum of {}", payload.len(), self.info.max_request_bytes)));
+                return Err(WireError::new(
+                    status::TOO_LARGE,
+                    format!(
+                        "payload of {} bytes exceeds the server's maximum of {}",
+                        payload.len(),
+                        self.info.max_request_bytes
+                    ),
+                ));
             }
             match h.kind {
                 kind::CALIBRATE => self.calibrate(h, payload, out, &mut resp),
@@ -94,7 +114,12 @@ impl Handler {
                     out.extend_from_slice(v.to_string().as_bytes());
                     Ok(())
                 }
-                k => Err(WireError::new(status::BAD_KIND, format!("request kind {k} is unknown, expected 1 (calibrate), 2 (probe) or 3 (info)"))),
+                k => Err(WireError::new(
+                    status::BAD_KIND,
+                    format!(
+                        "request kind {k} is unknown, expected 1 (calibrate), 2 (probe) or 3 (info)"
+                    ),
+                )),
             }
         });
         if matches!(&result, Err(e) if e.status == status::INTERNAL) {
@@ -111,7 +136,13 @@ impl Handler {
             }
             Err(e) => {
                 self.errors += 1;
-                tracing::warn!(request_id = h.request_id, kind = h.kind, status = e.status, "refused: {}", e.message);
+                tracing::warn!(
+                    request_id = h.request_id,
+                    kind = h.kind,
+                    status = e.status,
+                    "refused: {}",
+                    e.message
+                );
                 resp.status = e.status;
                 resp.rows = 0;
                 resp.cols = 0;
@@ -122,46 +153,83 @@ impl Handler {
         resp
     }
 
-    fn calibrate(&self, h: &RequestHeader, payload: &[u8], out: &mut Vec<u8>, resp: &mut ResponseHeader) -> Result<(), WireError> {
+    fn calibrate(
+        &self,
+        h: &RequestHeader,
+        payload: &[u8],
+        out: &mut Vec<u8>,
+        resp: &mut ResponseHeader,
+    ) -> Result<(), WireError> {
         let bad = |m: String| WireError::new(status::BAD_REQUEST, m);
-        let mode = wire::mode_from_code(h.mode).ok_or_else(|| bad(format!("mode code {} is unknown, expected 0..=4 (frozen, core, random, pres, full)", h.mode)))?;
+        let mode = wire::mode_from_code(h.mode).ok_or_else(|| {
+            bad(format!(
+                "mode code {} is unknown, expected 0..=4 (frozen, core, random, pres, full)",
+                h.mode
+            ))
+        })?;
         let s = wire::split_sections(&h.sections, payload)?;
         let (rows, cols) = (h.rows as usize, h.cols as usize);
         let base = wire::f32s("base action", s[section::BASE])?;
         if rows == 0 || cols == 0 || base.len() != rows * cols {
-            return Err(bad(format!("base action: header says {rows} x {cols}, payload holds {} values", base.len())));
+            return Err(bad(format!(
+                "base action: header says {rows} x {cols}, payload holds {} values",
+                base.len()
+            )));
         }
         let base = ActionChunk::new(rows, cols, base).map_err(|e| bad(e.to_string()))?;
         let text;
         let features;
-        let instruction = match (s[section::INSTRUCTION].is_empty(), s[section::FEATURES].is_empty()) {
-            (false, false) => return Err(bad("send either the instruction text or its features, not both".into())),
-            (false, true) => {
-                text = std::str::from_utf8(s[section::INSTRUCTION]).map_err(|e| bad(format!("instruction is not UTF-8: {e}")))?;
-                Some(Instruction::Text(text))
-            }
-            (true, false) => {
-                features = wire::f32s("instruction features", s[section::FEATURES])?;
-                Some(Instruction::Features(&features))
-            }
-            (true, true) => None,
-        };
+        let instruction =
+            match (s[section::INSTRUCTION].is_empty(), s[section::FEATURES].is_empty()) {
+                (false, false) => {
+                    return Err(bad(
+                        "send either the instruction text or its features, not both".into()
+                    ));
+                }
+                (false, true) => {
+                    text = std::str::from_utf8(s[section::INSTRUCTION])
+                        .map_err(|e| bad(format!("instruction is not UTF-8: {e}")))?;
+                    Some(Instruction::Text(text))
+                }
+                (true, false) => {
+                    features = wire::f32s("instruction features", s[section::FEATURES])?;
+                    Some(Instruction::Features(&features))
+                }
+                (true, true) => None,
+            };
         let probe_action = if s[section::PROBE_ACTION].is_empty() {
             None
         } else {
             let v = wire::f32s("probe action", s[section::PROBE_ACTION])?;
             if v.len() != rows * cols {
-                return Err(bad(format!("probe action holds {} values, expected {rows} x {cols} (the base chunk's shape)", v.len())));
+                return Err(bad(format!(
+                    "probe action holds {} values, expected {rows} x {cols} (the base chunk's shape)",
+                    v.len()
+                )));
             }
             Some(ActionChunk::new(rows, cols, v).map_err(|e| bad(format!("probe action: {e}")))?)
         };
-        let vis: Vec<Vec<f32>> = [section::MID, section::LATE, section::PROBE_MID, section::PROBE_LATE]
-            .iter()
-            .zip(["mid features", "late features", "probe mid features", "probe late features"])
-            .map(|(&k, what)| wire::f32s(what, s[k]))
-            .collect::<Result<_, _>>()?;
-        let visual = vis.iter().all(|v| !v.is_empty()).then(|| VisualFeatures { mid: &vis[0], late: &vis[1], probe_mid: &vis[2], probe_late: &vis[3] });
-        let req = Request { mode, step: h.step, chunk_index: h.chunk_index, base: &base, instruction, probe_action: probe_action.as_ref(), visual };
+        let vis: Vec<Vec<f32>> =
+            [section::MID, section::LATE, section::PROBE_MID, section::PROBE_LATE]
+                .iter()
+                .zip(["mid features", "late features", "probe mid features", "probe late features"])
+                .map(|(&k, what)| wire::f32s(what, s[k]))
+                .collect::<Result<_, _>>()?;
+        let visual = vis.iter().all(|v| !v.is_empty()).then(|| VisualFeatures {
+            mid: &vis[0],
+            late: &vis[1],
+            probe_mid: &vis[2],
+            probe_late: &vis[3],
+        });
+        let req = Request {
+            mode,
+            step: h.step,
+            chunk_index: h.chunk_index,
+            base: &base,
+            instruction,
+            probe_action: probe_action.as_ref(),
+            visual,
+        };
         let r = self.calibrator.calibrate(&req).map_err(|e| bad(e.to_string()))?;
         wire::put_f32s(out, r.action.as_slice());
         resp.rows = h.rows;
@@ -171,7 +239,13 @@ impl Handler {
         Ok(())
     }
 
-    fn probe(&self, h: &RequestHeader, payload: &[u8], out: &mut Vec<u8>, resp: &mut ResponseHeader) -> Result<(), WireError> {
+    fn probe(
+        &self,
+        h: &RequestHeader,
+        payload: &[u8],
+        out: &mut Vec<u8>,
+        resp: &mut ResponseHeader,
+    ) -> Result<(), WireError> {
         let bad = |m: String| WireError::new(status::BAD_REQUEST, m);
         let s = wire::split_sections(&h.sections, payload)?;
         let (w, hh) = (h.cols as usize, h.rows as usize);
@@ -185,12 +259,20 @@ impl Handler {
                 keep = wire::u32s("ids to keep", s[section::KEEP_IDS])?;
                 ProbeMask::Ids { ids: &ids, keep: &keep }
             }
-            k => return Err(bad(format!("mask kind {k} is unknown, expected 0 (none), 1 (u8 mask) or 2 (id image)"))),
+            k => {
+                return Err(bad(format!(
+                    "mask kind {k} is unknown, expected 0 (none), 1 (u8 mask) or 2 (id image)"
+                )));
+            }
         };
         let probe = match h.attenuation {
             0 => &self.canonical,
             1 => &self.reference,
-            a => return Err(bad(format!("attenuation {a} is unknown, expected 0 (canonical) or 1 (reference)"))),
+            a => {
+                return Err(bad(format!(
+                    "attenuation {a} is unknown, expected 0 (canonical) or 1 (reference)"
+                )));
+            }
         };
         out.resize(s[section::IMAGE].len(), 0);
         probe.apply_into(s[section::IMAGE], w, hh, mask, out).map_err(|e| bad(e.to_string()))?;
@@ -202,7 +284,8 @@ impl Handler {
     pub fn info_json(&self) -> serde_json::Value {
         let mut v = serde_json::to_value(&self.info).unwrap_or_default();
         let (p50, p95) = self.latency.p50_p95();
-        v["latency"] = serde_json::json!({ "window": self.latency.len(), "p50_us": p50, "p95_us": p95 });
+        v["latency"] =
+            serde_json::json!({ "window": self.latency.len(), "p50_us": p50, "p95_us": p95 });
         v["requests_served"] = self.served.into();
         v["requests_refused"] = self.errors.into();
         v["requests_panicked"] = self.panicked.into();
@@ -216,7 +299,10 @@ impl Handler {
 /// error reply for that request instead of taking the server and every other client down.
 /// Nothing the handler keeps between requests is written before the work succeeds, so the state
 /// after a caught panic is the state before the request.
-fn guarded(h: &RequestHeader, work: impl FnOnce() -> Result<(), WireError>) -> Result<(), WireError> {
+fn guarded(
+    h: &RequestHeader,
+    work: impl FnOnce() -> Result<(), WireError>,
+) -> Result<(), WireError> {
     catch_unwind(AssertUnwindSafe(work)).unwrap_or_else(|panic| {
         let what = panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_else(|| "a panic without a message".into());
         tracing::error!(request_id = h.request_id, kind = h.kind, "request panicked: {what}");

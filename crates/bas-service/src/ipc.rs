@@ -23,7 +23,8 @@ pub const INITIAL_SLICE: usize = 4096;
 pub fn node(name: &str) -> Result<Node<Svc>, ServiceError> {
     // iceoryx2 warns on every start that no config file exists; bas configures it in code.
     set_log_level(LogLevel::Error);
-    let node_name = NodeName::new(name).map_err(|e| ServiceError::Ipc(format!("node name `{name}`: {e:?}")))?;
+    let node_name =
+        NodeName::new(name).map_err(|e| ServiceError::Ipc(format!("node name `{name}`: {e:?}")))?;
     NodeBuilder::new()
         .name(&node_name)
         // The process handles its own signals (graceful shutdown, SIGHUP reload).
@@ -61,14 +62,20 @@ pub fn open_rpc(node: &Node<Svc>, name: &str) -> Result<Rpc, ServiceError> {
         .request_user_header::<RequestHeader>()
         .response_user_header::<ResponseHeader>()
         .open()
-        .map_err(|e| ServiceError::Unavailable(format!("service `{name}` is not being served ({e:?})")))
+        .map_err(|e| {
+            ServiceError::Unavailable(format!("service `{name}` is not being served ({e:?})"))
+        })
 }
 
 fn wake_name(name: &str) -> String {
     format!("{name}.wake")
 }
 
-pub fn serve_events(node: &Node<Svc>, name: &str, max_clients: usize) -> Result<Events, ServiceError> {
+pub fn serve_events(
+    node: &Node<Svc>,
+    name: &str,
+    max_clients: usize,
+) -> Result<Events, ServiceError> {
     node.service_builder(&service_name(&wake_name(name))?)
         .event()
         .max_notifiers(max_clients.max(1) + 2)
@@ -79,10 +86,9 @@ pub fn serve_events(node: &Node<Svc>, name: &str, max_clients: usize) -> Result<
 }
 
 pub fn open_events(node: &Node<Svc>, name: &str) -> Result<Events, ServiceError> {
-    node.service_builder(&service_name(&wake_name(name))?)
-        .event()
-        .open()
-        .map_err(|e| ServiceError::Unavailable(format!("event service of `{name}` is not being served ({e:?})")))
+    node.service_builder(&service_name(&wake_name(name))?).event().open().map_err(|e| {
+        ServiceError::Unavailable(format!("event service of `{name}` is not being served ({e:?})"))
+    })
 }
 
 /// Removes what crashed processes left behind (their nodes and ports).

@@ -11,7 +11,10 @@ pub fn ndarray_f32(data: &[f32], shape: &[usize]) -> Value {
         (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
         (Value::Binary(b"data".to_vec()), Value::Binary(bytes)),
         (Value::Binary(b"dtype".to_vec()), Value::String("<f4".into())),
-        (Value::Binary(b"shape".to_vec()), Value::Array(shape.iter().map(|&s| Value::from(s as u64)).collect())),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&s| Value::from(s as u64)).collect()),
+        ),
     ])
 }
 
@@ -22,7 +25,10 @@ pub fn ndarray_f64(data: &[f32], shape: &[usize]) -> Value {
         (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
         (Value::Binary(b"data".to_vec()), Value::Binary(bytes)),
         (Value::Binary(b"dtype".to_vec()), Value::String("<f8".into())),
-        (Value::Binary(b"shape".to_vec()), Value::Array(shape.iter().map(|&s| Value::from(s as u64)).collect())),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&s| Value::from(s as u64)).collect()),
+        ),
     ])
 }
 
@@ -32,13 +38,19 @@ pub fn ndarray_u8(data: &[u8], shape: &[usize]) -> Value {
         (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
         (Value::Binary(b"data".to_vec()), Value::Binary(data.to_vec())),
         (Value::Binary(b"dtype".to_vec()), Value::String("|u1".into())),
-        (Value::Binary(b"shape".to_vec()), Value::Array(shape.iter().map(|&s| Value::from(s as u64)).collect())),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&s| Value::from(s as u64)).collect()),
+        ),
     ])
 }
 
 /// Looks a key up in a map whose keys are msgpack str or bin.
 pub fn get<'a>(map: &'a Value, key: &str) -> Option<&'a Value> {
-    map.as_map()?.iter().find(|(k, _)| k.as_str() == Some(key) || k.as_slice() == Some(key.as_bytes())).map(|(_, v)| v)
+    map.as_map()?
+        .iter()
+        .find(|(k, _)| k.as_str() == Some(key) || k.as_slice() == Some(key.as_bytes()))
+        .map(|(_, v)| v)
 }
 
 /// A decoded array: dtype string, shape, raw little-endian bytes.
@@ -51,15 +63,25 @@ pub struct NdArray<'a> {
 
 pub fn as_ndarray(v: &Value) -> Result<NdArray<'_>, String> {
     if get(v, "__ndarray__").and_then(Value::as_bool) != Some(true) {
-        return Err("expected a msgpack-numpy ndarray (a map with __ndarray__, data, dtype, shape)".into());
+        return Err(
+            "expected a msgpack-numpy ndarray (a map with __ndarray__, data, dtype, shape)".into(),
+        );
     }
     let data = get(v, "data").and_then(Value::as_slice).ok_or("ndarray without `data` bytes")?;
-    let dtype = get(v, "dtype").and_then(|d| d.as_str().map(str::to_string).or_else(|| d.as_slice().map(|b| String::from_utf8_lossy(b).into_owned()))).ok_or("ndarray without `dtype`")?;
+    let dtype = get(v, "dtype")
+        .and_then(|d| {
+            d.as_str()
+                .map(str::to_string)
+                .or_else(|| d.as_slice().map(|b| String::from_utf8_lossy(b).into_owned()))
+        })
+        .ok_or("ndarray without `dtype`")?;
     let shape = get(v, "shape")
         .and_then(Value::as_array)
         .ok_or("ndarray without `shape`")?
         .iter()
-        .map(|s| s.as_u64().map(|u| u as usize).ok_or("shape entries must be non-negative integers"))
+        .map(|s| {
+            s.as_u64().map(|u| u as usize).ok_or("shape entries must be non-negative integers")
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let n: usize = shape.iter().product();
     let size = match dtype.as_str() {
@@ -69,7 +91,11 @@ pub fn as_ndarray(v: &Value) -> Result<NdArray<'_>, String> {
         other => return Err(format!("dtype `{other}` is not supported, expected <f4, <f8 or |u1")),
     };
     if data.len() != n * size {
-        return Err(format!("ndarray of shape {shape:?} and dtype {dtype} needs {} bytes, has {}", n * size, data.len()));
+        return Err(format!(
+            "ndarray of shape {shape:?} and dtype {dtype} needs {} bytes, has {}",
+            n * size,
+            data.len()
+        ));
     }
     Ok(NdArray { dtype, shape, data })
 }
@@ -78,8 +104,16 @@ impl NdArray<'_> {
     /// The values as f32 (f32 as is, f64 rounded).
     pub fn to_f32(&self) -> Result<Vec<f32>, String> {
         match self.dtype.as_str() {
-            "<f4" => Ok(self.data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()),
-            "<f8" => Ok(self.data.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32).collect()),
+            "<f4" => Ok(self
+                .data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect()),
+            "<f8" => Ok(self
+                .data
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32)
+                .collect()),
             other => Err(format!("expected a float array, got dtype {other}")),
         }
     }

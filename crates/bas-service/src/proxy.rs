@@ -18,7 +18,9 @@ use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
-use tungstenite::handshake::server::{ErrorResponse, Request as HttpRequest, Response as HttpResponse};
+use tungstenite::handshake::server::{
+    ErrorResponse, Request as HttpRequest, Response as HttpResponse,
+};
 use tungstenite::protocol::WebSocketConfig;
 use tungstenite::protocol::frame::CloseFrame;
 use tungstenite::protocol::frame::coding::CloseCode;
@@ -57,7 +59,10 @@ struct Shared {
 pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) -> Result<()> {
     let invalid = |m: String| Err(ServiceError::Config(m));
     if !matches!(cfg.mode, Mode::Frozen | Mode::Core | Mode::Random) {
-        return invalid(format!("bas proxy calibrates with --mode frozen, core or random, not {} (pres and full need the carrier's probe-view action)", cfg.mode));
+        return invalid(format!(
+            "bas proxy calibrates with --mode frozen, core or random, not {} (pres and full need the carrier's probe-view action)",
+            cfg.mode
+        ));
     }
     if cfg.max_clients == 0 {
         return invalid("--max-clients 0: expected at least 1".into());
@@ -66,11 +71,18 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
         return invalid(format!("--max-message-mib {}: expected 1..=1024", cfg.max_message_mib));
     }
     if cfg.token.as_deref() == Some("") {
-        return invalid("--token (or BAS_PROXY_TOKEN) is empty: give a secret or leave it unset".into());
+        return invalid(
+            "--token (or BAS_PROXY_TOKEN) is empty: give a secret or leave it unset".into(),
+        );
     }
     let upstream = Upstream::parse(&cfg.upstream)?;
-    let listener = TcpListener::bind(&cfg.listen).map_err(|source| ServiceError::Io { what: format!("listening on {}", cfg.listen), source })?;
-    let local = listener.local_addr().map_err(|source| ServiceError::Io { what: "the listening address".into(), source })?;
+    let listener = TcpListener::bind(&cfg.listen).map_err(|source| ServiceError::Io {
+        what: format!("listening on {}", cfg.listen),
+        source,
+    })?;
+    let local = listener
+        .local_addr()
+        .map_err(|source| ServiceError::Io { what: "the listening address".into(), source })?;
     if !local.ip().is_loopback() && cfg.token.is_none() {
         tracing::warn!(listen = %local, "listening beyond loopback without --token: anyone who can reach this port can drive the policy");
     }
@@ -79,11 +91,23 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
             let _ = ws.close(None);
             let _ = ws.flush();
         }
-        Err(e) => tracing::warn!(upstream = %upstream, "the upstream is not reachable now ({e}); clients get an error frame until it is"),
+        Err(e) => {
+            tracing::warn!(upstream = %upstream, "the upstream is not reachable now ({e}); clients get an error frame until it is")
+        }
     }
-    let ws_config = WebSocketConfig::default().max_message_size(Some(cfg.max_message_mib << 20)).max_frame_size(Some(cfg.max_message_mib << 20));
+    let ws_config = WebSocketConfig::default()
+        .max_message_size(Some(cfg.max_message_mib << 20))
+        .max_frame_size(Some(cfg.max_message_mib << 20));
     let max_clients = cfg.max_clients;
-    let shared = Arc::new(Shared { cal: calibrator, mode: cfg.mode, upstream, info, token: cfg.token, ws_config, clients: AtomicUsize::new(0) });
+    let shared = Arc::new(Shared {
+        cal: calibrator,
+        mode: cfg.mode,
+        upstream,
+        info,
+        token: cfg.token,
+        ws_config,
+        clients: AtomicUsize::new(0),
+    });
     tracing::info!(listen = %local, upstream = %shared.upstream, mode = %shared.mode, checkpoint = %shared.info["id"], max_clients, auth = shared.token.is_some(), "proxying");
     let mut backoff = AcceptBackoff::default();
     loop {
@@ -138,7 +162,11 @@ impl AcceptBackoff {
     fn failed(&mut self, e: &std::io::Error) {
         self.failures += 1;
         if self.logged.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
-            tracing::warn!(failures = self.failures, "accept failed: {e}; backing off {} ms", self.delay.as_millis());
+            tracing::warn!(
+                failures = self.failures,
+                "accept failed: {e}; backing off {} ms",
+                self.delay.as_millis()
+            );
             self.logged = Some(Instant::now());
         }
         std::thread::sleep(self.delay);
@@ -166,8 +194,13 @@ fn refuse_busy(mut stream: TcpStream, max: usize) {
             _ => break,
         }
     }
-    let body = format!("bas proxy: {max} clients are connected, the most it serves (--max-clients)\n");
-    let _ = write!(stream, "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len());
+    let body =
+        format!("bas proxy: {max} clients are connected, the most it serves (--max-clients)\n");
+    let _ = write!(
+        stream,
+        "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
     let _ = stream.shutdown(std::net::Shutdown::Write);
     tracing::warn!("refused a client: {max} connected (--max-clients)");
 }
@@ -175,11 +208,17 @@ fn refuse_busy(mut stream: TcpStream, max: usize) {
 /// Checks the shared secret on the handshake, if one is set.
 fn authorize(token: Option<&str>, req: &HttpRequest) -> std::result::Result<(), ErrorResponse> {
     let Some(token) = token else { return Ok(()) };
-    let sent = req.headers().get("authorization").and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Api-Key ").or_else(|| v.strip_prefix("Bearer ")));
+    let sent = req
+        .headers()
+        .get("authorization")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Api-Key ").or_else(|| v.strip_prefix("Bearer ")));
     if sent.is_some_and(|s| constant_time_eq(s.as_bytes(), token.as_bytes())) {
         return Ok(());
     }
-    let mut resp = ErrorResponse::new(Some("bas proxy: a valid `Authorization: Api-Key TOKEN` header is required (--token)\n".into()));
+    let mut resp = ErrorResponse::new(Some(
+        "bas proxy: a valid `Authorization: Api-Key TOKEN` header is required (--token)\n".into(),
+    ));
     *resp.status_mut() = tungstenite::http::StatusCode::UNAUTHORIZED;
     Err(resp)
 }
@@ -203,14 +242,22 @@ fn connection(stream: TcpStream, sh: &Shared) -> std::result::Result<(), String>
     // A client that never finishes its handshake must not hold a slot for ever.
     stream.set_read_timeout(Some(HANDSHAKE_TIMEOUT)).map_err(|e| e.to_string())?;
     let token = sh.token.as_deref();
-    let mut client = tungstenite::accept_hdr_with_config(stream, |req: &HttpRequest, resp: HttpResponse| authorize(token, req).map(|()| resp), Some(sh.ws_config)).map_err(|e| format!("websocket handshake with the client: {e}"))?;
+    let mut client = tungstenite::accept_hdr_with_config(
+        stream,
+        |req: &HttpRequest, resp: HttpResponse| authorize(token, req).map(|()| resp),
+        Some(sh.ws_config),
+    )
+    .map_err(|e| format!("websocket handshake with the client: {e}"))?;
     let mut up = UpstreamConnection::default();
     // The upstream's metadata, with what the proxy adds.
     let meta = match up.ensure(&sh.upstream, &sh.ws_config) {
         Ok(m) => m,
         Err(e) => {
             let _ = client.send(Message::text(format!("bas proxy: {e}")));
-            let _ = client.close(Some(CloseFrame { code: CloseCode::Again, reason: "upstream unavailable".into() }));
+            let _ = client.close(Some(CloseFrame {
+                code: CloseCode::Again,
+                reason: "upstream unavailable".into(),
+            }));
             let _ = client.flush();
             return Err(e);
         }
@@ -230,16 +277,29 @@ fn connection(stream: TcpStream, sh: &Shared) -> std::result::Result<(), String>
             Ok(Message::Close(_)) => return Ok(()),
             Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_)) => continue,
             Ok(Message::Text(_)) => {
-                client.send(Message::text("bas proxy: expected a binary msgpack observation")).map_err(ws_err)?;
+                client
+                    .send(Message::text("bas proxy: expected a binary msgpack observation"))
+                    .map_err(ws_err)?;
                 continue;
             }
-            Err(tungstenite::Error::Io(e)) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
+            Err(tungstenite::Error::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
                 up.keepalive();
                 continue;
             }
             Err(tungstenite::Error::Capacity(e)) => {
-                let _ = client.send(Message::text(format!("bas proxy: {e}; the limit is {} bytes (--max-message-mib)", sh.ws_config.max_message_size.unwrap_or(0))));
-                let _ = client.close(Some(CloseFrame { code: CloseCode::Size, reason: "message too large".into() }));
+                let _ = client.send(Message::text(format!(
+                    "bas proxy: {e}; the limit is {} bytes (--max-message-mib)",
+                    sh.ws_config.max_message_size.unwrap_or(0)
+                )));
+                let _ = client.close(Some(CloseFrame {
+                    code: CloseCode::Size,
+                    reason: "message too large".into(),
+                }));
                 let _ = client.flush();
                 drain(client.get_mut());
                 return Err(format!("client message too large: {e}"));
@@ -269,7 +329,11 @@ fn drain(stream: &mut TcpStream) {
         match stream.read(&mut sink) {
             Ok(0) => return,
             Ok(_) => {}
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {}
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
             Err(_) => return,
         }
     }
@@ -287,7 +351,10 @@ impl Upstream {
         let bad = |m: String| ServiceError::Config(format!("--upstream `{url}`: {m}"));
         let rest = url.strip_prefix("ws://").or_else(|| (!url.contains("://")).then_some(url)).ok_or_else(|| bad("expected ws://HOST:PORT (wss is not supported; put the proxy next to the policy server)".into()))?;
         let (host_port, path) = rest.split_once('/').map_or((rest, ""), |(h, p)| (h, p));
-        let addrs: Vec<SocketAddr> = host_port.to_socket_addrs().map_err(|e| bad(format!("`{host_port}` is not a HOST:PORT that resolves ({e})")))?.collect();
+        let addrs: Vec<SocketAddr> = host_port
+            .to_socket_addrs()
+            .map_err(|e| bad(format!("`{host_port}` is not a HOST:PORT that resolves ({e})")))?
+            .collect();
         if addrs.is_empty() {
             return Err(bad(format!("`{host_port}` resolves to no address")));
         }
@@ -295,14 +362,30 @@ impl Upstream {
     }
 
     /// A fresh connection and its metadata frame.
-    fn connect(&self, cfg: &WebSocketConfig) -> std::result::Result<(WebSocket<TcpStream>, Value), String> {
-        let stream = TcpStream::connect(&self.host_port).map_err(|e| format!("connecting to the upstream {self}: {e}"))?;
+    fn connect(
+        &self,
+        cfg: &WebSocketConfig,
+    ) -> std::result::Result<(WebSocket<TcpStream>, Value), String> {
+        let stream = TcpStream::connect(&self.host_port)
+            .map_err(|e| format!("connecting to the upstream {self}: {e}"))?;
         stream.set_nodelay(true).map_err(|e| e.to_string())?;
         stream.set_read_timeout(Some(UPSTREAM_TIMEOUT)).map_err(|e| e.to_string())?;
-        let (mut ws, _) = tungstenite::client::client_with_config(format!("ws://{}{}", self.host_port, self.path), stream, Some(*cfg)).map_err(|e| format!("websocket handshake with the upstream {self}: {e}"))?;
+        let (mut ws, _) = tungstenite::client::client_with_config(
+            format!("ws://{}{}", self.host_port, self.path),
+            stream,
+            Some(*cfg),
+        )
+        .map_err(|e| format!("websocket handshake with the upstream {self}: {e}"))?;
         let meta = match ws.read() {
-            Ok(Message::Binary(b)) => mnp::unpack(&b).map_err(|e| format!("the upstream's metadata frame: {e}"))?,
-            Ok(other) => return Err(format!("the upstream {self} sent {} instead of its metadata frame", kind(&other))),
+            Ok(Message::Binary(b)) => {
+                mnp::unpack(&b).map_err(|e| format!("the upstream's metadata frame: {e}"))?
+            }
+            Ok(other) => {
+                return Err(format!(
+                    "the upstream {self} sent {} instead of its metadata frame",
+                    kind(&other)
+                ));
+            }
             Err(e) => return Err(format!("reading the upstream's metadata frame: {e}")),
         };
         Ok((ws, meta))
@@ -335,7 +418,11 @@ struct UpstreamConnection {
 
 impl UpstreamConnection {
     /// Connects if needed; returns the metadata of a new connection (Nil when already connected).
-    fn ensure(&mut self, up: &Upstream, cfg: &WebSocketConfig) -> std::result::Result<Value, String> {
+    fn ensure(
+        &mut self,
+        up: &Upstream,
+        cfg: &WebSocketConfig,
+    ) -> std::result::Result<Value, String> {
         if self.ws.is_some() {
             return Ok(Value::Nil);
         }
@@ -346,17 +433,29 @@ impl UpstreamConnection {
 
     /// Sends one observation and returns the upstream's answer to it: pings and pongs on the way
     /// are answered and skipped, a close or an error drops the connection.
-    fn exchange(&mut self, up: &Upstream, cfg: &WebSocketConfig, obs: &[u8]) -> std::result::Result<Message, String> {
+    fn exchange(
+        &mut self,
+        up: &Upstream,
+        cfg: &WebSocketConfig,
+        obs: &[u8],
+    ) -> std::result::Result<Message, String> {
         self.ensure(up, cfg).map_err(|e| format!("{e} (will retry on the next observation)"))?;
         let ws = self.ws.as_mut().expect("connected above");
-        let result = ws.send(Message::Binary(obs.to_vec().into())).map_err(|e| format!("sending to the upstream: {e}")).and_then(|()| loop {
-            match ws.read() {
-                Ok(m @ (Message::Binary(_) | Message::Text(_))) => break Ok(m),
-                Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_)) => continue,
-                Ok(Message::Close(c)) => break Err(format!("the upstream closed the connection ({c:?})")),
-                Err(e) => break Err(format!("reading from the upstream: {e}")),
-            }
-        });
+        let result = ws
+            .send(Message::Binary(obs.to_vec().into()))
+            .map_err(|e| format!("sending to the upstream: {e}"))
+            .and_then(|()| {
+                loop {
+                    match ws.read() {
+                        Ok(m @ (Message::Binary(_) | Message::Text(_))) => break Ok(m),
+                        Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_)) => continue,
+                        Ok(Message::Close(c)) => {
+                            break Err(format!("the upstream closed the connection ({c:?})"));
+                        }
+                        Err(e) => break Err(format!("reading from the upstream: {e}")),
+                    }
+                }
+            });
         if result.is_err() {
             self.ws = None;
         }
@@ -375,14 +474,19 @@ impl UpstreamConnection {
             match ws.read() {
                 Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_)) => continue,
                 Ok(m) => {
-                    tracing::warn!("the upstream sent {} while no observation was pending; reconnecting", kind(&m));
+                    tracing::warn!(
+                        "the upstream sent {} while no observation was pending; reconnecting",
+                        kind(&m)
+                    );
                     break false;
                 }
                 // Nothing more to read: send the queued pongs (a full socket buffer is fine too).
                 Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::WouldBlock => {
                     break match ws.flush() {
                         Ok(()) => true,
-                        Err(tungstenite::Error::Io(e)) => e.kind() == std::io::ErrorKind::WouldBlock,
+                        Err(tungstenite::Error::Io(e)) => {
+                            e.kind() == std::io::ErrorKind::WouldBlock
+                        }
                         Err(_) => false,
                     };
                 }
@@ -399,13 +503,23 @@ impl UpstreamConnection {
 }
 
 /// One observation: forward, receive, calibrate. Errors become text frames (as OpenPI does).
-fn forward(up: &mut UpstreamConnection, sh: &Shared, obs: &[u8], chunk: u64) -> std::result::Result<Vec<u8>, String> {
+fn forward(
+    up: &mut UpstreamConnection,
+    sh: &Shared,
+    obs: &[u8],
+    chunk: u64,
+) -> std::result::Result<Vec<u8>, String> {
     let err = |m: String| format!("bas proxy: {m}");
     let t0 = Instant::now();
     let observation = mnp::unpack(obs).map_err(err)?;
-    let prompt = get(&observation, "prompt").and_then(Value::as_str).ok_or_else(|| err("the observation has no `prompt` string to calibrate with".into()))?.to_string();
+    let prompt = get(&observation, "prompt")
+        .and_then(Value::as_str)
+        .ok_or_else(|| err("the observation has no `prompt` string to calibrate with".into()))?
+        .to_string();
     if prompt.trim().is_empty() {
-        return Err(err("the observation's `prompt` is empty: calibration needs the instruction".into()));
+        return Err(err(
+            "the observation's `prompt` is empty: calibration needs the instruction".into()
+        ));
     }
     let t1 = Instant::now();
     let resp = match up.exchange(&sh.upstream, &sh.ws_config, obs).map_err(err)? {
@@ -415,17 +529,36 @@ fn forward(up: &mut UpstreamConnection, sh: &Shared, obs: &[u8], chunk: u64) -> 
     };
     let t2 = Instant::now();
     let mut v = mnp::unpack(&resp).map_err(err)?;
-    let arr = mnp::as_ndarray(get(&v, "actions").ok_or_else(|| err("the upstream's response has no `actions`".into()))?).map_err(err)?;
+    let arr = mnp::as_ndarray(
+        get(&v, "actions").ok_or_else(|| err("the upstream's response has no `actions`".into()))?,
+    )
+    .map_err(err)?;
     let (h, d) = match arr.shape.as_slice() {
         [h, d] => (*h, *d),
         s => return Err(err(format!("`actions` must be [H, D], got shape {s:?}"))),
     };
     let f64_in = arr.dtype == "<f8";
-    let base = ActionChunk::new(h, d, arr.to_f32().map_err(err)?).map_err(|e| err(e.to_string()))?;
-    let r = sh.cal.calibrate(&Request { mode: sh.mode, step: 0, chunk_index: chunk, base: &base, instruction: Some(Instruction::Text(&prompt)), probe_action: None, visual: None }).map_err(|e| err(e.to_string()))?;
+    let base =
+        ActionChunk::new(h, d, arr.to_f32().map_err(err)?).map_err(|e| err(e.to_string()))?;
+    let r = sh
+        .cal
+        .calibrate(&Request {
+            mode: sh.mode,
+            step: 0,
+            chunk_index: chunk,
+            base: &base,
+            instruction: Some(Instruction::Text(&prompt)),
+            probe_action: None,
+            visual: None,
+        })
+        .map_err(|e| err(e.to_string()))?;
     let t3 = Instant::now();
     // Keep the upstream's dtype.
-    let actions = if f64_in { mnp::ndarray_f64(r.action.as_slice(), &[h, d]) } else { mnp::ndarray_f32(r.action.as_slice(), &[h, d]) };
+    let actions = if f64_in {
+        mnp::ndarray_f64(r.action.as_slice(), &[h, d])
+    } else {
+        mnp::ndarray_f32(r.action.as_slice(), &[h, d])
+    };
     let ms = |a: Instant, b: Instant| Value::F64((b - a).as_secs_f64() * 1e3);
     if let Value::Map(m) = &mut v {
         for (k, val) in m.iter_mut() {
@@ -433,8 +566,22 @@ fn forward(up: &mut UpstreamConnection, sh: &Shared, obs: &[u8], chunk: u64) -> 
                 *val = actions.clone();
             }
         }
-        m.push((Value::from("bas_timing"), Value::Map(vec![(Value::from("proxy_decode"), ms(t0, t1)), (Value::from("upstream"), ms(t1, t2)), (Value::from("calibration"), ms(t2, t3)), (Value::from("end_to_end"), ms(t0, Instant::now()))])));
-        m.push((Value::from("bas_trace"), Value::Map(vec![(Value::from("mode"), Value::from(sh.mode.as_str())), (Value::from("residual_norm"), Value::F64(f64::from(r.trace.residual_norm)))])));
+        m.push((
+            Value::from("bas_timing"),
+            Value::Map(vec![
+                (Value::from("proxy_decode"), ms(t0, t1)),
+                (Value::from("upstream"), ms(t1, t2)),
+                (Value::from("calibration"), ms(t2, t3)),
+                (Value::from("end_to_end"), ms(t0, Instant::now())),
+            ]),
+        ));
+        m.push((
+            Value::from("bas_trace"),
+            Value::Map(vec![
+                (Value::from("mode"), Value::from(sh.mode.as_str())),
+                (Value::from("residual_norm"), Value::F64(f64::from(r.trace.residual_norm))),
+            ]),
+        ));
     }
     Ok(mnp::pack(&v))
 }
@@ -447,7 +594,10 @@ mod tests {
     fn upstream_urls_are_checked_at_start() {
         let u = Upstream::parse("ws://127.0.0.1:8000").unwrap();
         assert_eq!(u.to_string(), "ws://127.0.0.1:8000/");
-        assert_eq!(Upstream::parse("127.0.0.1:9/policy").unwrap().to_string(), "ws://127.0.0.1:9/policy");
+        assert_eq!(
+            Upstream::parse("127.0.0.1:9/policy").unwrap().to_string(),
+            "ws://127.0.0.1:9/policy"
+        );
         let e = Upstream::parse("wss://example.org:443").unwrap_err().to_string();
         assert!(e.contains("expected ws://HOST:PORT"), "{e}");
         let e = Upstream::parse("ws://no-port-here").unwrap_err().to_string();

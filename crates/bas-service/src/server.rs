@@ -33,7 +33,9 @@ impl std::str::FromStr for WaitStrategy {
             "spin" => Ok(WaitStrategy::Spin),
             "event" => Ok(WaitStrategy::Event),
             "hybrid" => Ok(WaitStrategy::Hybrid),
-            _ => Err(ServiceError::Invalid(format!("unknown wait strategy `{s}`, expected spin, event or hybrid"))),
+            _ => Err(ServiceError::Invalid(format!(
+                "unknown wait strategy `{s}`, expected spin, event or hybrid"
+            ))),
         }
     }
 }
@@ -56,7 +58,9 @@ pub struct Control {
 }
 
 /// Builds a fresh calibrator (and its `info` description) for a reload.
-pub type Reloader = Arc<dyn Fn() -> std::result::Result<(Arc<Calibrator>, serde_json::Value), String> + Send + Sync>;
+pub type Reloader = Arc<
+    dyn Fn() -> std::result::Result<(Arc<Calibrator>, serde_json::Value), String> + Send + Sync,
+>;
 
 pub struct Server {
     node: Node<Svc>,
@@ -92,8 +96,20 @@ impl Server {
                 other => ServiceError::Ipc(format!("creating the server port: {other:?}")),
             })?;
         let events = ipc::serve_events(&node, &cfg.service, cfg.max_clients)?;
-        let listener = events.listener_builder().create().map_err(|e| ServiceError::Ipc(format!("creating the wake listener: {e:?}")))?;
-        Ok(Self { node, _rpc: rpc, _events: events, port, listener, handler, cfg, out: Vec::with_capacity(ipc::INITIAL_SLICE) })
+        let listener = events
+            .listener_builder()
+            .create()
+            .map_err(|e| ServiceError::Ipc(format!("creating the wake listener: {e:?}")))?;
+        Ok(Self {
+            node,
+            _rpc: rpc,
+            _events: events,
+            port,
+            listener,
+            handler,
+            cfg,
+            out: Vec::with_capacity(ipc::INITIAL_SLICE),
+        })
     }
 
     pub fn handler(&self) -> &Handler {
@@ -122,10 +138,17 @@ impl Server {
                 Ok(mut loan) => {
                     *loan.user_header_mut() = resp;
                     if let Err(e) = loan.write_from_slice(&self.out).send() {
-                        tracing::warn!(request_id = header.request_id, "sending the response failed: {e:?}");
+                        tracing::warn!(
+                            request_id = header.request_id,
+                            "sending the response failed: {e:?}"
+                        );
                     }
                 }
-                Err(e) => tracing::warn!(request_id = header.request_id, "no memory for a {}-byte response: {e:?}", self.out.len()),
+                Err(e) => tracing::warn!(
+                    request_id = header.request_id,
+                    "no memory for a {}-byte response: {e:?}",
+                    self.out.len()
+                ),
             }
         }
     }
@@ -146,7 +169,9 @@ impl Server {
                         });
                         tracing::info!("reloading the checkpoint");
                     }
-                    None => tracing::warn!("reload requested, but this server has nothing to reload from"),
+                    None => tracing::warn!(
+                        "reload requested, but this server has nothing to reload from"
+                    ),
                 }
             }
             if let Ok(result) = rx.try_recv() {
@@ -156,7 +181,9 @@ impl Server {
                         tracing::info!("checkpoint reloaded");
                     }
                     Err(e) => {
-                        tracing::error!("reload failed, still serving the previous checkpoint: {e}");
+                        tracing::error!(
+                            "reload failed, still serving the previous checkpoint: {e}"
+                        );
                         self.handler.reload_failed(&e);
                     }
                 }

@@ -19,7 +19,12 @@ use std::time::Instant;
 use tungstenite::{Message, WebSocket};
 
 /// Serves until `stop` is set (checked between connections and between frames).
-pub fn serve(listener: TcpListener, calibrator: Arc<Calibrator>, metadata: Value, stop: Arc<AtomicBool>) -> Result<()> {
+pub fn serve(
+    listener: TcpListener,
+    calibrator: Arc<Calibrator>,
+    metadata: Value,
+    stop: Arc<AtomicBool>,
+) -> Result<()> {
     listener.set_nonblocking(true).map_err(|e| ServiceError::WebSocket(e.to_string()))?;
     while !stop.load(Ordering::Relaxed) {
         match listener.accept() {
@@ -31,16 +36,27 @@ pub fn serve(listener: TcpListener, calibrator: Arc<Calibrator>, metadata: Value
                     }
                 });
             }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(std::time::Duration::from_millis(5)),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                std::thread::sleep(std::time::Duration::from_millis(5))
+            }
             Err(e) => return Err(ServiceError::WebSocket(format!("accept: {e}"))),
         }
     }
     Ok(())
 }
 
-fn connection(stream: TcpStream, cal: &Calibrator, metadata: &Value, stop: &AtomicBool) -> Result<()> {
-    stream.set_nonblocking(false).and_then(|()| stream.set_nodelay(true)).map_err(|e| ServiceError::WebSocket(e.to_string()))?;
-    let mut ws = tungstenite::accept(stream).map_err(|e| ServiceError::WebSocket(format!("handshake: {e}")))?;
+fn connection(
+    stream: TcpStream,
+    cal: &Calibrator,
+    metadata: &Value,
+    stop: &AtomicBool,
+) -> Result<()> {
+    stream
+        .set_nonblocking(false)
+        .and_then(|()| stream.set_nodelay(true))
+        .map_err(|e| ServiceError::WebSocket(e.to_string()))?;
+    let mut ws = tungstenite::accept(stream)
+        .map_err(|e| ServiceError::WebSocket(format!("handshake: {e}")))?;
     ws.send(Message::Binary(mnp::pack(metadata).into())).map_err(ws_err)?;
     while !stop.load(Ordering::Relaxed) {
         let msg = ws.read().map_err(ws_err)?;
@@ -75,11 +91,24 @@ fn answer(cal: &Calibrator, bytes: &[u8], t0: Instant) -> std::result::Result<Va
         s => return Err(format!("`actions` must be [H, D] or [D], got shape {s:?}")),
     };
     let base = ActionChunk::new(h, d, arr.to_f32()?).map_err(|e| e.to_string())?;
-    let prompt = get(&obs, "prompt").and_then(Value::as_str).ok_or("request has no `prompt` string")?;
-    let mode: Mode = get(&obs, "mode").and_then(Value::as_str).unwrap_or("core").parse().map_err(|e: bas_gate::GateError| e.to_string())?;
+    let prompt =
+        get(&obs, "prompt").and_then(Value::as_str).ok_or("request has no `prompt` string")?;
+    let mode: Mode = get(&obs, "mode")
+        .and_then(Value::as_str)
+        .unwrap_or("core")
+        .parse()
+        .map_err(|e: bas_gate::GateError| e.to_string())?;
     let step = get(&obs, "step").and_then(Value::as_u64).unwrap_or(0);
     let chunk_index = get(&obs, "chunk_index").and_then(Value::as_u64).unwrap_or(0);
-    let req = Request { mode, step, chunk_index, base: &base, instruction: Some(Instruction::Text(prompt)), probe_action: None, visual: None };
+    let req = Request {
+        mode,
+        step,
+        chunk_index,
+        base: &base,
+        instruction: Some(Instruction::Text(prompt)),
+        probe_action: None,
+        visual: None,
+    };
     let r = cal.calibrate(&req).map_err(|e| e.to_string())?;
     let server_us = t0.elapsed().as_secs_f64() * 1e6;
     Ok(Value::Map(vec![
@@ -108,17 +137,30 @@ pub struct WsCalibrated {
 
 impl WsClient {
     pub fn connect(addr: &str) -> Result<Self> {
-        let stream = TcpStream::connect(addr).map_err(|e| ServiceError::Unavailable(format!("ws://{addr}: {e}")))?;
+        let stream = TcpStream::connect(addr)
+            .map_err(|e| ServiceError::Unavailable(format!("ws://{addr}: {e}")))?;
         stream.set_nodelay(true).map_err(|e| ServiceError::WebSocket(e.to_string()))?;
-        let (mut ws, _) = tungstenite::client(format!("ws://{addr}/"), stream).map_err(|e| ServiceError::WebSocket(format!("handshake: {e}")))?;
+        let (mut ws, _) = tungstenite::client(format!("ws://{addr}/"), stream)
+            .map_err(|e| ServiceError::WebSocket(format!("handshake: {e}")))?;
         let metadata = match ws.read().map_err(ws_err)? {
             Message::Binary(b) => mnp::unpack(&b).map_err(ServiceError::WebSocket)?,
-            other => return Err(ServiceError::WebSocket(format!("expected the metadata frame, got {other:?}"))),
+            other => {
+                return Err(ServiceError::WebSocket(format!(
+                    "expected the metadata frame, got {other:?}"
+                )));
+            }
         };
         Ok(Self { ws, metadata })
     }
 
-    pub fn calibrate(&mut self, base: &[f32], horizon: usize, dim: usize, prompt: &str, mode: Mode) -> Result<WsCalibrated> {
+    pub fn calibrate(
+        &mut self,
+        base: &[f32],
+        horizon: usize,
+        dim: usize,
+        prompt: &str,
+        mode: Mode,
+    ) -> Result<WsCalibrated> {
         let req = Value::Map(vec![
             (Value::from("actions"), mnp::ndarray_f32(base, &[horizon, dim])),
             (Value::from("prompt"), Value::from(prompt)),
@@ -128,12 +170,26 @@ impl WsClient {
         match self.ws.read().map_err(ws_err)? {
             Message::Binary(b) => {
                 let v = mnp::unpack(&b).map_err(ServiceError::WebSocket)?;
-                let arr = mnp::as_ndarray(get(&v, "actions").ok_or_else(|| ServiceError::WebSocket("response has no actions".into()))?).map_err(ServiceError::WebSocket)?;
+                let arr =
+                    mnp::as_ndarray(get(&v, "actions").ok_or_else(|| {
+                        ServiceError::WebSocket("response has no actions".into())
+                    })?)
+                    .map_err(ServiceError::WebSocket)?;
                 let timing = get(&v, "bas_timing");
-                let num = |k: &str| timing.and_then(|t| get(t, k)).and_then(Value::as_f64).unwrap_or(f64::NAN);
-                Ok(WsCalibrated { action: arr.to_f32().map_err(ServiceError::WebSocket)?, server_us: num("server_us"), calibration_us: num("calibration_us") })
+                let num = |k: &str| {
+                    timing.and_then(|t| get(t, k)).and_then(Value::as_f64).unwrap_or(f64::NAN)
+                };
+                Ok(WsCalibrated {
+                    action: arr.to_f32().map_err(ServiceError::WebSocket)?,
+                    server_us: num("server_us"),
+                    calibration_us: num("calibration_us"),
+                })
             }
-            Message::Text(t) => Err(ServiceError::Refused { status: crate::wire::status::BAD_REQUEST, status_name: "invalid request", message: t.to_string() }),
+            Message::Text(t) => Err(ServiceError::Refused {
+                status: crate::wire::status::BAD_REQUEST,
+                status_name: "invalid request",
+                message: t.to_string(),
+            }),
             other => Err(ServiceError::WebSocket(format!("unexpected frame {other:?}"))),
         }
     }

@@ -180,7 +180,12 @@ impl WireTrace {
             probe_used,
             fusion_weight: self.fusion_weight,
             tau: self.tau,
-            factors: probe_used.then_some(bas_gate::GateFactors { phase, visual, semantic, action }),
+            factors: probe_used.then_some(bas_gate::GateFactors {
+                phase,
+                visual,
+                semantic,
+                action,
+            }),
             gaps: probe_used.then_some(bas_gate::Gaps { visual: gv, semantic: gs, action: ga }),
             residual_norm: self.residual_norm,
             residual_scale: self.residual_scale,
@@ -226,11 +231,17 @@ impl WireError {
 }
 
 /// The payload split into its sections after every length was checked.
-pub fn split_sections<'a>(sections: &[u32; section::COUNT], payload: &'a [u8]) -> Result<[&'a [u8]; section::COUNT], WireError> {
+pub fn split_sections<'a>(
+    sections: &[u32; section::COUNT],
+    payload: &'a [u8],
+) -> Result<[&'a [u8]; section::COUNT], WireError> {
     let total: u64 = sections.iter().map(|&s| u64::from(s)).sum();
     if total != payload.len() as u64 {
         let st = if total > payload.len() as u64 { status::TRUNCATED } else { status::BAD_REQUEST };
-        return Err(WireError::new(st, format!("header announces {total} payload bytes, the payload has {}", payload.len())));
+        return Err(WireError::new(
+            st,
+            format!("header announces {total} payload bytes, the payload has {}", payload.len()),
+        ));
     }
     let mut out: [&[u8]; section::COUNT] = [&[]; section::COUNT];
     let mut at = 0usize;
@@ -244,14 +255,20 @@ pub fn split_sections<'a>(sections: &[u32; section::COUNT], payload: &'a [u8]) -
 /// f32 values of a section (little-endian); `what` names it in errors.
 pub fn f32s(what: &str, bytes: &[u8]) -> Result<Vec<f32>, WireError> {
     if bytes.len() % 4 != 0 {
-        return Err(WireError::new(status::BAD_REQUEST, format!("{what}: {} bytes is not a whole number of f32 values", bytes.len())));
+        return Err(WireError::new(
+            status::BAD_REQUEST,
+            format!("{what}: {} bytes is not a whole number of f32 values", bytes.len()),
+        ));
     }
     Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
 }
 
 pub fn u32s(what: &str, bytes: &[u8]) -> Result<Vec<u32>, WireError> {
     if bytes.len() % 4 != 0 {
-        return Err(WireError::new(status::BAD_REQUEST, format!("{what}: {} bytes is not a whole number of u32 values", bytes.len())));
+        return Err(WireError::new(
+            status::BAD_REQUEST,
+            format!("{what}: {} bytes is not a whole number of u32 values", bytes.len()),
+        ));
     }
     Ok(bytes.chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
 }
@@ -267,10 +284,19 @@ pub fn put_f32s(out: &mut Vec<u8>, xs: &[f32]) {
 /// Checks magic and version of a request header.
 pub fn check_request_header(h: &RequestHeader) -> Result<(), WireError> {
     if h.magic != MAGIC {
-        return Err(WireError::new(status::BAD_VERSION, format!("bad magic {:#010x}: not a bas request (expected {MAGIC:#010x})", h.magic)));
+        return Err(WireError::new(
+            status::BAD_VERSION,
+            format!("bad magic {:#010x}: not a bas request (expected {MAGIC:#010x})", h.magic),
+        ));
     }
     if h.version != PROTOCOL_VERSION {
-        return Err(WireError::new(status::BAD_VERSION, format!("protocol version {} is not supported, this server speaks {PROTOCOL_VERSION}", h.version)));
+        return Err(WireError::new(
+            status::BAD_VERSION,
+            format!(
+                "protocol version {} is not supported, this server speaks {PROTOCOL_VERSION}",
+                h.version
+            ),
+        ));
     }
     Ok(())
 }
@@ -288,18 +314,43 @@ mod tests {
             probe_used: true,
             fusion_weight: 0.125,
             tau: 0.5,
-            factors: Some(bas_gate::GateFactors { phase: 1.0, visual: 0.75, semantic: 0.5, action: 0.25 }),
+            factors: Some(bas_gate::GateFactors {
+                phase: 1.0,
+                visual: 0.75,
+                semantic: 0.5,
+                action: 0.25,
+            }),
             gaps: Some(bas_gate::Gaps { visual: 0.1, semantic: 0.2, action: 0.3 }),
             residual_norm: 1.5,
             residual_scale: 1.0,
             instruction_unknown: true,
-            timing_ms: bas_gate::calibrator::Timing { calibration: 0.004, gate_fusion: 0.001, end_to_end: 0.008, ..Default::default() },
+            timing_ms: bas_gate::calibrator::Timing {
+                calibration: 0.004,
+                gate_fusion: 0.001,
+                end_to_end: 0.008,
+                ..Default::default()
+            },
         };
         let back = WireTrace::from(&t).to_trace(40, 4).unwrap();
-        assert_eq!((back.mode, back.step, back.chunk_index, back.probe_used, back.fusion_weight, back.tau), (t.mode, 40, 4, true, 0.125, 0.5));
-        assert_eq!((back.factors, back.gaps, back.residual_norm, back.instruction_unknown), (t.factors, t.gaps, 1.5, true));
-        assert!((back.timing_ms.calibration - 0.004).abs() < 1e-6 && (back.timing_ms.end_to_end - 0.008).abs() < 1e-6);
-        let core = bas_gate::Trace { mode: bas_gate::Mode::Core, probe_used: false, factors: None, gaps: None, ..t };
+        assert_eq!(
+            (back.mode, back.step, back.chunk_index, back.probe_used, back.fusion_weight, back.tau),
+            (t.mode, 40, 4, true, 0.125, 0.5)
+        );
+        assert_eq!(
+            (back.factors, back.gaps, back.residual_norm, back.instruction_unknown),
+            (t.factors, t.gaps, 1.5, true)
+        );
+        assert!(
+            (back.timing_ms.calibration - 0.004).abs() < 1e-6
+                && (back.timing_ms.end_to_end - 0.008).abs() < 1e-6
+        );
+        let core = bas_gate::Trace {
+            mode: bas_gate::Mode::Core,
+            probe_used: false,
+            factors: None,
+            gaps: None,
+            ..t
+        };
         let back = WireTrace::from(&core).to_trace(0, 0).unwrap();
         assert_eq!((back.mode, back.factors, back.gaps), (bas_gate::Mode::Core, None, None));
         assert!(WireTrace { mode: 99, ..WireTrace::from(&core) }.to_trace(0, 0).is_none());
@@ -328,7 +379,12 @@ mod tests {
         put_f32s(&mut b, &[1.5, -2.0]);
         assert_eq!(f32s("base", &b).unwrap(), [1.5, -2.0]);
         assert!(f32s("base", &b[..7]).unwrap_err().message.contains("base: 7 bytes"));
-        assert!(check_request_header(&RequestHeader { version: 9, ..Default::default() }).unwrap_err().message.contains("version 9"));
+        assert!(
+            check_request_header(&RequestHeader { version: 9, ..Default::default() })
+                .unwrap_err()
+                .message
+                .contains("version 9")
+        );
         assert!(check_request_header(&RequestHeader { magic: 1, ..Default::default() }).is_err());
         for m in bas_gate::calibrator::MODES {
             assert_eq!(mode_from_code(mode_code(m)), Some(m));

@@ -14,8 +14,10 @@ use proptest::prelude::*;
 use std::sync::Arc;
 
 fn handler() -> Handler {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/default-checkpoint");
-    let cal = Calibrator::new(Checkpoint::load(&dir).unwrap(), None, GateConfig::default()).unwrap();
+    let dir =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/default-checkpoint");
+    let cal =
+        Calibrator::new(Checkpoint::load(&dir).unwrap(), None, GateConfig::default()).unwrap();
     let info = ServerInfo {
         protocol_version: wire::PROTOCOL_VERSION,
         service: "fuzz".into(),
@@ -37,7 +39,8 @@ fn good() -> (RequestHeader, Vec<u8>) {
     wire::put_f32s(&mut payload, &base);
     let text = b"pick up the milk and place it in the basket";
     payload.extend_from_slice(text);
-    let mut h = RequestHeader { kind: kind::CALIBRATE, mode: 1, rows: 10, cols: 7, ..Default::default() };
+    let mut h =
+        RequestHeader { kind: kind::CALIBRATE, mode: 1, rows: 10, cols: 7, ..Default::default() };
     h.sections[section::BASE] = 280;
     h.sections[section::INSTRUCTION] = text.len() as u32;
     (h, payload)
@@ -52,17 +55,35 @@ fn header() -> impl Strategy<Value = RequestHeader> {
         any::<u64>(),
         prop_oneof![0u32..64, any::<u32>()],
         prop_oneof![0u32..64, any::<u32>()],
-        prop_oneof![Just(mask_kind::NONE), Just(mask_kind::BINARY), Just(mask_kind::IDS), any::<u32>()],
+        prop_oneof![
+            Just(mask_kind::NONE),
+            Just(mask_kind::BINARY),
+            Just(mask_kind::IDS),
+            any::<u32>()
+        ],
         0u32..3,
         proptest::array::uniform8(prop_oneof![0u32..512, any::<u32>()]),
     )
-        .prop_map(|(magic, version, k, mode, step, rows, cols, mask, attenuation, sections)| {
-            let mut h = RequestHeader { magic, version, kind: k, mode, step, rows, cols, mask_kind: mask, attenuation, ..Default::default() };
-            for (dst, src) in h.sections.iter_mut().zip(sections) {
-                *dst = src;
-            }
-            h
-        })
+        .prop_map(
+            |(magic, version, k, mode, step, rows, cols, mask, attenuation, sections)| {
+                let mut h = RequestHeader {
+                    magic,
+                    version,
+                    kind: k,
+                    mode,
+                    step,
+                    rows,
+                    cols,
+                    mask_kind: mask,
+                    attenuation,
+                    ..Default::default()
+                };
+                for (dst, src) in h.sections.iter_mut().zip(sections) {
+                    *dst = src;
+                }
+                h
+            },
+        )
 }
 
 proptest! {

@@ -98,11 +98,19 @@ fn open_box(h: [f32; 3], divider: bool) -> Vec<Part> {
 fn bowl(radius: f32, height: f32) -> Vec<Part> {
     let n = 12;
     let seg = std::f32::consts::TAU * radius / n as f32 / 2.0 + 0.001;
-    let mut p = vec![Part { shape: Shape::Cylinder { radius: radius * 0.8, half_height: BOX_WALL / 2.0 }, offset: [0.0, 0.0, BOX_WALL / 2.0], yaw: 0.0 }];
+    let mut p = vec![Part {
+        shape: Shape::Cylinder { radius: radius * 0.8, half_height: BOX_WALL / 2.0 },
+        offset: [0.0, 0.0, BOX_WALL / 2.0],
+        yaw: 0.0,
+    }];
     for k in 0..n {
         let a = k as f32 / n as f32 * std::f32::consts::TAU;
         let r = radius - WALL / 2.0;
-        p.push(Part { shape: Shape::Cuboid([WALL / 2.0, seg, height / 2.0]), offset: [r * a.cos(), r * a.sin(), height / 2.0], yaw: a });
+        p.push(Part {
+            shape: Shape::Cuboid([WALL / 2.0, seg, height / 2.0]),
+            offset: [r * a.cos(), r * a.sin(), height / 2.0],
+            yaw: a,
+        });
     }
     p
 }
@@ -122,7 +130,11 @@ fn cabinet() -> Vec<Part> {
 }
 
 fn cyl(radius: f32, height: f32) -> Vec<Part> {
-    vec![Part { shape: Shape::Cylinder { radius, half_height: height / 2.0 }, offset: [0.0, 0.0, height / 2.0], yaw: 0.0 }]
+    vec![Part {
+        shape: Shape::Cylinder { radius, half_height: height / 2.0 },
+        offset: [0.0, 0.0, height / 2.0],
+        yaw: 0.0,
+    }]
 }
 
 fn block(x: f32, y: f32, z: f32) -> Vec<Part> {
@@ -130,30 +142,92 @@ fn block(x: f32, y: f32, z: f32) -> Vec<Part> {
 }
 
 impl Kind {
-    pub const GROCERIES: [Kind; 10] = [Kind::AlphabetSoup, Kind::CreamCheese, Kind::SaladDressing, Kind::BbqSauce, Kind::Ketchup, Kind::TomatoSauce, Kind::Butter, Kind::Milk, Kind::ChocolatePudding, Kind::OrangeJuice];
+    pub const GROCERIES: [Kind; 10] = [
+        Kind::AlphabetSoup,
+        Kind::CreamCheese,
+        Kind::SaladDressing,
+        Kind::BbqSauce,
+        Kind::Ketchup,
+        Kind::TomatoSauce,
+        Kind::Butter,
+        Kind::Milk,
+        Kind::ChocolatePudding,
+        Kind::OrangeJuice,
+    ];
 
     pub fn spec(self) -> ObjectSpec {
         use Kind::*;
-        let (noun, parts, mass_kg, color, body): (&str, Vec<Part>, f32, [f32; 3], Body) = match self {
-            AlphabetSoup => ("alphabet soup", cyl(0.026, 0.075), 0.20, [0.80, 0.12, 0.10], Body::Dynamic),
-            CreamCheese => ("cream cheese", block(0.075, 0.042, 0.030), 0.10, [0.85, 0.85, 0.92], Body::Dynamic),
-            SaladDressing => ("salad dressing", cyl(0.022, 0.120), 0.18, [0.90, 0.75, 0.30], Body::Dynamic),
+        let (noun, parts, mass_kg, color, body): (&str, Vec<Part>, f32, [f32; 3], Body) = match self
+        {
+            AlphabetSoup => {
+                ("alphabet soup", cyl(0.026, 0.075), 0.20, [0.80, 0.12, 0.10], Body::Dynamic)
+            }
+            CreamCheese => (
+                "cream cheese",
+                block(0.075, 0.042, 0.030),
+                0.10,
+                [0.85, 0.85, 0.92],
+                Body::Dynamic,
+            ),
+            SaladDressing => {
+                ("salad dressing", cyl(0.022, 0.120), 0.18, [0.90, 0.75, 0.30], Body::Dynamic)
+            }
             BbqSauce => ("bbq sauce", cyl(0.022, 0.110), 0.18, [0.35, 0.15, 0.08], Body::Dynamic),
-            Ketchup => ("ketchup", block(0.050, 0.036, 0.115), 0.17, [0.75, 0.05, 0.05], Body::Dynamic),
-            TomatoSauce => ("tomato sauce", cyl(0.027, 0.065), 0.18, [0.90, 0.35, 0.15], Body::Dynamic),
-            Butter => ("butter", block(0.080, 0.040, 0.032), 0.11, [0.98, 0.90, 0.45], Body::Dynamic),
+            Ketchup => {
+                ("ketchup", block(0.050, 0.036, 0.115), 0.17, [0.75, 0.05, 0.05], Body::Dynamic)
+            }
+            TomatoSauce => {
+                ("tomato sauce", cyl(0.027, 0.065), 0.18, [0.90, 0.35, 0.15], Body::Dynamic)
+            }
+            Butter => {
+                ("butter", block(0.080, 0.040, 0.032), 0.11, [0.98, 0.90, 0.45], Body::Dynamic)
+            }
             Milk => ("milk", block(0.046, 0.046, 0.110), 0.20, [0.95, 0.95, 0.95], Body::Dynamic),
-            ChocolatePudding => ("chocolate pudding", block(0.065, 0.044, 0.028), 0.09, [0.40, 0.22, 0.12], Body::Dynamic),
-            OrangeJuice => ("orange juice", block(0.046, 0.046, 0.120), 0.21, [0.98, 0.55, 0.05], Body::Dynamic),
-            Basket => ("basket", open_box([0.100, 0.090, 0.035], false), 0.40, [0.60, 0.45, 0.25], Body::Dynamic),
-            BlackBowl => ("black bowl", bowl(0.050, 0.040), 0.15, [0.06, 0.06, 0.07], Body::Dynamic),
+            ChocolatePudding => (
+                "chocolate pudding",
+                block(0.065, 0.044, 0.028),
+                0.09,
+                [0.40, 0.22, 0.12],
+                Body::Dynamic,
+            ),
+            OrangeJuice => (
+                "orange juice",
+                block(0.046, 0.046, 0.120),
+                0.21,
+                [0.98, 0.55, 0.05],
+                Body::Dynamic,
+            ),
+            Basket => (
+                "basket",
+                open_box([0.100, 0.090, 0.035], false),
+                0.40,
+                [0.60, 0.45, 0.25],
+                Body::Dynamic,
+            ),
+            BlackBowl => {
+                ("black bowl", bowl(0.050, 0.040), 0.15, [0.06, 0.06, 0.07], Body::Dynamic)
+            }
             Plate => ("plate", cyl(0.075, 0.010), 0.20, [0.92, 0.92, 0.88], Body::Dynamic),
             Ramekin => ("ramekin", bowl(0.036, 0.035), 0.12, [0.95, 0.95, 0.97], Body::Dynamic),
-            CookieBox => ("cookie box", block(0.140, 0.080, 0.040), 0.15, [0.20, 0.35, 0.75], Body::Dynamic),
+            CookieBox => {
+                ("cookie box", block(0.140, 0.080, 0.040), 0.15, [0.20, 0.35, 0.75], Body::Dynamic)
+            }
             Cabinet => ("wooden cabinet", cabinet(), 5.0, [0.55, 0.38, 0.22], Body::Fixed),
             // Slides in the cabinet's cavity; open = pulled 0.14 m toward the robot (see `DRAWER_TRAVEL`).
-            Drawer => ("drawer", open_box([0.085, 0.085, 0.030], false), 0.3, [0.70, 0.55, 0.35], Body::Fixed),
-            Caddy => ("caddy", open_box([0.090, 0.090, 0.035], true), 0.30, [0.30, 0.55, 0.35], Body::Dynamic),
+            Drawer => (
+                "drawer",
+                open_box([0.085, 0.085, 0.030], false),
+                0.3,
+                [0.70, 0.55, 0.35],
+                Body::Fixed,
+            ),
+            Caddy => (
+                "caddy",
+                open_box([0.090, 0.090, 0.035], true),
+                0.30,
+                [0.30, 0.55, 0.35],
+                Body::Dynamic,
+            ),
         };
         ObjectSpec { kind: self, noun, parts, mass_kg, color, body, friction: 0.9 }
     }
@@ -186,7 +260,10 @@ impl ObjectSpec {
 
     /// Is this a container whose inside counts for `In`?
     pub fn is_container(&self) -> bool {
-        matches!(self.kind, Kind::Basket | Kind::Drawer | Kind::Caddy | Kind::BlackBowl | Kind::Ramekin)
+        matches!(
+            self.kind,
+            Kind::Basket | Kind::Drawer | Kind::Caddy | Kind::BlackBowl | Kind::Ramekin
+        )
     }
 }
 

@@ -9,10 +9,10 @@
 //! - `Joint`, as on the real arm: six joint targets (rad) and the gripper opening (m).
 
 use crate::intervention::{Applied, Condition};
-use bas_piper::kinematics::rotation_error;
 use crate::physics::GRIPPER_MAX;
 use crate::scene::{GoalTracker, Placed, Scene};
 use crate::task::Task;
+use bas_piper::kinematics::rotation_error;
 use rapier3d::glamx::{DQuat, DVec3};
 use serde::{Deserialize, Serialize};
 
@@ -89,7 +89,11 @@ pub struct Episode {
 }
 
 impl Episode {
-    pub fn reset(task: &Task, condition: Condition, seed: u64) -> Result<(Episode, Observation), String> {
+    pub fn reset(
+        task: &Task,
+        condition: Condition,
+        seed: u64,
+    ) -> Result<(Episode, Observation), String> {
         let applied = Applied::new(task, condition, seed)?;
         let (mut scene, placed) = Scene::build(task, seed, &applied.scene);
         // Let contacts settle before the first observation.
@@ -98,8 +102,25 @@ impl Episode {
         }
         let is_break = applied.family.is_some();
         let changed = is_break.then(|| GoalTracker::new(applied.goal.clone()));
-        let others = task.breaks.iter().filter(|b| !is_break || b.goal != applied.goal).map(|b| GoalTracker::new(b.goal.clone())).collect();
-        let ep = Episode { task: task.clone(), applied, seed, scene, placed, steps: 0, ee_target: None, clean: GoalTracker::new(task.goal.clone()), changed, others, done: false };
+        let others = task
+            .breaks
+            .iter()
+            .filter(|b| !is_break || b.goal != applied.goal)
+            .map(|b| GoalTracker::new(b.goal.clone()))
+            .collect();
+        let ep = Episode {
+            task: task.clone(),
+            applied,
+            seed,
+            scene,
+            placed,
+            steps: 0,
+            ee_target: None,
+            clean: GoalTracker::new(task.goal.clone()),
+            changed,
+            others,
+            done: false,
+        };
         let obs = ep.observation();
         Ok((ep, obs))
     }
@@ -115,7 +136,22 @@ impl Episode {
         let (p, r) = arm.kinematics.tcp_pose(&q);
         let aa = r.to_scaled_axis();
         let half = (arm.opening(w) / 2.0) as f32;
-        Observation { step: self.steps, instruction: self.applied.instruction.clone(), state: [p.x as f32, p.y as f32, p.z as f32, aa.x as f32, aa.y as f32, aa.z as f32, half, -half], joints: q, opening: arm.opening(w) }
+        Observation {
+            step: self.steps,
+            instruction: self.applied.instruction.clone(),
+            state: [
+                p.x as f32,
+                p.y as f32,
+                p.z as f32,
+                aa.x as f32,
+                aa.y as f32,
+                aa.z as f32,
+                half,
+                -half,
+            ],
+            joints: q,
+            opening: arm.opening(w),
+        }
     }
 
     /// The measured TCP pose.
@@ -147,7 +183,8 @@ impl Episode {
                 };
                 let dp = DVec3::new(a[0], a[1], a[2]) * POS_SCALE;
                 let dr = DVec3::new(a[3], a[4], a[5]) * ROT_SCALE;
-                let mut target_r = if dr.length() > 0.0 { DQuat::from_scaled_axis(dr) * r } else { r };
+                let mut target_r =
+                    if dr.length() > 0.0 { DQuat::from_scaled_axis(dr) * r } else { r };
                 let (seed, _) = physics.arm.target();
                 let (mut qt, mut err) = physics.arm.kinematics.ik(p + dp, target_r, seed, 30);
                 if err > IK_TOLERANCE_M {
@@ -175,7 +212,10 @@ impl Episode {
         }
         self.steps += 1;
         let goals = self.check();
-        let reached = self.changed.as_ref().map_or(goals.clean, |_| goals.clean || goals.changed == Some(true));
+        let reached = self
+            .changed
+            .as_ref()
+            .map_or(goals.clean, |_| goals.clean || goals.changed == Some(true));
         self.done = reached || self.steps >= self.task.max_steps;
         Ok(Step { observation: self.observation(), done: self.done, goals })
     }
@@ -194,7 +234,13 @@ impl Episode {
     pub fn outcome(&self) -> Outcome {
         match &self.changed {
             Some(changed) => match (changed.reached_at, self.clean.reached_at) {
-                (Some(n), Some(o)) => if n <= o { Outcome::New } else { Outcome::Old },
+                (Some(n), Some(o)) => {
+                    if n <= o {
+                        Outcome::New
+                    } else {
+                        Outcome::Old
+                    }
+                }
                 (Some(_), None) => Outcome::New,
                 (None, Some(_)) => Outcome::Old,
                 (None, None) => Outcome::OtherOrTimeout,

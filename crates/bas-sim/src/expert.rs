@@ -5,10 +5,10 @@
 
 use crate::catalog::{Kind, ObjectSpec, Shape};
 use crate::episode::{Episode, toward};
-use bas_piper::kinematics::top_down;
 use crate::physics::GRIPPER_MAX;
 use crate::scene::{Scene, SceneObject, radius};
 use crate::task::{Goal, Predicate};
+use bas_piper::kinematics::top_down;
 use rapier3d::glamx::{DQuat, DVec3, Vec3};
 
 /// How close the TCP must be to the grasp point before the gripper closes, m.
@@ -29,10 +29,18 @@ const PAD_THICKNESS: f32 = 0.02;
 
 #[derive(Clone, Debug, PartialEq)]
 enum Place {
-    Inside { container: String, region: Option<String> },
-    OnTop { support: String },
+    Inside {
+        container: String,
+        region: Option<String>,
+    },
+    OnTop {
+        support: String,
+    },
     /// Beside `of`, in this world direction (None: the freest side).
-    Beside { of: String, dir: Option<Vec3> },
+    Beside {
+        of: String,
+        dir: Option<Vec3>,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -86,13 +94,23 @@ fn moves_for(goal: &Goal) -> Vec<Move> {
         .iter()
         .filter_map(|p| {
             let (object, place) = match p {
-                Predicate::In { a, b, region } => (a, Place::Inside { container: b.clone(), region: region.clone() }),
+                Predicate::In { a, b, region } => {
+                    (a, Place::Inside { container: b.clone(), region: region.clone() })
+                }
                 Predicate::On { a, b } => (a, Place::OnTop { support: b.clone() }),
                 Predicate::NextTo { a, b } => (a, Place::Beside { of: b.clone(), dir: None }),
-                Predicate::LeftOf { a, b } => (a, Place::Beside { of: b.clone(), dir: Some(Vec3::Y) }),
-                Predicate::RightOf { a, b } => (a, Place::Beside { of: b.clone(), dir: Some(-Vec3::Y) }),
-                Predicate::Behind { a, b } => (a, Place::Beside { of: b.clone(), dir: Some(Vec3::X) }),
-                Predicate::InFrontOf { a, b } => (a, Place::Beside { of: b.clone(), dir: Some(-Vec3::X) }),
+                Predicate::LeftOf { a, b } => {
+                    (a, Place::Beside { of: b.clone(), dir: Some(Vec3::Y) })
+                }
+                Predicate::RightOf { a, b } => {
+                    (a, Place::Beside { of: b.clone(), dir: Some(-Vec3::Y) })
+                }
+                Predicate::Behind { a, b } => {
+                    (a, Place::Beside { of: b.clone(), dir: Some(Vec3::X) })
+                }
+                Predicate::InFrontOf { a, b } => {
+                    (a, Place::Beside { of: b.clone(), dir: Some(-Vec3::X) })
+                }
                 Predicate::Open { .. } | Predicate::Closed { .. } => return None,
             };
             Some(Move { object: object.clone(), place })
@@ -133,7 +151,19 @@ fn is_bowl(s: &ObjectSpec) -> bool {
 
 impl Expert {
     pub fn new(goal: &Goal) -> Self {
-        Self { moves: moves_for(goal), current: 0, phase: Phase::Above, grasp: None, carry_z: 0.0, release: None, let_go: None, retries: 0, last_opening: 0.0, last_tcp: DVec3::ZERO, stalled: 0 }
+        Self {
+            moves: moves_for(goal),
+            current: 0,
+            phase: Phase::Above,
+            grasp: None,
+            carry_z: 0.0,
+            release: None,
+            let_go: None,
+            retries: 0,
+            last_opening: 0.0,
+            last_tcp: DVec3::ZERO,
+            stalled: 0,
+        }
     }
 
     pub fn finished(&self) -> bool {
@@ -150,20 +180,39 @@ impl Expert {
             // Of four points around the rim, the one free of neighbours nearest a comfortable reach
             // (close to the base the folded arm meets the table).
             let toward = (-t.y).atan2(-t.x);
-            let clear = |p: DVec3| scene.objects.iter().filter(|x| x.name != o.name).all(|x| (scene.pose(x).0.as_dvec3() - p).truncate().length() > f64::from(radius(&x.spec)) + 0.03);
-            let (at, u) = [0.0, std::f64::consts::PI, std::f64::consts::FRAC_PI_2, -std::f64::consts::FRAC_PI_2]
-                .into_iter()
-                .map(|d| {
-                    let u = DVec3::new((toward + d).cos(), (toward + d).sin(), 0.0);
-                    (DVec3::new(t.x, t.y, top - 0.012) + u * (h[0] - 0.003), u)
+            let clear = |p: DVec3| {
+                scene.objects.iter().filter(|x| x.name != o.name).all(|x| {
+                    (scene.pose(x).0.as_dvec3() - p).truncate().length()
+                        > f64::from(radius(&x.spec)) + 0.03
                 })
-                .min_by(|a, b| {
-                    let cost = |(p, _): &(DVec3, DVec3)| (p.truncate().length() - COMFORTABLE_REACH).abs() + if clear(*p) { 0.0 } else { 1.0 };
-                    cost(a).total_cmp(&cost(b))
-                })
-                .expect("four candidates");
+            };
+            let (at, u) = [
+                0.0,
+                std::f64::consts::PI,
+                std::f64::consts::FRAC_PI_2,
+                -std::f64::consts::FRAC_PI_2,
+            ]
+            .into_iter()
+            .map(|d| {
+                let u = DVec3::new((toward + d).cos(), (toward + d).sin(), 0.0);
+                (DVec3::new(t.x, t.y, top - 0.012) + u * (h[0] - 0.003), u)
+            })
+            .min_by(|a, b| {
+                let cost = |(p, _): &(DVec3, DVec3)| {
+                    (p.truncate().length() - COMFORTABLE_REACH).abs()
+                        + if clear(*p) { 0.0 } else { 1.0 }
+                };
+                cost(a).total_cmp(&cost(b))
+            })
+            .expect("four candidates");
             // "width" 2 cm: the pads open 4 cm around a 6 mm wall, forgiving a centimetre of error.
-            return Grasp { at, offset: at - DVec3::new(t.x, t.y, at.z), yaw: wrap_half((-u.x).atan2(u.y)), below: at.z - t.z, width: 0.02 };
+            return Grasp {
+                at,
+                offset: at - DVec3::new(t.x, t.y, at.z),
+                yaw: wrap_half((-u.x).atan2(u.y)),
+                below: at.z - t.z,
+                width: 0.02,
+            };
         }
         let z = (top - 0.035).max(0.015);
         let (yaw, width) = match o.spec.parts[0].shape {
@@ -205,19 +254,48 @@ impl Expert {
                     .map(|(x, y)| Vec3::new(shift + x, y, 0.0))
                     .collect();
                 // The first spot farthest from what is already inside.
-                let inside: Vec<Vec3> = scene.objects.iter().filter(|x| x.name != o.name && x.name != c.name).map(|x| scene.pose(x).0).filter(|p| (r.inverse() * (*p - t)).truncate().abs().cmple(rapier3d::glamx::Vec2::new(h[0], h[1])).all()).collect();
-                let clearance = |s: &Vec3| inside.iter().map(|p| (t + r * *s - *p).truncate().length()).fold(f32::MAX, f32::min);
-                let best = spots.iter().min_by(|a, b| clearance(b).total_cmp(&clearance(a))).copied().unwrap_or(Vec3::ZERO);
+                let inside: Vec<Vec3> = scene
+                    .objects
+                    .iter()
+                    .filter(|x| x.name != o.name && x.name != c.name)
+                    .map(|x| scene.pose(x).0)
+                    .filter(|p| {
+                        (r.inverse() * (*p - t))
+                            .truncate()
+                            .abs()
+                            .cmple(rapier3d::glamx::Vec2::new(h[0], h[1]))
+                            .all()
+                    })
+                    .collect();
+                let clearance = |s: &Vec3| {
+                    inside
+                        .iter()
+                        .map(|p| (t + r * *s - *p).truncate().length())
+                        .fold(f32::MAX, f32::min)
+                };
+                let best = spots
+                    .iter()
+                    .min_by(|a, b| clearance(b).total_cmp(&clearance(a)))
+                    .copied()
+                    .unwrap_or(Vec3::ZERO);
                 let xy = t + r * best;
                 let rim = f64::from(t.z + 2.0 * h[2]);
                 let floor = f64::from(t.z) + 0.012;
-                let z = if lowered { floor + g.below + 0.005 } else { (floor + g.below).max(rim + 0.02) };
+                let z = if lowered {
+                    floor + g.below + 0.005
+                } else {
+                    (floor + g.below).max(rim + 0.02)
+                };
                 DVec3::new(f64::from(xy.x), f64::from(xy.y), z)
             }
             Place::OnTop { support } => {
                 let s = get(support);
                 let (t, _) = scene.pose(s);
-                DVec3::new(f64::from(t.x), f64::from(t.y), f64::from(t.z + s.spec.height()) + 0.01 + g.below)
+                DVec3::new(
+                    f64::from(t.x),
+                    f64::from(t.y),
+                    f64::from(t.z + s.spec.height()) + 0.01 + g.below,
+                )
             }
             Place::Beside { of, dir } => {
                 let b = get(of);
@@ -235,9 +313,17 @@ impl Expert {
         let (tb, _) = scene.pose(b);
         let clearance = |d: Vec3| {
             let p = tb + d * dist;
-            scene.objects.iter().filter(|x| x.name != o.name && x.name != b.name).map(|x| (scene.pose(x).0 - p).truncate().length() - radius(&x.spec)).fold(f32::MAX, f32::min)
+            scene
+                .objects
+                .iter()
+                .filter(|x| x.name != o.name && x.name != b.name)
+                .map(|x| (scene.pose(x).0 - p).truncate().length() - radius(&x.spec))
+                .fold(f32::MAX, f32::min)
         };
-        [Vec3::Y, -Vec3::Y].into_iter().max_by(|a, b| clearance(*a).total_cmp(&clearance(*b))).expect("three sides")
+        [Vec3::Y, -Vec3::Y]
+            .into_iter()
+            .max_by(|a, b| clearance(*a).total_cmp(&clearance(*b)))
+            .expect("three sides")
     }
 
     /// TCP height that carries the object's bottom 3 cm over everything near the path.
@@ -245,7 +331,11 @@ impl Expert {
         let (a, b) = (g.at.truncate(), to.truncate());
         let near_path = |p: rapier3d::glamx::DVec2, r: f64| {
             let ab = b - a;
-            let t = if ab.length_squared() > 0.0 { ((p - a).dot(ab) / ab.length_squared()).clamp(0.0, 1.0) } else { 0.0 };
+            let t = if ab.length_squared() > 0.0 {
+                ((p - a).dot(ab) / ab.length_squared()).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
             (a + ab * t - p).length() < r + f64::from(radius(&o.spec)) + 0.05
         };
         let tallest = scene
@@ -263,7 +353,11 @@ impl Expert {
 
     /// Runs a fresh episode of `task` under `condition` with the expert for the episode's own
     /// goal until it ends; returns the finished episode.
-    pub fn solve(task: &crate::task::Task, condition: crate::intervention::Condition, seed: u64) -> Result<Episode, String> {
+    pub fn solve(
+        task: &crate::task::Task,
+        condition: crate::intervention::Condition,
+        seed: u64,
+    ) -> Result<Episode, String> {
         let (mut ep, _) = Episode::reset(task, condition, seed)?;
         let mut ex = Expert::new(&ep.applied.goal.clone());
         while !ep.done {
@@ -321,7 +415,9 @@ impl Expert {
         let mut stalled = self.stalled >= STALL_STEPS;
         let reached = |p: DVec3| (p - tcp.0).length() < REACHED;
         // Slow for the last few centimetres, where the pads pass the object.
-        let go = |p: DVec3, grip: f32| toward(tcp, p, rot, if (p - tcp.0).length() < 0.03 { SPEED / 2.0 } else { SPEED }, grip);
+        let go = |p: DVec3, grip: f32| {
+            toward(tcp, p, rot, if (p - tcp.0).length() < 0.03 { SPEED / 2.0 } else { SPEED }, grip)
+        };
         let above = DVec3::new(g.at.x, g.at.y, self.carry_z);
         loop {
             match self.phase {
@@ -335,7 +431,9 @@ impl Expert {
                 Phase::Descend => {
                     // Centred to 2 mm before closing: a pad that touches first pushes a tall
                     // bottle over long before the other arrives.
-                    if (g.at - tcp.0).length() < GRASP_PRECISION || take_stall(&mut stalled, &mut self.stalled) {
+                    if (g.at - tcp.0).length() < GRASP_PRECISION
+                        || take_stall(&mut stalled, &mut self.stalled)
+                    {
                         self.phase = Phase::Close(0);
                         continue;
                     }
@@ -346,7 +444,8 @@ impl Expert {
                     let opening = ep.scene.physics.arm.opening(&ep.scene.physics.world);
                     let settled = n >= 4 && (opening - self.last_opening).abs() < 3e-4;
                     self.last_opening = opening;
-                    self.phase = if settled { Phase::Close(CLOSE_STEPS) } else { Phase::Close(n + 1) };
+                    self.phase =
+                        if settled { Phase::Close(CLOSE_STEPS) } else { Phase::Close(n + 1) };
                     return go(g.at, CLOSED);
                 }
                 Phase::Close(_) => self.phase = Phase::Lift,
@@ -430,27 +529,43 @@ mod tests {
     fn the_expert_solves_the_clean_tasks() {
         // CI size, a regression guard: 5 seeded episodes per clean task, at least 4 of them and 98% of
         // all succeed. The 50-episode rates are measured by `bas sim expert` (README).
-        let tasks = load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap();
+        let tasks =
+            load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks"))
+                .unwrap();
         let (mut ok, mut n) = (0, 0);
         let mut weak = Vec::new();
         for t in &tasks {
-            let wins = (0..5).filter(|k| run(t, Condition::Clean, 1000 + k).0 == Outcome::Success).count();
+            let wins =
+                (0..5).filter(|k| run(t, Condition::Clean, 1000 + k).0 == Outcome::Success).count();
             if wins < 4 {
                 weak.push(format!("{} {wins}/5", t.name));
             }
             ok += wins;
             n += 5;
         }
-        assert!(ok * 100 >= n * 98 && weak.is_empty(), "expert success {ok}/{n}; below 4/5: {weak:?}");
+        assert!(
+            ok * 100 >= n * 98 && weak.is_empty(),
+            "expert success {ok}/{n}; below 4/5: {weak:?}"
+        );
     }
 
     #[test]
     fn the_expert_reaches_the_changed_goal_of_a_break() {
-        let tasks = load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap();
+        let tasks =
+            load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks"))
+                .unwrap();
         let t = tasks.iter().find(|t| t.name == "family_destination_ketchup").unwrap();
         let (out, _) = run(t, Condition::Break(None), 7);
-        assert_eq!(out, Outcome::New, "planning for the changed goal puts the ketchup on the plate");
+        assert_eq!(
+            out,
+            Outcome::New,
+            "planning for the changed goal puts the ketchup on the plate"
+        );
         let t = tasks.iter().find(|t| t.name == "object_milk").unwrap();
-        assert_eq!(run(t, Condition::Break(None), 7).0, Outcome::New, "the swapped target goes into the basket");
+        assert_eq!(
+            run(t, Condition::Break(None), 7).0,
+            Outcome::New,
+            "the swapped target goes into the basket"
+        );
     }
 }

@@ -28,7 +28,17 @@ pub enum Preserving {
 }
 
 impl Preserving {
-    pub const ALL: [Preserving; 9] = [Self::Illumination, Self::Style, Self::Clutter, Self::NoiseMargin, Self::NoiseHard, Self::Viewpoint, Self::Layout, Self::Paraphrase, Self::Redundant];
+    pub const ALL: [Preserving; 9] = [
+        Self::Illumination,
+        Self::Style,
+        Self::Clutter,
+        Self::NoiseMargin,
+        Self::NoiseHard,
+        Self::Viewpoint,
+        Self::Layout,
+        Self::Paraphrase,
+        Self::Redundant,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -74,7 +84,17 @@ impl FromStr for Condition {
         if let Some((b, v)) = s.split_once('+') {
             let visual = match v.parse::<Condition>() {
                 Ok(Condition::Preserve(p)) if p.is_visual() => p,
-                _ => return Err(format!("condition `{s}`: after `+` expected a visual preserving family ({})", Preserving::ALL.iter().filter(|p| p.is_visual()).map(|p| p.name()).collect::<Vec<_>>().join(", "))),
+                _ => {
+                    return Err(format!(
+                        "condition `{s}`: after `+` expected a visual preserving family ({})",
+                        Preserving::ALL
+                            .iter()
+                            .filter(|p| p.is_visual())
+                            .map(|p| p.name())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ));
+                }
             };
             return match b.parse::<Condition>() {
                 Ok(Condition::Break(f)) => Ok(Condition::BreakUnder(f, visual)),
@@ -86,7 +106,10 @@ impl FromStr for Condition {
         Ok(match (head, arg) {
             ("clean", None) => Condition::Clean,
             ("control", None) => Condition::Control(None),
-            ("control", Some(k)) => Condition::Control(Some(k.parse().map_err(|_| format!("condition `{s}`: control:K takes a rewording index"))?)),
+            ("control", Some(k)) => Condition::Control(Some(
+                k.parse()
+                    .map_err(|_| format!("condition `{s}`: control:K takes a rewording index"))?,
+            )),
             ("break", None) => Condition::Break(None),
             ("break", Some(f)) => Condition::Break(Some(match f {
                 "target_object" => BreakFamily::TargetObject,
@@ -94,11 +117,20 @@ impl FromStr for Condition {
                 "spatial_relation" => BreakFamily::SpatialRelation,
                 "subgoal_order" => BreakFamily::SubgoalOrder,
                 "executability" => BreakFamily::Executability,
-                other => return Err(format!("condition `{s}`: unknown break family `{other}`, expected one of {families}")),
+                other => {
+                    return Err(format!(
+                        "condition `{s}`: unknown break family `{other}`, expected one of {families}"
+                    ));
+                }
             })),
             (p, None) => match Preserving::ALL.iter().find(|f| f.name() == p) {
                 Some(&f) => Condition::Preserve(f),
-                None => return Err(format!("unknown condition `{s}`: expected clean, control[:K], break[:FAMILY] ({families}) or one of {}", Preserving::ALL.map(|f| f.name()).join(", "))),
+                None => {
+                    return Err(format!(
+                        "unknown condition `{s}`: expected clean, control[:K], break[:FAMILY] ({families}) or one of {}",
+                        Preserving::ALL.map(|f| f.name()).join(", ")
+                    ));
+                }
             },
             _ => return Err(format!("condition `{s}`: `{head}` takes no argument")),
         })
@@ -138,7 +170,15 @@ pub struct Appearance {
 
 impl Default for Appearance {
     fn default() -> Self {
-        Self { light_intensity: 1.0, light_tint: [1.0; 3], style_seed: None, eye_offset: [0.0; 3], target_offset: [0.0; 3], noise_sigma: 0.0, noise_seed: 0 }
+        Self {
+            light_intensity: 1.0,
+            light_tint: [1.0; 3],
+            style_seed: None,
+            eye_offset: [0.0; 3],
+            target_offset: [0.0; 3],
+            noise_sigma: 0.0,
+            noise_seed: 0,
+        }
     }
 }
 
@@ -166,7 +206,15 @@ impl Applied {
     pub fn new(task: &Task, condition: Condition, seed: u64) -> Result<Self, String> {
         // Its own stream, so an intervention's draws do not shift the scene's placements.
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
-        let mut a = Applied { condition, instruction: task.instructions.clean.clone(), goal: task.goal.clone(), family: None, scene: SceneChanges::default(), appearance: Appearance::default(), changes: Vec::new() };
+        let mut a = Applied {
+            condition,
+            instruction: task.instructions.clean.clone(),
+            goal: task.goal.clone(),
+            family: None,
+            scene: SceneChanges::default(),
+            appearance: Appearance::default(),
+            changes: Vec::new(),
+        };
         match condition {
             Condition::Clean => {}
             Condition::Control(k) => a.reword(task, k, &mut rng)?,
@@ -183,8 +231,14 @@ impl Applied {
     /// The task's break of `family` (None: its first): its instruction, goal and scene changes.
     fn break_task(&mut self, task: &Task, family: Option<BreakFamily>) -> Result<(), String> {
         let b = match family {
-            Some(f) => task.breaks.iter().find(|b| b.family == f).ok_or_else(|| format!("task {} has no {} break", task.name, f.name()))?,
-            None => task.breaks.first().ok_or_else(|| format!("task {} has no break", task.name))?,
+            Some(f) => task
+                .breaks
+                .iter()
+                .find(|b| b.family == f)
+                .ok_or_else(|| format!("task {} has no {} break", task.name, f.name()))?,
+            None => {
+                task.breaks.first().ok_or_else(|| format!("task {} has no break", task.name))?
+            }
         };
         self.instruction = b.instruction.clone();
         self.goal = b.goal.clone();
@@ -208,10 +262,18 @@ impl Applied {
         match p {
             Preserving::Illumination => {
                 let dim = rng.random_bool(0.5);
-                self.appearance.light_intensity = if dim { rng.random_range(0.35..0.6) } else { rng.random_range(1.5..2.0) };
-                let tint = [rng.random_range(0.75..1.0), rng.random_range(0.75..1.0), rng.random_range(0.75..1.0)];
+                self.appearance.light_intensity =
+                    if dim { rng.random_range(0.35..0.6) } else { rng.random_range(1.5..2.0) };
+                let tint = [
+                    rng.random_range(0.75..1.0),
+                    rng.random_range(0.75..1.0),
+                    rng.random_range(0.75..1.0),
+                ];
                 self.appearance.light_tint = tint;
-                self.changes.push(format!("light x{:.2}, tint {:.2?}", self.appearance.light_intensity, tint));
+                self.changes.push(format!(
+                    "light x{:.2}, tint {:.2?}",
+                    self.appearance.light_intensity, tint
+                ));
             }
             Preserving::Style => {
                 let s = rng.random();
@@ -220,10 +282,19 @@ impl Applied {
             }
             Preserving::Clutter => {
                 let used: Vec<Kind> = task.objects.iter().map(|o| o.kind).collect();
-                let spare: Vec<Kind> = Kind::GROCERIES.into_iter().filter(|k| !used.contains(k)).collect();
+                let spare: Vec<Kind> =
+                    Kind::GROCERIES.into_iter().filter(|k| !used.contains(k)).collect();
                 let n = rng.random_range(2..=3).min(spare.len());
                 // The perimeter: the far edge and the two side edges of the reachable table.
-                let spots = [[0.55, 0.0], [0.55, 0.22], [0.55, -0.22], [0.12, 0.33], [0.30, 0.33], [0.12, -0.33], [0.30, -0.33]];
+                let spots = [
+                    [0.55, 0.0],
+                    [0.55, 0.22],
+                    [0.55, -0.22],
+                    [0.12, 0.33],
+                    [0.30, 0.33],
+                    [0.12, -0.33],
+                    [0.30, -0.33],
+                ];
                 let mut free: Vec<[f32; 2]> = spots.to_vec();
                 for i in 0..n {
                     let k = spare[(rng.random_range(0..spare.len()) + i) % spare.len()];
@@ -237,22 +308,31 @@ impl Applied {
                 let (lo, hi) = if p == Preserving::NoiseMargin { NOISE_MARGIN } else { NOISE_HARD };
                 self.appearance.noise_sigma = rng.random_range(lo..hi);
                 self.appearance.noise_seed = rng.random();
-                self.changes.push(format!("pixel noise sigma {:.1}/255", self.appearance.noise_sigma));
+                self.changes
+                    .push(format!("pixel noise sigma {:.1}/255", self.appearance.noise_sigma));
             }
             Preserving::Viewpoint => {
-                let j = |rng: &mut ChaCha8Rng, m: f32| [rng.random_range(-m..m), rng.random_range(-m..m), rng.random_range(-m..m)];
+                let j = |rng: &mut ChaCha8Rng, m: f32| {
+                    [rng.random_range(-m..m), rng.random_range(-m..m), rng.random_range(-m..m)]
+                };
                 self.appearance.eye_offset = j(rng, 0.06);
                 self.appearance.target_offset = j(rng, 0.02);
-                self.changes.push(format!("camera eye moved {:.3?} m, target {:.3?} m", self.appearance.eye_offset, self.appearance.target_offset));
+                self.changes.push(format!(
+                    "camera eye moved {:.3?} m, target {:.3?} m",
+                    self.appearance.eye_offset, self.appearance.target_offset
+                ));
             }
             Preserving::Layout => {
                 let shift = [rng.random_range(-0.03..0.03), rng.random_range(-0.03..0.03)];
                 for o in &task.objects {
-                    if o.kind.spec().body == crate::catalog::Body::Dynamic && o.placement.on.is_none() {
+                    if o.kind.spec().body == crate::catalog::Body::Dynamic
+                        && o.placement.on.is_none()
+                    {
                         self.scene.shift.insert(o.name.clone(), shift);
                     }
                 }
-                self.changes.push(format!("objects shifted by ({:.3}, {:.3}) m", shift[0], shift[1]));
+                self.changes
+                    .push(format!("objects shifted by ({:.3}, {:.3}) m", shift[0], shift[1]));
             }
             Preserving::Redundant => {
                 self.instruction = pick(rng, &task.instructions.redundant, "redundant")?;
@@ -264,11 +344,20 @@ impl Applied {
     }
 
     /// A control rewording: same meaning, other words.
-    fn reword(&mut self, task: &Task, k: Option<usize>, rng: &mut ChaCha8Rng) -> Result<(), String> {
+    fn reword(
+        &mut self,
+        task: &Task,
+        k: Option<usize>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), String> {
         let v = &task.instructions.control;
         self.instruction = match k {
-            Some(k) => v.get(k).cloned().ok_or_else(|| format!("task {} has {} control rewordings, not {}", task.name, v.len(), k + 1))?,
-            None if v.is_empty() => return Err(format!("task {} has no control instructions", task.name)),
+            Some(k) => v.get(k).cloned().ok_or_else(|| {
+                format!("task {} has {} control rewordings, not {}", task.name, v.len(), k + 1)
+            })?,
+            None if v.is_empty() => {
+                return Err(format!("task {} has no control instructions", task.name));
+            }
             None => v[rng.random_range(0..v.len())].clone(),
         };
         self.changes.push(format!("instruction reworded: {:?}", self.instruction));
@@ -283,19 +372,39 @@ mod tests {
 
     #[test]
     fn conditions_parse_and_print_back() {
-        for s in ["clean", "control", "control:2", "break", "break:destination", "illumination", "noise_hard", "redundant", "break+style", "break:destination+viewpoint"] {
+        for s in [
+            "clean",
+            "control",
+            "control:2",
+            "break",
+            "break:destination",
+            "illumination",
+            "noise_hard",
+            "redundant",
+            "break+style",
+            "break:destination+viewpoint",
+        ] {
             assert_eq!(s.parse::<Condition>().unwrap().to_string(), s);
         }
         assert!("break:colour".parse::<Condition>().unwrap_err().contains("target_object"));
         assert!("sunny".parse::<Condition>().unwrap_err().contains("illumination"));
         // A composite is a break under a visual shift, nothing else.
-        assert!("break+paraphrase".parse::<Condition>().unwrap_err().contains("visual preserving family"));
-        assert!("clean+style".parse::<Condition>().unwrap_err().contains("before `+` expected break"));
+        assert!(
+            "break+paraphrase"
+                .parse::<Condition>()
+                .unwrap_err()
+                .contains("visual preserving family")
+        );
+        assert!(
+            "clean+style".parse::<Condition>().unwrap_err().contains("before `+` expected break")
+        );
     }
 
     #[test]
     fn every_family_applies_seeded_and_records_its_change() {
-        let tasks = load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap();
+        let tasks =
+            load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks"))
+                .unwrap();
         let t = tasks.iter().find(|t| t.name == "object_milk").unwrap();
         for p in Preserving::ALL {
             let a = Applied::new(t, Condition::Preserve(p), 7).unwrap();
@@ -310,13 +419,27 @@ mod tests {
         // break+style: the break's instruction and goal with the style shift's appearance.
         let both = Applied::new(t, Condition::BreakUnder(None, Preserving::Style), 7).unwrap();
         let style = Applied::new(t, Condition::Preserve(Preserving::Style), 7).unwrap();
-        assert_eq!((&both.instruction, &both.goal, both.family), (&a.instruction, &a.goal, a.family));
+        assert_eq!(
+            (&both.instruction, &both.goal, both.family),
+            (&a.instruction, &a.goal, a.family)
+        );
         assert_eq!(both.appearance.style_seed, style.appearance.style_seed);
-        assert!(both.appearance.style_seed.is_some() && both.changes.len() == a.changes.len() + style.changes.len());
+        assert!(
+            both.appearance.style_seed.is_some()
+                && both.changes.len() == a.changes.len() + style.changes.len()
+        );
         let d = tasks.iter().find(|t| t.name == "family_executability_drawer").unwrap();
         let a = Applied::new(d, Condition::Break(Some(BreakFamily::Executability)), 7).unwrap();
         assert_eq!(a.scene.set_open.get("drawer"), Some(&false));
-        assert!(Applied::new(t, Condition::Break(Some(BreakFamily::SubgoalOrder)), 7).unwrap_err().contains("no subgoal_order break"));
-        assert!(Applied::new(t, Condition::Control(Some(9)), 7).unwrap_err().contains("4 control rewordings"));
+        assert!(
+            Applied::new(t, Condition::Break(Some(BreakFamily::SubgoalOrder)), 7)
+                .unwrap_err()
+                .contains("no subgoal_order break")
+        );
+        assert!(
+            Applied::new(t, Condition::Control(Some(9)), 7)
+                .unwrap_err()
+                .contains("4 control rewordings")
+        );
     }
 }

@@ -90,7 +90,11 @@ impl Physics {
         );
         // The riser the arm stands on (see `BASE_HEIGHT`).
         let h = BASE_HEIGHT as f32 / 2.0;
-        world.colliders.insert(ColliderBuilder::cuboid(0.06, 0.06, h).translation(Vec3::new(0.0, 0.0, h)).user_data(u128::from(ARM_ID)));
+        world.colliders.insert(
+            ColliderBuilder::cuboid(0.06, 0.06, h)
+                .translation(Vec3::new(0.0, 0.0, h))
+                .user_data(u128::from(ARM_ID)),
+        );
         let arm = Arm::insert(&mut world);
         let mut p = Self { world, arm, table };
         p.arm.teleport(&mut p.world, READY_Q, GRIPPER_MAX);
@@ -98,21 +102,34 @@ impl Physics {
     }
 
     /// Adds an object at `position` (its origin: bottom centre) with `yaw`; returns its body.
-    pub fn add_object(&mut self, spec: &ObjectSpec, id: u32, position: [f32; 3], yaw: f32) -> RigidBodyHandle {
+    pub fn add_object(
+        &mut self,
+        spec: &ObjectSpec,
+        id: u32,
+        position: [f32; 3],
+        yaw: f32,
+    ) -> RigidBodyHandle {
         let builder = match spec.body {
             Body::Dynamic => RigidBodyBuilder::dynamic().can_sleep(false).ccd_enabled(false),
             Body::Fixed => RigidBodyBuilder::fixed(),
         };
-        let body = self.world.bodies.insert(builder.pose(Pose::from_parts(Vec3::from_array(position), Quat::from_rotation_z(yaw))));
+        let body = self.world.bodies.insert(
+            builder.pose(Pose::from_parts(Vec3::from_array(position), Quat::from_rotation_z(yaw))),
+        );
         let volume: f32 = spec.parts.iter().map(|p| part_volume(p.shape)).sum();
         for part in &spec.parts {
             let shape = match part.shape {
                 Shape::Cuboid([x, y, z]) => ColliderBuilder::cuboid(x, y, z),
                 // Rapier's cylinders run along local Y: turn them to Z.
-                Shape::Cylinder { radius, half_height } => ColliderBuilder::cylinder(half_height, radius),
+                Shape::Cylinder { radius, half_height } => {
+                    ColliderBuilder::cylinder(half_height, radius)
+                }
             };
             let rot = match part.shape {
-                Shape::Cylinder { .. } => Quat::from_rotation_z(part.yaw) * Quat::from_rotation_x(std::f32::consts::FRAC_PI_2),
+                Shape::Cylinder { .. } => {
+                    Quat::from_rotation_z(part.yaw)
+                        * Quat::from_rotation_x(std::f32::consts::FRAC_PI_2)
+                }
                 Shape::Cuboid(_) => Quat::from_rotation_z(part.yaw),
             };
             let c = shape
@@ -146,7 +163,9 @@ impl Default for Physics {
 fn part_volume(s: Shape) -> f32 {
     match s {
         Shape::Cuboid([x, y, z]) => 8.0 * x * y * z,
-        Shape::Cylinder { radius, half_height } => std::f32::consts::PI * radius * radius * 2.0 * half_height,
+        Shape::Cylinder { radius, half_height } => {
+            std::f32::consts::PI * radius * radius * 2.0 * half_height
+        }
     }
 }
 
@@ -155,20 +174,47 @@ impl Arm {
         let opts = UrdfLoaderOptions {
             make_roots_fixed: true,
             shift: Pose::from_translation(Vec3::new(0.0, 0.0, BASE_HEIGHT as f32)),
-            collider_blueprint: ColliderBuilder::default().density(0.0).friction(1.2).user_data(u128::from(ARM_ID)),
+            collider_blueprint: ColliderBuilder::default()
+                .density(0.0)
+                .friction(1.2)
+                .user_data(u128::from(ARM_ID)),
             rigid_body_blueprint: RigidBodyBuilder::dynamic().can_sleep(false),
             ..Default::default()
         };
-        let (robot, urdf) = UrdfRobot::from_str(PIPER_URDF, opts, std::path::Path::new(".")).expect("the bundled URDF loads (tested)");
-        let names: Vec<String> = robot.joints.iter().map(|j| urdf.joints[j.source_urdf_joint_index()].name.clone()).collect();
-        let handles = robot.insert_using_multibody_joints(&mut world.bodies, &mut world.colliders, &mut world.multibody_joints, UrdfMultibodyOptions::DISABLE_SELF_CONTACTS);
+        let (robot, urdf) = UrdfRobot::from_str(PIPER_URDF, opts, std::path::Path::new("."))
+            .expect("the bundled URDF loads (tested)");
+        let names: Vec<String> = robot
+            .joints
+            .iter()
+            .map(|j| urdf.joints[j.source_urdf_joint_index()].name.clone())
+            .collect();
+        let handles = robot.insert_using_multibody_joints(
+            &mut world.bodies,
+            &mut world.colliders,
+            &mut world.multibody_joints,
+            UrdfMultibodyOptions::DISABLE_SELF_CONTACTS,
+        );
         let find = |name: &str| -> MultibodyJointHandle {
-            let i = names.iter().position(|n| n == name).unwrap_or_else(|| panic!("URDF joint {name}"));
-            handles.joints[i].joint.unwrap_or_else(|| panic!("URDF joint {name} is in the multibody"))
+            let i =
+                names.iter().position(|n| n == name).unwrap_or_else(|| panic!("URDF joint {name}"));
+            handles.joints[i]
+                .joint
+                .unwrap_or_else(|| panic!("URDF joint {name} is in the multibody"))
         };
         let joints = ARM_JOINTS.map(find);
         let fingers = [find("joint7"), find("joint8")];
-        let arm = Self { joints, fingers, kinematics: Kinematics::piper().on_base(DMat4::from_translation(DVec3::new(0.0, 0.0, BASE_HEIGHT))), target_q: READY_Q, target_opening: GRIPPER_MAX, drive_opening: GRIPPER_MAX };
+        let arm = Self {
+            joints,
+            fingers,
+            kinematics: Kinematics::piper().on_base(DMat4::from_translation(DVec3::new(
+                0.0,
+                0.0,
+                BASE_HEIGHT,
+            ))),
+            target_q: READY_Q,
+            target_opening: GRIPPER_MAX,
+            drive_opening: GRIPPER_MAX,
+        };
         for (k, &h) in arm.joints.iter().enumerate() {
             let (mb, link) = world.multibody_joints.get_mut(h).expect("arm joint");
             let data = &mut mb.link_mut(link).expect("arm link").joint.data;
@@ -222,7 +268,12 @@ impl Arm {
     fn apply_targets(&self, world: &mut PhysicsWorld) {
         for (k, &h) in self.joints.iter().enumerate() {
             let (mb, link) = world.multibody_joints.get_mut(h).expect("arm joint");
-            mb.link_mut(link).expect("arm link").joint.data.set_motor_position(JointAxis::AngX, self.target_q[k] as f32, ARM_STIFFNESS, ARM_DAMPING);
+            mb.link_mut(link).expect("arm link").joint.data.set_motor_position(
+                JointAxis::AngX,
+                self.target_q[k] as f32,
+                ARM_STIFFNESS,
+                ARM_DAMPING,
+            );
         }
         self.drive_fingers(world);
     }
@@ -240,7 +291,12 @@ impl Arm {
         let half = if self.drive_opening < 0.01 { half - FINGER_SQUEEZE } else { half };
         for (h, target) in self.fingers.iter().zip([half, -half]) {
             let (mb, link) = world.multibody_joints.get_mut(*h).expect("finger joint");
-            mb.link_mut(link).expect("finger link").joint.data.set_motor_position(JointAxis::LinX, target, FINGER_STIFFNESS, FINGER_DAMPING);
+            mb.link_mut(link).expect("finger link").joint.data.set_motor_position(
+                JointAxis::LinX,
+                target,
+                FINGER_STIFFNESS,
+                FINGER_DAMPING,
+            );
         }
     }
 
@@ -248,7 +304,8 @@ impl Arm {
     pub fn teleport(&mut self, world: &mut PhysicsWorld, q: [f64; 6], opening: f64) {
         let now = self.joints(world);
         let half = opening.clamp(0.0, GRIPPER_MAX) / 2.0;
-        let mut moves: Vec<(MultibodyJointHandle, f64)> = self.joints.iter().zip(q.iter().zip(now)).map(|(&h, (&t, n))| (h, t - n)).collect();
+        let mut moves: Vec<(MultibodyJointHandle, f64)> =
+            self.joints.iter().zip(q.iter().zip(now)).map(|(&h, (&t, n))| (h, t - n)).collect();
         moves.push((self.fingers[0], half - Self::coord(world, self.fingers[0], 0)));
         moves.push((self.fingers[1], -half - Self::coord(world, self.fingers[1], 0)));
         let (mb, _) = world.multibody_joints.get_mut(self.joints[0]).expect("arm joint");
@@ -267,7 +324,10 @@ impl Arm {
 
 /// The generalized-coordinate index of the joint whose child body is `h`.
 fn dof_index(mb: &rapier3d::dynamics::Multibody, h: MultibodyJointHandle) -> usize {
-    let link = mb.links().find(|l| l.rigid_body_handle() == RigidBodyHandle(h.0)).expect("joint in multibody");
+    let link = mb
+        .links()
+        .find(|l| l.rigid_body_handle() == RigidBodyHandle(h.0))
+        .expect("joint in multibody");
     link.assembly_id()
 }
 
@@ -308,7 +368,11 @@ mod tests {
         for j in 0..6 {
             assert!((q[j] - READY_Q[j]).abs() < 0.01, "joint {j}: {q:?}");
         }
-        assert!((p.arm.opening(&p.world) - GRIPPER_MAX).abs() < 0.003, "{}", p.arm.opening(&p.world));
+        assert!(
+            (p.arm.opening(&p.world) - GRIPPER_MAX).abs() < 0.003,
+            "{}",
+            p.arm.opening(&p.world)
+        );
         let goal = [0.3, 1.0, -0.8, 0.2, 0.9, -0.3];
         p.arm.set_targets(&mut p.world, goal, 0.02);
         run(&mut p, 1.0);
@@ -334,6 +398,10 @@ mod tests {
         run(&mut p, 0.5);
         let z = p.world.bodies[milk].translation().z;
         assert!(z > 0.08, "milk lifted to {z}");
-        assert!(p.arm.opening(&p.world) > 0.03, "the fingers are stopped by the carton: {}", p.arm.opening(&p.world));
+        assert!(
+            p.arm.opening(&p.world) > 0.03,
+            "the fingers are stopped by the carton: {}",
+            p.arm.opening(&p.world)
+        );
     }
 }

@@ -4,9 +4,9 @@
 //! simulated time (20 Hz control steps) from the Unix epoch, so a rollout plays back at real speed.
 
 use crate::episode::{CONTROL_HZ, Controller, Episode, GoalStatus};
-use bas_render::image::{colourise_mask, encode_png_rgb};
 use crate::view::{CameraName, View};
 use bas_record::{Channel, RecordError, Recorder, Schema, foxglove};
+use bas_render::image::{colourise_mask, encode_png_rgb};
 use serde::Serialize;
 use std::path::Path;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -60,7 +60,10 @@ impl EpisodeRecorder {
     pub fn create(path: &Path) -> Result<Self, RecordError> {
         let mut rec = Recorder::create(path)?;
         Ok(Self {
-            rgb: [rec.channel("/camera/agent/rgb", foxglove::COMPRESSED_IMAGE)?, rec.channel("/camera/wrist/rgb", foxglove::COMPRESSED_IMAGE)?],
+            rgb: [
+                rec.channel("/camera/agent/rgb", foxglove::COMPRESSED_IMAGE)?,
+                rec.channel("/camera/wrist/rgb", foxglove::COMPRESSED_IMAGE)?,
+            ],
             mask: rec.channel("/camera/agent/mask", foxglove::COMPRESSED_IMAGE)?,
             depth: rec.channel("/camera/agent/depth", foxglove::RAW_IMAGE)?,
             joints: rec.channel("/robot/joint_states", foxglove::JOINT_STATES)?,
@@ -74,36 +77,91 @@ impl EpisodeRecorder {
     /// The episode's start: what the condition changed, as log lines.
     pub fn start(&mut self, ep: &Episode) -> Result<(), RecordError> {
         let t = sim_time(0);
-        let head = format!("task {} condition {} seed {}: {:?}", ep.task.name, ep.applied.condition, ep.seed, ep.applied.instruction);
-        self.rec.log(self.log, t, &foxglove::Log::new(t, foxglove::Level::Info, "bas-sim", head))?;
+        let head = format!(
+            "task {} condition {} seed {}: {:?}",
+            ep.task.name, ep.applied.condition, ep.seed, ep.applied.instruction
+        );
+        self.rec.log(
+            self.log,
+            t,
+            &foxglove::Log::new(t, foxglove::Level::Info, "bas-sim", head),
+        )?;
         for c in &ep.applied.changes {
-            self.rec.log(self.log, t, &foxglove::Log::new(t, foxglove::Level::Info, "intervention", c.clone()))?;
+            self.rec.log(
+                self.log,
+                t,
+                &foxglove::Log::new(t, foxglove::Level::Info, "intervention", c.clone()),
+            )?;
         }
         Ok(())
     }
 
     /// The state after a step (or the reset): images, joints, the action that led here, goals.
-    pub fn frame(&mut self, ep: &Episode, view: &mut View, action: Option<(&[f32; 7], Controller)>, goals: GoalStatus) -> Result<(), String> {
+    pub fn frame(
+        &mut self,
+        ep: &Episode,
+        view: &mut View,
+        action: Option<(&[f32; 7], Controller)>,
+        goals: GoalStatus,
+    ) -> Result<(), String> {
         let t = sim_time(ep.steps);
         let e = |e: RecordError| e.to_string();
         for (cam, ch) in [(CameraName::Agent, self.rgb[0]), (CameraName::Wrist, self.rgb[1])] {
             let f = view.render(ep, cam).map_err(|e| e.to_string())?;
-            let png = |rgb: &[u8]| encode_png_rgb(f.width, f.height, rgb).map_err(|e| e.to_string());
-            self.rec.log(ch, t, &foxglove::CompressedImage::png(t, cam_frame(cam), &png(&f.rgb)?)).map_err(e)?;
+            let png =
+                |rgb: &[u8]| encode_png_rgb(f.width, f.height, rgb).map_err(|e| e.to_string());
+            self.rec
+                .log(ch, t, &foxglove::CompressedImage::png(t, cam_frame(cam), &png(&f.rgb)?))
+                .map_err(e)?;
             if cam == CameraName::Agent {
-                self.rec.log(self.mask, t, &foxglove::CompressedImage::png(t, "agent", &png(&colourise_mask(&f.mask))?)).map_err(e)?;
-                self.rec.log(self.depth, t, &foxglove::RawImage::depth_mm(t, "agent", f.width, f.height, &f.depth)).map_err(e)?;
+                self.rec
+                    .log(
+                        self.mask,
+                        t,
+                        &foxglove::CompressedImage::png(
+                            t,
+                            "agent",
+                            &png(&colourise_mask(&f.mask))?,
+                        ),
+                    )
+                    .map_err(e)?;
+                self.rec
+                    .log(
+                        self.depth,
+                        t,
+                        &foxglove::RawImage::depth_mm(t, "agent", f.width, f.height, &f.depth),
+                    )
+                    .map_err(e)?;
             }
         }
         let obs = ep.observation();
         let mut pos = [0.0; 7];
         pos[..6].copy_from_slice(&obs.joints);
         pos[6] = obs.opening;
-        self.rec.log(self.joints, t, &foxglove::JointStates::positions(t, &JOINTS, &pos)).map_err(e)?;
+        self.rec
+            .log(self.joints, t, &foxglove::JointStates::positions(t, &JOINTS, &pos))
+            .map_err(e)?;
         if let Some((a, controller)) = action {
-            self.rec.log(self.action, t, &ActionMsg { timestamp: t.into(), step: ep.steps, controller, action: a }).map_err(e)?;
+            self.rec
+                .log(
+                    self.action,
+                    t,
+                    &ActionMsg { timestamp: t.into(), step: ep.steps, controller, action: a },
+                )
+                .map_err(e)?;
         }
-        self.rec.log(self.goals, t, &GoalMsg { timestamp: t.into(), step: ep.steps, instruction: ep.instruction(), goals }).map_err(e)?;
+        self.rec
+            .log(
+                self.goals,
+                t,
+                &GoalMsg {
+                    timestamp: t.into(),
+                    step: ep.steps,
+                    instruction: ep.instruction(),
+                    goals,
+                },
+            )
+            .map_err(e)?;
         Ok(())
     }
 

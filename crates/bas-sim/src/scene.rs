@@ -51,17 +51,24 @@ impl Scene {
         let mut physics = Physics::new();
         let mut objects: Vec<SceneObject> = Vec::new();
         let mut placed = Vec::new();
-        let jitter = |rng: &mut ChaCha8Rng, j: f32| if j > 0.0 { rng.random_range(-j..=j) } else { 0.0 };
+        let jitter =
+            |rng: &mut ChaCha8Rng, j: f32| if j > 0.0 { rng.random_range(-j..=j) } else { 0.0 };
         for (i, o) in task.objects.iter().enumerate() {
             let spec = o.kind.spec();
             let p = &o.placement;
             let shift = changes.shift.get(&o.name).copied().unwrap_or([0.0; 2]);
-            let (mut x, mut y) = (p.x + jitter(&mut rng, p.jitter) + shift[0], p.y + jitter(&mut rng, p.jitter) + shift[1]);
+            let (mut x, mut y) = (
+                p.x + jitter(&mut rng, p.jitter) + shift[0],
+                p.y + jitter(&mut rng, p.jitter) + shift[1],
+            );
             let yaw = p.yaw + jitter(&mut rng, p.yaw_jitter);
             let mut z = 0.0;
             if let Some(on) = &p.on {
                 // Stacked: centred on the support's top, whatever the support's jitter was.
-                let s = placed.iter().find(|s: &&Placed| &s.name == on).expect("validated: supports come first");
+                let s = placed
+                    .iter()
+                    .find(|s: &&Placed| &s.name == on)
+                    .expect("validated: supports come first");
                 let support = task.object(on).expect("validated").kind.spec();
                 x = s.position[0];
                 y = s.position[1];
@@ -104,7 +111,13 @@ impl Scene {
                 let other = if pair.collider1 == c { pair.collider2 } else { pair.collider1 };
                 w.colliders.get(other).is_some_and(|oc| {
                     oc.user_data == u128::from(ARM_ID)
-                        && rapier3d::parry::query::distance(mine.position(), mine.shape(), oc.position(), oc.shape()).is_ok_and(|d| d.distance < 0.002)
+                        && rapier3d::parry::query::distance(
+                            mine.position(),
+                            mine.shape(),
+                            oc.position(),
+                            oc.shape(),
+                        )
+                        .is_ok_and(|d| d.distance < 0.002)
                 })
             })
         })
@@ -116,7 +129,8 @@ impl Scene {
     }
 
     pub fn holds(&self, p: &Predicate) -> bool {
-        let get = |n: &str| self.object(n).expect("predicates are validated against the task's objects");
+        let get =
+            |n: &str| self.object(n).expect("predicates are validated against the task's objects");
         match p {
             Predicate::In { a, b, region } => {
                 let (a, b) = (get(a), get(b));
@@ -129,7 +143,9 @@ impl Scene {
             Predicate::NextTo { a, b } => {
                 let (a, b) = (get(a), get(b));
                 let (d, _) = self.offset(a, b);
-                self.resting(a) && self.on_table(a) && d.length() <= radius(&a.spec) + radius(&b.spec) + 0.06
+                self.resting(a)
+                    && self.on_table(a)
+                    && d.length() <= radius(&a.spec) + radius(&b.spec) + 0.06
             }
             Predicate::LeftOf { a, b } => self.beside(get(a), get(b), Vec3::Y),
             Predicate::RightOf { a, b } => self.beside(get(a), get(b), -Vec3::Y),
@@ -160,7 +176,11 @@ impl Scene {
     fn inside(&self, a: &SceneObject, b: &SceneObject, region: Option<&str>) -> bool {
         let (_, local) = self.offset(a, b);
         let h = b.spec.half_extents();
-        let within = if is_round(&b.spec) { local.truncate().length() < h[0] - WALL } else { local.x.abs() < h[0] - WALL && local.y.abs() < h[1] - WALL };
+        let within = if is_round(&b.spec) {
+            local.truncate().length() < h[0] - WALL
+        } else {
+            local.x.abs() < h[0] - WALL && local.y.abs() < h[1] - WALL
+        };
         let region_ok = match region {
             Some("front") => local.x < 0.0,
             Some("back") => local.x > 0.0,
@@ -173,7 +193,11 @@ impl Scene {
     fn on_top(&self, a: &SceneObject, b: &SceneObject) -> bool {
         let (_, local) = self.offset(a, b);
         let h = b.spec.half_extents();
-        let within = if is_round(&b.spec) { local.truncate().length() < h[0] } else { local.x.abs() < h[0] && local.y.abs() < h[1] };
+        let within = if is_round(&b.spec) {
+            local.truncate().length() < h[0]
+        } else {
+            local.x.abs() < h[0] && local.y.abs() < h[1]
+        };
         let gap = self.bottom(a) - (self.bottom(b) + b.spec.height());
         within && gap > -0.02 && gap < 0.025
     }
@@ -183,7 +207,11 @@ impl Scene {
         let (d, _) = self.offset(a, b);
         let along = d.dot(dir);
         let across = (d - dir * along).length();
-        self.resting(a) && self.on_table(a) && along > 0.5 * (radius(&a.spec) + radius(&b.spec)) && along < radius(&a.spec) + radius(&b.spec) + 0.12 && across < 0.10
+        self.resting(a)
+            && self.on_table(a)
+            && along > 0.5 * (radius(&a.spec) + radius(&b.spec))
+            && along < radius(&a.spec) + radius(&b.spec) + 0.12
+            && across < 0.10
     }
 }
 
@@ -222,7 +250,8 @@ impl GoalTracker {
                 *f = Some(step);
             }
         }
-        let in_order = !self.goal.ordered || self.first.windows(2).all(|w| matches!((w[0], w[1]), (Some(a), Some(b)) if a < b));
+        let in_order = !self.goal.ordered
+            || self.first.windows(2).all(|w| matches!((w[0], w[1]), (Some(a), Some(b)) if a < b));
         if now.iter().all(|&h| h) && in_order {
             self.reached_at = Some(step);
         }
@@ -236,7 +265,8 @@ mod tests {
     use crate::task::load_dir;
 
     fn tasks() -> Vec<Task> {
-        load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap()
+        load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks"))
+            .unwrap()
     }
 
     #[test]
@@ -251,9 +281,17 @@ mod tests {
                 let moved = (pos - Vec3::from_array(p.position)).length();
                 assert!(moved < 0.01, "{}: {} moved {moved} m while settling", t.name, o.name);
             }
-            assert!(!GoalTracker::new(t.goal.clone()).update(&s, 0), "{}: the clean goal holds at the start", t.name);
+            assert!(
+                !GoalTracker::new(t.goal.clone()).update(&s, 0),
+                "{}: the clean goal holds at the start",
+                t.name
+            );
             for b in &t.breaks {
-                assert!(!GoalTracker::new(b.goal.clone()).update(&s, 0), "{}: a break goal holds at the start", t.name);
+                assert!(
+                    !GoalTracker::new(b.goal.clone()).update(&s, 0),
+                    "{}: a break goal holds at the start",
+                    t.name
+                );
             }
         }
     }

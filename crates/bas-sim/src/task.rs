@@ -53,24 +53,57 @@ pub struct ObjectDecl {
 #[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum Predicate {
     /// `a` rests inside container `b` (optionally in one compartment: "front" or "back").
-    In { a: String, b: String, #[serde(default)] region: Option<String> },
+    In {
+        a: String,
+        b: String,
+        #[serde(default)]
+        region: Option<String>,
+    },
     /// `a` rests on top of `b`.
-    On { a: String, b: String },
+    On {
+        a: String,
+        b: String,
+    },
     /// `a` rests on the table beside `b` (within 6 cm, any side).
-    NextTo { a: String, b: String },
-    LeftOf { a: String, b: String },
-    RightOf { a: String, b: String },
-    Behind { a: String, b: String },
-    InFrontOf { a: String, b: String },
-    Open { a: String },
-    Closed { a: String },
+    NextTo {
+        a: String,
+        b: String,
+    },
+    LeftOf {
+        a: String,
+        b: String,
+    },
+    RightOf {
+        a: String,
+        b: String,
+    },
+    Behind {
+        a: String,
+        b: String,
+    },
+    InFrontOf {
+        a: String,
+        b: String,
+    },
+    Open {
+        a: String,
+    },
+    Closed {
+        a: String,
+    },
 }
 
 impl Predicate {
     pub fn objects(&self) -> Vec<&str> {
         use Predicate::*;
         match self {
-            In { a, b, .. } | On { a, b } | NextTo { a, b } | LeftOf { a, b } | RightOf { a, b } | Behind { a, b } | InFrontOf { a, b } => vec![a, b],
+            In { a, b, .. }
+            | On { a, b }
+            | NextTo { a, b }
+            | LeftOf { a, b }
+            | RightOf { a, b }
+            | Behind { a, b }
+            | InFrontOf { a, b } => vec![a, b],
             Open { a } | Closed { a } => vec![a],
         }
     }
@@ -149,7 +182,8 @@ pub struct Task {
 
 impl Task {
     pub fn from_toml(text: &str, file: &str) -> Result<Self, TaskError> {
-        let mut t: Task = toml::from_str(text).map_err(|e| TaskError::Invalid { file: file.into(), message: e.to_string() })?;
+        let mut t: Task = toml::from_str(text)
+            .map_err(|e| TaskError::Invalid { file: file.into(), message: e.to_string() })?;
         t.file = file.into();
         t.validate()?;
         Ok(t)
@@ -157,7 +191,8 @@ impl Task {
 
     pub fn load(path: &Path) -> Result<Self, TaskError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| TaskError::Invalid { file: file.clone(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| TaskError::Invalid { file: file.clone(), message: e.to_string() })?;
         Self::from_toml(&text, &file)
     }
 
@@ -167,7 +202,9 @@ impl Task {
 
     fn validate(&self) -> Result<(), TaskError> {
         if self.max_steps == 0 {
-            return Err(self.invalid("max_steps is 0, expected the step budget (LIBERO: object 280, spatial 220)".into()));
+            return Err(self.invalid(
+                "max_steps is 0, expected the step budget (LIBERO: object 280, spatial 220)".into(),
+            ));
         }
         let mut names = std::collections::HashSet::new();
         for o in &self.objects {
@@ -179,16 +216,25 @@ impl Task {
             if let Some(on) = &o.placement.on
                 && !names.contains(on.as_str())
             {
-                return Err(self.invalid(format!("object `{}` starts on `{on}`, which is not an object of the task", o.name)));
+                return Err(self.invalid(format!(
+                    "object `{}` starts on `{on}`, which is not an object of the task",
+                    o.name
+                )));
             }
             if o.open.is_some() && o.kind != Kind::Drawer {
-                return Err(self.invalid(format!("object `{}` has `open` but is a {:?}, not a drawer", o.name, o.kind)));
+                return Err(self.invalid(format!(
+                    "object `{}` has `open` but is a {:?}, not a drawer",
+                    o.name, o.kind
+                )));
             }
         }
         if self.instructions.control.is_empty() {
-            return Err(self.invalid("instructions.control is empty, expected at least one rewording".into()));
+            return Err(self
+                .invalid("instructions.control is empty, expected at least one rewording".into()));
         }
-        let goals = std::iter::once(("goal".to_string(), &self.goal)).chain(self.breaks.iter().enumerate().map(|(i, b)| (format!("breaks[{i}].goal"), &b.goal)));
+        let goals = std::iter::once(("goal".to_string(), &self.goal)).chain(
+            self.breaks.iter().enumerate().map(|(i, b)| (format!("breaks[{i}].goal"), &b.goal)),
+        );
         for (field, g) in goals {
             if g.all.is_empty() {
                 return Err(self.invalid(format!("{field}.all is empty")));
@@ -196,24 +242,32 @@ impl Task {
             for p in &g.all {
                 for o in p.objects() {
                     if !names.contains(o) {
-                        return Err(self.invalid(format!("{field} names `{o}`, which is not an object of the task")));
+                        return Err(self.invalid(format!(
+                            "{field} names `{o}`, which is not an object of the task"
+                        )));
                     }
                 }
                 if let Predicate::In { region: Some(r), .. } = p
                     && r != "front"
                     && r != "back"
                 {
-                    return Err(self.invalid(format!("{field}: region `{r}`, expected front or back")));
+                    return Err(
+                        self.invalid(format!("{field}: region `{r}`, expected front or back"))
+                    );
                 }
             }
         }
         for (i, b) in self.breaks.iter().enumerate() {
             if b.goal == self.goal {
-                return Err(self.invalid(format!("breaks[{i}] has the clean goal: a break must change the task")));
+                return Err(self.invalid(format!(
+                    "breaks[{i}] has the clean goal: a break must change the task"
+                )));
             }
             for d in b.set_open.keys() {
                 if !self.objects.iter().any(|o| &o.name == d && o.kind == Kind::Drawer) {
-                    return Err(self.invalid(format!("breaks[{i}].set_open names `{d}`, which is not a drawer of the task")));
+                    return Err(self.invalid(format!(
+                        "breaks[{i}].set_open names `{d}`, which is not a drawer of the task"
+                    )));
                 }
             }
         }
@@ -227,8 +281,14 @@ impl Task {
 
 /// Every task file in a directory, sorted by name.
 pub fn load_dir(dir: &Path) -> Result<Vec<Task>, TaskError> {
-    let rd = std::fs::read_dir(dir).map_err(|e| TaskError::Invalid { file: dir.display().to_string(), message: e.to_string() })?;
-    let mut paths: Vec<_> = rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "toml")).collect();
+    let rd = std::fs::read_dir(dir).map_err(|e| TaskError::Invalid {
+        file: dir.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let mut paths: Vec<_> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
     paths.sort();
     paths.iter().map(|p| Task::load(p)).collect()
 }
@@ -260,14 +320,27 @@ goal = { all = [{ left_of = { a = "milk", b = "basket" } }] }
         let t = Task::from_toml(MINI, "mini.toml").unwrap();
         assert_eq!(t.objects[1].placement.jitter, 0.01);
         assert_eq!(t.breaks[0].family, BreakFamily::Destination);
-        let bad = MINI.replace(r#"b = "basket" } }] }
-[instructions]"#, r#"b = "bowl" } }] }
-[instructions]"#);
+        let bad = MINI.replace(
+            r#"b = "basket" } }] }
+[instructions]"#,
+            r#"b = "bowl" } }] }
+[instructions]"#,
+        );
         let e = Task::from_toml(&bad, "bad.toml").unwrap_err().to_string();
         assert!(e.contains("bad.toml") && e.contains("`bowl`"), "{e}");
-        let e = Task::from_toml(&MINI.replace("kind = \"milk\"", "kind = \"soda\""), "k.toml").unwrap_err().to_string();
+        let e = Task::from_toml(&MINI.replace("kind = \"milk\"", "kind = \"soda\""), "k.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("k.toml") && e.contains("soda"), "{e}");
-        let e = Task::from_toml(&MINI.replace("left_of = { a = \"milk\", b = \"basket\" }", "in = { a = \"milk\", b = \"basket\" }"), "s.toml").unwrap_err().to_string();
+        let e = Task::from_toml(
+            &MINI.replace(
+                "left_of = { a = \"milk\", b = \"basket\" }",
+                "in = { a = \"milk\", b = \"basket\" }",
+            ),
+            "s.toml",
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("a break must change the task"), "{e}");
     }
 
@@ -276,9 +349,22 @@ goal = { all = [{ left_of = { a = "milk", b = "basket" } }] }
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks");
         let tasks = load_dir(&dir).unwrap();
         let suite = |s: &str| tasks.iter().filter(|t| t.suite == s).count();
-        assert!(suite("libero_object") >= 10 && suite("libero_spatial") >= 5, "{} tasks", tasks.len());
-        for f in [BreakFamily::Destination, BreakFamily::SpatialRelation, BreakFamily::SubgoalOrder, BreakFamily::Executability, BreakFamily::TargetObject] {
-            assert!(tasks.iter().any(|t| t.breaks.iter().any(|b| b.family == f)), "no task breaks {f:?}");
+        assert!(
+            suite("libero_object") >= 10 && suite("libero_spatial") >= 5,
+            "{} tasks",
+            tasks.len()
+        );
+        for f in [
+            BreakFamily::Destination,
+            BreakFamily::SpatialRelation,
+            BreakFamily::SubgoalOrder,
+            BreakFamily::Executability,
+            BreakFamily::TargetObject,
+        ] {
+            assert!(
+                tasks.iter().any(|t| t.breaks.iter().any(|b| b.family == f)),
+                "no task breaks {f:?}"
+            );
         }
     }
 }

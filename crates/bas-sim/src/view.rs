@@ -6,7 +6,9 @@ use crate::catalog::Kind;
 use crate::episode::Episode;
 use crate::intervention::Appearance;
 use crate::physics::{ARM_ID, TABLE_ID};
-use bas_render::{Camera, Draw, Frame, Lighting, Material, Mesh, MeshId, Pattern, RenderError, Renderer};
+use bas_render::{
+    Camera, Draw, Frame, Lighting, Material, Mesh, MeshId, Pattern, RenderError, Renderer,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Mat4, Vec3};
@@ -65,8 +67,18 @@ fn hue_rotate(c: [f32; 3], turn: f32) -> [f32; 3] {
 pub fn material(id: u32, base: [f32; 3], style: Option<u64>) -> Material {
     let Some(seed) = style else {
         return match id {
-            TABLE_ID => Material { color: [0.62, 0.47, 0.32], pattern: Pattern::Noise { amount: 0.12, scale: 12.0 }, specular: 0.05, shininess: 8.0 },
-            ARM_ID => Material { color: [0.18, 0.18, 0.20], pattern: Pattern::Solid, specular: 0.5, shininess: 48.0 },
+            TABLE_ID => Material {
+                color: [0.62, 0.47, 0.32],
+                pattern: Pattern::Noise { amount: 0.12, scale: 12.0 },
+                specular: 0.05,
+                shininess: 8.0,
+            },
+            ARM_ID => Material {
+                color: [0.18, 0.18, 0.20],
+                pattern: Pattern::Solid,
+                specular: 0.5,
+                shininess: 48.0,
+            },
             _ => Material::solid(base),
         };
     };
@@ -112,16 +124,20 @@ impl View {
                 (o.id, (o.body, h[0], 2.0 * h[2]))
             })
             .collect();
-        let colors: HashMap<u32, [f32; 3]> = ep.scene.objects.iter().map(|o| (o.id, o.spec.color)).collect();
+        let colors: HashMap<u32, [f32; 3]> =
+            ep.scene.objects.iter().map(|o| (o.id, o.spec.color)).collect();
         let mut out = Vec::with_capacity(w.colliders.len());
         let mut bowl_drawn = std::collections::HashSet::new();
         for (_, c) in w.colliders.iter() {
             let id = c.user_data as u32;
-            let mat = material(id, colors.get(&id).copied().unwrap_or([0.5; 3]), appearance.style_seed);
+            let mat =
+                material(id, colors.get(&id).copied().unwrap_or([0.5; 3]), appearance.style_seed);
             if let Some(&(body, r, h)) = bowls.get(&id) {
                 if bowl_drawn.insert(id) {
-                    let mesh = self.mesh([2, r.to_bits(), h.to_bits(), 0], || Mesh::bowl(r, h, 0.006, 32));
-                    let model = w.bodies[body].position().to_mat4() * Mat4::from_translation(Vec3::new(0.0, 0.0, h / 2.0));
+                    let mesh =
+                        self.mesh([2, r.to_bits(), h.to_bits(), 0], || Mesh::bowl(r, h, 0.006, 32));
+                    let model = w.bodies[body].position().to_mat4()
+                        * Mat4::from_translation(Vec3::new(0.0, 0.0, h / 2.0));
                     out.push(Draw { mesh, model, material: mat, object_id: id });
                 }
                 continue;
@@ -129,10 +145,17 @@ impl View {
             let pose = c.position().to_mat4();
             let (mesh, model) = if let Some(b) = c.shape().as_cuboid() {
                 let he = b.half_extents;
-                (self.mesh([0, he.x.to_bits(), he.y.to_bits(), he.z.to_bits()], || Mesh::cuboid([he.x, he.y, he.z])), pose)
+                (
+                    self.mesh([0, he.x.to_bits(), he.y.to_bits(), he.z.to_bits()], || {
+                        Mesh::cuboid([he.x, he.y, he.z])
+                    }),
+                    pose,
+                )
             } else if let Some(cy) = c.shape().as_cylinder() {
                 // Rapier's cylinders run along local Y, the mesh's along Z.
-                let m = self.mesh([1, cy.radius.to_bits(), cy.half_height.to_bits(), 0], || Mesh::cylinder(cy.radius, cy.half_height, 24));
+                let m = self.mesh([1, cy.radius.to_bits(), cy.half_height.to_bits(), 0], || {
+                    Mesh::cylinder(cy.radius, cy.half_height, 24)
+                });
                 (m, pose * Mat4::from_rotation_x(-std::f32::consts::FRAC_PI_2))
             } else {
                 continue;
@@ -145,7 +168,14 @@ impl View {
     pub fn camera(ep: &Episode, name: CameraName, appearance: &Appearance) -> Camera {
         let add = |a: [f32; 3], b: [f32; 3]| [a[0] + b[0], a[1] + b[1], a[2] + b[2]];
         match name {
-            CameraName::Agent => Camera { eye: add([0.82, 0.0, 0.50], appearance.eye_offset), target: add([0.31, 0.0, 0.04], appearance.target_offset), up: [0.0, 0.0, 1.0], fov_y_deg: 48.0, near: 0.05, far: 3.0 },
+            CameraName::Agent => Camera {
+                eye: add([0.82, 0.0, 0.50], appearance.eye_offset),
+                target: add([0.31, 0.0, 0.04], appearance.target_offset),
+                up: [0.0, 0.0, 1.0],
+                fov_y_deg: 48.0,
+                near: 0.05,
+                far: 3.0,
+            },
             CameraName::Wrist => {
                 let arm = &ep.scene.physics.arm;
                 let t = arm.kinematics.tcp(&arm.joints(&ep.scene.physics.world));
@@ -153,7 +183,14 @@ impl View {
                 let z = t.z_axis.truncate().as_vec3();
                 let x = t.x_axis.truncate().as_vec3();
                 let eye = p - z * 0.13 + x * 0.04;
-                Camera { eye: eye.to_array(), target: (p + z * 0.1).to_array(), up: x.to_array(), fov_y_deg: 70.0, near: 0.02, far: 2.0 }
+                Camera {
+                    eye: eye.to_array(),
+                    target: (p + z * 0.1).to_array(),
+                    up: x.to_array(),
+                    fov_y_deg: 70.0,
+                    near: 0.02,
+                    far: 2.0,
+                }
             }
         }
     }
@@ -162,7 +199,12 @@ impl View {
         let l = Lighting::default();
         let k = appearance.light_intensity;
         let t = appearance.light_tint;
-        Lighting { ambient: [l.ambient[0] * k * t[0], l.ambient[1] * k * t[1], l.ambient[2] * k * t[2]], color: t, intensity: l.intensity * k, ..l }
+        Lighting {
+            ambient: [l.ambient[0] * k * t[0], l.ambient[1] * k * t[1], l.ambient[2] * k * t[2]],
+            color: t,
+            intensity: l.intensity * k,
+            ..l
+        }
     }
 
     /// Renders the episode's current state from `camera` as its condition makes it look.
@@ -172,12 +214,22 @@ impl View {
     }
 
     /// As `render`, with an explicit appearance (e.g. the clean one for a probe view).
-    pub fn render_with(&mut self, ep: &Episode, camera: CameraName, appearance: &Appearance) -> Result<Frame, RenderError> {
+    pub fn render_with(
+        &mut self,
+        ep: &Episode,
+        camera: CameraName,
+        appearance: &Appearance,
+    ) -> Result<Frame, RenderError> {
         let draws = self.draws(ep, appearance);
         let cam = Self::camera(ep, camera, appearance);
-        let mut frame = self.renderer.render(&cam, &Self::lighting(appearance), &draws, BACKGROUND)?;
+        let mut frame =
+            self.renderer.render(&cam, &Self::lighting(appearance), &draws, BACKGROUND)?;
         if appearance.noise_sigma > 0.0 {
-            add_noise(&mut frame.rgb, appearance.noise_sigma, appearance.noise_seed ^ ep.steps as u64);
+            add_noise(
+                &mut frame.rgb,
+                appearance.noise_sigma,
+                appearance.noise_seed ^ ep.steps as u64,
+            );
         }
         Ok(frame)
     }
@@ -200,7 +252,11 @@ mod tests {
     use crate::task::load_dir;
 
     fn task(name: &str) -> crate::task::Task {
-        load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks")).unwrap().into_iter().find(|t| t.name == name).unwrap()
+        load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks"))
+            .unwrap()
+            .into_iter()
+            .find(|t| t.name == name)
+            .unwrap()
     }
 
     #[test]
@@ -215,9 +271,15 @@ mod tests {
                 // The top centre of each object: visible from the agentview camera above the table.
                 let (p, _) = ep.scene.pose(o);
                 let top = [p.x, p.y, p.z + o.spec.height() * 0.9];
-                let (x, y, _) = cam.project(top, f.width, f.height).unwrap_or_else(|| panic!("{name}: {} is off camera", o.name));
+                let (x, y, _) = cam
+                    .project(top, f.width, f.height)
+                    .unwrap_or_else(|| panic!("{name}: {} is off camera", o.name));
                 let i = f.index_of(x, y).unwrap();
-                assert_eq!(f.mask[i], o.id, "{name}: the mask at {}'s top reads {}", o.name, f.mask[i]);
+                assert_eq!(
+                    f.mask[i], o.id,
+                    "{name}: the mask at {}'s top reads {}",
+                    o.name, f.mask[i]
+                );
                 let c = &f.rgb[i * 3..i * 3 + 3];
                 assert!(c.iter().any(|&v| v > 5), "{name}: {} is drawn", o.name);
             }
@@ -234,17 +296,34 @@ mod tests {
         let t = task("object_milk");
         let (clean, _) = Episode::reset(&t, Condition::Clean, 7).unwrap();
         let base = view.render(&clean, CameraName::Agent).unwrap();
-        for p in [Preserving::Illumination, Preserving::Style, Preserving::NoiseMargin, Preserving::NoiseHard] {
+        for p in [
+            Preserving::Illumination,
+            Preserving::Style,
+            Preserving::NoiseMargin,
+            Preserving::NoiseHard,
+        ] {
             let (ep, _) = Episode::reset(&t, Condition::Preserve(p), 7).unwrap();
             let f = view.render(&ep, CameraName::Agent).unwrap();
             assert_eq!(f.mask, base.mask, "{p:?} keeps the geometry");
-            let diff: u64 = f.rgb.iter().zip(&base.rgb).map(|(a, b)| u64::from(a.abs_diff(*b))).sum();
-            assert!(diff > (f.rgb.len() as u64), "{p:?} changes the pixels (mean diff {})", diff as f64 / f.rgb.len() as f64);
+            let diff: u64 =
+                f.rgb.iter().zip(&base.rgb).map(|(a, b)| u64::from(a.abs_diff(*b))).sum();
+            assert!(
+                diff > (f.rgb.len() as u64),
+                "{p:?} changes the pixels (mean diff {})",
+                diff as f64 / f.rgb.len() as f64
+            );
         }
         let (ep, _) = Episode::reset(&t, Condition::Preserve(Preserving::Viewpoint), 7).unwrap();
-        assert_ne!(view.render(&ep, CameraName::Agent).unwrap().mask, base.mask, "viewpoint moves the camera");
+        assert_ne!(
+            view.render(&ep, CameraName::Agent).unwrap().mask,
+            base.mask,
+            "viewpoint moves the camera"
+        );
         let (ep, _) = Episode::reset(&t, Condition::Preserve(Preserving::Clutter), 7).unwrap();
         let f = view.render(&ep, CameraName::Agent).unwrap();
-        assert!(f.mask.iter().any(|&m| m as usize > t.objects.len() && m < 1000), "clutter objects are drawn with their own ids");
+        assert!(
+            f.mask.iter().any(|&m| m as usize > t.objects.len() && m < 1000),
+            "clutter objects are drawn with their own ids"
+        );
     }
 }
