@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use bas_eval::campaign::{Arm, Plan, Row, Store, summarize};
 use bas_eval::carrier::Carrier;
 use bas_eval::rollout::{Backend, MaskSource, carrier_episode, run_parallel};
-use bas_eval::service::Servers;
+use bas_service::process::Servers;
 use bas_gate::{Calibrate, Calibrator, GateConfig, Mode, ProbeView};
 use bas_service::{Client, ClientOptions};
 use bas_sim::intervention::Condition;
@@ -162,8 +162,12 @@ pub fn run(a: EvalArgs) -> Result<()> {
         for (k, c) in checkpoints.iter().enumerate() {
             load_checkpoint(Some(c)).with_context(|| format!("checkpoint {}", c.display()))?;
             let service = format!("bas/eval-{}-{k}", std::process::id());
+            let mut extra: Vec<&std::ffi::OsStr> = vec!["--max-clients".as_ref(), "16".as_ref()];
+            if let Some(config) = &a.serve_config {
+                extra.extend(["--config".as_ref(), config.as_os_str()]);
+            }
             servers
-                .spawn(&exe, c, &service, a.serve_config.as_deref())
+                .spawn(&exe, &service, Some(c), &extra)
                 .with_context(|| format!("starting bas serve for {}", c.display()))?;
             services.insert(c.clone(), service);
         }

@@ -9,5 +9,4 @@ pub mod carrier;
 pub mod plots;
 pub mod report;
 pub mod rollout;
-pub mod service;
 pub mod training;

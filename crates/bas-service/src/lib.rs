@@ -3,11 +3,13 @@
 //! transport that serves the same calibration the way OpenPI serves policies (the baseline).
 //! Knows bas-core and bas-gate only through `Calibrator`.
 
+pub mod bench;
 pub mod client;
 pub mod error;
 pub mod handler;
 pub mod ipc;
 pub mod msgpack_numpy;
+pub mod process;
 pub mod proxy;
 pub mod server;
 pub mod stats;

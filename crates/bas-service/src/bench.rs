@@ -1,0 +1,259 @@
+//! The reference's latency protocol (warm-up excluded, >= 200 chunks in each of >= 3 passes,
+//! p50/p95 pooled over all chunks, per stage and end to end) over the in-process calibrator, the
+//! shared-memory service and the WebSocket baseline. `bas bench latency` runs it side by side.
+
+use crate::stats::percentile;
+use crate::websocket::WsClient;
+use crate::{CalibrateCall, Client, Result, ServiceError};
+use bas_gate::{Calibrator, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures};
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+/// How many chunks are measured.
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct Protocol {
+    pub chunks_per_pass: usize,
+    pub passes: usize,
+    /// Chunks before each pass that are not counted.
+    pub warmup_per_pass: usize,
+}
+
+impl Protocol {
+    /// The reference's minimum: 200 chunks in each of 3 passes.
+    pub fn is_complete(&self) -> bool {
+        self.chunks_per_pass >= 200 && self.passes >= 3
+    }
+
+    /// Runs `one` (one chunk's sample) `passes x (warmup + chunks)` times, keeping the counted.
+    pub fn run(&self, mut one: impl FnMut() -> Result<Sample>) -> Result<Vec<Sample>> {
+        let mut all = Vec::with_capacity(self.chunks_per_pass.saturating_mul(self.passes));
+        for _ in 0..self.passes {
+            for _ in 0..self.warmup_per_pass {
+                one()?;
+            }
+            for _ in 0..self.chunks_per_pass {
+                all.push(one()?);
+            }
+        }
+        Ok(all)
+    }
+}
+
+/// One measured chunk: stage -> microseconds.
+pub type Sample = BTreeMap<&'static str, f64>;
+
+/// A fixed, deterministic chunk and its features (and a probe image for pres/full).
+pub struct Workload {
+    pub horizon: usize,
+    pub dim: usize,
+    pub mode: Mode,
+    pub instruction: &'static str,
+    base: Vec<f32>,
+    probe_action: Vec<f32>,
+    mid: Vec<f32>,
+    late: Vec<f32>,
+    probe_mid: Vec<f32>,
+    image: Vec<u8>,
+    mask: Vec<u8>,
+    side: usize,
+}
+
+impl Workload {
+    /// An H x D chunk in `mode`; pres and full also probe a `side` x `side` image.
+    pub fn new(horizon: usize, dim: usize, side: usize, mode: Mode) -> Result<Self> {
+        let pixels = side.checked_mul(side).and_then(|p| p.checked_mul(3));
+        let n = horizon.checked_mul(dim).filter(|&n| n > 0);
+        let (Some(n), Some(pixels)) = (n, pixels) else {
+            return Err(ServiceError::Config(format!(
+                "a {horizon} x {dim} chunk with a {side} px probe image: expected a non-empty chunk and an image that fits in memory"
+            )));
+        };
+        let base: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.37).sin() * 0.5).collect();
+        Ok(Self {
+            horizon,
+            dim,
+            mode,
+            instruction: "pick up the milk and place it in the basket",
+            probe_action: base.iter().map(|v| v + 0.02).collect(),
+            base,
+            mid: (0..2048).map(|i| ((i as f32) * 0.01).cos()).collect(),
+            late: (0..2048).map(|i| ((i as f32) * 0.02).sin()).collect(),
+            probe_mid: (0..2048).map(|i| ((i as f32) * 0.01).cos() + 0.01).collect(),
+            image: (0..pixels).map(|i| (i.wrapping_mul(2_654_435_761) >> 11) as u8).collect(),
+            mask: (0..side * side)
+                .map(|i| u8::from(i % side > side / 3 && i / side > side / 2))
+                .collect(),
+            side,
+        })
+    }
+
+    pub fn needs_probe(&self) -> bool {
+        matches!(self.mode, Mode::Pres | Mode::Full)
+    }
+
+    fn visual(&self) -> VisualFeatures<'_> {
+        VisualFeatures {
+            mid: &self.mid,
+            late: &self.late,
+            probe_mid: &self.probe_mid,
+            probe_late: &self.late,
+        }
+    }
+
+    /// One chunk through the calibrator in this process.
+    pub fn inproc(&self, cal: &Calibrator) -> Result<Sample> {
+        let base = bas_core::ActionChunk::new(self.horizon, self.dim, self.base.clone())?;
+        let probe_action =
+            bas_core::ActionChunk::new(self.horizon, self.dim, self.probe_action.clone())?;
+        let mut s = Sample::new();
+        let t0 = Instant::now();
+        if self.needs_probe() {
+            let view = Probe::default().apply(
+                &self.image,
+                self.side,
+                self.side,
+                ProbeMask::Binary(&self.mask),
+            )?;
+            std::hint::black_box(view);
+            s.insert("probe", t0.elapsed().as_secs_f64() * 1e6);
+        }
+        let req = Request {
+            mode: self.mode,
+            step: 0,
+            chunk_index: 0,
+            base: &base,
+            instruction: Some(Instruction::Text(self.instruction)),
+            probe_action: self.needs_probe().then_some(&probe_action),
+            visual: self.needs_probe().then(|| self.visual()),
+        };
+        let r = cal.calibrate(&req)?;
+        s.insert("end_to_end", t0.elapsed().as_secs_f64() * 1e6);
+        s.insert("calibration", r.trace.timing_ms.calibration * 1e3);
+        s.insert("gate_fusion", r.trace.timing_ms.gate_fusion * 1e3);
+        Ok(s)
+    }
+
+    /// One chunk over the shared-memory service (the probe request first in pres/full).
+    pub fn ipc(&self, c: &mut Client) -> Result<Sample> {
+        let mut s = Sample::new();
+        let t0 = Instant::now();
+        if self.needs_probe() {
+            let view =
+                c.probe(&self.image, self.side, self.side, ProbeMask::Binary(&self.mask), false)?;
+            std::hint::black_box(view);
+            s.insert("probe", t0.elapsed().as_secs_f64() * 1e6);
+        }
+        let t1 = Instant::now();
+        let call = CalibrateCall {
+            mode: self.mode,
+            step: 0,
+            chunk_index: 0,
+            base: &self.base,
+            horizon: self.horizon,
+            dim: self.dim,
+            instruction: Some(self.instruction),
+            features: None,
+            probe_action: self.needs_probe().then_some(&self.probe_action[..]),
+            visual: self.needs_probe().then(|| self.visual()),
+        };
+        let r = c.calibrate(&call)?;
+        let now = Instant::now();
+        let rt = (now - t1).as_secs_f64() * 1e6;
+        s.insert("end_to_end", (now - t0).as_secs_f64() * 1e6);
+        s.insert("calibrate_round_trip", rt);
+        s.insert("server", f64::from(r.trace.server_us));
+        s.insert("calibration", f64::from(r.trace.calibration_us));
+        s.insert("transport", rt - f64::from(r.trace.server_us));
+        Ok(s)
+    }
+
+    /// One chunk over the WebSocket + msgpack-numpy baseline (no probe path).
+    pub fn websocket(&self, c: &mut WsClient) -> Result<Sample> {
+        let t0 = Instant::now();
+        let r = c.calibrate(&self.base, self.horizon, self.dim, self.instruction, self.mode)?;
+        let e2e = t0.elapsed().as_secs_f64() * 1e6;
+        Ok(Sample::from([
+            ("end_to_end", e2e),
+            ("server", r.server_us),
+            ("calibration", r.calibration_us),
+            ("transport", e2e - r.server_us),
+        ]))
+    }
+}
+
+/// Per stage: p50, p95 and mean in microseconds, and the number of samples.
+pub fn summarize(samples: &[Sample]) -> serde_json::Value {
+    let mut out = serde_json::Map::new();
+    let stages: std::collections::BTreeSet<&str> =
+        samples.iter().flat_map(|s| s.keys().copied()).collect();
+    for stage in stages {
+        let v: Vec<f64> = samples.iter().filter_map(|s| s.get(stage).copied()).collect();
+        out.insert(
+            stage.into(),
+            serde_json::json!({
+                "p50_us": percentile(&v, 50.0),
+                "p95_us": percentile(&v, 95.0),
+                "mean_us": v.iter().sum::<f64>() / v.len().max(1) as f64,
+                "n": v.len(),
+            }),
+        );
+    }
+    serde_json::Value::Object(out)
+}
+
+/// End-to-end p50 of each baseline (websocket, openpi) over each fast path (ipc, inproc) measured
+/// in the same run, keyed `BASELINE_p50_over_FAST_p50`.
+pub fn ratios(
+    transports: &serde_json::Map<String, serde_json::Value>,
+) -> serde_json::Map<String, serde_json::Value> {
+    let p50 = |t: &str| transports.get(t).and_then(|v| v["end_to_end"]["p50_us"].as_f64());
+    let mut out = serde_json::Map::new();
+    for baseline in ["websocket", "openpi"] {
+        for fast in ["ipc", "inproc"] {
+            if let (Some(b), Some(f)) = (p50(baseline), p50(fast)) {
+                out.insert(format!("{baseline}_p50_over_{fast}_p50"), (b / f).into());
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_protocol_counts_only_measured_chunks_and_the_summary_pools_them() {
+        let p = Protocol { chunks_per_pass: 5, passes: 3, warmup_per_pass: 2 };
+        let mut calls = 0;
+        let samples = p
+            .run(|| {
+                calls += 1;
+                Ok(Sample::from([("end_to_end", calls as f64)]))
+            })
+            .unwrap();
+        assert_eq!((calls, samples.len()), (21, 15));
+        // Warm-up chunks (1, 2, 8, 9, 15, 16) are not among the samples.
+        assert!(
+            samples.iter().all(|s| ![1.0, 2.0, 8.0, 9.0, 15.0, 16.0].contains(&s["end_to_end"]))
+        );
+        let s = summarize(&samples);
+        assert_eq!(s["end_to_end"]["n"], 15);
+        assert!(
+            !p.is_complete()
+                && Protocol { chunks_per_pass: 200, passes: 3, warmup_per_pass: 0 }.is_complete()
+        );
+        let t = serde_json::Map::from_iter([
+            ("ipc".to_string(), serde_json::json!({"end_to_end": {"p50_us": 20.0}})),
+            ("websocket".to_string(), serde_json::json!({"end_to_end": {"p50_us": 1000.0}})),
+        ]);
+        assert_eq!(ratios(&t)["websocket_p50_over_ipc_p50"], 50.0);
+    }
+
+    #[test]
+    fn a_workload_whose_image_cannot_exist_is_refused() {
+        let e = Workload::new(10, 7, usize::MAX / 2, Mode::Pres).err().unwrap().to_string();
+        assert!(e.contains("expected a non-empty chunk"), "{e}");
+        assert!(Workload::new(0, 7, 8, Mode::Core).is_err());
+    }
+}
