@@ -1,7 +1,7 @@
 //! `bas bench latency`: the reference's latency protocol (`bas_service::bench`) over the
 //! in-process calibrator, the shared-memory service and the WebSocket baseline in one run.
 
-use super::serve::load_checkpoint;
+use bas_service::config::load_checkpoint;
 use anyhow::{Context, Result, bail};
 use bas_gate::{Calibrator, GateConfig};
 use bas_service::bench::{Protocol, Sample, Workload, ratios, summarize};

@@ -159,7 +159,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             episodes: a.sim_episodes,
             carrier: "assets/carrier".into(),
             checkpoint: "assets/sim-checkpoint".into(),
-            backend: super::eval::BackendKind::Service,
+            backend: super::eval::BackendArg::Service,
             probe: super::eval::ProbeKind::Reference,
             mask: bas_eval::rollout::MaskSource::GroundTruth,
             serve_config: None,

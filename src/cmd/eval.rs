@@ -2,24 +2,21 @@
 //! through `bas serve` (started here, one server per checkpoint) or in process. Resumable: run the
 //! same command again after a kill and it continues.
 
-use super::serve::load_checkpoint;
 use anyhow::{Context, Result, bail};
-use bas_eval::campaign::{Arm, Plan, Row, Store, summarize};
+use bas_eval::campaign::{Arm, Plan, Store};
 use bas_eval::carrier::Carrier;
-use bas_eval::rollout::{Backend, MaskSource, carrier_episode, run_parallel};
-use bas_service::process::Servers;
-use bas_gate::{Calibrate, Calibrator, GateConfig, Mode, ProbeView};
-use bas_service::{Client, ClientOptions};
+use bas_eval::rollout::MaskSource;
+use bas_eval::runner::{BackendKind, Campaign};
+use bas_gate::ProbeView;
+use bas_service::config::ServeFile;
 use bas_sim::intervention::Condition;
 use bas_sim::task::{Task, load_dir};
-use bas_sim::view::View;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::sync::atomic::AtomicBool;
 
 #[derive(Args, Clone, Debug)]
 pub struct EvalArgs {
@@ -49,7 +46,7 @@ pub struct EvalArgs {
     pub checkpoint: PathBuf,
     /// service: through `bas serve` processes started here; in-process: the calibrator here.
     #[arg(long, value_enum, default_value = "service")]
-    pub backend: BackendKind,
+    pub backend: BackendArg,
     /// Probe view: reference (the paper's background attenuation) or canonical (bas's).
     #[arg(long, value_enum, default_value = "reference")]
     pub probe: ProbeKind,
@@ -67,23 +64,8 @@ pub struct EvalArgs {
     pub out: PathBuf,
 }
 
-/// The [gate] table of a serve config file (the reference's gate when there is none).
-fn gate_of(config: Option<&Path>) -> Result<GateConfig> {
-    #[derive(serde::Deserialize)]
-    struct File {
-        #[serde(default)]
-        gate: GateConfig,
-    }
-    let Some(p) = config else { return Ok(GateConfig::default()) };
-    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-    let f: File =
-        toml::from_str(&text).with_context(|| format!("{}: invalid serve config", p.display()))?;
-    f.gate.validate()?;
-    Ok(f.gate)
-}
-
 #[derive(Clone, Copy, Debug, clap::ValueEnum, PartialEq)]
-pub enum BackendKind {
+pub enum BackendArg {
     Service,
     InProcess,
 }
@@ -92,20 +74,6 @@ pub enum BackendKind {
 pub enum ProbeKind {
     Reference,
     Canonical,
-}
-
-fn parse_arm(s: &str, default_checkpoint: &Path) -> Result<Arm> {
-    let (name, rest) = s.split_once('=').unwrap_or((s, s));
-    let (mode, ckpt) =
-        rest.split_once('@').map_or((rest, None), |(m, c)| (m, Some(PathBuf::from(c))));
-    let mode: Mode = mode
-        .parse()
-        .with_context(|| format!("arm `{s}`: expected MODE, NAME=MODE or NAME=MODE@CHECKPOINT"))?;
-    let checkpoint = match mode {
-        Mode::Frozen => None,
-        _ => Some(ckpt.unwrap_or_else(|| default_checkpoint.to_path_buf())),
-    };
-    Ok(Arm { name: name.to_string(), mode, checkpoint })
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
@@ -124,59 +92,56 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if a.seeds.is_empty() || a.episodes == 0 {
         bail!("--seeds and --episodes must not be empty or 0");
     }
-    let arms: Vec<Arm> =
-        a.arms.iter().map(|s| parse_arm(s, &a.checkpoint)).collect::<Result<_>>()?;
+    let arms: Vec<Arm> = a
+        .arms
+        .iter()
+        .map(|s| Arm::parse(s, &a.checkpoint))
+        .collect::<Result<_, String>>()
+        .map_err(anyhow::Error::msg)?;
     let mut names = std::collections::HashSet::new();
     if let Some(dup) = arms.iter().find(|arm| !names.insert(arm.name.clone())) {
         bail!("arm `{}` is named twice", dup.name);
     }
-    let gate = gate_of(a.serve_config.as_deref())?;
+    let gate = ServeFile::gate_of(a.serve_config.as_deref())?;
     let settings = serde_json::json!({"carrier": a.carrier, "probe": format!("{:?}", a.probe), "mask": a.mask, "gate": &gate});
     let plan = Plan {
         tasks: a.tasks.clone(),
         conditions: a.conditions.clone(),
-        arms: arms.clone(),
+        arms,
         seeds: a.seeds.clone(),
         episodes: a.episodes,
         settings,
     };
     let carrier = Carrier::load(&a.carrier)?;
-    let size = carrier.config.image as u32;
     let mut store = Store::open(&a.out, &plan)?;
-    let done = store.done();
-    let todo: Vec<_> = plan.keys().into_iter().filter(|k| !done.contains(k)).collect();
-    let conditions: HashMap<String, Condition> =
-        a.conditions.iter().map(|c| (c.clone(), c.parse().expect("checked above"))).collect();
-
-    // One calibrator (in process) or one server per checkpoint.
-    let checkpoints: Vec<PathBuf> = {
-        let mut v: Vec<PathBuf> = arms.iter().filter_map(|arm| arm.checkpoint.clone()).collect();
-        v.sort();
-        v.dedup();
-        v
+    let backend = match a.backend {
+        BackendArg::Service => BackendKind::Service,
+        BackendArg::InProcess => BackendKind::InProcess,
     };
-    let mut servers = Servers::default();
-    let mut services: HashMap<PathBuf, String> = HashMap::new();
-    if a.backend == BackendKind::Service && !todo.is_empty() {
-        let exe = std::env::current_exe().context("locating the bas executable")?;
-        for (k, c) in checkpoints.iter().enumerate() {
-            load_checkpoint(Some(c)).with_context(|| format!("checkpoint {}", c.display()))?;
-            let service = format!("bas/eval-{}-{k}", std::process::id());
-            let mut extra: Vec<&std::ffi::OsStr> = vec!["--max-clients".as_ref(), "16".as_ref()];
-            if let Some(config) = &a.serve_config {
-                extra.extend(["--config".as_ref(), config.as_os_str()]);
-            }
-            servers
-                .spawn(&exe, &service, Some(c), &extra)
-                .with_context(|| format!("starting bas serve for {}", c.display()))?;
-            services.insert(c.clone(), service);
-        }
-    }
     let probe = match a.probe {
         ProbeKind::Reference => ProbeView::Reference,
         ProbeKind::Canonical => ProbeView::Canonical,
     };
-    let mask = a.mask;
+    let meta = serde_json::json!({
+        "carrier": a.carrier.display().to_string(), "carrier_provenance": carrier.config.provenance.get("clean_success"),
+        "checkpoint": a.checkpoint.display().to_string(), "backend": format!("{:?}", backend), "probe": format!("{:?}", a.probe),
+        "mask": format!("{:?}", a.mask), "gate": &gate, "workers": a.workers,
+    });
+    let exe = std::env::current_exe().context("locating the bas executable")?;
+    let campaign = Campaign {
+        plan: &plan,
+        tasks: &tasks,
+        carrier: &a.carrier,
+        backend,
+        probe,
+        mask: a.mask,
+        gate: &gate,
+        serve_config: a.serve_config.as_deref(),
+        bas_exe: &exe,
+        workers: a.workers,
+        meta,
+        summary_every: 100,
+    };
 
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -187,105 +152,19 @@ pub fn run(a: EvalArgs) -> Result<()> {
         ProgressStyle::with_template("eval {bar:30} {pos}/{len} {elapsed} eta {eta} {msg}")
             .expect("static template"),
     );
-    pb.set_position(done.len() as u64);
-    let started = Instant::now();
-    let init = || -> Result<(Carrier, View, HashMap<String, Box<dyn Calibrate>>), String> {
-        let c = Carrier::load(&a.carrier).map_err(|e| e.to_string())?;
-        let v = View::new(size, size).map_err(|e| e.to_string())?;
-        let mut backends: HashMap<String, Box<dyn Calibrate>> = HashMap::new();
-        for arm in &arms {
-            let Some(ckpt) = &arm.checkpoint else { continue };
-            let b: Box<dyn Calibrate> = match a.backend {
-                BackendKind::Service => {
-                    let opts =
-                        ClientOptions { timeout: Duration::from_secs(20), ..Default::default() };
-                    Box::new(Client::connect(&services[ckpt], opts).map_err(|e| e.to_string())?)
-                }
-                BackendKind::InProcess => {
-                    let (cp, _) = load_checkpoint(Some(ckpt)).map_err(|e| e.to_string())?;
-                    Box::new(Calibrator::new(cp, None, gate.clone()).map_err(|e| e.to_string())?)
-                }
-            };
-            backends.insert(arm.name.clone(), b);
-        }
-        Ok((c, v, backends))
-    };
-    let mut failure = None;
-    let mut since_summary = 0;
-    let meta = |wall: f64| {
-        serde_json::json!({
-            "carrier": a.carrier.display().to_string(), "carrier_provenance": carrier.config.provenance.get("clean_success"),
-            "checkpoint": a.checkpoint.display().to_string(), "backend": format!("{:?}", a.backend), "probe": format!("{:?}", a.probe),
-            "mask": format!("{:?}", a.mask), "gate": &gate, "workers": a.workers, "wall_s_this_run": wall,
-        })
-    };
-    run_parallel(
-        &todo,
-        a.workers,
-        init,
-        |(c, v, backends), key| {
-            let arm = arms.iter().find(|arm| arm.name == key.arm).expect("keys come from the arms");
-            let backend =
-                backends.get_mut(&arm.name).map(|b| Backend { calibrate: b.as_mut(), probe });
-            carrier_episode(
-                &tasks[&key.task],
-                conditions[&key.condition],
-                key.scene_seed(),
-                c,
-                v,
-                arm.mode,
-                backend,
-                mask,
-            )
-            .map(|result| Row { key: key.clone(), result })
-        },
-        |_, r| {
-            match r {
-                Ok(row) => {
-                    if let Err(e) = store.append(row) {
-                        failure = Some(e.to_string());
-                        return false;
-                    }
-                    pb.inc(1);
-                    since_summary += 1;
-                    if since_summary >= 100 {
-                        since_summary = 0;
-                        let s =
-                            summarize(&plan, &store.rows, meta(started.elapsed().as_secs_f64()));
-                        let _ = super::write_json(&store.dir().join("campaign.json"), &s);
-                    }
-                }
-                Err(e) => {
-                    failure = Some(e);
-                    return false;
-                }
-            }
-            !stop.load(Ordering::Relaxed)
-        },
-    )
-    .map_err(anyhow::Error::msg)?;
+    pb.set_position(store.rows.len() as u64);
+    let done = campaign.run(&mut store, &stop, || pb.inc(1))?;
     pb.finish();
-    drop(servers);
-    let summary = summarize(&plan, &store.rows, meta(started.elapsed().as_secs_f64()));
-    super::write_json(&store.dir().join("campaign.json"), &summary)?;
-    if let Some(e) = failure {
-        bail!(
-            "campaign stopped: {e} ({} of {} episodes are in {})",
-            summary.episodes_done,
-            summary.episodes_planned,
-            store.dir().display()
-        );
-    }
     println!(
         "{} of {} episodes in {} ({:.0} s this run)",
-        summary.episodes_done,
-        summary.episodes_planned,
-        store.dir().display(),
-        started.elapsed().as_secs_f64()
+        done.summary.episodes_done,
+        done.summary.episodes_planned,
+        done.dir.display(),
+        done.wall_s
     );
-    if stop.load(Ordering::Relaxed) {
+    if done.stopped_by_flag {
         println!("stopped by a signal: run the same command again to continue");
     }
-    print!("{}", bas_eval::report::markdown(&summary));
+    print!("{}", bas_eval::report::markdown(&done.summary));
     Ok(())
 }

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 #[derive(Args, Clone, Debug)]
 pub struct InfoArgs {
-    #[arg(long, default_value = super::serve::DEFAULT_SERVICE)]
+    #[arg(long, default_value = bas_service::config::DEFAULT_SERVICE)]
     pub service: String,
     /// Seconds to wait for the server.
     #[arg(long, default_value_t = 2.0)]

@@ -23,6 +23,24 @@ pub struct Arm {
     pub checkpoint: Option<PathBuf>,
 }
 
+impl Arm {
+    /// `MODE`, `NAME=MODE` or `NAME=MODE@CHECKPOINT_DIR`; a mode that uses the core without a
+    /// checkpoint of its own uses `default_checkpoint`.
+    pub fn parse(s: &str, default_checkpoint: &Path) -> Result<Arm, String> {
+        let (name, rest) = s.split_once('=').unwrap_or((s, s));
+        let (mode, ckpt) =
+            rest.split_once('@').map_or((rest, None), |(m, c)| (m, Some(PathBuf::from(c))));
+        let mode: bas_gate::Mode = mode.parse().map_err(|e| {
+            format!("arm `{s}`: {e}; expected MODE, NAME=MODE or NAME=MODE@CHECKPOINT")
+        })?;
+        let checkpoint = match mode {
+            bas_gate::Mode::Frozen => None,
+            _ => Some(ckpt.unwrap_or_else(|| default_checkpoint.to_path_buf())),
+        };
+        Ok(Arm { name: name.to_string(), mode, checkpoint })
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Plan {
     pub tasks: Vec<String>,
@@ -426,6 +444,15 @@ fn arm_summary(rows: &[&Row]) -> ArmSummary {
 }
 
 /// The campaign's summary from its rows (any subset: a partial campaign summarises what it has).
+impl Summary {
+    /// Writes `campaign.json` in the campaign directory.
+    pub fn save(&self, dir: &Path) -> Result<(), CampaignError> {
+        let path = dir.join("campaign.json");
+        let text = serde_json::to_string_pretty(self).expect("a summary serialises");
+        std::fs::write(&path, text).map_err(|e| file_err(&path, e))
+    }
+}
+
 pub fn summarize(plan: &Plan, rows: &[Row], meta: serde_json::Value) -> Summary {
     let mut tasks = BTreeMap::new();
     let scopes: Vec<Option<&String>> =

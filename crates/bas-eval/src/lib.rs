@@ -9,4 +9,5 @@ pub mod carrier;
 pub mod plots;
 pub mod report;
 pub mod rollout;
+pub mod runner;
 pub mod training;

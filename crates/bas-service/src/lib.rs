@@ -5,6 +5,7 @@
 
 pub mod bench;
 pub mod client;
+pub mod config;
 pub mod error;
 pub mod handler;
 pub mod ipc;

@@ -1,0 +1,201 @@
+//! What `bas serve` runs with: the `--config` TOML file (the same keys as the flags, plus a
+//! `[gate]` table), merged under the flags and over the defaults, and the served checkpoint (a
+//! directory, or the default checkpoint embedded in the binary).
+
+use crate::{Result, ServerConfig, ServiceError, WaitStrategy};
+use bas_core::checkpoint::{Checkpoint, META_FILE};
+use bas_gate::{Calibrator, GateConfig};
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The embedded default checkpoint (assets/default-checkpoint; the README says how it was made).
+const DEFAULT_META: &[u8] = include_bytes!("../../../assets/default-checkpoint/calibrator.json");
+const DEFAULT_WEIGHTS: &[u8] =
+    include_bytes!("../../../assets/default-checkpoint/calibrator.safetensors");
+pub const DEFAULT_SERVICE: &str = "bas/calibrate";
+
+/// Every setting, each optional: a `--config` file, or the flags (which win when merged).
+#[derive(Deserialize, Default, Debug, Clone)]
+#[serde(deny_unknown_fields)]
+pub struct ServeFile {
+    pub checkpoint: Option<PathBuf>,
+    pub service: Option<String>,
+    pub max_clients: Option<usize>,
+    pub wait: Option<String>,
+    pub spin_window_us: Option<u64>,
+    pub poll_ms: Option<u64>,
+    pub max_request_bytes: Option<usize>,
+    pub residual_scale: Option<f32>,
+    pub minilm_dir: Option<PathBuf>,
+    pub gate: Option<GateConfig>,
+}
+
+/// Everything `bas serve` runs with, after flags, file and defaults are merged.
+#[derive(Clone, Debug)]
+pub struct ServeSettings {
+    pub checkpoint: Option<PathBuf>,
+    pub server: ServerConfig,
+    pub max_request_bytes: usize,
+    pub residual_scale: f32,
+    pub minilm_dir: Option<PathBuf>,
+    pub gate: GateConfig,
+}
+
+impl ServeFile {
+    /// Reads a `--config` file; unknown keys are refused, the gate table is validated.
+    pub fn load(path: &Path) -> Result<ServeFile> {
+        let text = std::fs::read_to_string(path).map_err(|source| ServiceError::Io {
+            what: format!("reading {}", path.display()),
+            source,
+        })?;
+        let file: ServeFile = toml::from_str(&text).map_err(|e| {
+            ServiceError::Config(format!("{}: invalid serve config: {e}", path.display()))
+        })?;
+        if let Some(g) = &file.gate {
+            g.validate()?;
+        }
+        Ok(file)
+    }
+
+    /// The `[gate]` table of a serve config file, ignoring its other keys (the reference's
+    /// gate when there is no file).
+    pub fn gate_of(path: Option<&Path>) -> Result<GateConfig> {
+        #[derive(Deserialize)]
+        struct GateOnly {
+            #[serde(default)]
+            gate: GateConfig,
+        }
+        let Some(p) = path else { return Ok(GateConfig::default()) };
+        let text = std::fs::read_to_string(p).map_err(|source| ServiceError::Io {
+            what: format!("reading {}", p.display()),
+            source,
+        })?;
+        let f: GateOnly = toml::from_str(&text).map_err(|e| {
+            ServiceError::Config(format!("{}: invalid serve config: {e}", p.display()))
+        })?;
+        f.gate.validate()?;
+        Ok(f.gate)
+    }
+
+    /// `self` where set, else `under`.
+    pub fn over(self, under: ServeFile) -> ServeFile {
+        ServeFile {
+            checkpoint: self.checkpoint.or(under.checkpoint),
+            service: self.service.or(under.service),
+            max_clients: self.max_clients.or(under.max_clients),
+            wait: self.wait.or(under.wait),
+            spin_window_us: self.spin_window_us.or(under.spin_window_us),
+            poll_ms: self.poll_ms.or(under.poll_ms),
+            max_request_bytes: self.max_request_bytes.or(under.max_request_bytes),
+            residual_scale: self.residual_scale.or(under.residual_scale),
+            minilm_dir: self.minilm_dir.or(under.minilm_dir),
+            gate: self.gate.or(under.gate),
+        }
+    }
+
+    /// The defaults filled in and the limits checked.
+    pub fn settings(self) -> Result<ServeSettings> {
+        let wait: WaitStrategy = self.wait.unwrap_or_else(|| "hybrid".into()).parse()?;
+        let max_clients = self.max_clients.unwrap_or(16);
+        if !(1..=256).contains(&max_clients) {
+            return Err(ServiceError::Config(format!(
+                "max_clients {max_clients}: expected 1..=256"
+            )));
+        }
+        Ok(ServeSettings {
+            checkpoint: self.checkpoint,
+            server: ServerConfig {
+                service: self.service.unwrap_or_else(|| DEFAULT_SERVICE.into()),
+                max_clients,
+                wait,
+                spin_window: Duration::from_micros(self.spin_window_us.unwrap_or(500)),
+                poll_interval: Duration::from_millis(self.poll_ms.unwrap_or(100).max(1)),
+            },
+            max_request_bytes: self.max_request_bytes.unwrap_or(16 << 20),
+            residual_scale: self.residual_scale.unwrap_or(1.0),
+            minilm_dir: self.minilm_dir,
+            gate: self.gate.unwrap_or_default(),
+        })
+    }
+}
+
+impl ServeSettings {
+    /// The calibrator these settings serve, and what `bas info` says about its checkpoint.
+    pub fn calibrator(&self) -> Result<(Arc<Calibrator>, serde_json::Value)> {
+        let (ckpt, info) = load_checkpoint(self.checkpoint.as_deref())?;
+        let cal = Calibrator::new(ckpt, self.minilm_dir.as_deref(), self.gate.clone())?
+            .with_residual_scale(self.residual_scale)?;
+        Ok((Arc::new(cal), info))
+    }
+}
+
+/// The served checkpoint, from its directory or the embedded default, and its description
+/// (source, a short id of its metadata, shapes, encoder, action space, provenance).
+pub fn load_checkpoint(dir: Option<&Path>) -> Result<(Checkpoint, serde_json::Value)> {
+    let (meta, ckpt, source) = match dir {
+        Some(d) => {
+            let path = d.join(META_FILE);
+            let meta = std::fs::read(&path).map_err(|source| ServiceError::Io {
+                what: format!("reading {}", path.display()),
+                source,
+            })?;
+            (meta, Checkpoint::load(d)?, d.display().to_string())
+        }
+        None => (
+            DEFAULT_META.to_vec(),
+            Checkpoint::from_bytes(DEFAULT_META, DEFAULT_WEIGHTS, Path::new("<embedded default>"))?,
+            "embedded default".to_string(),
+        ),
+    };
+    let m = &ckpt.meta;
+    let info = serde_json::json!({
+        "source": source,
+        "id": &bas_core::records::sha256_hex(&meta)[..16],
+        "layout": m.layout,
+        "action_dim": m.action_dim,
+        "feature_dim": m.feature_dim,
+        "hidden_dim": m.hidden_dim,
+        "delta_scale": m.delta_scale,
+        "encoder": m.encoder.id(),
+        "action_space": m.action_space,
+        "action_normalization": m.action_normalization,
+        "provenance": m.provenance,
+    });
+    Ok((ckpt, info))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_win_over_the_file_and_defaults_fill_the_rest() {
+        let file =
+            ServeFile { service: Some("bas/file".into()), poll_ms: Some(5), ..Default::default() };
+        let flags = ServeFile { service: Some("bas/flag".into()), ..Default::default() };
+        let s = flags.over(file).settings().unwrap();
+        assert_eq!(s.server.service, "bas/flag");
+        assert_eq!(s.server.poll_interval, Duration::from_millis(5));
+        assert_eq!(
+            (s.server.max_clients, s.max_request_bytes, s.residual_scale),
+            (16, 16 << 20, 1.0)
+        );
+        let e = ServeFile { max_clients: Some(0), ..Default::default() }.settings().unwrap_err();
+        assert!(e.to_string().contains("max_clients 0: expected 1..=256"), "{e}");
+    }
+
+    #[test]
+    fn a_config_file_with_an_unknown_key_is_refused_by_name() {
+        let p = std::env::temp_dir().join(format!("bas-serve-config-{}.toml", std::process::id()));
+        std::fs::write(&p, "service = \"bas/x\"\nbogus = 1\n").unwrap();
+        let e = ServeFile::load(&p).unwrap_err().to_string();
+        assert!(e.contains("invalid serve config") && e.contains("bogus"), "{e}");
+        // gate_of reads the [gate] table only and ignores the other keys.
+        assert_eq!(ServeFile::gate_of(Some(&p)).unwrap(), GateConfig::default());
+        std::fs::remove_file(&p).unwrap();
+        let (_, info) = load_checkpoint(None).unwrap();
+        assert_eq!(info["source"], "embedded default");
+    }
+}
