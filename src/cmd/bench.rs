@@ -1,17 +1,14 @@
 //! `bas bench latency`: the reference's latency protocol (`bas_service::bench`) over the
 //! in-process calibrator, the shared-memory service and the WebSocket baseline in one run.
 
-use bas_service::config::load_checkpoint;
 use anyhow::{Context, Result, bail};
 use bas_gate::{Calibrator, GateConfig};
-use bas_service::bench::{Protocol, Sample, Workload, ratios, summarize};
-use bas_service::process::{Servers, cpu_seconds};
-use bas_service::{Client, ClientOptions};
+use bas_service::bench::{self, Protocol, Workload, ratios, summarize};
+use bas_service::config::load_checkpoint;
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
-use std::time::{Duration, Instant};
+
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
@@ -55,96 +52,9 @@ pub struct LatencyArgs {
     pub json: Option<PathBuf>,
 }
 
-/// openpi-client (Python) against the WebSocket server at `addr`: the script runs the same
-/// protocol and returns its samples.
-fn openpi_client(p: &Protocol, w: &Workload, addr: &str) -> Result<serde_json::Value> {
-    let script =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/openpi_client_baseline.py");
-    let count = |n: usize| n.to_string();
-    let out = std::process::Command::new("python3")
-        .arg(&script)
-        .args(["--url", &format!("ws://{addr}"), "--chunks", &count(p.chunks_per_pass)])
-        .args(["--passes", &count(p.passes), "--warmup", &count(p.warmup_per_pass)])
-        .args(["--horizon", &count(w.horizon), "--dim", &count(w.dim), "--mode", w.mode.as_str()])
-        .output()
-        .with_context(|| format!("running {}", script.display()))?;
-    if !out.status.success() {
-        bail!(
-            "{} failed (is openpi-client installed? pip install openpi-client):\n{}",
-            script.display(),
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    let v: serde_json::Value =
-        serde_json::from_slice(&out.stdout).context("openpi baseline output")?;
-    let get = |k: &str| {
-        v[k].as_array()
-            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect::<Vec<f64>>())
-            .unwrap_or_default()
-    };
-    let samples: Vec<Sample> = get("end_to_end")
-        .into_iter()
-        .zip(get("server"))
-        .map(|(e, s)| Sample::from([("end_to_end", e), ("server", s), ("transport", e - s)]))
-        .collect();
-    Ok(summarize(&samples))
-}
-
-/// The shared-memory service: a `bas serve` child on a private service name.
-fn ipc(a: &LatencyArgs, p: &Protocol, w: &Workload) -> Result<serde_json::Value> {
-    let service = format!("bas/bench-{}", std::process::id());
-    let mut servers = Servers::default();
-    let pid = servers
-        .spawn(
-            &std::env::current_exe()?,
-            &service,
-            a.checkpoint.as_deref(),
-            &["--wait".as_ref(), a.wait.as_ref()],
-        )
-        .context("starting bas serve")?;
-    let opts = ClientOptions { timeout: Duration::from_secs(20), ..ClientOptions::default() };
-    let mut client = Client::connect(&service, opts)?;
-    let mut s = summarize(&p.run(|| w.ipc(&mut client))?);
-    s["wait"] = a.wait.clone().into();
-    if a.idle_secs > 0.0 {
-        let (c0, t0) = (cpu_seconds(pid)?, Instant::now());
-        std::thread::sleep(Duration::from_secs_f64(a.idle_secs));
-        let used = cpu_seconds(pid)? - c0;
-        s["idle_cpu_percent"] = (100.0 * used / t0.elapsed().as_secs_f64()).into();
-    }
-    Ok(s)
-}
-
-/// The WebSocket baseline server on an ephemeral port, measured by the Rust client or openpi's.
-fn websocket(
-    name: &str,
-    cal: &Arc<Calibrator>,
-    p: &Protocol,
-    w: &Workload,
-) -> Result<serde_json::Value> {
-    if w.needs_probe() {
-        bail!(
-            "the websocket baseline serves frozen, core and random (no probe path); use --mode core"
-        );
-    }
-    let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
-    let addr = listener.local_addr()?.to_string();
-    let stop = Arc::new(AtomicBool::new(false));
-    let (cal, stop2) = (cal.clone(), stop.clone());
-    let meta = rmpv::Value::Map(vec![("server".into(), "bas websocket baseline".into())]);
-    let server =
-        std::thread::spawn(move || bas_service::websocket::serve(listener, cal, meta, stop2));
-    let s = if name == "websocket" {
-        bas_service::websocket::WsClient::connect(&addr)
-            .and_then(|mut c| p.run(|| w.websocket(&mut c)))
-            .map(|v| summarize(&v))
-            .map_err(anyhow::Error::from)
-    } else {
-        openpi_client(p, w, &addr)
-    };
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let _ = server.join();
-    s
+/// The openpi-client baseline script, run with the system's python3.
+fn openpi_script() -> PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/openpi_client_baseline.py")
 }
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
@@ -170,8 +80,13 @@ pub fn run(cmd: BenchCommand) -> Result<()> {
     for name in &names {
         let summary = match name.as_str() {
             "inproc" => summarize(&p.run(|| w.inproc(&cal))?),
-            "ipc" => ipc(&a, &p, &w)?,
-            "websocket" | "openpi" => websocket(name, &cal, &p, &w)?,
+            "ipc" => {
+                let exe = std::env::current_exe()?;
+                let wait = a.wait.parse()?;
+                bench::ipc(&exe, a.checkpoint.as_deref(), wait, &p, &w, a.idle_secs)?
+            }
+            "websocket" => bench::websocket(&cal, &p, &w, None)?,
+            "openpi" => bench::websocket(&cal, &p, &w, Some(&openpi_script()))?,
             other => {
                 bail!("unknown transport `{other}`, expected inproc, ipc, websocket or openpi")
             }

@@ -1,11 +1,11 @@
+//! `bas calibrate`: a checkpoint over a records file, offline (the reference's calibrate step).
+
 use anyhow::{Context, Result};
 use bas_core::checkpoint::Checkpoint;
-use bas_core::diagnostics::{RecordMetrics, Summary};
-use bas_core::records::{RecordSet, TripletRecord};
-use bas_core::{ActionChunk, Layout};
-use bas_gate::{Calibrator, GateConfig, Instruction, Mode, Request};
+use bas_core::records::RecordSet;
+use bas_gate::records::calibrate_records;
+use bas_gate::{Calibrator, GateConfig, Mode};
 use clap::Args;
-use serde::Serialize;
 use std::path::PathBuf;
 
 #[derive(Args, Clone, Debug)]
@@ -30,21 +30,6 @@ pub struct CalibrateArgs {
     pub minilm_dir: Option<PathBuf>,
     #[arg(long)]
     pub out: PathBuf,
-}
-
-#[derive(Serialize)]
-pub struct CalibratedRecord {
-    pub record_id: String,
-    pub clean_calibrated_action: Vec<f32>,
-    pub control_calibrated_action: Vec<f32>,
-    pub break_calibrated_action: Vec<f32>,
-}
-
-#[derive(Serialize)]
-pub struct CalibrateOutput {
-    pub mode: Mode,
-    pub records: Vec<CalibratedRecord>,
-    pub summary: Summary,
 }
 
 pub fn run(args: CalibrateArgs) -> Result<()> {
@@ -73,55 +58,4 @@ pub fn run(args: CalibrateArgs) -> Result<()> {
         args.out.display()
     );
     Ok(())
-}
-
-/// Calibrates clean, control and break of every record with one mode.
-pub fn calibrate_records(
-    cal: &Calibrator,
-    records: &[TripletRecord],
-    mode: Mode,
-) -> Result<CalibrateOutput> {
-    let core = cal.core().context("a checkpoint is needed")?;
-    let c = &core.checkpoint.calibrator;
-    let mut out = Vec::with_capacity(records.len());
-    let mut metrics = Vec::with_capacity(records.len());
-    for (i, r) in records.iter().enumerate() {
-        let name = r.name(i);
-        let one = |base: &[f64], text: &str| -> Result<Vec<f32>> {
-            let flat: Vec<f32> = base.iter().map(|&v| v as f32).collect();
-            let chunk = match c.layout() {
-                Layout::PerStep if flat.len() % c.action_dim() == 0 => {
-                    ActionChunk::new(flat.len() / c.action_dim(), c.action_dim(), flat)?
-                }
-                _ => ActionChunk::new(1, flat.len(), flat)?,
-            };
-            let req = Request {
-                mode,
-                step: 0,
-                chunk_index: i as u64,
-                base: &chunk,
-                instruction: Some(Instruction::Text(text)),
-                probe_action: None,
-                visual: None,
-            };
-            Ok(cal.calibrate(&req).with_context(|| format!("record {name}"))?.action.into_vec())
-        };
-        let rec = CalibratedRecord {
-            record_id: name.clone(),
-            clean_calibrated_action: one(&r.clean_base_action, &r.clean_instruction)?,
-            control_calibrated_action: one(&r.control_base_action, &r.control_instruction)?,
-            break_calibrated_action: one(&r.break_base_action, &r.break_instruction)?,
-        };
-        let expert: Vec<f32> = r.expert_action.iter().map(|&v| v as f32).collect();
-        metrics.push(RecordMetrics::new(
-            name,
-            r.case_id.clone(),
-            &rec.clean_calibrated_action,
-            &rec.control_calibrated_action,
-            &rec.break_calibrated_action,
-            &expert,
-        ));
-        out.push(rec);
-    }
-    Ok(CalibrateOutput { mode, records: out, summary: Summary::of(&metrics) })
 }

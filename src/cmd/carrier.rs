@@ -2,14 +2,13 @@
 //! carrier, with its clean success per task measured after training.
 
 use anyhow::{Context, Result, bail};
-use bas_core::features::BowEncoder;
-use bas_eval::carrier::{Carrier, CarrierConfig, FitOptions, InstructionFeature};
-use bas_eval::rollout::{DemoWordings, collect_triplets, run_parallel};
+use bas_eval::carrier::{Carrier, CarrierConfig, FitOptions};
+use bas_eval::rollout::DemoWordings;
 use bas_eval::training::{
-    CHECK_SEED, DEMO_SEED, DemoOptions, DemoSet, Measure, collect_demos, measure,
+    CHECK_SEED, CollectOptions, DEMO_SEED, DemoOptions, DemoSet, FeatureKind, Measure,
+    collect_demos, collect_records, instruction_feature, measure,
 };
 use bas_sim::task::{Task, load_dir};
-use bas_sim::view::View;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -121,22 +120,8 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
             a.demos
         );
     }
-    // z(x) covers every wording of every task, breaks included: the carrier can see the words.
-    let texts: Vec<&str> = all
-        .iter()
-        .flat_map(|t| {
-            std::iter::once(t.instructions.clean.as_str())
-                .chain(t.instructions.control.iter().map(String::as_str))
-                .chain(t.instructions.redundant.iter().map(String::as_str))
-                .chain(t.breaks.iter().map(|b| b.instruction.as_str()))
-        })
-        .collect();
-    let instruction = match a.instruction_feature.as_str() {
-        "bow" => {
-            InstructionFeature::Bow { vocabulary: BowEncoder::fit(texts)?.vocabulary().to_vec() }
-        }
-        _ => InstructionFeature::minilm(texts, a.minilm_dir.as_deref())?,
-    };
+    let kind = if a.instruction_feature == "bow" { FeatureKind::Bow } else { FeatureKind::Minilm };
+    let instruction = instruction_feature(&all, kind, a.minilm_dir.as_deref())?;
     let config = CarrierConfig::new(instruction);
     let demo_options = DemoOptions {
         demos: a.demos,
@@ -296,9 +281,6 @@ pub struct CollectArgs {
     pub out: PathBuf,
 }
 
-/// Collection seeds start here, apart from demos, checks and campaigns.
-const COLLECT_SEED: u64 = 3_000_000;
-
 pub fn collect(a: CollectArgs) -> Result<()> {
     let all = load_dir(&a.tasks)?;
     let tasks: Vec<Task> = a
@@ -311,60 +293,21 @@ pub fn collect(a: CollectArgs) -> Result<()> {
                 .with_context(|| format!("no task `{n}` in {}", a.tasks.display()))
         })
         .collect::<Result<_>>()?;
-    if let Some(t) = tasks.iter().find(|t| t.breaks.is_empty()) {
-        bail!("task {} has no break instructions to collect triplets for", t.name);
-    }
-    if a.val_every < 2 || a.rollouts < a.val_every {
-        bail!(
-            "--val-every {} with --rollouts {}: expected 2 <= val-every <= rollouts, so both splits get rollouts",
-            a.val_every,
-            a.rollouts
-        );
-    }
-    let carrier = Carrier::load(&a.carrier)?;
-    let stride = a.stride.unwrap_or(carrier.config.execute).max(1);
-    let size = carrier.config.image as u32;
-    let jobs: Vec<(usize, u64)> =
-        (0..tasks.len()).flat_map(|t| (0..a.rollouts as u64).map(move |k| (t, k))).collect();
-    let pb = bar(jobs.len() as u64, "collect");
-    let mut records = Vec::new();
-    let dir = a.carrier.clone();
-    run_parallel(
-        &jobs,
-        a.workers,
-        || {
-            Ok((
-                Carrier::load(&dir).map_err(|e| e.to_string())?,
-                View::new(size, size).map_err(|e| e.to_string())?,
-            ))
-        },
-        |(c, v), &(t, k)| {
-            let split = if (k as usize + 1) % a.val_every == 0 {
-                bas_core::records::Split::Val
-            } else {
-                bas_core::records::Split::Train
-            };
-            collect_triplets(&tasks[t], COLLECT_SEED + k, c, v, stride, a.noise, split)
-        },
-        |i, r| {
-            pb.inc(1);
-            match r {
-                Ok(mut recs) => records.push((i, std::mem::take(&mut recs))),
-                Err(e) => tracing::warn!("rollout {i}: {e}"),
-            }
-            true
-        },
-    )
-    .map_err(anyhow::Error::msg)?;
+    let o = CollectOptions {
+        rollouts: a.rollouts,
+        val_every: a.val_every,
+        stride: a.stride,
+        noise: a.noise,
+        workers: a.workers,
+    };
+    let pb = bar((tasks.len() * a.rollouts) as u64, "collect");
+    let records = collect_records(&tasks, &a.carrier, &o, || pb.inc(1))?;
     pb.finish();
-    records.sort_by_key(|(i, _)| *i);
-    let records: Vec<_> = records.into_iter().flat_map(|(_, r)| r).collect();
-    bas_core::records::validate(&records)?;
     bas_core::records::save(&records, &a.out)?;
     println!(
         "{} records from {} rollouts of {} -> {}",
         records.len(),
-        jobs.len(),
+        tasks.len() * a.rollouts,
         a.task.join(", "),
         a.out.display()
     );

@@ -1,4 +1,4 @@
-use super::calibrate::calibrate_records;
+use bas_gate::records::calibrate_records;
 use super::train::{TrainArgs, train_to};
 use anyhow::Result;
 use bas_core::checkpoint::Checkpoint;

@@ -1,10 +1,14 @@
-//! Making a reference carrier and measuring what it is: scripted-expert demos per task (the
-//! behaviour-cloning data), and the frozen carrier's properties (clean success per task; New /
-//! Old / Other under every break of its tasks, the staleness the paper's method is for).
+//! The data both trainings need and what the carrier is: scripted-expert demos per task (the
+//! carrier's behaviour cloning), triplet records from the frozen carrier's rollouts (the method's
+//! training), and the frozen carrier's properties (clean and control success per task; New / Old
+//! / Other under every break of its tasks, the staleness the paper's method is for).
 
 use crate::campaign::Rate;
-use crate::carrier::{Carrier, Samples};
-use crate::rollout::{Demo, DemoWordings, MaskSource, carrier_episode, expert_demo, run_parallel};
+use crate::carrier::{Carrier, InstructionFeature, Samples};
+use crate::rollout::{
+    Demo, DemoWordings, MaskSource, carrier_episode, collect_triplets, expert_demo, run_parallel,
+};
+use bas_core::records::{Split, TripletRecord};
 use bas_gate::Mode;
 use bas_sim::episode::Outcome;
 use bas_sim::intervention::Condition;
@@ -17,6 +21,8 @@ use std::path::Path;
 pub const DEMO_SEED: u64 = 1_000_000;
 /// The carrier's properties are measured on seeds from here.
 pub const CHECK_SEED: u64 = 2_000_000;
+/// Triplet collection seeds start here, apart from demos, checks and campaigns.
+pub const COLLECT_SEED: u64 = 3_000_000;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainingError {
@@ -26,6 +32,41 @@ pub enum TrainingError {
     Options(String),
     #[error("{0}")]
     Simulation(String),
+}
+
+/// How z(x) is made.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub enum FeatureKind {
+    /// all-MiniLM-L6-v2, frozen, as a VLA's language model.
+    Minilm,
+    /// A bag of words over the tasks' vocabulary.
+    Bow,
+}
+
+/// z(x) for every wording of every task, breaks included (the carrier can see the words; the
+/// MiniLM vectors are cached in the carrier so it needs no encoder at run time).
+pub fn instruction_feature(
+    all: &[Task],
+    kind: FeatureKind,
+    minilm_dir: Option<&Path>,
+) -> Result<InstructionFeature, TrainingError> {
+    let texts: Vec<&str> = all
+        .iter()
+        .flat_map(|t| {
+            let i = &t.instructions;
+            std::iter::once(i.clean.as_str())
+                .chain(i.control.iter().map(String::as_str))
+                .chain(i.redundant.iter().map(String::as_str))
+                .chain(t.breaks.iter().map(|b| b.instruction.as_str()))
+        })
+        .collect();
+    match kind {
+        FeatureKind::Bow => bas_core::features::BowEncoder::fit(texts)
+            .map(|b| InstructionFeature::Bow { vocabulary: b.vocabulary().to_vec() })
+            .map_err(|e| TrainingError::Options(e.to_string())),
+        FeatureKind::Minilm => InstructionFeature::minilm(texts, minilm_dir)
+            .map_err(|e| TrainingError::Options(e.to_string())),
+    }
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -117,6 +158,74 @@ pub fn collect_demos(
         });
     }
     Ok(set)
+}
+
+#[derive(Clone, Debug)]
+pub struct CollectOptions {
+    /// Rollouts per task.
+    pub rollouts: usize,
+    /// Every this many rollouts is the val split.
+    pub val_every: usize,
+    /// Query the carrier every this many steps (None: its replanning interval).
+    pub stride: Option<usize>,
+    pub noise: f32,
+    pub workers: usize,
+}
+
+/// Triplet records (the reference format) from the frozen carrier in `carrier_dir` along
+/// expert rollouts of each task, in task and seed order, validated. `tick` is called per rollout.
+pub fn collect_records(
+    tasks: &[Task],
+    carrier_dir: &Path,
+    o: &CollectOptions,
+    mut tick: impl FnMut(),
+) -> Result<Vec<TripletRecord>, TrainingError> {
+    if let Some(t) = tasks.iter().find(|t| t.breaks.is_empty()) {
+        return Err(TrainingError::Options(format!(
+            "task {} has no break instructions to collect triplets for",
+            t.name
+        )));
+    }
+    if o.val_every < 2 || o.rollouts < o.val_every {
+        return Err(TrainingError::Options(format!(
+            "--val-every {} with --rollouts {}: expected 2 <= val-every <= rollouts, so both splits get rollouts",
+            o.val_every, o.rollouts
+        )));
+    }
+    let carrier =
+        Carrier::load(carrier_dir).map_err(|e| TrainingError::Simulation(e.to_string()))?;
+    let stride = o.stride.unwrap_or(carrier.config.execute).max(1);
+    let size = carrier.config.image as u32;
+    let jobs: Vec<(usize, u64)> =
+        (0..tasks.len()).flat_map(|t| (0..o.rollouts as u64).map(move |k| (t, k))).collect();
+    let mut records = Vec::new();
+    run_parallel(
+        &jobs,
+        o.workers,
+        || {
+            Ok((
+                Carrier::load(carrier_dir).map_err(|e| e.to_string())?,
+                View::new(size, size).map_err(|e| e.to_string())?,
+            ))
+        },
+        |(c, v), &(t, k)| {
+            let split = if (k as usize + 1) % o.val_every == 0 { Split::Val } else { Split::Train };
+            collect_triplets(&tasks[t], COLLECT_SEED + k, c, v, stride, o.noise, split)
+        },
+        |i, r| {
+            tick();
+            match r {
+                Ok(recs) => records.push((i, recs)),
+                Err(e) => tracing::warn!("rollout {i}: {e}"),
+            }
+            true
+        },
+    )
+    .map_err(TrainingError::Simulation)?;
+    records.sort_by_key(|(i, _)| *i);
+    let records: Vec<TripletRecord> = records.into_iter().flat_map(|(_, r)| r).collect();
+    bas_core::records::validate(&records).map_err(|e| TrainingError::Simulation(e.to_string()))?;
+    Ok(records)
 }
 
 /// One break of a task as the frozen carrier handles it: every episode is New (the break's goal

@@ -22,6 +22,10 @@ pub enum GateError {
 
     #[error("invalid gate configuration: {0}")]
     Config(String),
+
+    /// A failure while calibrating one record of a set, naming the record.
+    #[error("record {record}: {source}")]
+    Record { record: String, source: Box<GateError> },
 }
 
 pub type Result<T> = std::result::Result<T, GateError>;

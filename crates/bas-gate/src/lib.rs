@@ -6,6 +6,7 @@ pub mod calibrator;
 pub mod error;
 pub mod gate;
 pub mod probe;
+pub mod records;
 
 pub use calibrate::{BoxError, Calibrate, ProbeView};
 pub use calibrator::{

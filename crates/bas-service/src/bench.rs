@@ -2,12 +2,16 @@
 //! p50/p95 pooled over all chunks, per stage and end to end) over the in-process calibrator, the
 //! shared-memory service and the WebSocket baseline. `bas bench latency` runs it side by side.
 
+use crate::process::{Servers, cpu_seconds};
 use crate::stats::percentile;
 use crate::websocket::WsClient;
-use crate::{CalibrateCall, Client, Result, ServiceError};
+use crate::{CalibrateCall, Client, ClientOptions, Result, ServiceError, WaitStrategy};
 use bas_gate::{Calibrator, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures};
 use std::collections::BTreeMap;
-use std::time::Instant;
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
 
 /// How many chunks are measured.
 #[derive(Clone, Copy, Debug, serde::Serialize)]
@@ -179,6 +183,111 @@ impl Workload {
             ("transport", e2e - r.server_us),
         ]))
     }
+}
+
+/// The shared-memory service: a `bas serve` child of `exe` on a private service name, measured
+/// by the Rust client; with `idle_secs` > 0 also the idle server's CPU afterwards.
+pub fn ipc(
+    exe: &Path,
+    checkpoint: Option<&Path>,
+    wait: WaitStrategy,
+    p: &Protocol,
+    w: &Workload,
+    idle_secs: f64,
+) -> Result<serde_json::Value> {
+    let service = format!("bas/bench-{}", std::process::id());
+    let wait_name = format!("{wait:?}").to_lowercase();
+    let mut servers = Servers::default();
+    let pid = servers
+        .spawn(exe, &service, checkpoint, &["--wait".as_ref(), wait_name.as_ref()])
+        .map_err(|source| ServiceError::Io { what: "starting bas serve".into(), source })?;
+    let opts = ClientOptions { timeout: Duration::from_secs(20), ..ClientOptions::default() };
+    let mut client = Client::connect(&service, opts)?;
+    let mut s = summarize(&p.run(|| w.ipc(&mut client))?);
+    s["wait"] = wait_name.into();
+    if idle_secs > 0.0 {
+        let io = |source| ServiceError::Io { what: "reading the server's CPU time".into(), source };
+        let (c0, t0) = (cpu_seconds(pid).map_err(io)?, Instant::now());
+        std::thread::sleep(Duration::from_secs_f64(idle_secs));
+        let used = cpu_seconds(pid).map_err(io)? - c0;
+        s["idle_cpu_percent"] = (100.0 * used / t0.elapsed().as_secs_f64()).into();
+    }
+    Ok(s)
+}
+
+/// The WebSocket baseline server on an ephemeral port, measured by the Rust client, or with
+/// `openpi_script` by openpi-client's own Python `WebsocketClientPolicy` (the script runs the
+/// same protocol and prints its samples as JSON).
+pub fn websocket(
+    cal: &Arc<Calibrator>,
+    p: &Protocol,
+    w: &Workload,
+    openpi_script: Option<&Path>,
+) -> Result<serde_json::Value> {
+    if w.needs_probe() {
+        return Err(ServiceError::Config("the websocket baseline serves frozen, core and random (no probe path); use --mode core".into()));
+    }
+    let io = |what: &str| {
+        let what = what.to_string();
+        move |source| ServiceError::Io { what, source }
+    };
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").map_err(io("binding 127.0.0.1"))?;
+    let addr = listener.local_addr().map_err(io("the listener's address"))?.to_string();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (server_cal, server_stop) = (cal.clone(), stop.clone());
+    let meta = rmpv::Value::Map(vec![("server".into(), "bas websocket baseline".into())]);
+    let server = std::thread::spawn(move || {
+        crate::websocket::serve(listener, server_cal, meta, server_stop)
+    });
+    let s = match openpi_script {
+        None => WsClient::connect(&addr)
+            .and_then(|mut c| p.run(|| w.websocket(&mut c)))
+            .map(|v| summarize(&v)),
+        Some(script) => openpi_client(script, p, w, &addr),
+    };
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = server.join();
+    s
+}
+
+fn openpi_client(
+    script: &Path,
+    p: &Protocol,
+    w: &Workload,
+    addr: &str,
+) -> Result<serde_json::Value> {
+    let count = |n: usize| n.to_string();
+    let out = std::process::Command::new("python3")
+        .arg(script)
+        .args(["--url", &format!("ws://{addr}"), "--chunks", &count(p.chunks_per_pass)])
+        .args(["--passes", &count(p.passes), "--warmup", &count(p.warmup_per_pass)])
+        .args(["--horizon", &count(w.horizon), "--dim", &count(w.dim), "--mode", w.mode.as_str()])
+        .output()
+        .map_err(|source| ServiceError::Io {
+            what: format!("running {}", script.display()),
+            source,
+        })?;
+    if !out.status.success() {
+        return Err(ServiceError::Config(format!(
+            "{} failed (is openpi-client installed? pip install openpi-client):\n{}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        )));
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).map_err(|e| {
+        ServiceError::Config(format!("{}: output is not JSON: {e}", script.display()))
+    })?;
+    let get = |k: &str| {
+        v[k].as_array()
+            .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect::<Vec<f64>>())
+            .unwrap_or_default()
+    };
+    let samples: Vec<Sample> = get("end_to_end")
+        .into_iter()
+        .zip(get("server"))
+        .map(|(e, s)| Sample::from([("end_to_end", e), ("server", s), ("transport", e - s)]))
+        .collect();
+    Ok(summarize(&samples))
 }
 
 /// Per stage: p50, p95 and mean in microseconds, and the number of samples.
