@@ -45,6 +45,10 @@ pub struct TrainCarrierArgs {
     /// demos before the instruction is given).
     #[arg(long, default_value_t = 0)]
     pub language_free_epochs: usize,
+    /// The last conv map average-pooled to G x G goes into the policy beside the spatial softmax
+    /// (0: the spatial softmax only). 64 px images: G in 1, 2, 3, 4, 6, 12.
+    #[arg(long, default_value_t = 0)]
+    pub appearance_grid: usize,
     #[arg(long, default_value_t = 64)]
     pub batch: usize,
     #[arg(long, default_value_t = 1e-3)]
@@ -122,7 +126,7 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     }
     let kind = if a.instruction_feature == "bow" { FeatureKind::Bow } else { FeatureKind::Minilm };
     let instruction = instruction_feature(&all, kind, a.minilm_dir.as_deref())?;
-    let config = CarrierConfig::new(instruction);
+    let config = CarrierConfig { appearance_grid: a.appearance_grid, ..CarrierConfig::new(instruction) };
     let demo_options = DemoOptions {
         demos: a.demos,
         val_demos: a.val_demos,
@@ -194,7 +198,7 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     carrier.config.provenance = serde_json::json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
         "suite": a.suite, "demos_per_task": a.demos, "val_demos_per_task": a.val_demos, "noise": a.noise, "wordings": format!("{:?}", DemoWordings::from(a.wordings)), "instruction_feature": a.instruction_feature, "gripper_weight": a.gripper_weight,
-        "epochs": a.epochs, "batch": a.batch, "lr": a.lr, "seed": a.seed, "z_dropout": a.z_dropout, "language_free_epochs": a.language_free_epochs, "demo_seed_start": DEMO_SEED,
+        "epochs": a.epochs, "batch": a.batch, "lr": a.lr, "seed": a.seed, "z_dropout": a.z_dropout, "language_free_epochs": a.language_free_epochs, "appearance_grid": a.appearance_grid, "demo_seed_start": DEMO_SEED,
         "demos": per_task, "history": history, "clean_success": success, "clean_success_seed_start": CHECK_SEED,
     });
     carrier.save(&a.out).with_context(|| format!("writing {}", a.out.display()))?;

@@ -51,6 +51,11 @@ pub struct CarrierConfig {
     pub hidden: usize,
     /// How z(x) is made.
     pub instruction: InstructionFeature,
+    /// 0: the visual pathway is the spatial softmax only (where each feature is). G > 0: the last
+    /// conv's map, average-pooled to G x G, goes in too (what is where: enough to tell the
+    /// scene's layout apart, as a VLA's vision tower can).
+    #[serde(default)]
+    pub appearance_grid: usize,
     /// How it was made: the command, the demos, the training losses, clean success.
     #[serde(default)]
     pub provenance: serde_json::Value,
@@ -65,6 +70,7 @@ impl CarrierConfig {
             execute: 4,
             hidden: 256,
             instruction,
+            appearance_grid: 0,
             provenance: serde_json::Value::Null,
         }
     }
@@ -129,6 +135,8 @@ struct Net {
     conv1: Conv2d,
     conv2: Conv2d,
     conv3: Conv2d,
+    /// The pooling kernel of the appearance grid (0: no grid).
+    grid_kernel: usize,
     fc1: Linear,
     fc2: Linear,
     out: Linear,
@@ -149,8 +157,17 @@ const SHIFT_PX: usize = 3;
 impl Net {
     fn new(cfg: &CarrierConfig, vb: VarBuilder) -> candle_core::Result<Net> {
         let c = |stride| Conv2dConfig { stride, ..Default::default() };
-        let input = 2 * KEYPOINTS + STATE_DIM + cfg.instruction.dim();
+        // The last conv's side: 5x5/2, 3x3/2, 3x3/1 without padding.
+        let side = (cfg.image.saturating_sub(5) / 2 + 1).saturating_sub(3) / 2 + 1 - 2;
+        let g = cfg.appearance_grid;
+        if g > 0 && (g > side || side % g != 0) {
+            return Err(candle_core::Error::Msg(format!(
+                "appearance grid {g}: expected a divisor of the last conv's side {side}"
+            )));
+        }
+        let input = 2 * KEYPOINTS + STATE_DIM + cfg.instruction.dim() + KEYPOINTS * g * g;
         Ok(Net {
+            grid_kernel: if g > 0 { side / g } else { 0 },
             conv1: candle_nn::conv2d(3, 16, 5, c(2), vb.pp("conv1"))?,
             conv2: candle_nn::conv2d(16, 32, 3, c(2), vb.pp("conv2"))?,
             conv3: candle_nn::conv2d(32, KEYPOINTS, 3, c(1), vb.pp("conv3"))?,
@@ -172,7 +189,12 @@ impl Net {
         let mid = x.mean((2, 3))?;
         let x = self.conv3.forward(&x)?;
         let keypoints = spatial_softmax(&x)?;
-        let h = Tensor::cat(&[&keypoints, state, z], 1)?;
+        let h = if self.grid_kernel > 0 {
+            let grid = x.relu()?.avg_pool2d(self.grid_kernel)?.flatten_from(1)?;
+            Tensor::cat(&[&keypoints, state, z, &grid], 1)?
+        } else {
+            Tensor::cat(&[&keypoints, state, z], 1)?
+        };
         let h = self.fc1.forward(&h)?.relu()?;
         let late = self.fc2.forward(&h)?.relu()?;
         let chunk = self.out.forward(&late)?;
@@ -687,6 +709,21 @@ mod tests {
         assert!(text.contains("\"pick up the ketchup\": [-0.6, 0.8, 0.0]"), "{text}");
         assert_eq!(Carrier::load(&dir).unwrap().config, c.config);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn an_appearance_grid_widens_the_network_and_must_divide_the_map() {
+        let mut cfg = CarrierConfig::new(vocab());
+        cfg.appearance_grid = 4;
+        let c = Carrier::new(cfg.clone(), 3).unwrap();
+        let fc1 = c.varmap.data().lock().unwrap()["fc1.weight"].dims().to_vec();
+        assert_eq!(fc1, vec![256, 64 + 8 + 5 + 32 * 16]);
+        let img = vec![90u8; 64 * 64 * 3];
+        let z = c.instruction_features("pick up the milk").unwrap();
+        assert_eq!(c.act(&img, &[0.0; 8], &z).unwrap().chunk.len(), 56);
+        cfg.appearance_grid = 5;
+        let e = Carrier::new(cfg, 3).err().unwrap().to_string();
+        assert!(e.contains("appearance grid 5: expected a divisor of the last conv's side 12"), "{e}");
     }
 
     #[test]
