@@ -5,13 +5,16 @@
 
 use anyhow::{Context, Result};
 use bas_piper::CanFrame;
-use bas_piper::bus::{CanBus, SocketCanBus, VirtualBus};
-use bas_piper::codec::{Codec, FirmwareProfile, Message};
+use bas_piper::bus::{self, CanBus};
+use bas_piper::codec::{Codec, Message};
 use bas_piper::driver::{self, Driver, DriverConfig};
-use bas_piper::executor::{ChunkExecutor, ExecReport, JointChunk, PlanLimits};
+use bas_piper::executor::JointChunk;
+use bas_piper::plan::{Motion, RunPlan};
+use bas_piper::record::PiperRecorder;
+use bas_piper::run::{BoxError, Calibrate, HOME_PERIOD};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 #[derive(Subcommand)]
 pub enum PiperCommand {
@@ -110,15 +113,7 @@ pub struct BusArgs {
 
 impl BusArgs {
     pub fn open(&self) -> Result<Box<dyn CanBus>> {
-        Ok(match self.bus.split_once(':') {
-            Some(("socketcan", iface)) => Box::new(SocketCanBus::open(iface)?),
-            Some(("virtual", name)) => Box::new(VirtualBus::open(name)?),
-            Some((kind, _)) => anyhow::bail!(
-                "bus `{}`: unknown kind `{kind}`, expected socketcan:IFACE or virtual:NAME",
-                self.bus
-            ),
-            None => Box::new(VirtualBus::open(&self.bus)?),
-        })
+        Ok(bus::open(&self.bus)?)
     }
 }
 
@@ -140,51 +135,15 @@ pub struct MotionArgs {
 }
 
 impl MotionArgs {
-    /// The driver's configuration for targets that come every `target_period`. The watchdog must
-    /// outlast at least two periods, or a target on time would trip it.
-    fn config(&self, target_period: Duration) -> Result<DriverConfig> {
-        anyhow::ensure!(
-            self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz),
-            "--rate-hz {}: expected 1..=1000",
-            self.rate_hz
-        );
-        anyhow::ensure!(
-            self.max_joint_speed.is_finite()
-                && self.max_joint_speed > 0.0
-                && self.max_joint_speed <= 3.0,
-            "--max-joint-speed {}: expected (0, 3] rad/s",
-            self.max_joint_speed
-        );
-        anyhow::ensure!(
-            (1..=100).contains(&self.speed_percent),
-            "--speed-percent {}: expected 1..=100",
-            self.speed_percent
-        );
-        let watchdog = match self.watchdog_ms {
-            Some(ms) => {
-                let need = 2 * target_period.as_millis();
-                anyhow::ensure!(
-                    u128::from(ms) >= need.max(10),
-                    "--watchdog-ms {ms} cannot hold: a new target comes every {} ms, so the watchdog needs at least {} ms (two periods); raise it or leave it unset (three periods)",
-                    target_period.as_millis(),
-                    need.max(10)
-                );
-                Duration::from_millis(ms)
-            }
-            None => (3 * target_period).max(Duration::from_millis(100)),
-        };
-        Ok(DriverConfig {
+    fn motion(&self) -> Motion {
+        Motion {
             rate_hz: self.rate_hz,
             max_joint_speed_rad_s: self.max_joint_speed,
-            watchdog,
+            watchdog_ms: self.watchdog_ms,
             speed_percent: self.speed_percent,
-            ..DriverConfig::default()
-        })
+        }
     }
 }
-
-/// How often `home` sends its target.
-const HOME_PERIOD: Duration = Duration::from_millis(10);
 
 #[derive(Args, Clone, Debug)]
 pub struct RunArgs {
@@ -246,15 +205,7 @@ pub struct CodecArgs {
 
 impl CodecArgs {
     fn codec(&self) -> Result<Codec> {
-        let firmware = FirmwareProfile::from_version(&self.firmware).with_context(|| {
-            format!("firmware `{}`: expected a version like S-V1.8-2", self.firmware)
-        })?;
-        anyhow::ensure!(
-            matches!(self.offset, 0 | 0x10 | 0x20),
-            "offset {}: expected 0, 16 or 32",
-            self.offset
-        );
-        Ok(Codec { offset: self.offset, firmware })
+        Ok(Codec::for_firmware(&self.firmware, self.offset)?)
     }
 }
 
@@ -306,13 +257,7 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
         }
         PiperCommand::Run(a) => run_chunks(&a)?,
         PiperCommand::Inject { bus, fault } => {
-            let name = bus.bus.strip_prefix("virtual:").unwrap_or(&bus.bus);
-            anyhow::ensure!(
-                !name.contains(':'),
-                "bus `{}`: faults can only be injected on a virtual bus",
-                bus.bus
-            );
-            let b = VirtualBus::open(name)?;
+            let b = bus::open_virtual(&bus.bus)?;
             match fault {
                 Fault::BusOff => b.inject_bus_off()?,
                 Fault::ErrorFrame => b.inject_error_frame()?,
@@ -352,104 +297,20 @@ fn home(
     let target: [f64; 6] = pose
         .try_into()
         .map_err(|_| anyhow::anyhow!("--pose: expected 6 joint angles, got {}", pose.len()))?;
-    let d = Driver::start(bus.open()?, motion.config(HOME_PERIOD)?)?;
-    let t0 = Instant::now();
-    loop {
-        d.set_target(target, gripper)?;
-        let (j, _) = d.joints();
-        let err = j.iter().zip(target).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-        if err <= tolerance {
-            tracing::info!(
-                "home reached in {:.2} s (max joint error {err:.4} rad)",
-                t0.elapsed().as_secs_f64()
-            );
-            break;
-        }
-        anyhow::ensure!(
-            t0.elapsed().as_secs_f64() < timeout_s,
-            "home not reached in {timeout_s} s: max joint error {err:.4} rad"
-        );
-        std::thread::sleep(HOME_PERIOD);
-    }
+    let d = Driver::start(bus.open()?, motion.motion().driver_config(HOME_PERIOD)?)?;
+    let homed = bas_piper::run::home(&d, target, gripper, tolerance, timeout_s)?;
+    tracing::info!(
+        "home reached in {:.2} s (max joint error {:.4} rad)",
+        homed.seconds,
+        homed.max_error_rad
+    );
     println!("{}", serde_json::to_string_pretty(&d.state())?);
     d.shutdown();
     Ok(())
 }
 
-/// Reads a chunk file: an array of chunks, each rows of 7 finite numbers.
-pub fn load_chunks(path: &std::path::Path) -> Result<Vec<JointChunk>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let raw: Vec<Vec<Vec<f64>>> = serde_json::from_str(&text).with_context(|| {
-        format!(
-            "{}: expected a JSON array of chunks, each an array of rows of 7 numbers",
-            path.display()
-        )
-    })?;
-    anyhow::ensure!(!raw.is_empty(), "{}: no chunks", path.display());
-    raw.into_iter()
-        .enumerate()
-        .map(|(c, chunk)| {
-            anyhow::ensure!(!chunk.is_empty(), "{}: chunk {c} has no rows", path.display());
-            chunk
-                .into_iter()
-                .enumerate()
-                .map(|(r, row)| {
-                    let row: [f64; 7] = row.try_into().map_err(|v: Vec<f64>| anyhow::anyhow!("{}: chunk {c} row {r} has {} values, expected 7 (6 joints in rad + gripper in m)", path.display(), v.len()))?;
-                    anyhow::ensure!(row.iter().all(|v| v.is_finite()), "{}: chunk {c} row {r} holds a non-finite value", path.display());
-                    Ok(row)
-                })
-                .collect()
-        })
-        .collect()
-}
-
-#[derive(serde::Serialize)]
-struct RunReport {
-    chunks: usize,
-    commands: usize,
-    underruns: usize,
-    command_lateness_p50_us: f64,
-    command_lateness_p95_us: f64,
-    chunk_wait_p50_us: f64,
-    chunk_wait_p95_us: f64,
-    /// Calibration round trips through the service (empty without --service).
-    calibrate_p50_us: f64,
-    calibrate_p95_us: f64,
-    /// Quick stops the host watchdog sent (a target came late); any makes the run fail.
-    watchdog_trips: u64,
-    refusals: u64,
-    watchdog_ms: u64,
-}
-
 fn run_chunks(a: &RunArgs) -> Result<()> {
-    let chunks = load_chunks(&a.chunks)?;
-    // --rate-hz first: --control-hz is checked against it.
-    anyhow::ensure!(
-        a.motion.rate_hz.is_finite() && (1.0..=1000.0).contains(&a.motion.rate_hz),
-        "--rate-hz {}: expected 1..=1000",
-        a.motion.rate_hz
-    );
-    anyhow::ensure!(
-        a.control_hz.is_finite() && a.control_hz > 0.0 && a.control_hz <= a.motion.rate_hz,
-        "--control-hz {}: expected (0, --rate-hz {}]",
-        a.control_hz,
-        a.motion.rate_hz
-    );
-    anyhow::ensure!(
-        a.execute_rows != Some(0),
-        "--execute-rows 0: expected at least one row per chunk"
-    );
-    let config = a.motion.config(Duration::from_secs_f64(1.0 / a.control_hz))?;
-    // The whole plan against the project's limits, before anything is enabled.
-    let plan = PlanLimits {
-        joint_limits: config.joint_limits,
-        gripper_range: config.gripper_range,
-        max_joint_speed_rad_s: config.max_joint_speed_rad_s,
-        control_hz: a.control_hz,
-        execute_rows: a.execute_rows,
-    };
-    plan.check_plan(&chunks).with_context(|| format!("{}", a.chunks.display()))?;
+    let plan = RunPlan::load(&a.chunks, &a.motion.motion(), a.control_hz, a.execute_rows)?;
     let mode: bas_gate::Mode = a.mode.parse()?;
     let calibrate = match &a.service {
         Some(service) => {
@@ -462,107 +323,33 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
                     .with_context(|| {
                         format!("connecting to the calibration service `{service}`")
                     })?;
-            Some((client, instruction))
+            Some(service_calibrate(client, instruction, mode))
         }
         None => None,
     };
-    let mut recorder =
-        a.record.as_deref().map(bas_piper::record::PiperRecorder::create).transpose()?;
-    let watchdog_ms = config.watchdog.as_millis() as u64;
-    let driver = Driver::start(a.bus.open()?, config)?;
-    // Again against the arm's own limits (0x473, known once it answered), still before any row.
-    let limits = PlanLimits::of(&driver, plan.max_joint_speed_rad_s, a.control_hz, a.execute_rows);
-    if let Err(e) = limits.check_plan(&chunks) {
-        driver.shutdown();
-        return Err(
-            anyhow::Error::new(e).context(format!("{} (the arm's own limits)", a.chunks.display()))
-        );
-    }
-    // The producer calibrates the next chunk while the current one runs (a bounded queue of one).
-    let (tx, rx) = std::sync::mpsc::sync_channel::<JointChunk>(1);
-    let producer = std::thread::spawn(move || -> Result<Vec<f64>> {
-        let mut calibrate = calibrate;
-        let mut rtt_us = Vec::new();
-        for (k, chunk) in chunks.into_iter().enumerate() {
-            let chunk = match &mut calibrate {
-                Some((client, instruction)) => {
-                    let base: Vec<f32> = chunk.iter().flatten().map(|&v| v as f32).collect();
-                    let t = Instant::now();
-                    let call = bas_service::CalibrateCall {
-                        mode,
-                        chunk_index: k as u64,
-                        ..bas_service::CalibrateCall::core(&base, chunk.len(), 7, instruction)
-                    };
-                    let out = client
-                        .calibrate(&call)
-                        .with_context(|| format!("calibrating chunk {k}"))?;
-                    rtt_us.push(t.elapsed().as_secs_f64() * 1e6);
-                    let calibrated: JointChunk = out
-                        .action
-                        .chunks(7)
-                        .map(|r| std::array::from_fn(|i| f64::from(r[i])))
-                        .collect();
-                    // The arm holds its last target when this stops the run (no mid-motion refusal).
-                    limits
-                        .check_chunk(k, &calibrated)
-                        .with_context(|| format!("calibrated chunk {k} from `bas serve`"))?;
-                    calibrated
-                }
-                None => chunk,
-            };
-            if tx.send(chunk).is_err() {
-                break;
-            }
-        }
-        Ok(rtt_us)
-    });
-    let exec =
-        ChunkExecutor { driver: &driver, control_hz: a.control_hz, execute_rows: a.execute_rows };
-    let result = exec.run_observed(&rx, |sent| {
-        if let Some(r) = recorder.as_mut() {
-            let (joints, gripper) = driver.joints();
-            r.log(sent, joints, gripper);
-        }
-    });
-    drop(rx);
-    let rtt_us = producer.join().map_err(|_| anyhow::anyhow!("the chunk producer panicked"))?;
-    let health = driver.state().health;
-    driver.shutdown();
-    if let Some(r) = recorder {
-        r.finish()?;
-    }
-    let exec = result?;
-    let rtt_us = rtt_us?;
-    let (lp50, lp95) = ExecReport::p50_p95(&exec.lateness_us);
-    let (wp50, wp95) = ExecReport::p50_p95(&exec.chunk_wait_us);
-    let (cp50, cp95) = ExecReport::p50_p95(&rtt_us);
-    let report = RunReport {
-        chunks: exec.chunks,
-        commands: exec.commands,
-        underruns: exec.underruns,
-        command_lateness_p50_us: lp50,
-        command_lateness_p95_us: lp95,
-        chunk_wait_p50_us: wp50,
-        chunk_wait_p95_us: wp95,
-        calibrate_p50_us: cp50,
-        calibrate_p95_us: cp95,
-        watchdog_trips: health.watchdog_trips,
-        refusals: health.refusals,
-        watchdog_ms,
-    };
+    let recorder = a.record.as_deref().map(PiperRecorder::create).transpose()?;
+    let report = plan.execute(a.bus.open()?, recorder, calibrate)?;
     if let Some(p) = &a.report {
         crate::cmd::write_json(p, &report)?;
     }
     println!("{}", serde_json::to_string_pretty(&report)?);
-    anyhow::ensure!(
-        report.watchdog_trips == 0,
-        "the watchdog quick-stopped the arm {} time(s): a target came more than {watchdog_ms} ms late (see command_lateness in the report)",
-        report.watchdog_trips
-    );
-    anyhow::ensure!(
-        report.refusals == 0,
-        "the safety layer refused {} target(s) during the run",
-        report.refusals
-    );
-    Ok(())
+    Ok(report.check()?)
+}
+
+/// Each chunk through `bas serve` (the service works in f32 rows of 7).
+fn service_calibrate(
+    mut client: bas_service::Client,
+    instruction: String,
+    mode: bas_gate::Mode,
+) -> Calibrate {
+    Box::new(move |k, chunk| -> Result<JointChunk, BoxError> {
+        let base: Vec<f32> = chunk.iter().flatten().map(|&v| v as f32).collect();
+        let call = bas_service::CalibrateCall {
+            mode,
+            chunk_index: k as u64,
+            ..bas_service::CalibrateCall::core(&base, chunk.len(), 7, &instruction)
+        };
+        let out = client.calibrate(&call)?;
+        Ok(out.action.chunks(7).map(|r| std::array::from_fn(|i| f64::from(r[i]))).collect())
+    })
 }

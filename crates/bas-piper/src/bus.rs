@@ -18,6 +18,10 @@ pub enum BusError {
     ErrorFrame(String),
     #[error("bus {name}: {message}")]
     Io { name: String, message: String },
+    #[error("bus `{spec}`: unknown kind `{kind}`, expected socketcan:IFACE or virtual:NAME")]
+    UnknownKind { spec: String, kind: String },
+    #[error("bus `{0}`: faults can only be injected on a virtual bus")]
+    NotVirtual(String),
 }
 
 /// A received frame and when it arrived.
@@ -34,6 +38,29 @@ pub trait CanBus: Send {
     /// Re-opens the interface after bus-off or errors.
     fn restart(&mut self) -> Result<(), BusError>;
     fn name(&self) -> &str;
+}
+
+/// Opens a bus named as on the command line: `socketcan:IFACE` (a real arm), `virtual:NAME`, or
+/// a bare NAME (virtual).
+pub fn open(spec: &str) -> Result<Box<dyn CanBus>, BusError> {
+    Ok(match spec.split_once(':') {
+        #[cfg(target_os = "linux")]
+        Some(("socketcan", iface)) => Box::new(SocketCanBus::open(iface)?),
+        Some(("virtual", name)) => Box::new(VirtualBus::open(name)?),
+        Some((kind, _)) => {
+            return Err(BusError::UnknownKind { spec: spec.into(), kind: kind.into() });
+        }
+        None => Box::new(VirtualBus::open(spec)?),
+    })
+}
+
+/// The virtual bus `spec` names (`virtual:NAME` or a bare NAME), to inject faults on.
+pub fn open_virtual(spec: &str) -> Result<VirtualBus, BusError> {
+    let name = spec.strip_prefix("virtual:").unwrap_or(spec);
+    if name.contains(':') {
+        return Err(BusError::NotVirtual(spec.into()));
+    }
+    VirtualBus::open(name)
 }
 
 type Svc = ipc_threadsafe::Service;

@@ -1,0 +1,218 @@
+//! A checked plan on the arm (`bas piper run`): the executor plays the chunks while a producer
+//! thread calibrates the next one (optional), every command is recorded (optional), and the
+//! timing comes back as a report. Also the move to a pose of `bas piper home`.
+
+use crate::bus::CanBus;
+use crate::driver::{Driver, DriverError};
+use crate::executor::{ChunkExecutor, ExecReport, JointChunk, PlanLimits};
+use crate::plan::RunPlan;
+use crate::record::PiperRecorder;
+use bas_record::RecordError;
+use std::path::PathBuf;
+use std::sync::mpsc::SyncSender;
+use std::time::{Duration, Instant};
+
+pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+/// Calibrates chunk `k` before it runs (`--service`). It runs on the producer thread, so the
+/// next chunk is calibrated while the current one executes.
+pub type Calibrate = Box<dyn FnMut(usize, &JointChunk) -> Result<JointChunk, BoxError> + Send>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error(transparent)]
+    Driver(#[from] DriverError),
+    #[error("{} (the arm's own limits)", path.display())]
+    ArmLimits {
+        path: PathBuf,
+        #[source]
+        source: DriverError,
+    },
+    #[error("calibrating chunk {chunk}")]
+    Calibrate {
+        chunk: usize,
+        #[source]
+        source: BoxError,
+    },
+    /// The calibrated chunk breaks a limit; the arm holds its last target (no mid-motion refusal).
+    #[error("calibrated chunk {chunk} from `bas serve`")]
+    Calibrated {
+        chunk: usize,
+        #[source]
+        source: DriverError,
+    },
+    #[error("the chunk producer panicked")]
+    ProducerPanicked,
+    #[error(transparent)]
+    Record(#[from] RecordError),
+    #[error("home not reached in {timeout_s} s: max joint error {max_error_rad:.4} rad")]
+    HomeTimeout { timeout_s: f64, max_error_rad: f64 },
+    #[error(
+        "the watchdog quick-stopped the arm {trips} time(s): a target came more than {watchdog_ms} ms late (see command_lateness in the report)"
+    )]
+    WatchdogTripped { trips: u64, watchdog_ms: u64 },
+    #[error("the safety layer refused {0} target(s) during the run")]
+    Refused(u64),
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RunReport {
+    pub chunks: usize,
+    pub commands: usize,
+    pub underruns: usize,
+    pub command_lateness_p50_us: f64,
+    pub command_lateness_p95_us: f64,
+    pub chunk_wait_p50_us: f64,
+    pub chunk_wait_p95_us: f64,
+    /// Calibration round trips through the service (empty without --service).
+    pub calibrate_p50_us: f64,
+    pub calibrate_p95_us: f64,
+    /// Quick stops the host watchdog sent (a target came late); any makes the run fail.
+    pub watchdog_trips: u64,
+    pub refusals: u64,
+    pub watchdog_ms: u64,
+}
+
+impl RunReport {
+    /// A run that tripped the watchdog or had targets refused failed, though it finished.
+    pub fn check(&self) -> Result<(), RunError> {
+        if self.watchdog_trips != 0 {
+            return Err(RunError::WatchdogTripped {
+                trips: self.watchdog_trips,
+                watchdog_ms: self.watchdog_ms,
+            });
+        }
+        if self.refusals != 0 {
+            return Err(RunError::Refused(self.refusals));
+        }
+        Ok(())
+    }
+}
+
+impl RunPlan {
+    /// Starts the driver on `bus` and runs the plan. The report comes back even when the run
+    /// failed on the arm's side (`RunReport::check`), so it can be printed first.
+    pub fn execute(
+        self,
+        bus: Box<dyn CanBus>,
+        mut recorder: Option<PiperRecorder>,
+        calibrate: Option<Calibrate>,
+    ) -> Result<RunReport, RunError> {
+        let RunPlan { path, chunks, config, limits: plan } = self;
+        let watchdog_ms = config.watchdog.as_millis() as u64;
+        let driver = Driver::start(bus, config)?;
+        // Again against the arm's own limits (0x473, known once it answered), still before any row.
+        let limits =
+            PlanLimits::of(&driver, plan.max_joint_speed_rad_s, plan.control_hz, plan.execute_rows);
+        if let Err(source) = limits.check_plan(&chunks) {
+            driver.shutdown();
+            return Err(RunError::ArmLimits { path, source });
+        }
+        // A bounded queue of one: the producer stays one chunk ahead.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<JointChunk>(1);
+        let producer = std::thread::spawn(move || produce(chunks, calibrate, limits, tx));
+        let exec = ChunkExecutor {
+            driver: &driver,
+            control_hz: plan.control_hz,
+            execute_rows: plan.execute_rows,
+        };
+        let result = exec.run_observed(&rx, |sent| {
+            if let Some(r) = recorder.as_mut() {
+                let (joints, gripper) = driver.joints();
+                r.log(sent, joints, gripper);
+            }
+        });
+        drop(rx);
+        let rtt_us = producer.join().map_err(|_| RunError::ProducerPanicked)?;
+        let health = driver.state().health;
+        driver.shutdown();
+        if let Some(r) = recorder {
+            r.finish()?;
+        }
+        let exec = result?;
+        let rtt_us = rtt_us?;
+        let (lp50, lp95) = ExecReport::p50_p95(&exec.lateness_us);
+        let (wp50, wp95) = ExecReport::p50_p95(&exec.chunk_wait_us);
+        let (cp50, cp95) = ExecReport::p50_p95(&rtt_us);
+        Ok(RunReport {
+            chunks: exec.chunks,
+            commands: exec.commands,
+            underruns: exec.underruns,
+            command_lateness_p50_us: lp50,
+            command_lateness_p95_us: lp95,
+            chunk_wait_p50_us: wp50,
+            chunk_wait_p95_us: wp95,
+            calibrate_p50_us: cp50,
+            calibrate_p95_us: cp95,
+            watchdog_trips: health.watchdog_trips,
+            refusals: health.refusals,
+            watchdog_ms,
+        })
+    }
+}
+
+/// The producer: each chunk, calibrated and checked when `calibrate` is given, into `tx`; the
+/// calibration round trips in us. Stops when the executor hangs up.
+fn produce(
+    chunks: Vec<JointChunk>,
+    mut calibrate: Option<Calibrate>,
+    limits: PlanLimits,
+    tx: SyncSender<JointChunk>,
+) -> Result<Vec<f64>, RunError> {
+    let mut rtt_us = Vec::new();
+    for (k, chunk) in chunks.into_iter().enumerate() {
+        let chunk = match &mut calibrate {
+            Some(calibrate) => {
+                let t = Instant::now();
+                let calibrated = calibrate(k, &chunk)
+                    .map_err(|source| RunError::Calibrate { chunk: k, source })?;
+                rtt_us.push(t.elapsed().as_secs_f64() * 1e6);
+                limits
+                    .check_chunk(k, &calibrated)
+                    .map_err(|source| RunError::Calibrated { chunk: k, source })?;
+                calibrated
+            }
+            None => chunk,
+        };
+        if tx.send(chunk).is_err() {
+            break;
+        }
+    }
+    Ok(rtt_us)
+}
+
+/// How often `home` sends its target.
+pub const HOME_PERIOD: Duration = Duration::from_millis(10);
+
+/// How a `home` move ended.
+#[derive(Clone, Copy, Debug)]
+pub struct Homed {
+    pub seconds: f64,
+    pub max_error_rad: f64,
+}
+
+/// Sends `target` every `HOME_PERIOD` (the driver approaches it under its velocity limit) until
+/// every joint is within `tolerance` rad, or `timeout_s` has passed.
+pub fn home(
+    driver: &Driver,
+    target: [f64; 6],
+    gripper: f64,
+    tolerance: f64,
+    timeout_s: f64,
+) -> Result<Homed, RunError> {
+    let t0 = Instant::now();
+    loop {
+        driver.set_target(target, gripper)?;
+        let (j, _) = driver.joints();
+        let err = j.iter().zip(target).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        if err <= tolerance {
+            return Ok(Homed { seconds: t0.elapsed().as_secs_f64(), max_error_rad: err });
+        }
+        // Written so that a NaN timeout fails at once.
+        if t0.elapsed().as_secs_f64() < timeout_s {
+            std::thread::sleep(HOME_PERIOD);
+        } else {
+            return Err(RunError::HomeTimeout { timeout_s, max_error_rad: err });
+        }
+    }
+}
