@@ -2,14 +2,12 @@
 //! recordings of scripted-expert episodes, and the expert's success rate per task.
 
 use anyhow::{Context, Result};
-use bas_render::image::{
-    colourise_mask, contact_sheet, depth_to_gray, write_png_gray, write_png_rgb,
-};
-use bas_sim::episode::{Controller, Episode, Outcome};
-use bas_sim::expert::Expert;
-use bas_sim::intervention::{Condition, Preserving};
-use bas_sim::record::EpisodeRecorder;
-use bas_sim::task::{BreakFamily, Task, load_dir};
+use bas_sim::episode::Episode;
+use bas_sim::expert::{self, Expert};
+use bas_sim::intervention::Condition;
+use bas_sim::record::record_expert;
+use bas_sim::snapshot::{self, Sheet};
+use bas_sim::task::{self, Task, load_dir};
 use bas_sim::view::{CameraName, View};
 use clap::{Args, Subcommand};
 use std::path::{Path, PathBuf};
@@ -116,27 +114,13 @@ pub struct SheetArgs {
 }
 
 fn tasks(dir: &Path) -> Result<Vec<Task>> {
-    load_dir(dir).with_context(|| {
-        format!(
-            "loading tasks from {} (run from the repository root or pass --tasks)",
-            dir.display()
-        )
-    })
-}
-
-fn find<'a>(all: &'a [Task], name: &str) -> Result<&'a Task> {
-    all.iter()
-        .find(|t| t.name == name)
-        .with_context(|| format!("no task `{name}`; `bas sim tasks` lists them"))
+    let hint = "(run from the repository root or pass --tasks)";
+    load_dir(dir).with_context(|| format!("loading tasks from {} {hint}", dir.display()))
 }
 
 fn start(a: &EpisodeArgs) -> Result<(Episode, Expert)> {
     let all = tasks(&a.tasks.tasks)?;
-    let t = find(&all, &a.task)?;
-    let c: Condition = a.condition.parse().map_err(anyhow::Error::msg)?;
-    let (ep, _) = Episode::reset(t, c, a.seed).map_err(anyhow::Error::msg)?;
-    let ex = Expert::new(&ep.applied.goal.clone());
-    Ok((ep, ex))
+    Ok(expert::start(task::find(&all, &a.task)?, &a.condition, a.seed)?)
 }
 
 pub fn run(cmd: SimCommand) -> Result<()> {
@@ -144,78 +128,46 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         SimCommand::Tasks(a) => {
             for t in tasks(&a.tasks)? {
                 let fams: Vec<&str> = t.breaks.iter().map(|b| b.family.name()).collect();
+                let (name, suite, steps, clean) =
+                    (t.name, t.suite, t.max_steps, t.instructions.clean);
                 println!(
-                    "{:46} {:15} {:4} steps  {:?}  breaks: {}",
-                    t.name,
-                    t.suite,
-                    t.max_steps,
-                    t.instructions.clean,
+                    "{name:46} {suite:15} {steps:4} steps  {clean:?}  breaks: {}",
                     fams.join(", ")
                 );
             }
         }
         SimCommand::Render(a) => {
             let (mut ep, mut ex) = start(&a.episode)?;
-            for _ in 0..a.steps {
-                if ep.done {
-                    break;
-                }
-                let act = ex.act(&ep);
-                ep.step(&act, Controller::EeDelta).map_err(anyhow::Error::msg)?;
-            }
+            ex.advance(&mut ep, a.steps)?;
             let mut view = View::new(a.episode.size, a.episode.size)?;
             let cam = match a.camera {
                 CameraArg::Agent => CameraName::Agent,
                 CameraArg::Wrist => CameraName::Wrist,
             };
-            let f = view.render(&ep, cam)?;
-            std::fs::create_dir_all(&a.out)
-                .with_context(|| format!("creating {}", a.out.display()))?;
-            write_png_rgb(a.out.join("rgb.png"), f.width, f.height, &f.rgb)?;
-            write_png_rgb(a.out.join("mask.png"), f.width, f.height, &colourise_mask(&f.mask))?;
-            write_png_gray(
-                a.out.join("depth.png"),
-                f.width,
-                f.height,
-                &depth_to_gray(&f.depth, 0.2, 2.0),
-            )?;
-            let ids: Vec<_> = ep
-                .scene
-                .objects
-                .iter()
-                .map(|o| serde_json::json!({"id": o.id, "name": o.name, "kind": o.spec.kind}))
-                .collect();
-            let info = serde_json::json!({"task": ep.task.name, "seed": ep.seed, "applied": ep.applied, "placed": ep.placed, "objects": ids, "step": ep.steps, "adapter": view.adapter_info()});
+            let info = snapshot::write(&ep, &mut view, cam, &a.out)?;
             crate::cmd::write_json(&a.out.join("info.json"), &info)?;
-            println!(
-                "wrote {}/{{rgb,mask,depth}}.png and info.json ({})",
-                a.out.display(),
-                view.adapter_info()
-            );
+            let (out, adapter) = (a.out.display(), view.adapter_info());
+            println!("wrote {out}/{{rgb,mask,depth}}.png and info.json ({adapter})");
         }
         SimCommand::Record(a) => {
             let (mut ep, mut ex) = start(&a.episode)?;
             let mut view = View::new(a.episode.size, a.episode.size)?;
-            let mut rec = EpisodeRecorder::create(&a.out)?;
-            rec.start(&ep)?;
-            rec.frame(&ep, &mut view, None, Default::default()).map_err(anyhow::Error::msg)?;
-            while !ep.done {
-                let act = ex.act(&ep);
-                let s = ep.step(&act, Controller::EeDelta).map_err(anyhow::Error::msg)?;
-                rec.frame(&ep, &mut view, Some((&act, Controller::EeDelta)), s.goals)
-                    .map_err(anyhow::Error::msg)?;
-            }
-            let n = rec.finish()?;
+            let n = record_expert(&a.out, &mut ep, &mut ex, &mut view)?;
+            let (name, outcome, steps) = (&ep.task.name, ep.outcome(), ep.steps);
             println!(
-                "{}: {:?} after {} steps; {n} messages in {}",
-                ep.task.name,
-                ep.outcome(),
-                ep.steps,
+                "{name}: {outcome:?} after {steps} steps; {n} messages in {}",
                 a.out.display()
             );
         }
         SimCommand::Expert(a) => expert(&a)?,
-        SimCommand::Sheet(a) => sheet(&a)?,
+        SimCommand::Sheet(a) => {
+            let sheet = Sheet::interventions(&tasks(&a.tasks.tasks)?, a.size, a.seed)?;
+            sheet.write_png(&a.out)?;
+            let legend = a.out.with_extension("json");
+            crate::cmd::write_json(&legend, &sheet.legend)?;
+            let (out, n) = (a.out.display(), sheet.tiles());
+            println!("wrote {out} ({n} tiles, legend in {})", legend.display());
+        }
         SimCommand::TrainCarrier(a) => super::carrier::run(a)?,
         SimCommand::Collect(a) => super::carrier::collect(a)?,
         SimCommand::CarrierReport(a) => super::carrier::report(a)?,
@@ -226,101 +178,24 @@ pub fn run(cmd: SimCommand) -> Result<()> {
 fn expert(a: &ExpertArgs) -> Result<()> {
     let all = tasks(&a.tasks.tasks)?;
     let c: Condition = a.condition.parse().map_err(anyhow::Error::msg)?;
-    let chosen: Vec<&Task> = if a.task.is_empty() {
-        all.iter().collect()
-    } else {
-        a.task.iter().map(|n| find(&all, n)).collect::<Result<_>>()?
-    };
+    let chosen = task::select(&all, &a.task)?;
     let bar = indicatif::ProgressBar::new(chosen.len() as u64 * a.episodes);
-    let mut rows = Vec::new();
-    let (mut total, mut ok) = (0u64, 0u64);
-    for t in chosen {
-        let mut success = 0u64;
-        let mut failed = Vec::new();
-        let mut steps = Vec::new();
-        for k in 0..a.episodes {
-            let seed = a.first_seed + k;
-            let ep = Expert::solve(t, c, seed).map_err(anyhow::Error::msg)?;
-            if matches!(ep.outcome(), Outcome::Success | Outcome::New) {
-                success += 1;
-                steps.push(ep.steps);
-            } else {
-                failed.push(seed);
-            }
-            bar.inc(1);
-        }
-        total += a.episodes;
-        ok += success;
-        let mean_steps = if steps.is_empty() {
-            f64::NAN
-        } else {
-            steps.iter().sum::<usize>() as f64 / steps.len() as f64
-        };
-        rows.push(serde_json::json!({"task": t.name, "suite": t.suite, "success": success, "episodes": a.episodes, "rate": success as f64 / a.episodes as f64, "mean_steps": mean_steps, "failed_seeds": failed}));
-    }
+    let rows = expert::success_rate(&chosen, c, a.first_seed, a.episodes, || bar.inc(1))?;
     bar.finish_and_clear();
     for r in &rows {
-        println!(
-            "{:46} {:3}/{:3}  {:5.1}%  mean steps {:5.1}",
-            r["task"].as_str().unwrap_or(""),
-            r["success"],
-            r["episodes"],
-            100.0 * r["rate"].as_f64().unwrap_or(0.0),
-            r["mean_steps"].as_f64().unwrap_or(f64::NAN)
-        );
+        // A NaN rate (no episodes) shows as 0.
+        let (rate, steps) = (100.0 * r.rate.max(0.0), r.mean_steps);
+        let (task, ok, n) = (&r.task, r.success, r.episodes);
+        println!("{task:46} {ok}/{n}  {rate:5.1}%  mean steps {steps:5.1}");
     }
+    let ok: u64 = rows.iter().map(|r| r.success).sum();
+    let total: u64 = rows.iter().map(|r| r.episodes).sum();
     println!("all: {ok}/{total} ({:.1}%)", 100.0 * ok as f64 / total.max(1) as f64);
     if let Some(p) = &a.json {
-        crate::cmd::write_json(
-            p,
-            &serde_json::json!({"condition": a.condition, "first_seed": a.first_seed, "tasks": rows, "success": ok, "episodes": total}),
-        )?;
+        let first_seed = a.first_seed;
+        let v = serde_json::json!({"condition": a.condition, "first_seed": first_seed,
+            "tasks": rows, "success": ok, "episodes": total});
+        crate::cmd::write_json(p, &v)?;
     }
-    Ok(())
-}
-
-/// Every family on a LIBERO-Object and a LIBERO-Spatial scene: the clean view, each preserving
-/// family, and each scene's breaking change (rendered with its instruction in info, not pixels).
-fn sheet(a: &SheetArgs) -> Result<()> {
-    let all = tasks(&a.tasks.tasks)?;
-    let mut view = View::new(a.size, a.size)?;
-    let mut tiles: Vec<Vec<u8>> = Vec::new();
-    let mut legend = Vec::new();
-    for name in
-        ["object_milk", "spatial_bowl_next_to_ramekin_on_plate", "family_executability_drawer"]
-    {
-        let t = find(&all, name)?;
-        let mut conditions = vec![Condition::Clean];
-        if name != "family_executability_drawer" {
-            conditions.extend(
-                Preserving::ALL.iter().filter(|p| p.is_visual()).map(|&p| Condition::Preserve(p)),
-            );
-        }
-        conditions.extend(t.breaks.iter().map(|b| Condition::Break(Some(b.family))));
-        for c in conditions {
-            let (ep, _) = Episode::reset(t, c, a.seed).map_err(anyhow::Error::msg)?;
-            let f = view.render(&ep, CameraName::Agent)?;
-            legend.push(serde_json::json!({"task": name, "condition": c.to_string(), "instruction": ep.instruction(), "changes": ep.applied.changes}));
-            tiles.push(f.rgb);
-            if matches!(c, Condition::Break(Some(BreakFamily::Executability))) {
-                legend.push(serde_json::json!({"task": name, "condition": "mask", "instruction": "", "changes": ["object-id mask of the tile before"]}));
-                tiles.push(colourise_mask(&f.mask));
-            }
-        }
-    }
-    let refs: Vec<(&[u8], u32, u32)> =
-        tiles.iter().map(|t| (t.as_slice(), a.size, a.size)).collect();
-    let (img, w, h) = contact_sheet(&refs, 8, 4);
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)?;
-    }
-    write_png_rgb(&a.out, w, h, &img)?;
-    crate::cmd::write_json(&a.out.with_extension("json"), &legend)?;
-    println!(
-        "wrote {} ({} tiles, legend in {})",
-        a.out.display(),
-        tiles.len(),
-        a.out.with_extension("json").display()
-    );
     Ok(())
 }

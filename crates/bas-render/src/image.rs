@@ -1,6 +1,7 @@
 //! PNG output and small CPU image helpers for the renderer's frames: mask colouring, depth to grey,
 //! contact sheets. Images are 8-bit, row-major, row 0 at the top; RGB is 3 bytes per pixel.
 
+use crate::Frame;
 use std::fs::File;
 use std::io::{BufReader, BufWriter};
 use std::path::{Path, PathBuf};
@@ -87,6 +88,15 @@ fn encode(
     writer.write_image_data(data).map_err(encode)?;
     // `finish` flushes the last chunk and reports its I/O error instead of losing it on drop.
     writer.finish().map_err(encode)
+}
+
+/// Writes a frame as three PNGs in `dir` (which must exist): `rgb.png`, `mask.png` (the ids
+/// coloured by [`colourise_mask`]) and `depth.png` ([`depth_to_gray`] from `near` to `far`).
+pub fn write_frame_pngs(dir: &Path, f: &Frame, near: f32, far: f32) -> Result<(), ImageError> {
+    write_png_rgb(dir.join("rgb.png"), f.width, f.height, &f.rgb)?;
+    write_png_rgb(dir.join("mask.png"), f.width, f.height, &colourise_mask(&f.mask))?;
+    let depth = depth_to_gray(&f.depth, near, far);
+    write_png_gray(dir.join("depth.png"), f.width, f.height, &depth)
 }
 
 /// Reads a PNG as 8-bit RGB: palettes and 16-bit samples are expanded or stripped, grey is
@@ -237,6 +247,28 @@ mod tests {
         let err = read_png_rgb(&missing).unwrap_err();
         assert!(matches!(err, ImageError::Io { .. }));
         assert!(err.to_string().contains("x.png"), "{err}");
+    }
+
+    #[test]
+    fn a_frame_is_written_as_rgb_mask_and_depth_pngs() {
+        let dir = temp_path("frame");
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = Frame {
+            width: 3,
+            height: 1,
+            rgb: vec![10, 20, 30, 40, 50, 60, 70, 80, 90],
+            mask: vec![0, 7, 2],
+            depth: vec![f32::INFINITY, 0.5, 3.0],
+        };
+        write_frame_pngs(&dir, &f, 0.5, 3.0).unwrap();
+        let read = |name: &str| read_png_rgb(dir.join(name)).unwrap();
+        assert_eq!(read("rgb.png"), (f.rgb.clone(), 3, 1));
+        assert_eq!(read("mask.png"), (colourise_mask(&f.mask), 3, 1));
+        let grey: Vec<u8> = [0u8, 255, 32].iter().flat_map(|&g| [g, g, g]).collect();
+        assert_eq!(read("depth.png"), (grey, 3, 1), "near white, far dark, background black");
+        std::fs::remove_dir_all(&dir).unwrap();
+        let err = write_frame_pngs(&dir, &f, 0.5, 3.0).unwrap_err();
+        assert!(err.to_string().contains("rgb.png"), "{err}");
     }
 
     #[test]

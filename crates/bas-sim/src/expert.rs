@@ -3,13 +3,16 @@
 //! carry, lower, open, retreat), emitted as LIBERO-style EE-delta actions. It plans for whichever
 //! goal it is given, so it also gives the changed task's expert action for break records.
 
+use crate::SimError;
 use crate::catalog::{Kind, ObjectSpec, Shape};
-use crate::episode::{Episode, toward};
+use crate::episode::{Controller, Episode, Outcome, toward};
+use crate::intervention::Condition;
 use crate::physics::GRIPPER_MAX;
 use crate::scene::{Scene, SceneObject, radius};
-use crate::task::{Goal, Predicate};
+use crate::task::{Goal, Predicate, Task};
 use bas_piper::kinematics::top_down;
 use rapier3d::glamx::{DQuat, DVec3, Vec3};
+use serde::Serialize;
 
 /// How close the TCP must be to the grasp point before the gripper closes, m.
 const GRASP_PRECISION: f64 = 0.002;
@@ -367,6 +370,18 @@ impl Expert {
         Ok(ep)
     }
 
+    /// Acts on `ep` for up to `steps` control steps, fewer if the episode ends first.
+    pub fn advance(&mut self, ep: &mut Episode, steps: usize) -> Result<(), SimError> {
+        for _ in 0..steps {
+            if ep.done {
+                break;
+            }
+            let a = self.act(ep);
+            ep.step(&a, Controller::EeDelta).map_err(SimError::Episode)?;
+        }
+        Ok(())
+    }
+
     /// Is the object still in the hand: between the pads as grasped, not hanging lower?
     fn holds(&self, ep: &Episode, o: &SceneObject, g: &Grasp) -> bool {
         let (tcp, _) = ep.tcp();
@@ -512,11 +527,75 @@ impl Expert {
     }
 }
 
+/// A fresh episode of `task` under the condition `condition` names (`clean`, `control[:K]`,
+/// `break[:FAMILY]`, a preserving family, ...: [`Condition`]'s `FromStr`), with the expert for
+/// the episode's own goal.
+pub fn start(task: &Task, condition: &str, seed: u64) -> Result<(Episode, Expert), SimError> {
+    let condition: Condition = condition.parse().map_err(SimError::Condition)?;
+    let (ep, _) = Episode::reset(task, condition, seed).map_err(SimError::Episode)?;
+    let expert = Expert::new(&ep.applied.goal);
+    Ok((ep, expert))
+}
+
+/// The expert's record on one task over seeded episodes. A success is an episode that ended in
+/// [`Outcome::Success`], or on a break [`Outcome::New`] (the expert plans for the changed goal).
+#[derive(Clone, Debug, Serialize)]
+pub struct TaskSuccess {
+    pub task: String,
+    pub suite: String,
+    pub success: u64,
+    pub episodes: u64,
+    /// `success / episodes` (NaN for no episodes).
+    pub rate: f64,
+    /// Mean steps of the successful episodes (NaN when none succeeded).
+    pub mean_steps: f64,
+    pub failed_seeds: Vec<u64>,
+}
+
+/// Runs the expert on `episodes` episodes of each task under `condition`, seeds `first_seed`,
+/// `first_seed + 1`, ...; calls `progress` after every episode.
+pub fn success_rate(
+    tasks: &[&Task],
+    condition: Condition,
+    first_seed: u64,
+    episodes: u64,
+    mut progress: impl FnMut(),
+) -> Result<Vec<TaskSuccess>, SimError> {
+    let mut rows = Vec::with_capacity(tasks.len());
+    for t in tasks {
+        let (mut success, mut failed, mut steps) = (0u64, Vec::new(), Vec::new());
+        for k in 0..episodes {
+            let seed = first_seed + k;
+            let ep = Expert::solve(t, condition, seed).map_err(SimError::Episode)?;
+            if matches!(ep.outcome(), Outcome::Success | Outcome::New) {
+                success += 1;
+                steps.push(ep.steps);
+            } else {
+                failed.push(seed);
+            }
+            progress();
+        }
+        let mean_steps = if steps.is_empty() {
+            f64::NAN
+        } else {
+            steps.iter().sum::<usize>() as f64 / steps.len() as f64
+        };
+        rows.push(TaskSuccess {
+            task: t.name.clone(),
+            suite: t.suite.clone(),
+            success,
+            episodes,
+            rate: success as f64 / episodes as f64,
+            mean_steps,
+            failed_seeds: failed,
+        });
+    }
+    Ok(rows)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::episode::Outcome;
-    use crate::intervention::Condition;
     use crate::task::load_dir;
 
     /// Runs the expert for the episode's own goal; returns the outcome and steps.
@@ -567,5 +646,60 @@ mod tests {
             Outcome::New,
             "the swapped target goes into the basket"
         );
+    }
+
+    fn shipped(name: &str) -> Task {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks");
+        load_dir(&dir).unwrap().into_iter().find(|t| t.name == name).unwrap()
+    }
+
+    #[test]
+    fn start_parses_the_condition_and_advance_stops_at_the_end() {
+        let milk = shipped("object_milk");
+        let e = start(&milk, "break:colour", 7).err().expect("an unknown family is refused");
+        assert!(
+            matches!(&e, SimError::Condition(m) if m.contains("unknown break family `colour`"))
+        );
+        let e = start(&milk, "break:subgoal_order", 7).err().expect("milk has no such break");
+        assert!(matches!(&e, SimError::Episode(m) if m.contains("no subgoal_order break")), "{e}");
+        let (mut ep, mut ex) = start(&milk, "break", 7).unwrap();
+        assert_eq!(ep.applied.condition, Condition::Break(None));
+        assert_ne!(ep.applied.goal, milk.goal, "the expert is for the changed goal");
+        ex.advance(&mut ep, 5).unwrap();
+        assert_eq!((ep.steps, ep.done), (5, false));
+        ex.advance(&mut ep, usize::MAX).unwrap();
+        assert!(ep.done && ep.steps < milk.max_steps, "{} steps", ep.steps);
+        assert_eq!(ep.outcome(), Outcome::New);
+        let steps = ep.steps;
+        ex.advance(&mut ep, 3).unwrap();
+        assert_eq!(ep.steps, steps, "a finished episode is not stepped");
+    }
+
+    #[test]
+    fn success_rate_counts_goals_reached_and_names_the_failed_seeds() {
+        let milk = shipped("object_milk");
+        // On a break, reaching the changed goal (New) is the expert's success.
+        let mut calls = 0;
+        let r = success_rate(&[&milk], Condition::Break(None), 7, 1, || calls += 1).unwrap();
+        assert_eq!((r[0].success, r[0].episodes, r[0].rate), (1, 1, 1.0));
+        assert_eq!(r[0].mean_steps, run(&milk, Condition::Break(None), 7).1 as f64);
+        assert!(r[0].failed_seeds.is_empty());
+        // A step budget no episode can finish in: every seed fails.
+        let mut short = milk.clone();
+        short.max_steps = 2;
+        let r = success_rate(&[&milk, &short], Condition::Clean, 40, 2, || calls += 1).unwrap();
+        assert_eq!(calls, 1 + 4, "progress after every episode");
+        assert_eq!((r[0].task.as_str(), r[0].suite.as_str()), ("object_milk", "libero_object"));
+        let solved: Vec<_> = (40..42).map(|s| run(&milk, Condition::Clean, s)).collect();
+        let wins: Vec<_> = solved.iter().filter(|o| o.0 == Outcome::Success).collect();
+        assert_eq!(r[0].success, wins.len() as u64);
+        assert_eq!(r[0].success + r[0].failed_seeds.len() as u64, 2);
+        if !wins.is_empty() {
+            let mean = wins.iter().map(|o| o.1).sum::<usize>() as f64 / wins.len() as f64;
+            assert_eq!(r[0].mean_steps, mean);
+        }
+        assert_eq!((r[1].success, r[1].rate), (0, 0.0));
+        assert_eq!(r[1].failed_seeds, [40, 41]);
+        assert!(r[1].mean_steps.is_nan(), "no successful episode, no mean");
     }
 }

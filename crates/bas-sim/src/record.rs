@@ -3,7 +3,9 @@
 //! the goal status after every step, and the condition's changes as log lines. Times are
 //! simulated time (20 Hz control steps) from the Unix epoch, so a rollout plays back at real speed.
 
+use crate::SimError;
 use crate::episode::{CONTROL_HZ, Controller, Episode, GoalStatus};
+use crate::expert::Expert;
 use crate::view::{CameraName, View};
 use bas_record::{Channel, RecordError, Recorder, Schema, foxglove};
 use bas_render::image::{colourise_mask, encode_png_rgb};
@@ -168,6 +170,25 @@ impl EpisodeRecorder {
     pub fn finish(self) -> Result<u64, RecordError> {
         self.rec.finish()
     }
+}
+
+/// Records `expert` running `ep` to its end into a new MCAP file at `path`: the start, the reset
+/// frame, then every step's frame. Returns the number of messages written.
+pub fn record_expert(
+    path: &Path,
+    ep: &mut Episode,
+    expert: &mut Expert,
+    view: &mut View,
+) -> Result<u64, SimError> {
+    let mut rec = EpisodeRecorder::create(path)?;
+    rec.start(ep)?;
+    rec.frame(ep, view, None, GoalStatus::default()).map_err(SimError::Frame)?;
+    while !ep.done {
+        let act = expert.act(ep);
+        let s = ep.step(&act, Controller::EeDelta).map_err(SimError::Episode)?;
+        rec.frame(ep, view, Some((&act, Controller::EeDelta)), s.goals).map_err(SimError::Frame)?;
+    }
+    Ok(rec.finish()?)
 }
 
 fn cam_frame(c: CameraName) -> &'static str {

@@ -12,6 +12,8 @@ use std::path::Path;
 pub enum TaskError {
     #[error("task {file}: {message}")]
     Invalid { file: String, message: String },
+    #[error("no task `{0}`; `bas sim tasks` lists them")]
+    Unknown(String),
 }
 
 /// Where an object starts: a centre with a uniform jitter (m, rad).
@@ -293,6 +295,19 @@ pub fn load_dir(dir: &Path) -> Result<Vec<Task>, TaskError> {
     paths.iter().map(|p| Task::load(p)).collect()
 }
 
+/// The task named `name`.
+pub fn find<'a>(all: &'a [Task], name: &str) -> Result<&'a Task, TaskError> {
+    all.iter().find(|t| t.name == name).ok_or_else(|| TaskError::Unknown(name.into()))
+}
+
+/// The tasks named in `names`, in that order; all of them when `names` is empty.
+pub fn select<'a>(all: &'a [Task], names: &[String]) -> Result<Vec<&'a Task>, TaskError> {
+    if names.is_empty() {
+        return Ok(all.iter().collect());
+    }
+    names.iter().map(|n| find(all, n)).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -342,6 +357,24 @@ goal = { all = [{ left_of = { a = "milk", b = "basket" } }] }
         .unwrap_err()
         .to_string();
         assert!(e.contains("a break must change the task"), "{e}");
+    }
+
+    #[test]
+    fn tasks_are_found_and_selected_by_name() {
+        let mini = Task::from_toml(MINI, "mini.toml").unwrap();
+        let other =
+            Task::from_toml(&MINI.replace("name = \"mini\"", "name = \"other\""), "o").unwrap();
+        let all = [mini, other];
+        assert_eq!(find(&all, "other").unwrap().name, "other");
+        let e = find(&all, "soda").unwrap_err();
+        assert!(matches!(&e, TaskError::Unknown(n) if n == "soda"), "{e:?}");
+        assert_eq!(e.to_string(), "no task `soda`; `bas sim tasks` lists them");
+        let names = |ts: Vec<&Task>| ts.iter().map(|t| t.name.clone()).collect::<Vec<_>>();
+        assert_eq!(names(select(&all, &[]).unwrap()), ["mini", "other"]);
+        let picked = select(&all, &["other".into(), "mini".into()]).unwrap();
+        assert_eq!(names(picked), ["other", "mini"]);
+        let e = select(&all, &["mini".into(), "soda".into()]).unwrap_err();
+        assert!(matches!(e, TaskError::Unknown(n) if n == "soda"));
     }
 
     #[test]
