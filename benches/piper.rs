@@ -41,10 +41,18 @@ fn codec(c: &mut Criterion) {
     .map(|s| CanFrame::parse(s).unwrap())
     .collect();
     c.bench_function("piper/encode 5-frame command cycle", |b| {
-        b.iter(|| cycle.iter().map(|m| codec.encode(black_box(m)).unwrap()).count())
+        b.iter(|| {
+            cycle.iter().map(|m| codec.encode(black_box(m)).unwrap()).for_each(|f| {
+                black_box(f);
+            })
+        })
     });
     c.bench_function("piper/decode 6 feedback frames", |b| {
-        b.iter(|| feedback.iter().map(|f| codec.decode(black_box(f)).unwrap()).count())
+        b.iter(|| {
+            feedback.iter().map(|f| codec.decode(black_box(f)).unwrap()).for_each(|m| {
+                black_box(m);
+            })
+        })
     });
 }
 

@@ -1,5 +1,8 @@
 //! The `bas` command: argument parsing and wiring; the work lives in the library crates.
 
+// The flags' doc comments are clap's --help text (`control[:K]`, `[gate]`), not rustdoc links.
+#![allow(rustdoc::broken_intra_doc_links)]
+
 mod cmd;
 
 use anyhow::Result;

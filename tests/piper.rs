@@ -48,10 +48,10 @@ fn wait_for(
     let codec = Codec::default();
     let deadline = Instant::now() + timeout;
     while Instant::now() < deadline {
-        if let Ok(Some(r)) = sniffer.recv_timeout(Duration::from_millis(5)) {
-            if codec.decode(&r.frame).is_ok_and(|m| pred(&m)) {
-                return Some(r.at);
-            }
+        if let Ok(Some(r)) = sniffer.recv_timeout(Duration::from_millis(5))
+            && codec.decode(&r.frame).is_ok_and(|m| pred(&m))
+        {
+            return Some(r.at);
         }
     }
     None
@@ -72,7 +72,8 @@ fn start_up_streaming_watchdog_and_refusals() {
     assert_eq!(s.firmware.as_deref(), Some("S-V1.8-2"));
     // The arm reports 0.1-degree steps: its 179.9 deg is tighter than the project's 3.14 rad and wins.
     assert_eq!(s.limits[1].0, 0.0);
-    assert!(s.limits[1].1 < 3.14 && s.limits[1].1 > 3.139, "{:?}", s.limits[1]);
+    let sheet = bas_piper::emulator::SHEET_LIMITS[1].1;
+    assert!(s.limits[1].1 < sheet && s.limits[1].1 > sheet - 0.001, "{:?}", s.limits[1]);
 
     // Streaming: a target held for a second is reached under the velocity limit.
     let goal = [0.3, 0.6, -0.5, 0.2, -0.1, 0.4];

@@ -9,7 +9,6 @@ use clap::{Args, Subcommand};
 use std::path::PathBuf;
 use std::sync::Arc;
 
-
 #[derive(Subcommand)]
 pub enum BenchCommand {
     /// p50/p95 latency per stage and end to end, per transport.

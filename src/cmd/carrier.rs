@@ -126,7 +126,8 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     }
     let kind = if a.instruction_feature == "bow" { FeatureKind::Bow } else { FeatureKind::Minilm };
     let instruction = instruction_feature(&all, kind, a.minilm_dir.as_deref())?;
-    let config = CarrierConfig { appearance_grid: a.appearance_grid, ..CarrierConfig::new(instruction) };
+    let config =
+        CarrierConfig { appearance_grid: a.appearance_grid, ..CarrierConfig::new(instruction) };
     let demo_options = DemoOptions {
         demos: a.demos,
         val_demos: a.val_demos,

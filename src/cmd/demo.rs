@@ -1,9 +1,9 @@
-use bas_gate::records::calibrate_records;
 use super::train::{TrainArgs, train_to};
 use anyhow::Result;
 use bas_core::checkpoint::Checkpoint;
 use bas_core::records::{self, RecordSet, Split};
 use bas_core::synth::generate;
+use bas_gate::records::calibrate_records;
 use bas_gate::{Calibrator, GateConfig, Mode};
 use clap::Args;
 use std::path::PathBuf;

@@ -1,9 +1,9 @@
 //! `bas proxy`: an OpenPI-compatible WebSocket policy server in front of an upstream OpenPI
 //! server, calibrating its `actions` with each observation's `prompt` (`bas_service::proxy`).
 
-use bas_service::config::load_checkpoint;
 use anyhow::Result;
 use bas_gate::{Calibrator, GateConfig};
+use bas_service::config::load_checkpoint;
 use bas_service::proxy::{self, ProxyConfig};
 use clap::Args;
 use std::path::PathBuf;

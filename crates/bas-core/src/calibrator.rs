@@ -238,7 +238,7 @@ impl ResidualCalibrator {
     /// per_step, exactly action_dim for flattened_chunk).
     pub fn calibrate_flat(&self, base: &[f32], z: &[f32], residual_scale: f32) -> Result<Vec<f32>> {
         if base.is_empty()
-            || base.len() % self.action_dim != 0
+            || !base.len().is_multiple_of(self.action_dim)
             || (self.layout == Layout::FlattenedChunk && base.len() != self.action_dim)
         {
             return Err(CoreError::Dimension {

@@ -153,7 +153,7 @@ impl Checkpoint {
         let w_path = origin.join(WEIGHTS_FILE);
         let text = std::str::from_utf8(meta_json)
             .map_err(|e| CoreError::checkpoint(&meta_path, format!("not UTF-8: {e}")))?;
-        let meta: CheckpointMeta = serde_json::from_str(&text)
+        let meta: CheckpointMeta = serde_json::from_str(text)
             .map_err(|source| CoreError::Json { path: meta_path.clone(), source })?;
         if meta.format_version != FORMAT_VERSION {
             return Err(CoreError::checkpoint(
@@ -225,23 +225,23 @@ impl Checkpoint {
         encoder_id: Option<&str>,
         action_space: Option<&str>,
     ) -> Result<()> {
-        if let Some(e) = encoder_id {
-            if e != self.meta.encoder.id() {
-                return Err(CoreError::Mismatch {
-                    what: "encoder",
-                    checkpoint: self.meta.encoder.id().into(),
-                    request: e.into(),
-                });
-            }
+        if let Some(e) = encoder_id
+            && e != self.meta.encoder.id()
+        {
+            return Err(CoreError::Mismatch {
+                what: "encoder",
+                checkpoint: self.meta.encoder.id().into(),
+                request: e.into(),
+            });
         }
-        if let Some(a) = action_space {
-            if a != self.meta.action_space {
-                return Err(CoreError::Mismatch {
-                    what: "action space",
-                    checkpoint: self.meta.action_space.clone(),
-                    request: a.into(),
-                });
-            }
+        if let Some(a) = action_space
+            && a != self.meta.action_space
+        {
+            return Err(CoreError::Mismatch {
+                what: "action space",
+                checkpoint: self.meta.action_space.clone(),
+                request: a.into(),
+            });
         }
         Ok(())
     }

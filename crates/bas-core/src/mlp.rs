@@ -221,7 +221,7 @@ fn weight_grad<T: Real>(
     gb.iter_mut().for_each(|v| *v = T::zero());
     for row in d.chunks_exact(o) {
         for (b, &v) in gb.iter_mut().zip(row) {
-            *b = *b + v;
+            *b += v;
         }
     }
 }

@@ -320,10 +320,10 @@ pub fn evaluate<T: Real>(
                 for j in 0..l {
                     let db = if nb > T::zero() { (bb[j] - reference[j]) / nb } else { T::zero() };
                     let du = if nu > T::zero() { (u[j] - reference[j]) / nu } else { T::zero() };
-                    gb[s.start + j] = gb[s.start + j] - k * db;
-                    gu[s.start + j] = gu[s.start + j] + k * du;
+                    gb[s.start + j] -= k * db;
+                    gu[s.start + j] += k * du;
                     if is_clean {
-                        gc[s.start + j] = gc[s.start + j] + k * (db - du);
+                        gc[s.start + j] += k * (db - du);
                     }
                 }
             }
@@ -350,15 +350,15 @@ fn sq_sum<T: Real>(
 ) -> f64 {
     let mut s = T::zero();
     for (&a, &c) in x.iter().zip(y) {
-        s = s + (a - c) * (a - c);
+        s += (a - c) * (a - c);
     }
     if w != 0.0 {
         let k = T::of(2.0 * w / den);
         if let Some(gx) = gx {
-            gx.iter_mut().zip(x.iter().zip(y)).for_each(|(gv, (&a, &c))| *gv = *gv + k * (a - c));
+            gx.iter_mut().zip(x.iter().zip(y)).for_each(|(gv, (&a, &c))| *gv += k * (a - c));
         }
         if let Some(gy) = gy {
-            gy.iter_mut().zip(x.iter().zip(y)).for_each(|(gv, (&a, &c))| *gv = *gv - k * (a - c));
+            gy.iter_mut().zip(x.iter().zip(y)).for_each(|(gv, (&a, &c))| *gv -= k * (a - c));
         }
     }
     num_traits::ToPrimitive::to_f64(&s).unwrap_or(f64::NAN) / den

@@ -231,15 +231,10 @@ pub fn validate(records: &[TripletRecord]) -> Result<usize> {
                 ));
             }
         }
-        if let Some(id) = &r.record_id {
-            if !ids.insert(id.as_str()) {
-                return Err(rec_err(
-                    r,
-                    i,
-                    "record_id",
-                    format!("`{id}` is used by an earlier record"),
-                ));
-            }
+        if let Some(id) = &r.record_id
+            && !ids.insert(id.as_str())
+        {
+            return Err(rec_err(r, i, "record_id", format!("`{id}` is used by an earlier record")));
         }
         if let Some(s) = &r.source_state_id {
             match state_split.insert(s.as_str(), r.split) {

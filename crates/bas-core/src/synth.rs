@@ -6,9 +6,9 @@
 //! Scene: the ten LIBERO-Object groceries at random table positions, the end effector at a random
 //! start. Expert chunk (7-D, libero_env-like, each value in [-1, 1]): xyz = clip(gain * (target -
 //! ee_t)), ee_t advancing by `step` * xyz each step, rpy = 0, gripper -1 (open) until within 2 cm
-//! then +1. The carrier's chunk for any instruction = expert chunk toward the CLEAN target
-//! + its own state error (shared by the three conditions) + a small per-condition error
-//! + a small deterministic reaction to the wording. The record's expert action is the clean
+//! then +1. The carrier's chunk for any instruction = expert chunk toward the CLEAN target,
+//! plus its own state error (shared by the three conditions), plus a small per-condition error,
+//! plus a small deterministic reaction to the wording. The record's expert action is the clean
 //! target's chunk; `break_expert_action` is the swapped target's.
 
 use crate::records::{Split, TripletRecord};
@@ -224,10 +224,10 @@ pub fn generate(cfg: &SynthConfig) -> Vec<TripletRecord> {
     }
     // Both splits the reference requires, whatever the draw gave.
     for (i, need) in [(0usize, Split::Train), (1, Split::Val)] {
-        if !out.iter().any(|r| r.split == need) {
-            if let Some(r) = out.get_mut(i) {
-                r.split = need;
-            }
+        if !out.iter().any(|r| r.split == need)
+            && let Some(r) = out.get_mut(i)
+        {
+            r.split = need;
         }
     }
     out

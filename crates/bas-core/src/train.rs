@@ -89,7 +89,7 @@ impl Adam {
             self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
             self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
             let step = self.lr * (self.m[i] / c1) / ((self.v[i] / c2).sqrt() + eps);
-            params[i] = params[i] - T::of(step);
+            params[i] -= T::of(step);
         }
     }
 }
@@ -301,7 +301,7 @@ pub fn train(
         Layout::PerStep => cfg.action_dim.unwrap_or(dim),
     };
     if action_dim == 0
-        || dim % action_dim != 0
+        || !dim.is_multiple_of(action_dim)
         || (cfg.layout == Layout::FlattenedChunk && cfg.action_dim.is_some_and(|d| d != dim))
     {
         return Err(CoreError::Config(match cfg.layout {

@@ -1,5 +1,5 @@
-//! The reference carrier: a small visuomotor policy that stands in for the VLA. Third-person RGB
-//! + LIBERO's 8-D proprioception + an instruction feature z(x) (a frozen MiniLM sentence embedding,
+//! The reference carrier: a small visuomotor policy that stands in for the VLA. Third-person RGB,
+//! LIBERO's 8-D proprioception and an instruction feature z(x) (a frozen MiniLM sentence embedding,
 //! as a VLA's language model is frozen, or a bag of words) -> an H x 7 EE-delta chunk.
 //! Trained by behaviour cloning on scripted-expert demos (`bas sim train-carrier`), then frozen.
 //!
@@ -119,7 +119,8 @@ impl InstructionFeature {
 /// The encoder behind an `InstructionFeature`; MiniLM is loaded only for an uncached instruction.
 enum Encoder {
     Bow(BowEncoder),
-    Minilm(OnceLock<std::result::Result<MiniLmEncoder, String>>),
+    /// Boxed: the encoder is large and loaded only when an instruction misses the cache.
+    Minilm(Box<OnceLock<std::result::Result<MiniLmEncoder, String>>>),
 }
 
 /// What the carrier returns for one query.
@@ -160,14 +161,14 @@ impl Net {
         // The last conv's side: 5x5/2, 3x3/2, 3x3/1 without padding.
         let side = (cfg.image.saturating_sub(5) / 2 + 1).saturating_sub(3) / 2 + 1 - 2;
         let g = cfg.appearance_grid;
-        if g > 0 && (g > side || side % g != 0) {
+        if g > 0 && (g > side || !side.is_multiple_of(g)) {
             return Err(candle_core::Error::Msg(format!(
                 "appearance grid {g}: expected a divisor of the last conv's side {side}"
             )));
         }
         let input = 2 * KEYPOINTS + STATE_DIM + cfg.instruction.dim() + KEYPOINTS * g * g;
         Ok(Net {
-            grid_kernel: if g > 0 { side / g } else { 0 },
+            grid_kernel: side.checked_div(g).unwrap_or(0),
             conv1: candle_nn::conv2d(3, 16, 5, c(2), vb.pp("conv1"))?,
             conv2: candle_nn::conv2d(16, 32, 3, c(2), vb.pp("conv2"))?,
             conv3: candle_nn::conv2d(32, KEYPOINTS, 3, c(1), vb.pp("conv3"))?,
@@ -351,8 +352,9 @@ impl FitOptions {
                 self.epochs, self.batch
             ));
         }
-        if !(self.lr.is_finite() && self.lr > 0.0)
-            || !(self.gripper_weight.is_finite() && self.gripper_weight >= 0.0)
+        let finite_and = |v: f64, ok: bool| v.is_finite() && ok;
+        if !(finite_and(self.lr, self.lr > 0.0)
+            && finite_and(f64::from(self.gripper_weight), self.gripper_weight >= 0.0))
         {
             return bad(format!(
                 "learning rate {} and gripper weight {}, expected a positive rate and a weight >= 0",
@@ -379,7 +381,7 @@ impl Carrier {
         let encoder = match &config.instruction {
             InstructionFeature::Bow { vocabulary } => Encoder::Bow(BowEncoder::from_vocabulary(vocabulary.clone()).map_err(|e| CarrierError::Input(e.to_string()))?),
             InstructionFeature::Minilm { cache } if cache.is_empty() => return Err(CarrierError::Input("a MiniLM z(x) with an empty cache, expected the training instructions' embeddings".into())),
-            InstructionFeature::Minilm { .. } => Encoder::Minilm(OnceLock::new()),
+            InstructionFeature::Minilm { .. } => Encoder::Minilm(Box::default()),
         };
         let varmap = VarMap::new();
         let net = Net::new(&config, VarBuilder::from_varmap(&varmap, DType::F32, &device))?;
@@ -723,7 +725,10 @@ mod tests {
         assert_eq!(c.act(&img, &[0.0; 8], &z).unwrap().chunk.len(), 56);
         cfg.appearance_grid = 5;
         let e = Carrier::new(cfg, 3).err().unwrap().to_string();
-        assert!(e.contains("appearance grid 5: expected a divisor of the last conv's side 12"), "{e}");
+        assert!(
+            e.contains("appearance grid 5: expected a divisor of the last conv's side 12"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -540,7 +540,7 @@ mod tests {
     #[test]
     fn run_parallel_returns_every_result_once_and_stops_when_asked() {
         let jobs: Vec<u64> = (0..50).collect();
-        let mut seen = vec![0; 50];
+        let mut seen = [0; 50];
         run_parallel(
             &jobs,
             3,

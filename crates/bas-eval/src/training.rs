@@ -209,7 +209,11 @@ pub fn collect_records(
             ))
         },
         |(c, v), &(t, k)| {
-            let split = if (k as usize + 1) % o.val_every == 0 { Split::Val } else { Split::Train };
+            let split = if (k as usize + 1).is_multiple_of(o.val_every) {
+                Split::Val
+            } else {
+                Split::Train
+            };
             collect_triplets(&tasks[t], COLLECT_SEED + k, c, v, stride, o.noise, split)
         },
         |i, r| {

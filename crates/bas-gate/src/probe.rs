@@ -17,7 +17,7 @@ pub struct Canonicalize {
     /// clamped to [0.5, 2]. 0.45 is a mid grey, darker than most tabletop renders.
     pub target_luma: f32,
     /// Guided filter (He et al. 2010), self-guided on luminance: window radius in pixels and
-    /// regulariser eps (in [0,1]^2 units). Flattens texture, keeps edges of contrast
+    /// regulariser eps (in `[0, 1]^2` units). Flattens texture, keeps edges of contrast
     /// >> sqrt(eps) (about 0.1 of full scale here).
     pub guided_radius: usize,
     pub guided_eps: f32,
@@ -404,7 +404,7 @@ mod tests {
             .apply(&img, w, h, ProbeMask::Ids { ids: &ids, keep: &[3, 1] })
             .unwrap();
         for i in 0..64 {
-            let kept = &out[3 * i..3 * i + 3] == &img[3 * i..3 * i + 3];
+            let kept = out[3 * i..3 * i + 3] == img[3 * i..3 * i + 3];
             if ids[i] == 1 || ids[i] == 3 {
                 assert!(kept);
             }
@@ -431,7 +431,7 @@ mod tests {
     fn canonicalizer_removes_colour_cast_and_illumination() {
         let (w, h) = (48, 48);
         let scene = |x: usize, y: usize| -> [f32; 3] {
-            let v = if (x / 12 + y / 12) % 2 == 0 { 0.7 } else { 0.3 };
+            let v = if (x / 12 + y / 12).is_multiple_of(2) { 0.7 } else { 0.3 };
             [v, v * 0.9, v * 0.8]
         };
         let render = |tint: [f32; 3], light: f32| {

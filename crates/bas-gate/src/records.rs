@@ -39,7 +39,7 @@ pub fn calibrate_records(
         let one = |base: &[f64], text: &str| -> Result<Vec<f32>, GateError> {
             let flat: Vec<f32> = base.iter().map(|&v| v as f32).collect();
             let chunk = match c.layout() {
-                Layout::PerStep if flat.len() % c.action_dim() == 0 => {
+                Layout::PerStep if flat.len().is_multiple_of(c.action_dim()) => {
                     ActionChunk::new(flat.len() / c.action_dim(), c.action_dim(), flat)?
                 }
                 _ => ActionChunk::new(1, flat.len(), flat)?,

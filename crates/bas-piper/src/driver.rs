@@ -736,7 +736,7 @@ mod tests {
         assert_eq!(l[1], ours[1]);
         assert_eq!(l[2], (-2.967, 0.0));
         let mut bad = arm;
-        bad[1] = Some((3.14, 0.0));
+        bad[1] = Some((3.0, 0.0));
         assert!(combine_limits(&ours, &bad).unwrap_err().to_string().contains("joint 2 reports"));
         bad[1] = Some((-100.0, 100.0));
         assert!(matches!(combine_limits(&ours, &bad), Err(DriverError::NonsenseLimits(_))));

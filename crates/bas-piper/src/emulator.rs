@@ -9,7 +9,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-/// Joint limits of the sheet (rad), as the arm reports them in 0x473.
+/// Joint limits of the sheet (rad), as the arm reports them in 0x473 (J2's 3.14 is the sheet's
+/// figure, not pi).
+#[allow(clippy::approx_constant)]
 pub const SHEET_LIMITS: [(f64, f64); 6] =
     [(-2.618, 2.618), (0.0, 3.14), (-2.967, 0.0), (-1.745, 1.745), (-1.22, 1.22), (-2.094, 2.094)];
 
@@ -235,7 +237,7 @@ impl Emulator {
                 position_rad: st.joints[usize::from(m - 1)],
             }))?;
         }
-        if cycle % self.cfg.slow_every == 0 {
+        if cycle.is_multiple_of(self.cfg.slow_every) {
             for m in 1..=6u8 {
                 self.send(Message::DriverSlow(DriverSlow {
                     motor: m,

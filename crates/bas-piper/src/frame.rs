@@ -30,7 +30,7 @@ impl CanFrame {
             return Err(format!("id {id:#x} is not an 11-bit standard id (max 0x7FF)"));
         }
         let hex: String = hex.chars().filter(|c| *c != '.').collect();
-        if hex.len() % 2 != 0 || hex.len() > 16 {
+        if !hex.len().is_multiple_of(2) || hex.len() > 16 {
             return Err(format!("`{hex}`: expected up to 8 bytes as pairs of hex digits"));
         }
         let mut data = [0u8; 8];

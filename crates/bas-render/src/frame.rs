@@ -15,7 +15,7 @@ pub struct Frame {
 
 impl Frame {
     /// Buffer index (into `mask`, `depth`, or `rgb` / 3) of the pixel holding the continuous pixel
-    /// coordinates that [`Camera::project`] returns; `None` outside the image.
+    /// coordinates that [`Camera::project`](crate::camera::Camera::project) returns; `None` outside the image.
     pub fn index_of(&self, x: f32, y: f32) -> Option<usize> {
         let inside =
             (0.0..self.width as f32).contains(&x) && (0.0..self.height as f32).contains(&y);

@@ -147,6 +147,6 @@ fn lathe(strips: &[&[ProfilePoint]], segments: u32) -> Mesh {
     mesh
 }
 
-/// Handle to a mesh uploaded with [`Renderer::add_mesh`]; valid only for that renderer.
+/// Handle to a mesh uploaded with [`Renderer::add_mesh`](crate::renderer::Renderer::add_mesh); valid only for that renderer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct MeshId(pub(crate) usize);

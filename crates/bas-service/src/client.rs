@@ -152,7 +152,7 @@ impl Client {
             let events = ipc::open_events(&self.node, &self.service)?;
             let notifier = events.notifier_builder().create().ok();
             self.conn =
-                Some(Connection { rpc: rpc, _events: events, port, notifier, servers: Vec::new() });
+                Some(Connection { rpc, _events: events, port, notifier, servers: Vec::new() });
         }
         Ok(self.conn.as_mut().expect("connection was just opened"))
     }

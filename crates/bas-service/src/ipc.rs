@@ -95,10 +95,10 @@ pub fn open_events(node: &Node<Svc>, name: &str) -> Result<Events, ServiceError>
 pub fn cleanup_dead_nodes(node: &Node<Svc>) -> usize {
     let mut removed = 0;
     let _ = Node::<Svc>::list(node.config(), |state| {
-        if let NodeState::Dead(dead) = state {
-            if dead.try_remove_stale_resources().is_ok() {
-                removed += 1;
-            }
+        if let NodeState::Dead(dead) = state
+            && dead.try_remove_stale_resources().is_ok()
+        {
+            removed += 1;
         }
         CallbackProgression::Continue
     });

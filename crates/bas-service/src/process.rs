@@ -49,6 +49,21 @@ impl Drop for Servers {
     }
 }
 
+/// CPU seconds (user + system) process `pid` has used so far, from `/proc/PID/stat`.
+pub fn cpu_seconds(pid: u32) -> std::io::Result<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))?;
+    let bad =
+        || std::io::Error::new(std::io::ErrorKind::InvalidData, "unexpected /proc stat format");
+    let after = stat.rsplit_once(')').map(|(_, r)| r).ok_or_else(bad)?;
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let field = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).ok_or_else(bad);
+    // utime and stime, fields 14 and 15 of stat(5), counted from after the command name.
+    let ticks = field(11)? + field(12)?;
+    // SAFETY: sysconf reads a configuration value; it has no preconditions.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    Ok(ticks / if hz > 0 { hz as f64 } else { 100.0 })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -79,19 +94,4 @@ mod tests {
         assert!(cpu_seconds(me).unwrap() > before + 0.1);
         assert!(cpu_seconds(u32::MAX).is_err());
     }
-}
-
-/// CPU seconds (user + system) process `pid` has used so far, from `/proc/PID/stat`.
-pub fn cpu_seconds(pid: u32) -> std::io::Result<f64> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))?;
-    let bad =
-        || std::io::Error::new(std::io::ErrorKind::InvalidData, "unexpected /proc stat format");
-    let after = stat.rsplit_once(')').map(|(_, r)| r).ok_or_else(bad)?;
-    let f: Vec<&str> = after.split_whitespace().collect();
-    let field = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).ok_or_else(bad);
-    // utime and stime, fields 14 and 15 of stat(5), counted from after the command name.
-    let ticks = field(11)? + field(12)?;
-    // SAFETY: sysconf reads a configuration value; it has no preconditions.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
-    Ok(ticks / if hz > 0 { hz as f64 } else { 100.0 })
 }

@@ -254,7 +254,7 @@ pub fn split_sections<'a>(
 
 /// f32 values of a section (little-endian); `what` names it in errors.
 pub fn f32s(what: &str, bytes: &[u8]) -> Result<Vec<f32>, WireError> {
-    if bytes.len() % 4 != 0 {
+    if !bytes.len().is_multiple_of(4) {
         return Err(WireError::new(
             status::BAD_REQUEST,
             format!("{what}: {} bytes is not a whole number of f32 values", bytes.len()),
@@ -264,7 +264,7 @@ pub fn f32s(what: &str, bytes: &[u8]) -> Result<Vec<f32>, WireError> {
 }
 
 pub fn u32s(what: &str, bytes: &[u8]) -> Result<Vec<u32>, WireError> {
-    if bytes.len() % 4 != 0 {
+    if !bytes.len().is_multiple_of(4) {
         return Err(WireError::new(
             status::BAD_REQUEST,
             format!("{what}: {} bytes is not a whole number of u32 values", bytes.len()),

@@ -134,10 +134,9 @@ proptest! {
 
     #[test]
     fn msgpack_numpy_decoding_never_panics(bytes in proptest::collection::vec(any::<u8>(), 0..512)) {
-        if let Ok(v) = bas_service::msgpack_numpy::unpack(&bytes) {
-            if let Some(a) = bas_service::msgpack_numpy::get(&v, "actions") {
+        if let Ok(v) = bas_service::msgpack_numpy::unpack(&bytes)
+            && let Some(a) = bas_service::msgpack_numpy::get(&v, "actions") {
                 let _ = bas_service::msgpack_numpy::as_ndarray(a).and_then(|nd| nd.to_f32());
             }
-        }
     }
 }
