@@ -100,6 +100,7 @@ fn calibrator_core_mode(c: &mut Criterion) {
             mode,
             step: 0,
             chunk_index: 0,
+            episode_seed: 0,
             base: &base,
             instruction: Some(Instruction::Text(INSTRUCTION)),
             probe_action: Some(&probe),

@@ -61,6 +61,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         mode: Mode::Pres,
         step: 0,
         chunk_index: 0,
+        episode_seed: 0,
         base: &base,
         instruction: Some(Instruction::Text(&r.clean_instruction)),
         probe_action: Some(&probe_action),

@@ -126,6 +126,25 @@ fn served_results_equal_the_in_process_calibrator() {
         assert_eq!(r.action, expected(&cal, &base, mode), "{mode}");
         assert_eq!(r.trace.mode, wire::mode_code(mode));
     }
+    // The episode seed crosses the wire: the served random control draws what the in-process
+    // one draws for that episode, and another episode draws otherwise.
+    let base = chunk(5);
+    let b = ActionChunk::new(10, 7, base.clone()).unwrap();
+    let mut served = |seed| {
+        let call = CalibrateCall {
+            mode: Mode::Random,
+            episode_seed: seed,
+            ..CalibrateCall::core(&base, 10, 7, INSTRUCTION)
+        };
+        c.calibrate(&call).unwrap().action
+    };
+    let local = |seed| {
+        let req =
+            Request { mode: Mode::Random, episode_seed: seed, ..Request::core(&b, INSTRUCTION) };
+        cal.calibrate(&req).unwrap().action.into_vec()
+    };
+    assert_eq!(served(7_000_001), local(7_000_001));
+    assert_ne!(served(7_000_001), served(7_000_002));
     // Probe: same bytes as the in-process probe; pres mode uses the gate.
     let (w, h) = (224usize, 224usize);
     let image: Vec<u8> = (0..w * h * 3).map(|i| (i * 31 % 253) as u8).collect();
@@ -181,6 +200,7 @@ fn client_worker() {
         let r = c
             .calibrate(&CalibrateCall {
                 chunk_index: k,
+                episode_seed: 0,
                 ..CalibrateCall::core(&base, 10, 7, INSTRUCTION)
             })
             .unwrap();
@@ -559,6 +579,7 @@ fn the_client_and_the_in_process_calibrator_are_the_same_calibrate() {
             instruction: Some(instruction),
             step: 3,
             chunk_index: 1,
+            episode_seed: 0,
             ..Request::core(&base, INSTRUCTION)
         };
         let (r, l) = (remote.calibrate(&req).unwrap(), local.calibrate(&req).unwrap());

@@ -347,6 +347,7 @@ fn service_calibrate(
         let call = bas_service::CalibrateCall {
             mode,
             chunk_index: k as u64,
+            episode_seed: 0,
             ..bas_service::CalibrateCall::core(&base, chunk.len(), 7, &instruction)
         };
         let out = client.calibrate(&call)?;

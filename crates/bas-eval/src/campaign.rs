@@ -508,6 +508,7 @@ mod tests {
     fn row(key: Key, outcome: Outcome, first: f32) -> Row {
         let result = EpisodeResult {
             outcome,
+            episode_seed: 0,
             steps: 10,
             timed_out: outcome == Outcome::OtherOrTimeout,
             chunks: 3,

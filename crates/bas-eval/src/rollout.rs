@@ -183,6 +183,10 @@ impl MaskSource {
 #[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct EpisodeResult {
     pub outcome: Outcome,
+    /// The scene seed, also sent with every calibration request as the episode seed (the
+    /// random-residual control draws its directions from it).
+    #[serde(default)]
+    pub episode_seed: u64,
     pub steps: usize,
     pub timed_out: bool,
     pub chunks: usize,
@@ -242,6 +246,7 @@ pub fn carrier_episode(
     let mut reference = Expert::new(&ep.applied.goal.clone());
     let mut r = EpisodeResult {
         outcome: Outcome::OtherOrTimeout,
+        episode_seed: seed,
         steps: 0,
         timed_out: false,
         chunks: 0,
@@ -278,6 +283,7 @@ pub fn carrier_episode(
             mode,
             step: ep.steps as u64,
             chunk_index: r.chunks as u64,
+            episode_seed: seed,
             base: &base_chunk,
             instruction: Some(Instruction::Text(&instruction)),
             probe_action: probe.as_ref().map(|(_, c)| c),

@@ -92,6 +92,9 @@ pub struct Request<'a> {
     pub step: u64,
     /// Index of this chunk in the episode.
     pub chunk_index: u64,
+    /// The episode's seed (0: none given): the random-residual control draws new directions per
+    /// episode from it, so episodes are independent draws.
+    pub episode_seed: u64,
     pub base: &'a ActionChunk,
     pub instruction: Option<Instruction<'a>>,
     /// a_sty: the carrier's action on the probe view (pres, full).
@@ -105,6 +108,7 @@ impl<'a> Request<'a> {
             mode: Mode::Core,
             step: 0,
             chunk_index: 0,
+            episode_seed: 0,
             base,
             instruction: Some(Instruction::Text(instruction)),
             probe_action: None,
@@ -135,6 +139,8 @@ pub struct Trace {
     pub mode: Mode,
     pub step: u64,
     pub chunk_index: u64,
+    #[serde(default)]
+    pub episode_seed: u64,
     pub probe_used: bool,
     /// alpha * tau actually applied (0 when the gate is not used).
     pub fusion_weight: f32,
@@ -262,6 +268,7 @@ impl Calibrator {
             let a_br = core.checkpoint.calibrator.calibrate(base, &z, self.residual_scale)?;
             if mode == Mode::Random {
                 let seed = self.random_seed
+                    ^ req.episode_seed.wrapping_mul(0xd1b5_4a32_d192_ed03)
                     ^ req.chunk_index.wrapping_mul(0x9e37_79b9_7f4a_7c15)
                     ^ req.step;
                 randomize(base, &a_br, -1.0, 1.0, seed)
@@ -284,6 +291,7 @@ impl Calibrator {
             mode,
             step: req.step,
             chunk_index: req.chunk_index,
+            episode_seed: req.episode_seed,
             probe_used: false,
             fusion_weight: 0.0,
             tau: 0.0,

@@ -48,6 +48,7 @@ pub fn calibrate_records(
                 mode,
                 step: 0,
                 chunk_index: i as u64,
+                episode_seed: 0,
                 base: &chunk,
                 instruction: Some(Instruction::Text(text)),
                 probe_action: None,

@@ -70,6 +70,7 @@ fn request<'a>(
         mode,
         step,
         chunk_index: step / 8,
+        episode_seed: 0,
         base,
         instruction: Some(Instruction::Text("pick up the ketchup")),
         probe_action: Some(probe),
@@ -259,6 +260,20 @@ fn random_mode_matches_core_norm_with_another_direction() {
         assert_eq!(random.action.row(t)[6], base.row(t)[6]);
     }
     assert!(core.trace.residual_norm > 0.0);
+    // Each episode draws its own directions: another episode seed, another action; the same
+    // seed, the same action (and the trace records the seed).
+    let in_episode = |seed: u64| {
+        let req = Request {
+            mode: Mode::Random,
+            episode_seed: seed,
+            ..Request::core(&base, "pick up the ketchup")
+        };
+        cal.calibrate(&req).unwrap()
+    };
+    let (a, b) = (in_episode(1_000_007), in_episode(1_000_008));
+    assert_ne!(a.action, b.action);
+    assert_eq!(in_episode(1_000_007).action, a.action);
+    assert_eq!(a.trace.episode_seed, 1_000_007);
     let json = serde_json::to_value(&core.trace).unwrap();
     for key in ["calibration", "gate_fusion", "end_to_end"] {
         assert!(json["timing_ms"][key].is_number(), "{key}");

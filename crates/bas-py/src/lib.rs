@@ -197,7 +197,7 @@ impl PyClient {
     }
 
     /// Returns (action bytes, horizon, dim, trace dict).
-    #[pyo3(signature = (base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None))]
+    #[pyo3(signature = (base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None, episode_seed = 0))]
     #[allow(clippy::too_many_arguments)]
     fn calibrate<'py>(
         &mut self,
@@ -210,6 +210,7 @@ impl PyClient {
         mode: &str,
         probe_action: Option<&Bound<'py, PyAny>>,
         visual: Option<[Bound<'py, PyAny>; 4]>,
+        episode_seed: u64,
     ) -> PyResult<(Bound<'py, PyBytes>, usize, usize, Bound<'py, PyDict>)> {
         let mode = parse_mode(mode)?;
         let x = inputs(base, features, probe_action, visual)?;
@@ -221,6 +222,7 @@ impl PyClient {
                     mode,
                     step,
                     chunk_index,
+                    episode_seed,
                     base: &x.base,
                     horizon: x.horizon,
                     dim: x.dim,
@@ -309,7 +311,7 @@ impl PyCalibrator {
         Ok(Self { inner })
     }
 
-    #[pyo3(signature = (base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None))]
+    #[pyo3(signature = (base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None, episode_seed = 0))]
     #[allow(clippy::too_many_arguments)]
     fn calibrate<'py>(
         &self,
@@ -322,6 +324,7 @@ impl PyCalibrator {
         mode: &str,
         probe_action: Option<&Bound<'py, PyAny>>,
         visual: Option<[Bound<'py, PyAny>; 4]>,
+        episode_seed: u64,
     ) -> PyResult<(Bound<'py, PyBytes>, usize, usize, Bound<'py, PyDict>)> {
         let mode = parse_mode(mode)?;
         let x = inputs(base, features, probe_action, visual)?;
@@ -344,6 +347,7 @@ impl PyCalibrator {
             mode,
             step,
             chunk_index,
+            episode_seed,
             base: &base,
             instruction,
             probe_action: probe.as_ref(),

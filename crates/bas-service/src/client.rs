@@ -41,6 +41,8 @@ pub struct CalibrateCall<'a> {
     pub mode: Mode,
     pub step: u64,
     pub chunk_index: u64,
+    /// The episode's seed (0: none): the random-residual control's draws depend on it.
+    pub episode_seed: u64,
     /// Row-major H x D.
     pub base: &'a [f32],
     pub horizon: usize,
@@ -57,6 +59,7 @@ impl<'a> CalibrateCall<'a> {
             mode: Mode::Core,
             step: 0,
             chunk_index: 0,
+            episode_seed: 0,
             base,
             horizon,
             dim,
@@ -171,6 +174,7 @@ impl Client {
             mode: wire::mode_code(call.mode),
             step: call.step,
             chunk_index: call.chunk_index,
+            episode_seed: call.episode_seed,
             rows: call.horizon as u32,
             cols: call.dim as u32,
             ..Default::default()
@@ -400,6 +404,7 @@ impl Calibrate for Client {
             mode: req.mode,
             step: req.step,
             chunk_index: req.chunk_index,
+            episode_seed: req.episode_seed,
             base: req.base.as_slice(),
             horizon: req.base.horizon(),
             dim: req.base.dim(),
@@ -409,7 +414,7 @@ impl Calibrate for Client {
             visual: req.visual,
         };
         let r = Client::calibrate(self, &call)?;
-        let trace = r.trace.to_trace(req.step, req.chunk_index).ok_or_else(|| {
+        let trace = r.trace.to_trace(req.step, req.chunk_index, req.episode_seed).ok_or_else(|| {
             ServiceError::Ipc(format!(
                 "the response names mode code {}, which this client does not know",
                 r.trace.mode

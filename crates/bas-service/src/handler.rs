@@ -225,6 +225,7 @@ impl Handler {
             mode,
             step: h.step,
             chunk_index: h.chunk_index,
+            episode_seed: h.episode_seed,
             base: &base,
             instruction,
             probe_action: probe_action.as_ref(),

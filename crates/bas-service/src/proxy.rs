@@ -546,6 +546,7 @@ fn forward(
             mode: sh.mode,
             step: 0,
             chunk_index: chunk,
+            episode_seed: 0,
             base: &base,
             instruction: Some(Instruction::Text(&prompt)),
             probe_action: None,

@@ -100,10 +100,12 @@ fn answer(cal: &Calibrator, bytes: &[u8], t0: Instant) -> std::result::Result<Va
         .map_err(|e: bas_gate::GateError| e.to_string())?;
     let step = get(&obs, "step").and_then(Value::as_u64).unwrap_or(0);
     let chunk_index = get(&obs, "chunk_index").and_then(Value::as_u64).unwrap_or(0);
+    let episode_seed = get(&obs, "episode_seed").and_then(Value::as_u64).unwrap_or(0);
     let req = Request {
         mode,
         step,
         chunk_index,
+        episode_seed,
         base: &base,
         instruction: Some(Instruction::Text(prompt)),
         probe_action: None,

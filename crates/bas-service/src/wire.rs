@@ -79,7 +79,7 @@ pub mod mask_kind {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("bas_RequestHeader_v1")]
+#[type_name("bas_RequestHeader_v2")]
 #[repr(C)]
 pub struct RequestHeader {
     pub magic: u32,
@@ -92,6 +92,8 @@ pub struct RequestHeader {
     pub attenuation: u32,
     pub step: u64,
     pub chunk_index: u64,
+    /// The episode's seed (calibrate; 0: none): the random-residual control's draws depend on it.
+    pub episode_seed: u64,
     /// Base chunk shape (calibrate) or image size (probe).
     pub rows: u32,
     pub cols: u32,
@@ -112,6 +114,7 @@ impl Default for RequestHeader {
             attenuation: 0,
             step: 0,
             chunk_index: 0,
+            episode_seed: 0,
             rows: 0,
             cols: 0,
             mask_kind: 0,
@@ -167,9 +170,9 @@ impl From<&bas_gate::Trace> for WireTrace {
 }
 
 impl WireTrace {
-    /// The trace as the in-process calibrator gives it (the request's step and chunk index are not
-    /// on the wire: the caller knows them). Server-side times come back in ms.
-    pub fn to_trace(&self, step: u64, chunk_index: u64) -> Option<bas_gate::Trace> {
+    /// The trace as the in-process calibrator gives it (the request's step, chunk index and
+    /// episode seed are not in the response: the caller knows them). Server-side times in ms.
+    pub fn to_trace(&self, step: u64, chunk_index: u64, episode_seed: u64) -> Option<bas_gate::Trace> {
         let [phase, visual, semantic, action] = self.factors;
         let [gv, gs, ga] = self.gaps;
         let probe_used = self.probe_used != 0;
@@ -177,6 +180,7 @@ impl WireTrace {
             mode: mode_from_code(self.mode)?,
             step,
             chunk_index,
+            episode_seed,
             probe_used,
             fusion_weight: self.fusion_weight,
             tau: self.tau,
@@ -311,6 +315,7 @@ mod tests {
             mode: bas_gate::Mode::Full,
             step: 40,
             chunk_index: 4,
+            episode_seed: 9,
             probe_used: true,
             fusion_weight: 0.125,
             tau: 0.5,
@@ -331,7 +336,7 @@ mod tests {
                 ..Default::default()
             },
         };
-        let back = WireTrace::from(&t).to_trace(40, 4).unwrap();
+        let back = WireTrace::from(&t).to_trace(40, 4, 9).unwrap();
         assert_eq!(
             (back.mode, back.step, back.chunk_index, back.probe_used, back.fusion_weight, back.tau),
             (t.mode, 40, 4, true, 0.125, 0.5)
@@ -351,9 +356,9 @@ mod tests {
             gaps: None,
             ..t
         };
-        let back = WireTrace::from(&core).to_trace(0, 0).unwrap();
+        let back = WireTrace::from(&core).to_trace(0, 0, 0).unwrap();
         assert_eq!((back.mode, back.factors, back.gaps), (bas_gate::Mode::Core, None, None));
-        assert!(WireTrace { mode: 99, ..WireTrace::from(&core) }.to_trace(0, 0).is_none());
+        assert!(WireTrace { mode: 99, ..WireTrace::from(&core) }.to_trace(0, 0, 0).is_none());
     }
 
     #[test]

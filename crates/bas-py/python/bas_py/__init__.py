@@ -91,8 +91,12 @@ class _Calibrates:
         probe_action: Optional[np.ndarray] = None,
         visual: Optional[Mapping[str, np.ndarray]] = None,
         chunk_index: int = 0,
+        episode_seed: int = 0,
     ) -> Result:
         """Calibrate one action chunk ``base`` ([H, D] or [D], float32).
+
+        ``episode_seed`` (0..2**64) identifies the episode: the ``random`` control draws new
+        residual directions per episode from it.
 
         Give the instruction as text or as the carrier's own ``features`` (float32, the
         checkpoint encoder's). ``pres``/``full`` also need ``probe_action`` (the carrier's action
@@ -107,7 +111,9 @@ class _Calibrates:
             p = _f32(probe_action, "probe_action")
             if p.shape != b.shape:
                 raise ValueError(f"probe_action must have the base's shape {b.shape}, got {p.shape}")
-        raw, h, d, trace = self._native.calibrate(b, instruction, z, int(step), int(chunk_index), _mode(mode), p, _visual(visual))
+        if isinstance(episode_seed, bool) or not isinstance(episode_seed, int) or not 0 <= episode_seed < 2**64:
+            raise ValueError(f"episode_seed must be an int in [0, 2**64), got {episode_seed!r}")
+        raw, h, d, trace = self._native.calibrate(b, instruction, z, int(step), int(chunk_index), _mode(mode), p, _visual(visual), episode_seed)
         return Result(np.frombuffer(raw, dtype=np.float32).reshape(b.shape), trace)
 
     def probe(self, image: np.ndarray, mask: Optional[np.ndarray] = None, ids: Optional[Iterable[int]] = None, reference: bool = False) -> np.ndarray:
