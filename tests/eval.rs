@@ -247,6 +247,23 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
         .map(|r| format!("{}/{}/{}/{}", r["condition"], r["arm"], r["seed"], r["episode"]))
         .collect();
     assert_eq!((served.len(), keys.len()), (27, 27), "every episode once");
+    // Each episode's scene seed (seed * 2^32 + episode) is sent as its episode seed and recorded.
+    for r in &served {
+        let want = (r["seed"].as_u64().unwrap() << 32) | r["episode"].as_u64().unwrap();
+        assert_eq!(r["episode_seed"].as_u64(), Some(want), "{r}");
+    }
+    // The plan records the carrier's and the checkpoint's sha256; a changed file stops a resume.
+    let plan: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(camp.join("plan.json")).unwrap()).unwrap();
+    assert_eq!(plan["scene_seeds"], "wide");
+    assert_eq!(plan["files"].as_object().unwrap().len(), 2, "{plan}");
+    let history = ckpt.join("history.csv");
+    let kept = std::fs::read(&history).unwrap();
+    std::fs::write(&history, b"changed").unwrap();
+    let e = bas(&args);
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(!e.status.success() && err.contains("changed since this campaign started"), "{err}");
+    std::fs::write(&history, kept).unwrap();
 
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(camp.join("campaign.json")).unwrap()).unwrap();

@@ -3,7 +3,7 @@
 //! same command again after a kill and it continues.
 
 use anyhow::{Context, Result, bail};
-use bas_eval::campaign::{Arm, Plan, Store};
+use bas_eval::campaign::{Arm, Plan, SceneSeeds, Store, digest_dir};
 use bas_eval::carrier::Carrier;
 use bas_eval::rollout::MaskSource;
 use bas_eval::runner::{BackendKind, Campaign};
@@ -104,6 +104,13 @@ pub fn run(a: EvalArgs) -> Result<()> {
     }
     let gate = ServeFile::gate_of(a.serve_config.as_deref())?;
     let settings = serde_json::json!({"carrier": a.carrier, "probe": format!("{:?}", a.probe), "mask": a.mask, "gate": &gate});
+    // The sha256 of the carrier's and every checkpoint's files: a resume against changed files
+    // is refused.
+    let mut files = std::collections::BTreeMap::new();
+    for dir in std::iter::once(&a.carrier).chain(arms.iter().filter_map(|a| a.checkpoint.as_ref()))
+    {
+        files.insert(dir.display().to_string(), digest_dir(dir)?);
+    }
     let plan = Plan {
         tasks: a.tasks.clone(),
         conditions: a.conditions.clone(),
@@ -111,7 +118,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
         seeds: a.seeds.clone(),
         episodes: a.episodes,
         settings,
+        scene_seeds: SceneSeeds::Wide,
+        files,
     };
+    plan.validate().map_err(anyhow::Error::msg)?;
     let carrier = Carrier::load(&a.carrier)?;
     let mut store = Store::open(&a.out, &plan)?;
     let backend = match a.backend {
@@ -128,6 +138,8 @@ pub fn run(a: EvalArgs) -> Result<()> {
         "mask": format!("{:?}", a.mask), "gate": &gate, "workers": a.workers,
     });
     let exe = std::env::current_exe().context("locating the bas executable")?;
+    // A resumed campaign runs its stored plan (its own scene seeding).
+    let plan = store.plan.clone();
     let campaign = Campaign {
         plan: &plan,
         tasks: &tasks,

@@ -51,10 +51,51 @@ pub struct Plan {
     /// Everything else an episode depends on (carrier, probe, mask, gate), compared on resume.
     #[serde(default)]
     pub settings: serde_json::Value,
+    /// How scene seeds are made from (seed, episode); plans written before this field are legacy.
+    #[serde(default)]
+    pub scene_seeds: SceneSeeds,
+    /// The sha256 of each file the episodes depend on (the carrier's and every checkpoint's
+    /// files, by path): resuming against a changed file is refused.
+    #[serde(default)]
+    pub files: BTreeMap<String, String>,
 }
 
-/// One episode of the plan. Its scene seed depends only on (seed, episode), so every condition
-/// and arm meets the same initial states (a paired design).
+/// How a key's scene seed is made from its (seed, episode).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SceneSeeds {
+    /// `seed * 1000 + episode`: repeats once episodes reach 1000 (seed 7 episode 1000 is seed 8
+    /// episode 0). Kept so campaigns written with it resume on the same scenes.
+    #[default]
+    Legacy,
+    /// `seed * 2^32 + episode`: distinct for every seed and episode below 2^32.
+    Wide,
+}
+
+/// The sha256 over the regular files directly in `dir` (names and bytes, in name order): what
+/// identifies a carrier or checkpoint directory's contents.
+pub fn digest_dir(dir: &Path) -> Result<String, CampaignError> {
+    use sha2::{Digest, Sha256};
+    let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| file_err(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file())
+        .collect();
+    names.sort();
+    let mut h = Sha256::new();
+    for p in &names {
+        let bytes = std::fs::read(p).map_err(|e| file_err(p, e))?;
+        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        h.update((name.len() as u64).to_le_bytes());
+        h.update(name.as_bytes());
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(&bytes);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// One episode of the plan. Its scene seed depends only on (seed, episode) (`Plan::scene_seed`),
+/// so every condition and arm meets the same initial states (a paired design).
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct Key {
     pub task: String,
@@ -64,13 +105,27 @@ pub struct Key {
     pub episode: usize,
 }
 
-impl Key {
-    pub fn scene_seed(&self) -> u64 {
-        self.seed * 1000 + self.episode as u64
-    }
-}
-
 impl Plan {
+    pub fn scene_seed(&self, key: &Key) -> u64 {
+        match self.scene_seeds {
+            SceneSeeds::Legacy => key.seed * 1000 + key.episode as u64,
+            SceneSeeds::Wide => (key.seed << 32) | key.episode as u64,
+        }
+    }
+
+    /// Wide scene seeds need seeds and episodes below 2^32.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.scene_seeds == SceneSeeds::Wide {
+            if let Some(s) = self.seeds.iter().find(|&&s| s >= 1 << 32) {
+                return Err(format!("seed {s}: expected a seed below 2^32"));
+            }
+            if self.episodes as u64 >= 1 << 32 {
+                return Err(format!("{} episodes: expected fewer than 2^32", self.episodes));
+            }
+        }
+        Ok(())
+    }
+
     pub fn keys(&self) -> Vec<Key> {
         let mut keys = Vec::new();
         for episode in 0..self.episodes {
@@ -111,12 +166,18 @@ pub enum CampaignError {
         "{path}: this directory holds a campaign of another plan ({what} differ); use a new --out or the same plan"
     )]
     OtherPlan { path: String, what: String },
+    #[error(
+        "{path}: {file} changed since this campaign started (sha256 {was}, now {now}); restore it or use a new --out"
+    )]
+    Changed { path: String, file: String, was: String, now: String },
 }
 
 /// The campaign directory: `plan.json`, `episodes.jsonl`.
 pub struct Store {
     dir: PathBuf,
     file: std::fs::File,
+    /// The plan as stored: on resume, the campaign's own (its scene seeding included).
+    pub plan: Plan,
     pub rows: Vec<Row>,
 }
 
@@ -125,11 +186,13 @@ fn file_err(path: &Path, e: impl std::fmt::Display) -> CampaignError {
 }
 
 impl Store {
-    /// Opens (or starts) the campaign in `dir` for `plan`: a directory holding another plan is
-    /// refused; rows of this plan already there are kept, a torn last line is cut off.
+    /// Opens (or starts) the campaign in `dir` for `plan`: a directory holding another plan, or
+    /// whose files changed, is refused; rows of this plan already there are kept, a torn last
+    /// line is cut off. A resumed campaign keeps its own scene seeding.
     pub fn open(dir: &Path, plan: &Plan) -> Result<Store, CampaignError> {
         std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
         let plan_path = dir.join("plan.json");
+        let mut stored = plan.clone();
         if plan_path.exists() {
             let text = std::fs::read_to_string(&plan_path).map_err(|e| file_err(&plan_path, e))?;
             let old: Plan = serde_json::from_str(&text).map_err(|e| file_err(&plan_path, e))?;
@@ -151,6 +214,18 @@ impl Store {
                     what: differ.join(", "),
                 });
             }
+            // Plans from before digests were recorded have none to compare.
+            for (file, was) in &old.files {
+                if let Some(now) = plan.files.get(file).filter(|now| *now != was) {
+                    return Err(CampaignError::Changed {
+                        path: dir.display().to_string(),
+                        file: file.clone(),
+                        was: was.clone(),
+                        now: now.clone(),
+                    });
+                }
+            }
+            stored = old;
         } else {
             std::fs::write(
                 &plan_path,
@@ -187,7 +262,7 @@ impl Store {
             .map_err(|e| file_err(&path, e))?;
         // Cut a torn tail (a line being written when the campaign was killed).
         file.set_len(good_len).map_err(|e| file_err(&path, e))?;
-        Ok(Store { dir: dir.to_path_buf(), file, rows })
+        Ok(Store { dir: dir.to_path_buf(), file, plan: stored, rows })
     }
 
     pub fn dir(&self) -> &Path {
@@ -258,9 +333,13 @@ pub struct ConditionSummary {
     pub median_steps: f64,
     /// Episodes that ran out of steps.
     pub timeout: Rate,
-    /// Mean gate value tau over chunks (pres/full) and the share of chunks where it opened (> 0).
+    /// Mean gate value tau over chunks (pres/full) and the share of chunks where it opened
+    /// (tau > `OPEN_TAU`).
     pub mean_tau: f64,
     pub gate_open: Rate,
+    /// tau's distribution over the cell's chunks: p10, p50, p90 and max (none without chunks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tau_quantiles: Option<[f64; 4]>,
     /// pres/full: chunks where the gate opened although the probe action was not strictly closer
     /// to the reference (the instruction's expert), over all chunks.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -337,6 +416,10 @@ fn l2(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum::<f64>().sqrt()
 }
 
+/// The gate counts as open on a chunk when tau exceeds this: below it the probe action's weight
+/// alpha * tau is under a tenth of alpha, too little to change what the arm does.
+pub const OPEN_TAU: f32 = 0.1;
+
 fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
     let n = rows.len();
     let count = |o: Outcome| rows.iter().filter(|r| r.result.outcome == o).count();
@@ -358,11 +441,17 @@ fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
         median_steps: percentile(&steps, 0.5),
         timeout: Rate::new(rows.iter().filter(|r| r.result.timed_out).count(), n),
         mean_tau: mean(taus.iter().map(|&t| f64::from(t))),
-        gate_open: Rate::new(taus.iter().filter(|&&t| t > 0.0).count(), taus.len()),
-        false_activation: (!gated.is_empty())
-            .then(|| Rate::new(gated.iter().filter(|(t, c)| *t > 0.0 && !c).count(), gated.len())),
+        gate_open: Rate::new(taus.iter().filter(|&&t| t > OPEN_TAU).count(), taus.len()),
+        tau_quantiles: (!taus.is_empty()).then(|| {
+            let mut t: Vec<f64> = taus.iter().map(|&v| f64::from(v)).collect();
+            t.sort_by(f64::total_cmp);
+            [percentile(&t, 0.1), percentile(&t, 0.5), percentile(&t, 0.9), t[t.len() - 1]]
+        }),
+        false_activation: (!gated.is_empty()).then(|| {
+            Rate::new(gated.iter().filter(|(t, c)| *t > OPEN_TAU && !c).count(), gated.len())
+        }),
         false_negative: (!gated.is_empty())
-            .then(|| Rate::new(gated.iter().filter(|(t, c)| *t == 0.0 && *c).count(), closer)),
+            .then(|| Rate::new(gated.iter().filter(|(t, c)| *t <= OPEN_TAU && *c).count(), closer)),
         mean_residual_norm: mean(
             rows.iter().flat_map(|r| r.result.residual_norm.iter().map(|&x| f64::from(x))),
         ),
@@ -502,7 +591,87 @@ mod tests {
             seeds: vec![7, 11],
             episodes: 2,
             settings: serde_json::json!({"mask": "ground_truth"}),
+            scene_seeds: SceneSeeds::Wide,
+            files: BTreeMap::from([("carrier".to_string(), "aa".to_string())]),
         }
+    }
+
+    #[test]
+    fn the_gate_is_open_above_the_stated_tau_and_the_cell_reports_its_distribution() {
+        let key = Key {
+            task: "t".into(),
+            condition: "style".into(),
+            arm: "pres".into(),
+            seed: 7,
+            episode: 0,
+        };
+        let mut r = row(key, Outcome::Success, 0.0);
+        r.result.tau = vec![0.0, 0.05, 0.1, 0.5, 0.9];
+        r.result.probe_closer = vec![false, true, true, true, false];
+        let s = condition_summary(&[&r], false);
+        // 0.05 and 0.1 are not above OPEN_TAU (0.1): two of five chunks are open.
+        assert_eq!((s.gate_open.count, s.gate_open.n), (2, 5));
+        let f = |v: f32| f64::from(v);
+        assert_eq!(s.tau_quantiles, Some([0.0, f(0.1), f(0.9), f(0.9)]));
+        // Open while not closer: the 0.9 chunk; closer while shut: the 0.05 and 0.1 chunks.
+        assert_eq!(s.false_activation.map(|r| (r.count, r.n)), Some((1, 5)));
+        assert_eq!(s.false_negative.map(|r| (r.count, r.n)), Some((2, 3)));
+    }
+
+    #[test]
+    fn wide_scene_seeds_never_collide_and_legacy_ones_do() {
+        let key = |seed, episode| Key {
+            task: "t".into(),
+            condition: "clean".into(),
+            arm: "a".into(),
+            seed,
+            episode,
+        };
+        let mut p = plan();
+        assert_ne!(p.scene_seed(&key(7, 1000)), p.scene_seed(&key(8, 0)));
+        assert_eq!(p.scene_seed(&key(7, 3)), (7 << 32) + 3);
+        p.seeds = vec![1 << 32];
+        assert!(p.validate().unwrap_err().contains("below 2^32"));
+        p.scene_seeds = SceneSeeds::Legacy;
+        assert_eq!(p.scene_seed(&key(7, 1000)), p.scene_seed(&key(8, 0)));
+        // A plan written before the field reads as legacy, so it resumes on its own scenes.
+        let mut old = serde_json::to_value(plan()).unwrap();
+        old.as_object_mut().unwrap().remove("scene_seeds");
+        let old: Plan = serde_json::from_value(old).unwrap();
+        assert_eq!(old.scene_seeds, SceneSeeds::Legacy);
+    }
+
+    #[test]
+    fn a_directory_digest_follows_its_files_and_a_changed_file_refuses_the_resume() {
+        let root = std::env::temp_dir().join(format!("bas-digest-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let files = root.join("carrier");
+        std::fs::create_dir_all(&files).unwrap();
+        std::fs::write(files.join("carrier.json"), "{}").unwrap();
+        let d1 = digest_dir(&files).unwrap();
+        assert_eq!(d1, digest_dir(&files).unwrap());
+        std::fs::write(files.join("carrier.json"), "{ }").unwrap();
+        assert_ne!(digest_dir(&files).unwrap(), d1);
+        assert!(digest_dir(&root.join("missing")).unwrap_err().to_string().contains("missing"));
+
+        let camp = root.join("campaign");
+        Store::open(&camp, &plan()).unwrap();
+        let mut changed = plan();
+        changed.files.insert("carrier".into(), "bb".into());
+        let e = Store::open(&camp, &changed).err().unwrap().to_string();
+        assert!(
+            e.contains("carrier changed since this campaign started (sha256 aa, now bb)"),
+            "{e}"
+        );
+        // A campaign started before digests (none stored) resumes, keeping its legacy seeding.
+        let mut legacy = plan();
+        legacy.files.clear();
+        legacy.scene_seeds = SceneSeeds::Legacy;
+        let camp2 = root.join("legacy");
+        Store::open(&camp2, &legacy).unwrap();
+        let s = Store::open(&camp2, &plan()).unwrap();
+        assert_eq!(s.plan.scene_seeds, SceneSeeds::Legacy);
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     fn row(key: Key, outcome: Outcome, first: f32) -> Row {

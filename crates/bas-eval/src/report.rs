@@ -1,6 +1,6 @@
 //! The campaign summary as Markdown tables shaped like the paper's (`bas report`).
 
-use crate::campaign::{ArmSummary, Rate, Summary, family};
+use crate::campaign::{ArmSummary, OPEN_TAU, Rate, Summary, family};
 use std::fmt::Write;
 
 fn pct(r: &Rate) -> String {
@@ -169,20 +169,23 @@ pub fn markdown(s: &Summary) -> String {
         );
         let _ = writeln!(
             o,
-            "False activation: the gate opened (tau > 0) although the probe action was not strictly closer to the reference, over all chunks. False negative: the probe action was closer but the gate stayed shut, over the chunks where it was closer.\n"
+            "The gate is open on a chunk when tau > {OPEN_TAU}. False activation: the gate opened although the probe action was not strictly closer to the reference, over all chunks. False negative: the probe action was closer but the gate stayed shut, over the chunks where it was closer. tau p10 / p50 / p90 / max over the cell's chunks.\n"
         );
         let _ = writeln!(
             o,
-            "| task | arm | condition | mean tau | gate open | false activation | false negative |\n|---|---|---|---|---|---|---|"
+            "| task | arm | condition | mean tau | tau p10 / p50 / p90 / max | gate open | false activation | false negative |\n|---|---|---|---|---|---|---|---|"
         );
         for t in &scopes {
             for arm in &gated {
                 if let Some(a) = s.tasks[*t].get(&arm.name) {
                     for (c, cs) in &a.conditions {
                         let opt = |r: &Option<Rate>| r.as_ref().map_or("-".into(), pct);
+                        let q = cs.tau_quantiles.map_or("-".into(), |q| {
+                            format!("{:.3} / {:.3} / {:.3} / {:.3}", q[0], q[1], q[2], q[3])
+                        });
                         let _ = writeln!(
                             o,
-                            "| {t} | {} | {c} | {:.4} | {} | {} | {} |",
+                            "| {t} | {} | {c} | {:.4} | {q} | {} | {} | {} |",
                             arm.name,
                             cs.mean_tau,
                             pct(&cs.gate_open),

@@ -155,7 +155,7 @@ impl Campaign<'_> {
                 carrier_episode(
                     &self.tasks[&key.task],
                     conditions[&key.condition],
-                    key.scene_seed(),
+                    self.plan.scene_seed(key),
                     c,
                     v,
                     arm.mode,

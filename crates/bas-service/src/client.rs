@@ -414,12 +414,13 @@ impl Calibrate for Client {
             visual: req.visual,
         };
         let r = Client::calibrate(self, &call)?;
-        let trace = r.trace.to_trace(req.step, req.chunk_index, req.episode_seed).ok_or_else(|| {
-            ServiceError::Ipc(format!(
-                "the response names mode code {}, which this client does not know",
-                r.trace.mode
-            ))
-        })?;
+        let trace =
+            r.trace.to_trace(req.step, req.chunk_index, req.episode_seed).ok_or_else(|| {
+                ServiceError::Ipc(format!(
+                    "the response names mode code {}, which this client does not know",
+                    r.trace.mode
+                ))
+            })?;
         Ok(CalibrateResult { action: ActionChunk::new(r.horizon, r.dim, r.action)?, trace })
     }
 

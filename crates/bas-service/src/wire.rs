@@ -172,7 +172,12 @@ impl From<&bas_gate::Trace> for WireTrace {
 impl WireTrace {
     /// The trace as the in-process calibrator gives it (the request's step, chunk index and
     /// episode seed are not in the response: the caller knows them). Server-side times in ms.
-    pub fn to_trace(&self, step: u64, chunk_index: u64, episode_seed: u64) -> Option<bas_gate::Trace> {
+    pub fn to_trace(
+        &self,
+        step: u64,
+        chunk_index: u64,
+        episode_seed: u64,
+    ) -> Option<bas_gate::Trace> {
         let [phase, visual, semantic, action] = self.factors;
         let [gv, gs, ga] = self.gaps;
         let probe_used = self.probe_used != 0;
