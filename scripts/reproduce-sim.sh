@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The simulated reproduction end to end (README: "Reproducing the paper in simulation").
+# The simulated reproduction end to end (docs/reproduction.md).
 # Every step is resumable or cheap to redo; campaigns continue where they stopped.
 #   scripts/reproduce-sim.sh [OUT]            (default OUT=runs/sim)
 # RETRAIN=1 also retrains the carrier and the core into OUT instead of using assets/.

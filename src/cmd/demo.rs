@@ -168,7 +168,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         };
         super::eval::run(eval)?;
         println!(
-            "(a small simulated learned carrier, not pi0.5; README: \"Reproducing the paper in simulation\" for the full campaign)"
+            "(a small simulated learned carrier, not pi0.5; docs/reproduction.md for the full campaign)"
         );
     }
     Ok(())

@@ -3,7 +3,7 @@
 //! same command again after a kill and it continues.
 
 use anyhow::{Context, Result, bail};
-use bas_eval::campaign::{Arm, Plan, SceneSeeds, Store, digest_dir};
+use bas_eval::campaign::{Plan, SceneSeeds, Store, Treatment, digest_dir};
 use bas_eval::carrier::Carrier;
 use bas_eval::rollout::MaskSource;
 use bas_eval::runner::{BackendKind, Campaign};
@@ -92,10 +92,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if a.seeds.is_empty() || a.episodes == 0 {
         bail!("--seeds and --episodes must not be empty or 0");
     }
-    let arms: Vec<Arm> = a
+    let arms: Vec<Treatment> = a
         .arms
         .iter()
-        .map(|s| Arm::parse(s, &a.checkpoint))
+        .map(|s| Treatment::parse(s, &a.checkpoint))
         .collect::<Result<_, String>>()
         .map_err(anyhow::Error::msg)?;
     let mut names = std::collections::HashSet::new();
@@ -114,7 +114,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let plan = Plan {
         tasks: a.tasks.clone(),
         conditions: a.conditions.clone(),
-        arms,
+        treatments: arms,
         seeds: a.seeds.clone(),
         episodes: a.episodes,
         settings,

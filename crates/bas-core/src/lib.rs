@@ -1,7 +1,4 @@
-//! bas-core: the breaking-centered core of BAS-VLA. Action chunks, instruction features z(x),
-//! the residual calibrator r_theta, its training objective and optimiser, checkpoints and
-//! triplet records. Pure math and files: no IPC, no rendering, no robot.
-
+#![doc = include_str!("../README.md")]
 pub mod action;
 pub mod calibrator;
 pub mod checkpoint;

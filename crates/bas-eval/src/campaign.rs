@@ -14,19 +14,20 @@ use std::collections::{BTreeMap, HashMap, HashSet};
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
-/// One arm of a campaign: a name, the mode, and the checkpoint that mode's core uses.
+/// One treatment of a campaign (an "arm" on the command line and in its files): a name, the
+/// mode, and the checkpoint that mode's core uses.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-pub struct Arm {
+pub struct Treatment {
     pub name: String,
     pub mode: bas_gate::Mode,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checkpoint: Option<PathBuf>,
 }
 
-impl Arm {
+impl Treatment {
     /// `MODE`, `NAME=MODE` or `NAME=MODE@CHECKPOINT_DIR`; a mode that uses the core without a
     /// checkpoint of its own uses `default_checkpoint`.
-    pub fn parse(s: &str, default_checkpoint: &Path) -> Result<Arm, String> {
+    pub fn parse(s: &str, default_checkpoint: &Path) -> Result<Treatment, String> {
         let (name, rest) = s.split_once('=').unwrap_or((s, s));
         let (mode, ckpt) =
             rest.split_once('@').map_or((rest, None), |(m, c)| (m, Some(PathBuf::from(c))));
@@ -37,7 +38,7 @@ impl Arm {
             bas_gate::Mode::Frozen => None,
             _ => Some(ckpt.unwrap_or_else(|| default_checkpoint.to_path_buf())),
         };
-        Ok(Arm { name: name.to_string(), mode, checkpoint })
+        Ok(Treatment { name: name.to_string(), mode, checkpoint })
     }
 }
 
@@ -45,7 +46,9 @@ impl Arm {
 pub struct Plan {
     pub tasks: Vec<String>,
     pub conditions: Vec<String>,
-    pub arms: Vec<Arm>,
+    /// Kept as `arms` in plan.json (campaign files written before the rename read unchanged).
+    #[serde(rename = "arms")]
+    pub treatments: Vec<Treatment>,
     pub seeds: Vec<u64>,
     pub episodes: usize,
     /// Everything else an episode depends on (carrier, probe, mask, gate), compared on resume.
@@ -100,7 +103,9 @@ pub fn digest_dir(dir: &Path) -> Result<String, CampaignError> {
 pub struct Key {
     pub task: String,
     pub condition: String,
-    pub arm: String,
+    /// The treatment's name; `arm` in the files.
+    #[serde(rename = "arm")]
+    pub treatment: String,
     pub seed: u64,
     pub episode: usize,
 }
@@ -132,11 +137,11 @@ impl Plan {
             for &seed in &self.seeds {
                 for task in &self.tasks {
                     for condition in &self.conditions {
-                        for arm in &self.arms {
+                        for arm in &self.treatments {
                             keys.push(Key {
                                 task: task.clone(),
                                 condition: condition.clone(),
-                                arm: arm.name.clone(),
+                                treatment: arm.name.clone(),
                                 seed,
                                 episode,
                             });
@@ -199,7 +204,7 @@ impl Store {
             let differ: Vec<&str> = [
                 ("tasks", old.tasks != plan.tasks),
                 ("conditions", old.conditions != plan.conditions),
-                ("arms", old.arms != plan.arms),
+                ("arms", old.treatments != plan.treatments),
                 ("seeds", old.seeds != plan.seeds),
                 ("episodes", old.episodes != plan.episodes),
                 ("settings", old.settings != plan.settings),
@@ -368,7 +373,7 @@ pub struct ActionDiagnostics {
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-pub struct ArmSummary {
+pub struct TreatmentSummary {
     pub conditions: BTreeMap<String, ConditionSummary>,
     /// control success - Break(clean), in points, when both were run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -393,7 +398,7 @@ pub struct Summary {
     pub episodes_done: usize,
     pub episodes_planned: usize,
     /// task -> arm -> summary; "all" pools the tasks.
-    pub tasks: BTreeMap<String, BTreeMap<String, ArmSummary>>,
+    pub tasks: BTreeMap<String, BTreeMap<String, TreatmentSummary>>,
     /// Free-form facts of the run (carrier, checkpoint, backend, machine, wall time).
     #[serde(default)]
     pub meta: serde_json::Value,
@@ -507,7 +512,7 @@ fn is_break(condition: &str) -> bool {
     family(condition).split('+').next() == Some("break")
 }
 
-fn arm_summary(rows: &[&Row]) -> ArmSummary {
+fn treatment_summary(rows: &[&Row]) -> TreatmentSummary {
     let mut conditions = BTreeMap::new();
     let names: std::collections::BTreeSet<&str> =
         rows.iter().map(|r| r.key.condition.as_str()).collect();
@@ -520,7 +525,7 @@ fn arm_summary(rows: &[&Row]) -> ArmSummary {
     let brk = conditions.iter().find(|(c, _)| is_break(c)).map(|(_, s)| s.clean_success.rate);
     let mut lat: Vec<f64> = rows.iter().flat_map(|r| r.result.latency_us.iter().copied()).collect();
     lat.sort_by(f64::total_cmp);
-    ArmSummary {
+    TreatmentSummary {
         conditions,
         control_break_gap: control.zip(brk).map(|(u, b)| 100.0 * (u - b)),
         actions: action_diagnostics(rows),
@@ -548,13 +553,13 @@ pub fn summarize(plan: &Plan, rows: &[Row], meta: serde_json::Value) -> Summary 
         plan.tasks.iter().map(Some).chain((plan.tasks.len() > 1).then_some(None)).collect();
     for scope in scopes {
         let mut arms = BTreeMap::new();
-        for arm in &plan.arms {
+        for arm in &plan.treatments {
             let sel: Vec<&Row> = rows
                 .iter()
-                .filter(|r| r.key.arm == arm.name && scope.is_none_or(|t| &r.key.task == t))
+                .filter(|r| r.key.treatment == arm.name && scope.is_none_or(|t| &r.key.task == t))
                 .collect();
             if !sel.is_empty() {
-                arms.insert(arm.name.clone(), arm_summary(&sel));
+                arms.insert(arm.name.clone(), treatment_summary(&sel));
             }
         }
         tasks.insert(scope.cloned().unwrap_or_else(|| "all".into()), arms);
@@ -583,11 +588,14 @@ mod tests {
     }
 
     fn plan() -> Plan {
-        let arm = |n: &str, m| Arm { name: n.into(), mode: m, checkpoint: None };
+        let arm = |n: &str, m| Treatment { name: n.into(), mode: m, checkpoint: None };
         Plan {
             tasks: vec!["t".into()],
             conditions: vec!["clean".into(), "control".into(), "break".into()],
-            arms: vec![arm("frozen", bas_gate::Mode::Frozen), arm("core", bas_gate::Mode::Core)],
+            treatments: vec![
+                arm("frozen", bas_gate::Mode::Frozen),
+                arm("core", bas_gate::Mode::Core),
+            ],
             seeds: vec![7, 11],
             episodes: 2,
             settings: serde_json::json!({"mask": "ground_truth"}),
@@ -601,7 +609,7 @@ mod tests {
         let key = Key {
             task: "t".into(),
             condition: "style".into(),
-            arm: "pres".into(),
+            treatment: "pres".into(),
             seed: 7,
             episode: 0,
         };
@@ -623,7 +631,7 @@ mod tests {
         let key = |seed, episode| Key {
             task: "t".into(),
             condition: "clean".into(),
-            arm: "a".into(),
+            treatment: "a".into(),
             seed,
             episode,
         };
@@ -739,7 +747,7 @@ mod tests {
             .keys()
             .into_iter()
             .map(|k| {
-                let (o, first) = match (k.condition.as_str(), k.arm.as_str()) {
+                let (o, first) = match (k.condition.as_str(), k.treatment.as_str()) {
                     ("break", "frozen") => (Outcome::Old, 0.0),
                     ("break", _) => {
                         (if k.episode == 0 { Outcome::New } else { Outcome::OtherOrTimeout }, 1.0)

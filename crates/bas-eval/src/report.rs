@@ -1,6 +1,6 @@
 //! The campaign summary as Markdown tables shaped like the paper's (`bas report`).
 
-use crate::campaign::{ArmSummary, OPEN_TAU, Rate, Summary, family};
+use crate::campaign::{OPEN_TAU, Rate, Summary, TreatmentSummary, family};
 use std::fmt::Write;
 
 fn pct(r: &Rate) -> String {
@@ -15,7 +15,7 @@ fn pct(r: &Rate) -> String {
 }
 
 fn cell(
-    arm: &ArmSummary,
+    arm: &TreatmentSummary,
     prefix: &str,
     f: impl Fn(&crate::campaign::ConditionSummary) -> String,
 ) -> String {
@@ -39,7 +39,7 @@ pub fn markdown(s: &Summary) -> String {
         "Tasks {}; conditions {}; arms {}; seeds {:?} x {} episodes. Rates are % [Wilson 95%] (count/n).\n",
         p.tasks.join(", "),
         p.conditions.join(", "),
-        p.arms.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(", "),
+        p.treatments.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(", "),
         p.seeds,
         p.episodes
     );
@@ -158,7 +158,7 @@ pub fn markdown(s: &Summary) -> String {
         o.push('\n');
     }
     let gated: Vec<_> = p
-        .arms
+        .treatments
         .iter()
         .filter(|a| matches!(a.mode, bas_gate::Mode::Pres | bas_gate::Mode::Full))
         .collect();

@@ -4,7 +4,7 @@
 //! stopped with SIGTERM when the run ends. A stop flag (SIGINT/SIGTERM in `bas eval`) ends the
 //! run after the running episodes; the store keeps what finished, so the same plan resumes.
 
-use crate::campaign::{Arm, Plan, Row, Store, Summary, summarize};
+use crate::campaign::{Plan, Row, Store, Summary, Treatment, summarize};
 use crate::carrier::Carrier;
 use crate::rollout::{Backend, MaskSource, carrier_episode, run_parallel};
 use bas_gate::{Calibrate, Calibrator, GateConfig, ProbeView};
@@ -95,7 +95,7 @@ impl Campaign<'_> {
 
         // One server per checkpoint (service backend).
         let mut checkpoints: Vec<&PathBuf> =
-            self.plan.arms.iter().filter_map(|a| a.checkpoint.as_ref()).collect();
+            self.plan.treatments.iter().filter_map(|a| a.checkpoint.as_ref()).collect();
         checkpoints.sort();
         checkpoints.dedup();
         let mut servers = Servers::default();
@@ -127,7 +127,7 @@ impl Campaign<'_> {
             let c = Carrier::load(self.carrier).map_err(|e| e.to_string())?;
             let v = View::new(image, image).map_err(|e| e.to_string())?;
             let mut backends: HashMap<String, Box<dyn Calibrate>> = HashMap::new();
-            for arm in &self.plan.arms {
+            for arm in &self.plan.treatments {
                 let Some(ckpt) = &arm.checkpoint else { continue };
                 backends.insert(
                     arm.name.clone(),
@@ -143,11 +143,11 @@ impl Campaign<'_> {
             self.workers,
             init,
             |(c, v, backends), key| {
-                let arm: &Arm = self
+                let arm: &Treatment = self
                     .plan
-                    .arms
+                    .treatments
                     .iter()
-                    .find(|arm| arm.name == key.arm)
+                    .find(|arm| arm.name == key.treatment)
                     .expect("keys come from the arms");
                 let backend = backends
                     .get_mut(&arm.name)

@@ -1,6 +1,4 @@
-//! bas-gate: the preserving auxiliary of BAS-VLA. The probe view phi_sty, the four gate factors,
-//! weak fusion, and the deployment modes composed into one `Calibrator` with per-chunk traces.
-
+#![doc = include_str!("../README.md")]
 pub mod calibrate;
 pub mod calibrator;
 pub mod error;

@@ -1,5 +1,5 @@
 //! Property tests of the method's guarantees. The paper's text is not in this repository; these
-//! are its Propositions 1-5 as this project states them (README, "The method's guarantees"):
+//! are its Propositions 1-5 as this project states them (docs/method.md, "The method's guarantees"):
 //!  P1 identity: a zero residual (fresh calibrator) or lambda = 0 gives a_br = a0.
 //!  P2 bounded correction: |a_br - a0|_inf <= lambda * delta_scale, for any weights.
 //!  P3 gate closure: tau = 0 (phase over, no visual or action evidence, or a large semantic gap)

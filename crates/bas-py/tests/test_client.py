@@ -47,7 +47,7 @@ def test_a_service_that_is_down_raises_connection_error_after_the_timeout():
 
 
 def test_a_server_that_dies_gives_connection_error_not_timeout_error(serve):
-    # Issue 13 item 10: the README promises ConnectionError for a service that is down; a killed
+    # Issue 13 item 10: docs/python.md promises ConnectionError for a service that is down; a killed
     # server used to look alive to the client until the timeout (TimeoutError).
     client = bas_py.Client(serve.service, timeout=1.0)
     assert client.calibrate(chunk(0), INSTRUCTION).action.shape == (10, 7)

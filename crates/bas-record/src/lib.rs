@@ -1,8 +1,4 @@
-//! MCAP recording: JSON-encoded channels with JSON Schemas, Foxglove's well-known ones
-//! (`foxglove.RawImage`, `foxglove.JointStates`, `foxglove.Log`) where they exist, so a recording
-//! opens in Foxglove with its image, plot and log panels. Written uncompressed (no C codecs in the
-//! build); Foxglove and the `mcap` CLI read that directly.
-
+#![doc = include_str!("../README.md")]
 pub mod foxglove;
 
 use std::collections::{BTreeMap, HashMap};

@@ -1,12 +1,4 @@
-//! bas-render: a headless wgpu renderer. One pass draws a list of meshes into RGB, an object-id
-//! mask and metric depth, then reads all three back. Built for a CPU rasteriser (Vulkan lavapipe,
-//! or GL llvmpipe with `WGPU_BACKEND=gl`): meshes are uploaded once, and every per-frame GPU
-//! resource (targets, uniform slots, readback buffer) is kept and reused, so a frame costs one
-//! submit and one map. PNG output and small image helpers are in [`image`].
-//!
-//! Conventions: right-handed world, usually Z-up, metres. Transforms are glam's column-major
-//! `Mat4`. Colours are linear 0..1; the RGB output is sRGB-encoded 8-bit.
-
+#![doc = include_str!("../README.md")]
 mod camera;
 mod draw;
 mod error;

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-/// The embedded default checkpoint (assets/default-checkpoint; the README says how it was made).
+/// The embedded default checkpoint (assets/default-checkpoint; docs/service.md says how it was made).
 const DEFAULT_META: &[u8] = include_bytes!("../../../assets/default-checkpoint/calibrator.json");
 const DEFAULT_WEIGHTS: &[u8] =
     include_bytes!("../../../assets/default-checkpoint/calibrator.safetensors");

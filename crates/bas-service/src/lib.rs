@@ -1,8 +1,4 @@
-//! bas-service: the calibration service. The wire protocol shared by server and clients, the
-//! iceoryx2 request/response server loop and the Rust client, and the WebSocket + msgpack-numpy
-//! transport that serves the same calibration the way OpenPI serves policies (the baseline).
-//! Knows bas-core and bas-gate only through `Calibrator`.
-
+#![doc = include_str!("../README.md")]
 pub mod bench;
 pub mod client;
 pub mod config;

@@ -607,7 +607,7 @@ mod tests {
     #[test]
     fn the_expert_solves_the_clean_tasks() {
         // CI size, a regression guard: 5 seeded episodes per clean task, at least 4 of them and 98% of
-        // all succeed. The 50-episode rates are measured by `bas sim expert` (README).
+        // all succeed. The 50-episode rates are measured by `bas sim expert` (docs/simulator.md).
         let tasks =
             load_dir(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks"))
                 .unwrap();

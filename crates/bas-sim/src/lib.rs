@@ -1,8 +1,4 @@
-//! bas-sim: LIBERO-style tabletop tasks with the PiPER arm. Rapier physics (Z-up, metres, dt 1/240),
-//! the arm from the project's URDF, views rendered by bas-render (RGB, object-id mask, depth),
-//! tasks from TOML, the paper's interventions, a scripted expert, and MCAP recording. No method
-//! and no ML: the evaluation lives in bas-eval.
-
+#![doc = include_str!("../README.md")]
 pub mod catalog;
 pub mod episode;
 mod error;
