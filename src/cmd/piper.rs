@@ -323,7 +323,7 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
                     .with_context(|| {
                         format!("connecting to the calibration service `{service}`")
                     })?;
-            Some(service_calibrate(client, instruction, mode))
+            Some(service_calibrate(Box::new(client), instruction, mode))
         }
         None => None,
     };
@@ -337,20 +337,27 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
 }
 
 /// Each chunk through `bas serve` (the service works in f32 rows of 7).
+/// The run's chunk calibration through any `bas_gate::Calibrate` (here the service's client):
+/// joint chunk `k` goes in as an H x 7 request of `mode` under `instruction`.
 fn service_calibrate(
-    mut client: bas_service::Client,
+    mut calibrator: Box<dyn bas_gate::Calibrate + Send>,
     instruction: String,
     mode: bas_gate::Mode,
 ) -> Calibrate {
     Box::new(move |k, chunk| -> Result<JointChunk, BoxError> {
-        let base: Vec<f32> = chunk.iter().flatten().map(|&v| v as f32).collect();
-        let call = bas_service::CalibrateCall {
+        let flat: Vec<f32> = chunk.iter().flatten().map(|&v| v as f32).collect();
+        let base = bas_core::ActionChunk::new(chunk.len(), 7, flat)?;
+        let req = bas_gate::Request {
             mode,
             chunk_index: k as u64,
-            episode_seed: 0,
-            ..bas_service::CalibrateCall::core(&base, chunk.len(), 7, &instruction)
+            ..bas_gate::Request::core(&base, &instruction)
         };
-        let out = client.calibrate(&call)?;
-        Ok(out.action.chunks(7).map(|r| std::array::from_fn(|i| f64::from(r[i]))).collect())
+        let out = calibrator.calibrate(&req)?;
+        Ok(out
+            .action
+            .as_slice()
+            .chunks(7)
+            .map(|r| std::array::from_fn(|i| f64::from(r[i])))
+            .collect())
     })
 }
