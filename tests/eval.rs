@@ -341,5 +341,74 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
         rgb.chunks(3).filter(|p| *p == [78, 121, 167]).count() > 500,
         "frozen's action-gap bars"
     );
+
+    // A handful of episodes of each of the paper's other campaigns (docs/reproduction.md runs
+    // them at full size): ablation and redirect treatments with their own checkpoints, the
+    // preserving families with the gate per chunk, the 2 x 2 gate design and a corrupted mask.
+    let redirect = d.join("checkpoint-redirect");
+    ok(&bas(&[
+        "train",
+        "--records",
+        s(&records),
+        "--out",
+        s(&redirect),
+        "--action-dim",
+        "7",
+        "--epochs",
+        "3",
+        "--lambda-redirect",
+        "1",
+        "--quiet",
+    ]));
+    let small = |name: &str, conditions: &str, arms: &str, extra: &[&str]| {
+        let out = d.join(name);
+        let mut args = vec![
+            "eval",
+            "--task",
+            "object_milk",
+            "--seeds",
+            "7",
+            "--episodes",
+            "1",
+            "--backend",
+            "in-process",
+            "--checkpoint",
+            s(&ckpt),
+            "--conditions",
+            conditions,
+            "--arms",
+            arms,
+            "--out",
+            s(&out),
+        ];
+        args.extend_from_slice(extra);
+        ok(&bas(&args));
+        serde_json::from_slice::<serde_json::Value>(
+            &std::fs::read(out.join("campaign.json")).unwrap(),
+        )
+        .unwrap()
+    };
+    let arms = format!("core,redirect=core@{}", s(&redirect));
+    let ablation = small("ablation", "break", &arms, &[]);
+    let t = &ablation["tasks"]["object_milk"];
+    assert!(t["redirect"]["conditions"]["break"]["new"]["n"] == 1 && t["core"].is_object(), "{t}");
+    let pres = small("preserving", "style,illumination", "frozen,pres", &[]);
+    let style = &pres["tasks"]["object_milk"]["pres"]["conditions"]["style"];
+    assert!(
+        style["gate_open"]["n"].as_u64().unwrap() > 0,
+        "the gate is measured per chunk: {style}"
+    );
+    assert!(style["tau_quantiles"].as_array().is_some_and(|q| q.len() == 4), "{style}");
+    let gate = small("gate-2x2", "clean,style,break,break+style", "pres", &[]);
+    let cells = gate["tasks"]["object_milk"]["pres"]["conditions"].as_object().unwrap();
+    assert_eq!(cells.len(), 4, "{cells:?}");
+    assert!(cells["break+style"]["new"].is_object(), "the fourth cell is a break");
+    let mask = small("mask", "style", "pres", &["--mask", "iou:0.5"]);
+    assert_eq!(
+        mask["plan"]["settings"]["mask"],
+        serde_json::json!({"iou": 0.5}),
+        "{}",
+        mask["plan"]
+    );
     std::fs::remove_dir_all(&d).unwrap();
 }
