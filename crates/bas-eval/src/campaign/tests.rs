@@ -1,0 +1,240 @@
+//! Plans, keys, the store (resume, refusals), summaries and their statistics.
+
+use super::*;
+
+#[test]
+fn wilson_matches_known_values() {
+    // 90/100: (0.8256, 0.9448); 0/20: (0, 0.1611); n = 0 says nothing.
+    let (lo, hi) = wilson(90, 100);
+    assert!((lo - 0.8256).abs() < 1e-3 && (hi - 0.9448).abs() < 1e-3, "{lo} {hi}");
+    let (lo, hi) = wilson(0, 20);
+    assert!(lo == 0.0 && (hi - 0.1611).abs() < 1e-3, "{hi}");
+    assert_eq!(wilson(0, 0), (0.0, 1.0));
+}
+
+fn plan() -> Plan {
+    let arm = |n: &str, m| Treatment { name: n.into(), mode: m, checkpoint: None };
+    Plan {
+        tasks: vec!["t".into()],
+        conditions: vec!["clean".into(), "control".into(), "break".into()],
+        treatments: vec![arm("frozen", bas_gate::Mode::Frozen), arm("core", bas_gate::Mode::Core)],
+        seeds: vec![7, 11],
+        episodes: 2,
+        settings: serde_json::json!({"mask": "ground_truth"}),
+        scene_seeds: SceneSeeds::Wide,
+        files: BTreeMap::from([("carrier".to_string(), "aa".to_string())]),
+    }
+}
+
+#[test]
+fn the_gate_is_open_above_the_stated_tau_and_the_cell_reports_its_distribution() {
+    let key = Key {
+        task: "t".into(),
+        condition: "style".into(),
+        treatment: "pres".into(),
+        seed: 7,
+        episode: 0,
+    };
+    let mut r = row(key, Outcome::Success, 0.0);
+    r.result.tau = vec![0.0, 0.05, 0.1, 0.5, 0.9];
+    r.result.probe_closer = vec![false, true, true, true, false];
+    let s = condition_summary(&[&r], false);
+    // 0.05 and 0.1 are not above OPEN_TAU (0.1): two of five chunks are open.
+    assert_eq!((s.gate_open.count, s.gate_open.n), (2, 5));
+    let f = |v: f32| f64::from(v);
+    assert_eq!(s.tau_quantiles, Some([0.0, f(0.1), f(0.9), f(0.9)]));
+    // Open while not closer: the 0.9 chunk; closer while shut: the 0.05 and 0.1 chunks.
+    assert_eq!(s.false_activation.map(|r| (r.count, r.n)), Some((1, 5)));
+    assert_eq!(s.false_negative.map(|r| (r.count, r.n)), Some((2, 3)));
+}
+
+#[test]
+fn wide_scene_seeds_never_collide_and_legacy_ones_do() {
+    let key = |seed, episode| Key {
+        task: "t".into(),
+        condition: "clean".into(),
+        treatment: "a".into(),
+        seed,
+        episode,
+    };
+    let mut p = plan();
+    assert_ne!(p.scene_seed(&key(7, 1000)), p.scene_seed(&key(8, 0)));
+    assert_eq!(p.scene_seed(&key(7, 3)), (7 << 32) + 3);
+    p.seeds = vec![1 << 32];
+    assert!(p.validate().unwrap_err().contains("below 2^32"));
+    p.scene_seeds = SceneSeeds::Legacy;
+    assert_eq!(p.scene_seed(&key(7, 1000)), p.scene_seed(&key(8, 0)));
+    // A plan written before the field reads as legacy, so it resumes on its own scenes.
+    let mut old = serde_json::to_value(plan()).unwrap();
+    old.as_object_mut().unwrap().remove("scene_seeds");
+    let old: Plan = serde_json::from_value(old).unwrap();
+    assert_eq!(old.scene_seeds, SceneSeeds::Legacy);
+}
+
+#[test]
+fn a_directory_digest_follows_its_files_and_a_changed_file_refuses_the_resume() {
+    let root = std::env::temp_dir().join(format!("bas-digest-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let files = root.join("carrier");
+    std::fs::create_dir_all(&files).unwrap();
+    std::fs::write(files.join("carrier.json"), "{}").unwrap();
+    let d1 = digest_dir(&files).unwrap();
+    assert_eq!(d1, digest_dir(&files).unwrap());
+    std::fs::write(files.join("carrier.json"), "{ }").unwrap();
+    assert_ne!(digest_dir(&files).unwrap(), d1);
+    assert!(digest_dir(&root.join("missing")).unwrap_err().to_string().contains("missing"));
+
+    let camp = root.join("campaign");
+    Store::open(&camp, &plan()).unwrap();
+    let mut changed = plan();
+    changed.files.insert("carrier".into(), "bb".into());
+    let e = Store::open(&camp, &changed).err().unwrap().to_string();
+    assert!(e.contains("carrier changed since this campaign started (sha256 aa, now bb)"), "{e}");
+    // A campaign started before digests (none stored) resumes, keeping its legacy seeding.
+    let mut legacy = plan();
+    legacy.files.clear();
+    legacy.scene_seeds = SceneSeeds::Legacy;
+    let camp2 = root.join("legacy");
+    Store::open(&camp2, &legacy).unwrap();
+    let s = Store::open(&camp2, &plan()).unwrap();
+    assert_eq!(s.plan.scene_seeds, SceneSeeds::Legacy);
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+fn row(key: Key, outcome: Outcome, first: f32) -> Row {
+    let result = EpisodeResult {
+        outcome,
+        episode_seed: 0,
+        steps: 10,
+        timed_out: outcome == Outcome::OtherOrTimeout,
+        chunks: 3,
+        first_chunk: vec![first; 7],
+        prefix: vec![first; 7],
+        tau: vec![0.0],
+        residual_norm: vec![0.1],
+        latency_us: vec![5.0],
+        probe_closer: Vec::new(),
+    };
+    Row { key, result }
+}
+
+#[test]
+fn a_killed_campaign_resumes_without_losing_or_repeating_an_episode() {
+    let dir = std::env::temp_dir().join(format!("bas-campaign-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let p = plan();
+    let keys = p.keys();
+    assert_eq!(keys.len(), 3 * 2 * 2 * 2);
+    let mut s = Store::open(&dir, &p).unwrap();
+    for k in &keys[..5] {
+        s.append(row(k.clone(), Outcome::Success, 0.0)).unwrap();
+    }
+    drop(s);
+    // A torn line, as if killed mid-write.
+    let path = dir.join("episodes.jsonl");
+    let mut f = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
+    f.write_all(b"{\"task\":\"t\",\"cond").unwrap();
+    drop(f);
+    let mut s = Store::open(&dir, &p).unwrap();
+    assert_eq!(s.rows.len(), 5);
+    let done = s.done();
+    let todo: Vec<&Key> = keys.iter().filter(|k| !done.contains(k)).collect();
+    assert_eq!(todo.len(), keys.len() - 5);
+    for k in todo {
+        s.append(row(k.clone(), Outcome::Success, 0.0)).unwrap();
+    }
+    drop(s);
+    let s = Store::open(&dir, &p).unwrap();
+    let unique: HashSet<Key> = s.rows.iter().map(|r| r.key.clone()).collect();
+    assert_eq!((s.rows.len(), unique.len()), (keys.len(), keys.len()));
+    // Another plan in the same directory is refused, naming what differs.
+    let mut other = plan();
+    other.episodes = 3;
+    let e = Store::open(&dir, &other).err().unwrap().to_string();
+    assert!(e.contains("episodes"), "{e}");
+    let mut other = plan();
+    other.settings = serde_json::json!({"mask": "none"});
+    let e = Store::open(&dir, &other).err().unwrap().to_string();
+    assert!(e.contains("settings"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn summary_counts_break_outcomes_and_pairs_conditions_by_seed() {
+    let p = plan();
+    let rows: Vec<Row> = p
+        .keys()
+        .into_iter()
+        .map(|k| {
+            let (o, first) = match (k.condition.as_str(), k.treatment.as_str()) {
+                ("break", "frozen") => (Outcome::Old, 0.0),
+                ("break", _) => {
+                    (if k.episode == 0 { Outcome::New } else { Outcome::OtherOrTimeout }, 1.0)
+                }
+                ("control", _) => (Outcome::Success, 0.1),
+                _ => (
+                    if k.seed == 7 && k.episode == 0 {
+                        Outcome::OtherOrTimeout
+                    } else {
+                        Outcome::Success
+                    },
+                    0.0,
+                ),
+            };
+            row(k, o, first)
+        })
+        .collect();
+    let s = summarize(&p, &rows, serde_json::Value::Null);
+    let frozen = &s.tasks["t"]["frozen"];
+    assert_eq!(frozen.conditions["break"].clean_success.count, 4);
+    assert_eq!(frozen.conditions["clean"].clean_success.count, 3);
+    assert_eq!(frozen.control_break_gap, Some(0.0));
+    let core = &s.tasks["t"]["core"];
+    let b = &core.conditions["break"];
+    assert_eq!(
+        (
+            b.new.as_ref().unwrap().count,
+            b.old.as_ref().unwrap().count,
+            b.other.as_ref().unwrap().count
+        ),
+        (2, 0, 2)
+    );
+    assert_eq!(core.control_break_gap, Some(100.0));
+    let a = core.actions.as_ref().unwrap();
+    assert_eq!(a.pairs, 4);
+    assert_eq!(a.break_farther.count, 4);
+    assert!((a.first_chunk_break - 7f64.sqrt()).abs() < 1e-6);
+    assert!(frozen.actions.as_ref().unwrap().break_farther.count == 0);
+    assert_eq!(core.latency_us.as_ref().unwrap().p50, 5.0);
+}
+
+#[test]
+fn a_break_under_a_visual_shift_gets_the_changed_task_decomposition_and_no_pairing() {
+    let mut p = plan();
+    p.conditions.push("break+style".into());
+    let rows: Vec<Row> = p
+        .keys()
+        .into_iter()
+        .map(|k| {
+            let o = if k.condition == "break+style" && k.episode == 0 {
+                Outcome::Old
+            } else {
+                Outcome::OtherOrTimeout
+            };
+            row(k, o, 1.0)
+        })
+        .collect();
+    let s = summarize(&p, &rows, serde_json::Value::Null);
+    let b = &s.tasks["t"]["frozen"].conditions["break+style"];
+    assert_eq!(
+        (
+            b.new.as_ref().unwrap().count,
+            b.old.as_ref().unwrap().count,
+            b.other.as_ref().unwrap().count
+        ),
+        (0, 2, 2)
+    );
+    assert_eq!(b.clean_success.count, 2, "Break(clean) counts the old task done");
+    // The action pairs stay break vs control at the same seed: 4, not 8.
+    assert_eq!(s.tasks["t"]["core"].actions.as_ref().unwrap().pairs, 4);
+}
