@@ -69,6 +69,26 @@ fn matmul_acc(y: &mut [f32], x: &[f32], wt: &[f32], n: usize, i: usize, o: usize
         1.0f32,
         Par::Seq,
     );
+    clear_upper_state();
+}
+
+/// faer's AVX-512/AVX2 kernels return with the upper halves of the vector registers dirty; on
+/// Intel cores every SSE-encoded instruction after that (our baseline-x86-64 ReLU, tanh and
+/// copies) pays a state-transition penalty, which made a 10 x 7 forward 4-6x slower. AMD Zen has
+/// no such penalty; vzeroupper costs about a cycle either way.
+#[inline]
+fn clear_upper_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx")]
+        fn zero_upper() {
+            std::arch::x86_64::_mm256_zeroupper()
+        }
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU supports AVX, the only requirement of vzeroupper.
+            unsafe { zero_upper() }
+        }
+    }
 }
 
 fn fill_rows(y: &mut [f32], bias: &[f32]) {
