@@ -46,13 +46,7 @@ pub struct ServeSettings {
 impl ServeFile {
     /// Reads a `--config` file; unknown keys are refused, the gate table is validated.
     pub fn load(path: &Path) -> Result<ServeFile> {
-        let text = std::fs::read_to_string(path).map_err(|source| ServiceError::Io {
-            what: format!("reading {}", path.display()),
-            source,
-        })?;
-        let file: ServeFile = toml::from_str(&text).map_err(|e| {
-            ServiceError::Config(format!("{}: invalid serve config: {e}", path.display()))
-        })?;
+        let file: ServeFile = read_toml(path)?;
         if let Some(g) = &file.gate {
             g.validate()?;
         }
@@ -68,13 +62,7 @@ impl ServeFile {
             gate: GateConfig,
         }
         let Some(p) = path else { return Ok(GateConfig::default()) };
-        let text = std::fs::read_to_string(p).map_err(|source| ServiceError::Io {
-            what: format!("reading {}", p.display()),
-            source,
-        })?;
-        let f: GateOnly = toml::from_str(&text).map_err(|e| {
-            ServiceError::Config(format!("{}: invalid serve config: {e}", p.display()))
-        })?;
+        let f: GateOnly = read_toml(p)?;
         f.gate.validate()?;
         Ok(f.gate)
     }
@@ -119,6 +107,16 @@ impl ServeFile {
             gate: self.gate.unwrap_or_default(),
         })
     }
+}
+
+/// A serve config file parsed as `T`; errors name the file.
+fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|source| ServiceError::Io {
+        what: format!("reading {}", path.display()),
+        source,
+    })?;
+    toml::from_str(&text)
+        .map_err(|e| ServiceError::Config(format!("{}: invalid serve config: {e}", path.display())))
 }
 
 impl ServeSettings {
