@@ -71,7 +71,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
         gate: s.gate.clone(),
         max_clients: s.server.max_clients,
         max_request_bytes: s.max_request_bytes,
-        wait: format!("{:?}", s.server.wait).to_lowercase(),
+        wait: s.server.wait.as_str().to_string(),
         bas_version: env!("CARGO_PKG_VERSION"),
     };
     let mut server = Server::start(s.server.clone(), Handler::new(cal, info))?;

@@ -32,6 +32,10 @@ pub enum TrainingError {
     Options(String),
     #[error("{0}")]
     Simulation(String),
+    #[error(transparent)]
+    Carrier(#[from] crate::carrier::CarrierError),
+    #[error(transparent)]
+    Core(#[from] bas_core::CoreError),
 }
 
 /// How z(x) is made.
@@ -63,9 +67,8 @@ pub fn instruction_feature(
     match kind {
         FeatureKind::Bow => bas_core::features::BowEncoder::fit(texts)
             .map(|b| InstructionFeature::Bow { vocabulary: b.vocabulary().to_vec() })
-            .map_err(|e| TrainingError::Options(e.to_string())),
-        FeatureKind::Minilm => InstructionFeature::minilm(texts, minilm_dir)
-            .map_err(|e| TrainingError::Options(e.to_string())),
+            .map_err(TrainingError::from),
+        FeatureKind::Minilm => Ok(InstructionFeature::minilm(texts, minilm_dir)?),
     }
 }
 
@@ -192,8 +195,7 @@ pub fn collect_records(
             o.val_every, o.rollouts
         )));
     }
-    let carrier =
-        Carrier::load(carrier_dir).map_err(|e| TrainingError::Simulation(e.to_string()))?;
+    let carrier = Carrier::load(carrier_dir)?;
     let stride = o.stride.unwrap_or(carrier.config.execute).max(1);
     let size = carrier.config.image as u32;
     let jobs: Vec<(usize, u64)> =
@@ -228,7 +230,7 @@ pub fn collect_records(
     .map_err(TrainingError::Simulation)?;
     records.sort_by_key(|(i, _)| *i);
     let records: Vec<TripletRecord> = records.into_iter().flat_map(|(_, r)| r).collect();
-    bas_core::records::validate(&records).map_err(|e| TrainingError::Simulation(e.to_string()))?;
+    bas_core::records::validate(&records)?;
     Ok(records)
 }
 
@@ -278,10 +280,7 @@ pub fn measure(
     workers: usize,
     mut tick: impl FnMut(),
 ) -> Result<CarrierProperties, TrainingError> {
-    let image = Carrier::load(carrier_dir)
-        .map_err(|e| TrainingError::Simulation(e.to_string()))?
-        .config
-        .image as u32;
+    let image = Carrier::load(carrier_dir)?.config.image as u32;
     // (task, condition) cells; a break cell per break of the task.
     let mut cells: Vec<(usize, Condition)> = Vec::new();
     for (t, task) in tasks.iter().enumerate() {

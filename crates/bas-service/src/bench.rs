@@ -198,7 +198,7 @@ pub fn ipc(
     idle_secs: f64,
 ) -> Result<serde_json::Value> {
     let service = format!("bas/bench-{}", std::process::id());
-    let wait_name = format!("{wait:?}").to_lowercase();
+    let wait_name = wait.as_str();
     let mut servers = Servers::default();
     let pid = servers
         .spawn(exe, &service, checkpoint, &["--wait".as_ref(), wait_name.as_ref()])

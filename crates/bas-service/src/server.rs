@@ -26,6 +26,17 @@ pub enum WaitStrategy {
     Hybrid,
 }
 
+impl WaitStrategy {
+    /// The name `--wait` takes and `bas info` shows.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            WaitStrategy::Spin => "spin",
+            WaitStrategy::Event => "event",
+            WaitStrategy::Hybrid => "hybrid",
+        }
+    }
+}
+
 impl std::str::FromStr for WaitStrategy {
     type Err = ServiceError;
     fn from_str(s: &str) -> Result<Self> {

@@ -352,10 +352,9 @@ impl FitOptions {
                 self.epochs, self.batch
             ));
         }
-        let finite_and = |v: f64, ok: bool| v.is_finite() && ok;
-        if !(finite_and(self.lr, self.lr > 0.0)
-            && finite_and(f64::from(self.gripper_weight), self.gripper_weight >= 0.0))
-        {
+        let lr_ok = self.lr.is_finite() && self.lr > 0.0;
+        let weight_ok = self.gripper_weight.is_finite() && self.gripper_weight >= 0.0;
+        if !(lr_ok && weight_ok) {
             return bad(format!(
                 "learning rate {} and gripper weight {}, expected a positive rate and a weight >= 0",
                 self.lr, self.gripper_weight
