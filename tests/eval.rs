@@ -372,6 +372,9 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
             "1",
             "--backend",
             "in-process",
+            // One renderer per process: these runs are a handful of episodes.
+            "--workers",
+            "1",
             "--checkpoint",
             s(&ckpt),
             "--conditions",
