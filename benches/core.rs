@@ -1,4 +1,4 @@
-//! Criterion benches of the calibration path: core forward (pi0.5 10x7, OFT 8x7, pi0 50x7) with
+//! Benches of the calibration path: core forward (pi0.5 10x7, OFT 8x7, pi0 50x7) with
 //! bow, hash and cached MiniLM features; the whole Calibrator in core mode; gate + fusion; the
 //! probe on 224 and 256 images with and without a mask; one training epoch on 10,000 records.
 
@@ -14,10 +14,11 @@ use bas_gate::{
     BackgroundAttenuation, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request,
     VisualFeatures,
 };
-use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
 use std::sync::Arc;
-use std::time::Duration;
+
+mod support;
+use support::Bench;
 
 const INSTRUCTION: &str = "pick up the alphabet soup and place it in the basket";
 
@@ -53,8 +54,7 @@ fn encoders() -> Vec<(&'static str, Arc<dyn InstructionEncoder>)> {
     v
 }
 
-fn core_forward(c: &mut Criterion) {
-    let mut g = c.benchmark_group("core_forward");
+fn core_forward(b: &mut Bench) {
     for (name, enc) in encoders() {
         let cached = CachedEncoder::new(enc.clone());
         cached.features(INSTRUCTION).unwrap();
@@ -64,18 +64,15 @@ fn core_forward(c: &mut Criterion) {
                 ActionChunk::new(h, 7, (0..h * 7).map(|i| (i as f32 * 0.1).sin() * 0.5).collect())
                     .unwrap();
             // Feature lookup (cache hit) + r_theta forward, what a served chunk costs.
-            g.bench_function(BenchmarkId::new(name, label), |b| {
-                b.iter(|| {
-                    let z = cached.features(black_box(INSTRUCTION)).unwrap();
-                    cal.calibrate(black_box(&base), &z, 1.0).unwrap()
-                })
+            b.run(&format!("core_forward/{name}/{label}"), || {
+                let z = cached.features(black_box(INSTRUCTION)).unwrap();
+                cal.calibrate(black_box(&base), &z, 1.0).unwrap()
             });
         }
     }
-    g.finish();
 }
 
-fn calibrator_core_mode(c: &mut Criterion) {
+fn calibrator_core_mode(b: &mut Bench) {
     let enc = encoders().remove(0).1;
     let spec: EncoderSpec = enc.spec();
     let prov = Provenance {
@@ -94,7 +91,6 @@ fn calibrator_core_mode(c: &mut Criterion) {
     let (mid, pmid) = (vec![0.1f32; 1024], vec![0.12f32; 1024]);
     let (late, plate) = (vec![0.3f32; 1024], vec![0.3f32; 1024]);
     let vis = VisualFeatures { mid: &mid, late: &late, probe_mid: &pmid, probe_late: &plate };
-    let mut g = c.benchmark_group("calibrator_10x7_bow");
     for mode in [Mode::Frozen, Mode::Core, Mode::Pres, Mode::Full] {
         let req = Request {
             mode,
@@ -106,25 +102,23 @@ fn calibrator_core_mode(c: &mut Criterion) {
             probe_action: Some(&probe),
             visual: Some(vis),
         };
-        g.bench_function(mode.as_str(), |b| b.iter(|| cal.calibrate(black_box(&req)).unwrap()));
+        b.run(&format!("calibrator_10x7_bow/{}", mode.as_str()), || {
+            cal.calibrate(black_box(&req)).unwrap()
+        });
     }
-    g.finish();
-    c.bench_function("gate_fusion_10x7_1024d", |b| {
-        let cfg = GateConfig::default();
-        b.iter(|| {
-            let gaps = Gaps {
-                visual: bas_gate::gate::feature_gap("mid", &mid, &pmid, false).unwrap(),
-                semantic: bas_gate::gate::feature_gap("late", &late, &plate, false).unwrap(),
-                action: bas_gate::gate::action_gap(base.as_slice(), probe.as_slice(), 7),
-            };
-            let tau = factors(&cfg, 0, 0, &gaps).gate();
-            fuse(base.as_slice(), probe.as_slice(), cfg.alpha, tau)
-        })
+    let cfg = GateConfig::default();
+    b.run("gate_fusion_10x7_1024d", || {
+        let gaps = Gaps {
+            visual: bas_gate::gate::feature_gap("mid", &mid, &pmid, false).unwrap(),
+            semantic: bas_gate::gate::feature_gap("late", &late, &plate, false).unwrap(),
+            action: bas_gate::gate::action_gap(base.as_slice(), probe.as_slice(), 7),
+        };
+        let tau = factors(&cfg, 0, 0, &gaps).gate();
+        fuse(base.as_slice(), probe.as_slice(), cfg.alpha, tau)
     });
 }
 
-fn probe(c: &mut Criterion) {
-    let mut g = c.benchmark_group("probe");
+fn probe(b: &mut Bench) {
     for size in [224usize, 256] {
         let n = size * size;
         let img: Vec<u8> = (0..3 * n).map(|i| ((i * 2654435761) >> 7) as u8).collect();
@@ -136,23 +130,21 @@ fn probe(c: &mut Criterion) {
             ("reference", BackgroundAttenuation::reference()),
         ] {
             let p = Probe::new(att);
-            g.bench_function(BenchmarkId::new(format!("{att_name}/mask-free"), size), |b| {
-                b.iter(|| {
-                    p.apply_into(black_box(&img), size, size, ProbeMask::None, &mut out).unwrap()
-                })
+            b.run(&format!("probe/{att_name}/mask-free/{size}"), || {
+                p.apply_into(black_box(&img), size, size, ProbeMask::None, &mut out).unwrap()
             });
-            g.bench_function(BenchmarkId::new(format!("{att_name}/mask"), size), |b| {
-                b.iter(|| {
-                    p.apply_into(black_box(&img), size, size, ProbeMask::Binary(&mask), &mut out)
-                        .unwrap()
-                })
+            b.run(&format!("probe/{att_name}/mask/{size}"), || {
+                p.apply_into(black_box(&img), size, size, ProbeMask::Binary(&mask), &mut out)
+                    .unwrap()
             });
         }
     }
-    g.finish();
 }
 
-fn training_epoch(c: &mut Criterion) {
+fn training_epoch(b: &mut Bench) {
+    if !b.wants("training/one_epoch_10000_records_1x7_bow") {
+        return;
+    }
     let recs = generate(&SynthConfig { states: 10_000, ..Default::default() });
     let set = RecordSet::from_json_bytes(serde_json::to_string(&recs).unwrap().as_bytes()).unwrap();
     let enc = fit_encoder(&set, "bow", 0, None).unwrap();
@@ -160,19 +152,15 @@ fn training_epoch(c: &mut Criterion) {
         epochs: 1,
         ..TrainConfig::preset(bas_core::objective::Preset::PaperThreeComponent)
     };
-    let mut g = c.benchmark_group("training");
-    g.sample_size(10);
-    g.bench_function("one_epoch_10000_records_1x7_bow", |b| {
-        b.iter(|| train(&set, enc.clone(), &cfg, &mut |_| {}).unwrap())
+    b.run("training/one_epoch_10000_records_1x7_bow", || {
+        train(&set, enc.clone(), &cfg, &mut |_| {}).unwrap()
     });
-    g.finish();
 }
 
-fn config() -> Criterion {
-    Criterion::default()
-        .warm_up_time(Duration::from_millis(500))
-        .measurement_time(Duration::from_secs(2))
+fn main() {
+    let mut b = Bench::from_args();
+    core_forward(&mut b);
+    calibrator_core_mode(&mut b);
+    probe(&mut b);
+    training_epoch(&mut b);
 }
-
-criterion_group! { name = benches; config = config(); targets = core_forward, calibrator_core_mode, probe, training_epoch }
-criterion_main!(benches);

@@ -1,20 +1,20 @@
-//! Criterion bench of the PiPER codec: encode + decode of one frame (the per-frame budget of a
+//! Bench of the PiPER codec: encode + decode of one frame (the per-frame budget of a
 //! 200 Hz loop that sends 5 frames and receives ~15 per cycle).
 
 use bas_piper::CanFrame;
 use bas_piper::codec::{Codec, GripperCtrl, GripperEnable, Message, ModeCtrl};
-use criterion::{Criterion, criterion_group, criterion_main};
 use std::hint::black_box;
-use std::time::Duration;
 
-fn codec(c: &mut Criterion) {
+mod support;
+use support::Bench;
+
+fn main() {
+    let mut b = Bench::from_args();
     let codec = Codec::default();
     let target = Message::JointTarget { pair: 1, a: 0.5, b: -1.25 };
-    c.bench_function("piper/encode+decode joint target", |b| {
-        b.iter(|| {
-            let f = codec.encode(black_box(&target)).unwrap();
-            codec.decode(black_box(&f)).unwrap()
-        })
+    b.run("piper/encode+decode joint target", || {
+        let f = codec.encode(black_box(&target)).unwrap();
+        codec.decode(black_box(&f)).unwrap()
     });
     // One 200 Hz cycle's commands, and a spread of feedback frames.
     let cycle = [
@@ -40,21 +40,14 @@ fn codec(c: &mut Criterion) {
     .iter()
     .map(|s| CanFrame::parse(s).unwrap())
     .collect();
-    c.bench_function("piper/encode 5-frame command cycle", |b| {
-        b.iter(|| {
-            cycle.iter().map(|m| codec.encode(black_box(m)).unwrap()).for_each(|f| {
-                black_box(f);
-            })
+    b.run("piper/encode 5-frame command cycle", || {
+        cycle.iter().map(|m| codec.encode(black_box(m)).unwrap()).for_each(|f| {
+            black_box(f);
         })
     });
-    c.bench_function("piper/decode 6 feedback frames", |b| {
-        b.iter(|| {
-            feedback.iter().map(|f| codec.decode(black_box(f)).unwrap()).for_each(|m| {
-                black_box(m);
-            })
+    b.run("piper/decode 6 feedback frames", || {
+        feedback.iter().map(|f| codec.decode(black_box(f)).unwrap()).for_each(|m| {
+            black_box(m);
         })
     });
 }
-
-criterion_group! { name = benches; config = Criterion::default().warm_up_time(Duration::from_millis(300)).measurement_time(Duration::from_secs(2)); targets = codec }
-criterion_main!(benches);

@@ -6,7 +6,9 @@ use bas_sim::episode::Episode;
 use bas_sim::intervention::Condition;
 use bas_sim::task::load_dir;
 use bas_sim::view::{CameraName, View};
-use criterion::{Criterion, criterion_group, criterion_main};
+
+mod support;
+use support::Bench;
 
 fn scene() -> Episode {
     let tasks =
@@ -16,21 +18,17 @@ fn scene() -> Episode {
     Episode::reset(t, Condition::Clean, 7).expect("reset").0
 }
 
-fn physics(c: &mut Criterion) {
+fn main() {
+    let mut b = Bench::from_args();
     let mut ep = scene();
     assert_eq!(ep.scene.objects.len(), 6);
-    c.bench_function("sim/physics_step_arm_6_objects", |b| b.iter(|| ep.scene.physics.step()));
-}
-
-fn render(c: &mut Criterion) {
+    b.run("sim/physics_step_arm_6_objects", || ep.scene.physics.step());
     let ep = scene();
     for size in [224u32, 256] {
-        let mut view = View::new(size, size).expect("renderer");
-        c.bench_function(&format!("sim/render_{size}"), |b| {
-            b.iter(|| view.render(&ep, CameraName::Agent).expect("render"))
-        });
+        let name = format!("sim/render_{size}");
+        if b.wants(&name) {
+            let mut view = View::new(size, size).expect("renderer");
+            b.run(&name, || view.render(&ep, CameraName::Agent).expect("render"));
+        }
     }
 }
-
-criterion_group!(benches, physics, render);
-criterion_main!(benches);

@@ -335,6 +335,11 @@ pub fn carrier_episode(
 /// a service client: none of them is shared). Results come back to the caller's thread in
 /// completion order through `done`, which may stop the run by returning false (jobs already
 /// running still report, at most two per worker).
+///
+/// Every worker is joined explicitly before this returns: an implicit scope join does not wait for
+/// a thread's thread-local destructors (rust-lang/rust#116179), and Mesa's lavapipe still ran its
+/// own on a worker while `exit` tore the process down, about once in 450 short campaigns
+/// ("double free or corruption" after the report was printed).
 pub fn run_parallel<J: Send + Sync, S, R: Send>(
     jobs: &[J],
     workers: usize,
@@ -342,46 +347,58 @@ pub fn run_parallel<J: Send + Sync, S, R: Send>(
     work: impl Fn(&mut S, &J) -> R + Sync,
     mut done: impl FnMut(usize, R) -> bool,
 ) -> Result<(), String> {
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let stop = std::sync::atomic::AtomicBool::new(false);
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let next = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
     // A rendezvous channel: a worker is at most one job ahead of the caller, so a stop is prompt.
     let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, R), String>>(0);
     std::thread::scope(|s| {
-        for _ in 0..workers.max(1).min(jobs.len().max(1)) {
-            let tx = tx.clone();
-            let (next, stop, init, work) = (&next, &stop, &init, &work);
-            s.spawn(move || {
-                let mut state = match init() {
-                    Ok(st) => st,
-                    Err(e) => {
-                        let _ = tx.send(Err(e));
-                        return;
+        let handles: Vec<_> = (0..workers.max(1).min(jobs.len().max(1)))
+            .map(|_| {
+                let tx = tx.clone();
+                let (next, stop, init, work) = (&next, &stop, &init, &work);
+                s.spawn(move || {
+                    let mut state = match init() {
+                        Ok(st) => st,
+                        Err(e) => {
+                            let _ = tx.send(Err(e));
+                            return;
+                        }
+                    };
+                    while !stop.load(Ordering::Relaxed) {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(job) = jobs.get(i) else { break };
+                        if tx.send(Ok((i, work(&mut state, job)))).is_err() {
+                            break;
+                        }
                     }
-                };
-                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    let Some(job) = jobs.get(i) else { break };
-                    if tx.send(Ok((i, work(&mut state, job)))).is_err() {
-                        break;
-                    }
-                }
-            });
-        }
+                })
+            })
+            .collect();
         drop(tx);
-        for msg in rx {
+        let mut result = Ok(());
+        for msg in rx.iter() {
             match msg {
                 Ok((i, r)) => {
                     if !done(i, r) {
-                        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                        stop.store(true, Ordering::Relaxed);
                     }
                 }
                 Err(e) => {
-                    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-                    return Err(e);
+                    stop.store(true, Ordering::Relaxed);
+                    result = Err(e);
+                    break;
                 }
             }
         }
-        Ok(())
+        // Unblock workers waiting to send (the receiver is gone), then wait for each to exit.
+        drop(rx);
+        for h in handles {
+            if let Err(panic) = h.join() {
+                std::panic::resume_unwind(panic);
+            }
+        }
+        result
     })
 }
 
