@@ -63,8 +63,14 @@ fn core_forward(b: &mut Bench) {
             let base =
                 ActionChunk::new(h, 7, (0..h * 7).map(|i| (i as f32 * 0.1).sin() * 0.5).collect())
                     .unwrap();
-            // Feature lookup (cache hit) + r_theta forward, what a served chunk costs.
+            // Feature lookup (cache hit) + r_theta forward into the caller's slots.
+            let mut out = vec![0f32; h * 7];
             b.run(&format!("core_forward/{name}/{label}"), || {
+                let z = cached.features(black_box(INSTRUCTION)).unwrap();
+                cal.calibrate_into(black_box(base.as_slice()), &z, 1.0, &mut out).unwrap()
+            });
+            // The same through the API that returns a new chunk (one allocation).
+            b.run(&format!("core_forward/{name}/{label}/new-chunk"), || {
                 let z = cached.features(black_box(INSTRUCTION)).unwrap();
                 cal.calibrate(black_box(&base), &z, 1.0).unwrap()
             });

@@ -216,8 +216,25 @@ impl ResidualCalibrator {
         residual_scale: f32,
     ) -> Result<ActionChunk> {
         self.check_chunk(base)?;
-        let mut out = self.calibrate_many(base.as_slice(), z, 1, residual_scale)?;
-        Ok(ActionChunk::from_trusted(base.horizon(), base.dim(), std::mem::take(&mut out)))
+        let mut out = vec![0f32; base.as_slice().len()];
+        self.calibrate_many(base.as_slice(), z, 1, residual_scale, &mut out)?;
+        Ok(ActionChunk::from_trusted(base.horizon(), base.dim(), out))
+    }
+
+    /// Eq. 1 for one chunk (`base`, H x D row-major, checked against the layout) into `out`, of the
+    /// same length. Allocates nothing once this thread has served a chunk of this size: the
+    /// activations live in a per-thread scratch that only grows.
+    pub fn calibrate_into(
+        &self,
+        base: &[f32],
+        z: &[f32],
+        residual_scale: f32,
+        out: &mut [f32],
+    ) -> Result<()> {
+        self.check_flat(base)?;
+        check_finite("action", base)?;
+        check_len("output slots (one per action value)", base.len(), out.len())?;
+        self.calibrate_many(base, z, 1, residual_scale, out)
     }
 
     /// Eq. 1 for a batch of chunks, each with its own instruction features.
@@ -246,7 +263,8 @@ impl ResidualCalibrator {
             flat.extend_from_slice(b.as_slice());
             zflat.extend_from_slice(z);
         }
-        let out = self.calibrate_many(&flat, &zflat, bases.len(), residual_scale)?;
+        let mut out = vec![0f32; flat.len()];
+        self.calibrate_many(&flat, &zflat, bases.len(), residual_scale, &mut out)?;
         let n = first.as_slice().len();
         Ok(out
             .chunks_exact(n)
@@ -257,6 +275,12 @@ impl ResidualCalibrator {
     /// A flat action vector as the triplet records hold it (length a multiple of action_dim for
     /// per_step, exactly action_dim for flattened_chunk).
     pub fn calibrate_flat(&self, base: &[f32], z: &[f32], residual_scale: f32) -> Result<Vec<f32>> {
+        let mut out = vec![0f32; base.len()];
+        self.calibrate_into(base, z, residual_scale, &mut out)?;
+        Ok(out)
+    }
+
+    fn check_flat(&self, base: &[f32]) -> Result<()> {
         if base.is_empty()
             || !base.len().is_multiple_of(self.action_dim)
             || (self.layout == Layout::FlattenedChunk && base.len() != self.action_dim)
@@ -267,18 +291,18 @@ impl ResidualCalibrator {
                 got: base.len(),
             });
         }
-        check_finite("action", base)?;
-        self.calibrate_many(base, z, 1, residual_scale)
+        Ok(())
     }
 
-    /// `groups` chunks (concatenated in `base`), features concatenated in `zs`.
+    /// `groups` chunks (concatenated in `base`), features concatenated in `zs`, into `out`.
     fn calibrate_many(
         &self,
         base: &[f32],
         zs: &[f32],
         groups: usize,
         residual_scale: f32,
-    ) -> Result<Vec<f32>> {
+        out: &mut [f32],
+    ) -> Result<()> {
         if !(residual_scale.is_finite() && residual_scale >= 0.0) {
             return Err(CoreError::Config(format!(
                 "residual_scale {residual_scale}: expected a finite number >= 0"
@@ -287,14 +311,17 @@ impl ResidualCalibrator {
         if groups == 1 {
             self.check_features(zs)?;
         }
-        let t = self.residual_tanh(base, zs, groups);
+        // out = tanh(mlp([a, z])), then a + delta_scale * out in place.
+        SCRATCH.with_borrow_mut(|scratch| self.residual_tanh(base, zs, groups, scratch, out));
         let d = self.delta_scale;
-        let out: Vec<f32> = if residual_scale == 1.0 {
-            base.iter().zip(&t).map(|(&a, &t)| a + d * t).collect()
-        } else {
-            // The reference's a + s * (cal - a), rounded the same way.
-            base.iter().zip(&t).map(|(&a, &t)| a + residual_scale * ((a + d * t) - a)).collect()
-        };
+        for (o, &a) in out.iter_mut().zip(base) {
+            *o = if residual_scale == 1.0 {
+                a + d * *o
+            } else {
+                // The reference's a + s * (cal - a), rounded the same way.
+                a + residual_scale * ((a + d * *o) - a)
+            };
+        }
         if let Some(i) = out.iter().position(|v| !v.is_finite()) {
             return Err(CoreError::NonFinite {
                 what: "calibrated action".into(),
@@ -302,39 +329,62 @@ impl ResidualCalibrator {
                 value: out[i],
             });
         }
-        Ok(out)
+        Ok(())
     }
 }
 
+/// The serving forward's activations, per thread, grown to the largest chunk served so far.
+#[derive(Default)]
+struct Scratch {
+    zb: Vec<f32>,
+    h1: Vec<f32>,
+    h2: Vec<f32>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
+/// `v` resized to `n` (allocating only when it grows), for values that are overwritten.
+fn slots(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
+    v.resize(n, 0.0);
+    &mut v[..n]
+}
+
 impl ResidualCalibrator {
-    /// tanh(mlp([a, z])) for every row. The feature part of the first layer, W1[:, D..] z + b1,
-    /// is computed once per chunk and shared by its rows.
-    fn residual_tanh(&self, base: &[f32], zs: &[f32], groups: usize) -> Vec<f32> {
+    /// tanh(mlp([a, z])) for every row, into `out`. The feature part of the first layer,
+    /// W1[:, D..] z + b1, is computed once per chunk and shared by its rows.
+    fn residual_tanh(
+        &self,
+        base: &[f32],
+        zs: &[f32],
+        groups: usize,
+        scratch: &mut Scratch,
+        out: &mut [f32],
+    ) {
         let p = &self.packed;
         let (d, h, o) = (self.action_dim, self.hidden(), self.action_dim);
         let rows = base.len() / d;
         let per_group = rows / groups;
-        let mut zb = vec![0f32; groups * h];
-        fill_rows(&mut zb, &p.b1);
+        let zb = slots(&mut scratch.zb, groups * h);
+        fill_rows(zb, &p.b1);
         if self.feature_dim > 0 {
-            matmul_acc(&mut zb, zs, &p.w1z_t, groups, self.feature_dim, h);
+            matmul_acc(zb, zs, &p.w1z_t, groups, self.feature_dim, h);
         }
-        let mut h1 = vec![0f32; rows * h];
+        let h1 = slots(&mut scratch.h1, rows * h);
         for (r, row) in h1.chunks_exact_mut(h).enumerate() {
             let g = r / per_group;
             row.copy_from_slice(&zb[g * h..(g + 1) * h]);
         }
-        matmul_acc(&mut h1, base, &p.w1a_t, rows, d, h);
+        matmul_acc(h1, base, &p.w1a_t, rows, d, h);
         h1.iter_mut().for_each(|v| *v = v.max(0.0));
-        let mut h2 = vec![0f32; rows * h];
-        fill_rows(&mut h2, &p.b2);
-        matmul_acc(&mut h2, &h1, &p.w2_t, rows, h, h);
+        let h2 = slots(&mut scratch.h2, rows * h);
+        fill_rows(h2, &p.b2);
+        matmul_acc(h2, h1, &p.w2_t, rows, h, h);
         h2.iter_mut().for_each(|v| *v = v.max(0.0));
-        let mut out = vec![0f32; rows * o];
-        fill_rows(&mut out, &p.b3);
-        matmul_acc(&mut out, &h2, &p.w3_t, rows, h, o);
+        fill_rows(out, &p.b3);
+        matmul_acc(out, h2, &p.w3_t, rows, h, o);
         out.iter_mut().for_each(|v| *v = tanh(*v));
-        out
     }
 }
 
@@ -368,7 +418,8 @@ mod tests {
         let x: Vec<f32> =
             a.chunks(3).flat_map(|r| r.iter().chain(&z).copied().collect::<Vec<_>>()).collect();
         let want = c.mlp().forward(&x, 2).out;
-        let got = c.residual_tanh(&a, &z, 1);
+        let mut got = vec![0f32; 6];
+        c.residual_tanh(&a, &z, 1, &mut Scratch::default(), &mut got);
         close(&got, &want);
     }
 

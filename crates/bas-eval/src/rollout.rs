@@ -2,9 +2,13 @@
 //! cloning, and closed-loop carrier rollouts whose chunks go through a calibration backend (the
 //! service, or the calibrator in process) in one of the paper's modes.
 
-use crate::carrier::{ACTION_DIM, Carrier, CarrierOutput};
+use crate::carrier::{ACTION_DIM, Carrier, CarrierError, CarrierOutput};
 use bas_core::action::ActionChunk;
-use bas_gate::{Calibrate, Instruction, Mode, ProbeMask, ProbeView, Request, VisualFeatures};
+use bas_gate::{
+    BoxError, Calibrate, Instruction, Mode, ProbeMask, ProbeView, Request, VisualFeatures,
+};
+use bas_render::RenderError;
+use bas_sim::SimError;
 use bas_sim::episode::{Controller, Episode, Outcome};
 use bas_sim::expert::Expert;
 use bas_sim::intervention::Condition;
@@ -15,6 +19,32 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::time::Instant;
+
+/// Why a demo, an episode or a worker's setup could not run; each variant keeps its source.
+#[derive(Debug, thiserror::Error)]
+pub enum RolloutError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Render(#[from] RenderError),
+    #[error(transparent)]
+    Carrier(#[from] CarrierError),
+    #[error(transparent)]
+    Core(#[from] bas_core::CoreError),
+    #[error("mode {0} needs a calibration backend (the service or the calibrator in process)")]
+    NoBackend(Mode),
+    /// The backend (service client or in-process calibrator) refused or failed a call.
+    #[error("{what} at step {step}: {source}")]
+    Backend {
+        what: &'static str,
+        step: usize,
+        #[source]
+        source: BoxError,
+    },
+    /// A worker's own state (its calibration backends) could not be set up.
+    #[error("setting up a worker: {0}")]
+    Setup(#[source] BoxError),
+}
 
 /// One scripted-expert demo as the carrier sees it.
 pub struct Demo {
@@ -59,7 +89,7 @@ pub fn expert_demo(
     view: &mut View,
     noise: f32,
     wordings: DemoWordings,
-) -> Result<Demo, String> {
+) -> Result<Demo, RolloutError> {
     let (condition, mut rng) = demo_condition(seed, wordings);
     let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
     let mut expert = Expert::new(&ep.applied.goal.clone());
@@ -71,7 +101,7 @@ pub fn expert_demo(
         success: false,
     };
     while !ep.done {
-        let frame = view.render(&ep, CameraName::Agent).map_err(|e| e.to_string())?;
+        let frame = view.render(&ep, CameraName::Agent)?;
         let a = expert.act(&ep);
         let executed = perturb(a, noise, &mut rng);
         demo.frames.push(frame.rgb);
@@ -220,16 +250,14 @@ pub fn carrier_episode(
     mode: Mode,
     mut backend: Option<Backend<'_>>,
     mask: MaskSource,
-) -> Result<EpisodeResult, String> {
+) -> Result<EpisodeResult, RolloutError> {
     if mode != Mode::Frozen && backend.is_none() {
-        return Err(format!(
-            "mode {mode} needs a calibration backend (the service or the calibrator in process)"
-        ));
+        return Err(RolloutError::NoBackend(mode));
     }
     let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
     let cfg = &carrier.config;
     let instruction = ep.instruction().to_string();
-    let z = carrier.instruction_features(&instruction).map_err(|e| e.to_string())?;
+    let z = carrier.instruction_features(&instruction)?;
     let goal_ids: Vec<u32> = ep
         .applied
         .goal
@@ -257,12 +285,15 @@ pub fn carrier_episode(
         latency_us: Vec::new(),
         probe_closer: Vec::new(),
     };
-    let err = |e: &dyn std::fmt::Display| e.to_string();
+    let backend_error = |what: &'static str, step: usize, source: BoxError| RolloutError::Backend {
+        what,
+        step,
+        source,
+    };
     while !ep.done {
-        let frame = view.render(&ep, CameraName::Agent).map_err(|e| err(&e))?;
-        let base: CarrierOutput = carrier.act(&frame.rgb, &obs.state, &z).map_err(|e| err(&e))?;
-        let base_chunk =
-            ActionChunk::new(cfg.horizon, ACTION_DIM, base.chunk.clone()).map_err(|e| err(&e))?;
+        let frame = view.render(&ep, CameraName::Agent)?;
+        let base: CarrierOutput = carrier.act(&frame.rgb, &obs.state, &z)?;
+        let base_chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, base.chunk.clone())?;
         let uses_probe = matches!(mode, Mode::Pres | Mode::Full);
         let probe = if uses_probe {
             let keep = mask.keep(&frame.mask, &keep_ids, target_id, seed ^ ep.steps as u64);
@@ -271,10 +302,9 @@ pub fn carrier_episode(
             let img = b
                 .calibrate
                 .probe(&frame.rgb, cfg.image, cfg.image, keep, b.probe)
-                .map_err(|e| err(&e))?;
-            let out = carrier.act(&img, &obs.state, &z).map_err(|e| err(&e))?;
-            let chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, out.chunk.clone())
-                .map_err(|e| err(&e))?;
+                .map_err(|e| backend_error("probing the view", ep.steps, e))?;
+            let out = carrier.act(&img, &obs.state, &z)?;
+            let chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, out.chunk.clone())?;
             Some((out, chunk))
         } else {
             None
@@ -302,7 +332,10 @@ pub fn carrier_episode(
         let (action, tau, residual_norm) = match backend.as_mut() {
             Some(b) if mode != Mode::Frozen => {
                 let t = Instant::now();
-                let c = b.calibrate.calibrate(&req).map_err(|e| err(&e))?;
+                let c = b
+                    .calibrate
+                    .calibrate(&req)
+                    .map_err(|e| backend_error("calibrating the chunk", ep.steps, e))?;
                 r.latency_us.push(t.elapsed().as_secs_f64() * 1e6);
                 (c.action.into_vec(), c.trace.tau, c.trace.residual_norm)
             }
@@ -340,18 +373,18 @@ pub fn carrier_episode(
 /// a thread's thread-local destructors (rust-lang/rust#116179), and Mesa's lavapipe still ran its
 /// own on a worker while `exit` tore the process down, about once in 450 short campaigns
 /// ("double free or corruption" after the report was printed).
-pub fn run_parallel<J: Send + Sync, S, R: Send>(
+pub fn run_parallel<J: Send + Sync, S, R: Send, E: Send>(
     jobs: &[J],
     workers: usize,
-    init: impl Fn() -> Result<S, String> + Sync,
+    init: impl Fn() -> Result<S, E> + Sync,
     work: impl Fn(&mut S, &J) -> R + Sync,
     mut done: impl FnMut(usize, R) -> bool,
-) -> Result<(), String> {
+) -> Result<(), E> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     let next = AtomicUsize::new(0);
     let stop = AtomicBool::new(false);
     // A rendezvous channel: a worker is at most one job ahead of the caller, so a stop is prompt.
-    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, R), String>>(0);
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, R), E>>(0);
     std::thread::scope(|s| {
         let handles: Vec<_> = (0..workers.max(1).min(jobs.len().max(1)))
             .map(|_| {
@@ -421,34 +454,30 @@ pub fn collect_triplets(
     stride: usize,
     noise: f32,
     split: bas_core::records::Split,
-) -> Result<Vec<bas_core::records::TripletRecord>, String> {
+) -> Result<Vec<bas_core::records::TripletRecord>, RolloutError> {
     use bas_core::records::TripletRecord;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7a11);
     let (mut ep, mut obs) = Episode::reset(task, Condition::Clean, seed)?;
     let mut expert = Expert::new(&task.goal);
     let h = carrier.config.horizon;
     let clean = task.instructions.clean.clone();
-    let z = |t: &str| carrier.instruction_features(t).map_err(|e| e.to_string());
+    let z = |t: &str| carrier.instruction_features(t);
     let to64 = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
     // (step, control text, clean, control, [(break text, break base, break expert)])
     type Pending = (usize, String, Vec<f32>, Vec<f32>, Vec<(String, Vec<f32>, [f32; 7])>);
     let mut pending: Vec<Pending> = Vec::new();
     let mut actions: Vec<[f32; 7]> = Vec::new();
-    let err = |e: &dyn std::fmt::Display| e.to_string();
     while !ep.done {
         if ep.steps % stride == 0 {
-            let frame = view.render(&ep, CameraName::Agent).map_err(|e| err(&e))?;
+            let frame = view.render(&ep, CameraName::Agent)?;
             let control = task.instructions.control
                 [rng.random_range(0..task.instructions.control.len())]
             .clone();
-            let c = carrier.act(&frame.rgb, &obs.state, &z(&clean)?).map_err(|e| err(&e))?.chunk;
-            let u = carrier.act(&frame.rgb, &obs.state, &z(&control)?).map_err(|e| err(&e))?.chunk;
+            let c = carrier.act(&frame.rgb, &obs.state, &z(&clean)?)?.chunk;
+            let u = carrier.act(&frame.rgb, &obs.state, &z(&control)?)?.chunk;
             let mut breaks = Vec::new();
             for b in &task.breaks {
-                let base = carrier
-                    .act(&frame.rgb, &obs.state, &z(&b.instruction)?)
-                    .map_err(|e| err(&e))?
-                    .chunk;
+                let base = carrier.act(&frame.rgb, &obs.state, &z(&b.instruction)?)?.chunk;
                 let redirect = Expert::new(&b.goal).act(&ep);
                 breaks.push((b.instruction.clone(), base, redirect));
             }
@@ -567,7 +596,7 @@ mod tests {
         run_parallel(
             &jobs,
             3,
-            || Ok(0u64),
+            || Ok::<_, String>(0u64),
             |calls, j| {
                 *calls += 1;
                 j * j
@@ -584,7 +613,7 @@ mod tests {
         run_parallel(
             &jobs,
             2,
-            || Ok(()),
+            || Ok::<_, String>(()),
             |_, j| *j,
             |_, _| {
                 got += 1;

@@ -6,7 +6,7 @@
 
 use crate::campaign::{Plan, Row, Store, Summary, Treatment, summarize};
 use crate::carrier::Carrier;
-use crate::rollout::{Backend, MaskSource, carrier_episode, run_parallel};
+use crate::rollout::{Backend, MaskSource, RolloutError, carrier_episode, run_parallel};
 use bas_gate::{Calibrate, Calibrator, GateConfig, ProbeView};
 use bas_service::config::load_checkpoint;
 use bas_service::process::Servers;
@@ -33,6 +33,8 @@ pub enum RunError {
     Setup(String),
     #[error(transparent)]
     Campaign(#[from] crate::campaign::CampaignError),
+    #[error(transparent)]
+    Rollout(#[from] RolloutError),
     /// The run stopped on an episode that could not run; what finished is in the store.
     #[error("campaign stopped: {message} ({done} of {planned} episodes are in {})", dir.display())]
     Stopped { message: String, done: usize, planned: usize, dir: PathBuf },
@@ -83,15 +85,14 @@ impl Campaign<'_> {
             .conditions
             .iter()
             .map(|c| c.parse().map(|p| (c.clone(), p)))
-            .collect::<Result<_, String>>()
-            .map_err(setup)?;
+            .collect::<Result<_, bas_sim::SimError>>()
+            .map_err(RolloutError::from)?;
         for t in &self.plan.tasks {
             if !self.tasks.contains_key(t) {
                 return Err(setup(format!("the plan's task `{t}` was not given")));
             }
         }
-        let image =
-            Carrier::load(self.carrier).map_err(|e| setup(e.to_string()))?.config.image as u32;
+        let image = Carrier::load(self.carrier).map_err(RolloutError::from)?.config.image as u32;
 
         // One server per checkpoint (service backend).
         let mut checkpoints: Vec<&PathBuf> =
@@ -123,19 +124,21 @@ impl Campaign<'_> {
             m["wall_s_this_run"] = wall.into();
             m
         };
-        let init = || -> Result<(Carrier, View, HashMap<String, Box<dyn Calibrate>>), String> {
-            let c = Carrier::load(self.carrier).map_err(|e| e.to_string())?;
-            let v = View::new(image, image).map_err(|e| e.to_string())?;
-            let mut backends: HashMap<String, Box<dyn Calibrate>> = HashMap::new();
-            for arm in &self.plan.treatments {
-                let Some(ckpt) = &arm.checkpoint else { continue };
-                backends.insert(
-                    arm.name.clone(),
-                    self.backend_for(ckpt, &services).map_err(|e| e.to_string())?,
-                );
-            }
-            Ok((c, v, backends))
-        };
+        let init =
+            || -> Result<(Carrier, View, HashMap<String, Box<dyn Calibrate>>), RolloutError> {
+                let c = Carrier::load(self.carrier)?;
+                let v = View::new(image, image)?;
+                let mut backends: HashMap<String, Box<dyn Calibrate>> = HashMap::new();
+                for arm in &self.plan.treatments {
+                    let Some(ckpt) = &arm.checkpoint else { continue };
+                    backends.insert(
+                        arm.name.clone(),
+                        self.backend_for(ckpt, &services)
+                            .map_err(|e| RolloutError::Setup(Box::new(e)))?,
+                    );
+                }
+                Ok((c, v, backends))
+            };
         let mut failure = None;
         let mut since_summary = 0;
         run_parallel(
@@ -186,14 +189,13 @@ impl Campaign<'_> {
                         }
                     }
                     Err(e) => {
-                        failure = Some(e);
+                        failure = Some(e.to_string());
                         return false;
                     }
                 }
                 !stop.load(Ordering::Relaxed)
             },
-        )
-        .map_err(setup)?;
+        )?;
         drop(servers);
         let wall_s = started.elapsed().as_secs_f64();
         let summary = summarize(self.plan, &store.rows, meta(wall_s));

@@ -6,7 +6,8 @@
 use crate::campaign::Rate;
 use crate::carrier::{Carrier, InstructionFeature, Samples};
 use crate::rollout::{
-    Demo, DemoWordings, MaskSource, carrier_episode, collect_triplets, expert_demo, run_parallel,
+    Demo, DemoWordings, MaskSource, RolloutError, carrier_episode, collect_triplets, expert_demo,
+    run_parallel,
 };
 use bas_core::records::{Split, TripletRecord};
 use bas_gate::Mode;
@@ -30,8 +31,10 @@ pub enum TrainingError {
     TooFewDemos { task: String, kept: usize, attempts: usize, wanted: usize },
     #[error("{0}")]
     Options(String),
-    #[error("{0}")]
-    Simulation(String),
+    #[error(transparent)]
+    Rollout(#[from] crate::rollout::RolloutError),
+    #[error("{failed} of {total} episodes failed to run (see the warnings)")]
+    EpisodesFailed { failed: usize, total: usize },
     #[error(transparent)]
     Carrier(#[from] crate::carrier::CarrierError),
     #[error(transparent)]
@@ -121,7 +124,7 @@ pub fn collect_demos(
     run_parallel(
         &jobs,
         o.workers,
-        || View::new(image as u32, image as u32).map_err(|e| e.to_string()),
+        || View::new(image as u32, image as u32).map_err(RolloutError::from),
         |view, &(t, seed)| expert_demo(&tasks[t], seed, view, o.noise, o.wordings),
         |i, r| {
             tick();
@@ -133,8 +136,7 @@ pub fn collect_demos(
             }
             true
         },
-    )
-    .map_err(TrainingError::Simulation)?;
+    )?;
     let mut set = DemoSet {
         train: Samples::new(image, horizon),
         val: Samples::new(image, horizon),
@@ -204,12 +206,7 @@ pub fn collect_records(
     run_parallel(
         &jobs,
         o.workers,
-        || {
-            Ok((
-                Carrier::load(carrier_dir).map_err(|e| e.to_string())?,
-                View::new(size, size).map_err(|e| e.to_string())?,
-            ))
-        },
+        || -> Result<_, RolloutError> { Ok((Carrier::load(carrier_dir)?, View::new(size, size)?)) },
         |(c, v), &(t, k)| {
             let split = if (k as usize + 1).is_multiple_of(o.val_every) {
                 Split::Val
@@ -226,8 +223,7 @@ pub fn collect_records(
             }
             true
         },
-    )
-    .map_err(TrainingError::Simulation)?;
+    )?;
     records.sort_by_key(|(i, _)| *i);
     let records: Vec<TripletRecord> = records.into_iter().flat_map(|(_, r)| r).collect();
     bas_core::records::validate(&records)?;
@@ -298,9 +294,8 @@ pub fn measure(
     run_parallel(
         &jobs,
         workers,
-        || {
-            let c = Carrier::load(carrier_dir).map_err(|e| e.to_string())?;
-            Ok((c, View::new(image, image).map_err(|e| e.to_string())?))
+        || -> Result<_, RolloutError> {
+            Ok((Carrier::load(carrier_dir)?, View::new(image, image)?))
         },
         |(c, v), &(cell, seed)| {
             let (t, condition) = cells[cell];
@@ -317,13 +312,9 @@ pub fn measure(
             }
             true
         },
-    )
-    .map_err(TrainingError::Simulation)?;
+    )?;
     if errors > 0 {
-        return Err(TrainingError::Simulation(format!(
-            "{errors} of {} episodes failed to run (see the warnings)",
-            jobs.len()
-        )));
+        return Err(TrainingError::EpisodesFailed { failed: errors, total: jobs.len() });
     }
     let at = |o: Outcome, cell: usize| Rate::new(counts[cell][o as usize], episodes);
     let mut out = CarrierProperties { episodes, seed_start: CHECK_SEED, tasks: Vec::new() };

@@ -8,6 +8,7 @@
 //!   gripper in [-1, 1], -1 open and +1 closed (LIBERO's sign).
 //! - `Joint`, as on the real arm: six joint targets (rad) and the gripper opening (m).
 
+use crate::SimError;
 use crate::intervention::{Applied, Condition};
 use crate::physics::GRIPPER_MAX;
 use crate::scene::{GoalTracker, Placed, Scene};
@@ -93,7 +94,7 @@ impl Episode {
         task: &Task,
         condition: Condition,
         seed: u64,
-    ) -> Result<(Episode, Observation), String> {
+    ) -> Result<(Episode, Observation), SimError> {
         let applied = Applied::new(task, condition, seed)?;
         let (mut scene, placed) = Scene::build(task, seed, &applied.scene);
         // Let contacts settle before the first observation.
@@ -161,9 +162,9 @@ impl Episode {
     }
 
     /// One control step. Non-finite actions are refused (nothing moves).
-    pub fn step(&mut self, action: &[f32; 7], controller: Controller) -> Result<Step, String> {
-        if let Some(i) = action.iter().position(|v| !v.is_finite()) {
-            return Err(format!("action[{i}] is {}, expected a finite number", action[i]));
+    pub fn step(&mut self, action: &[f32; 7], controller: Controller) -> Result<Step, SimError> {
+        if let Some(index) = action.iter().position(|v| !v.is_finite()) {
+            return Err(SimError::NonFiniteAction { index, value: action[index] });
         }
         let physics = &mut self.scene.physics;
         let (q_target, opening) = match controller {

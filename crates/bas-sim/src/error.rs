@@ -11,12 +11,12 @@ pub enum SimError {
     /// A condition string that does not parse (the message of `Condition`'s `FromStr`).
     #[error("{0}")]
     Condition(String),
-    /// An episode could not be reset or stepped.
-    #[error("{0}")]
-    Episode(String),
-    /// A recorded frame could not be rendered or written.
-    #[error("{0}")]
-    Frame(String),
+    /// The task lacks what the condition asks for (a break of that family, rewordings).
+    #[error("task {task} has {missing}")]
+    Missing { task: String, missing: String },
+    /// A step's action has a NaN or infinite value (nothing moved).
+    #[error("action[{index}] is {value}, expected a finite number")]
+    NonFiniteAction { index: usize, value: f32 },
     #[error(transparent)]
     Render(#[from] bas_render::RenderError),
     #[error(transparent)]

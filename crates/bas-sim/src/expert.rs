@@ -360,7 +360,7 @@ impl Expert {
         task: &crate::task::Task,
         condition: crate::intervention::Condition,
         seed: u64,
-    ) -> Result<Episode, String> {
+    ) -> Result<Episode, SimError> {
         let (mut ep, _) = Episode::reset(task, condition, seed)?;
         let mut ex = Expert::new(&ep.applied.goal.clone());
         while !ep.done {
@@ -377,7 +377,7 @@ impl Expert {
                 break;
             }
             let a = self.act(ep);
-            ep.step(&a, Controller::EeDelta).map_err(SimError::Episode)?;
+            ep.step(&a, Controller::EeDelta)?;
         }
         Ok(())
     }
@@ -531,8 +531,8 @@ impl Expert {
 /// `break[:FAMILY]`, a preserving family, ...: [`Condition`]'s `FromStr`), with the expert for
 /// the episode's own goal.
 pub fn start(task: &Task, condition: &str, seed: u64) -> Result<(Episode, Expert), SimError> {
-    let condition: Condition = condition.parse().map_err(SimError::Condition)?;
-    let (ep, _) = Episode::reset(task, condition, seed).map_err(SimError::Episode)?;
+    let condition: Condition = condition.parse()?;
+    let (ep, _) = Episode::reset(task, condition, seed)?;
     let expert = Expert::new(&ep.applied.goal);
     Ok((ep, expert))
 }
@@ -566,7 +566,7 @@ pub fn success_rate(
         let (mut success, mut failed, mut steps) = (0u64, Vec::new(), Vec::new());
         for k in 0..episodes {
             let seed = first_seed + k;
-            let ep = Expert::solve(t, condition, seed).map_err(SimError::Episode)?;
+            let ep = Expert::solve(t, condition, seed)?;
             if matches!(ep.outcome(), Outcome::Success | Outcome::New) {
                 success += 1;
                 steps.push(ep.steps);
@@ -661,7 +661,10 @@ mod tests {
             matches!(&e, SimError::Condition(m) if m.contains("unknown break family `colour`"))
         );
         let e = start(&milk, "break:subgoal_order", 7).err().expect("milk has no such break");
-        assert!(matches!(&e, SimError::Episode(m) if m.contains("no subgoal_order break")), "{e}");
+        assert!(
+            matches!(&e, SimError::Missing { missing, .. } if missing == "no subgoal_order break"),
+            "{e}"
+        );
         let (mut ep, mut ex) = start(&milk, "break", 7).unwrap();
         assert_eq!(ep.applied.condition, Condition::Break(None));
         assert_ne!(ep.applied.goal, milk.goal, "the expert is for the changed goal");

@@ -4,6 +4,7 @@
 //! the meaning: target object, destination, spatial relation, subgoal order, executability. Each
 //! application records what it changed.
 
+use crate::SimError;
 use crate::catalog::Kind;
 use crate::scene::SceneChanges;
 use crate::task::{BreakFamily, Goal, Task};
@@ -76,65 +77,69 @@ pub enum Condition {
 }
 
 impl FromStr for Condition {
-    type Err = String;
+    type Err = SimError;
 
-    /// `clean`, `control[:K]`, `break[:FAMILY]`, a preserving family name, or
-    /// `break[:FAMILY]+VISUAL` (a break under a visual preserving shift).
-    fn from_str(s: &str) -> Result<Self, String> {
-        if let Some((b, v)) = s.split_once('+') {
-            let visual = match v.parse::<Condition>() {
-                Ok(Condition::Preserve(p)) if p.is_visual() => p,
-                _ => {
-                    return Err(format!(
-                        "condition `{s}`: after `+` expected a visual preserving family ({})",
-                        Preserving::ALL
-                            .iter()
-                            .filter(|p| p.is_visual())
-                            .map(|p| p.name())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ));
-                }
-            };
-            return match b.parse::<Condition>() {
-                Ok(Condition::Break(f)) => Ok(Condition::BreakUnder(f, visual)),
-                _ => Err(format!("condition `{s}`: before `+` expected break[:FAMILY]")),
-            };
-        }
-        let (head, arg) = s.split_once(':').map_or((s, None), |(h, a)| (h, Some(a)));
-        let families = "target_object, destination, spatial_relation, subgoal_order, executability";
-        Ok(match (head, arg) {
-            ("clean", None) => Condition::Clean,
-            ("control", None) => Condition::Control(None),
-            ("control", Some(k)) => Condition::Control(Some(
-                k.parse()
-                    .map_err(|_| format!("condition `{s}`: control:K takes a rewording index"))?,
-            )),
-            ("break", None) => Condition::Break(None),
-            ("break", Some(f)) => Condition::Break(Some(match f {
-                "target_object" => BreakFamily::TargetObject,
-                "destination" => BreakFamily::Destination,
-                "spatial_relation" => BreakFamily::SpatialRelation,
-                "subgoal_order" => BreakFamily::SubgoalOrder,
-                "executability" => BreakFamily::Executability,
-                other => {
-                    return Err(format!(
-                        "condition `{s}`: unknown break family `{other}`, expected one of {families}"
-                    ));
-                }
-            })),
-            (p, None) => match Preserving::ALL.iter().find(|f| f.name() == p) {
-                Some(&f) => Condition::Preserve(f),
-                None => {
-                    return Err(format!(
-                        "unknown condition `{s}`: expected clean, control[:K], break[:FAMILY] ({families}) or one of {}",
-                        Preserving::ALL.map(|f| f.name()).join(", ")
-                    ));
-                }
-            },
-            _ => return Err(format!("condition `{s}`: `{head}` takes no argument")),
-        })
+    fn from_str(s: &str) -> Result<Self, SimError> {
+        parse_condition(s).map_err(SimError::Condition)
     }
+}
+
+/// `clean`, `control[:K]`, `break[:FAMILY]`, a preserving family name, or
+/// `break[:FAMILY]+VISUAL` (a break under a visual preserving shift); the message names what was
+/// wrong and what was expected.
+fn parse_condition(s: &str) -> Result<Condition, String> {
+    if let Some((b, v)) = s.split_once('+') {
+        let visual = match v.parse::<Condition>() {
+            Ok(Condition::Preserve(p)) if p.is_visual() => p,
+            _ => {
+                return Err(format!(
+                    "condition `{s}`: after `+` expected a visual preserving family ({})",
+                    Preserving::ALL
+                        .iter()
+                        .filter(|p| p.is_visual())
+                        .map(|p| p.name())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ));
+            }
+        };
+        return match b.parse::<Condition>() {
+            Ok(Condition::Break(f)) => Ok(Condition::BreakUnder(f, visual)),
+            _ => Err(format!("condition `{s}`: before `+` expected break[:FAMILY]")),
+        };
+    }
+    let (head, arg) = s.split_once(':').map_or((s, None), |(h, a)| (h, Some(a)));
+    let families = "target_object, destination, spatial_relation, subgoal_order, executability";
+    Ok(match (head, arg) {
+        ("clean", None) => Condition::Clean,
+        ("control", None) => Condition::Control(None),
+        ("control", Some(k)) => Condition::Control(Some(
+            k.parse().map_err(|_| format!("condition `{s}`: control:K takes a rewording index"))?,
+        )),
+        ("break", None) => Condition::Break(None),
+        ("break", Some(f)) => Condition::Break(Some(match f {
+            "target_object" => BreakFamily::TargetObject,
+            "destination" => BreakFamily::Destination,
+            "spatial_relation" => BreakFamily::SpatialRelation,
+            "subgoal_order" => BreakFamily::SubgoalOrder,
+            "executability" => BreakFamily::Executability,
+            other => {
+                return Err(format!(
+                    "condition `{s}`: unknown break family `{other}`, expected one of {families}"
+                ));
+            }
+        })),
+        (p, None) => match Preserving::ALL.iter().find(|f| f.name() == p) {
+            Some(&f) => Condition::Preserve(f),
+            None => {
+                return Err(format!(
+                    "unknown condition `{s}`: expected clean, control[:K], break[:FAMILY] ({families}) or one of {}",
+                    Preserving::ALL.map(|f| f.name()).join(", ")
+                ));
+            }
+        },
+        _ => return Err(format!("condition `{s}`: `{head}` takes no argument")),
+    })
 }
 
 impl std::fmt::Display for Condition {
@@ -203,7 +208,7 @@ pub const NOISE_MARGIN: (f32, f32) = (8.0, 16.0);
 pub const NOISE_HARD: (f32, f32) = (24.0, 40.0);
 
 impl Applied {
-    pub fn new(task: &Task, condition: Condition, seed: u64) -> Result<Self, String> {
+    pub fn new(task: &Task, condition: Condition, seed: u64) -> Result<Self, SimError> {
         // Its own stream, so an intervention's draws do not shift the scene's placements.
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
         let mut a = Applied {
@@ -229,16 +234,14 @@ impl Applied {
     }
 
     /// The task's break of `family` (None: its first): its instruction, goal and scene changes.
-    fn break_task(&mut self, task: &Task, family: Option<BreakFamily>) -> Result<(), String> {
+    fn break_task(&mut self, task: &Task, family: Option<BreakFamily>) -> Result<(), SimError> {
         let b = match family {
             Some(f) => task
                 .breaks
                 .iter()
                 .find(|b| b.family == f)
-                .ok_or_else(|| format!("task {} has no {} break", task.name, f.name()))?,
-            None => {
-                task.breaks.first().ok_or_else(|| format!("task {} has no break", task.name))?
-            }
+                .ok_or_else(|| missing(task, format!("no {} break", f.name())))?,
+            None => task.breaks.first().ok_or_else(|| missing(task, "no break".into()))?,
         };
         self.instruction = b.instruction.clone();
         self.goal = b.goal.clone();
@@ -252,10 +255,15 @@ impl Applied {
     }
 
     /// A preserving intervention: the scene, appearance or wording changes of `p`.
-    fn preserve(&mut self, task: &Task, p: Preserving, rng: &mut ChaCha8Rng) -> Result<(), String> {
-        let pick = |rng: &mut ChaCha8Rng, v: &[String], what: &str| -> Result<String, String> {
+    fn preserve(
+        &mut self,
+        task: &Task,
+        p: Preserving,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), SimError> {
+        let pick = |rng: &mut ChaCha8Rng, v: &[String], what: &str| -> Result<String, SimError> {
             if v.is_empty() {
-                return Err(format!("task {} has no {what} instructions", task.name));
+                return Err(missing(task, format!("no {what} instructions")));
             }
             Ok(v[rng.random_range(0..v.len())].clone())
         };
@@ -349,20 +357,22 @@ impl Applied {
         task: &Task,
         k: Option<usize>,
         rng: &mut ChaCha8Rng,
-    ) -> Result<(), String> {
+    ) -> Result<(), SimError> {
         let v = &task.instructions.control;
         self.instruction = match k {
             Some(k) => v.get(k).cloned().ok_or_else(|| {
-                format!("task {} has {} control rewordings, not {}", task.name, v.len(), k + 1)
+                missing(task, format!("{} control rewordings, not {}", v.len(), k + 1))
             })?,
-            None if v.is_empty() => {
-                return Err(format!("task {} has no control instructions", task.name));
-            }
+            None if v.is_empty() => return Err(missing(task, "no control instructions".into())),
             None => v[rng.random_range(0..v.len())].clone(),
         };
         self.changes.push(format!("instruction reworded: {:?}", self.instruction));
         Ok(())
     }
+}
+
+fn missing(task: &Task, missing: String) -> SimError {
+    SimError::Missing { task: task.name.clone(), missing }
 }
 
 #[cfg(test)]
@@ -386,17 +396,24 @@ mod tests {
         ] {
             assert_eq!(s.parse::<Condition>().unwrap().to_string(), s);
         }
-        assert!("break:colour".parse::<Condition>().unwrap_err().contains("target_object"));
-        assert!("sunny".parse::<Condition>().unwrap_err().contains("illumination"));
+        assert!(
+            "break:colour".parse::<Condition>().unwrap_err().to_string().contains("target_object")
+        );
+        assert!("sunny".parse::<Condition>().unwrap_err().to_string().contains("illumination"));
         // A composite is a break under a visual shift, nothing else.
         assert!(
             "break+paraphrase"
                 .parse::<Condition>()
                 .unwrap_err()
+                .to_string()
                 .contains("visual preserving family")
         );
         assert!(
-            "clean+style".parse::<Condition>().unwrap_err().contains("before `+` expected break")
+            "clean+style"
+                .parse::<Condition>()
+                .unwrap_err()
+                .to_string()
+                .contains("before `+` expected break")
         );
     }
 
@@ -434,11 +451,13 @@ mod tests {
         assert!(
             Applied::new(t, Condition::Break(Some(BreakFamily::SubgoalOrder)), 7)
                 .unwrap_err()
+                .to_string()
                 .contains("no subgoal_order break")
         );
         assert!(
             Applied::new(t, Condition::Control(Some(9)), 7)
                 .unwrap_err()
+                .to_string()
                 .contains("4 control rewordings")
         );
     }

@@ -105,65 +105,46 @@ impl EpisodeRecorder {
         view: &mut View,
         action: Option<(&[f32; 7], Controller)>,
         goals: GoalStatus,
-    ) -> Result<(), String> {
+    ) -> Result<(), SimError> {
         let t = sim_time(ep.steps);
-        let e = |e: RecordError| e.to_string();
         for (cam, ch) in [(CameraName::Agent, self.rgb[0]), (CameraName::Wrist, self.rgb[1])] {
-            let f = view.render(ep, cam).map_err(|e| e.to_string())?;
-            let png =
-                |rgb: &[u8]| encode_png_rgb(f.width, f.height, rgb).map_err(|e| e.to_string());
-            self.rec
-                .log(ch, t, &foxglove::CompressedImage::png(t, cam_frame(cam), &png(&f.rgb)?))
-                .map_err(e)?;
+            let f = view.render(ep, cam)?;
+            let png = |rgb: &[u8]| encode_png_rgb(f.width, f.height, rgb);
+            self.rec.log(
+                ch,
+                t,
+                &foxglove::CompressedImage::png(t, cam_frame(cam), &png(&f.rgb)?),
+            )?;
             if cam == CameraName::Agent {
-                self.rec
-                    .log(
-                        self.mask,
-                        t,
-                        &foxglove::CompressedImage::png(
-                            t,
-                            "agent",
-                            &png(&colourise_mask(&f.mask))?,
-                        ),
-                    )
-                    .map_err(e)?;
-                self.rec
-                    .log(
-                        self.depth,
-                        t,
-                        &foxglove::RawImage::depth_mm(t, "agent", f.width, f.height, &f.depth),
-                    )
-                    .map_err(e)?;
+                self.rec.log(
+                    self.mask,
+                    t,
+                    &foxglove::CompressedImage::png(t, "agent", &png(&colourise_mask(&f.mask))?),
+                )?;
+                self.rec.log(
+                    self.depth,
+                    t,
+                    &foxglove::RawImage::depth_mm(t, "agent", f.width, f.height, &f.depth),
+                )?;
             }
         }
         let obs = ep.observation();
         let mut pos = [0.0; 7];
         pos[..6].copy_from_slice(&obs.joints);
         pos[6] = obs.opening;
-        self.rec
-            .log(self.joints, t, &foxglove::JointStates::positions(t, &JOINTS, &pos))
-            .map_err(e)?;
+        self.rec.log(self.joints, t, &foxglove::JointStates::positions(t, &JOINTS, &pos))?;
         if let Some((a, controller)) = action {
-            self.rec
-                .log(
-                    self.action,
-                    t,
-                    &ActionMsg { timestamp: t.into(), step: ep.steps, controller, action: a },
-                )
-                .map_err(e)?;
-        }
-        self.rec
-            .log(
-                self.goals,
+            self.rec.log(
+                self.action,
                 t,
-                &GoalMsg {
-                    timestamp: t.into(),
-                    step: ep.steps,
-                    instruction: ep.instruction(),
-                    goals,
-                },
-            )
-            .map_err(e)?;
+                &ActionMsg { timestamp: t.into(), step: ep.steps, controller, action: a },
+            )?;
+        }
+        self.rec.log(
+            self.goals,
+            t,
+            &GoalMsg { timestamp: t.into(), step: ep.steps, instruction: ep.instruction(), goals },
+        )?;
         Ok(())
     }
 
@@ -182,11 +163,11 @@ pub fn record_expert(
 ) -> Result<u64, SimError> {
     let mut rec = EpisodeRecorder::create(path)?;
     rec.start(ep)?;
-    rec.frame(ep, view, None, GoalStatus::default()).map_err(SimError::Frame)?;
+    rec.frame(ep, view, None, GoalStatus::default())?;
     while !ep.done {
         let act = expert.act(ep);
-        let s = ep.step(&act, Controller::EeDelta).map_err(SimError::Episode)?;
-        rec.frame(ep, view, Some((&act, Controller::EeDelta)), s.goals).map_err(SimError::Frame)?;
+        let s = ep.step(&act, Controller::EeDelta)?;
+        rec.frame(ep, view, Some((&act, Controller::EeDelta)), s.goals)?;
     }
     Ok(rec.finish()?)
 }

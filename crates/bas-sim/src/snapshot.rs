@@ -75,7 +75,7 @@ impl Sheet {
             }
             conditions.extend(t.breaks.iter().map(|b| Condition::Break(Some(b.family))));
             for c in conditions {
-                let (ep, _) = Episode::reset(t, c, seed).map_err(SimError::Episode)?;
+                let (ep, _) = Episode::reset(t, c, seed)?;
                 let f = view.render(&ep, CameraName::Agent)?;
                 legend.push(json!({"task": name, "condition": c.to_string(),
                     "instruction": ep.instruction(), "changes": ep.applied.changes}));
