@@ -23,8 +23,9 @@ python3 -c "import pytest" 2>/dev/null || pip pytest
 
 # Rust: unit, property, integration (real bas serve processes over iceoryx2) and example tests.
 cargo test --release --workspace
-# The benches, once each in test mode (a smoke test; `cargo bench` measures).
-cargo test --release --benches
+# The benches, once each in test mode (a smoke test; `cargo bench` measures). `--workspace` keeps
+# the features the workspace build above resolved, so nothing is rebuilt for them.
+cargo test --release --workspace --bench '*'
 
 # Python: build the wheel, install it, run the pytest suite against it.
 rm -rf target/wheels
