@@ -2,12 +2,12 @@
 //! bow, hash and cached MiniLM features; the whole Calibrator in core mode; gate + fusion; the
 //! probe on 224 and 256 images with and without a mask; one training epoch on 10,000 records.
 
-use bas_core::checkpoint::{Checkpoint, Provenance};
+use bas_core::checkpoint::{ActionSpace, Checkpoint, Provenance};
 use bas_core::features::{BowEncoder, CachedEncoder, EncoderSpec, HashEncoder, InstructionEncoder};
 use bas_core::mlp::{Mlp, MlpShape};
 use bas_core::records::RecordSet;
 use bas_core::synth::{SynthConfig, generate};
-use bas_core::train::{TrainConfig, fit_encoder, train};
+use bas_core::train::{EncoderChoice, TrainConfig, fit_encoder, train};
 use bas_core::{ActionChunk, Layout, ResidualCalibrator};
 use bas_gate::gate::{Gaps, factors, fuse};
 use bas_gate::{
@@ -89,8 +89,7 @@ fn calibrator_core_mode(b: &mut Bench) {
         carrier: None,
         bas_version: "bench".into(),
     };
-    let ckpt = Checkpoint::new(calibrator(enc.dim()), spec, "libero_env", "none", None, prov, None)
-        .unwrap();
+    let ckpt = Checkpoint::new(calibrator(enc.dim()), spec, &ActionSpace::default(), prov).unwrap();
     let cal = Calibrator::new(ckpt, None, GateConfig::default()).unwrap();
     let base = ActionChunk::new(10, 7, vec![0.1; 70]).unwrap();
     let probe = ActionChunk::new(10, 7, vec![0.2; 70]).unwrap();
@@ -153,7 +152,7 @@ fn training_epoch(b: &mut Bench) {
     }
     let recs = generate(&SynthConfig { states: 10_000, ..Default::default() });
     let set = RecordSet::from_json_bytes(serde_json::to_string(&recs).unwrap().as_bytes()).unwrap();
-    let enc = fit_encoder(&set, "bow", 0, None).unwrap();
+    let enc = fit_encoder(&set, &EncoderChoice::Bow).unwrap();
     let cfg = TrainConfig {
         epochs: 1,
         ..TrainConfig::preset(bas_core::objective::Preset::PaperThreeComponent)

@@ -2,10 +2,10 @@
 //! calibrate one pi0.5-shaped chunk in core mode and one in pres mode with a probe view.
 //! Run: cargo run --release --example quickstart
 
-use bas_core::checkpoint::{Checkpoint, Provenance};
+use bas_core::checkpoint::{ActionSpace, Checkpoint, Provenance};
 use bas_core::records::RecordSet;
 use bas_core::synth::{SynthConfig, generate};
-use bas_core::train::{TrainConfig, fit_encoder, train};
+use bas_core::train::{EncoderChoice, TrainConfig, fit_encoder, train};
 use bas_core::{ActionChunk, objective::Preset};
 use bas_gate::{
     Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures,
@@ -15,7 +15,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     // 1. Records and a trained core (in memory; `bas train` writes the same checkpoint to disk).
     let recs = generate(&SynthConfig { states: 200, horizon: 10, ..Default::default() });
     let set = RecordSet::from_json_bytes(serde_json::to_string(&recs)?.as_bytes())?;
-    let encoder = fit_encoder(&set, "bow", 0, None)?;
+    let encoder = fit_encoder(&set, &EncoderChoice::Bow)?;
     let cfg =
         TrainConfig { action_dim: Some(7), ..TrainConfig::preset(Preset::PaperThreeComponent) };
     let out = train(&set, encoder.clone(), &cfg, &mut |_| {})?;
@@ -27,15 +27,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         carrier: None,
         bas_version: env!("CARGO_PKG_VERSION").into(),
     };
-    let ckpt = Checkpoint::new(
-        out.calibrator,
-        encoder.spec(),
-        "libero_env",
-        "none",
-        None,
-        provenance,
-        None,
-    )?;
+    let ckpt =
+        Checkpoint::new(out.calibrator, encoder.spec(), &ActionSpace::default(), provenance)?;
     let calibrator = Calibrator::new(ckpt, None, GateConfig::default())?;
 
     // 2. The carrier's chunk for a changed instruction: core mode moves it.

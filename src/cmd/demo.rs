@@ -1,8 +1,8 @@
-use super::train::{TrainArgs, train_to};
 use anyhow::Result;
 use bas_core::checkpoint::Checkpoint;
 use bas_core::records::{self, RecordSet, Split};
 use bas_core::synth::generate;
+use bas_core::train::{TrainOptions, train_to};
 use bas_gate::records::calibrate_records;
 use bas_gate::{Calibrator, GateConfig, Mode};
 use clap::Args;
@@ -47,36 +47,14 @@ pub fn run(a: DemoArgs) -> Result<()> {
     );
 
     let ckpt_dir = dir.join("checkpoint");
-    let train = TrainArgs {
-        records: synth.out.clone(),
-        out: ckpt_dir.clone(),
-        preset: "paper_three_component".into(),
-        encoder: "bow".into(),
-        layout: "per_step".into(),
-        seed: 7,
+    let set = RecordSet::load(&synth.out)?;
+    let train = TrainOptions {
         action_dim: Some(7),
-        hash_dim: bas_core::features::DEFAULT_HASH_DIM,
-        minilm_dir: None,
-        squared_error_reduction: None,
-        lambda_imitation: None,
-        lambda_consistency: None,
-        lambda_margin: None,
-        lambda_expert_margin: None,
-        lambda_anchor: None,
-        lambda_redirect: None,
-        margin: None,
-        lr: 2e-3,
-        epochs: 60,
-        batch_size: 64,
-        hidden_dim: 64,
-        delta_scale: 0.35,
-        action_space: None,
-        action_normalization: "none".into(),
         carrier: Some("synthetic stale carrier".into()),
-        quiet: false,
+        ..TrainOptions::default()
     };
     let t = std::time::Instant::now();
-    let outcome = train_to(&train)?;
+    let outcome = train_to(&set, &ckpt_dir, &train, "bas train", &mut |_| {})?;
     println!(
         "2. trained r_theta (paper_three_component, bow, per_step) in {:.2} s, best epoch {}: {}",
         t.elapsed().as_secs_f64(),
@@ -85,18 +63,13 @@ pub fn run(a: DemoArgs) -> Result<()> {
     );
 
     let redirect_dir = dir.join("checkpoint-redirect");
-    train_to(&TrainArgs {
-        out: redirect_dir.clone(),
-        lambda_redirect: Some(1.0),
-        quiet: true,
-        ..train.clone()
-    })?;
+    let redirect = TrainOptions { lambda_redirect: Some(1.0), ..train };
+    train_to(&set, &redirect_dir, &redirect, "bas train", &mut |_| {})?;
     println!(
         "   and the same with the redirect term (lambda_redirect 1, toward break_expert_action): {}",
         redirect_dir.display()
     );
 
-    let set = RecordSet::load(&synth.out)?;
     let test: Vec<_> = set.split(Split::Test).into_iter().cloned().collect();
     let cal = Calibrator::new(Checkpoint::load(&ckpt_dir)?, None, GateConfig::default())?;
     println!(
@@ -151,19 +124,12 @@ pub fn run(a: DemoArgs) -> Result<()> {
             "\n4. in simulation: the learned reference carrier (assets/carrier) on object_milk, its chunks calibrated through a `bas serve` started for assets/sim-checkpoint"
         );
         let eval = super::eval::EvalArgs {
-            tasks_dir: "assets/tasks".into(),
-            tasks: vec!["object_milk".into()],
-            conditions: ["clean", "control", "break"].map(String::from).to_vec(),
-            arms: ["frozen", "core", "random"].map(String::from).to_vec(),
-            seeds: vec![7],
-            episodes: a.sim_episodes,
-            carrier: "assets/carrier".into(),
-            checkpoint: "assets/sim-checkpoint".into(),
-            backend: super::eval::BackendArg::Service,
-            probe: super::eval::ProbeKind::Reference,
-            mask: bas_eval::rollout::MaskSource::GroundTruth,
-            serve_config: None,
-            workers: 2,
+            options: bas_eval::runner::EvalOptions {
+                tasks: vec!["object_milk".into()],
+                seeds: vec![7],
+                episodes: a.sim_episodes,
+                ..Default::default()
+            },
             out: dir.join("campaign"),
         };
         super::eval::run(eval)?;

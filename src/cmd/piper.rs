@@ -49,7 +49,7 @@ pub enum PiperCommand {
         #[command(flatten)]
         bus: BusArgs,
         #[command(flatten)]
-        motion: MotionArgs,
+        motion: Motion,
         /// Six joint angles in rad, comma separated.
         #[arg(
             long,
@@ -77,7 +77,6 @@ pub enum PiperCommand {
         #[arg(value_enum)]
         fault: Fault,
     },
-    /// Run a virtual PiPER (an emulator) on a virtual bus until SIGINT/SIGTERM.
     /// Run a virtual PiPER (an emulator) on a virtual bus until SIGINT/SIGTERM.
     Emulate(EmulateArgs),
     /// Decode frames given as ID#HEX (can-utils notation) into typed messages (JSON, SI units).
@@ -118,39 +117,11 @@ impl BusArgs {
 }
 
 #[derive(Args, Clone, Debug)]
-pub struct MotionArgs {
-    /// Command rate, Hz.
-    #[arg(long, default_value_t = 200.0)]
-    pub rate_hz: f64,
-    /// Per-step joint velocity limit, rad/s.
-    #[arg(long, default_value_t = 1.0)]
-    pub max_joint_speed: f64,
-    /// Host watchdog: quick stop when no new target comes for this long. Default: three command
-    /// periods of the run (`run`: 1 / --control-hz), at least 100 ms.
-    #[arg(long)]
-    pub watchdog_ms: Option<u64>,
-    /// 0x151 speed, percent.
-    #[arg(long, default_value_t = 50)]
-    pub speed_percent: u8,
-}
-
-impl MotionArgs {
-    fn motion(&self) -> Motion {
-        Motion {
-            rate_hz: self.rate_hz,
-            max_joint_speed_rad_s: self.max_joint_speed,
-            watchdog_ms: self.watchdog_ms,
-            speed_percent: self.speed_percent,
-        }
-    }
-}
-
-#[derive(Args, Clone, Debug)]
 pub struct RunArgs {
     #[command(flatten)]
     pub bus: BusArgs,
     #[command(flatten)]
-    pub motion: MotionArgs,
+    pub motion: Motion,
     /// JSON: an array of chunks, each an array of rows [j1..j6 (rad), gripper (m)].
     #[arg(long)]
     pub chunks: PathBuf,
@@ -182,15 +153,8 @@ pub struct EmulateArgs {
     /// socketcan:IFACE or virtual:NAME (a bare NAME is virtual).
     #[arg(long, default_value = "virtual:piper0")]
     pub bus: String,
-    /// Firmware version the emulated arm reports.
-    #[arg(long, default_value = "S-V1.8-2")]
-    pub firmware: String,
-    /// Enable requests needed before the joints report enabled.
-    #[arg(long, default_value_t = 2)]
-    pub enable_after: u32,
-    /// Report swapped joint limits, as an ex-leader arm can.
-    #[arg(long)]
-    pub nonsense_limits: bool,
+    #[command(flatten)]
+    pub config: bas_piper::emulator::EmulatorConfig,
 }
 
 #[derive(Args, Clone, Debug)]
@@ -212,20 +176,14 @@ impl CodecArgs {
 pub fn run(cmd: PiperCommand) -> Result<()> {
     match cmd {
         PiperCommand::Emulate(a) => {
-            use bas_piper::emulator::{Emulator, EmulatorConfig};
+            use bas_piper::emulator::Emulator;
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
                 signal_hook::flag::register(sig, stop.clone())?;
             }
             let bus = BusArgs { bus: a.bus.clone() }.open()?;
-            let cfg = EmulatorConfig {
-                firmware: a.firmware,
-                enable_after: a.enable_after,
-                nonsense_limits: a.nonsense_limits,
-                ..EmulatorConfig::default()
-            };
             tracing::info!(bus = %a.bus, "emulating a PiPER (virtual arm)");
-            Emulator::new(bus, cfg).run(&stop)?;
+            Emulator::new(bus, a.config).run(&stop)?;
         }
         PiperCommand::Status { bus, listen_ms } => {
             let (obs, _) = driver::observe(
@@ -288,7 +246,7 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
 
 fn home(
     bus: &BusArgs,
-    motion: &MotionArgs,
+    motion: &Motion,
     pose: &[f64],
     gripper: f64,
     tolerance: f64,
@@ -297,7 +255,7 @@ fn home(
     let target: [f64; 6] = pose
         .try_into()
         .map_err(|_| anyhow::anyhow!("--pose: expected 6 joint angles, got {}", pose.len()))?;
-    let d = Driver::start(bus.open()?, motion.motion().driver_config(HOME_PERIOD)?)?;
+    let d = Driver::start(bus.open()?, motion.driver_config(HOME_PERIOD)?)?;
     let homed = bas_piper::run::home(&d, target, gripper, tolerance, timeout_s)?;
     tracing::info!(
         "home reached in {:.2} s (max joint error {:.4} rad)",
@@ -310,7 +268,7 @@ fn home(
 }
 
 fn run_chunks(a: &RunArgs) -> Result<()> {
-    let plan = RunPlan::load(&a.chunks, &a.motion.motion(), a.control_hz, a.execute_rows)?;
+    let plan = RunPlan::load(&a.chunks, &a.motion, a.control_hz, a.execute_rows)?;
     let mode: bas_gate::Mode = a.mode.parse()?;
     let calibrate = match &a.service {
         Some(service) => {

@@ -35,6 +35,20 @@ pub struct Provenance {
     pub bas_version: String,
 }
 
+impl Provenance {
+    /// Made by `source` with this version of bas; nothing else known.
+    pub fn of(source: &str) -> Self {
+        Self {
+            source: source.into(),
+            records_sha256: None,
+            record_count: None,
+            seed: None,
+            carrier: None,
+            bas_version: env!("CARGO_PKG_VERSION").into(),
+        }
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CheckpointMeta {
     pub format_version: u32,
@@ -58,6 +72,23 @@ pub struct CheckpointMeta {
     pub validation: Option<serde_json::Value>,
 }
 
+/// The action space a checkpoint's carrier speaks (`calibrator.json`'s `action_space` and
+/// `action_normalization`): the server refuses requests that name another.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ActionSpace {
+    /// e.g. `libero_env` (LIBERO's 7-D end-effector deltas and gripper).
+    pub name: String,
+    /// e.g. `none`, or the normalisation the carrier's actions went through.
+    pub normalization: String,
+}
+
+impl Default for ActionSpace {
+    /// LIBERO's unnormalised 7-D end-effector action, what the reference checkpoints speak.
+    fn default() -> Self {
+        Self { name: "libero_env".into(), normalization: "none".into() }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct Checkpoint {
     pub meta: CheckpointMeta,
@@ -65,14 +96,13 @@ pub struct Checkpoint {
 }
 
 impl Checkpoint {
+    /// A checkpoint of `calibrator` with no training configuration or validation metrics
+    /// recorded (add them with [`Self::with_training`] and [`Self::with_validation`]).
     pub fn new(
         calibrator: ResidualCalibrator,
         encoder: EncoderSpec,
-        action_space: &str,
-        action_normalization: &str,
-        training: Option<serde_json::Value>,
+        space: &ActionSpace,
         provenance: Provenance,
-        validation: Option<serde_json::Value>,
     ) -> Result<Self> {
         if encoder.dim() != calibrator.feature_dim() {
             return Err(CoreError::Mismatch {
@@ -92,13 +122,25 @@ impl Checkpoint {
             output_dim: s.output,
             delta_scale: calibrator.delta_scale(),
             encoder,
-            action_space: action_space.into(),
-            action_normalization: action_normalization.into(),
-            training,
+            action_space: space.name.clone(),
+            action_normalization: space.normalization.clone(),
+            training: None,
             provenance,
-            validation,
+            validation: None,
         };
         Ok(Self { meta, calibrator })
+    }
+
+    /// Records the training configuration (`TrainConfig`, or the reference's objective_config).
+    pub fn with_training(mut self, training: serde_json::Value) -> Self {
+        self.meta.training = Some(training);
+        self
+    }
+
+    /// Records the validation metrics of the kept weights.
+    pub fn with_validation(mut self, validation: serde_json::Value) -> Self {
+        self.meta.validation = Some(validation);
+        self
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
@@ -326,15 +368,15 @@ impl Checkpoint {
             carrier: field("carrier").and_then(|v| v.as_str()).map(str::to_string),
             bas_version: env!("CARGO_PKG_VERSION").into(),
         };
-        Self::new(
-            calibrator,
-            bow.spec(),
-            &text("action_space", "libero_env"),
-            &text("action_normalization", "none"),
-            md.get("objective_config").cloned(),
-            provenance,
-            None,
-        )
+        let space = ActionSpace {
+            name: text("action_space", "libero_env"),
+            normalization: text("action_normalization", "none"),
+        };
+        let ckpt = Self::new(calibrator, bow.spec(), &space, provenance)?;
+        Ok(match md.get("objective_config") {
+            Some(c) => ckpt.with_training(c.clone()),
+            None => ckpt,
+        })
     }
 }
 

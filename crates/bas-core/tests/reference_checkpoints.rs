@@ -75,7 +75,8 @@ fn bow_vocabulary_matches_reference_first_seen_order() {
     // the vocab.json it wrote.
     for dir in ["step", "chunk"] {
         let records = RecordSet::load(&data(dir).join("records.json")).unwrap();
-        let enc = bas_core::train::fit_encoder(&records, "bow", 0, None).unwrap();
+        let enc =
+            bas_core::train::fit_encoder(&records, &bas_core::train::EncoderChoice::Bow).unwrap();
         let vocab: std::collections::HashMap<String, usize> =
             serde_json::from_str(&std::fs::read_to_string(data(dir).join("vocab.json")).unwrap())
                 .unwrap();

@@ -1,12 +1,14 @@
 //! Training end to end on stale-carrier records: the trained core separates break from control
 //! on held-out states, runs repeat bit for bit under one seed, best-by-val is kept.
 
-use bas_core::checkpoint::{Checkpoint, Provenance};
+use bas_core::checkpoint::{ActionSpace, Checkpoint, Provenance};
 use bas_core::diagnostics::{RecordMetrics, Summary};
 use bas_core::objective::Preset;
 use bas_core::records::{RecordSet, Split};
 use bas_core::synth::{SynthConfig, generate};
-use bas_core::train::{TrainConfig, fit_encoder, history_csv, history_json, train};
+use bas_core::train::{
+    EncoderChoice, EncoderKind, TrainConfig, fit_encoder, history_csv, history_json, train,
+};
 
 fn record_set(states: usize, horizon: usize) -> RecordSet {
     let recs = generate(&SynthConfig { states, horizon, ..Default::default() });
@@ -44,14 +46,12 @@ fn test_rate(set: &RecordSet, ckpt: Option<&Checkpoint>) -> f64 {
 fn trained_core_puts_break_farther_than_control_on_held_out_records() {
     let set = record_set(400, 1);
     let cfg = TrainConfig::preset(Preset::PaperThreeComponent);
-    let enc = fit_encoder(&set, "bow", 0, None).unwrap();
+    let enc = fit_encoder(&set, &EncoderChoice::Bow).unwrap();
     let out = train(&set, enc.clone(), &cfg, &mut |_| {}).unwrap();
     let ckpt = Checkpoint::new(
         out.calibrator,
         enc.spec(),
-        "libero_env",
-        "none",
-        None,
+        &ActionSpace::default(),
         Provenance {
             source: "test".into(),
             records_sha256: Some(set.sha256.clone()),
@@ -60,7 +60,6 @@ fn trained_core_puts_break_farther_than_control_on_held_out_records() {
             carrier: None,
             bas_version: "test".into(),
         },
-        None,
     )
     .unwrap();
     let frozen = test_rate(&set, None);
@@ -74,7 +73,7 @@ fn trained_core_puts_break_farther_than_control_on_held_out_records() {
 fn same_seed_same_weights_and_best_by_val_is_first_minimum() {
     let set = record_set(120, 10);
     let cfg = TrainConfig { epochs: 8, action_dim: Some(7), ..TrainConfig::preset(Preset::Legacy) };
-    let enc = fit_encoder(&set, "hash", 64, None).unwrap();
+    let enc = fit_encoder(&set, &EncoderChoice::Hash { dim: 64 }).unwrap();
     let a = train(&set, enc.clone(), &cfg, &mut |_| {}).unwrap();
     let mut seen = 0;
     let b = train(&set, enc.clone(), &cfg, &mut |_| seen += 1).unwrap();
@@ -108,7 +107,7 @@ fn same_seed_same_weights_and_best_by_val_is_first_minimum() {
 #[test]
 fn bad_training_inputs_are_named() {
     let set = record_set(40, 2);
-    let enc = fit_encoder(&set, "bow", 0, None).unwrap();
+    let enc = fit_encoder(&set, &EncoderChoice::Bow).unwrap();
     let cfg =
         TrainConfig { action_dim: Some(5), ..TrainConfig::preset(Preset::PaperThreeComponent) };
     let e = train(&set, enc.clone(), &cfg, &mut |_| {}).err().unwrap().to_string();
@@ -123,6 +122,6 @@ fn bad_training_inputs_are_named() {
     .unwrap()
     .to_string();
     assert!(e.contains("lr = -1"), "{e}");
-    let e = fit_encoder(&set, "glove", 0, None).err().unwrap().to_string();
+    let e = "glove".parse::<EncoderKind>().err().unwrap().to_string();
     assert!(e.contains("unknown encoder `glove`") && e.contains("bow, hash, minilm"), "{e}");
 }

@@ -57,6 +57,7 @@ pub struct Demo {
 
 /// Which instructions the demos carry.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum DemoWordings {
     /// LIBERO's regime: every demo of a task carries its one instruction.
     Clean,
@@ -150,10 +151,14 @@ pub enum MaskSource {
     None,
 }
 
+#[derive(Debug, thiserror::Error)]
+#[error("mask `{0}`: expected ground-truth, iou:X with 0 < X <= 1, missed-target, random or none")]
+pub struct UnknownMask(pub String);
+
 impl std::str::FromStr for MaskSource {
-    type Err = String;
+    type Err = UnknownMask;
     /// `ground-truth`, `iou:X` (0 < X <= 1), `missed-target`, `random`, `none`.
-    fn from_str(s: &str) -> Result<Self, String> {
+    fn from_str(s: &str) -> Result<Self, UnknownMask> {
         Ok(match s {
             "ground-truth" => MaskSource::GroundTruth,
             "missed-target" => MaskSource::MissedTarget,
@@ -161,11 +166,7 @@ impl std::str::FromStr for MaskSource {
             "none" => MaskSource::None,
             _ => match s.strip_prefix("iou:").map(str::parse::<f32>) {
                 Some(Ok(x)) if x > 0.0 && x <= 1.0 => MaskSource::Iou(x),
-                _ => {
-                    return Err(format!(
-                        "mask `{s}`: expected ground-truth, iou:X with 0 < X <= 1, missed-target, random or none"
-                    ));
-                }
+                _ => return Err(UnknownMask(s.to_string())),
             },
         })
     }
@@ -583,7 +584,10 @@ mod tests {
         assert_eq!("iou:0.7".parse::<MaskSource>().unwrap(), MaskSource::Iou(0.7));
         for bad in ["iou:0", "iou:1.5", "iou:x", "nope"] {
             assert!(
-                bad.parse::<MaskSource>().unwrap_err().contains("expected ground-truth"),
+                bad.parse::<MaskSource>()
+                    .unwrap_err()
+                    .to_string()
+                    .contains("expected ground-truth"),
                 "{bad}"
             );
         }

@@ -4,11 +4,11 @@
 //! stopped with SIGTERM when the run ends. A stop flag (SIGINT/SIGTERM in `bas eval`) ends the
 //! run after the running episodes; the store keeps what finished, so the same plan resumes.
 
-use crate::campaign::{Plan, Row, Store, Summary, Treatment, summarize};
+use crate::campaign::{Plan, Row, SceneSeeds, Store, Summary, Treatment, digest_dir, summarize};
 use crate::carrier::Carrier;
 use crate::rollout::{Backend, MaskSource, RolloutError, carrier_episode, run_parallel};
 use bas_gate::{Calibrate, Calibrator, GateConfig, ProbeView};
-use bas_service::config::load_checkpoint;
+use bas_service::config::{ServeFile, load_checkpoint};
 use bas_service::process::Servers;
 use bas_service::{Client, ClientOptions};
 use bas_sim::intervention::Condition;
@@ -21,6 +21,7 @@ use std::time::{Duration, Instant};
 
 /// Where the treatments' chunks are calibrated.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum BackendKind {
     /// Through `bas serve` processes started from `Campaign::bas_exe`.
     Service,
@@ -31,6 +32,12 @@ pub enum BackendKind {
 pub enum RunError {
     #[error("{0}")]
     Setup(String),
+    #[error(transparent)]
+    Sim(#[from] bas_sim::SimError),
+    #[error(transparent)]
+    Task(#[from] bas_sim::task::TaskError),
+    #[error(transparent)]
+    Service(#[from] bas_service::ServiceError),
     #[error(transparent)]
     Campaign(#[from] crate::campaign::CampaignError),
     #[error(transparent)]
@@ -59,6 +66,165 @@ pub struct Campaign<'a> {
     pub meta: serde_json::Value,
     /// The summary is rewritten to `campaign.json` every this many episodes.
     pub summary_every: usize,
+}
+
+/// A campaign as `bas eval` asks for it; [`EvalOptions::prepare`] makes its plan and opens (or
+/// resumes) its store.
+#[derive(Clone, Debug, PartialEq)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct EvalOptions {
+    #[cfg_attr(feature = "cli", arg(long = "tasks-dir", default_value = "assets/tasks"))]
+    pub tasks_dir: PathBuf,
+    /// Tasks (repeat or comma-separate).
+    #[cfg_attr(feature = "cli", arg(long = "task", value_delimiter = ',', default_values_t = ["object_milk".to_string(), "object_ketchup".to_string()]))]
+    pub tasks: Vec<String>,
+    /// clean, control[:K], break[:FAMILY], a preserving family (style, illumination, ...), or
+    /// break[:FAMILY]+VISUAL (a break under a visual shift: the 2 x 2 gate design's fourth cell).
+    #[cfg_attr(feature = "cli", arg(long, value_delimiter = ',', default_values_t = ["clean".to_string(), "control".to_string(), "break".to_string()]))]
+    pub conditions: Vec<String>,
+    /// Arms: MODE, or NAME=MODE, or NAME=MODE@CHECKPOINT_DIR (an ablation's checkpoint).
+    /// Modes: frozen, core, random, pres, full.
+    #[cfg_attr(feature = "cli", arg(long, value_delimiter = ',', default_values_t = ["frozen".to_string(), "core".to_string(), "random".to_string()]))]
+    pub arms: Vec<String>,
+    #[cfg_attr(feature = "cli", arg(long, value_delimiter = ',', default_values_t = [7u64, 11, 19, 23]))]
+    pub seeds: Vec<u64>,
+    /// Episodes per seed.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 50))]
+    pub episodes: usize,
+    /// The frozen carrier.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "assets/carrier"))]
+    pub carrier: PathBuf,
+    /// The core's checkpoint for arms that name none.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "assets/sim-checkpoint"))]
+    pub checkpoint: PathBuf,
+    /// service: through `bas serve` processes started here; in-process: the calibrator here.
+    #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "service"))]
+    pub backend: BackendKind,
+    /// Probe view: reference (the paper's background attenuation) or canonical (bas's).
+    #[cfg_attr(feature = "cli", arg(long, default_value = "reference"))]
+    pub probe: ProbeView,
+    /// Probe mask: ground-truth (the arm + the instruction's objects), iou:X (a degraded subset),
+    /// missed-target, random, or none (mask-free).
+    #[cfg_attr(feature = "cli", arg(long, default_value = "ground-truth"))]
+    pub mask: MaskSource,
+    /// A `bas serve --config` TOML file for the calibration (its [gate] table is used in
+    /// process too), e.g. `[gate]` `phase_unit = "chunks"`.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub serve_config: Option<PathBuf>,
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 2))]
+    pub workers: usize,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        let strings = |s: &[&str]| s.iter().map(|s| s.to_string()).collect();
+        Self {
+            tasks_dir: "assets/tasks".into(),
+            tasks: strings(&["object_milk", "object_ketchup"]),
+            conditions: strings(&["clean", "control", "break"]),
+            arms: strings(&["frozen", "core", "random"]),
+            seeds: vec![7, 11, 19, 23],
+            episodes: 50,
+            carrier: "assets/carrier".into(),
+            checkpoint: "assets/sim-checkpoint".into(),
+            backend: BackendKind::Service,
+            probe: ProbeView::Reference,
+            mask: MaskSource::GroundTruth,
+            serve_config: None,
+            workers: 2,
+        }
+    }
+}
+
+/// A campaign ready to run: its tasks, gate and store (on resume, the stored plan).
+pub struct Prepared {
+    pub options: EvalOptions,
+    pub tasks: HashMap<String, Task>,
+    pub gate: GateConfig,
+    pub store: Store,
+    meta: serde_json::Value,
+}
+
+impl EvalOptions {
+    /// Checks every option, makes the plan (with the sha256 of the carrier's and each
+    /// checkpoint's files) and opens the store in `out`, resuming what is there.
+    pub fn prepare(&self, out: &Path) -> Result<Prepared, RunError> {
+        let all = bas_sim::task::load_dir(&self.tasks_dir)?;
+        let mut tasks = HashMap::new();
+        for name in &self.tasks {
+            tasks.insert(name.clone(), bas_sim::task::find(&all, name)?.clone());
+        }
+        for c in &self.conditions {
+            c.parse::<Condition>()?;
+        }
+        if self.seeds.is_empty() || self.episodes == 0 {
+            return Err(RunError::Setup("--seeds and --episodes must not be empty or 0".into()));
+        }
+        let treatments: Vec<Treatment> = self
+            .arms
+            .iter()
+            .map(|s| Treatment::parse(s, &self.checkpoint))
+            .collect::<Result<_, _>>()?;
+        let mut names = std::collections::HashSet::new();
+        if let Some(dup) = treatments.iter().find(|t| !names.insert(t.name.clone())) {
+            return Err(RunError::Setup(format!("arm `{}` is named twice", dup.name)));
+        }
+        let gate = ServeFile::gate_of(self.serve_config.as_deref())?;
+        let settings = serde_json::json!({"carrier": self.carrier, "probe": format!("{:?}", self.probe), "mask": self.mask, "gate": &gate});
+        let mut files = std::collections::BTreeMap::new();
+        for dir in std::iter::once(&self.carrier)
+            .chain(treatments.iter().filter_map(|t| t.checkpoint.as_ref()))
+        {
+            files.insert(dir.display().to_string(), digest_dir(dir)?);
+        }
+        let plan = Plan {
+            tasks: self.tasks.clone(),
+            conditions: self.conditions.clone(),
+            treatments,
+            seeds: self.seeds.clone(),
+            episodes: self.episodes,
+            settings,
+            scene_seeds: SceneSeeds::Wide,
+            files,
+        };
+        plan.validate()?;
+        let carrier = Carrier::load(&self.carrier).map_err(RolloutError::from)?;
+        let store = Store::open(out, &plan)?;
+        let meta = serde_json::json!({
+            "carrier": self.carrier.display().to_string(), "carrier_provenance": carrier.config.provenance.get("clean_success"),
+            "checkpoint": self.checkpoint.display().to_string(), "backend": format!("{:?}", self.backend), "probe": format!("{:?}", self.probe),
+            "mask": format!("{:?}", self.mask), "gate": &gate, "workers": self.workers,
+        });
+        Ok(Prepared { options: self.clone(), tasks, gate, store, meta })
+    }
+}
+
+impl Prepared {
+    /// Runs the episodes the store lacks (servers from `bas_exe`); `tick` per finished episode.
+    pub fn run(
+        &mut self,
+        bas_exe: &Path,
+        stop: &AtomicBool,
+        tick: impl FnMut(),
+    ) -> Result<Finished, RunError> {
+        let o = &self.options;
+        let plan = self.store.plan.clone();
+        let campaign = Campaign {
+            plan: &plan,
+            tasks: &self.tasks,
+            carrier: &o.carrier,
+            backend: o.backend,
+            probe: o.probe,
+            mask: o.mask,
+            gate: &self.gate,
+            serve_config: o.serve_config.as_deref(),
+            bas_exe,
+            workers: o.workers,
+            meta: self.meta.clone(),
+            summary_every: 100,
+        };
+        campaign.run(&mut self.store, stop, tick)
+    }
 }
 
 /// How a run ended (the error is `RunError::Stopped` when an episode failed).
@@ -231,5 +397,20 @@ impl Campaign<'_> {
                 Box::new(Calibrator::new(cp, None, self.gate.clone())?)
             }
         })
+    }
+}
+
+#[cfg(all(test, feature = "cli"))]
+mod tests {
+    /// The flags' defaults are `Default` (the library and `bas eval` cannot drift apart).
+    #[test]
+    fn flag_defaults_are_the_library_defaults() {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Flags {
+            #[command(flatten)]
+            o: super::EvalOptions,
+        }
+        assert_eq!(Flags::parse_from(["eval"]).o, super::EvalOptions::default());
     }
 }

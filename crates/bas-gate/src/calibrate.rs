@@ -4,6 +4,7 @@
 //! does not care where the work happens.
 
 use crate::calibrator::{CalibrateResult, Calibrator, Request};
+use crate::error::GateError;
 use crate::probe::{BackgroundAttenuation, Probe, ProbeMask};
 
 /// The error of a calibration, whichever side it came from (its source chain kept).
@@ -16,6 +17,19 @@ pub enum ProbeView {
     #[default]
     Canonical,
     Reference,
+}
+
+impl std::str::FromStr for ProbeView {
+    type Err = GateError;
+    fn from_str(s: &str) -> Result<Self, GateError> {
+        match s {
+            "canonical" => Ok(Self::Canonical),
+            "reference" => Ok(Self::Reference),
+            _ => Err(GateError::Config(format!(
+                "probe view `{s}`: expected reference (the paper's background attenuation) or canonical"
+            ))),
+        }
+    }
 }
 
 impl ProbeView {

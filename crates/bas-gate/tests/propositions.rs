@@ -10,7 +10,7 @@
 //!     non-decreasing in the visual and action gaps.
 //! And the probe: pixels inside the mask are bit-exact, the size is kept.
 
-use bas_core::checkpoint::{Checkpoint, Provenance};
+use bas_core::checkpoint::{ActionSpace, Checkpoint, Provenance};
 use bas_core::features::EncoderSpec;
 use bas_core::mlp::{Mlp, MlpShape};
 use bas_core::{ActionChunk, Layout, ResidualCalibrator};
@@ -38,11 +38,8 @@ fn checkpoint(params: Vec<f32>, hidden: usize) -> Checkpoint {
     Checkpoint::new(
         cal,
         EncoderSpec::Bow { vocabulary: VOCAB.iter().map(|s| s.to_string()).collect() },
-        "libero_env",
-        "none",
-        None,
+        &ActionSpace::default(),
         prov,
-        None,
     )
     .unwrap()
 }

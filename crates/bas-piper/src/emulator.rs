@@ -16,15 +16,23 @@ pub const SHEET_LIMITS: [(f64, f64); 6] =
     [(-2.618, 2.618), (0.0, 3.14), (-2.967, 0.0), (-1.745, 1.745), (-1.22, 1.22), (-2.094, 2.094)];
 
 #[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
 pub struct EmulatorConfig {
+    /// Firmware version the emulated arm reports.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "S-V1.8-2"))]
     pub firmware: String,
     /// Enable requests (0x471 [07 02]) needed before the joints report enabled.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 2))]
     pub enable_after: u32,
+    #[cfg_attr(feature = "cli", arg(skip = Duration::from_millis(5)))]
     pub period: Duration,
     /// Driver slow frames (0x261-0x266) every this many periods (40 Hz at 200 Hz).
+    #[cfg_attr(feature = "cli", arg(skip = 5u64))]
     pub slow_every: u64,
+    #[cfg_attr(feature = "cli", arg(skip = 3.0))]
     pub max_speed_rad_s: f64,
     /// Report swapped (min > max) limits, as an ex-leader arm can.
+    #[cfg_attr(feature = "cli", arg(long))]
     pub nonsense_limits: bool,
 }
 

@@ -62,14 +62,20 @@ pub enum PlanError {
 /// How the driver streams targets (`bas piper home` and `run`: --rate-hz, --max-joint-speed,
 /// --watchdog-ms, --speed-percent).
 #[derive(Clone, Copy, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
 pub struct Motion {
     /// Command rate, Hz.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 200.0))]
     pub rate_hz: f64,
     /// Per-step joint velocity limit, rad/s.
+    #[cfg_attr(feature = "cli", arg(long = "max-joint-speed", default_value_t = 1.0))]
     pub max_joint_speed_rad_s: f64,
-    /// Host watchdog; `None`: three target periods, at least 100 ms.
+    /// Host watchdog: quick stop when no new target comes for this long. Default: three command
+    /// periods of the run (`run`: 1 / --control-hz), at least 100 ms.
+    #[cfg_attr(feature = "cli", arg(long))]
     pub watchdog_ms: Option<u64>,
     /// 0x151 speed, percent.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 50))]
     pub speed_percent: u8,
 }
 

@@ -448,7 +448,6 @@ fn train(py: Python<'_>, records_json: &[u8], out: PathBuf, config: &str) -> PyR
     let records_json = records_json.to_vec();
     let config = config.to_string();
     py.detach(move || -> Result<String, String> {
-        use bas_core::train::{TrainConfig, fit_encoder, save_outcome};
         let c: serde_json::Map<String, serde_json::Value> =
             serde_json::from_str(&config).map_err(|e| format!("config: {e}"))?;
         const KNOWN: [&str; 24] = [
@@ -484,16 +483,19 @@ fn train(py: Python<'_>, records_json: &[u8], out: PathBuf, config: &str) -> PyR
             ));
         }
         let opts = Options(&c);
-        let preset: bas_core::objective::Preset = opts
-            .string("preset")?
-            .unwrap_or_else(|| "paper_three_component".into())
-            .parse()
-            .map_err(|e: bas_core::CoreError| e.to_string())?;
-        let mut cfg = TrainConfig::preset(preset);
-        let o = &mut cfg.objective;
+        let mut o = bas_core::train::TrainOptions::default();
+        let typed = |e: bas_core::CoreError| e.to_string();
+        if let Some(p) = opts.string("preset")? {
+            o.preset = p.parse().map_err(typed)?;
+        }
         if let Some(r) = opts.string("squared_error_reduction")? {
-            o.squared_error_reduction =
-                r.parse().map_err(|e: bas_core::CoreError| e.to_string())?;
+            o.squared_error_reduction = Some(r.parse().map_err(typed)?);
+        }
+        if let Some(l) = opts.string("layout")? {
+            o.layout = l.parse().map_err(typed)?;
+        }
+        if let Some(e) = opts.string("encoder")? {
+            o.encoder = e.parse().map_err(typed)?;
         }
         for (k, slot) in [
             ("lambda_imitation", &mut o.lambda_imitation),
@@ -505,60 +507,41 @@ fn train(py: Python<'_>, records_json: &[u8], out: PathBuf, config: &str) -> PyR
             ("margin", &mut o.margin),
         ] {
             if let Some(v) = opts.number(k)? {
-                *slot = v;
+                *slot = Some(v);
             }
         }
-        for (k, slot) in [("lr", &mut cfg.lr), ("delta_scale", &mut cfg.delta_scale)] {
+        for (k, slot) in [("lr", &mut o.lr), ("delta_scale", &mut o.delta_scale)] {
             if let Some(v) = opts.number(k)? {
                 *slot = v;
             }
         }
         for (k, slot) in [
-            ("epochs", &mut cfg.epochs),
-            ("batch_size", &mut cfg.batch_size),
-            ("hidden_dim", &mut cfg.hidden_dim),
+            ("epochs", &mut o.epochs),
+            ("batch_size", &mut o.batch_size),
+            ("hidden_dim", &mut o.hidden_dim),
+            ("hash_dim", &mut o.hash_dim),
         ] {
             if let Some(v) = opts.count(k, 1)? {
                 *slot = v as usize;
             }
         }
         if let Some(v) = opts.count("seed", 0)? {
-            cfg.seed = v;
+            o.seed = v;
         }
-        if let Some(l) = opts.string("layout")? {
-            cfg.layout = l.parse().map_err(|e: bas_core::CoreError| e.to_string())?;
+        o.action_dim = opts.count("action_dim", 1)?.map(|v| v as usize);
+        o.action_space = opts.string("action_space")?;
+        if let Some(n) = opts.string("action_normalization")? {
+            o.action_normalization = n;
         }
-        cfg.action_dim = opts.count("action_dim", 1)?.map(|v| v as usize);
-        let hash_dim =
-            opts.count("hash_dim", 1)?.map_or(bas_core::features::DEFAULT_HASH_DIM, |v| v as usize);
-        let encoder = opts.string("encoder")?.unwrap_or_else(|| "bow".into());
-        let (space, normalization, carrier, minilm) = (
-            opts.string("action_space")?,
-            opts.string("action_normalization")?,
-            opts.string("carrier")?,
-            opts.string("minilm_dir")?.map(PathBuf::from),
-        );
+        o.carrier = opts.string("carrier")?;
+        o.minilm_dir = opts.string("minilm_dir")?.map(PathBuf::from);
         if let Some(v) = c.get("quiet").filter(|v| !v.is_boolean() && !v.is_null()) {
             return Err(format!("`quiet` is {v}, expected True or False"));
         }
         let records = bas_core::records::RecordSet::from_json_bytes(&records_json)
             .map_err(|e| e.to_string())?;
-        let space = records.action_space(space.as_deref()).map_err(|e| e.to_string())?;
-        let enc = fit_encoder(&records, &encoder, hash_dim, minilm.as_deref())
+        let outcome = bas_core::train::train_to(&records, &out, &o, "bas_py.train", &mut |_| {})
             .map_err(|e| e.to_string())?;
-        let outcome =
-            bas_core::train::train(&records, enc, &cfg, &mut |_| {}).map_err(|e| e.to_string())?;
-        save_outcome(
-            &out,
-            &outcome,
-            &cfg,
-            &records,
-            &space,
-            &normalization.unwrap_or_else(|| "none".into()),
-            carrier,
-            "bas_py.train",
-        )
-        .map_err(|e| e.to_string())?;
         Ok(serde_json::json!({
             "best_epoch": outcome.best_epoch,
             "best_val_loss_total": outcome.best_val_loss_total,

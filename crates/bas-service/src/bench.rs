@@ -292,6 +292,114 @@ fn openpi_client(
     Ok(summarize(&samples))
 }
 
+/// `bas bench latency`: the transports, the workload and the protocol of one run.
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct LatencyOptions {
+    /// Checkpoint directory (default: the embedded default).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// Comma-separated: inproc, ipc, websocket (Rust client and server, WebSocket +
+    /// msgpack-numpy), openpi (openpi-client's own Python WebsocketClientPolicy against the same
+    /// server; needs `pip install openpi-client`).
+    #[cfg_attr(feature = "cli", arg(long, default_value = "inproc,ipc,websocket"))]
+    pub transport: String,
+    /// frozen | core | random | pres | full (pres and full include a probe request per chunk).
+    #[cfg_attr(feature = "cli", arg(long, default_value = "core"))]
+    pub mode: Mode,
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 200))]
+    pub chunks: usize,
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 3))]
+    pub passes: usize,
+    /// Chunks before each pass that are not counted.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 20))]
+    pub warmup: usize,
+    /// H x D of the chunk.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "10x7"))]
+    pub shape: String,
+    /// Side of the square probe image (pres, full).
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 224))]
+    pub image: usize,
+    /// Wait strategy of the ipc server: spin | event | hybrid.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "hybrid"))]
+    pub wait: WaitStrategy,
+    /// After the ipc run, measure the idle server's CPU over this many seconds (0 = skip).
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0.0))]
+    pub idle_secs: f64,
+}
+
+impl LatencyOptions {
+    /// Runs every transport in turn (`exe` serves the ipc run, `openpi_script` is the
+    /// openpi-client baseline) and returns the report: protocol, per-transport stages, ratios.
+    pub fn run(&self, exe: &Path, openpi_script: &Path) -> Result<serde_json::Value> {
+        let p = Protocol {
+            chunks_per_pass: self.chunks,
+            passes: self.passes,
+            warmup_per_pass: self.warmup,
+        };
+        if !p.is_complete() {
+            tracing::warn!(
+                "fewer than 200 chunks x 3 passes: not a complete run of the reference's protocol"
+            );
+        }
+        let (h, d) = self
+            .shape
+            .split_once('x')
+            .and_then(|(h, d)| Some((h.parse().ok()?, d.parse().ok()?)))
+            .filter(|&(h, d): &(usize, usize)| h > 0 && d > 0)
+            .ok_or_else(|| ServiceError::Config("--shape must look like 10x7".into()))?;
+        let w = Workload::new(h, d, self.image, self.mode)?;
+        let (ckpt, _) = crate::config::load_checkpoint(self.checkpoint.as_deref())?;
+        let cal = Arc::new(Calibrator::new(ckpt, None, bas_gate::GateConfig::default())?);
+        let mut transports = serde_json::Map::new();
+        let names: Vec<&str> =
+            self.transport.split(',').map(str::trim).filter(|s| !s.is_empty()).collect();
+        for &name in &names {
+            let summary = match name {
+                "inproc" => summarize(&p.run(|| w.inproc(&cal))?),
+                "ipc" => ipc(exe, self.checkpoint.as_deref(), self.wait, &p, &w, self.idle_secs)?,
+                "websocket" => websocket(&cal, &p, &w, None)?,
+                "openpi" => websocket(&cal, &p, &w, Some(openpi_script))?,
+                other => {
+                    return Err(ServiceError::Config(format!(
+                        "unknown transport `{other}`, expected inproc, ipc, websocket or openpi"
+                    )));
+                }
+            };
+            transports.insert(name.to_string(), summary);
+        }
+        let ratios = ratios(&transports);
+        let first = names.first().and_then(|n| transports.get(*n)).cloned().unwrap_or_default();
+        Ok(serde_json::json!({
+            "protocol": { "chunks_per_pass": self.chunks, "passes": self.passes, "warmup_per_pass": self.warmup, "shape": [h, d], "mode": w.mode, "image": if w.needs_probe() { Some(self.image) } else { None }, "complete": p.is_complete() },
+            "machine": { "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0) },
+            "end_to_end": first["end_to_end"],
+            "transports": transports,
+            "ratios": ratios,
+        }))
+    }
+}
+
+/// The report as a markdown table (transport, stage, p50, p95), then the ratios.
+pub fn table(report: &serde_json::Value) -> String {
+    use std::fmt::Write;
+    let mut out = String::from("| transport | stage | p50 us | p95 us |\n|---|---|---|---|\n");
+    for (name, t) in report["transports"].as_object().into_iter().flatten() {
+        for (stage, v) in t.as_object().into_iter().flatten().filter(|(_, v)| v.is_object()) {
+            let us = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+            let _ =
+                writeln!(out, "| {name} | {stage} | {:.1} | {:.1} |", us("p50_us"), us("p95_us"));
+        }
+        if let Some(c) = t.get("idle_cpu_percent") {
+            let _ = writeln!(out, "| {name} | idle CPU | {c:.2}% | |");
+        }
+    }
+    for (k, v) in report["ratios"].as_object().into_iter().flatten() {
+        let _ = writeln!(out, "{k}: {:.1}", v.as_f64().unwrap_or(f64::NAN));
+    }
+    out
+}
+
 /// Per stage: p50, p95 and mean in microseconds, and the number of samples.
 pub fn summarize(samples: &[Sample]) -> serde_json::Value {
     let mut out = serde_json::Map::new();

@@ -19,16 +19,36 @@ pub const DEFAULT_SERVICE: &str = "bas/calibrate";
 /// Every setting, each optional: a `--config` file, or the flags (which win when merged).
 #[derive(Deserialize, Default, Debug, Clone)]
 #[serde(deny_unknown_fields)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
 pub struct ServeFile {
+    /// Checkpoint directory (default: the embedded default checkpoint).
+    #[cfg_attr(feature = "cli", arg(long))]
     pub checkpoint: Option<PathBuf>,
+    /// iceoryx2 service name.
+    #[cfg_attr(feature = "cli", arg(long))]
     pub service: Option<String>,
+    /// Clients served at once; more are refused.
+    #[cfg_attr(feature = "cli", arg(long))]
     pub max_clients: Option<usize>,
+    /// spin | event | hybrid
+    #[cfg_attr(feature = "cli", arg(long))]
     pub wait: Option<String>,
+    /// Hybrid: how long to spin after a request before blocking (microseconds).
+    #[cfg_attr(feature = "cli", arg(long))]
     pub spin_window_us: Option<u64>,
+    /// Longest block between checks for stop and reload (milliseconds).
+    #[cfg_attr(feature = "cli", arg(long))]
     pub poll_ms: Option<u64>,
+    /// Largest request payload accepted (bytes).
+    #[cfg_attr(feature = "cli", arg(long))]
     pub max_request_bytes: Option<usize>,
+    /// lambda of the core (finite, >= 0).
+    #[cfg_attr(feature = "cli", arg(long))]
     pub residual_scale: Option<f32>,
+    #[cfg_attr(feature = "cli", arg(long))]
     pub minilm_dir: Option<PathBuf>,
+    /// The `[gate]` table (a file only).
+    #[cfg_attr(feature = "cli", arg(skip))]
     pub gate: Option<GateConfig>,
 }
 
@@ -120,6 +140,21 @@ fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 }
 
 impl ServeSettings {
+    /// What the server reports about itself (`bas info`), with its checkpoint's description.
+    pub fn info(&self, checkpoint: serde_json::Value) -> crate::ServerInfo {
+        crate::ServerInfo {
+            protocol_version: crate::wire::PROTOCOL_VERSION,
+            service: self.server.service.clone(),
+            checkpoint,
+            modes: bas_gate::calibrator::MODES.iter().map(|m| m.as_str()).collect(),
+            gate: self.gate.clone(),
+            max_clients: self.server.max_clients,
+            max_request_bytes: self.max_request_bytes,
+            wait: self.server.wait.as_str().to_string(),
+            bas_version: env!("CARGO_PKG_VERSION"),
+        }
+    }
+
     /// The calibrator these settings serve, and what `bas info` says about its checkpoint.
     pub fn calibrator(&self) -> Result<(Arc<Calibrator>, serde_json::Value)> {
         let (ckpt, info) = load_checkpoint(self.checkpoint.as_deref())?;

@@ -28,18 +28,27 @@ use tungstenite::{Message, WebSocket};
 
 /// What `bas proxy` was asked to do; every limit is checked by `serve`.
 #[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
 pub struct ProxyConfig {
-    /// ws://HOST:PORT[/path] of the OpenPI policy server.
+    /// The OpenPI policy server to forward to, e.g. ws://127.0.0.1:8000
+    #[cfg_attr(feature = "cli", arg(long))]
     pub upstream: String,
-    /// Where openpi clients connect, e.g. 127.0.0.1:8001.
+    /// Where openpi clients connect, e.g. 127.0.0.1:8001. Beyond loopback, set --token.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "127.0.0.1:8001"))]
     pub listen: String,
-    /// frozen, core or random (pres and full need the carrier's probe-view action).
+    /// frozen | core | random (pres and full need the carrier's probe-view action)
+    #[cfg_attr(feature = "cli", arg(long, default_value = "core"))]
     pub mode: Mode,
-    /// Clients served at once (each holds a thread and an upstream connection).
+    /// Most clients served at once (each holds a thread and an upstream connection); more are
+    /// answered HTTP 503.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 16))]
     pub max_clients: usize,
-    /// Largest WebSocket message from a client or the upstream, MiB.
+    /// Largest WebSocket message accepted from a client or the upstream, MiB.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 64))]
     pub max_message_mib: usize,
-    /// Shared secret clients send on the handshake.
+    /// Shared secret clients must send on the handshake (`Authorization: Api-Key TOKEN`, as
+    /// openpi-client's `api_key` does, or `Bearer TOKEN`).
+    #[cfg_attr(feature = "cli", arg(long, env = "BAS_PROXY_TOKEN", hide_env_values = true))]
     pub token: Option<String>,
 }
 

@@ -27,13 +27,13 @@ pub struct Treatment {
 impl Treatment {
     /// `MODE`, `NAME=MODE` or `NAME=MODE@CHECKPOINT_DIR`; a mode that uses the core without a
     /// checkpoint of its own uses `default_checkpoint`.
-    pub fn parse(s: &str, default_checkpoint: &Path) -> Result<Treatment, String> {
+    pub fn parse(s: &str, default_checkpoint: &Path) -> Result<Treatment, CampaignError> {
         let (name, rest) = s.split_once('=').unwrap_or((s, s));
         let (mode, ckpt) =
             rest.split_once('@').map_or((rest, None), |(m, c)| (m, Some(PathBuf::from(c))));
-        let mode: bas_gate::Mode = mode.parse().map_err(|e| {
-            format!("arm `{s}`: {e}; expected MODE, NAME=MODE or NAME=MODE@CHECKPOINT")
-        })?;
+        let mode: bas_gate::Mode = mode
+            .parse()
+            .map_err(|source| CampaignError::Treatment { arm: s.to_string(), source })?;
         let checkpoint = match mode {
             bas_gate::Mode::Frozen => None,
             _ => Some(ckpt.unwrap_or_else(|| default_checkpoint.to_path_buf())),
@@ -119,13 +119,13 @@ impl Plan {
     }
 
     /// Wide scene seeds need seeds and episodes below 2^32.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), CampaignError> {
         if self.scene_seeds == SceneSeeds::Wide {
-            if let Some(s) = self.seeds.iter().find(|&&s| s >= 1 << 32) {
-                return Err(format!("seed {s}: expected a seed below 2^32"));
+            if let Some(&seed) = self.seeds.iter().find(|&&s| s >= 1 << 32) {
+                return Err(CampaignError::SeedTooLarge { seed });
             }
             if self.episodes as u64 >= 1 << 32 {
-                return Err(format!("{} episodes: expected fewer than 2^32", self.episodes));
+                return Err(CampaignError::TooManyEpisodes { episodes: self.episodes });
             }
         }
         Ok(())
@@ -175,6 +175,12 @@ pub enum CampaignError {
         "{path}: {file} changed since this campaign started (sha256 {was}, now {now}); restore it or use a new --out"
     )]
     Changed { path: String, file: String, was: String, now: String },
+    #[error("arm `{arm}`: {source}; expected MODE, NAME=MODE or NAME=MODE@CHECKPOINT")]
+    Treatment { arm: String, source: bas_gate::GateError },
+    #[error("seed {seed}: expected a seed below 2^32")]
+    SeedTooLarge { seed: u64 },
+    #[error("{episodes} episodes: expected fewer than 2^32")]
+    TooManyEpisodes { episodes: usize },
 }
 
 /// The campaign directory: `plan.json`, `episodes.jsonl`.
@@ -188,6 +194,31 @@ pub struct Store {
 
 fn file_err(path: &Path, e: impl std::fmt::Display) -> CampaignError {
     CampaignError::File { path: path.display().to_string(), message: e.to_string() }
+}
+
+/// The summary of the campaign in `dir`, recomputed from its `plan.json` and `episodes.jsonl`
+/// (lines that do not parse are skipped with a warning), with the meta of its `campaign.json`.
+pub fn load_summary(dir: &Path) -> Result<Summary, CampaignError> {
+    let plan_path = dir.join("plan.json");
+    let text = std::fs::read_to_string(&plan_path).map_err(|e| file_err(&plan_path, e))?;
+    let plan: Plan = serde_json::from_str(&text)
+        .map_err(|e| file_err(&plan_path, format!("not a campaign plan: {e}")))?;
+    let rows_path = dir.join("episodes.jsonl");
+    let f = std::fs::File::open(&rows_path).map_err(|e| file_err(&rows_path, e))?;
+    let mut rows = Vec::new();
+    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
+        let line = line.map_err(|e| file_err(&rows_path, e))?;
+        match serde_json::from_str::<Row>(&line) {
+            Ok(r) => rows.push(r),
+            Err(e) => tracing::warn!("{} line {}: {e} (skipped)", rows_path.display(), i + 1),
+        }
+    }
+    let meta = std::fs::read_to_string(dir.join("campaign.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<Summary>(&t).ok())
+        .map(|s| s.meta)
+        .unwrap_or_default();
+    Ok(summarize(&plan, &rows, meta))
 }
 
 impl Store {

@@ -61,7 +61,7 @@ fn wide_scene_seeds_never_collide_and_legacy_ones_do() {
     assert_ne!(p.scene_seed(&key(7, 1000)), p.scene_seed(&key(8, 0)));
     assert_eq!(p.scene_seed(&key(7, 3)), (7 << 32) + 3);
     p.seeds = vec![1 << 32];
-    assert!(p.validate().unwrap_err().contains("below 2^32"));
+    assert!(p.validate().unwrap_err().to_string().contains("below 2^32"));
     p.scene_seeds = SceneSeeds::Legacy;
     assert_eq!(p.scene_seed(&key(7, 1000)), p.scene_seed(&key(8, 0)));
     // A plan written before the field reads as legacy, so it resumes on its own scenes.

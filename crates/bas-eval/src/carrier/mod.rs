@@ -316,16 +316,25 @@ pub struct EpochLoss {
 
 /// How [`Carrier::fit`] trains.
 #[derive(Clone, Debug, Serialize)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
 pub struct FitOptions {
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 25))]
     pub epochs: usize,
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 64))]
     pub batch: usize,
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 1e-3))]
     pub lr: f64,
     /// Weight of the gripper coordinate in the BC loss.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 1.0))]
     pub gripper_weight: f32,
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
     pub seed: u64,
-    /// Probability that a training sample's z(x) is replaced by the null feature (0: never).
+    /// Conditioning dropout: the probability that a training sample's z(x) is the null feature.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0.0))]
     pub z_dropout: f32,
-    /// Epochs at the start with every z(x) dropped: the visual pathway learns the demos first.
+    /// A first stage of this many epochs with every z(x) dropped (the visual pathway learns the
+    /// demos before the instruction is given).
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
     pub language_free_epochs: usize,
 }
 

@@ -15,6 +15,9 @@ use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
+mod options;
+pub use options::{EncoderChoice, EncoderKind, TrainOptions, train_to};
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
     #[serde(flatten)]
@@ -256,16 +259,14 @@ pub struct TrainOutcome {
     pub test_metrics: Option<Summary>,
 }
 
-/// The encoder to train with: `bow` is fitted on the TRAIN split (clean, control, break of each
+/// The encoder to train with: `Bow` is fitted on the TRAIN split (clean, control, break of each
 /// record, in file order), the others are built as given.
 pub fn fit_encoder(
     records: &RecordSet,
-    encoder: &str,
-    hash_dim: usize,
-    minilm_dir: Option<&std::path::Path>,
+    choice: &EncoderChoice,
 ) -> Result<Arc<dyn InstructionEncoder>> {
-    Ok(match encoder {
-        "bow" => {
+    Ok(match choice {
+        EncoderChoice::Bow => {
             let train = records.split(Split::Train);
             let texts = train.iter().flat_map(|r| {
                 [
@@ -276,14 +277,9 @@ pub fn fit_encoder(
             });
             Arc::new(BowEncoder::fit(texts)?)
         }
-        "hash" => Arc::new(crate::features::HashEncoder::new(hash_dim)?),
-        "minilm" => Arc::new(crate::minilm::MiniLmEncoder::load(minilm_dir)?),
-        other => {
-            return Err(CoreError::Unknown {
-                kind: "encoder",
-                got: other.into(),
-                expected: crate::features::ENCODER_IDS.into(),
-            });
+        EncoderChoice::Hash { dim } => Arc::new(crate::features::HashEncoder::new(*dim)?),
+        EncoderChoice::Minilm { dir } => {
+            Arc::new(crate::minilm::MiniLmEncoder::load(dir.as_deref())?)
         }
     })
 }
@@ -471,8 +467,7 @@ pub fn save_outcome(
     outcome: &TrainOutcome,
     cfg: &TrainConfig,
     records: &RecordSet,
-    action_space: &str,
-    action_normalization: &str,
+    space: &crate::checkpoint::ActionSpace,
     carrier: Option<String>,
     source: &str,
 ) -> Result<()> {
@@ -494,12 +489,11 @@ pub fn save_outcome(
     let ckpt = Checkpoint::new(
         outcome.calibrator.clone(),
         outcome.encoder.spec(),
-        action_space,
-        action_normalization,
-        Some(cfg_json.clone()),
+        space,
         provenance.clone(),
-        Some(validation),
-    )?;
+    )?
+    .with_training(cfg_json.clone())
+    .with_validation(validation);
     ckpt.save(dir)?;
     let write = |name: &str, text: String| {
         std::fs::write(dir.join(name), text).map_err(|e| CoreError::io(dir.join(name), e))
