@@ -5,7 +5,7 @@
 //! passes them straight through). f64, independent of any physics state, so planning is
 //! deterministic.
 
-use crate::model::DEFAULT_URDF;
+use crate::model::{DEFAULT_URDF, ModelError};
 use glam::{DMat3, DMat4, DQuat, DVec3};
 use nalgebra::{Matrix6, Vector6};
 
@@ -56,8 +56,9 @@ impl Kinematics {
         Self { base, ..self }
     }
 
-    pub fn from_urdf(text: &str) -> Result<Self, String> {
-        let robot = urdf_rs::read_from_string(text).map_err(|e| format!("URDF: {e}"))?;
+    pub fn from_urdf(text: &str) -> Result<Self, ModelError> {
+        let robot =
+            urdf_rs::read_from_string(text).map_err(|e| ModelError::Parse(e.to_string()))?;
         let mut joints = Vec::new();
         let (mut lower, mut upper) = ([0.0; 6], [0.0; 6]);
         for (i, name) in ARM_JOINTS.iter().enumerate() {
@@ -65,7 +66,7 @@ impl Kinematics {
                 .joints
                 .iter()
                 .find(|j| j.name == *name)
-                .ok_or_else(|| format!("URDF has no joint {name}"))?;
+                .ok_or(ModelError::MissingJoint(name))?;
             joints.push(Joint { origin: origin(&j.origin), axis: DVec3::from_array(j.axis.xyz.0) });
             lower[i] = j.limit.lower;
             upper[i] = j.limit.upper;
@@ -74,7 +75,7 @@ impl Kinematics {
             .joints
             .iter()
             .find(|j| j.name == "joint7")
-            .ok_or("URDF has no finger joint joint7")?;
+            .ok_or(ModelError::MissingJoint("joint7"))?;
         let tcp = DMat4::from_translation(DVec3::from_array(finger.origin.xyz.0));
         Ok(Self { base: DMat4::IDENTITY, joints, lower, upper, tcp })
     }

@@ -2,16 +2,16 @@
 //! joint limits, velocity limits and the gripper range the safety layer enforces. The simulator
 //! reads the same file, so the simulated and the real arm share one definition.
 
+use crate::kinematics::ARM_JOINTS;
 use std::f64::consts::PI;
 
 pub const DEFAULT_URDF: &str = include_str!("../../../assets/piper/piper.urdf");
-const ARM_JOINTS: [&str; 6] = ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6"];
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ModelError {
     #[error("URDF: {0}")]
     Parse(String),
-    #[error("URDF has no revolute joint `{0}`")]
+    #[error("URDF has no joint `{0}`")]
     MissingJoint(&'static str),
     #[error("URDF joint `{joint}`: {message}")]
     BadLimit { joint: String, message: String },
