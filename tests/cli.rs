@@ -359,6 +359,33 @@ fn latency_bench_writes_the_protocol_json() {
     assert!(
         fails(&["bench", "latency", "--transport", "carrier-pigeon"]).contains("unknown transport")
     );
+    // At a cadence every transport (openpi-client included) is reported beside the trivial
+    // operation after the same sleep, and what it adds over it.
+    let paced = t.join("paced.json");
+    let table = ok(&[
+        "bench",
+        "latency",
+        "--transport",
+        "inproc,ipc,openpi",
+        "--chunks",
+        "4",
+        "--passes",
+        "1",
+        "--warmup",
+        "1",
+        "--period-ms",
+        "5",
+        "--json",
+        s(&paced),
+    ]);
+    assert!(table.contains("| ipc | added over the trivial op |"), "{table}");
+    let v = json(&paced);
+    assert_eq!(v["protocol"]["period_ms"], 5.0);
+    for t in ["inproc", "ipc", "openpi"] {
+        assert_eq!(v["transports"][t]["trivial_after_sleep"]["n"], 4, "{t}");
+        assert!(v["transports"][t]["added_over_trivial_p50_us"].is_number(), "{t}");
+    }
+    assert!(fails(&["bench", "latency", "--period-ms", "0"]).contains("--period-ms 0"));
 }
 
 #[test]

@@ -13,13 +13,25 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
-/// How many chunks are measured.
-#[derive(Clone, Copy, Debug, serde::Serialize)]
+/// How many chunks are measured, and at what cadence.
+#[derive(Clone, Copy, Debug, Default)]
 pub struct Protocol {
     pub chunks_per_pass: usize,
     pub passes: usize,
     /// Chunks before each pass that are not counted.
     pub warmup_per_pass: usize,
+    /// None: back to back. Some(P): one chunk every P (a robot's chunk rate), and after each
+    /// counted chunk, on the next tick, the same trivial operation (stage `trivial_after_sleep`):
+    /// what the machine's own wake-up costs a client, measured alternately in the same run.
+    pub period: Option<Duration>,
+}
+
+/// The trivial operation timed after the same sleep: a sum over a chunk-sized array.
+fn trivial_after_sleep() -> Sample {
+    let chunk = [0.5f32; 70];
+    let t0 = Instant::now();
+    std::hint::black_box(std::hint::black_box(&chunk).iter().sum::<f32>());
+    Sample::from([("trivial_after_sleep", t0.elapsed().as_secs_f64() * 1e6)])
 }
 
 impl Protocol {
@@ -28,15 +40,34 @@ impl Protocol {
         self.chunks_per_pass >= 200 && self.passes >= 3
     }
 
-    /// Runs `one` (one chunk's sample) `passes x (warmup + chunks)` times, keeping the counted.
+    /// Runs `one` (one chunk's sample) `passes x (warmup + chunks)` times, keeping the counted;
+    /// with a period, each call waits for its tick and each counted chunk is followed by a
+    /// trivial-operation sample on the next tick.
     pub fn run(&self, mut one: impl FnMut() -> Result<Sample>) -> Result<Vec<Sample>> {
         let mut all = Vec::with_capacity(self.chunks_per_pass.saturating_mul(self.passes));
+        let mut next = Instant::now();
+        let mut tick = || {
+            if let Some(p) = self.period {
+                next += p;
+                // A late tick is not made up for: the next one is a period from now.
+                match next.checked_duration_since(Instant::now()) {
+                    Some(wait) => std::thread::sleep(wait),
+                    None => next = Instant::now(),
+                }
+            }
+        };
         for _ in 0..self.passes {
             for _ in 0..self.warmup_per_pass {
+                tick();
                 one()?;
             }
             for _ in 0..self.chunks_per_pass {
+                tick();
                 all.push(one()?);
+                if self.period.is_some() {
+                    tick();
+                    all.push(trivial_after_sleep());
+                }
             }
         }
         Ok(all)
@@ -259,11 +290,13 @@ fn openpi_client(
     addr: &str,
 ) -> Result<serde_json::Value> {
     let count = |n: usize| n.to_string();
+    let period_ms = p.period.map_or(0.0, |d| d.as_secs_f64() * 1e3).to_string();
     let out = std::process::Command::new("python3")
         .arg(script)
         .args(["--url", &format!("ws://{addr}"), "--chunks", &count(p.chunks_per_pass)])
         .args(["--passes", &count(p.passes), "--warmup", &count(p.warmup_per_pass)])
         .args(["--horizon", &count(w.horizon), "--dim", &count(w.dim), "--mode", w.mode.as_str()])
+        .args(["--period-ms", &period_ms])
         .output()
         .map_err(|source| ServiceError::Io {
             what: format!("running {}", script.display()),
@@ -284,11 +317,14 @@ fn openpi_client(
             .map(|a| a.iter().filter_map(serde_json::Value::as_f64).collect::<Vec<f64>>())
             .unwrap_or_default()
     };
-    let samples: Vec<Sample> = get("end_to_end")
+    let mut samples: Vec<Sample> = get("end_to_end")
         .into_iter()
         .zip(get("server"))
         .map(|(e, s)| Sample::from([("end_to_end", e), ("server", s), ("transport", e - s)]))
         .collect();
+    samples.extend(
+        get("trivial_after_sleep").into_iter().map(|t| Sample::from([("trivial_after_sleep", t)])),
+    );
     Ok(summarize(&samples))
 }
 
@@ -326,16 +362,32 @@ pub struct LatencyOptions {
     /// After the ipc run, measure the idle server's CPU over this many seconds (0 = skip).
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 0.0))]
     pub idle_secs: f64,
+    /// One chunk every this many ms (a robot's chunk rate; default: back to back), each transport
+    /// reported beside the same client's trivial operation after the same sleep.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub period_ms: Option<f64>,
 }
 
 impl LatencyOptions {
     /// Runs every transport in turn (`exe` serves the ipc run, `openpi_script` is the
     /// openpi-client baseline) and returns the report: protocol, per-transport stages, ratios.
     pub fn run(&self, exe: &Path, openpi_script: &Path) -> Result<serde_json::Value> {
+        let period = match self.period_ms {
+            None => None,
+            Some(ms) if ms.is_finite() && ms > 0.0 && ms <= 10_000.0 => {
+                Some(Duration::from_secs_f64(ms / 1e3))
+            }
+            Some(ms) => {
+                return Err(ServiceError::Config(format!(
+                    "--period-ms {ms}: expected a number of milliseconds in (0, 10000]"
+                )));
+            }
+        };
         let p = Protocol {
             chunks_per_pass: self.chunks,
             passes: self.passes,
             warmup_per_pass: self.warmup,
+            period,
         };
         if !p.is_complete() {
             tracing::warn!(
@@ -366,12 +418,12 @@ impl LatencyOptions {
                     )));
                 }
             };
-            transports.insert(name.to_string(), summary);
+            transports.insert(name.to_string(), with_added(summary));
         }
         let ratios = ratios(&transports);
         let first = names.first().and_then(|n| transports.get(*n)).cloned().unwrap_or_default();
         Ok(serde_json::json!({
-            "protocol": { "chunks_per_pass": self.chunks, "passes": self.passes, "warmup_per_pass": self.warmup, "shape": [h, d], "mode": w.mode, "image": if w.needs_probe() { Some(self.image) } else { None }, "complete": p.is_complete() },
+            "protocol": { "chunks_per_pass": self.chunks, "passes": self.passes, "warmup_per_pass": self.warmup, "period_ms": self.period_ms, "shape": [h, d], "mode": w.mode, "image": if w.needs_probe() { Some(self.image) } else { None }, "complete": p.is_complete() },
             "machine": { "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0) },
             "end_to_end": first["end_to_end"],
             "transports": transports,
@@ -392,6 +444,10 @@ pub fn table(report: &serde_json::Value) -> String {
         }
         if let Some(c) = t.get("idle_cpu_percent") {
             let _ = writeln!(out, "| {name} | idle CPU | {c:.2}% | |");
+        }
+        if let Some(a) = t.get("added_over_trivial_p50_us").and_then(|v| v.as_f64()) {
+            let p95 = t["added_over_trivial_p95_us"].as_f64().unwrap_or(f64::NAN);
+            let _ = writeln!(out, "| {name} | added over the trivial op | {a:.1} | {p95:.1} |");
         }
     }
     for (k, v) in report["ratios"].as_object().into_iter().flatten() {
@@ -420,6 +476,19 @@ pub fn summarize(samples: &[Sample]) -> serde_json::Value {
     serde_json::Value::Object(out)
 }
 
+/// At a cadence: what the transport adds over the trivial operation after the same sleep
+/// (p50 and p95 of each, subtracted).
+fn with_added(mut s: serde_json::Value) -> serde_json::Value {
+    for q in ["p50_us", "p95_us"] {
+        if let (Some(e), Some(t)) =
+            (s["end_to_end"][q].as_f64(), s.get("trivial_after_sleep").and_then(|t| t[q].as_f64()))
+        {
+            s[format!("added_over_trivial_{q}")] = (e - t).into();
+        }
+    }
+    s
+}
+
 /// End-to-end p50 of each baseline (websocket, openpi) over each fast path (ipc, inproc) measured
 /// in the same run, keyed `BASELINE_p50_over_FAST_p50`.
 pub fn ratios(
@@ -443,7 +512,7 @@ mod tests {
 
     #[test]
     fn the_protocol_counts_only_measured_chunks_and_the_summary_pools_them() {
-        let p = Protocol { chunks_per_pass: 5, passes: 3, warmup_per_pass: 2 };
+        let p = Protocol { chunks_per_pass: 5, passes: 3, warmup_per_pass: 2, period: None };
         let mut calls = 0;
         let samples = p
             .run(|| {
@@ -460,7 +529,20 @@ mod tests {
         assert_eq!(s["end_to_end"]["n"], 15);
         assert!(
             !p.is_complete()
-                && Protocol { chunks_per_pass: 200, passes: 3, warmup_per_pass: 0 }.is_complete()
+                && Protocol { chunks_per_pass: 200, passes: 3, warmup_per_pass: 0, period: None }
+                    .is_complete()
+        );
+        // At a cadence every counted chunk is followed by the trivial operation, a period apart.
+        let period = Duration::from_millis(3);
+        let paced =
+            Protocol { chunks_per_pass: 4, passes: 1, warmup_per_pass: 1, period: Some(period) };
+        let t0 = Instant::now();
+        let samples = paced.run(|| Ok(Sample::from([("end_to_end", 1.0)]))).unwrap();
+        assert!(t0.elapsed() >= 9 * period, "9 ticks, {:?}", t0.elapsed());
+        let s = summarize(&samples);
+        assert_eq!(
+            (s["end_to_end"]["n"].as_u64(), s["trivial_after_sleep"]["n"].as_u64()),
+            (Some(4), Some(4))
         );
         let t = serde_json::Map::from_iter([
             ("ipc".to_string(), serde_json::json!({"end_to_end": {"p50_us": 20.0}})),
