@@ -72,6 +72,8 @@ pub struct Campaign<'a> {
 /// resumes) its store.
 #[derive(Clone, Debug, PartialEq)]
 #[cfg_attr(feature = "cli", derive(clap::Args))]
+// The fields' doc comments are the flags' --help text (`control[:K]`, `[gate]`), not rustdoc links.
+#[allow(rustdoc::broken_intra_doc_links)]
 pub struct EvalOptions {
     #[cfg_attr(feature = "cli", arg(long = "tasks-dir", default_value = "assets/tasks"))]
     pub tasks_dir: PathBuf,
