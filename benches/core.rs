@@ -81,14 +81,7 @@ fn core_forward(b: &mut Bench) {
 fn calibrator_core_mode(b: &mut Bench) {
     let enc = encoders().remove(0).1;
     let spec: EncoderSpec = enc.spec();
-    let prov = Provenance {
-        source: "bench".into(),
-        records_sha256: None,
-        record_count: None,
-        seed: None,
-        carrier: None,
-        bas_version: "bench".into(),
-    };
+    let prov = Provenance::of("bench");
     let ckpt = Checkpoint::new(calibrator(enc.dim()), spec, &ActionSpace::default(), prov).unwrap();
     let cal = Calibrator::new(ckpt, None, GateConfig::default()).unwrap();
     let base = ActionChunk::new(10, 7, vec![0.1; 70]).unwrap();
