@@ -35,6 +35,31 @@ impl Drop for Emulator {
     }
 }
 
+/// A `bas serve` of the embedded checkpoint, killed on drop.
+struct Serve(Child);
+
+impl Serve {
+    fn start(service: &str, residual_scale: &str) -> Serve {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_bas"))
+            .args(["serve", "--service", service, "--residual-scale", residual_scale])
+            .env("RUST_LOG", "info")
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut lines = BufReader::new(c.stderr.take().unwrap()).lines();
+        assert!(lines.any(|l| l.is_ok_and(|l| l.contains("serving"))), "bas serve did not start");
+        std::thread::spawn(move || for _ in lines {});
+        Serve(c)
+    }
+}
+
+impl Drop for Serve {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 fn bus_name(test: &str) -> String {
     format!("test-{}-{test}", std::process::id())
 }
@@ -349,15 +374,7 @@ fn cli_run_records_mcap_and_calibrates_through_the_service() {
 
     // The same chunks, each calibrated through a real `bas serve` (the embedded checkpoint).
     let service = format!("bastest/{}/piper", std::process::id());
-    let mut serve = Command::new(env!("CARGO_BIN_EXE_bas"))
-        .args(["serve", "--service", &service, "--residual-scale", "0.05"])
-        .env("RUST_LOG", "info")
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(serve.stderr.take().unwrap()).lines();
-    assert!(lines.any(|l| l.is_ok_and(|l| l.contains("serving"))), "bas serve did not start");
-    std::thread::spawn(move || for _ in lines {});
+    let serve = Serve::start(&service, "0.05");
     let mcap2 = dir.join("calibrated.mcap");
     let out = bas(&[
         "piper",
@@ -377,8 +394,7 @@ fn cli_run_records_mcap_and_calibrates_through_the_service() {
         "--instruction",
         "pick up the milk and place it in the basket",
     ]);
-    let _ = serve.kill();
-    let _ = serve.wait();
+    drop(serve);
     let r = json_of(&out);
     assert_eq!(r["commands"], 20);
     assert!(r["calibrate_p50_us"].as_f64().unwrap() > 0.0, "{r}");
@@ -462,6 +478,145 @@ fn cli_run_at_its_defaults_never_trips_the_watchdog_and_refuses_bad_plans_before
     let out = bas(&["piper", "run", "--bus", &bus, "--chunks", bad_file.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("refusing the plan before the arm moves: chunk 2 row 7: joint 2 target 4.0000 rad is outside its limits"), "{err}");
+    let sent = wait_for(&mut sniffer, Duration::from_millis(300), |m| {
+        matches!(m, Message::Enable { .. } | Message::JointTarget { .. } | Message::Mode(_))
+    });
+    assert!(sent.is_none(), "the refused plan sent an enable or a target");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn cli_run_turns_end_effector_chunks_into_joint_targets_and_refuses_unreachable_ones_before_enabling()
+ {
+    // Issue 17 item 2: LIBERO-style 7-D end-effector deltas (what a VLA and the simulator's
+    // carrier emit) on the arm, through bas_piper::ee's IK, the same definition the simulator uses.
+    use bas_piper::kinematics::Kinematics;
+    use glam::DVec3;
+    let name = bus_name("ee");
+    let bus = format!("virtual:{name}");
+    let dir = std::env::temp_dir().join(format!("bas-piper-ee-{}", std::process::id()));
+    let _emu = Emulator::start(&name, &[]);
+    // The arm's zero pose is singular (wrist aligned); start from the simulator's ready pose.
+    let ready = "0,1.2,-0.6,0,1.0,0";
+    let home = bas(&["piper", "home", "--bus", &bus, "--pose", ready, "--tolerance", "0.002"]);
+    assert!(home.status.success(), "{}", String::from_utf8_lossy(&home.stderr));
+    // 3 chunks of 8 rows, 4 executed each: 1 cm per row forward, then 1 cm right and 0.5 cm down,
+    // the gripper closing on the last chunk.
+    let rows = |a: [f64; 7]| vec![a; 8];
+    let chunks = vec![
+        rows([0.2, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]),
+        rows([0.0, 0.2, -0.1, 0.0, 0.0, 0.0, -1.0]),
+        rows([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+    ];
+    let file = write_chunks(&dir, &chunks);
+    let mcap = dir.join("ee.mcap");
+    let r = json_of(&bas(&[
+        "piper",
+        "run",
+        "--bus",
+        &bus,
+        "--chunks",
+        file.to_str().unwrap(),
+        "--action-space",
+        "ee_delta",
+        "--execute-rows",
+        "4",
+        "--record",
+        mcap.to_str().unwrap(),
+    ]));
+    assert_eq!(r["action_space"], "ee_delta", "{r}");
+    assert_eq!((r["commands"].as_u64(), r["watchdog_trips"].as_u64()), (Some(12), Some(0)), "{r}");
+    let msgs = bas_record::read_json(&mcap).unwrap();
+    let joints_of = |m: &(String, String, u64, serde_json::Value), key: &str| -> [f64; 6] {
+        std::array::from_fn(|j| match key {
+            "joints" => m.3["joints"][j]["position"].as_f64().unwrap(),
+            _ => m.3[key][j].as_f64().unwrap(),
+        })
+    };
+    let cmds: Vec<_> = msgs.iter().filter(|m| m.0 == "/piper/command").collect();
+    let k = Kinematics::piper();
+    let start = k.tcp_pose(&[0.0, 1.2, -0.6, 0.0, 1.0, 0.0]).0;
+    // Every commanded TCP is the start plus the executed deltas so far (0.05 m per unit).
+    for (i, c) in cmds.iter().enumerate() {
+        let (chunk, row) = (i / 4, i % 4 + 1);
+        let moved = match chunk {
+            0 => DVec3::new(0.01 * row as f64, 0.0, 0.0),
+            1 => DVec3::new(0.04, 0.01 * row as f64, -0.005 * row as f64),
+            _ => DVec3::new(0.04, 0.04, -0.02),
+        };
+        let at = k.tcp_pose(&joints_of(c, "joints_rad")).0;
+        assert!((at - start - moved).length() < 0.005, "command {i}: {at} vs {}", start + moved);
+    }
+    assert_eq!(cmds[11].3["gripper_m"].as_f64().unwrap(), 0.0, "+1 closes");
+    assert!((cmds[0].3["gripper_m"].as_f64().unwrap() - 0.07).abs() < 1e-9, "-1 opens");
+    // The emulated arm followed: its measured TCP ends near the last commanded one.
+    let states: Vec<_> = msgs.iter().filter(|m| m.0 == "/piper/joint_states").collect();
+    let end = k.tcp_pose(&joints_of(states.last().unwrap(), "joints")).0;
+    assert!((end - start - DVec3::new(0.04, 0.04, -0.02)).length() < 0.01, "measured TCP {end}");
+
+    // The same chunks calibrated through `bas serve` in the end-effector space (residual scale
+    // 1: at most 0.35 units, 1.75 cm, per coordinate and row), then planned one by one.
+    let service = format!("bastest/{}/piper-ee", std::process::id());
+    let serve = Serve::start(&service, "1");
+    let mcap2 = dir.join("ee-calibrated.mcap");
+    let home = bas(&["piper", "home", "--bus", &bus, "--pose", ready, "--tolerance", "0.002"]);
+    assert!(home.status.success(), "{}", String::from_utf8_lossy(&home.stderr));
+    let r = json_of(&bas(&[
+        "piper",
+        "run",
+        "--bus",
+        &bus,
+        "--chunks",
+        file.to_str().unwrap(),
+        "--action-space",
+        "ee_delta",
+        "--execute-rows",
+        "4",
+        "--record",
+        mcap2.to_str().unwrap(),
+        "--service",
+        &service,
+        "--instruction",
+        "pick up the milk and place it in the basket",
+    ]));
+    drop(serve);
+    assert_eq!((r["commands"].as_u64(), r["watchdog_trips"].as_u64()), (Some(12), Some(0)), "{r}");
+    assert!(r["calibrate_p50_us"].as_f64().unwrap() > 0.0, "{r}");
+    let cal = bas_record::read_json(&mcap2).unwrap();
+    let cal_cmds: Vec<_> = cal.iter().filter(|m| m.0 == "/piper/command").collect();
+    let mut most = 0.0f64;
+    for (i, (a, b)) in cal_cmds.iter().zip(&cmds).enumerate() {
+        let (pa, pb) =
+            (k.tcp_pose(&joints_of(a, "joints_rad")).0, k.tcp_pose(&joints_of(b, "joints_rad")).0);
+        // Home's 2 mrad tolerance moves the start by about 1 mm; the IK ends within 5 mm.
+        let bound = (i + 1) as f64 * 0.35 * 0.05 * 3f64.sqrt() + 0.007;
+        assert!((pa - pb).length() < bound, "command {i}: {pa} vs {pb}");
+        most = most.max((pa - pb).length());
+    }
+    assert!(most > 0.003, "calibration moved the end-effector targets: at most {most} m");
+
+    // Reaching out 5 cm per row runs out of reach within the first chunk: refused before the arm is
+    // enabled, with the chunk, the row and the target named; nothing reaches the bus.
+    let far = write_chunks(&dir.join("far"), &vec![rows([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]); 3]);
+    let mut sniffer = VirtualBus::open(&name).unwrap();
+    let out = bas(&[
+        "piper",
+        "run",
+        "--bus",
+        &bus,
+        "--chunks",
+        far.to_str().unwrap(),
+        "--action-space",
+        "ee_delta",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success()
+            && err.contains("end-effector chunks, planned from where the arm is")
+            && err.contains("refusing the plan before the arm moves: chunk 0 row ")
+            && err.contains("out of reach"),
+        "{err}"
+    );
     let sent = wait_for(&mut sniffer, Duration::from_millis(300), |m| {
         matches!(m, Message::Enable { .. } | Message::JointTarget { .. } | Message::Mode(_))
     });

@@ -3,7 +3,7 @@ use bas_core::checkpoint::Checkpoint;
 use bas_core::records::{self, RecordSet, Split};
 use bas_core::synth::generate;
 use bas_core::train::{TrainOptions, train_to};
-use bas_gate::records::calibrate_records;
+use bas_gate::records::{calibrate_records, comparison_table};
 use bas_gate::{Calibrator, GateConfig, Mode};
 use clap::Args;
 use std::path::PathBuf;
@@ -76,38 +76,18 @@ pub fn run(a: DemoArgs) -> Result<()> {
         "3. held-out test split ({} records), calibrated through bas-gate's Calibrator:\n",
         test.len()
     );
-    println!(
-        "| mode | break farther than control | gap ‖B−C‖ − ‖U−C‖ | control drift ‖U−C‖ | clean MSE to expert | ‖B − E_new‖ |"
-    );
-    println!("|---|---|---|---|---|---|");
     let redirect = Calibrator::new(Checkpoint::load(&redirect_dir)?, None, GateConfig::default())?;
+    let mut rows = Vec::new();
     for (label, cal, mode) in [
         ("frozen", &cal, Mode::Frozen),
         ("core", &cal, Mode::Core),
         ("random", &cal, Mode::Random),
         ("core + redirect", &redirect, Mode::Core),
     ] {
-        let out = calibrate_records(cal, &test, mode)?;
-        let s = &out.summary;
-        // Distance of the calibrated break action to the changed task's expert action.
-        let to_new: f64 = out
-            .records
-            .iter()
-            .zip(&test)
-            .filter_map(|(c, r)| {
-                r.break_expert_action.as_ref().map(|e| l2(&c.break_calibrated_action, e))
-            })
-            .sum::<f64>()
-            / test.len().max(1) as f64;
-        println!(
-            "| {label} | {:.1}% | {:.4} | {:.4} | {:.5} | {:.4} |",
-            100.0 * s.break_gt_control_rate_clean_ref,
-            s.mean_clean_ref_gap,
-            s.mean_control_clean_l2,
-            s.mean_clean_mse,
-            to_new
-        );
+        rows.push((label, calibrate_records(cal, &test, mode)?));
     }
+    let rows: Vec<_> = rows.iter().map(|(l, o)| (*l, o)).collect();
+    print!("{}", comparison_table(&test, &rows));
     println!(
         "\n(a synthetic stale carrier, not a VLA: the demo shows the mechanics, not the paper's numbers)"
     );
@@ -138,8 +118,4 @@ pub fn run(a: DemoArgs) -> Result<()> {
         );
     }
     Ok(())
-}
-
-fn l2(a: &[f32], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(&x, &y)| (f64::from(x) - y).powi(2)).sum::<f64>().sqrt()
 }

@@ -5,11 +5,11 @@
 
 use anyhow::{Context, Result};
 use bas_piper::CanFrame;
-use bas_piper::bus::{self, CanBus};
-use bas_piper::codec::{Codec, Message};
+use bas_piper::bus::{self, BusOptions};
+use bas_piper::codec::{CodecOptions, Message};
 use bas_piper::driver::{self, Driver, DriverConfig};
 use bas_piper::executor::JointChunk;
-use bas_piper::plan::{Motion, RunPlan};
+use bas_piper::plan::{Motion, RunOptions, RunPlan};
 use bas_piper::record::PiperRecorder;
 use bas_piper::run::{BoxError, Calibrate, HOME_PERIOD};
 use clap::{Args, Subcommand};
@@ -22,7 +22,7 @@ pub enum PiperCommand {
     /// of each) as JSON, without moving it.
     Status {
         #[command(flatten)]
-        bus: BusArgs,
+        bus: BusOptions,
         /// How long to listen to feedback.
         #[arg(long, default_value_t = 200)]
         listen_ms: u64,
@@ -30,14 +30,14 @@ pub enum PiperCommand {
     /// Enable all joints and the gripper (verified), set joint-streaming mode; the arm then holds.
     Enable {
         #[command(flatten)]
-        bus: BusArgs,
+        bus: BusOptions,
         #[arg(long, default_value_t = 5000)]
         timeout_ms: u64,
     },
     /// Take the torque off all joints. THE ARM FALLS unless it is supported.
     Disable {
         #[command(flatten)]
-        bus: BusArgs,
+        bus: BusOptions,
         /// Confirms the arm is resting or held, so losing torque does not drop it.
         #[arg(long)]
         arm_is_supported: bool,
@@ -47,7 +47,7 @@ pub enum PiperCommand {
     /// Move to a joint pose (default: all zero, the PiPER's home) under the velocity limit.
     Home {
         #[command(flatten)]
-        bus: BusArgs,
+        bus: BusOptions,
         #[command(flatten)]
         motion: Motion,
         /// Six joint angles in rad, comma separated.
@@ -67,13 +67,13 @@ pub enum PiperCommand {
         #[arg(long, default_value_t = 30.0)]
         timeout_s: f64,
     },
-    /// Execute joint-space action chunks (rows of 6 joints in rad + gripper in m) from a JSON file,
+    /// Execute action chunks from a JSON file (joint rows, or end-effector deltas through the IK),
     /// optionally calibrating each through a running `bas serve` first, and report the timing.
     Run(RunArgs),
     /// Put a fault on a virtual bus (for testing recovery): every other endpoint sees it.
     Inject {
         #[command(flatten)]
-        bus: BusArgs,
+        bus: BusOptions,
         #[arg(value_enum)]
         fault: Fault,
     },
@@ -85,7 +85,7 @@ pub enum PiperCommand {
         #[arg(required = true)]
         frames: Vec<String>,
         #[command(flatten)]
-        codec: CodecArgs,
+        codec: CodecOptions,
     },
     /// Encode typed messages (JSON, SI units) into ID#HEX frames.
     Encode {
@@ -93,7 +93,7 @@ pub enum PiperCommand {
         #[arg(required = true)]
         messages: Vec<String>,
         #[command(flatten)]
-        codec: CodecArgs,
+        codec: CodecOptions,
     },
 }
 
@@ -104,33 +104,13 @@ pub enum Fault {
 }
 
 #[derive(Args, Clone, Debug)]
-pub struct BusArgs {
-    /// socketcan:IFACE (a real arm, e.g. socketcan:can0) or virtual:NAME (a bare NAME is virtual).
-    #[arg(long, default_value = "virtual:piper0")]
-    pub bus: String,
-}
-
-impl BusArgs {
-    pub fn open(&self) -> Result<Box<dyn CanBus>> {
-        Ok(bus::open(&self.bus)?)
-    }
-}
-
-#[derive(Args, Clone, Debug)]
 pub struct RunArgs {
     #[command(flatten)]
-    pub bus: BusArgs,
+    pub bus: BusOptions,
     #[command(flatten)]
     pub motion: Motion,
-    /// JSON: an array of chunks, each an array of rows [j1..j6 (rad), gripper (m)].
-    #[arg(long)]
-    pub chunks: PathBuf,
-    /// Rows executed per second.
-    #[arg(long, default_value_t = 10.0)]
-    pub control_hz: f64,
-    /// Rows of each chunk executed before the next (the LIBERO client runs 5 of 10); default all.
-    #[arg(long)]
-    pub execute_rows: Option<usize>,
+    #[command(flatten)]
+    pub plan: RunOptions,
     /// Calibrate each chunk through this `bas serve` service first.
     #[arg(long)]
     pub service: Option<String>,
@@ -150,27 +130,10 @@ pub struct RunArgs {
 
 #[derive(Args, Clone, Debug)]
 pub struct EmulateArgs {
-    /// socketcan:IFACE or virtual:NAME (a bare NAME is virtual).
-    #[arg(long, default_value = "virtual:piper0")]
-    pub bus: String,
+    #[command(flatten)]
+    pub bus: BusOptions,
     #[command(flatten)]
     pub config: bas_piper::emulator::EmulatorConfig,
-}
-
-#[derive(Args, Clone, Debug)]
-pub struct CodecArgs {
-    /// Firmware software version (decides MIT layout and speed units), e.g. S-V1.8-2.
-    #[arg(long, default_value = "S-V1.8-2")]
-    pub firmware: String,
-    /// Id offset set with 0x470: 0, 16 (0x10) or 32 (0x20).
-    #[arg(long, default_value_t = 0)]
-    pub offset: u16,
-}
-
-impl CodecArgs {
-    fn codec(&self) -> Result<Codec> {
-        Ok(Codec::for_firmware(&self.firmware, self.offset)?)
-    }
 }
 
 pub fn run(cmd: PiperCommand) -> Result<()> {
@@ -181,8 +144,8 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
             for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
                 signal_hook::flag::register(sig, stop.clone())?;
             }
-            let bus = BusArgs { bus: a.bus.clone() }.open()?;
-            tracing::info!(bus = %a.bus, "emulating a PiPER (virtual arm)");
+            tracing::info!(bus = %a.bus.bus, "emulating a PiPER (virtual arm)");
+            let bus = a.bus.open()?;
             Emulator::new(bus, a.config).run(&stop)?;
         }
         PiperCommand::Status { bus, listen_ms } => {
@@ -245,7 +208,7 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
 }
 
 fn home(
-    bus: &BusArgs,
+    bus: &BusOptions,
     motion: &Motion,
     pose: &[f64],
     gripper: f64,
@@ -268,7 +231,7 @@ fn home(
 }
 
 fn run_chunks(a: &RunArgs) -> Result<()> {
-    let plan = RunPlan::load(&a.chunks, &a.motion, a.control_hz, a.execute_rows)?;
+    let plan = RunPlan::load(&a.plan, &a.motion)?;
     let mode: bas_gate::Mode = a.mode.parse()?;
     let calibrate = match &a.service {
         Some(service) => {
@@ -296,7 +259,7 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
 
 /// Each chunk through `bas serve` (the service works in f32 rows of 7).
 /// The run's chunk calibration through any `bas_gate::Calibrate` (here the service's client):
-/// joint chunk `k` goes in as an H x 7 request of `mode` under `instruction`.
+/// chunk `k` (joint or end-effector rows) goes in as an H x 7 request of `mode` under `instruction`.
 fn service_calibrate(
     mut calibrator: Box<dyn bas_gate::Calibrate + Send>,
     instruction: String,

@@ -77,3 +77,42 @@ pub fn calibrate_records(
     }
     Ok(CalibrateOutput { mode, records: out, summary: Summary::of(&metrics) })
 }
+
+impl CalibrateOutput {
+    /// Mean L2 distance of each calibrated break chunk to the changed task's expert chunk (what
+    /// the redirect term pulls toward), over the records that carry `break_expert_action`;
+    /// None when none does. `records` are the ones this output was calibrated from.
+    pub fn break_to_new(&self, records: &[TripletRecord]) -> Option<f64> {
+        let d: Vec<f64> = self
+            .records
+            .iter()
+            .zip(records)
+            .filter_map(|(c, r)| {
+                let e = r.break_expert_action.as_ref()?;
+                let sq = c.break_calibrated_action.iter().zip(e);
+                Some(sq.map(|(&x, &y)| (f64::from(x) - y).powi(2)).sum::<f64>().sqrt())
+            })
+            .collect();
+        (!d.is_empty()).then(|| d.iter().sum::<f64>() / d.len() as f64)
+    }
+}
+
+/// The modes side by side on the same records (`bas demo`), as a markdown table: each row a
+/// label and the output calibrated from `records`.
+pub fn comparison_table(records: &[TripletRecord], rows: &[(&str, &CalibrateOutput)]) -> String {
+    let mut t = String::from(
+        "| mode | break farther than control | gap ‖B−C‖ − ‖U−C‖ | control drift ‖U−C‖ | clean MSE to expert | ‖B − E_new‖ |\n|---|---|---|---|---|---|\n",
+    );
+    for (label, out) in rows {
+        let s = &out.summary;
+        let to_new = out.break_to_new(records).map_or("-".into(), |d| format!("{d:.4}"));
+        t += &format!(
+            "| {label} | {:.1}% | {:.4} | {:.4} | {:.5} | {to_new} |\n",
+            100.0 * s.break_gt_control_rate_clean_ref,
+            s.mean_clean_ref_gap,
+            s.mean_control_clean_l2,
+            s.mean_clean_mse,
+        );
+    }
+    t
+}

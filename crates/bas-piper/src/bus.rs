@@ -40,6 +40,21 @@ pub trait CanBus: Send {
     fn name(&self) -> &str;
 }
 
+/// The bus a `bas piper` command talks on (its --bus flag).
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct BusOptions {
+    /// socketcan:IFACE (a real arm, e.g. socketcan:can0) or virtual:NAME (a bare NAME is virtual).
+    #[cfg_attr(feature = "cli", arg(long, default_value = "virtual:piper0"))]
+    pub bus: String,
+}
+
+impl BusOptions {
+    pub fn open(&self) -> Result<Box<dyn CanBus>, BusError> {
+        open(&self.bus)
+    }
+}
+
 /// Opens a bus named as on the command line: `socketcan:IFACE` (a real arm), `virtual:NAME`, or
 /// a bare NAME (virtual).
 pub fn open(spec: &str) -> Result<Box<dyn CanBus>, BusError> {

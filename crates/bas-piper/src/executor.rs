@@ -216,7 +216,8 @@ impl PlanLimits {
         Ok(())
     }
 
-    fn rows(&self, chunk: &[[f64; 7]]) -> usize {
+    /// How many rows of `chunk` are executed.
+    pub fn rows(&self, chunk: &[[f64; 7]]) -> usize {
         self.execute_rows.map_or(chunk.len(), |n| n.min(chunk.len()))
     }
 }

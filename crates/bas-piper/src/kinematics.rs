@@ -112,18 +112,7 @@ impl Kinematics {
             // the point, tilted, instead of the error spreading over both and the step failing.
             let er = er * ROT_WEIGHT;
             let e = Vector6::new(ep.x, ep.y, ep.z, er.x, er.y, er.z);
-            let mut jac = Matrix6::<f64>::zeros();
-            let h = 1e-6;
-            for k in 0..6 {
-                let mut qk = q;
-                qk[k] += h;
-                let (pk, rk) = self.tcp_pose(&qk);
-                let dp = (pk - p) / h;
-                let dr = rotation_error(r, rk) / h * ROT_WEIGHT;
-                for (row, v) in [dp.x, dp.y, dp.z, dr.x, dr.y, dr.z].into_iter().enumerate() {
-                    jac[(row, k)] = v;
-                }
-            }
+            let jac = self.jacobian_at(&q, p, r);
             let jjt = jac * jac.transpose() + Matrix6::identity() * lambda2;
             let Some(inv) = jjt.try_inverse() else { break };
             let dq = jac.transpose() * (inv * e);
@@ -133,6 +122,35 @@ impl Kinematics {
         }
         let err = (self.tcp_pose(&q).0 - pos).length();
         (q, err)
+    }
+
+    /// The TCP's Jacobian at `q` (numerical, rows: position in m/rad, then rotation weighted by
+    /// `ROT_WEIGHT`, as the IK sees it).
+    pub fn jacobian(&self, q: &[f64; 6]) -> Matrix6<f64> {
+        let (p, r) = self.tcp_pose(q);
+        self.jacobian_at(q, p, r)
+    }
+
+    /// How far `q` is from a singularity: the Jacobian's smallest singular value (0 at one:
+    /// some TCP motion needs unbounded joint speed).
+    pub fn min_singular_value(&self, q: &[f64; 6]) -> f64 {
+        self.jacobian(q).singular_values().min()
+    }
+
+    fn jacobian_at(&self, q: &[f64; 6], p: DVec3, r: DQuat) -> Matrix6<f64> {
+        let mut jac = Matrix6::<f64>::zeros();
+        let h = 1e-6;
+        for k in 0..6 {
+            let mut qk = *q;
+            qk[k] += h;
+            let (pk, rk) = self.tcp_pose(&qk);
+            let dp = (pk - p) / h;
+            let dr = rotation_error(r, rk) / h * ROT_WEIGHT;
+            for (row, v) in [dp.x, dp.y, dp.z, dr.x, dr.y, dr.z].into_iter().enumerate() {
+                jac[(row, k)] = v;
+            }
+        }
+        jac
     }
 }
 

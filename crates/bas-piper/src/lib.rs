@@ -2,6 +2,7 @@
 pub mod bus;
 pub mod codec;
 pub mod driver;
+pub mod ee;
 pub mod emulator;
 pub mod executor;
 pub mod frame;

@@ -1,6 +1,8 @@
 //! What `bas piper run` is asked to do, checked before the arm is enabled: the chunk file, the
 //! command stream's settings (they become the driver's configuration) and every executed row
 //! against the project's limits. A bad plan is refused whole, before anything reaches the bus.
+//! End-effector chunks are turned into joint targets once the arm's pose is known, still before
+//! its first row (`run`).
 
 use crate::driver::{DriverConfig, DriverError};
 use crate::executor::{JointChunk, PlanLimits};
@@ -30,7 +32,7 @@ pub enum PlanError {
     #[error("{}: chunk {chunk} has no rows", path.display())]
     EmptyChunk { path: PathBuf, chunk: usize },
     #[error(
-        "{}: chunk {chunk} row {row} has {len} values, expected 7 (6 joints in rad + gripper in m)",
+        "{}: chunk {chunk} row {row} has {len} values, expected 7 (6 joints in rad + gripper in m, or 6 end-effector deltas + gripper)",
         path.display()
     )]
     RowLength { path: PathBuf, chunk: usize, row: usize, len: usize },
@@ -57,6 +59,38 @@ pub enum PlanError {
         #[source]
         source: DriverError,
     },
+}
+
+/// What a chunk file's rows are.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+pub enum ActionSpace {
+    /// Six joint targets (rad) and the gripper opening (m), as the arm takes them.
+    #[default]
+    Joint,
+    /// LIBERO-style end-effector deltas and gripper, each in [-1, 1] (what a VLA emits), turned
+    /// into joint targets by the IK (`bas_piper::ee`).
+    #[cfg_attr(feature = "cli", value(name = "ee_delta"))]
+    EeDelta,
+}
+
+/// The chunks `bas piper run` plays, and how (its flags beside `Motion`).
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct RunOptions {
+    /// JSON: an array of chunks, each an array of rows of 7 numbers (see --action-space).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub chunks: PathBuf,
+    /// The rows' action space: joint (6 joints in rad + gripper in m) or ee_delta.
+    #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "joint"))]
+    pub action_space: ActionSpace,
+    /// Rows executed per second.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 10.0))]
+    pub control_hz: f64,
+    /// Rows of each chunk executed before the next (the LIBERO client runs 5 of 10); default all.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub execute_rows: Option<usize>,
 }
 
 /// How the driver streams targets (`bas piper home` and `run`: --rate-hz, --max-joint-speed,
@@ -153,20 +187,18 @@ pub fn load_chunks(path: &Path) -> Result<Vec<JointChunk>, PlanError> {
 /// under; `execute` (in `run`) checks it once more against the arm's own limits.
 pub struct RunPlan {
     pub(crate) path: PathBuf,
+    pub(crate) space: ActionSpace,
+    /// In `space`: joint chunks are checked here, end-effector ones once the start pose is known.
     pub(crate) chunks: Vec<JointChunk>,
     pub(crate) config: DriverConfig,
     pub(crate) limits: PlanLimits,
 }
 
 impl RunPlan {
-    /// Loads `path` and checks the rates, `motion` for one row per control period, and every
-    /// row executed (`execute_rows` of each chunk; None: all) at `control_hz`.
-    pub fn load(
-        path: &Path,
-        motion: &Motion,
-        control_hz: f64,
-        execute_rows: Option<usize>,
-    ) -> Result<Self, PlanError> {
+    /// Loads the chunk file and checks the rates, `motion` for one row per control period, and
+    /// (joint chunks) every row executed at `--control-hz`.
+    pub fn load(o: &RunOptions, motion: &Motion) -> Result<Self, PlanError> {
+        let (path, control_hz) = (o.chunks.as_path(), o.control_hz);
         let chunks = load_chunks(path)?;
         // --rate-hz first: --control-hz is checked against it.
         let rate_hz = motion.rate_hz;
@@ -176,7 +208,7 @@ impl RunPlan {
         if !(control_hz.is_finite() && control_hz > 0.0 && control_hz <= rate_hz) {
             return Err(PlanError::ControlHz { control_hz, rate_hz });
         }
-        if execute_rows == Some(0) {
+        if o.execute_rows == Some(0) {
             return Err(PlanError::ExecuteRowsZero);
         }
         let config = motion.driver_config(Duration::from_secs_f64(1.0 / control_hz))?;
@@ -185,11 +217,13 @@ impl RunPlan {
             gripper_range: config.gripper_range,
             max_joint_speed_rad_s: config.max_joint_speed_rad_s,
             control_hz,
-            execute_rows,
+            execute_rows: o.execute_rows,
         };
-        limits
-            .check_plan(&chunks)
-            .map_err(|source| PlanError::Refused { path: path.to_path_buf(), source })?;
-        Ok(Self { path: path.to_path_buf(), chunks, config, limits })
+        if o.action_space == ActionSpace::Joint {
+            limits
+                .check_plan(&chunks)
+                .map_err(|source| PlanError::Refused { path: path.to_path_buf(), source })?;
+        }
+        Ok(Self { path: path.to_path_buf(), space: o.action_space, chunks, config, limits })
     }
 }

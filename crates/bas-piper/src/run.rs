@@ -3,9 +3,11 @@
 //! timing comes back as a report. Also the move to a pose of `bas piper home`.
 
 use crate::bus::CanBus;
-use crate::driver::{Driver, DriverError};
+use crate::driver::{self, Driver, DriverError};
+use crate::ee::EePlanner;
 use crate::executor::{ChunkExecutor, ExecReport, JointChunk, PlanLimits};
-use crate::plan::RunPlan;
+use crate::kinematics::Kinematics;
+use crate::plan::{ActionSpace, RunPlan};
 use crate::record::PiperRecorder;
 use bas_record::RecordError;
 use std::path::PathBuf;
@@ -14,8 +16,8 @@ use std::time::{Duration, Instant};
 
 pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
 
-/// Calibrates chunk `k` before it runs (`--service`). It runs on the producer thread, so the
-/// next chunk is calibrated while the current one executes.
+/// Calibrates chunk `k` (in the plan's action space) before it runs (`--service`). It runs on
+/// the producer thread, so the next chunk is calibrated while the current one executes.
 pub type Calibrate = Box<dyn FnMut(usize, &JointChunk) -> Result<JointChunk, BoxError> + Send>;
 
 #[derive(Debug, thiserror::Error)]
@@ -24,6 +26,12 @@ pub enum RunError {
     Driver(#[from] DriverError),
     #[error("{} (the arm's own limits)", path.display())]
     ArmLimits {
+        path: PathBuf,
+        #[source]
+        source: DriverError,
+    },
+    #[error("{} (end-effector chunks, planned from where the arm is)", path.display())]
+    EePlan {
         path: PathBuf,
         #[source]
         source: DriverError,
@@ -37,6 +45,12 @@ pub enum RunError {
     /// The calibrated chunk breaks a limit; the arm holds its last target (no mid-motion refusal).
     #[error("calibrated chunk {chunk} from `bas serve`")]
     Calibrated {
+        chunk: usize,
+        #[source]
+        source: DriverError,
+    },
+    #[error("calibrated chunk {chunk} from `bas serve`, turned into joint targets")]
+    CalibratedEe {
         chunk: usize,
         #[source]
         source: DriverError,
@@ -57,6 +71,7 @@ pub enum RunError {
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct RunReport {
+    pub action_space: ActionSpace,
     pub chunks: usize,
     pub commands: usize,
     pub underruns: usize,
@@ -98,19 +113,40 @@ impl RunPlan {
         mut recorder: Option<PiperRecorder>,
         calibrate: Option<Calibrate>,
     ) -> Result<RunReport, RunError> {
-        let RunPlan { path, chunks, config, limits: plan } = self;
+        let RunPlan { path, space, chunks, config, limits: plan } = self;
         let watchdog_ms = config.watchdog.as_millis() as u64;
+        // End-effector chunks become joint targets from where the arm is, read (with its own
+        // limits) before it is enabled; calibrated ones are planned again one by one as they come.
+        let (bus, chunks, planner) = match space {
+            ActionSpace::Joint => (bus, chunks, None),
+            ActionSpace::EeDelta => {
+                let (obs, bus) = driver::observe(bus, OBSERVE_FOR, config.feedback_timeout)?;
+                let limits = PlanLimits { joint_limits: obs.state.limits, ..plan };
+                let start = obs.state.joints_rad;
+                let planner = EePlanner::new(Kinematics::piper(), start, plan.gripper_range);
+                let joint = ee_plan(planner.clone(), &chunks, &limits)
+                    .and_then(|joint| limits.check_plan(&joint).map(|()| joint))
+                    .map_err(|source| RunError::EePlan { path: path.clone(), source })?;
+                match calibrate {
+                    Some(_) => (bus, chunks, Some(planner)),
+                    None => (bus, joint, None),
+                }
+            }
+        };
         let driver = Driver::start(bus, config)?;
-        // Again against the arm's own limits (0x473, known once it answered), still before any row.
+        // Joint chunks again against the arm's own limits (0x473, known once it answered), still
+        // before any row.
         let limits =
             PlanLimits::of(&driver, plan.max_joint_speed_rad_s, plan.control_hz, plan.execute_rows);
-        if let Err(source) = limits.check_plan(&chunks) {
+        if planner.is_none()
+            && let Err(source) = limits.check_plan(&chunks)
+        {
             driver.shutdown();
             return Err(RunError::ArmLimits { path, source });
         }
         // A bounded queue of one: the producer stays one chunk ahead.
         let (tx, rx) = std::sync::mpsc::sync_channel::<JointChunk>(1);
-        let producer = std::thread::spawn(move || produce(chunks, calibrate, limits, tx));
+        let producer = std::thread::spawn(move || produce(chunks, calibrate, planner, limits, tx));
         let exec = ChunkExecutor {
             driver: &driver,
             control_hz: plan.control_hz,
@@ -135,6 +171,7 @@ impl RunPlan {
         let (wp50, wp95) = ExecReport::p50_p95(&exec.chunk_wait_us);
         let (cp50, cp95) = ExecReport::p50_p95(&rtt_us);
         Ok(RunReport {
+            action_space: space,
             chunks: exec.chunks,
             commands: exec.commands,
             underruns: exec.underruns,
@@ -151,11 +188,22 @@ impl RunPlan {
     }
 }
 
-/// The producer: each chunk, calibrated and checked when `calibrate` is given, into `tx`; the
-/// calibration round trips in us. Stops when the executor hangs up.
+/// Every chunk's executed rows as joint targets, planned from `planner`'s start.
+fn ee_plan(
+    mut planner: EePlanner,
+    chunks: &[JointChunk],
+    limits: &PlanLimits,
+) -> Result<Vec<JointChunk>, DriverError> {
+    chunks.iter().enumerate().map(|(k, c)| planner.chunk(k, c, limits.rows(c))).collect()
+}
+
+/// The producer: each chunk, calibrated and checked when `calibrate` is given (and turned into
+/// joint targets by `planner` for end-effector chunks), into `tx`; the calibration round trips
+/// in us. Stops when the executor hangs up.
 fn produce(
     chunks: Vec<JointChunk>,
     mut calibrate: Option<Calibrate>,
+    mut planner: Option<EePlanner>,
     limits: PlanLimits,
     tx: SyncSender<JointChunk>,
 ) -> Result<Vec<f64>, RunError> {
@@ -167,6 +215,12 @@ fn produce(
                 let calibrated = calibrate(k, &chunk)
                     .map_err(|source| RunError::Calibrate { chunk: k, source })?;
                 rtt_us.push(t.elapsed().as_secs_f64() * 1e6);
+                let calibrated = match &mut planner {
+                    Some(p) => p
+                        .chunk(k, &calibrated, limits.rows(&calibrated))
+                        .map_err(|source| RunError::CalibratedEe { chunk: k, source })?,
+                    None => calibrated,
+                };
                 limits
                     .check_chunk(k, &calibrated)
                     .map_err(|source| RunError::Calibrated { chunk: k, source })?;
@@ -180,6 +234,9 @@ fn produce(
     }
     Ok(rtt_us)
 }
+
+/// How long the arm's feedback is read before end-effector chunks are planned from it.
+const OBSERVE_FOR: Duration = Duration::from_millis(50);
 
 /// How often `home` sends its target.
 pub const HOME_PERIOD: Duration = Duration::from_millis(10);

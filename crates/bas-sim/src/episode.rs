@@ -4,8 +4,9 @@
 //!
 //! Controllers (7-D actions):
 //! - `EeDelta`, LIBERO-style: [dx, dy, dz, drx, dry, drz] in [-1, 1] scaled by 0.05 m and 0.5 rad
-//!   (robosuite OSC's output range), applied to the measured TCP pose and solved with DLS IK;
-//!   gripper in [-1, 1], -1 open and +1 closed (LIBERO's sign).
+//!   (robosuite OSC's output range), applied to the commanded TCP pose and solved with DLS IK;
+//!   gripper in [-1, 1], -1 open and +1 closed (LIBERO's sign). One definition with the real
+//!   arm's driver: `bas_piper::ee`.
 //! - `Joint`, as on the real arm: six joint targets (rad) and the gripper opening (m).
 
 use crate::SimError;
@@ -13,18 +14,13 @@ use crate::intervention::{Applied, Condition};
 use crate::physics::GRIPPER_MAX;
 use crate::scene::{GoalTracker, Placed, Scene};
 use crate::task::Task;
+use bas_piper::ee::{self, POS_SCALE, ROT_SCALE};
 use bas_piper::kinematics::rotation_error;
 use rapier3d::glamx::{DQuat, DVec3};
 use serde::{Deserialize, Serialize};
 
 pub const CONTROL_HZ: f64 = 20.0;
 pub const SUBSTEPS: usize = 12;
-pub const POS_SCALE: f64 = 0.05;
-pub const ROT_SCALE: f64 = 0.5;
-/// IK solutions further than this from the commanded TCP are not executed, m.
-const IK_TOLERANCE_M: f64 = 0.005;
-/// Nor ones that move a joint more than this in one control step, rad.
-const MAX_JOINT_STEP: f64 = 0.35;
 /// Commanded and measured TCP further apart than this: restart from the measured pose.
 const RESYNC_M: f64 = 0.02;
 
@@ -173,37 +169,25 @@ impl Episode {
                 (std::array::from_fn(|i| f64::from(action[i])), f64::from(action[6]))
             }
             Controller::EeDelta => {
-                let a: [f64; 7] = std::array::from_fn(|i| f64::from(action[i]).clamp(-1.0, 1.0));
+                let a: [f64; 7] = std::array::from_fn(|i| f64::from(action[i]));
                 let q = physics.arm.joints(&physics.world);
                 let measured = physics.arm.kinematics.tcp_pose(&q);
                 // From the last command while the arm follows it; from the measured pose when
                 // something holds it back (contact), so the target never runs away.
-                let (p, r) = match self.ee_target {
+                let from = match self.ee_target {
                     Some((p, r)) if (p - measured.0).length() < RESYNC_M => (p, r),
                     _ => measured,
                 };
-                let dp = DVec3::new(a[0], a[1], a[2]) * POS_SCALE;
-                let dr = DVec3::new(a[3], a[4], a[5]) * ROT_SCALE;
-                let mut target_r =
-                    if dr.length() > 0.0 { DQuat::from_scaled_axis(dr) * r } else { r };
                 let (seed, _) = physics.arm.target();
-                let (mut qt, mut err) = physics.arm.kinematics.ik(p + dp, target_r, seed, 30);
-                if err > IK_TOLERANCE_M {
-                    // The orientation may be what is out of reach (far out and high the wrist is
-                    // at its limit): move the TCP keeping the orientation the arm has.
-                    let (q2, e2) = physics.arm.kinematics.ik(p + dp, measured.1, seed, 30);
-                    if e2 < err {
-                        (qt, err, target_r) = (q2, e2, measured.1);
+                let gripper = (0.0, GRIPPER_MAX);
+                match ee::step(&physics.arm.kinematics, from, measured.1, seed, &a, gripper) {
+                    Ok(t) => {
+                        self.ee_target = Some(t.pose);
+                        (t.joints, t.opening)
                     }
-                }
-                let opening = GRIPPER_MAX * (1.0 - a[6]) / 2.0;
-                // Out of reach (or a jump to another IK branch): hold, as a real arm's limits would.
-                let jump = qt.iter().zip(seed).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-                if err > IK_TOLERANCE_M || jump > MAX_JOINT_STEP {
-                    (seed, opening)
-                } else {
-                    self.ee_target = Some((p + dp, target_r));
-                    (qt, opening)
+                    // Out of reach (or a jump to another IK branch): hold, as a real arm's
+                    // limits would.
+                    Err(_) => (seed, ee::opening(a[6], gripper)),
                 }
             }
         };

@@ -363,6 +363,24 @@ fn decode_limits(d: &[u8; 8], fw: &FirmwareProfile) -> MotorLimits {
     }
 }
 
+/// Which codec `bas piper decode` and `encode` use (their flags).
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct CodecOptions {
+    /// Firmware software version (decides MIT layout and speed units), e.g. S-V1.8-2.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "S-V1.8-2"))]
+    pub firmware: String,
+    /// Id offset set with 0x470: 0, 16 (0x10) or 32 (0x20).
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
+    pub offset: u16,
+}
+
+impl CodecOptions {
+    pub fn codec(&self) -> Result<Codec> {
+        Codec::for_firmware(&self.firmware, self.offset)
+    }
+}
+
 impl Codec {
     /// The codec of a firmware version (e.g. S-V1.8-2) and a 0x470 id offset (0, 0x10 or 0x20).
     pub fn for_firmware(version: &str, offset: u16) -> Result<Self> {
