@@ -6,15 +6,15 @@ use bas_eval::training::{
     CarrierTraining, CollectOptions, Measure, TrainingProgress, collect_records, measure,
     train_carrier,
 };
-use bas_sim::task::{Task, load_dir};
+use bas_sim::task::{self, Task, TaskDir};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(Args, Clone, Debug)]
 pub struct TrainCarrierArgs {
-    #[arg(long, default_value = "assets/tasks")]
-    pub tasks: PathBuf,
+    #[command(flatten)]
+    pub tasks: TaskDir,
     /// Train on the tasks of this suite.
     #[arg(long, default_value = "libero_object")]
     pub suite: String,
@@ -35,17 +35,8 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     pb
 }
 
-fn suite_tasks(dir: &Path, suite: &str) -> Result<(Vec<Task>, Vec<Task>)> {
-    let all = load_dir(dir)?;
-    let tasks: Vec<Task> = all.iter().filter(|t| t.suite == suite).cloned().collect();
-    if tasks.is_empty() {
-        bail!("no task of suite `{suite}` in {}", dir.display());
-    }
-    Ok((all, tasks))
-}
-
 pub fn run(a: TrainCarrierArgs) -> Result<()> {
-    let (all, tasks) = suite_tasks(&a.tasks, &a.suite)?;
+    let (all, tasks) = a.tasks.suite(&a.suite)?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let mut pb: Option<ProgressBar> = None;
     let (_, check) = train_carrier(&all, &tasks, &a.training, &a.out, &command, |p| match p {
@@ -65,23 +56,15 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     if let Some(b) = pb {
         b.finish();
     }
-    let total: usize = check.tasks.iter().map(|t| t.clean.count).sum();
-    let n: usize = check.tasks.iter().map(|t| t.clean.n).sum();
-    println!(
-        "clean success of the frozen carrier: {total}/{n} ({:.1}%)",
-        100.0 * total as f64 / n.max(1) as f64
-    );
-    for t in &check.tasks {
-        println!("  {:<28} {}/{}", t.task, t.clean.count, t.clean.n);
-    }
+    print!("{}", check.clean_summary());
     println!("wrote {}", a.out.display());
     Ok(())
 }
 
 #[derive(Args, Clone, Debug)]
 pub struct CarrierReportArgs {
-    #[arg(long, default_value = "assets/tasks")]
-    pub tasks: PathBuf,
+    #[command(flatten)]
+    pub tasks: TaskDir,
     #[arg(long, default_value = "libero_object")]
     pub suite: String,
     #[arg(long, default_value = "assets/carrier")]
@@ -99,7 +82,7 @@ pub struct CarrierReportArgs {
 /// `bas sim carrier-report`: what the frozen carrier is (clean and control success per task, New
 /// / Old / Other under each break), against the LIBERO-regime target.
 pub fn report(a: CarrierReportArgs) -> Result<()> {
-    let (_, tasks) = suite_tasks(&a.tasks, &a.suite)?;
+    let (_, tasks) = a.tasks.suite(&a.suite)?;
     if a.episodes == 0 {
         bail!("--episodes 0: expected at least 1 per cell");
     }
@@ -117,11 +100,7 @@ pub fn report(a: CarrierReportArgs) -> Result<()> {
         started.elapsed().as_secs_f64()
     );
     println!("{}", p.markdown());
-    let (clean_ok, stale) = p.against_target();
-    println!(
-        "target (clean >= 85% on every task, Old >= 70% under a target swap on >= 3 tasks): clean {}, stale swaps on {stale} task(s)",
-        if clean_ok { "met" } else { "not met" }
-    );
+    println!("{}", p.target_summary());
     if let Some(path) = &a.json {
         std::fs::write(path, serde_json::to_string_pretty(&p)?)
             .with_context(|| format!("writing {}", path.display()))?;
@@ -132,8 +111,8 @@ pub fn report(a: CarrierReportArgs) -> Result<()> {
 
 #[derive(Args, Clone, Debug)]
 pub struct CollectArgs {
-    #[arg(long, default_value = "assets/tasks")]
-    pub tasks: PathBuf,
+    #[command(flatten)]
+    pub tasks: TaskDir,
     /// Tasks to collect on (repeat or comma-separate).
     #[arg(long = "task", value_delimiter = ',', default_values_t = ["object_milk".to_string(), "object_ketchup".to_string()])]
     pub task: Vec<String>,
@@ -147,17 +126,8 @@ pub struct CollectArgs {
 }
 
 pub fn collect(a: CollectArgs) -> Result<()> {
-    let all = load_dir(&a.tasks)?;
-    let tasks: Vec<Task> = a
-        .task
-        .iter()
-        .map(|n| {
-            all.iter()
-                .find(|t| &t.name == n)
-                .cloned()
-                .with_context(|| format!("no task `{n}` in {}", a.tasks.display()))
-        })
-        .collect::<Result<_>>()?;
+    let all = a.tasks.load()?;
+    let tasks: Vec<Task> = task::select(&all, &a.task)?.into_iter().cloned().collect();
     let o = &a.options;
     let pb = bar((tasks.len() * o.rollouts) as u64, "collect");
     let records = collect_records(&tasks, &a.carrier, o, || pb.inc(1))?;

@@ -1,7 +1,7 @@
 use anyhow::Result;
 use bas_core::checkpoint::Checkpoint;
 use bas_core::records::{self, RecordSet, Split};
-use bas_core::synth::generate;
+use bas_core::synth::{SynthOptions, generate};
 use bas_core::train::{TrainOptions, train_to};
 use bas_gate::records::{calibrate_records, comparison_table};
 use bas_gate::{Calibrator, GateConfig, Mode};
@@ -30,24 +30,20 @@ pub fn run(a: DemoArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| std::env::temp_dir().join(format!("bas-demo-{}", std::process::id())));
     std::fs::create_dir_all(&dir)?;
-    let synth = super::synth::SynthArgs {
-        out: dir.join("records.json"),
-        states: a.states,
-        shape: a.shape.clone(),
-        seed: 7,
-        no_break_expert: false,
-    };
+    let records_path = dir.join("records.json");
+    let synth =
+        SynthOptions { states: a.states, shape: a.shape.clone(), seed: 7, no_break_expert: false };
     let cfg = synth.config()?;
-    records::save(&generate(&cfg), &synth.out)?;
+    records::save(&generate(&cfg), &records_path)?;
     println!(
         "1. synthetic records of a stale carrier ({} states, chunk {}x7): {}",
         a.states,
         cfg.horizon,
-        synth.out.display()
+        records_path.display()
     );
 
     let ckpt_dir = dir.join("checkpoint");
-    let set = RecordSet::load(&synth.out)?;
+    let set = RecordSet::load(&records_path)?;
     let train = TrainOptions {
         action_dim: Some(7),
         carrier: Some("synthetic stale carrier".into()),

@@ -1,6 +1,6 @@
-use anyhow::{Result, anyhow};
+use anyhow::Result;
 use bas_core::records;
-use bas_core::synth::{SHAPES, SynthConfig, generate, named_shape};
+use bas_core::synth::{SynthOptions, generate};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
 
@@ -16,39 +16,14 @@ pub enum RecordsCommand {
 pub struct SynthArgs {
     #[arg(long)]
     pub out: PathBuf,
-    /// Scene states, one record each.
-    #[arg(long, default_value_t = 400)]
-    pub states: usize,
-    /// step (1x7), pi05 (10x7), oft (8x7), pi0 (50x7)
-    #[arg(long, default_value = "step")]
-    pub shape: String,
-    #[arg(long, default_value_t = 7)]
-    pub seed: u64,
-    /// Leave out break_expert_action.
-    #[arg(long)]
-    pub no_break_expert: bool,
-}
-
-impl SynthArgs {
-    pub fn config(&self) -> Result<SynthConfig> {
-        let (h, _) = named_shape(&self.shape)
-            .ok_or_else(|| anyhow!("unknown shape `{}`, expected one of: {SHAPES}", self.shape))?;
-        let cfg = SynthConfig {
-            states: self.states,
-            horizon: h,
-            seed: self.seed,
-            break_expert: !self.no_break_expert,
-            ..SynthConfig::default()
-        };
-        cfg.validate()?;
-        Ok(cfg)
-    }
+    #[command(flatten)]
+    pub options: SynthOptions,
 }
 
 pub fn run(c: RecordsCommand) -> Result<()> {
     match c {
         RecordsCommand::Synth(a) => {
-            let recs = generate(&a.config()?);
+            let recs = generate(&a.options.config()?);
             records::save(&recs, &a.out)?;
             eprintln!(
                 "wrote {} records ({} values each) to {}",

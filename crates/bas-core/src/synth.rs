@@ -120,6 +120,44 @@ pub fn named_shape(name: &str) -> Option<(usize, usize)> {
 }
 pub const SHAPES: &str = "step (1x7), pi05 (10x7), oft (8x7), pi0 (50x7)";
 
+/// A synthetic set with its chunk shape named (`bas records synth`, the demo).
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct SynthOptions {
+    /// Scene states, one record each.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 400))]
+    pub states: usize,
+    /// step (1x7), pi05 (10x7), oft (8x7), pi0 (50x7)
+    #[cfg_attr(feature = "cli", arg(long, default_value = "step"))]
+    pub shape: String,
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 7))]
+    pub seed: u64,
+    /// Leave out break_expert_action.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub no_break_expert: bool,
+}
+
+impl SynthOptions {
+    /// The checked configuration (the shape known, the size buildable).
+    pub fn config(&self) -> Result<SynthConfig, crate::CoreError> {
+        let (horizon, _) = named_shape(&self.shape).ok_or_else(|| {
+            crate::CoreError::Config(format!(
+                "unknown shape `{}`, expected one of: {SHAPES}",
+                self.shape
+            ))
+        })?;
+        let cfg = SynthConfig {
+            states: self.states,
+            horizon,
+            seed: self.seed,
+            break_expert: !self.no_break_expert,
+            ..SynthConfig::default()
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
 const DIM: usize = 7;
 const GAIN: f64 = 6.0;
 const STEP: f64 = 0.02;

@@ -482,6 +482,29 @@ pub fn measure(
 }
 
 impl CarrierProperties {
+    /// Clean success over every task, then per task (what `train-carrier` prints).
+    pub fn clean_summary(&self) -> String {
+        let total: usize = self.tasks.iter().map(|t| t.clean.count).sum();
+        let n: usize = self.tasks.iter().map(|t| t.clean.n).sum();
+        let mut s = format!(
+            "clean success of the frozen carrier: {total}/{n} ({:.1}%)\n",
+            100.0 * total as f64 / n.max(1) as f64
+        );
+        for t in &self.tasks {
+            s += &format!("  {:<28} {}/{}\n", t.task, t.clean.count, t.clean.n);
+        }
+        s
+    }
+
+    /// The line saying where the carrier stands against [`Self::against_target`].
+    pub fn target_summary(&self) -> String {
+        let (clean_ok, stale) = self.against_target();
+        format!(
+            "target (clean >= 85% on every task, Old >= 70% under a target swap on >= 3 tasks): clean {}, stale swaps on {stale} task(s)",
+            if clean_ok { "met" } else { "not met" }
+        )
+    }
+
     /// The target for a carrier in LIBERO's regime: clean success >= 85% on every task and
     /// Old >= 70% under target swaps on at least 3 tasks. Returns (clean ok, tasks with a stale swap).
     pub fn against_target(&self) -> (bool, usize) {

@@ -23,6 +23,11 @@ pub enum GateError {
     #[error("invalid gate configuration: {0}")]
     Config(String),
 
+    #[error(
+        "mode {0} cannot calibrate records offline: expected frozen, core or random (pres and full need images and a carrier)"
+    )]
+    OfflineMode(crate::Mode),
+
     /// A failure while calibrating one record of a set, naming the record.
     #[error("record {record}: {source}")]
     Record { record: String, source: Box<GateError> },

@@ -1,11 +1,58 @@
 //! Offline calibration of triplet records (`bas calibrate`, the demo): clean, control and break
 //! of every record through one mode, with the reference's per-record diagnostics.
 
-use crate::{Calibrator, GateError, Instruction, Mode, Request};
+use crate::{Calibrator, GateConfig, GateError, Instruction, Mode, Request};
+use bas_core::checkpoint::Checkpoint;
 use bas_core::diagnostics::{RecordMetrics, Summary};
-use bas_core::records::TripletRecord;
+use bas_core::records::{RecordSet, TripletRecord};
 use bas_core::{ActionChunk, Layout};
 use serde::Serialize;
+use std::path::PathBuf;
+
+/// A checkpoint over a records file, offline (`bas calibrate`, the reference's calibrate step).
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct CalibrateOptions {
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub checkpoint: PathBuf,
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub records: PathBuf,
+    /// frozen | core | random
+    #[cfg_attr(feature = "cli", arg(long, default_value = "core"))]
+    pub mode: Mode,
+    /// lambda: scales the calibrator's change (finite, >= 0).
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 1.0))]
+    pub residual_scale: f32,
+    /// Seed of the random-residual directions.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
+    pub seed: u64,
+    /// Refuse unless the checkpoint's encoder is this one (bow | hash | minilm).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub encoder: Option<String>,
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub minilm_dir: Option<PathBuf>,
+}
+
+impl CalibrateOptions {
+    /// Loads the checkpoint and the records, refuses a mismatch (encoder, each record's action
+    /// space, naming the record) and calibrates every record.
+    pub fn run(&self) -> Result<CalibrateOutput, GateError> {
+        if !matches!(self.mode, Mode::Frozen | Mode::Core | Mode::Random) {
+            return Err(GateError::OfflineMode(self.mode));
+        }
+        let ckpt = Checkpoint::load(&self.checkpoint)?;
+        let set = RecordSet::load(&self.records)?;
+        ckpt.check_request(self.encoder.as_deref(), None)?;
+        for (i, r) in set.records.iter().enumerate() {
+            ckpt.check_request(None, r.action_space.as_deref())
+                .map_err(|e| GateError::Record { record: r.name(i), source: Box::new(e.into()) })?;
+        }
+        let cal = Calibrator::new(ckpt, self.minilm_dir.as_deref(), GateConfig::default())?
+            .with_residual_scale(self.residual_scale)?
+            .with_random_seed(self.seed);
+        calibrate_records(&cal, &set.records, self.mode)
+    }
+}
 
 #[derive(Serialize)]
 pub struct CalibratedRecord {

@@ -537,6 +537,33 @@ pub fn start(task: &Task, condition: &str, seed: u64) -> Result<(Episode, Expert
     Ok((ep, expert))
 }
 
+/// One seeded episode of a task for the expert (`bas sim render` and `record`).
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct EpisodeSpec {
+    #[cfg_attr(feature = "cli", command(flatten))]
+    pub tasks: crate::task::TaskDir,
+    #[cfg_attr(feature = "cli", arg(long, default_value = "object_milk"))]
+    pub task: String,
+    /// clean, control[:K], break[:FAMILY], or a preserving family (illumination, style, clutter,
+    /// noise_margin, noise_hard, viewpoint, layout, paraphrase, redundant).
+    #[cfg_attr(feature = "cli", arg(long, default_value = "clean"))]
+    pub condition: String,
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 7))]
+    pub seed: u64,
+    /// Image size (square), pixels.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 256))]
+    pub size: u32,
+}
+
+impl EpisodeSpec {
+    /// The episode and its expert, as [`start`].
+    pub fn start(&self) -> Result<(Episode, Expert), SimError> {
+        let all = self.tasks.load()?;
+        start(crate::task::find(&all, &self.task)?, &self.condition, self.seed)
+    }
+}
+
 /// The expert's record on one task over seeded episodes. A success is an episode that ended in
 /// [`Outcome::Success`], or on a break [`Outcome::New`] (the expert plans for the changed goal).
 #[derive(Clone, Debug, Serialize)]
@@ -550,6 +577,19 @@ pub struct TaskSuccess {
     /// Mean steps of the successful episodes (NaN when none succeeded).
     pub mean_steps: f64,
     pub failed_seeds: Vec<u64>,
+}
+
+/// One line per task and a total (what `bas sim expert` prints); a NaN rate shows as 0.
+pub fn success_table(rows: &[TaskSuccess]) -> String {
+    let mut s = String::new();
+    for r in rows {
+        let (rate, steps) = (100.0 * r.rate.max(0.0), r.mean_steps);
+        let (task, ok, n) = (&r.task, r.success, r.episodes);
+        s += &format!("{task:46} {ok}/{n}  {rate:5.1}%  mean steps {steps:5.1}\n");
+    }
+    let ok: u64 = rows.iter().map(|r| r.success).sum();
+    let total: u64 = rows.iter().map(|r| r.episodes).sum();
+    s + &format!("all: {ok}/{total} ({:.1}%)\n", 100.0 * ok as f64 / total.max(1) as f64)
 }
 
 /// Runs the expert on `episodes` episodes of each task under `condition`, seeds `first_seed`,

@@ -14,6 +14,12 @@ pub enum TaskError {
     Invalid { file: String, message: String },
     #[error("no task `{0}`; `bas sim tasks` lists them")]
     Unknown(String),
+    #[error(
+        "reading the task directory {dir}: {message} (run from the repository root or pass --tasks)"
+    )]
+    Dir { dir: String, message: String },
+    #[error("no task of suite `{suite}` in {dir}")]
+    NoSuite { suite: String, dir: String },
 }
 
 /// Where an object starts: a centre with a uniform jitter (m, rad).
@@ -282,11 +288,41 @@ impl Task {
 }
 
 /// Every task file in a directory, sorted by name.
+/// The task files a command reads (its --tasks flag).
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct TaskDir {
+    /// Directory of task TOML files.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "assets/tasks"))]
+    pub tasks: std::path::PathBuf,
+}
+
+impl Default for TaskDir {
+    fn default() -> Self {
+        Self { tasks: "assets/tasks".into() }
+    }
+}
+
+impl TaskDir {
+    pub fn load(&self) -> Result<Vec<Task>, TaskError> {
+        load_dir(&self.tasks)
+    }
+
+    /// Every task, and those of `suite` (at least one).
+    pub fn suite(&self, suite: &str) -> Result<(Vec<Task>, Vec<Task>), TaskError> {
+        let all = self.load()?;
+        let of: Vec<Task> = all.iter().filter(|t| t.suite == suite).cloned().collect();
+        if of.is_empty() {
+            let dir = self.tasks.display().to_string();
+            return Err(TaskError::NoSuite { suite: suite.into(), dir });
+        }
+        Ok((all, of))
+    }
+}
+
 pub fn load_dir(dir: &Path) -> Result<Vec<Task>, TaskError> {
-    let rd = std::fs::read_dir(dir).map_err(|e| TaskError::Invalid {
-        file: dir.display().to_string(),
-        message: e.to_string(),
-    })?;
+    let rd = std::fs::read_dir(dir)
+        .map_err(|e| TaskError::Dir { dir: dir.display().to_string(), message: e.to_string() })?;
     let mut paths: Vec<_> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "toml"))
