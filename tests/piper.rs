@@ -623,3 +623,103 @@ fn cli_run_turns_end_effector_chunks_into_joint_targets_and_refuses_unreachable_
     assert!(sent.is_none(), "the refused plan sent an enable or a target");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn the_driver_moves_the_physics_backed_arm_through_a_calibrated_chunk_an_estop_and_bus_off() {
+    // Issue 17 item 3: the emulator's set point drives bas-sim's Rapier arm (object_milk's
+    // scene), so the measured joints are a servoed body's, not the targets echoed back.
+    use bas_piper::kinematics::Kinematics;
+    let name = bus_name("physics");
+    let bus = format!("virtual:{name}");
+    let dir = std::env::temp_dir().join(format!("bas-piper-physics-{}", std::process::id()));
+    let _emu = Emulator::start(&name, &["--physics", "object_milk"]);
+    let ready = [0.0, 1.2, -0.6, 0.0, 1.0, 0.0];
+    let status = json_of(&bas(&["piper", "status", "--bus", &bus]));
+    let at = |v: &serde_json::Value| -> [f64; 6] {
+        std::array::from_fn(|j| v["state"]["joints_rad"][j].as_f64().unwrap())
+    };
+    let start = at(&status);
+    assert!(start.iter().zip(ready).all(|(a, b)| (a - b).abs() < 0.03), "{start:?}");
+    assert!(status["state"]["gripper_m"].as_f64().unwrap() > 0.06, "open: {status}");
+
+    // A calibrated end-effector plan: 4 cm forward, then 4 cm down, through `bas serve`.
+    let chunks = vec![
+        vec![[0.2, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]; 8],
+        vec![[0.0, 0.0, -0.2, 0.0, 0.0, 0.0, -1.0]; 8],
+    ];
+    let file = write_chunks(&dir, &chunks);
+    let service = format!("bastest/{}/piper-physics", std::process::id());
+    let serve = Serve::start(&service, "0.05");
+    let mcap = dir.join("physics.mcap");
+    let r = json_of(&bas(&[
+        "piper",
+        "run",
+        "--bus",
+        &bus,
+        "--chunks",
+        file.to_str().unwrap(),
+        "--action-space",
+        "ee_delta",
+        "--execute-rows",
+        "4",
+        "--service",
+        &service,
+        "--instruction",
+        "pick up the milk and place it in the basket",
+        "--record",
+        mcap.to_str().unwrap(),
+    ]));
+    drop(serve);
+    assert_eq!((r["commands"].as_u64(), r["watchdog_trips"].as_u64()), (Some(8), Some(0)), "{r}");
+    assert_eq!(r["refusals"], 0, "{r}");
+    let cmds: Vec<_> = bas_record::read_json(&mcap)
+        .unwrap()
+        .into_iter()
+        .filter(|m| m.0 == "/piper/command")
+        .collect();
+    let last: [f64; 6] = std::array::from_fn(|j| cmds[7].3["joints_rad"][j].as_f64().unwrap());
+    let k = Kinematics::piper();
+    let (commanded, began) = (k.tcp_pose(&last).0, k.tcp_pose(&start).0);
+    assert!(
+        (commanded - began - glam::DVec3::new(0.04, 0.0, -0.04)).length() < 0.01,
+        "{commanded}"
+    );
+    // The servoed arm got there: measured TCP within 1 cm of the commanded one.
+    std::thread::sleep(Duration::from_millis(300));
+    let measured = k.tcp_pose(&at(&json_of(&bas(&["piper", "status", "--bus", &bus])))).0;
+    assert!((measured - commanded).length() < 0.01, "measured {measured} vs {commanded}");
+
+    // The driver in this process: a joint move, an e-stop that holds, bus-off, then a move again.
+    let mut sniffer = VirtualBus::open(&name).unwrap();
+    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
+        .expect("start-up");
+    let (here, _) = driver.joints();
+    let stream = |goal: [f64; 6], ms: u64| {
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_millis(ms) {
+            driver.set_target(goal, 0.07).unwrap();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    };
+    let mut goal = here;
+    goal[0] += 0.15;
+    stream(goal, 800);
+    let (moved, _) = driver.joints();
+    assert!((moved[0] - goal[0]).abs() < 0.02, "joint 1 at {} for {}", moved[0], goal[0]);
+    driver.estop();
+    assert!(wait_for(&mut sniffer, Duration::from_millis(500), quick_stop).is_some());
+    assert!(matches!(driver.set_target(here, 0.07), Err(DriverError::EStopped)));
+    std::thread::sleep(Duration::from_millis(300));
+    let (held, _) = driver.joints();
+    assert!(held.iter().zip(moved).all(|(a, b)| (a - b).abs() < 0.01), "held {held:?}");
+    driver.release_estop();
+    let out = bas(&["piper", "inject", "--bus", &bus, "bus-off"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(driver.state().health.bus_off_recoveries >= 1, "{:?}", driver.state().health);
+    stream(here, 1000);
+    let (back, _) = driver.joints();
+    assert!((back[0] - here[0]).abs() < 0.02, "joint 1 back at {} for {}", back[0], here[0]);
+    driver.shutdown();
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -134,6 +134,15 @@ pub struct EmulateArgs {
     pub bus: BusOptions,
     #[command(flatten)]
     pub config: bas_piper::emulator::EmulatorConfig,
+    /// Move the simulated arm in this task's scene (mass, contacts, a gripper that can slip)
+    /// instead of a kinematic one.
+    #[arg(long)]
+    pub physics: Option<String>,
+    /// The scene's seed with --physics.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub tasks: bas_sim::task::TaskDir,
 }
 
 pub fn run(cmd: PiperCommand) -> Result<()> {
@@ -144,9 +153,17 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
             for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
                 signal_hook::flag::register(sig, stop.clone())?;
             }
-            tracing::info!(bus = %a.bus.bus, "emulating a PiPER (virtual arm)");
-            let bus = a.bus.open()?;
-            Emulator::new(bus, a.config).run(&stop)?;
+            let body: Box<dyn bas_piper::emulator::ArmBody> = match &a.physics {
+                Some(task) => {
+                    let all = a.tasks.load()?;
+                    let task = bas_sim::task::find(&all, task)?;
+                    Box::new(bas_sim::emulated::PhysicsArm::new(task, a.seed)?)
+                }
+                None => Box::new(bas_piper::emulator::Kinematic::at(bas_piper::emulator::REST)),
+            };
+            let what = a.physics.as_deref().map_or("kinematic".into(), |t| format!("physics: {t}"));
+            tracing::info!(bus = %a.bus.bus, "emulating a PiPER (virtual arm, {what})");
+            Emulator::with_body(a.bus.open()?, a.config, body).run(&stop)?;
         }
         PiperCommand::Status { bus, listen_ms } => {
             let (obs, _) = driver::observe(

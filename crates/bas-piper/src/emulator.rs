@@ -1,10 +1,16 @@
 //! A virtual PiPER on a bus, for tests and `bas piper emulate`: enable bits (it takes a few enable
-//! requests, like the real arm), CAN/joint mode, joints that track their targets under a velocity
-//! limit, quick stop, gripper, feedback at 200 Hz (driver slow frames at 40 Hz), limit and
-//! firmware replies. Named as what it is: an emulator, not the arm.
+//! requests, like the real arm), CAN/joint mode, a firmware set point that tracks the targets
+//! under a velocity limit, quick stop, gripper, feedback at 200 Hz (joints, gripper, status, end
+//! pose, driver fast frames; driver slow frames at 40 Hz), limit and firmware replies. Named as
+//! what it is: an emulator, not the arm.
+//!
+//! What follows the set point is an [`ArmBody`]: [`Kinematic`] (the joints are the set point, for
+//! fast tests) or a physics-backed one (bas-sim's world, `bas piper emulate --physics TASK`), whose
+//! measured joints lag, sag and stop at contacts as a real arm's do.
 
 use crate::bus::{BusError, CanBus};
 use crate::codec::*;
+use crate::kinematics::Kinematics;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -49,8 +55,47 @@ impl Default for EmulatorConfig {
     }
 }
 
+/// Where the kinematic emulator rests: a pose inside the limits.
+pub const REST: [f64; 6] = [0.0, 0.3, -0.3, 0.0, 0.0, 0.0];
+
+/// What moves when the emulated firmware moves its set point.
+pub trait ArmBody: Send {
+    /// Advances `dt` s with the joints driven to `setpoint` (rad) and the gripper to `gripper` (m).
+    fn step(&mut self, dt: f64, setpoint: [f64; 6], gripper: f64);
+    /// Measured joint angles, rad.
+    fn joints(&self) -> [f64; 6];
+    /// Measured gripper opening, m.
+    fn gripper(&self) -> f64;
+}
+
+/// A body that is exactly where it is told to be.
+#[derive(Clone, Debug, Default)]
+pub struct Kinematic {
+    joints: [f64; 6],
+    gripper: f64,
+}
+
+impl Kinematic {
+    pub fn at(joints: [f64; 6]) -> Self {
+        Self { joints, gripper: 0.0 }
+    }
+}
+
+impl ArmBody for Kinematic {
+    fn step(&mut self, _dt: f64, setpoint: [f64; 6], gripper: f64) {
+        (self.joints, self.gripper) = (setpoint, gripper);
+    }
+    fn joints(&self) -> [f64; 6] {
+        self.joints
+    }
+    fn gripper(&self) -> f64 {
+        self.gripper
+    }
+}
+
 #[derive(Clone, Debug, Default)]
 struct State {
+    /// The firmware's joint set point, rad.
     joints: [f64; 6],
     target: [f64; 6],
     enabled: bool,
@@ -68,19 +113,27 @@ pub struct Emulator {
     codec: Codec,
     cfg: EmulatorConfig,
     st: State,
+    body: Box<dyn ArmBody>,
+    kinematics: Kinematics,
+    /// Measured joints one period ago (the driver frames' speeds).
+    last_joints: [f64; 6],
 }
 
 impl Emulator {
+    /// The kinematic emulator, resting at [`REST`].
     pub fn new(bus: Box<dyn CanBus>, cfg: EmulatorConfig) -> Self {
+        Self::with_body(bus, cfg, Box::new(Kinematic::at(REST)))
+    }
+
+    /// An emulator whose set point drives `body`; it starts holding where the body is.
+    pub fn with_body(bus: Box<dyn CanBus>, cfg: EmulatorConfig, body: Box<dyn ArmBody>) -> Self {
         let firmware = FirmwareProfile::from_version(&cfg.firmware)
             .unwrap_or_else(FirmwareProfile::default_current);
-        // A resting pose inside the limits.
-        let st = State {
-            joints: [0.0, 0.3, -0.3, 0.0, 0.0, 0.0],
-            target: [0.0, 0.3, -0.3, 0.0, 0.0, 0.0],
-            ..State::default()
-        };
-        Self { bus, codec: Codec { offset: 0, firmware }, cfg, st }
+        let (joints, gripper) = (body.joints(), body.gripper());
+        let st =
+            State { joints, target: joints, gripper, gripper_target: gripper, ..State::default() };
+        let codec = Codec { offset: 0, firmware };
+        Self { bus, codec, cfg, st, body, kinematics: Kinematics::piper(), last_joints: joints }
     }
 
     /// Runs until `stop` is set. Bus-off is survived: the emulated controller restarts after 50 ms.
@@ -212,11 +265,14 @@ impl Emulator {
             let max = 0.1 * dt;
             st.gripper += (st.gripper_target - st.gripper).clamp(-max, max);
         }
+        self.last_joints = self.body.joints();
+        self.body.step(dt, st.joints, st.gripper);
     }
 
     fn feedback(&mut self, cycle: u64) -> Result<(), BusError> {
         let st = self.st.clone();
-        let reached = st.joints.iter().zip(st.target).all(|(j, t)| (j - t).abs() < 1e-3);
+        let (joints, gripper) = (self.body.joints(), self.body.gripper());
+        let reached = joints.iter().zip(st.target).all(|(j, t)| (j - t).abs() < 1e-3);
         self.send(Message::Status(ArmStatus {
             ctrl_mode: if st.can_mode { CtrlMode::Can } else { CtrlMode::Standby },
             arm_state: if st.quick_stopped { ArmState::EmergencyStop } else { ArmState::Normal },
@@ -230,19 +286,29 @@ impl Emulator {
         }))?;
         for pair in 0..3u8 {
             let i = usize::from(pair) * 2;
-            self.send(Message::Joints { pair, a: st.joints[i], b: st.joints[i + 1] })?;
+            self.send(Message::Joints { pair, a: joints[i], b: joints[i + 1] })?;
+        }
+        // The TCP in the base frame, roll-pitch-yaw about fixed x, y, z (the sheet's 0x2A2-0x2A4).
+        let (p, r) = self.kinematics.tcp_pose(&joints);
+        let (rz, ry, rx) = r.to_euler(glam::EulerRot::ZYX);
+        for (part, a, b) in
+            [(PosePart::XY, p.x, p.y), (PosePart::ZRx, p.z, rx), (PosePart::RyRz, ry, rz)]
+        {
+            self.send(Message::EndPose { part, a, b })?;
         }
         self.send(Message::Gripper(GripperFeedback {
-            stroke_m: st.gripper,
+            stroke_m: gripper,
             torque_nm: 0.0,
             status: if st.gripper_enabled { 0x40 } else { 0 },
         }))?;
+        let period = self.cfg.period.as_secs_f64();
         for m in 1..=6u8 {
+            let j = usize::from(m - 1);
             self.send(Message::DriverFast(DriverFast {
                 motor: m,
-                speed_rad_s: 0.0,
+                speed_rad_s: (joints[j] - self.last_joints[j]) / period,
                 current_a: 0.0,
-                position_rad: st.joints[usize::from(m - 1)],
+                position_rad: joints[j],
             }))?;
         }
         if cycle.is_multiple_of(self.cfg.slow_every) {

@@ -1,5 +1,6 @@
 #![doc = include_str!("../README.md")]
 pub mod catalog;
+pub mod emulated;
 pub mod episode;
 mod error;
 pub mod expert;

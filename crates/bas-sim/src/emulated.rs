@@ -1,0 +1,55 @@
+//! The simulated arm as the body of bas-piper's emulator (`bas piper emulate --physics TASK`):
+//! the emulated firmware's set point drives the Rapier arm in a task's scene, so the driver, the
+//! executor and the safety layer move something with mass, contacts and a gripper that can slip.
+//! Physics advances in its own 1/240 s steps as the emulator's 5 ms periods accumulate, so the
+//! world runs at wall-clock speed.
+//!
+//! Unlike a real PiPER, a disabled arm holds where it is instead of dropping (the motors keep their
+//! last set point).
+
+use crate::SimError;
+use crate::episode::Episode;
+use crate::intervention::Condition;
+use crate::task::Task;
+use bas_piper::emulator::ArmBody;
+
+pub struct PhysicsArm {
+    episode: Episode,
+    /// Physics time owed to the world, s.
+    pending: f64,
+}
+
+impl PhysicsArm {
+    /// The arm at its ready pose in the clean scene of `task`, objects placed from `seed`.
+    pub fn new(task: &Task, seed: u64) -> Result<Self, SimError> {
+        let (episode, _) = Episode::reset(task, Condition::Clean, seed)?;
+        Ok(Self { episode, pending: 0.0 })
+    }
+
+    pub fn episode(&self) -> &Episode {
+        &self.episode
+    }
+}
+
+impl ArmBody for PhysicsArm {
+    fn step(&mut self, dt: f64, setpoint: [f64; 6], gripper: f64) {
+        let p = &mut self.episode.scene.physics;
+        p.arm.set_targets(&mut p.world, setpoint, gripper);
+        self.pending += dt;
+        let h = f64::from(p.dt());
+        while self.pending >= h {
+            p.step();
+            self.pending -= h;
+        }
+    }
+
+    fn joints(&self) -> [f64; 6] {
+        let p = &self.episode.scene.physics;
+        p.arm.joints(&p.world)
+    }
+
+    fn gripper(&self) -> f64 {
+        let p = &self.episode.scene.physics;
+        p.arm.opening(&p.world)
+    }
+}
