@@ -1,7 +1,8 @@
 //! Bench of the shared-memory round trip: the real `bas serve` in its own process (one
 //! per wait strategy), the Rust client here; core mode 10 x 7, and a 224 x 224 probe request.
 
-use bas_service::{CalibrateCall, Client, ClientOptions, ProbeMaskArg};
+use bas_gate::Request;
+use bas_service::{Client, ClientOptions, ProbeMaskArg};
 use std::hint::black_box;
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -11,7 +12,12 @@ use support::Bench;
 
 fn main() {
     let mut b = Bench::from_args();
-    let base: Vec<f32> = (0..70).map(|i| ((i as f32) * 0.37).sin() * 0.5).collect();
+    let base = bas_core::ActionChunk::new(
+        10,
+        7,
+        (0..70).map(|i| ((i as f32) * 0.37).sin() * 0.5).collect(),
+    )
+    .unwrap();
     let image: Vec<u8> = (0..224 * 224 * 3).map(|i| (i * 31 % 253) as u8).collect();
     let mask: Vec<u8> = (0..224 * 224).map(|i| u8::from(i % 3 == 0)).collect();
     for wait in ["hybrid", "spin", "event"] {
@@ -33,10 +39,8 @@ fn main() {
         .unwrap();
         b.run(&core, || {
             client
-                .calibrate(black_box(&CalibrateCall::core(
+                .calibrate(black_box(&Request::core(
                     &base,
-                    10,
-                    7,
                     "pick up the milk and place it in the basket",
                 )))
                 .unwrap()

@@ -8,7 +8,7 @@ use bas_gate::{
     Calibrate, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, ProbeView, Request,
 };
 use bas_service::wire::{self, RequestHeader, kind, section, status};
-use bas_service::{CalibrateCall, Client, ClientOptions, ProbeMaskArg, ServiceError};
+use bas_service::{Client, ClientOptions, ProbeMaskArg, ServiceError};
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -107,6 +107,11 @@ fn chunk(seed: u64) -> Vec<f32> {
     (0..70).map(|i| (((i as u64 + 1) * (seed + 3)) as f32 * 0.137).sin() * 0.8).collect()
 }
 
+/// A 10 x 7 chunk of `values`.
+fn ac(values: &[f32]) -> ActionChunk {
+    ActionChunk::new(10, 7, values.to_vec()).unwrap()
+}
+
 fn expected(cal: &Calibrator, base: &[f32], mode: Mode) -> Vec<f32> {
     let b = ActionChunk::new(10, 7, base.to_vec()).unwrap();
     cal.calibrate(&Request { mode, ..Request::core(&b, INSTRUCTION) }).unwrap().action.into_vec()
@@ -120,9 +125,7 @@ fn served_results_equal_the_in_process_calibrator() {
     let cal = inproc();
     for (seed, mode) in [(1, Mode::Core), (2, Mode::Frozen), (3, Mode::Random), (4, Mode::Core)] {
         let base = chunk(seed);
-        let r = c
-            .calibrate(&CalibrateCall { mode, ..CalibrateCall::core(&base, 10, 7, INSTRUCTION) })
-            .unwrap();
+        let r = c.calibrate(&Request { mode, ..Request::core(&ac(&base), INSTRUCTION) }).unwrap();
         assert_eq!(r.action, expected(&cal, &base, mode), "{mode}");
         assert_eq!(r.trace.mode, wire::mode_code(mode));
     }
@@ -131,12 +134,9 @@ fn served_results_equal_the_in_process_calibrator() {
     let base = chunk(5);
     let b = ActionChunk::new(10, 7, base.clone()).unwrap();
     let mut served = |seed| {
-        let call = CalibrateCall {
-            mode: Mode::Random,
-            episode_seed: seed,
-            ..CalibrateCall::core(&base, 10, 7, INSTRUCTION)
-        };
-        c.calibrate(&call).unwrap().action
+        let req =
+            Request { mode: Mode::Random, episode_seed: seed, ..Request::core(&b, INSTRUCTION) };
+        c.calibrate(&req).unwrap().action
     };
     let local = |seed| {
         let req =
@@ -163,16 +163,16 @@ fn served_results_equal_the_in_process_calibrator() {
     let probe_action: Vec<f32> = base.iter().map(|v| v + 0.05).collect();
     let (mid, pmid, late) = (vec![0.0f32; 32], vec![0.1f32; 32], vec![0.3f32; 32]);
     let r = c
-        .calibrate(&CalibrateCall {
+        .calibrate(&Request {
             mode: Mode::Pres,
-            probe_action: Some(&probe_action),
+            probe_action: Some(&ac(&probe_action)),
             visual: Some(bas_gate::VisualFeatures {
                 mid: &mid,
                 late: &late,
                 probe_mid: &pmid,
                 probe_late: &late,
             }),
-            ..CalibrateCall::core(&base, 10, 7, INSTRUCTION)
+            ..Request::core(&ac(&base), INSTRUCTION)
         })
         .unwrap();
     assert_eq!(r.trace.probe_used, 1);
@@ -198,10 +198,10 @@ fn client_worker() {
     for k in 0..requests {
         let base = chunk(id * 1000 + k);
         let r = c
-            .calibrate(&CalibrateCall {
+            .calibrate(&Request {
                 chunk_index: k,
                 episode_seed: 0,
-                ..CalibrateCall::core(&base, 10, 7, INSTRUCTION)
+                ..Request::core(&ac(&base), INSTRUCTION)
             })
             .unwrap();
         assert_eq!(r.action, expected(&cal, &base, Mode::Core), "worker {id}, request {k}");
@@ -323,7 +323,7 @@ fn malformed_requests_get_error_responses_and_the_server_keeps_serving() {
         assert_eq!(r.header.status, want, "{what}: {m}");
         assert!(m.contains(msg), "{what}: `{m}` should mention `{msg}`");
         // And the next proper request is served.
-        let ok = c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap();
+        let ok = c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap();
         assert_eq!(ok.action.len(), 70, "{what}");
     }
     let info = c.info().unwrap();
@@ -353,7 +353,7 @@ fn a_probe_whose_byte_count_wraps_is_refused_and_the_server_keeps_serving() {
     assert_eq!(c.probe(&img, 4, 4, ProbeMaskArg::None, false).unwrap().len(), 48);
     let base = chunk(2);
     assert_eq!(
-        c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action,
+        c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action,
         expected(&inproc(), &base, Mode::Core)
     );
 }
@@ -394,7 +394,7 @@ fn requests_a_timed_out_client_abandoned_are_not_computed() {
     .unwrap();
     s.signal("-STOP");
     let base = chunk(6);
-    let e = quick.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap_err();
+    let e = quick.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap_err();
     assert!(matches!(e, ServiceError::Timeout { .. }), "{e}");
     // `quick` stays connected: its request waits in the server's queue, its answer unwanted.
     s.signal("-CONT");
@@ -406,7 +406,7 @@ fn requests_a_timed_out_client_abandoned_are_not_computed() {
     assert!(info["requests_served"].as_u64().unwrap() <= 1, "{info}");
     let base = chunk(7);
     assert_eq!(
-        c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action,
+        c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action,
         expected(&inproc(), &base, Mode::Core)
     );
     drop(quick);
@@ -428,7 +428,7 @@ fn a_client_killed_mid_request_does_not_wedge_the_server() {
     let mut b = client(&name);
     let base = chunk(3);
     assert_eq!(
-        a.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action,
+        a.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action,
         expected(&inproc(), &base, Mode::Core)
     );
     assert!(b.info().is_ok());
@@ -441,12 +441,12 @@ fn clients_reconnect_within_a_second_after_a_server_restart() {
     let mut c = client(&name);
     let base = chunk(4);
     let want = expected(&inproc(), &base, Mode::Core);
-    assert_eq!(c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action, want);
+    assert_eq!(c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action, want);
     first.signal("-KILL");
     drop(first);
     let _second = Serve::start(&name, &[]);
     let t = Instant::now();
-    let r = c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap();
+    let r = c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap();
     let took = t.elapsed();
     eprintln!("reconnected after the restart in {took:?}");
     assert_eq!(r.action, want);
@@ -479,7 +479,7 @@ fn sighup_reloads_the_checkpoint_without_dropping_requests_and_sigterm_stops() {
     let mut c = client(&name);
     let id0 = c.info().unwrap()["checkpoint"]["id"].clone();
     let base = chunk(6);
-    let before = c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action;
+    let before = c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action;
 
     // A different checkpoint (other records, few epochs) replaces the files in place.
     let records = dir.join("records.json");
@@ -531,7 +531,7 @@ fn sighup_reloads_the_checkpoint_without_dropping_requests_and_sigterm_stops() {
     let mut changed = false;
     while Instant::now() < deadline {
         let now = c
-            .calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION))
+            .calibrate(&Request::core(&ac(&base), INSTRUCTION))
             .expect("no request may fail during a reload")
             .action;
         if now != before {
@@ -547,7 +547,7 @@ fn sighup_reloads_the_checkpoint_without_dropping_requests_and_sigterm_stops() {
     // A reload that fails (a corrupt file) keeps the previous checkpoint and says so in `info`,
     // not only in the log (issue 13 item 10).
     let id1 = c.info().unwrap()["checkpoint"]["id"].clone();
-    let after = c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action;
+    let after = c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action;
     std::fs::write(dir.join("calibrator.json"), "{ not json").unwrap();
     s.signal("-HUP");
     s.wait_for("reload failed", Duration::from_secs(5));
@@ -555,7 +555,7 @@ fn sighup_reloads_the_checkpoint_without_dropping_requests_and_sigterm_stops() {
     assert_eq!(info["last_reload"]["ok"], false, "{info}");
     assert!(info["last_reload"]["error"].as_str().unwrap().contains("calibrator.json"), "{info}");
     assert_eq!(info["checkpoint"]["id"], id1);
-    assert_eq!(c.calibrate(&CalibrateCall::core(&base, 10, 7, INSTRUCTION)).unwrap().action, after);
+    assert_eq!(c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action, after);
 
     s.signal("-TERM");
     s.wait_for("stopped", Duration::from_secs(5));
@@ -633,7 +633,7 @@ fn an_instruction_with_no_known_word_is_flagged_in_the_trace() {
     for (text, unknown) in
         [("xyzzy", true), ("   ", true), ("牛乳をバスケットに入れて", true), (INSTRUCTION, false)]
     {
-        let r = c.calibrate(&CalibrateCall::core(&base, 10, 7, text)).unwrap();
+        let r = c.calibrate(&Request::core(&ac(&base), text)).unwrap();
         assert_eq!(r.trace.instruction_unknown != 0, unknown, "{text:?} over the service");
         let b = ActionChunk::new(10, 7, base.clone()).unwrap();
         assert_eq!(

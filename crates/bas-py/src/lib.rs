@@ -9,7 +9,7 @@ use bas_gate::{
     BackgroundAttenuation, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request,
     VisualFeatures,
 };
-use bas_service::{CalibrateCall, Client, ClientOptions, ProbeMaskArg, ServiceError};
+use bas_service::{Client, ClientOptions, ProbeMaskArg, ServiceError};
 use pyo3::buffer::{Element, PyBuffer};
 use pyo3::exceptions::{
     PyConnectionError, PyRuntimeError, PyTimeoutError, PyTypeError, PyValueError,
@@ -129,48 +129,85 @@ fn trace_dict<'py>(
 use pyo3::types::IntoPyDict;
 
 /// The arguments every calibrate call takes, read once.
-struct Inputs {
-    base: Vec<f32>,
-    horizon: usize,
-    dim: usize,
+/// One calibrate call's arguments, checked and owned; both paths (the service's client and the
+/// in-process calibrator) send the `bas_gate::Request` that borrows them.
+struct Call {
+    mode: Mode,
+    step: u64,
+    chunk_index: u64,
+    episode_seed: u64,
+    base: ActionChunk,
     features: Option<Vec<f32>>,
-    probe_action: Option<Vec<f32>>,
+    probe_action: Option<ActionChunk>,
     visual: Option<[Vec<f32>; 4]>,
 }
 
-fn inputs(
-    base: &Bound<'_, PyAny>,
-    features: Option<&Bound<'_, PyAny>>,
-    probe_action: Option<&Bound<'_, PyAny>>,
-    visual: Option<[Bound<'_, PyAny>; 4]>,
-) -> PyResult<Inputs> {
-    let (b, shape) = read::<f32>(base, "base")?;
-    let (horizon, dim) = match shape.as_slice() {
-        [d] => (1, *d),
-        [h, d] => (*h, *d),
-        s => {
-            return Err(PyValueError::new_err(format!(
-                "base must be [H, D] or [D], got shape {s:?}"
-            )));
-        }
-    };
-    let visual = match visual {
-        None => None,
-        Some([a, b2, c, d]) => Some([
-            read::<f32>(&a, "visual mid")?.0,
-            read::<f32>(&b2, "visual late")?.0,
-            read::<f32>(&c, "visual probe mid")?.0,
-            read::<f32>(&d, "visual probe late")?.0,
-        ]),
-    };
-    Ok(Inputs {
-        base: b,
-        horizon,
-        dim,
-        features: opt_f32(features, "features")?,
-        probe_action: opt_f32(probe_action, "probe_action")?,
-        visual,
-    })
+impl Call {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        mode: &str,
+        step: u64,
+        chunk_index: u64,
+        episode_seed: u64,
+        base: &Bound<'_, PyAny>,
+        features: Option<&Bound<'_, PyAny>>,
+        probe_action: Option<&Bound<'_, PyAny>>,
+        visual: Option<[Bound<'_, PyAny>; 4]>,
+    ) -> PyResult<Self> {
+        let mode = parse_mode(mode)?;
+        let (b, shape) = read::<f32>(base, "base")?;
+        let (horizon, dim) = match shape.as_slice() {
+            [d] => (1, *d),
+            [h, d] => (*h, *d),
+            s => {
+                return Err(PyValueError::new_err(format!(
+                    "base must be [H, D] or [D], got shape {s:?}"
+                )));
+            }
+        };
+        let base = ActionChunk::new(horizon, dim, b).map_err(value_err)?;
+        let probe_action = opt_f32(probe_action, "probe_action")?
+            .map(|p| ActionChunk::new(horizon, dim, p))
+            .transpose()
+            .map_err(|e| PyValueError::new_err(format!("probe_action: {e}")))?;
+        let visual = match visual {
+            None => None,
+            Some([a, b2, c, d]) => Some([
+                read::<f32>(&a, "visual mid")?.0,
+                read::<f32>(&b2, "visual late")?.0,
+                read::<f32>(&c, "visual probe mid")?.0,
+                read::<f32>(&d, "visual probe late")?.0,
+            ]),
+        };
+        let features = opt_f32(features, "features")?;
+        Ok(Self { mode, step, chunk_index, episode_seed, base, features, probe_action, visual })
+    }
+
+    fn request<'a>(&'a self, instruction: Option<&'a str>) -> PyResult<Request<'a>> {
+        let instruction = match (instruction, self.features.as_deref()) {
+            (Some(_), Some(_)) => {
+                return Err(PyValueError::new_err("give either instruction or features, not both"));
+            }
+            (Some(t), None) => Some(Instruction::Text(t)),
+            (None, Some(z)) => Some(Instruction::Features(z)),
+            (None, None) => None,
+        };
+        Ok(Request {
+            mode: self.mode,
+            step: self.step,
+            chunk_index: self.chunk_index,
+            episode_seed: self.episode_seed,
+            base: &self.base,
+            instruction,
+            probe_action: self.probe_action.as_ref(),
+            visual: self.visual.as_ref().map(|v| VisualFeatures {
+                mid: &v[0],
+                late: &v[1],
+                probe_mid: &v[2],
+                probe_late: &v[3],
+            }),
+        })
+    }
 }
 
 /// Client of a running `bas serve` (shared memory).
@@ -212,33 +249,12 @@ impl PyClient {
         visual: Option<[Bound<'py, PyAny>; 4]>,
         episode_seed: u64,
     ) -> PyResult<(Bound<'py, PyBytes>, usize, usize, Bound<'py, PyDict>)> {
-        let mode = parse_mode(mode)?;
-        let x = inputs(base, features, probe_action, visual)?;
+        let call =
+            Call::new(mode, step, chunk_index, episode_seed, base, features, probe_action, visual)?;
+        let req = call.request(instruction)?;
         let client = &mut self.inner;
-        let r = py
-            .detach(|| {
-                let v = x.visual.as_ref();
-                let call = CalibrateCall {
-                    mode,
-                    step,
-                    chunk_index,
-                    episode_seed,
-                    base: &x.base,
-                    horizon: x.horizon,
-                    dim: x.dim,
-                    instruction,
-                    features: x.features.as_deref(),
-                    probe_action: x.probe_action.as_deref(),
-                    visual: v.map(|v| VisualFeatures {
-                        mid: &v[0],
-                        late: &v[1],
-                        probe_mid: &v[2],
-                        probe_late: &v[3],
-                    }),
-                };
-                client.calibrate(&call)
-            })
-            .map_err(service_err)?;
+        let r = py.detach(|| client.calibrate(&req)).map_err(service_err)?;
+        let mode = call.mode;
         Ok((f32_bytes(py, &r.action)?, r.horizon, r.dim, trace_dict(py, &r.trace, mode)?))
     }
 
@@ -326,38 +342,10 @@ impl PyCalibrator {
         visual: Option<[Bound<'py, PyAny>; 4]>,
         episode_seed: u64,
     ) -> PyResult<(Bound<'py, PyBytes>, usize, usize, Bound<'py, PyDict>)> {
-        let mode = parse_mode(mode)?;
-        let x = inputs(base, features, probe_action, visual)?;
-        let base = ActionChunk::new(x.horizon, x.dim, x.base).map_err(value_err)?;
-        let probe = x
-            .probe_action
-            .map(|p| ActionChunk::new(x.horizon, x.dim, p))
-            .transpose()
-            .map_err(|e| PyValueError::new_err(format!("probe_action: {e}")))?;
-        let instruction = match (instruction, x.features.as_deref()) {
-            (Some(_), Some(_)) => {
-                return Err(PyValueError::new_err("give either instruction or features, not both"));
-            }
-            (Some(t), None) => Some(Instruction::Text(t)),
-            (None, Some(z)) => Some(Instruction::Features(z)),
-            (None, None) => None,
-        };
-        let v = x.visual.as_ref();
-        let req = Request {
-            mode,
-            step,
-            chunk_index,
-            episode_seed,
-            base: &base,
-            instruction,
-            probe_action: probe.as_ref(),
-            visual: v.map(|v| VisualFeatures {
-                mid: &v[0],
-                late: &v[1],
-                probe_mid: &v[2],
-                probe_late: &v[3],
-            }),
-        };
+        let call =
+            Call::new(mode, step, chunk_index, episode_seed, base, features, probe_action, visual)?;
+        let req = call.request(instruction)?;
+        let mode = call.mode;
         let r = self.inner.calibrate(&req).map_err(value_err)?;
         let wt = bas_service::wire::WireTrace::from(&r.trace);
         let bytes = f32_bytes(py, r.action.as_slice())?;

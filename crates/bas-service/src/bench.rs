@@ -5,7 +5,8 @@
 use crate::process::{Servers, cpu_seconds};
 use crate::stats::percentile;
 use crate::websocket::WsClient;
-use crate::{CalibrateCall, Client, ClientOptions, Result, ServiceError, WaitStrategy};
+use crate::{Client, ClientOptions, Result, ServiceError, WaitStrategy};
+use bas_core::ActionChunk;
 use bas_gate::{Calibrator, Instruction, Mode, Probe, ProbeMask, Request, VisualFeatures};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -83,8 +84,8 @@ pub struct Workload {
     pub dim: usize,
     pub mode: Mode,
     pub instruction: &'static str,
-    base: Vec<f32>,
-    probe_action: Vec<f32>,
+    base: ActionChunk,
+    probe_action: ActionChunk,
     mid: Vec<f32>,
     late: Vec<f32>,
     probe_mid: Vec<f32>,
@@ -104,13 +105,14 @@ impl Workload {
             )));
         };
         let base: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.37).sin() * 0.5).collect();
+        let probe_action = base.iter().map(|v| v + 0.02).collect();
         Ok(Self {
             horizon,
             dim,
             mode,
             instruction: "pick up the milk and place it in the basket",
-            probe_action: base.iter().map(|v| v + 0.02).collect(),
-            base,
+            probe_action: ActionChunk::new(horizon, dim, probe_action)?,
+            base: ActionChunk::new(horizon, dim, base)?,
             mid: (0..2048).map(|i| ((i as f32) * 0.01).cos()).collect(),
             late: (0..2048).map(|i| ((i as f32) * 0.02).sin()).collect(),
             probe_mid: (0..2048).map(|i| ((i as f32) * 0.01).cos() + 0.01).collect(),
@@ -135,11 +137,22 @@ impl Workload {
         }
     }
 
+    /// The chunk's request, the same for every transport.
+    fn request(&self) -> Request<'_> {
+        Request {
+            mode: self.mode,
+            step: 0,
+            chunk_index: 0,
+            episode_seed: 0,
+            base: &self.base,
+            instruction: Some(Instruction::Text(self.instruction)),
+            probe_action: self.needs_probe().then_some(&self.probe_action),
+            visual: self.needs_probe().then(|| self.visual()),
+        }
+    }
+
     /// One chunk through the calibrator in this process.
     pub fn inproc(&self, cal: &Calibrator) -> Result<Sample> {
-        let base = bas_core::ActionChunk::new(self.horizon, self.dim, self.base.clone())?;
-        let probe_action =
-            bas_core::ActionChunk::new(self.horizon, self.dim, self.probe_action.clone())?;
         let mut s = Sample::new();
         let t0 = Instant::now();
         if self.needs_probe() {
@@ -152,17 +165,7 @@ impl Workload {
             std::hint::black_box(view);
             s.insert("probe", t0.elapsed().as_secs_f64() * 1e6);
         }
-        let req = Request {
-            mode: self.mode,
-            step: 0,
-            chunk_index: 0,
-            episode_seed: 0,
-            base: &base,
-            instruction: Some(Instruction::Text(self.instruction)),
-            probe_action: self.needs_probe().then_some(&probe_action),
-            visual: self.needs_probe().then(|| self.visual()),
-        };
-        let r = cal.calibrate(&req)?;
+        let r = cal.calibrate(&self.request())?;
         s.insert("end_to_end", t0.elapsed().as_secs_f64() * 1e6);
         s.insert("calibration", r.trace.timing_ms.calibration * 1e3);
         s.insert("gate_fusion", r.trace.timing_ms.gate_fusion * 1e3);
@@ -180,20 +183,7 @@ impl Workload {
             s.insert("probe", t0.elapsed().as_secs_f64() * 1e6);
         }
         let t1 = Instant::now();
-        let call = CalibrateCall {
-            mode: self.mode,
-            step: 0,
-            chunk_index: 0,
-            episode_seed: 0,
-            base: &self.base,
-            horizon: self.horizon,
-            dim: self.dim,
-            instruction: Some(self.instruction),
-            features: None,
-            probe_action: self.needs_probe().then_some(&self.probe_action[..]),
-            visual: self.needs_probe().then(|| self.visual()),
-        };
-        let r = c.calibrate(&call)?;
+        let r = c.calibrate(&self.request())?;
         let now = Instant::now();
         let rt = (now - t1).as_secs_f64() * 1e6;
         s.insert("end_to_end", (now - t0).as_secs_f64() * 1e6);
@@ -207,7 +197,8 @@ impl Workload {
     /// One chunk over the WebSocket + msgpack-numpy baseline (no probe path).
     pub fn websocket(&self, c: &mut WsClient) -> Result<Sample> {
         let t0 = Instant::now();
-        let r = c.calibrate(&self.base, self.horizon, self.dim, self.instruction, self.mode)?;
+        let r =
+            c.calibrate(self.base.as_slice(), self.horizon, self.dim, self.instruction, self.mode)?;
         let e2e = t0.elapsed().as_secs_f64() * 1e6;
         Ok(Sample::from([
             ("end_to_end", e2e),

@@ -9,10 +9,7 @@ use crate::wire::{
     self, RequestHeader, ResponseHeader, WireTrace, kind, mask_kind, section, status,
 };
 use bas_core::ActionChunk;
-use bas_gate::{
-    BoxError, Calibrate, CalibrateResult, Instruction, Mode, ProbeMask, ProbeView, Request,
-    VisualFeatures,
-};
+use bas_gate::{BoxError, Calibrate, CalibrateResult, ProbeMask, ProbeView, Request};
 use iceoryx2::identifiers::UniqueNodeId;
 use iceoryx2::node::NodeState;
 use iceoryx2::port::client::Client as IoxClient;
@@ -32,42 +29,6 @@ pub struct ClientOptions {
 impl Default for ClientOptions {
     fn default() -> Self {
         Self { timeout: Duration::from_secs(2), liveness_check: Duration::from_millis(100) }
-    }
-}
-
-/// One calibrate request. Give the instruction as text or as the carrier's own features.
-#[derive(Clone, Copy, Debug)]
-pub struct CalibrateCall<'a> {
-    pub mode: Mode,
-    pub step: u64,
-    pub chunk_index: u64,
-    /// The episode's seed (0: none): the random-residual control's draws depend on it.
-    pub episode_seed: u64,
-    /// Row-major H x D.
-    pub base: &'a [f32],
-    pub horizon: usize,
-    pub dim: usize,
-    pub instruction: Option<&'a str>,
-    pub features: Option<&'a [f32]>,
-    pub probe_action: Option<&'a [f32]>,
-    pub visual: Option<VisualFeatures<'a>>,
-}
-
-impl<'a> CalibrateCall<'a> {
-    pub fn core(base: &'a [f32], horizon: usize, dim: usize, instruction: &'a str) -> Self {
-        Self {
-            mode: Mode::Core,
-            step: 0,
-            chunk_index: 0,
-            episode_seed: 0,
-            base,
-            horizon,
-            dim,
-            instruction: Some(instruction),
-            features: None,
-            probe_action: None,
-            visual: None,
-        }
     }
 }
 
@@ -160,57 +121,23 @@ impl Client {
         Ok(self.conn.as_mut().expect("connection was just opened"))
     }
 
-    pub fn calibrate(&mut self, call: &CalibrateCall<'_>) -> Result<Calibrated> {
-        if call.horizon == 0 || call.dim == 0 || call.base.len() != call.horizon * call.dim {
-            return Err(ServiceError::Invalid(format!(
-                "base holds {} values, expected {} x {}",
-                call.base.len(),
-                call.horizon,
-                call.dim
-            )));
-        }
-        let mut h = RequestHeader {
-            kind: kind::CALIBRATE,
-            mode: wire::mode_code(call.mode),
-            step: call.step,
-            chunk_index: call.chunk_index,
-            episode_seed: call.episode_seed,
-            rows: call.horizon as u32,
-            cols: call.dim as u32,
-            ..Default::default()
-        };
+    /// Calibrates `req` on the server (the same request the in-process `Calibrator` takes).
+    pub fn calibrate(&mut self, req: &Request<'_>) -> Result<Calibrated> {
         let mut payload = std::mem::take(&mut self.buf);
-        payload.clear();
-        let mut put = |k: usize, bytes: &mut dyn FnMut(&mut Vec<u8>)| {
-            let before = payload.len();
-            bytes(&mut payload);
-            h.sections[k] = (payload.len() - before) as u32;
-        };
-        put(section::BASE, &mut |p| wire::put_f32s(p, call.base));
-        put(section::INSTRUCTION, &mut |p| {
-            p.extend_from_slice(call.instruction.unwrap_or("").as_bytes())
-        });
-        put(section::FEATURES, &mut |p| wire::put_f32s(p, call.features.unwrap_or(&[])));
-        put(section::PROBE_ACTION, &mut |p| wire::put_f32s(p, call.probe_action.unwrap_or(&[])));
-        let v = call.visual;
-        put(section::MID, &mut |p| wire::put_f32s(p, v.map_or(&[][..], |v| v.mid)));
-        put(section::LATE, &mut |p| wire::put_f32s(p, v.map_or(&[][..], |v| v.late)));
-        put(section::PROBE_MID, &mut |p| wire::put_f32s(p, v.map_or(&[][..], |v| v.probe_mid)));
-        put(section::PROBE_LATE, &mut |p| wire::put_f32s(p, v.map_or(&[][..], |v| v.probe_late)));
+        let h = wire::encode_calibrate(req, &mut payload);
         let r = self.request(h, &payload);
         self.buf = payload;
         let r = ok(r?)?;
         let action =
             wire::f32s("response action", &r.payload).map_err(|e| ServiceError::Ipc(e.message))?;
-        if action.len() != call.horizon * call.dim {
+        let (horizon, dim) = (req.base.horizon(), req.base.dim());
+        if action.len() != horizon * dim {
             return Err(ServiceError::Ipc(format!(
-                "response holds {} values, expected {} x {}",
+                "response holds {} values, expected {horizon} x {dim}",
                 action.len(),
-                call.horizon,
-                call.dim
             )));
         }
-        Ok(Calibrated { action, horizon: call.horizon, dim: call.dim, trace: r.header.trace })
+        Ok(Calibrated { action, horizon, dim, trace: r.header.trace })
     }
 
     /// The probe view of an RGB u8 image (width x height x 3). `reference` picks the reference
@@ -395,25 +322,7 @@ pub type ProbeMaskArg<'a> = bas_gate::ProbeMask<'a>;
 /// The service as a `Calibrate`: the same requests and results as the in-process `Calibrator`.
 impl Calibrate for Client {
     fn calibrate(&mut self, req: &Request<'_>) -> std::result::Result<CalibrateResult, BoxError> {
-        let (instruction, features) = match req.instruction {
-            Some(Instruction::Text(t)) => (Some(t), None),
-            Some(Instruction::Features(f)) => (None, Some(f)),
-            None => (None, None),
-        };
-        let call = CalibrateCall {
-            mode: req.mode,
-            step: req.step,
-            chunk_index: req.chunk_index,
-            episode_seed: req.episode_seed,
-            base: req.base.as_slice(),
-            horizon: req.base.horizon(),
-            dim: req.base.dim(),
-            instruction,
-            features,
-            probe_action: req.probe_action.map(|c| c.as_slice()),
-            visual: req.visual,
-        };
-        let r = Client::calibrate(self, &call)?;
+        let r = Client::calibrate(self, req)?;
         let trace =
             r.trace.to_trace(req.step, req.chunk_index, req.episode_seed).ok_or_else(|| {
                 ServiceError::Ipc(format!(

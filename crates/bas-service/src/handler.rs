@@ -6,10 +6,7 @@ use crate::stats::LatencyWindow;
 use crate::wire::{
     self, RequestHeader, ResponseHeader, WireError, WireTrace, kind, mask_kind, section, status,
 };
-use bas_core::ActionChunk;
-use bas_gate::{
-    BackgroundAttenuation, Calibrator, Instruction, Probe, ProbeMask, Request, VisualFeatures,
-};
+use bas_gate::{BackgroundAttenuation, Calibrator, Probe, ProbeMask};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
 use std::time::Instant;
@@ -160,78 +157,11 @@ impl Handler {
         out: &mut Vec<u8>,
         resp: &mut ResponseHeader,
     ) -> Result<(), WireError> {
-        let bad = |m: String| WireError::new(status::BAD_REQUEST, m);
-        let mode = wire::mode_from_code(h.mode).ok_or_else(|| {
-            bad(format!(
-                "mode code {} is unknown, expected 0..=4 (frozen, core, random, pres, full)",
-                h.mode
-            ))
-        })?;
-        let s = wire::split_sections(&h.sections, payload)?;
-        let (rows, cols) = (h.rows as usize, h.cols as usize);
-        let base = wire::f32s("base action", s[section::BASE])?;
-        if rows == 0 || cols == 0 || base.len() != rows * cols {
-            return Err(bad(format!(
-                "base action: header says {rows} x {cols}, payload holds {} values",
-                base.len()
-            )));
-        }
-        let base = ActionChunk::new(rows, cols, base).map_err(|e| bad(e.to_string()))?;
-        let text;
-        let features;
-        let instruction =
-            match (s[section::INSTRUCTION].is_empty(), s[section::FEATURES].is_empty()) {
-                (false, false) => {
-                    return Err(bad(
-                        "send either the instruction text or its features, not both".into()
-                    ));
-                }
-                (false, true) => {
-                    text = std::str::from_utf8(s[section::INSTRUCTION])
-                        .map_err(|e| bad(format!("instruction is not UTF-8: {e}")))?;
-                    Some(Instruction::Text(text))
-                }
-                (true, false) => {
-                    features = wire::f32s("instruction features", s[section::FEATURES])?;
-                    Some(Instruction::Features(&features))
-                }
-                (true, true) => None,
-            };
-        let probe_action = if s[section::PROBE_ACTION].is_empty() {
-            None
-        } else {
-            let v = wire::f32s("probe action", s[section::PROBE_ACTION])?;
-            if v.len() != rows * cols {
-                return Err(bad(format!(
-                    "probe action holds {} values, expected {rows} x {cols} (the base chunk's shape)",
-                    v.len()
-                )));
-            }
-            Some(ActionChunk::new(rows, cols, v).map_err(|e| bad(format!("probe action: {e}")))?)
-        };
-        let vis: Vec<Vec<f32>> =
-            [section::MID, section::LATE, section::PROBE_MID, section::PROBE_LATE]
-                .iter()
-                .zip(["mid features", "late features", "probe mid features", "probe late features"])
-                .map(|(&k, what)| wire::f32s(what, s[k]))
-                .collect::<Result<_, _>>()?;
-        let visual = vis.iter().all(|v| !v.is_empty()).then(|| VisualFeatures {
-            mid: &vis[0],
-            late: &vis[1],
-            probe_mid: &vis[2],
-            probe_late: &vis[3],
-        });
-        let req = Request {
-            mode,
-            step: h.step,
-            chunk_index: h.chunk_index,
-            episode_seed: h.episode_seed,
-            base: &base,
-            instruction,
-            probe_action: probe_action.as_ref(),
-            visual,
-        };
-        let r = self.calibrator.calibrate(&req).map_err(|e| bad(e.to_string()))?;
+        let decoded = wire::decode_calibrate(h, payload)?;
+        let r = self
+            .calibrator
+            .calibrate(&decoded.request())
+            .map_err(|e| WireError::new(status::BAD_REQUEST, e.to_string()))?;
         wire::put_f32s(out, r.action.as_slice());
         resp.rows = h.rows;
         resp.cols = h.cols;

@@ -13,7 +13,7 @@ pub mod stats;
 pub mod websocket;
 pub mod wire;
 
-pub use client::{CalibrateCall, Calibrated, Client, ClientOptions, ProbeMaskArg};
+pub use client::{Calibrated, Client, ClientOptions, ProbeMaskArg};
 pub use error::{Result, ServiceError};
 pub use handler::{Handler, ServerInfo};
 pub use server::{Control, Server, ServerConfig, WaitStrategy};

@@ -4,6 +4,8 @@
 //! every length against the payload before reading, so a malformed or truncated request is
 //! answered with an error, never a panic.
 
+use bas_core::ActionChunk;
+use bas_gate::{Instruction, Mode, Request, VisualFeatures};
 use iceoryx2::prelude::ZeroCopySend;
 
 /// "BAS1" little-endian.
@@ -290,6 +292,152 @@ pub fn put_f32s(out: &mut Vec<u8>, xs: &[f32]) {
     }
 }
 
+/// A calibrate request as the wire carries it: the header (its id left 0 for the client to set)
+/// and the payload, written into `payload` (cleared first).
+pub fn encode_calibrate(req: &Request<'_>, payload: &mut Vec<u8>) -> RequestHeader {
+    let mut h = RequestHeader {
+        kind: kind::CALIBRATE,
+        mode: mode_code(req.mode),
+        step: req.step,
+        chunk_index: req.chunk_index,
+        episode_seed: req.episode_seed,
+        rows: req.base.horizon() as u32,
+        cols: req.base.dim() as u32,
+        ..Default::default()
+    };
+    let (text, features) = match req.instruction {
+        Some(Instruction::Text(t)) => (t, &[][..]),
+        Some(Instruction::Features(f)) => ("", f),
+        None => ("", &[][..]),
+    };
+    let v = req.visual;
+    // In the sections' order: base, text, then the f32 sections.
+    payload.clear();
+    put_f32s(payload, req.base.as_slice());
+    payload.extend_from_slice(text.as_bytes());
+    h.sections[section::BASE] = (req.base.as_slice().len() * 4) as u32;
+    h.sections[section::INSTRUCTION] = text.len() as u32;
+    for (k, xs) in [
+        (section::FEATURES, features),
+        (section::PROBE_ACTION, req.probe_action.map_or(&[][..], |c| c.as_slice())),
+        (section::MID, v.map_or(&[][..], |v| v.mid)),
+        (section::LATE, v.map_or(&[][..], |v| v.late)),
+        (section::PROBE_MID, v.map_or(&[][..], |v| v.probe_mid)),
+        (section::PROBE_LATE, v.map_or(&[][..], |v| v.probe_late)),
+    ] {
+        h.sections[k] = (xs.len() * 4) as u32;
+        put_f32s(payload, xs);
+    }
+    h
+}
+
+/// A calibrate request read off the wire: owns what its [`Request`] borrows (the text stays in
+/// the payload). Every section is checked against the header before it is read.
+pub struct DecodedCalibrate<'p> {
+    pub mode: Mode,
+    pub step: u64,
+    pub chunk_index: u64,
+    pub episode_seed: u64,
+    pub base: ActionChunk,
+    text: Option<&'p str>,
+    features: Option<Vec<f32>>,
+    probe_action: Option<ActionChunk>,
+    visual: Option<[Vec<f32>; 4]>,
+}
+
+impl DecodedCalibrate<'_> {
+    pub fn request(&self) -> Request<'_> {
+        let instruction = match (self.text, &self.features) {
+            (Some(t), _) => Some(Instruction::Text(t)),
+            (None, Some(f)) => Some(Instruction::Features(f)),
+            (None, None) => None,
+        };
+        Request {
+            mode: self.mode,
+            step: self.step,
+            chunk_index: self.chunk_index,
+            episode_seed: self.episode_seed,
+            base: &self.base,
+            instruction,
+            probe_action: self.probe_action.as_ref(),
+            visual: self.visual.as_ref().map(|v| VisualFeatures {
+                mid: &v[0],
+                late: &v[1],
+                probe_mid: &v[2],
+                probe_late: &v[3],
+            }),
+        }
+    }
+}
+
+pub fn decode_calibrate<'p>(
+    h: &RequestHeader,
+    payload: &'p [u8],
+) -> Result<DecodedCalibrate<'p>, WireError> {
+    let bad = |m: String| WireError::new(status::BAD_REQUEST, m);
+    let mode = mode_from_code(h.mode).ok_or_else(|| {
+        bad(format!(
+            "mode code {} is unknown, expected 0..=4 (frozen, core, random, pres, full)",
+            h.mode
+        ))
+    })?;
+    let s = split_sections(&h.sections, payload)?;
+    let (rows, cols) = (h.rows as usize, h.cols as usize);
+    let base = f32s("base action", s[section::BASE])?;
+    if rows == 0 || cols == 0 || base.len() != rows * cols {
+        return Err(bad(format!(
+            "base action: header says {rows} x {cols}, payload holds {} values",
+            base.len()
+        )));
+    }
+    let base = ActionChunk::new(rows, cols, base).map_err(|e| bad(e.to_string()))?;
+    let (text, features) =
+        match (s[section::INSTRUCTION].is_empty(), s[section::FEATURES].is_empty()) {
+            (false, false) => {
+                return Err(bad(
+                    "send either the instruction text or its features, not both".into()
+                ));
+            }
+            (false, true) => {
+                let t = std::str::from_utf8(s[section::INSTRUCTION])
+                    .map_err(|e| bad(format!("instruction is not UTF-8: {e}")))?;
+                (Some(t), None)
+            }
+            (true, false) => (None, Some(f32s("instruction features", s[section::FEATURES])?)),
+            (true, true) => (None, None),
+        };
+    let probe_action = if s[section::PROBE_ACTION].is_empty() {
+        None
+    } else {
+        let v = f32s("probe action", s[section::PROBE_ACTION])?;
+        if v.len() != rows * cols {
+            return Err(bad(format!(
+                "probe action holds {} values, expected {rows} x {cols} (the base chunk's shape)",
+                v.len()
+            )));
+        }
+        Some(ActionChunk::new(rows, cols, v).map_err(|e| bad(format!("probe action: {e}")))?)
+    };
+    let vis = [
+        f32s("mid features", s[section::MID])?,
+        f32s("late features", s[section::LATE])?,
+        f32s("probe mid features", s[section::PROBE_MID])?,
+        f32s("probe late features", s[section::PROBE_LATE])?,
+    ];
+    let visual = vis.iter().all(|v| !v.is_empty()).then_some(vis);
+    Ok(DecodedCalibrate {
+        mode,
+        step: h.step,
+        chunk_index: h.chunk_index,
+        episode_seed: h.episode_seed,
+        base,
+        text,
+        features,
+        probe_action,
+        visual,
+    })
+}
+
 /// Checks magic and version of a request header.
 pub fn check_request_header(h: &RequestHeader) -> Result<(), WireError> {
     if h.magic != MAGIC {
@@ -364,6 +512,62 @@ mod tests {
         let back = WireTrace::from(&core).to_trace(0, 0, 0).unwrap();
         assert_eq!((back.mode, back.factors, back.gaps), (bas_gate::Mode::Core, None, None));
         assert!(WireTrace { mode: 99, ..WireTrace::from(&core) }.to_trace(0, 0, 0).is_none());
+    }
+
+    #[test]
+    fn a_calibrate_request_survives_the_wire() {
+        let base = ActionChunk::new(2, 3, vec![0.5, -1.0, 2.0, 0.25, 0.0, -0.75]).unwrap();
+        let probe = ActionChunk::new(2, 3, vec![0.1; 6]).unwrap();
+        let (mid, late, pmid, plate) = (vec![1.0f32; 4], vec![2.0; 5], vec![3.0; 4], vec![4.0; 5]);
+        let visual =
+            VisualFeatures { mid: &mid, late: &late, probe_mid: &pmid, probe_late: &plate };
+        let mut payload = Vec::new();
+        for instruction in [
+            Some(Instruction::Text("pick up the milk")),
+            Some(Instruction::Features(&[0.5, 0.25][..])),
+            None,
+        ] {
+            let req = Request {
+                mode: Mode::Full,
+                step: 40,
+                chunk_index: 4,
+                episode_seed: 9,
+                base: &base,
+                instruction,
+                probe_action: Some(&probe),
+                visual: Some(visual),
+            };
+            let h = encode_calibrate(&req, &mut payload);
+            let d = decode_calibrate(&h, &payload).unwrap();
+            let back = d.request();
+            assert_eq!(
+                (back.mode, back.step, back.chunk_index, back.episode_seed),
+                (Mode::Full, 40, 4, 9)
+            );
+            assert_eq!(back.base, &base);
+            assert_eq!(back.probe_action, Some(&probe));
+            let v = back.visual.unwrap();
+            assert_eq!(
+                (v.mid, v.late, v.probe_mid, v.probe_late),
+                (&mid[..], &late[..], &pmid[..], &plate[..])
+            );
+            match (instruction, back.instruction) {
+                (Some(Instruction::Text(a)), Some(Instruction::Text(b))) => assert_eq!(a, b),
+                (Some(Instruction::Features(a)), Some(Instruction::Features(b))) => {
+                    assert_eq!(a, b)
+                }
+                (None, None) => {}
+                (a, b) => panic!("{a:?} came back as {b:?}"),
+            }
+        }
+        // Without a probe or visual features, those sections are empty and decode to None.
+        let h = encode_calibrate(&Request::core(&base, "x"), &mut payload);
+        let d = decode_calibrate(&h, &payload).unwrap();
+        assert!(d.request().probe_action.is_none() && d.request().visual.is_none());
+        // A header whose shape disagrees with the payload is refused, naming both.
+        let wrong = RequestHeader { rows: 3, ..h };
+        let e = decode_calibrate(&wrong, &payload).err().unwrap();
+        assert!(e.message.contains("header says 3 x 3, payload holds 6 values"), "{}", e.message);
     }
 
     #[test]
