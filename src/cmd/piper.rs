@@ -206,7 +206,7 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
         PiperCommand::Decode { frames, codec } => {
             let c = codec.codec()?;
             for s in frames {
-                let f = CanFrame::parse(&s).map_err(anyhow::Error::msg)?;
+                let f = CanFrame::parse(&s)?;
                 let m = c.decode(&f).with_context(|| format!("decoding {s}"))?;
                 println!("{f}  {}", serde_json::to_string(&m)?);
             }

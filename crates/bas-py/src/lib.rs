@@ -30,10 +30,22 @@ fn service_err(e: ServiceError) -> PyErr {
         | ServiceError::Config(_)
         | ServiceError::Gate(_)
         | ServiceError::Core(_) => PyValueError::new_err(e.to_string()),
-        ServiceError::Ipc(_) | ServiceError::WebSocket(_) | ServiceError::Io { .. } => {
-            PyRuntimeError::new_err(e.to_string())
-        }
+        ServiceError::Ipc { .. }
+        | ServiceError::Response(_)
+        | ServiceError::WebSocket(_)
+        | ServiceError::Io { .. } => PyRuntimeError::new_err(chain(&e)),
     }
+}
+
+/// An error and its sources, joined: what Python shows in one message.
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut at = e.source();
+    while let Some(c) = at {
+        s += &format!(": {c}");
+        at = c.source();
+    }
+    s
 }
 
 fn value_err(e: impl std::fmt::Display) -> PyErr {

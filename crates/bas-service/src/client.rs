@@ -111,7 +111,7 @@ impl Client {
                         "service `{}` already has its maximum number of clients (bas serve --max-clients)",
                         self.service
                     )),
-                    other => ServiceError::Ipc(format!("creating the client port: {other:?}")),
+                    other => ServiceError::ipc("creating the client port")(other),
                 })?;
             let events = ipc::open_events(&self.node, &self.service)?;
             let notifier = events.notifier_builder().create().ok();
@@ -128,12 +128,12 @@ impl Client {
         let r = self.request(h, &payload);
         self.buf = payload;
         let r = ok(r?)?;
-        let action =
-            wire::f32s("response action", &r.payload).map_err(|e| ServiceError::Ipc(e.message))?;
+        let action = wire::f32s("response action", &r.payload)
+            .map_err(|e| ServiceError::Response(e.message))?;
         let (horizon, dim) = (req.base.horizon(), req.base.dim());
         if action.len() != horizon * dim {
-            return Err(ServiceError::Ipc(format!(
-                "response holds {} values, expected {horizon} x {dim}",
+            return Err(ServiceError::Response(format!(
+                "it holds {} values, expected {horizon} x {dim}",
                 action.len(),
             )));
         }
@@ -181,7 +181,7 @@ impl Client {
     pub fn info(&mut self) -> Result<serde_json::Value> {
         let r = ok(self.request(RequestHeader { kind: kind::INFO, ..Default::default() }, &[])?)?;
         serde_json::from_slice(&r.payload)
-            .map_err(|e| ServiceError::Ipc(format!("info is not JSON: {e}")))
+            .map_err(|e| ServiceError::Response(format!("info is not JSON: {e}")))
     }
 
     /// Sends any header and payload (the request id is set here) and returns the raw answer;
@@ -223,7 +223,7 @@ impl Client {
                     }
                     Ok(None) => {}
                     Err(e) => {
-                        return Err(ServiceError::Ipc(format!("receiving the response: {e:?}")));
+                        return Err(ServiceError::ipc("receiving the response")(e));
                     }
                 }
                 let now = Instant::now();
@@ -293,13 +293,13 @@ impl Client {
     > {
         let conn = self.connection()?;
         let mut loan = conn.port.loan_slice_uninit(payload.len()).map_err(|e| {
-            ServiceError::Ipc(format!("loaning {} bytes of shared memory: {e:?}", payload.len()))
+            ServiceError::ipc(format!("loaning {} bytes of shared memory", payload.len()))(e)
         })?;
         *loan.user_header_mut() = *header;
         let pending = loan
             .write_from_slice(payload)
             .send()
-            .map_err(|e| ServiceError::Ipc(format!("sending the request: {e:?}")))?;
+            .map_err(ServiceError::ipc("sending the request"))?;
         if pending.number_of_server_connections() == 0 {
             return Ok(None);
         }
@@ -325,8 +325,8 @@ impl Calibrate for Client {
         let r = Client::calibrate(self, req)?;
         let trace =
             r.trace.to_trace(req.step, req.chunk_index, req.episode_seed).ok_or_else(|| {
-                ServiceError::Ipc(format!(
-                    "the response names mode code {}, which this client does not know",
+                ServiceError::Response(format!(
+                    "it names mode code {}, which this client does not know",
                     r.trace.mode
                 ))
             })?;

@@ -23,8 +23,17 @@ pub enum ServiceError {
     #[error("{0}")]
     Config(String),
 
-    #[error("shared memory transport: {0}")]
-    Ipc(String),
+    /// An iceoryx2 operation failed; its own error is the source.
+    #[error("shared memory transport: {what}")]
+    Ipc {
+        what: std::borrow::Cow<'static, str>,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+
+    /// The server's answer does not fit the request (a bug or a mismatched server).
+    #[error("the server's response: {0}")]
+    Response(String),
 
     #[error("websocket transport: {0}")]
     WebSocket(String),
@@ -40,3 +49,14 @@ pub enum ServiceError {
 }
 
 pub type Result<T> = std::result::Result<T, ServiceError>;
+
+impl ServiceError {
+    /// An iceoryx2 failure while doing `what`, its error kept as the source (a `&'static str`
+    /// costs no allocation on the request path).
+    pub(crate) fn ipc<E: std::error::Error + Send + Sync + 'static>(
+        what: impl Into<std::borrow::Cow<'static, str>>,
+    ) -> impl FnOnce(E) -> ServiceError {
+        let what = what.into();
+        move |e| ServiceError::Ipc { what, source: Box::new(e) }
+    }
+}

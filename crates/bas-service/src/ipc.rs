@@ -24,17 +24,17 @@ pub fn node(name: &str) -> Result<Node<Svc>, ServiceError> {
     // iceoryx2 warns on every start that no config file exists; bas configures it in code.
     set_log_level(LogLevel::Error);
     let node_name =
-        NodeName::new(name).map_err(|e| ServiceError::Ipc(format!("node name `{name}`: {e:?}")))?;
+        NodeName::new(name).map_err(ServiceError::ipc(format!("node name `{name}`")))?;
     NodeBuilder::new()
         .name(&node_name)
         // The process handles its own signals (graceful shutdown, SIGHUP reload).
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
-        .map_err(|e| ServiceError::Ipc(format!("creating node `{name}`: {e:?}")))
+        .map_err(ServiceError::ipc(format!("creating node `{name}`")))
 }
 
 fn service_name(name: &str) -> Result<ServiceName, ServiceError> {
-    ServiceName::new(name).map_err(|e| ServiceError::Ipc(format!("service name `{name}`: {e:?}")))
+    ServiceName::new(name).map_err(ServiceError::ipc(format!("service name `{name}`")))
 }
 
 /// The server creates (or reopens, after a crash) the service with its limits.
@@ -52,7 +52,7 @@ pub fn serve_rpc(node: &Node<Svc>, name: &str, max_clients: usize) -> Result<Rpc
         .max_borrowed_responses_per_pending_response(1)
         .enable_fire_and_forget_requests(false)
         .open_or_create()
-        .map_err(|e| ServiceError::Ipc(format!("opening service `{name}`: {e:?}")))
+        .map_err(ServiceError::ipc(format!("opening service `{name}`")))
 }
 
 /// Clients only open: the server owns the limits.
@@ -82,7 +82,7 @@ pub fn serve_events(
         .max_listeners(2)
         .max_nodes(max_clients.max(1) + 4)
         .open_or_create()
-        .map_err(|e| ServiceError::Ipc(format!("opening event service of `{name}`: {e:?}")))
+        .map_err(ServiceError::ipc(format!("opening event service of `{name}`")))
 }
 
 pub fn open_events(node: &Node<Svc>, name: &str) -> Result<Events, ServiceError> {

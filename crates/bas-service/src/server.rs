@@ -104,13 +104,13 @@ impl Server {
                     "service `{}` is already being served by another `bas serve`; stop it or pick another --service name",
                     cfg.service
                 )),
-                other => ServiceError::Ipc(format!("creating the server port: {other:?}")),
+                other => ServiceError::ipc("creating the server port")(other),
             })?;
         let events = ipc::serve_events(&node, &cfg.service, cfg.max_clients)?;
         let listener = events
             .listener_builder()
             .create()
-            .map_err(|e| ServiceError::Ipc(format!("creating the wake listener: {e:?}")))?;
+            .map_err(ServiceError::ipc("creating the wake listener"))?;
         Ok(Self {
             node,
             _rpc: rpc,
