@@ -10,53 +10,49 @@ use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-struct Emulator(Child);
+/// A `bas` child process, started when its log says `ready`, killed on drop.
+struct Process(Child);
+
+impl Process {
+    fn start(args: &[&str], ready: &str) -> Process {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_bas"))
+            .args(args)
+            .env("RUST_LOG", "info")
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut lines = BufReader::new(c.stderr.take().unwrap()).lines();
+        assert!(lines.any(|l| l.is_ok_and(|l| l.contains(ready))), "{args:?} did not start");
+        std::thread::spawn(move || for _ in lines {});
+        Process(c)
+    }
+}
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+struct Emulator;
 
 impl Emulator {
-    fn start(bus: &str, extra: &[&str]) -> Emulator {
-        let mut c = Command::new(env!("CARGO_BIN_EXE_bas"))
-            .args(["piper", "emulate", "--bus", bus])
-            .args(extra)
-            .env("RUST_LOG", "info")
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut lines = BufReader::new(c.stderr.take().unwrap()).lines();
-        assert!(lines.any(|l| l.is_ok_and(|l| l.contains("emulating"))), "emulator did not start");
-        std::thread::spawn(move || for _ in lines {});
-        Emulator(c)
+    /// `bas piper emulate` on `bus`.
+    fn start(bus: &str, extra: &[&str]) -> Process {
+        Process::start(&[&["piper", "emulate", "--bus", bus], extra].concat(), "emulating")
     }
 }
 
-impl Drop for Emulator {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// A `bas serve` of the embedded checkpoint, killed on drop.
-struct Serve(Child);
+struct Serve;
 
 impl Serve {
-    fn start(service: &str, residual_scale: &str) -> Serve {
-        let mut c = Command::new(env!("CARGO_BIN_EXE_bas"))
-            .args(["serve", "--service", service, "--residual-scale", residual_scale])
-            .env("RUST_LOG", "info")
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut lines = BufReader::new(c.stderr.take().unwrap()).lines();
-        assert!(lines.any(|l| l.is_ok_and(|l| l.contains("serving"))), "bas serve did not start");
-        std::thread::spawn(move || for _ in lines {});
-        Serve(c)
-    }
-}
-
-impl Drop for Serve {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
+    /// `bas serve` of the embedded checkpoint on `service`.
+    fn start(service: &str, residual_scale: &str) -> Process {
+        Process::start(
+            &["serve", "--service", service, "--residual-scale", residual_scale],
+            "serving",
+        )
     }
 }
 
@@ -80,6 +76,14 @@ fn wait_for(
         }
     }
     None
+}
+
+/// A refused plan sends no enable, mode or target in the next 300 ms.
+fn assert_nothing_sent(sniffer: &mut VirtualBus) {
+    let sent = wait_for(sniffer, Duration::from_millis(300), |m| {
+        matches!(m, Message::Enable { .. } | Message::JointTarget { .. } | Message::Mode(_))
+    });
+    assert!(sent.is_none(), "the refused plan sent an enable or a target");
 }
 
 fn quick_stop(m: &Message) -> bool {
@@ -478,10 +482,7 @@ fn cli_run_at_its_defaults_never_trips_the_watchdog_and_refuses_bad_plans_before
     let out = bas(&["piper", "run", "--bus", &bus, "--chunks", bad_file.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("refusing the plan before the arm moves: chunk 2 row 7: joint 2 target 4.0000 rad is outside its limits"), "{err}");
-    let sent = wait_for(&mut sniffer, Duration::from_millis(300), |m| {
-        matches!(m, Message::Enable { .. } | Message::JointTarget { .. } | Message::Mode(_))
-    });
-    assert!(sent.is_none(), "the refused plan sent an enable or a target");
+    assert_nothing_sent(&mut sniffer);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -617,10 +618,7 @@ fn cli_run_turns_end_effector_chunks_into_joint_targets_and_refuses_unreachable_
             && err.contains("out of reach"),
         "{err}"
     );
-    let sent = wait_for(&mut sniffer, Duration::from_millis(300), |m| {
-        matches!(m, Message::Enable { .. } | Message::JointTarget { .. } | Message::Mode(_))
-    });
-    assert!(sent.is_none(), "the refused plan sent an enable or a target");
+    assert_nothing_sent(&mut sniffer);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -85,6 +85,13 @@ pub struct VisualFeatures<'a> {
     pub probe_late: &'a [f32],
 }
 
+impl<'a> VisualFeatures<'a> {
+    /// The four feature vectors in this order: mid, late, probe mid, probe late.
+    pub fn of(v: &'a [Vec<f32>; 4]) -> Self {
+        Self { mid: &v[0], late: &v[1], probe_mid: &v[2], probe_late: &v[3] }
+    }
+}
+
 #[derive(Clone, Copy, Debug)]
 pub struct Request<'a> {
     pub mode: Mode,

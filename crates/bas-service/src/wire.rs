@@ -360,12 +360,7 @@ impl DecodedCalibrate<'_> {
             base: &self.base,
             instruction,
             probe_action: self.probe_action.as_ref(),
-            visual: self.visual.as_ref().map(|v| VisualFeatures {
-                mid: &v[0],
-                late: &v[1],
-                probe_mid: &v[2],
-                probe_late: &v[3],
-            }),
+            visual: self.visual.as_ref().map(VisualFeatures::of),
         }
     }
 }
