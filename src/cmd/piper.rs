@@ -134,15 +134,8 @@ pub struct EmulateArgs {
     pub bus: BusOptions,
     #[command(flatten)]
     pub config: bas_piper::emulator::EmulatorConfig,
-    /// Move the simulated arm in this task's scene (mass, contacts, a gripper that can slip)
-    /// instead of a kinematic one.
-    #[arg(long)]
-    pub physics: Option<String>,
-    /// The scene's seed with --physics.
-    #[arg(long, default_value_t = 7)]
-    pub seed: u64,
     #[command(flatten)]
-    pub tasks: bas_sim::task::TaskDir,
+    pub physics: bas_sim::emulated::PhysicsOptions,
 }
 
 pub fn run(cmd: PiperCommand) -> Result<()> {
@@ -153,15 +146,15 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
             for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
                 signal_hook::flag::register(sig, stop.clone())?;
             }
-            let body: Box<dyn bas_piper::emulator::ArmBody> = match &a.physics {
-                Some(task) => {
-                    let all = a.tasks.load()?;
-                    let task = bas_sim::task::find(&all, task)?;
-                    Box::new(bas_sim::emulated::PhysicsArm::new(task, a.seed)?)
-                }
+            let body: Box<dyn bas_piper::emulator::ArmBody> = match a.physics.arm()? {
+                Some(arm) => Box::new(arm),
                 None => Box::new(bas_piper::emulator::Kinematic::at(bas_piper::emulator::REST)),
             };
-            let what = a.physics.as_deref().map_or("kinematic".into(), |t| format!("physics: {t}"));
+            let what = a
+                .physics
+                .physics
+                .as_deref()
+                .map_or("kinematic".into(), |t| format!("physics: {t}"));
             tracing::info!(bus = %a.bus.bus, "emulating a PiPER (virtual arm, {what})");
             Emulator::with_body(a.bus.open()?, a.config, body).run(&stop)?;
         }

@@ -10,8 +10,32 @@
 use crate::SimError;
 use crate::episode::Episode;
 use crate::intervention::Condition;
-use crate::task::Task;
+use crate::task::{Task, TaskDir, find};
 use bas_piper::emulator::ArmBody;
+
+/// Which arm `bas piper emulate` moves (its flags).
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct PhysicsOptions {
+    /// Move the simulated arm in this task's scene (mass, contacts, a gripper that can slip)
+    /// instead of a kinematic one.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub physics: Option<String>,
+    /// The scene's seed with --physics.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 7))]
+    pub seed: u64,
+    #[cfg_attr(feature = "cli", command(flatten))]
+    pub tasks: TaskDir,
+}
+
+impl PhysicsOptions {
+    /// The physics arm asked for (None: the kinematic emulator).
+    pub fn arm(&self) -> Result<Option<PhysicsArm>, SimError> {
+        let Some(name) = &self.physics else { return Ok(None) };
+        let all = self.tasks.load()?;
+        Ok(Some(PhysicsArm::new(find(&all, name)?, self.seed)?))
+    }
+}
 
 pub struct PhysicsArm {
     episode: Episode,
