@@ -538,6 +538,8 @@ pub fn start(task: &Task, condition: &str, seed: u64) -> Result<(Episode, Expert
 }
 
 /// One seeded episode of a task for the expert (`bas sim render` and `record`).
+// The field docs are --help text (`control[:K]`), not rustdoc links.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(Clone, Debug)]
 #[cfg_attr(feature = "cli", derive(clap::Args))]
 pub struct EpisodeSpec {
