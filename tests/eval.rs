@@ -154,6 +154,52 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
 }
 
 #[test]
+fn redirect_targets_from_the_changed_rollout_are_its_expert_chunks_before_the_grasp() {
+    let d = dir("changed-rollout");
+    let records = d.join("records.json");
+    let stdout = ok(&bas(&[
+        "sim",
+        "collect",
+        "--task",
+        "object_milk",
+        "--rollouts",
+        "2",
+        "--val-every",
+        "2",
+        "--redirect-targets",
+        "changed-rollout",
+        "--out",
+        s(&records),
+    ]));
+    assert!(stdout.contains("records from 2 rollouts"), "{stdout}");
+    let set = bas_core::records::RecordSet::load(&records).unwrap();
+    let (changed, clean): (Vec<_>, Vec<_>) = set
+        .records
+        .iter()
+        .partition(|r| r.record_id.as_deref().is_some_and(|id| id.contains("/changed0/")));
+    assert!(!changed.is_empty() && !clean.is_empty());
+    assert!(clean.iter().all(|r| r.break_expert_action.is_none()), "no held targets");
+    for r in &changed {
+        assert_eq!(r.expert_action, r.clean_base_action, "off the clean path: keep the carrier's");
+        assert_eq!(r.break_instruction, "pick up the tomato sauce and place it in the basket");
+    }
+    // Before the grasp only: every changed target chunk opens with an open gripper row.
+    assert!(changed.iter().all(|r| r.break_expert_action.as_ref().unwrap()[6] < 0.0));
+    // Both rollouts start from the same scene and state, so at step 0 the carrier's chunks agree
+    // and only the targets differ: the milk's expert against the tomato sauce's.
+    let at0 = |rs: &[&bas_core::records::TripletRecord]| {
+        (*rs.iter().find(|r| r.source_state_id.as_deref().unwrap().ends_with("/0")).unwrap())
+            .clone()
+    };
+    let (c0, b0) = (at0(&clean), at0(&changed));
+    assert_eq!(c0.clean_base_action, b0.clean_base_action);
+    let target = b0.break_expert_action.unwrap();
+    let xy = |a: &[f64]| (0..8).map(|k| (a[7 * k], a[7 * k + 1])).collect::<Vec<_>>();
+    assert_ne!(xy(&c0.expert_action), xy(&target), "the changed expert heads elsewhere");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
 fn collect_train_evaluate_through_the_service_resume_and_report() {
     let d = dir("pipeline");
     let records = d.join("records.json");

@@ -440,32 +440,72 @@ pub fn run_parallel<J: Send + Sync, S, R: Send, E: Send>(
 /// actions, each coordinate in [-1, 1] (xyz x 0.05 m, rpy x 0.5 rad, gripper -1 open).
 pub const ACTION_SPACE: &str = "bas_sim_ee_delta";
 
+/// Where the redirect term's target (`break_expert_action`) comes from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+pub enum RedirectTargets {
+    /// At states on the clean expert's rollout, the changed task's expert's next action held for
+    /// the chunk (often while the old object is already held: a weak target).
+    #[default]
+    HeldAction,
+    /// Only on records along the changed task's own expert rollout (same scene seed), at states
+    /// before its first grasp: the changed task's expert chunk from there. The clean-path records
+    /// then carry none.
+    ChangedRollout,
+}
+
+/// How `collect_triplets` samples: every `stride` steps, DART noise `noise` on the executed xyz.
+#[derive(Clone, Copy, Debug)]
+pub struct TripletSampling {
+    pub stride: usize,
+    pub noise: f32,
+    pub redirect: RedirectTargets,
+}
+
+/// The frozen carrier's chunk at one frame under each of `texts`.
+fn carrier_chunks(
+    carrier: &Carrier,
+    rgb: &[u8],
+    state: &[f32; 8],
+    texts: &[&str],
+) -> Result<Vec<Vec<f32>>, RolloutError> {
+    texts
+        .iter()
+        .map(|t| Ok(carrier.act(rgb, state, &carrier.instruction_features(t)?)?.chunk))
+        .collect()
+}
+
+/// The next `h` rows of `actions` from `step`, the last one repeated past the end.
+fn chunk_from(actions: &[[f32; 7]], step: usize, h: usize) -> Vec<f64> {
+    (0..h).flat_map(|k| actions[(step + k).min(actions.len() - 1)]).map(f64::from).collect()
+}
+
+fn to64(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| f64::from(x)).collect()
+}
+
 /// Triplet records at states along scripted-expert rollouts of `task`'s clean goal (with DART
 /// noise on the executed xyz): every `stride` steps the frozen carrier is queried on the same
 /// frame and state under the clean instruction, a control rewording and each break instruction.
-/// The expert action is the clean expert's next H actions; the break expert action (for the
-/// redirect term) is the changed task's expert's next action at that state, held for H rows
-/// (the changed task is not rolled out). Records of a seed share a split: every
-/// `val_every`-th seed is val, the rest train.
+/// The expert action is the clean expert's next H actions. The break expert action (the redirect
+/// term's target) is set as `sampling.redirect` says. Records of a seed share a split.
 pub fn collect_triplets(
     task: &Task,
     seed: u64,
     carrier: &Carrier,
     view: &mut View,
-    stride: usize,
-    noise: f32,
+    sampling: TripletSampling,
     split: bas_core::records::Split,
 ) -> Result<Vec<bas_core::records::TripletRecord>, RolloutError> {
     use bas_core::records::TripletRecord;
+    let TripletSampling { stride, noise, redirect } = sampling;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7a11);
     let (mut ep, mut obs) = Episode::reset(task, Condition::Clean, seed)?;
     let mut expert = Expert::new(&task.goal);
     let h = carrier.config.horizon;
-    let clean = task.instructions.clean.clone();
-    let z = |t: &str| carrier.instruction_features(t);
-    let to64 = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
-    // (step, control text, clean, control, [(break text, break base, break expert)])
-    type Pending = (usize, String, Vec<f32>, Vec<f32>, Vec<(String, Vec<f32>, [f32; 7])>);
+    let clean = task.instructions.clean.as_str();
+    // (step, control text, [clean, control, break 0, break 1, ...], held target per break)
+    type Pending = (usize, String, Vec<Vec<f32>>, Vec<[f32; 7]>);
     let mut pending: Vec<Pending> = Vec::new();
     let mut actions: Vec<[f32; 7]> = Vec::new();
     while !ep.done {
@@ -474,51 +514,119 @@ pub fn collect_triplets(
             let control = task.instructions.control
                 [rng.random_range(0..task.instructions.control.len())]
             .clone();
-            let c = carrier.act(&frame.rgb, &obs.state, &z(&clean)?)?.chunk;
-            let u = carrier.act(&frame.rgb, &obs.state, &z(&control)?)?.chunk;
-            let mut breaks = Vec::new();
-            for b in &task.breaks {
-                let base = carrier.act(&frame.rgb, &obs.state, &z(&b.instruction)?)?.chunk;
-                let redirect = Expert::new(&b.goal).act(&ep);
-                breaks.push((b.instruction.clone(), base, redirect));
-            }
-            pending.push((ep.steps, control, c, u, breaks));
+            let mut texts = vec![clean, control.as_str()];
+            texts.extend(task.breaks.iter().map(|b| b.instruction.as_str()));
+            let chunks = carrier_chunks(carrier, &frame.rgb, &obs.state, &texts)?;
+            let held = task.breaks.iter().map(|b| Expert::new(&b.goal).act(&ep)).collect();
+            pending.push((ep.steps, control, chunks, held));
         }
         let a = expert.act(&ep);
         let executed = perturb(a, noise, &mut rng);
         actions.push(a);
         obs = ep.step(&executed, Controller::EeDelta)?.observation;
     }
+    // One record of break k from the carrier's clean, control and break chunks at a state.
+    let record = |id: String, state: String, k: usize, control: &str, [c, u, b]: [&[f32]; 3]| {
+        TripletRecord {
+            record_id: Some(id),
+            case_id: task.name.clone(),
+            family: task.breaks[k].family.name().to_string(),
+            split,
+            source_state_id: Some(state),
+            clean_instruction: clean.to_string(),
+            control_instruction: control.to_string(),
+            break_instruction: task.breaks[k].instruction.clone(),
+            clean_base_action: to64(c),
+            control_base_action: to64(u),
+            break_base_action: to64(b),
+            expert_action: Vec::new(),
+            break_expert_action: None,
+            action_space: Some(ACTION_SPACE.into()),
+            action_normalization: Some("unit_ee_delta".into()),
+            extra: Default::default(),
+        }
+    };
     let mut out = Vec::new();
-    for (step, control, c, u, breaks) in pending {
-        let expert_chunk: Vec<f32> =
-            (0..h).flat_map(|k| actions[(step + k).min(actions.len() - 1)]).collect();
-        for (k, (text, b, redirect)) in breaks.into_iter().enumerate() {
-            let id = format!("{}/{seed}/{step}/{k}", task.name);
-            let family = task.breaks[k].family.name().to_string();
-            out.push(TripletRecord {
-                record_id: Some(id),
-                case_id: task.name.clone(),
-                family,
-                split,
-                source_state_id: Some(format!("{}/{seed}/{step}", task.name)),
-                clean_instruction: clean.clone(),
-                control_instruction: control.clone(),
-                break_instruction: text,
-                clean_base_action: to64(&c),
-                control_base_action: to64(&u),
-                break_base_action: to64(&b),
-                expert_action: to64(&expert_chunk),
-                break_expert_action: Some(
-                    (0..h).flat_map(|_| redirect.iter().map(|&x| f64::from(x))).collect(),
-                ),
-                action_space: Some(ACTION_SPACE.into()),
-                action_normalization: Some("unit_ee_delta".into()),
-                extra: Default::default(),
-            });
+    for (step, control, chunks, held) in pending {
+        for (k, held) in held.iter().enumerate() {
+            let state = format!("{}/{seed}/{step}", task.name);
+            let cub = [&chunks[0][..], &chunks[1], &chunks[2 + k]];
+            let mut r = record(format!("{state}/{k}"), state, k, &control, cub);
+            r.expert_action = chunk_from(&actions, step, h);
+            if redirect == RedirectTargets::HeldAction {
+                r.break_expert_action = Some((0..h).flat_map(|_| to64(held)).collect());
+            }
+            out.push(r);
+        }
+    }
+    if redirect == RedirectTargets::ChangedRollout {
+        for k in 0..task.breaks.len() {
+            for (step, control, chunks, target) in
+                changed_rollout(task, k, seed, carrier, view, stride, noise)?
+            {
+                let state = format!("{}/{seed}/changed{k}/{step}", task.name);
+                let cub = [&chunks[0][..], &chunks[1], &chunks[2]];
+                let mut r = record(state.clone(), state, k, &control, cub);
+                // Off the clean path there is no clean expert chunk: the imitation target is the
+                // frozen carrier's own clean action, so the task shown is kept where it is.
+                r.expert_action = to64(&chunks[0]);
+                r.break_expert_action = Some(target);
+                out.push(r);
+            }
         }
     }
     Ok(out)
+}
+
+/// A state on a changed task's rollout: step, control text, the carrier's [clean, control, break]
+/// chunks and the changed expert's chunk from there.
+type ChangedState = (usize, String, Vec<Vec<f32>>, Vec<f64>);
+
+/// The changed task's (break `k`'s) expert rolled out on its own scene from `seed`, with DART
+/// noise; every `stride` steps before its first grasp, the frozen carrier's chunks under the
+/// clean instruction, a control rewording and break `k`'s instruction, with the changed expert's
+/// next H actions. Empty when the expert does not reach the changed goal (nothing to imitate).
+fn changed_rollout(
+    task: &Task,
+    k: usize,
+    seed: u64,
+    carrier: &Carrier,
+    view: &mut View,
+    stride: usize,
+    noise: f32,
+) -> Result<Vec<ChangedState>, RolloutError> {
+    let b = &task.breaks[k];
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7a11 ^ ((k as u64 + 1) << 32));
+    let (mut ep, mut obs) = Episode::reset(task, Condition::Break(Some(b.family)), seed)?;
+    let mut expert = Expert::new(&ep.applied.goal.clone());
+    let mut pending = Vec::new();
+    let mut actions: Vec<[f32; 7]> = Vec::new();
+    let mut grasped = false;
+    while !ep.done {
+        if !grasped && ep.steps % stride == 0 {
+            let frame = view.render(&ep, CameraName::Agent)?;
+            let control = task.instructions.control
+                [rng.random_range(0..task.instructions.control.len())]
+            .clone();
+            let texts =
+                [task.instructions.clean.as_str(), control.as_str(), b.instruction.as_str()];
+            let chunks = carrier_chunks(carrier, &frame.rgb, &obs.state, &texts)?;
+            pending.push((ep.steps, control, chunks));
+        }
+        let a = expert.act(&ep);
+        grasped |= a[6] > 0.0;
+        let executed = perturb(a, noise, &mut rng);
+        actions.push(a);
+        obs = ep.step(&executed, Controller::EeDelta)?.observation;
+    }
+    if ep.outcome() != Outcome::New {
+        return Ok(Vec::new());
+    }
+    let h = carrier.config.horizon;
+    Ok(pending
+        .into_iter()
+        .map(|(step, control, chunks)| (step, control, chunks, chunk_from(&actions, step, h)))
+        .collect())
 }
 
 #[cfg(test)]

@@ -6,8 +6,8 @@
 use crate::campaign::Rate;
 use crate::carrier::{Carrier, CarrierConfig, EpochLoss, FitOptions, InstructionFeature, Samples};
 use crate::rollout::{
-    Demo, DemoWordings, MaskSource, RolloutError, carrier_episode, collect_triplets, expert_demo,
-    run_parallel,
+    Demo, DemoWordings, MaskSource, RedirectTargets, RolloutError, TripletSampling,
+    carrier_episode, collect_triplets, expert_demo, run_parallel,
 };
 use bas_core::records::{Split, TripletRecord};
 use bas_gate::Mode;
@@ -307,6 +307,9 @@ pub struct CollectOptions {
     pub noise: f32,
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 2))]
     pub workers: usize,
+    /// Where the redirect term's targets (break_expert_action) come from.
+    #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "held-action"))]
+    pub redirect_targets: RedirectTargets,
 }
 
 /// Triplet records (the reference format) from the frozen carrier in `carrier_dir` along
@@ -345,7 +348,8 @@ pub fn collect_records(
             } else {
                 Split::Train
             };
-            collect_triplets(&tasks[t], COLLECT_SEED + k, c, v, stride, o.noise, split)
+            let sampling = TripletSampling { stride, noise: o.noise, redirect: o.redirect_targets };
+            collect_triplets(&tasks[t], COLLECT_SEED + k, c, v, sampling, split)
         },
         |i, r| {
             tick();
