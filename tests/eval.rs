@@ -60,6 +60,12 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
         "1",
         "--z-dropout",
         "0.5",
+        "--pretrain-layouts",
+        "1",
+        "--pretrain-demos",
+        "2",
+        "--pretrain-epochs",
+        "1",
         "--eval-episodes",
         "1",
         "--out",
@@ -71,6 +77,8 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     let success = meta["provenance"]["clean_success"].as_object().unwrap();
     assert_eq!(success.len(), 10, "one entry per LIBERO-Object task");
     assert_eq!(meta["provenance"]["history"].as_array().unwrap().len(), 2);
+    assert_eq!(meta["provenance"]["pretrain_history"].as_array().unwrap().len(), 1);
+    assert_eq!(meta["provenance"]["pretrain"]["layouts"], 1);
     assert_eq!(
         (
             meta["provenance"]["z_dropout"].as_f64(),
@@ -90,6 +98,19 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     // Refusals name what was wrong.
     let e = bas(&["sim", "train-carrier", "--demos", "2", "--val-demos", "2", "--out", s(&out)]);
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--val-demos 2"));
+    let e = bas(&[
+        "sim",
+        "train-carrier",
+        "--pretrain-layouts",
+        "2",
+        "--pretrain-demos",
+        "1",
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        !e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--pretrain-demos 1")
+    );
     let e = bas(&["sim", "train-carrier", "--suite", "nope", "--out", s(&out)]);
     assert!(
         !e.status.success()

@@ -24,6 +24,8 @@ pub const DEMO_SEED: u64 = 1_000_000;
 pub const CHECK_SEED: u64 = 2_000_000;
 /// Triplet collection seeds start here, apart from demos, checks and campaigns.
 pub const COLLECT_SEED: u64 = 3_000_000;
+/// Pretraining demo seeds (and the draws of the rearranged scenes) start here.
+pub const PRETRAIN_SEED: u64 = 4_000_000;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainingError {
@@ -121,11 +123,13 @@ pub struct DemoSet {
     pub per_task: Vec<TaskDemos>,
 }
 
-/// The first `o.demos` successful expert demos of each task, in seed order, rendered at
-/// `image` px; the last `o.val_demos` of each task go to the val split. `tick` is called per attempt.
+/// The first `o.demos` successful expert demos of each task, in seed order (task t from
+/// `seed_start + 1000 t`), rendered at `image` px; the last `o.val_demos` of each task go to the
+/// val split. `tick` is called per attempt.
 pub fn collect_demos(
     tasks: &[Task],
     o: &DemoOptions,
+    seed_start: u64,
     image: usize,
     horizon: usize,
     mut tick: impl FnMut(),
@@ -133,7 +137,7 @@ pub fn collect_demos(
     o.validate()?;
     let attempts = 2 * o.demos + 4;
     let jobs: Vec<(usize, u64)> = (0..tasks.len())
-        .flat_map(|t| (0..attempts as u64).map(move |k| (t, DEMO_SEED + 1000 * t as u64 + k)))
+        .flat_map(|t| (0..attempts as u64).map(move |k| (t, seed_start + 1000 * t as u64 + k)))
         .collect();
     let mut kept: Vec<Vec<(u64, Demo)>> = (0..tasks.len()).map(|_| Vec::new()).collect();
     let mut failed = vec![0usize; tasks.len()];
@@ -181,6 +185,95 @@ pub fn collect_demos(
     Ok(set)
 }
 
+/// A pretraining stage before the tasks' own demos, as VLAs are pretrained on broad data before
+/// they are fine-tuned on LIBERO: demos on rearranged scenes of each task, whose target is drawn
+/// among the task's objects, so that there the words pick the object. A task's own layout is never
+/// among its rearrangements, so the evaluated scenes stay unseen.
+#[derive(Clone, Debug, Serialize)]
+#[cfg_attr(feature = "cli", derive(clap::Args))]
+pub struct PretrainOptions {
+    /// Rearranged scenes per task (0: no pretraining stage).
+    #[cfg_attr(
+        feature = "cli",
+        arg(id = "pretrain-layouts", long = "pretrain-layouts", default_value_t = 0)
+    )]
+    pub layouts: usize,
+    /// Demos per rearranged scene, the last of them val.
+    #[cfg_attr(
+        feature = "cli",
+        arg(id = "pretrain-demos", long = "pretrain-demos", default_value_t = 4)
+    )]
+    pub demos: usize,
+    /// Epochs over the pretraining demos (z(x) always given), before the tasks' own training.
+    #[cfg_attr(
+        feature = "cli",
+        arg(id = "pretrain-epochs", long = "pretrain-epochs", default_value_t = 6)
+    )]
+    pub epochs: usize,
+}
+
+/// What a rearranged scene needs: a one-step pick-and-place goal whose target is named in the
+/// clean instruction.
+fn display_name(object: &str) -> String {
+    object.replace('_', " ")
+}
+
+/// Scene `k` of `task` rearranged: its movable objects (every one but the goal's container) trade
+/// places in a seeded permutation that is never the task's own, and the target is drawn among
+/// them; the instruction is the clean one with the target's name replaced.
+pub fn rearranged(task: &Task, k: u64) -> Result<Task, TrainingError> {
+    use bas_sim::task::{Goal, Instructions, Predicate};
+    use rand::seq::SliceRandom;
+    use rand::{Rng, SeedableRng};
+    let refuse = |why: &str| {
+        TrainingError::Options(format!(
+            "task {}: cannot rearrange for pretraining: {why}",
+            task.name
+        ))
+    };
+    let [Predicate::In { a: target, b: container, region }] = task.goal.all.as_slice() else {
+        return Err(refuse(
+            "expected a goal of one `in` predicate (pick one object, place it in another)",
+        ));
+    };
+    if !task.instructions.clean.contains(&display_name(target)) {
+        return Err(refuse("the clean instruction does not name the target"));
+    }
+    let movable: Vec<usize> = (0..task.objects.len())
+        .filter(|&i| task.objects[i].name != *container && task.objects[i].placement.on.is_none())
+        .collect();
+    if movable.len() < 2 {
+        return Err(refuse("fewer than two movable objects"));
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(PRETRAIN_SEED ^ (k << 20) ^ k);
+    let mut order = movable.clone();
+    while order == movable {
+        order.shuffle(&mut rng);
+    }
+    let mut objects = task.objects.clone();
+    for (&to, &from) in movable.iter().zip(&order) {
+        let (x, y) = (task.objects[from].placement.x, task.objects[from].placement.y);
+        (objects[to].placement.x, objects[to].placement.y) = (x, y);
+    }
+    let new_target = task.objects[movable[rng.random_range(0..movable.len())]].name.clone();
+    let clean = task.instructions.clean.replace(&display_name(target), &display_name(&new_target));
+    Ok(Task {
+        name: format!("{}/rearranged{k}", task.name),
+        objects,
+        goal: Goal {
+            all: vec![Predicate::In {
+                a: new_target,
+                b: container.clone(),
+                region: region.clone(),
+            }],
+            ordered: false,
+        },
+        instructions: Instructions { control: vec![clean.clone()], clean, redundant: Vec::new() },
+        breaks: Vec::new(),
+        ..task.clone()
+    })
+}
+
 /// A whole training of the reference carrier (`bas sim train-carrier`): demos, behaviour cloning,
 /// then its clean success per task, all of it in the provenance saved beside the weights.
 #[derive(Clone, Debug)]
@@ -190,6 +283,8 @@ pub struct CarrierTraining {
     pub demos: DemoOptions,
     #[cfg_attr(feature = "cli", command(flatten))]
     pub fit: FitOptions,
+    #[cfg_attr(feature = "cli", command(flatten))]
+    pub pretrain: PretrainOptions,
     /// z(x): `minilm` (all-MiniLM-L6-v2, frozen, as a VLA's language model) or `bow` (a bag of words).
     #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "minilm"))]
     pub instruction_feature: FeatureKind,
@@ -224,36 +319,69 @@ pub fn train_carrier(
 ) -> Result<(Carrier, CarrierProperties), TrainingError> {
     o.fit.validate()?;
     o.demos.validate()?;
-    let instruction = instruction_feature(all, o.instruction_feature, o.minilm_dir.as_deref())?;
+    let p = &o.pretrain;
+    if p.layouts > 0 && (p.demos < 2 || p.epochs == 0) {
+        return Err(TrainingError::Options(format!(
+            "--pretrain-demos {} --pretrain-epochs {}: expected at least 2 demos (one is val) and 1 epoch",
+            p.demos, p.epochs
+        )));
+    }
+    let pretraining: Vec<Task> = tasks
+        .iter()
+        .enumerate()
+        .flat_map(|(t, task)| {
+            (0..p.layouts as u64).map(move |k| rearranged(task, 1000 * t as u64 + k))
+        })
+        .collect::<Result<_, _>>()?;
+    let seen: Vec<Task> = all.iter().chain(&pretraining).cloned().collect();
+    let instruction = instruction_feature(&seen, o.instruction_feature, o.minilm_dir.as_deref())?;
     let config =
         CarrierConfig { appearance_grid: o.appearance_grid, ..CarrierConfig::new(instruction) };
+    let mut carrier = Carrier::new(config.clone(), o.fit.seed)?;
+    // Demos of `stage_tasks`, then `fit` on them: one stage of the training.
+    let mut stage = |name: &'static str,
+                     stage_tasks: &[Task],
+                     d: &DemoOptions,
+                     seed_start: u64,
+                     fit: &FitOptions,
+                     carrier: &mut Carrier|
+     -> Result<(Vec<EpochLoss>, Vec<TaskDemos>), TrainingError> {
+        progress(TrainingProgress::Stage { name, ticks: stage_tasks.len() * (2 * d.demos + 4) });
+        let DemoSet { train, val, per_task } =
+            collect_demos(stage_tasks, d, seed_start, config.image, config.horizon, || {
+                progress(TrainingProgress::Tick)
+            })?;
+        tracing::info!(
+            "{name}: {} train and {} val samples from {} demos",
+            train.len(),
+            val.len(),
+            d.demos * stage_tasks.len()
+        );
+        let batches = train.len().div_ceil(fit.batch) * fit.epochs;
+        progress(TrainingProgress::Stage { name: "train", ticks: batches });
+        let history = carrier.fit(&train, &val, fit, |_, row| match row {
+            None => progress(TrainingProgress::Tick),
+            Some(r) => {
+                tracing::info!(
+                    "{name}: epoch {} train mse {:.5} val mse {:.5}",
+                    r.epoch,
+                    r.train_mse,
+                    r.val_mse
+                );
+                progress(TrainingProgress::Epoch(r));
+            }
+        })?;
+        Ok((history, per_task))
+    };
+    let pretrain_history = if pretraining.is_empty() {
+        Vec::new()
+    } else {
+        let demos = DemoOptions { demos: p.demos, val_demos: 1, ..o.demos.clone() };
+        let fit = FitOptions { epochs: p.epochs, language_free_epochs: 0, ..o.fit.clone() };
+        stage("pretraining demos", &pretraining, &demos, PRETRAIN_SEED, &fit, &mut carrier)?.0
+    };
     let d = &o.demos;
-    progress(TrainingProgress::Stage { name: "demos", ticks: tasks.len() * (2 * d.demos + 4) });
-    let DemoSet { train, val, per_task } =
-        collect_demos(tasks, d, config.image, config.horizon, || progress(TrainingProgress::Tick))?;
-    tracing::info!(
-        "{} train and {} val samples from {} demos",
-        train.len(),
-        val.len(),
-        d.demos * tasks.len()
-    );
-
-    let mut carrier = Carrier::new(config, o.fit.seed)?;
-    let batches = train.len().div_ceil(o.fit.batch) * o.fit.epochs;
-    progress(TrainingProgress::Stage { name: "train", ticks: batches });
-    let history = carrier.fit(&train, &val, &o.fit, |_, row| match row {
-        None => progress(TrainingProgress::Tick),
-        Some(r) => {
-            tracing::info!(
-                "epoch {} train mse {:.5} val mse {:.5}",
-                r.epoch,
-                r.train_mse,
-                r.val_mse
-            );
-            progress(TrainingProgress::Epoch(r));
-        }
-    })?;
-    drop((train, val));
+    let (history, per_task) = stage("demos", tasks, d, DEMO_SEED, &o.fit, &mut carrier)?;
 
     // Clean success of the frozen carrier, per task (measured on the saved weights).
     carrier.save(out)?;
@@ -285,6 +413,7 @@ pub fn train_carrier(
         "gripper_weight": f.gripper_weight, "epochs": f.epochs, "batch": f.batch, "lr": f.lr, "seed": f.seed,
         "z_dropout": f.z_dropout, "language_free_epochs": f.language_free_epochs, "appearance_grid": o.appearance_grid,
         "demo_seed_start": DEMO_SEED, "demos": demos, "history": history, "clean_success": success,
+        "pretrain": p, "pretrain_seed_start": PRETRAIN_SEED, "pretrain_history": pretrain_history,
         "clean_success_seed_start": CHECK_SEED,
     });
     carrier.save(out)?;
@@ -556,5 +685,61 @@ impl CarrierProperties {
             }
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bas_sim::task::Predicate;
+
+    fn task(file: &str) -> Task {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/tasks").join(file);
+        Task::load(&path).unwrap()
+    }
+
+    #[test]
+    fn a_rearranged_scene_moves_the_objects_and_names_its_own_target() {
+        let butter = task("object_butter.toml");
+        let place = |t: &Task| -> Vec<(String, i32, i32)> {
+            let mut v: Vec<_> = t
+                .objects
+                .iter()
+                .map(|o| {
+                    let p = &o.placement;
+                    (o.name.clone(), (p.x * 1000.0).round() as i32, (p.y * 1000.0).round() as i32)
+                })
+                .collect();
+            v.sort();
+            v
+        };
+        let slots = |t: &Task| {
+            let mut v: Vec<_> = place(t).into_iter().map(|(_, x, y)| (x, y)).collect();
+            v.sort();
+            v
+        };
+        let mut targets = std::collections::HashSet::new();
+        for k in 0..20 {
+            let r = rearranged(&butter, k).unwrap();
+            assert_ne!(place(&r), place(&butter), "never the task's own layout");
+            assert_eq!(slots(&r), slots(&butter), "the same places, traded");
+            let basket =
+                |t: &Task| t.objects.iter().find(|o| o.name == "basket").unwrap().placement.x;
+            assert_eq!(basket(&r), basket(&butter));
+            let [Predicate::In { a, b, .. }] = r.goal.all.as_slice() else { panic!() };
+            assert_eq!(b, "basket");
+            assert_eq!(
+                r.instructions.clean,
+                format!("pick up the {} and place it in the basket", a.replace('_', " "))
+            );
+            assert!(
+                r.breaks.is_empty() && r.instructions.control == [r.instructions.clean.clone()]
+            );
+            assert_eq!(place(&rearranged(&butter, k).unwrap()), place(&r), "seeded");
+            targets.insert(a.clone());
+        }
+        assert!(targets.len() >= 4, "targets drawn among the objects: {targets:?}");
+        let e = rearranged(&task("family_subgoal_order_milk_butter.toml"), 0).unwrap_err();
+        assert!(e.to_string().contains("expected a goal of one `in` predicate"), "{e}");
     }
 }
