@@ -188,6 +188,36 @@ fn served_results_equal_the_in_process_calibrator() {
 
 /// Re-run by `many_client_processes_get_exactly_their_own_responses` as a client process.
 #[test]
+fn the_cadence_wait_answers_a_robot_rate_client_bursts_and_a_client_back_from_a_pause() {
+    let name = service("cadence");
+    let _s = Serve::start(&name, &["--wait", "cadence"]);
+    let mut c = client(&name);
+    let cal = inproc();
+    let mut seed = 0;
+    let mut call = |c: &mut Client| {
+        seed += 1;
+        let base = chunk(seed);
+        let r = c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap();
+        assert_eq!(r.action, expected(&cal, &base, Mode::Core), "chunk {seed}");
+    };
+    // 10 ms apart (learnt as a cadence), with a second request right behind every fifth.
+    for k in 0..30 {
+        std::thread::sleep(Duration::from_millis(10));
+        call(&mut c);
+        if k % 5 == 0 {
+            call(&mut c);
+        }
+    }
+    // Off its cadence: early, then after a pause far longer than the period.
+    std::thread::sleep(Duration::from_millis(3));
+    call(&mut c);
+    std::thread::sleep(Duration::from_millis(400));
+    let t = Instant::now();
+    call(&mut c);
+    assert!(t.elapsed() < Duration::from_secs(1), "answered after the pause: {:?}", t.elapsed());
+}
+
+#[test]
 fn client_worker() {
     let Ok(name) = std::env::var("BAS_TEST_WORKER_SERVICE") else { return };
     let id: u64 = std::env::var("BAS_TEST_WORKER_ID").unwrap().parse().unwrap();

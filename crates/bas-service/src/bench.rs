@@ -227,10 +227,14 @@ pub fn ipc(
         .map_err(|source| ServiceError::Io { what: "starting bas serve".into(), source })?;
     let opts = ClientOptions { timeout: Duration::from_secs(20), ..ClientOptions::default() };
     let mut client = Client::connect(&service, opts)?;
+    let io = |source| ServiceError::Io { what: "reading the server's CPU time".into(), source };
+    let (c0, t0) = (cpu_seconds(pid).map_err(io)?, Instant::now());
     let mut s = summarize(&p.run(|| w.ipc(&mut client))?);
     s["wait"] = wait_name.into();
+    // The server's CPU while a client calls (at a cadence: what the waiting costs).
+    let used = cpu_seconds(pid).map_err(io)? - c0;
+    s["run_cpu_percent"] = (100.0 * used / t0.elapsed().as_secs_f64()).into();
     if idle_secs > 0.0 {
-        let io = |source| ServiceError::Io { what: "reading the server's CPU time".into(), source };
         let (c0, t0) = (cpu_seconds(pid).map_err(io)?, Instant::now());
         std::thread::sleep(Duration::from_secs_f64(idle_secs));
         let used = cpu_seconds(pid).map_err(io)? - c0;
@@ -347,7 +351,7 @@ pub struct LatencyOptions {
     /// Side of the square probe image (pres, full).
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 224))]
     pub image: usize,
-    /// Wait strategy of the ipc server: spin | event | hybrid.
+    /// Wait strategy of the ipc server: spin | event | hybrid | cadence.
     #[cfg_attr(feature = "cli", arg(long, default_value = "hybrid"))]
     pub wait: WaitStrategy,
     /// After the ipc run, measure the idle server's CPU over this many seconds (0 = skip).
@@ -433,8 +437,12 @@ pub fn table(report: &serde_json::Value) -> String {
             let _ =
                 writeln!(out, "| {name} | {stage} | {:.1} | {:.1} |", us("p50_us"), us("p95_us"));
         }
-        if let Some(c) = t.get("idle_cpu_percent") {
-            let _ = writeln!(out, "| {name} | idle CPU | {c:.2}% | |");
+        for (key, what) in
+            [("run_cpu_percent", "server CPU while called"), ("idle_cpu_percent", "idle CPU")]
+        {
+            if let Some(c) = t.get(key).and_then(|v| v.as_f64()) {
+                let _ = writeln!(out, "| {name} | {what} | {c:.2}% | |");
+            }
         }
         if let Some(a) = t.get("added_over_trivial_p50_us").and_then(|v| v.as_f64()) {
             let p95 = t["added_over_trivial_p95_us"].as_f64().unwrap_or(f64::NAN);

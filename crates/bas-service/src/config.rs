@@ -30,7 +30,7 @@ pub struct ServeFile {
     /// Clients served at once; more are refused.
     #[cfg_attr(feature = "cli", arg(long))]
     pub max_clients: Option<usize>,
-    /// spin | event | hybrid
+    /// spin | event | hybrid | cadence
     #[cfg_attr(feature = "cli", arg(long))]
     pub wait: Option<String>,
     /// Hybrid: how long to spin after a request before blocking (microseconds).

@@ -1,5 +1,6 @@
 #![doc = include_str!("../README.md")]
 pub mod bench;
+pub mod cadence;
 pub mod client;
 pub mod config;
 pub mod error;

@@ -2,10 +2,12 @@
 //! response, repeat; wait for work the configured way; reload the checkpoint on request without
 //! dropping what is queued; stop on request.
 
+use crate::cadence::{Cadence, Next};
 use crate::error::{Result, ServiceError};
 use crate::handler::Handler;
 use crate::ipc::{self, Rpc, Svc, WakeListener};
 use bas_gate::Calibrator;
+use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::server::Server as IoxServer;
 use iceoryx2::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -24,6 +26,9 @@ pub enum WaitStrategy {
     /// Spin for `spin_window_us` after each request, then block: microseconds under load, ~no CPU
     /// when idle.
     Hybrid,
+    /// Hybrid, and learn each client's period: block until shortly before its next chunk is
+    /// due, then spin until it comes, so a robot at 5-50 Hz finds the server awake.
+    Cadence,
 }
 
 impl WaitStrategy {
@@ -33,6 +38,7 @@ impl WaitStrategy {
             WaitStrategy::Spin => "spin",
             WaitStrategy::Event => "event",
             WaitStrategy::Hybrid => "hybrid",
+            WaitStrategy::Cadence => "cadence",
         }
     }
 }
@@ -44,8 +50,9 @@ impl std::str::FromStr for WaitStrategy {
             "spin" => Ok(WaitStrategy::Spin),
             "event" => Ok(WaitStrategy::Event),
             "hybrid" => Ok(WaitStrategy::Hybrid),
+            "cadence" => Ok(WaitStrategy::Cadence),
             _ => Err(ServiceError::Invalid(format!(
-                "unknown wait strategy `{s}`, expected spin, event or hybrid"
+                "unknown wait strategy `{s}`, expected spin, event, hybrid or cadence"
             ))),
         }
     }
@@ -82,7 +89,11 @@ pub struct Server {
     handler: Handler,
     cfg: ServerConfig,
     out: Vec<u8>,
+    cadence: Cadence<UniqueClientId>,
 }
+
+/// The cadence wait starts spinning at least this long before a chunk is due.
+const MIN_MARGIN: Duration = Duration::from_millis(1);
 
 impl Server {
     /// Cleans up after crashed processes, opens the services and claims the single server slot.
@@ -118,6 +129,7 @@ impl Server {
             port,
             listener,
             handler,
+            cadence: Cadence::new(cfg.max_clients),
             cfg,
             out: Vec::with_capacity(ipc::INITIAL_SLICE),
         })
@@ -140,6 +152,9 @@ impl Server {
                 }
             };
             n += 1;
+            if self.cfg.wait == WaitStrategy::Cadence {
+                self.cadence.arrived(req.origin(), Instant::now());
+            }
             let header = *req.user_header();
             let resp = self.handler.handle(&header, req.payload(), &mut self.out);
             if self.out.is_empty() {
@@ -203,11 +218,15 @@ impl Server {
             match self.cfg.wait {
                 WaitStrategy::Spin => std::hint::spin_loop(),
                 WaitStrategy::Event => self.block(),
-                WaitStrategy::Hybrid => {
-                    if served > 0 {
-                        self.spin_for(self.cfg.spin_window);
-                    } else {
-                        self.block();
+                WaitStrategy::Hybrid | WaitStrategy::Cadence if served > 0 => {
+                    self.spin_for(self.cfg.spin_window)
+                }
+                WaitStrategy::Hybrid => self.block(),
+                WaitStrategy::Cadence => {
+                    match self.cadence.next(Instant::now(), MIN_MARGIN, self.cfg.spin_window) {
+                        Next::SpinUntil(end) => self.spin_until(end),
+                        Next::BlockUntil(start) => self.block_until(Some(start)),
+                        Next::Block => self.block_until(None),
                     }
                 }
             }
@@ -228,14 +247,37 @@ impl Server {
         }
     }
 
-    /// Blocks on the wake event. Stale wake-ups are consumed and the queue checked once more
-    /// first, so a request that arrived in between is never left waiting for the next one.
+    /// Busy-polls until `end` or the first request.
+    fn spin_until(&mut self, end: Instant) {
+        while Instant::now() < end {
+            if self.drain() > 0 {
+                return;
+            }
+            std::hint::spin_loop();
+        }
+    }
+
     fn block(&mut self) {
+        self.block_until(None);
+    }
+
+    /// Blocks on the wake event until `deadline` (at most the poll interval). Stale wake-ups are
+    /// consumed and the queue checked once more first, so a request that arrived in between is
+    /// never left waiting for the next one. A block that ran to its deadline tells the cadence
+    /// model how late the wake-up came.
+    fn block_until(&mut self, deadline: Option<Instant>) {
         let _ = self.listener.try_wait(|_| {});
         if self.drain() > 0 {
             return;
         }
-        let _ = self.listener.timed_wait(|_| {}, self.cfg.poll_interval);
+        let now = Instant::now();
+        let poll_end = now + self.cfg.poll_interval;
+        let end = deadline.map_or(poll_end, |d| d.min(poll_end));
+        let mut woken = false;
+        let _ = self.listener.timed_wait(|_| woken = true, end.saturating_duration_since(now));
+        if !woken && deadline.is_some_and(|d| d <= poll_end) {
+            self.cadence.woke(end, Instant::now());
+        }
     }
 
     pub fn node(&self) -> &Node<Svc> {

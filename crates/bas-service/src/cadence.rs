@@ -1,0 +1,197 @@
+//! When each client is next expected. A robot asks for a chunk every 50-200 ms; a server that
+//! blocks between chunks pays the vCPU's wake-up (0.3-7 ms on a shared VM) on every one. The
+//! `cadence` wait learns each client's period from its arrivals and spins only around the next
+//! expected one, so the chunk finds the server awake while the core is free the rest of the time.
+
+use std::collections::HashMap;
+use std::hash::Hash;
+use std::time::{Duration, Instant};
+
+/// Periods outside this range are not a cadence: shorter ones are back to back (the spin window
+/// after each request serves them), longer ones are pauses.
+const MIN_PERIOD: Duration = Duration::from_millis(2);
+const MAX_PERIOD: Duration = Duration::from_secs(2);
+/// Weight of the newest interval in the running period and jitter (an exponential average).
+const GAIN: f64 = 0.2;
+
+#[derive(Clone, Copy, Debug)]
+struct Client {
+    last: Instant,
+    /// Running period and mean absolute deviation from it, in seconds.
+    period: Option<f64>,
+    jitter: f64,
+}
+
+/// The arrival model: one entry per client, at most `capacity` (the least recently seen goes).
+#[derive(Debug)]
+pub struct Cadence<K> {
+    clients: HashMap<K, Client>,
+    capacity: usize,
+    /// How late a timed block returns past its deadline (a running mean, seconds).
+    oversleep: f64,
+}
+
+/// What the server does next.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Next {
+    /// No client is due: block as long as the poll interval allows (a request still wakes it).
+    Block,
+    /// A client is due later: block until this instant, then look again.
+    BlockUntil(Instant),
+    /// A client is due about now: spin until this instant.
+    SpinUntil(Instant),
+}
+
+impl<K: Eq + Hash + Copy> Cadence<K> {
+    pub fn new(capacity: usize) -> Self {
+        Self { clients: HashMap::new(), capacity: capacity.max(1), oversleep: 0.0 }
+    }
+
+    /// A request of `client` arrived at `now`.
+    pub fn arrived(&mut self, client: K, now: Instant) {
+        if let Some(c) = self.clients.get_mut(&client) {
+            let dt = now.saturating_duration_since(c.last);
+            c.last = now;
+            if !(MIN_PERIOD..=MAX_PERIOD).contains(&dt) {
+                // Back to back or after a pause: keep what was learnt, but do not learn from it.
+                return;
+            }
+            let dt = dt.as_secs_f64();
+            match c.period {
+                None => c.period = Some(dt),
+                Some(p) => {
+                    c.jitter += GAIN * ((dt - p).abs() - c.jitter);
+                    c.period = Some(p + GAIN * (dt - p));
+                }
+            }
+            return;
+        }
+        if self.clients.len() >= self.capacity
+            && let Some(oldest) = self.clients.iter().min_by_key(|(_, c)| c.last).map(|(k, _)| *k)
+        {
+            self.clients.remove(&oldest);
+        }
+        self.clients.insert(client, Client { last: now, period: None, jitter: 0.0 });
+    }
+
+    /// A timed block asked to end at `deadline` returned at `now` with nothing to do.
+    pub fn woke(&mut self, deadline: Instant, now: Instant) {
+        let late = now.saturating_duration_since(deadline).as_secs_f64();
+        self.oversleep += GAIN * (late - self.oversleep);
+    }
+
+    /// Spin from `margin` before a client's expected arrival until `window` after it, where
+    /// margin covers the wake-up's lateness and the client's jitter.
+    pub fn next(&self, now: Instant, min_margin: Duration, min_window: Duration) -> Next {
+        let mut best: Option<(Instant, Instant)> = None;
+        for c in self.clients.values() {
+            let Some(period) = c.period else { continue };
+            let expected = c.last + Duration::from_secs_f64(period);
+            let spread = Duration::from_secs_f64(3.0 * c.jitter);
+            let margin = min_margin.max(spread) + Duration::from_secs_f64(2.0 * self.oversleep);
+            let end = expected + min_window.max(spread);
+            // A client that missed its window by a period has paused: do not spin for it.
+            if now > end + Duration::from_secs_f64(period) {
+                continue;
+            }
+            let mut start = expected.checked_sub(margin).unwrap_or(expected);
+            if now > end {
+                // Missed this one: it is expected a period later.
+                let later = Duration::from_secs_f64(period);
+                start += later;
+                if now < start {
+                    best = earliest(best, (start, end + later));
+                }
+                continue;
+            }
+            best = earliest(best, (start, end));
+        }
+        match best {
+            None => Next::Block,
+            Some((start, end)) if now >= start => Next::SpinUntil(end),
+            Some((start, _)) => Next::BlockUntil(start),
+        }
+    }
+}
+
+fn earliest(a: Option<(Instant, Instant)>, b: (Instant, Instant)) -> Option<(Instant, Instant)> {
+    match a {
+        Some(a) if a.0 <= b.0 => Some(a),
+        _ => Some(b),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: Duration = Duration::from_millis(1);
+
+    #[test]
+    fn a_steady_client_is_expected_one_period_after_its_last_chunk() {
+        let t0 = Instant::now();
+        let mut c = Cadence::new(4);
+        assert_eq!(c.next(t0, MS, MS), Next::Block, "nothing learnt yet");
+        for k in 0..10 {
+            c.arrived(1u8, t0 + 50 * k * MS);
+        }
+        let last = t0 + 450 * MS;
+        // Right after a chunk: sleep until a margin before the next one.
+        assert_eq!(c.next(last + MS, MS, MS), Next::BlockUntil(last + 49 * MS));
+        // Inside the window: spin until a window after it.
+        assert_eq!(c.next(last + 49 * MS, MS, MS), Next::SpinUntil(last + 51 * MS));
+        // Missed by a little: expect it a period later; missed by a period and more: paused.
+        assert_eq!(c.next(last + 60 * MS, MS, MS), Next::BlockUntil(last + 99 * MS));
+        assert_eq!(c.next(last + 120 * MS, MS, MS), Next::Block);
+    }
+
+    #[test]
+    fn jitter_and_late_wakeups_widen_the_window_and_back_to_back_calls_teach_nothing() {
+        let t0 = Instant::now();
+        let mut c = Cadence::new(4);
+        let mut t = t0;
+        for k in 0..40 {
+            c.arrived(7u8, t);
+            t += if k % 2 == 0 { 46 * MS } else { 54 * MS };
+        }
+        let last = t - 54 * MS;
+        let Next::BlockUntil(start) = c.next(last + MS, MS, MS) else { panic!() };
+        let expected = last + 50 * MS;
+        let margin = expected - start;
+        assert!((9 * MS..=15 * MS).contains(&margin), "3 x jitter of about 4 ms: {margin:?}");
+        // Calls 100 us apart change neither the period nor the jitter.
+        for k in 1..5 {
+            c.arrived(7u8, last + Duration::from_micros(100 * k));
+        }
+        let now = last + Duration::from_micros(400);
+        let Next::BlockUntil(s2) = c.next(now + MS, MS, MS) else { panic!() };
+        assert_eq!(s2, start + Duration::from_micros(400), "the last arrival moved, nothing else");
+        // A server that wakes 1 ms late starts 2 ms earlier.
+        let mut d = Cadence::new(1);
+        for k in 0..5 {
+            d.arrived(1u8, t0 + 20 * k * MS);
+        }
+        let before = d.next(t0 + 81 * MS, MS, MS);
+        for _ in 0..100 {
+            d.woke(t0, t0 + MS);
+        }
+        let after = d.next(t0 + 81 * MS, MS, MS);
+        let (Next::BlockUntil(b), Next::BlockUntil(a)) = (before, after) else { panic!() };
+        let earlier = b - a;
+        assert!((1900..=2000).contains(&earlier.as_micros()), "{earlier:?}");
+    }
+
+    #[test]
+    fn the_earliest_client_wins_and_the_model_stays_bounded() {
+        let t0 = Instant::now();
+        let mut c = Cadence::new(2);
+        for k in 0..4 {
+            c.arrived(1u8, t0 + 200 * k * MS); // 5 Hz, last at 600 ms
+            c.arrived(2u8, t0 + 20 * k * MS); // 50 Hz, last at 60 ms
+        }
+        assert_eq!(c.next(t0 + 61 * MS, MS, MS), Next::BlockUntil(t0 + 79 * MS));
+        c.arrived(3u8, t0 + 601 * MS); // a third client evicts the least recently seen (2)
+        assert_eq!(c.clients.len(), 2);
+        assert_eq!(c.next(t0 + 602 * MS, MS, MS), Next::BlockUntil(t0 + 799 * MS));
+    }
+}
