@@ -245,6 +245,29 @@ fn chunk_executor_plays_chunks_and_counts_underruns() {
     producer.join().unwrap();
     assert_eq!((r.chunks, r.underruns), (3, 2));
     assert!(r.chunk_wait_us.iter().all(|&w| w > 50_000.0), "{:?}", r.chunk_wait_us);
+    // A pipelined producer: each chunk made while the previous chunk's last row runs (5 ms into
+    // its 20 ms) is on time, not an underrun.
+    let (tx, rx) = std::sync::mpsc::channel();
+    let (last_tx, last_rx) = std::sync::mpsc::channel::<()>();
+    tx.send(chunk(0)).unwrap();
+    let producer = std::thread::spawn(move || {
+        for k in 1..4 {
+            last_rx.recv().unwrap();
+            std::thread::sleep(Duration::from_millis(5));
+            tx.send(chunk(k)).unwrap();
+        }
+    });
+    let mut rows = 0;
+    let r = exec
+        .run_observed(&rx, |_| {
+            rows += 1;
+            if rows % 5 == 0 {
+                let _ = last_tx.send(());
+            }
+        })
+        .unwrap();
+    producer.join().unwrap();
+    assert_eq!((r.chunks, r.commands, r.underruns), (4, 20, 0));
     assert_eq!(
         driver.state().health.watchdog_trips,
         0,

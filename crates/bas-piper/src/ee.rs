@@ -126,6 +126,11 @@ impl EePlanner {
         Self { kinematics, gripper, joints, pose }
     }
 
+    /// The TCP pose the last planned row commands (where the next chunk starts).
+    pub fn pose(&self) -> Pose {
+        self.pose
+    }
+
     /// The joint targets for the first `rows` rows of chunk `index` (the ones executed), each
     /// refused as the driver would name it, plus singular targets. On a refusal the planner
     /// stays where it was.

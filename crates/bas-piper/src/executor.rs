@@ -74,24 +74,31 @@ impl ChunkExecutor<'_> {
                 Ok(c) => c,
                 Err(TryRecvError::Disconnected) => break,
                 Err(TryRecvError::Empty) => {
-                    // Hold the last target, one command per period, until the chunk comes; a
-                    // chunk that comes late is an underrun (the end of the stream is not).
-                    loop {
-                        match chunks.recv_timeout(period) {
-                            Ok(c) => {
-                                if report.chunks > 0 {
-                                    report.underruns += 1;
+                    match chunks.recv_timeout(next.saturating_duration_since(Instant::now())) {
+                        // The current chunk's last row holds until `next`: a chunk that comes
+                        // before then (made while that row ran, as a pipelined client does) is on
+                        // time.
+                        Ok(c) => c,
+                        Err(RecvTimeoutError::Disconnected) => break,
+                        // Hold the last target, one command per period, until the chunk comes; a
+                        // chunk that comes late is an underrun (the end of the stream is not).
+                        Err(RecvTimeoutError::Timeout) => loop {
+                            match chunks.recv_timeout(period) {
+                                Ok(c) => {
+                                    if report.chunks > 0 {
+                                        report.underruns += 1;
+                                    }
+                                    break c;
                                 }
-                                break c;
-                            }
-                            Err(RecvTimeoutError::Disconnected) => return Ok(report),
-                            Err(RecvTimeoutError::Timeout) => {
-                                if let Some(row) = last {
-                                    self.driver.set_target(joints(&row), row[6])?;
+                                Err(RecvTimeoutError::Disconnected) => return Ok(report),
+                                Err(RecvTimeoutError::Timeout) => {
+                                    if let Some(row) = last {
+                                        self.driver.set_target(joints(&row), row[6])?;
+                                    }
+                                    next = Instant::now();
                                 }
-                                next = Instant::now();
                             }
-                        }
+                        },
                     }
                 }
             };

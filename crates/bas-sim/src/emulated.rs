@@ -12,6 +12,7 @@ use crate::episode::Episode;
 use crate::intervention::Condition;
 use crate::task::{Task, TaskDir, find};
 use bas_piper::emulator::ArmBody;
+use std::sync::{Arc, Mutex};
 
 /// Which arm `bas piper emulate` moves (its flags).
 #[derive(Clone, Debug)]
@@ -37,8 +38,10 @@ impl PhysicsOptions {
     }
 }
 
+/// The arm of an episode's world as the emulator's body. The episode is shared: the campaign's
+/// CAN path renders it and checks its goals while the emulator moves the arm.
 pub struct PhysicsArm {
-    episode: Episode,
+    episode: Arc<Mutex<Episode>>,
     /// Physics time owed to the world, s.
     pending: f64,
 }
@@ -47,17 +50,23 @@ impl PhysicsArm {
     /// The arm at its ready pose in the clean scene of `task`, objects placed from `seed`.
     pub fn new(task: &Task, seed: u64) -> Result<Self, SimError> {
         let (episode, _) = Episode::reset(task, Condition::Clean, seed)?;
-        Ok(Self { episode, pending: 0.0 })
+        Ok(Self::of(Arc::new(Mutex::new(episode))))
     }
 
-    pub fn episode(&self) -> &Episode {
-        &self.episode
+    /// The arm of `episode`, whose world this body steps.
+    pub fn of(episode: Arc<Mutex<Episode>>) -> Self {
+        Self { episode, pending: 0.0 }
+    }
+
+    fn with<T>(&self, f: impl FnOnce(&Episode) -> T) -> T {
+        f(&self.episode.lock().unwrap_or_else(|e| e.into_inner()))
     }
 }
 
 impl ArmBody for PhysicsArm {
     fn step(&mut self, dt: f64, setpoint: [f64; 6], gripper: f64) {
-        let p = &mut self.episode.scene.physics;
+        let mut ep = self.episode.lock().unwrap_or_else(|e| e.into_inner());
+        let p = &mut ep.scene.physics;
         p.arm.set_targets(&mut p.world, setpoint, gripper);
         self.pending += dt;
         let h = f64::from(p.dt());
@@ -68,12 +77,10 @@ impl ArmBody for PhysicsArm {
     }
 
     fn joints(&self) -> [f64; 6] {
-        let p = &self.episode.scene.physics;
-        p.arm.joints(&p.world)
+        self.with(|ep| ep.scene.physics.arm.joints(&ep.scene.physics.world))
     }
 
     fn gripper(&self) -> f64 {
-        let p = &self.episode.scene.physics;
-        p.arm.opening(&p.world)
+        self.with(|ep| ep.scene.physics.arm.opening(&ep.scene.physics.world))
     }
 }

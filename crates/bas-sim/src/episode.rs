@@ -195,6 +195,21 @@ impl Episode {
         for _ in 0..SUBSTEPS {
             physics.step();
         }
+        let goals = self.tick();
+        Ok(Step { observation: self.observation(), done: self.done, goals })
+    }
+
+    /// One control step's worth of time has passed while something else moved the arm (the CAN
+    /// path: the physics-backed emulator steps the world in real time): count it, check the goals
+    /// and the step budget as `step` does. Returns whether the episode is done.
+    pub fn advance_clock(&mut self) -> bool {
+        self.tick();
+        self.done
+    }
+
+    /// A step has passed: count it, check the goals, end the episode when one is reached (the
+    /// changed goal counts too under a break) or the budget is spent.
+    fn tick(&mut self) -> GoalStatus {
         self.steps += 1;
         let goals = self.check();
         let reached = self
@@ -202,7 +217,7 @@ impl Episode {
             .as_ref()
             .map_or(goals.clean, |_| goals.clean || goals.changed == Some(true));
         self.done = reached || self.steps >= self.task.max_steps;
-        Ok(Step { observation: self.observation(), done: self.done, goals })
+        goals
     }
 
     fn check(&mut self) -> GoalStatus {
