@@ -221,6 +221,68 @@ fn redirect_targets_from_the_changed_rollout_are_its_expert_chunks_before_the_gr
 }
 
 #[test]
+fn campaign_episodes_on_the_can_path_move_the_emulated_arm_through_the_driver() {
+    // Issue 17 item 4: the same episodes with the arm behind IK, executor, driver and a virtual
+    // CAN bus to the physics-backed emulator, in real time (at most 14 s an episode).
+    let d = dir("can-path");
+    let run = |path: &str| {
+        let out = d.join(path);
+        let stdout = ok(&bas(&[
+            "eval",
+            "--task",
+            "object_milk",
+            "--conditions",
+            "clean",
+            "--arms",
+            "frozen,core",
+            "--seeds",
+            "7",
+            "--episodes",
+            "1",
+            "--arm-path",
+            path,
+            "--out",
+            s(&out),
+        ]));
+        assert!(stdout.contains("2 of 2 episodes"), "{stdout}");
+        let mut rows = rows(&out);
+        rows.sort_by_key(|r| r["arm"].as_str().unwrap().to_string());
+        (out, rows)
+    };
+    let (can_dir, can) = run("can");
+    let (_, direct) = run("direct");
+    for (c, d) in can.iter().zip(&direct) {
+        let stats = &c["can"];
+        let steps = c["steps"].as_u64().unwrap();
+        let commands = stats["commands"].as_u64().unwrap();
+        assert!((steps..=steps + 4).contains(&commands), "a command per step: {c}");
+        assert_eq!(stats["quick_stops"], 0, "{c}");
+        assert!(stats["lateness_p50_us"].as_f64().unwrap() < 20_000.0, "{c}");
+        assert!(d.get("can").is_none(), "the direct path has no driver: {d}");
+        // The first chunk is made from the same first frame on both paths: one pipeline.
+        assert_eq!(c["first_chunk"], d["first_chunk"], "{}", c["arm"]);
+    }
+    // The arm path is part of the plan: resuming it on the other path is refused.
+    let e = bas(&[
+        "eval",
+        "--task",
+        "object_milk",
+        "--conditions",
+        "clean",
+        "--arms",
+        "frozen,core",
+        "--seeds",
+        "7",
+        "--episodes",
+        "1",
+        "--out",
+        s(&can_dir),
+    ]);
+    assert!(!e.status.success(), "{}", String::from_utf8_lossy(&e.stdout));
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
 fn collect_train_evaluate_through_the_service_resume_and_report() {
     let d = dir("pipeline");
     let records = d.join("records.json");

@@ -1,5 +1,6 @@
 #![doc = include_str!("../README.md")]
 pub mod campaign;
+pub mod can_path;
 pub mod carrier;
 pub mod plots;
 pub mod report;

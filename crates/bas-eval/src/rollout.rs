@@ -233,90 +233,153 @@ pub struct EpisodeResult {
     /// reference (the instruction's expert at that state)?
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub probe_closer: Vec<bool>,
+    /// The CAN path's driver-side figures (`--arm-path can`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub can: Option<crate::can_path::CanStats>,
 }
 
 /// Executed actions kept for the prefix diagnostic.
 pub const PREFIX_STEPS: usize = 16;
 
-/// One closed-loop episode of the frozen carrier under `condition`, its chunks calibrated in
-/// `mode`. The carrier is queried every `execute` steps on the agent view as the condition makes
-/// it look, with the episode's instruction; in pres/full also on the probe view. Frozen needs no
-/// backend; every other mode does.
-pub fn carrier_episode(
-    task: &Task,
-    condition: Condition,
-    seed: u64,
-    carrier: &Carrier,
-    view: &mut View,
-    mode: Mode,
-    mut backend: Option<Backend<'_>>,
-    mask: MaskSource,
-) -> Result<EpisodeResult, RolloutError> {
-    if mode != Mode::Frozen && backend.is_none() {
-        return Err(RolloutError::NoBackend(mode));
+impl EpisodeResult {
+    pub(crate) fn new(episode_seed: u64) -> Self {
+        Self {
+            outcome: Outcome::OtherOrTimeout,
+            episode_seed,
+            steps: 0,
+            timed_out: false,
+            chunks: 0,
+            first_chunk: Vec::new(),
+            prefix: Vec::new(),
+            tau: Vec::new(),
+            residual_norm: Vec::new(),
+            latency_us: Vec::new(),
+            probe_closer: Vec::new(),
+            can: None,
+        }
     }
-    let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
-    let cfg = &carrier.config;
-    let instruction = ep.instruction().to_string();
-    let z = carrier.instruction_features(&instruction)?;
-    let goal_ids: Vec<u32> = ep
-        .applied
-        .goal
-        .all
-        .iter()
-        .flat_map(|p| p.objects())
-        .filter_map(|n| ep.scene.object(n))
-        .map(|o| o.id)
-        .collect();
-    let target_id = goal_ids.first().copied();
-    let keep_ids: Vec<u32> = std::iter::once(ARM_ID).chain(goal_ids).collect();
-    // A shadow expert for the instruction's goal gives the reference action of the gate
-    // diagnostics: where a correct policy would go from here.
-    let mut reference = Expert::new(&ep.applied.goal.clone());
-    let mut r = EpisodeResult {
-        outcome: Outcome::OtherOrTimeout,
-        episode_seed: seed,
-        steps: 0,
-        timed_out: false,
-        chunks: 0,
-        first_chunk: Vec::new(),
-        prefix: Vec::new(),
-        tau: Vec::new(),
-        residual_norm: Vec::new(),
-        latency_us: Vec::new(),
-        probe_closer: Vec::new(),
-    };
-    let backend_error = |what: &'static str, step: usize, source: BoxError| RolloutError::Backend {
-        what,
-        step,
-        source,
-    };
-    while !ep.done {
-        let frame = view.render(&ep, CameraName::Agent)?;
-        let base: CarrierOutput = carrier.act(&frame.rgb, &obs.state, &z)?;
+
+    /// An executed row, kept while the prefix diagnostic wants it.
+    pub(crate) fn executed(&mut self, row: &[f32; 7]) {
+        if self.prefix.len() < PREFIX_STEPS * ACTION_DIM {
+            self.prefix.extend_from_slice(row);
+        }
+    }
+
+    pub(crate) fn finish(mut self, ep: &Episode) -> Self {
+        self.outcome = ep.outcome();
+        self.steps = ep.steps;
+        self.timed_out = self.outcome == Outcome::OtherOrTimeout && ep.steps >= ep.task.max_steps;
+        self
+    }
+}
+
+/// What turns an observation into the chunk to execute, on either arm path: the carrier queried
+/// on the agent view (and in pres/full on the probe view) with the episode's instruction, then
+/// calibrated in `mode` by the backend.
+pub(crate) struct ChunkSource<'a, 'b> {
+    carrier: &'a Carrier,
+    mode: Mode,
+    backend: Option<Backend<'b>>,
+    mask: MaskSource,
+    seed: u64,
+    instruction: String,
+    z: Vec<f32>,
+    keep_ids: Vec<u32>,
+    target_id: Option<u32>,
+    /// A shadow expert for the instruction's goal gives the reference action of the gate
+    /// diagnostics: where a correct policy would go from here.
+    reference: Expert,
+}
+
+impl<'a, 'b> ChunkSource<'a, 'b> {
+    pub(crate) fn new(
+        ep: &Episode,
+        carrier: &'a Carrier,
+        mode: Mode,
+        backend: Option<Backend<'b>>,
+        mask: MaskSource,
+    ) -> Result<Self, RolloutError> {
+        if mode != Mode::Frozen && backend.is_none() {
+            return Err(RolloutError::NoBackend(mode));
+        }
+        let instruction = ep.instruction().to_string();
+        let z = carrier.instruction_features(&instruction)?;
+        let goal_ids: Vec<u32> = ep
+            .applied
+            .goal
+            .all
+            .iter()
+            .flat_map(|p| p.objects())
+            .filter_map(|n| ep.scene.object(n))
+            .map(|o| o.id)
+            .collect();
+        let target_id = goal_ids.first().copied();
+        let keep_ids = std::iter::once(ARM_ID).chain(goal_ids).collect();
+        Ok(Self {
+            carrier,
+            mode,
+            backend,
+            mask,
+            seed: ep.seed,
+            instruction,
+            z,
+            keep_ids,
+            target_id,
+            reference: Expert::new(&ep.applied.goal.clone()),
+        })
+    }
+
+    /// The reference action at `ep`, where the mode's diagnostics need it (pres, full).
+    pub(crate) fn reference_action(&mut self, ep: &Episode) -> Option<[f32; 7]> {
+        self.uses_probe().then(|| self.reference.act(ep))
+    }
+
+    fn uses_probe(&self) -> bool {
+        matches!(self.mode, Mode::Pres | Mode::Full)
+    }
+
+    /// The calibrated chunk (row-major, H x 7) for `frame` and `state` at `step`, its
+    /// diagnostics recorded in `r`.
+    pub(crate) fn next(
+        &mut self,
+        frame: &bas_render::Frame,
+        state: &[f32; 8],
+        step: usize,
+        reference: Option<[f32; 7]>,
+        r: &mut EpisodeResult,
+    ) -> Result<Vec<f32>, RolloutError> {
+        let backend_error =
+            |what: &'static str, source: BoxError| RolloutError::Backend { what, step, source };
+        let cfg = &self.carrier.config;
+        let base: CarrierOutput = self.carrier.act(&frame.rgb, state, &self.z)?;
         let base_chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, base.chunk.clone())?;
-        let uses_probe = matches!(mode, Mode::Pres | Mode::Full);
-        let probe = if uses_probe {
-            let keep = mask.keep(&frame.mask, &keep_ids, target_id, seed ^ ep.steps as u64);
-            let b = backend.as_mut().expect("checked above");
+        let probe = if self.uses_probe() {
+            let keep = self.mask.keep(
+                &frame.mask,
+                &self.keep_ids,
+                self.target_id,
+                self.seed ^ step as u64,
+            );
+            let b = self.backend.as_mut().expect("checked in new");
             let keep = keep.as_deref().map_or(ProbeMask::None, ProbeMask::Binary);
             let img = b
                 .calibrate
                 .probe(&frame.rgb, cfg.image, cfg.image, keep, b.probe)
-                .map_err(|e| backend_error("probing the view", ep.steps, e))?;
-            let out = carrier.act(&img, &obs.state, &z)?;
+                .map_err(|e| backend_error("probing the view", e))?;
+            let out = self.carrier.act(&img, state, &self.z)?;
             let chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, out.chunk.clone())?;
             Some((out, chunk))
         } else {
             None
         };
         let req = Request {
-            mode,
-            step: ep.steps as u64,
+            mode: self.mode,
+            step: step as u64,
             chunk_index: r.chunks as u64,
-            episode_seed: seed,
+            episode_seed: self.seed,
             base: &base_chunk,
-            instruction: Some(Instruction::Text(&instruction)),
+            instruction: Some(Instruction::Text(&self.instruction)),
             probe_action: probe.as_ref().map(|(_, c)| c),
             visual: probe.as_ref().map(|(p, _)| VisualFeatures {
                 mid: &base.mid,
@@ -325,18 +388,17 @@ pub fn carrier_episode(
                 probe_late: &p.late,
             }),
         };
-        if let Some((p, _)) = &probe {
-            let want = reference.act(&ep);
+        if let (Some((p, _)), Some(want)) = (&probe, reference) {
             let d = |row: &[f32]| row.iter().zip(want).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
             r.probe_closer.push(d(&p.chunk[..ACTION_DIM]) < d(&base.chunk[..ACTION_DIM]));
         }
-        let (action, tau, residual_norm) = match backend.as_mut() {
-            Some(b) if mode != Mode::Frozen => {
+        let (action, tau, residual_norm) = match self.backend.as_mut() {
+            Some(b) if self.mode != Mode::Frozen => {
                 let t = Instant::now();
                 let c = b
                     .calibrate
                     .calibrate(&req)
-                    .map_err(|e| backend_error("calibrating the chunk", ep.steps, e))?;
+                    .map_err(|e| backend_error("calibrating the chunk", e))?;
                 r.latency_us.push(t.elapsed().as_secs_f64() * 1e6);
                 (c.action.into_vec(), c.trace.tau, c.trace.residual_norm)
             }
@@ -348,21 +410,43 @@ pub fn carrier_episode(
         r.tau.push(tau);
         r.residual_norm.push(residual_norm);
         r.chunks += 1;
-        for row in action.chunks(ACTION_DIM).take(cfg.execute) {
+        Ok(action)
+    }
+}
+
+/// One closed-loop episode of the frozen carrier under `condition`, its chunks calibrated in
+/// `mode`, the arm moved directly by the simulator's EE-delta controller. The carrier is queried
+/// every `execute` steps on the agent view as the condition makes it look, with the episode's
+/// instruction; in pres/full also on the probe view. Frozen needs no backend; every other mode
+/// does.
+#[allow(clippy::too_many_arguments)]
+pub fn carrier_episode(
+    task: &Task,
+    condition: Condition,
+    seed: u64,
+    carrier: &Carrier,
+    view: &mut View,
+    mode: Mode,
+    backend: Option<Backend<'_>>,
+    mask: MaskSource,
+) -> Result<EpisodeResult, RolloutError> {
+    let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
+    let mut source = ChunkSource::new(&ep, carrier, mode, backend, mask)?;
+    let mut r = EpisodeResult::new(seed);
+    while !ep.done {
+        let frame = view.render(&ep, CameraName::Agent)?;
+        let reference = source.reference_action(&ep);
+        let action = source.next(&frame, &obs.state, ep.steps, reference, &mut r)?;
+        for row in action.chunks(ACTION_DIM).take(carrier.config.execute) {
             let a: [f32; 7] = std::array::from_fn(|i| row[i]);
-            if r.prefix.len() < PREFIX_STEPS * ACTION_DIM {
-                r.prefix.extend_from_slice(&a);
-            }
+            r.executed(&a);
             obs = ep.step(&a, Controller::EeDelta)?.observation;
             if ep.done {
                 break;
             }
         }
     }
-    r.outcome = ep.outcome();
-    r.steps = ep.steps;
-    r.timed_out = r.outcome == Outcome::OtherOrTimeout && ep.steps >= task.max_steps;
-    Ok(r)
+    Ok(r.finish(&ep))
 }
 
 /// Runs `jobs` on `workers` threads, each with its own state from `init` (a renderer, a carrier,

@@ -5,6 +5,7 @@
 //! run after the running episodes; the store keeps what finished, so the same plan resumes.
 
 use crate::campaign::{Plan, Row, SceneSeeds, Store, Summary, Treatment, digest_dir, summarize};
+use crate::can_path::{ArmPath, can_episode};
 use crate::carrier::Carrier;
 use crate::rollout::{Backend, MaskSource, RolloutError, carrier_episode, run_parallel};
 use bas_gate::{Calibrate, Calibrator, GateConfig, ProbeView};
@@ -16,7 +17,7 @@ use bas_sim::task::Task;
 use bas_sim::view::View;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 /// Where the treatments' chunks are calibrated.
@@ -62,6 +63,7 @@ pub struct Campaign<'a> {
     /// The `bas` executable that `serve`s (service backend).
     pub bas_exe: &'a Path,
     pub workers: usize,
+    pub arm_path: ArmPath,
     /// Goes into the summary's meta (with `wall_s_this_run`).
     pub meta: serde_json::Value,
     /// The summary is rewritten to `campaign.json` every this many episodes.
@@ -115,6 +117,10 @@ pub struct EvalOptions {
     pub serve_config: Option<PathBuf>,
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 2))]
     pub workers: usize,
+    /// direct: the simulator's controller moves the arm; can: IK, chunk executor, driver and a
+    /// virtual CAN bus to the physics-backed PiPER emulator, in real time (about 14 s an episode).
+    #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "direct"))]
+    pub arm_path: ArmPath,
 }
 
 impl Default for EvalOptions {
@@ -134,6 +140,7 @@ impl Default for EvalOptions {
             mask: MaskSource::GroundTruth,
             serve_config: None,
             workers: 2,
+            arm_path: ArmPath::Direct,
         }
     }
 }
@@ -172,7 +179,11 @@ impl EvalOptions {
             return Err(RunError::Setup(format!("arm `{}` is named twice", dup.name)));
         }
         let gate = ServeFile::gate_of(self.serve_config.as_deref())?;
-        let settings = serde_json::json!({"carrier": self.carrier, "probe": format!("{:?}", self.probe), "mask": self.mask, "gate": &gate});
+        let mut settings = serde_json::json!({"carrier": self.carrier, "probe": format!("{:?}", self.probe), "mask": self.mask, "gate": &gate});
+        if self.arm_path == ArmPath::Can {
+            // Only when not the default, so plans written before the CAN path resume.
+            settings["arm_path"] = serde_json::json!(self.arm_path);
+        }
         let mut files = std::collections::BTreeMap::new();
         for dir in std::iter::once(&self.carrier)
             .chain(treatments.iter().filter_map(|t| t.checkpoint.as_ref()))
@@ -222,6 +233,7 @@ impl Prepared {
             serve_config: o.serve_config.as_deref(),
             bas_exe,
             workers: o.workers,
+            arm_path: o.arm_path,
             meta: self.meta.clone(),
             summary_every: 100,
         };
@@ -323,16 +335,20 @@ impl Campaign<'_> {
                 let backend = backends
                     .get_mut(&arm.name)
                     .map(|b| Backend { calibrate: b.as_mut(), probe: self.probe });
-                carrier_episode(
-                    &self.tasks[&key.task],
-                    conditions[&key.condition],
-                    self.plan.scene_seed(key),
-                    c,
-                    v,
-                    arm.mode,
-                    backend,
-                    self.mask,
-                )
+                let (task, condition) = (&self.tasks[&key.task], conditions[&key.condition]);
+                let seed = self.plan.scene_seed(key);
+                match self.arm_path {
+                    ArmPath::Direct => {
+                        carrier_episode(task, condition, seed, c, v, arm.mode, backend, self.mask)
+                    }
+                    ArmPath::Can => {
+                        // Each episode has a bus of its own.
+                        static EPISODES: AtomicUsize = AtomicUsize::new(0);
+                        let n = EPISODES.fetch_add(1, Ordering::Relaxed);
+                        let bus = format!("bas-eval-{}-{n}", std::process::id());
+                        can_episode(task, condition, seed, c, v, arm.mode, backend, self.mask, &bus)
+                    }
+                }
                 .map(|result| Row { key: key.clone(), result })
             },
             |_, r| {

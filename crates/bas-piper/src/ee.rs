@@ -140,23 +140,49 @@ impl EePlanner {
         chunk: &[[f64; 7]],
         rows: usize,
     ) -> Result<JointChunk, DriverError> {
-        let (mut joints, mut pose) = (self.joints, self.pose);
+        let before = (self.joints, self.pose);
+        match self.prefix(index, chunk, rows) {
+            (out, None) => Ok(out),
+            (_, Some(e)) => {
+                (self.joints, self.pose) = before;
+                Err(e)
+            }
+        }
+    }
+
+    /// The joint targets of the executed rows up to the first refused one, and why that one was
+    /// refused (None: all planned). The planner moves on to the last planned row. A closed-loop
+    /// client sends the planned rows and holds there, as a controller holds a row it cannot reach.
+    pub fn prefix(
+        &mut self,
+        index: usize,
+        chunk: &[[f64; 7]],
+        rows: usize,
+    ) -> (JointChunk, Option<DriverError>) {
         let mut out = Vec::with_capacity(rows.min(chunk.len()));
         for (row, a) in chunk.iter().take(rows).enumerate() {
             let refused =
                 |e: EeRefusal| DriverError::Plan { chunk: index, row, problem: e.to_string() };
-            let t =
-                step(&self.kinematics, pose, pose.1, joints, a, self.gripper).map_err(refused)?;
+            let t = match step(
+                &self.kinematics,
+                self.pose,
+                self.pose.1,
+                self.joints,
+                a,
+                self.gripper,
+            ) {
+                Ok(t) => t,
+                Err(e) => return (out, Some(refused(e))),
+            };
             let sigma = self.kinematics.min_singular_value(&t.joints);
             if sigma < MIN_SINGULAR_VALUE {
-                return Err(refused(EeRefusal::Singular { sigma }));
+                return (out, Some(refused(EeRefusal::Singular { sigma })));
             }
-            (joints, pose) = (t.joints, t.pose);
+            (self.joints, self.pose) = (t.joints, t.pose);
             let [j1, j2, j3, j4, j5, j6] = t.joints;
             out.push([j1, j2, j3, j4, j5, j6, t.opening]);
         }
-        (self.joints, self.pose) = (joints, pose);
-        Ok(out)
+        (out, None)
     }
 }
 

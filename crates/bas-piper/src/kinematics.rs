@@ -51,6 +51,16 @@ impl Kinematics {
         Self::from_urdf(DEFAULT_URDF).expect("the bundled URDF is valid (tested)")
     }
 
+    /// The same arm whose IK stays inside `limits` too (rad, per joint): the ones an arm reports
+    /// are its own, and a target beyond them would be refused by the driver.
+    pub fn within(mut self, limits: &[(f64, f64); 6]) -> Self {
+        for (j, &(lo, hi)) in limits.iter().enumerate() {
+            self.lower[j] = self.lower[j].max(lo);
+            self.upper[j] = self.upper[j].min(hi);
+        }
+        self
+    }
+
     /// The same arm with its base at `base` in the world (the simulator's riser).
     pub fn on_base(self, base: DMat4) -> Self {
         Self { base, ..self }

@@ -123,7 +123,11 @@ impl RunPlan {
                 let (obs, bus) = driver::observe(bus, OBSERVE_FOR, config.feedback_timeout)?;
                 let limits = PlanLimits { joint_limits: obs.state.limits, ..plan };
                 let start = obs.state.joints_rad;
-                let planner = EePlanner::new(Kinematics::piper(), start, plan.gripper_range);
+                let planner = EePlanner::new(
+                    Kinematics::piper().within(&limits.joint_limits),
+                    start,
+                    plan.gripper_range,
+                );
                 let joint = ee_plan(planner.clone(), &chunks, &limits)
                     .and_then(|joint| limits.check_plan(&joint).map(|()| joint))
                     .map_err(|source| RunError::EePlan { path: path.clone(), source })?;

@@ -1,0 +1,250 @@
+//! Campaign episodes on the real driver path (`bas eval --arm-path can`, issue 17): the
+//! carrier's chunks, calibrated as on the direct path, become joint targets through the
+//! driver-side IK (`bas_piper::ee::EePlanner`, refused whole before a row is sent), and the chunk
+//! executor plays them over a virtual CAN bus to bas-piper's emulator, whose body is the Rapier
+//! arm of this episode's own world. Camera frames and goal checks come from that same world.
+//!
+//! The episode runs in real time (one step per executed command, 20 Hz). The next chunk is
+//! made while the current chunk's last row runs, as a deployed client pipelines its inference,
+//! so its observation is one step earlier than on the direct path.
+
+use crate::carrier::{ACTION_DIM, Carrier};
+use crate::rollout::{Backend, ChunkSource, EpisodeResult, MaskSource, RolloutError};
+use bas_gate::{BoxError, Mode};
+use bas_piper::bus::VirtualBus;
+use bas_piper::driver::{Driver, DriverConfig};
+use bas_piper::ee::EePlanner;
+use bas_piper::emulator::{Emulator, EmulatorConfig};
+use bas_piper::executor::{ChunkExecutor, JointChunk};
+use bas_piper::kinematics::Kinematics;
+use bas_sim::emulated::PhysicsArm;
+use bas_sim::episode::{CONTROL_HZ, Episode};
+use bas_sim::intervention::Condition;
+use bas_sim::task::Task;
+use bas_sim::view::{CameraName, View};
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, mpsc};
+use std::time::Duration;
+
+/// Which way the campaign's actions reach the arm.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+#[serde(rename_all = "snake_case")]
+pub enum ArmPath {
+    /// The simulator's EE-delta controller moves the arm (fast, not real time).
+    #[default]
+    Direct,
+    /// IK, chunk executor, driver and CAN bus to the physics-backed PiPER emulator, in real time.
+    Can,
+}
+
+/// The driver side of one CAN-path episode.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct CanStats {
+    pub commands: usize,
+    /// Command lateness against the executor's deadlines, us.
+    pub lateness_p50_us: f64,
+    pub lateness_p95_us: f64,
+    pub lateness_p99_us: f64,
+    /// Chunks that came after the previous chunk ran out.
+    pub underruns: usize,
+    /// Watchdog quick stops (no new target for the watchdog's time).
+    pub quick_stops: u64,
+    /// Rows the planner refused (out of reach, an IK branch jump, a singularity) and the rows
+    /// after them in their chunk; the arm held instead.
+    pub refused_rows: usize,
+    /// Targets the driver refused.
+    pub driver_refusals: u64,
+}
+
+/// The commanded TCP is re-based on the measured one when they are further apart than this
+/// (something holds the arm back), as the direct path's controller does.
+const RESYNC_M: f64 = 0.02;
+
+/// Longest wait for one command to go out before the episode is abandoned.
+const COMMAND_TIMEOUT: Duration = Duration::from_secs(2);
+
+fn failed(what: &'static str, step: usize, e: impl Into<BoxError>) -> RolloutError {
+    RolloutError::Backend { what, step, source: e.into() }
+}
+
+/// One episode as `carrier_episode` runs it, with the arm on the CAN path. `bus` names a virtual
+/// bus no other episode uses at the same time.
+#[allow(clippy::too_many_arguments)]
+pub fn can_episode(
+    task: &Task,
+    condition: Condition,
+    seed: u64,
+    carrier: &Carrier,
+    view: &mut View,
+    mode: Mode,
+    backend: Option<Backend<'_>>,
+    mask: MaskSource,
+    bus: &str,
+) -> Result<EpisodeResult, RolloutError> {
+    let (ep, _) = Episode::reset(task, condition, seed)?;
+    let mut source = ChunkSource::new(&ep, carrier, mode, backend, mask)?;
+    // The first chunk is made from the episode as reset, as on the direct path; the world then
+    // runs on while the driver starts up.
+    let first = observe(&ep, &mut source, view)?;
+    let ep = Arc::new(Mutex::new(ep));
+    let lock = || ep.lock().unwrap_or_else(|e| e.into_inner());
+    let stop = Arc::new(AtomicBool::new(false));
+    let open = |what| VirtualBus::open(bus).map_err(|e| failed(what, 0, e));
+    let mut emulator = Emulator::with_body(
+        Box::new(open("opening the emulator's bus")?),
+        EmulatorConfig::default(),
+        Box::new(PhysicsArm::of(ep.clone())),
+    );
+    let emulator_stop = stop.clone();
+    let emulator = std::thread::Builder::new()
+        .name("piper-emulator".into())
+        .spawn(move || emulator.run(&emulator_stop))
+        .map_err(|e| failed("starting the emulator", 0, e))?;
+    let run = || -> Result<EpisodeResult, RolloutError> {
+        let driver = Driver::start(Box::new(open("opening the driver's bus")?), driver_config())
+            .map_err(|e| failed("starting the driver", 0, e))?;
+        let mut r = EpisodeResult::new(seed);
+        let (exec_report, refused_rows) = std::thread::scope(|s| {
+            let (chunks, queue) = mpsc::channel::<JointChunk>();
+            let (sent_tx, sent) = mpsc::channel::<()>();
+            let exec =
+                ChunkExecutor { driver: &driver, control_hz: CONTROL_HZ, execute_rows: None };
+            let executor = s.spawn(move || {
+                exec.run_observed(&queue, |_| {
+                    let _ = sent_tx.send(());
+                })
+            });
+            let played =
+                play(&driver, &lock, &mut source, view, carrier, first, chunks, &sent, &mut r);
+            // `play` dropped the chunk sender: the executor finishes what it holds and returns.
+            let report = executor.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
+            let report = report.map_err(|e| failed("executing the chunks", r.steps, e))?;
+            played.map(|refused| (report, refused))
+        })?;
+        let health = driver.state().health;
+        let p = |q: f64| quantile(&exec_report.lateness_us, q);
+        r.can = Some(CanStats {
+            commands: exec_report.commands,
+            lateness_p50_us: p(0.5),
+            lateness_p95_us: p(0.95),
+            lateness_p99_us: p(0.99),
+            underruns: exec_report.underruns,
+            quick_stops: health.watchdog_trips,
+            refused_rows,
+            driver_refusals: health.refusals,
+        });
+        drop(driver.shutdown());
+        Ok(r.finish(&lock()))
+    };
+    let result = run();
+    stop.store(true, Ordering::Relaxed);
+    match emulator.join() {
+        Ok(Ok(())) => result,
+        Ok(Err(e)) => result.and(Err(failed("running the emulator", 0, e))),
+        Err(p) => std::panic::resume_unwind(p),
+    }
+}
+
+/// The driver as the campaign runs it: the defaults (joints at most 1.5 rad/s), with the watchdog
+/// at three control periods (a command goes out every 50 ms). Letting the joints move at the
+/// emulated firmware's 3 rad/s was tried on four episodes and lost both successes.
+fn driver_config() -> DriverConfig {
+    DriverConfig { watchdog: Duration::from_secs_f64(3.0 / CONTROL_HZ), ..DriverConfig::default() }
+}
+
+/// Observes, makes and plans chunks and hands them to the executor until the episode is done;
+/// each command sent after the first ends a step. Returns the refused rows.
+#[allow(clippy::too_many_arguments)]
+fn play<'e>(
+    driver: &Driver,
+    lock: &impl Fn() -> std::sync::MutexGuard<'e, Episode>,
+    source: &mut ChunkSource<'_, '_>,
+    view: &mut View,
+    carrier: &Carrier,
+    first: Observed,
+    chunks: mpsc::Sender<JointChunk>,
+    sent: &mpsc::Receiver<()>,
+    r: &mut EpisodeResult,
+) -> Result<usize, RolloutError> {
+    let (limits, gripper) = driver.limits();
+    let k = Kinematics::piper().within(&limits);
+    let rows = carrier.config.execute;
+    let mut planner: Option<EePlanner> = None;
+    let mut hold: Option<[f64; 7]> = None;
+    let (mut refused, mut started) = (0, false);
+    let mut next = Some(first);
+    loop {
+        let (frame, state, step, reference) = match next.take() {
+            Some(o) => o,
+            None => {
+                let ep = lock();
+                if ep.done {
+                    return Ok(refused);
+                }
+                observe(&ep, source, view)?
+            }
+        };
+        let action = source.next(&frame, &state, step, reference, r)?;
+        let rows64: Vec<[f64; 7]> = action
+            .chunks(ACTION_DIM)
+            .map(|row| std::array::from_fn(|i| f64::from(row[i])))
+            .collect();
+        let (measured, _) = driver.joints();
+        let p = match planner.take() {
+            Some(p) if (p.pose().0 - k.tcp_pose(&measured).0).length() < RESYNC_M => p,
+            _ => EePlanner::new(k.clone(), measured, gripper),
+        };
+        let mut p = p;
+        // Checked whole before a row is sent; rows from the first refused one (out of reach, an
+        // IK branch jump, a singularity) are not sent, and the arm holds at the last planned row.
+        let (mut chunk, refusal) = p.prefix(r.chunks - 1, &rows64, rows);
+        if let Some(e) = refusal {
+            tracing::debug!("step {step}: {e}");
+            refused += rows - chunk.len();
+        }
+        for row in action.chunks(ACTION_DIM).take(chunk.len()) {
+            r.executed(&std::array::from_fn(|i| row[i]));
+        }
+        let here = chunk.last().copied().or(hold).unwrap_or_else(|| {
+            let (j, g) = driver.joints();
+            [j[0], j[1], j[2], j[3], j[4], j[5], g]
+        });
+        chunk.resize(rows, here);
+        planner = Some(p);
+        hold = chunk.last().copied();
+        if chunks.send(chunk).is_err() {
+            return Ok(refused); // the executor stopped; its error is reported by the caller
+        }
+        for _ in 0..rows {
+            sent.recv_timeout(COMMAND_TIMEOUT)
+                .map_err(|e| failed("waiting for a command", step, e))?;
+            if std::mem::replace(&mut started, true) && lock().advance_clock() {
+                return Ok(refused);
+            }
+        }
+    }
+}
+
+/// What a chunk is made from: the agent view, the state, the step and the reference action.
+type Observed = (bas_render::Frame, [f32; 8], usize, Option<[f32; 7]>);
+
+fn observe(
+    ep: &Episode,
+    source: &mut ChunkSource<'_, '_>,
+    view: &mut View,
+) -> Result<Observed, RolloutError> {
+    let frame = view.render(ep, CameraName::Agent)?;
+    Ok((frame, ep.observation().state, ep.steps, source.reference_action(ep)))
+}
+
+/// Nearest-rank quantile (NaN for no values).
+fn quantile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
