@@ -114,6 +114,7 @@ fn row(key: Key, outcome: Outcome, first: f32) -> Row {
         residual_norm: vec![0.1],
         latency_us: vec![5.0],
         probe_closer: Vec::new(),
+        can: None,
     };
     Row { key, result }
 }
