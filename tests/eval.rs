@@ -225,9 +225,10 @@ fn campaign_episodes_on_the_can_path_move_the_emulated_arm_through_the_driver() 
     // Issue 17 item 4: the same episodes with the arm behind IK, executor, driver and a virtual
     // CAN bus to the physics-backed emulator, in real time (at most 14 s an episode).
     let d = dir("can-path");
+    let mcap = d.join("mcap");
     let run = |path: &str| {
         let out = d.join(path);
-        let stdout = ok(&bas(&[
+        let mut args = vec![
             "eval",
             "--task",
             "object_milk",
@@ -243,7 +244,11 @@ fn campaign_episodes_on_the_can_path_move_the_emulated_arm_through_the_driver() 
             path,
             "--out",
             s(&out),
-        ]));
+        ];
+        if path == "can" {
+            args.extend(["--record", s(&mcap)]);
+        }
+        let stdout = ok(&bas(&args));
         assert!(stdout.contains("2 of 2 episodes"), "{stdout}");
         let mut rows = rows(&out);
         rows.sort_by_key(|r| r["arm"].as_str().unwrap().to_string());
@@ -261,6 +266,16 @@ fn campaign_episodes_on_the_can_path_move_the_emulated_arm_through_the_driver() 
         assert!(d.get("can").is_none(), "the direct path has no driver: {d}");
         // The first chunk is made from the same first frame on both paths: one pipeline.
         assert_eq!(c["first_chunk"], d["first_chunk"], "{}", c["arm"]);
+        // Its MCAP: a camera frame and a calibration trace per chunk, a command (with measured
+        // joints and timing) per command.
+        let file = mcap.join(format!("object_milk-clean-{}-7-0.mcap", c["arm"].as_str().unwrap()));
+        let messages = bas_record::read_json(&file).unwrap();
+        let count = |topic: &str| messages.iter().filter(|m| m.0 == topic).count() as u64;
+        let chunks = c["chunks"].as_u64().unwrap();
+        assert_eq!((count("/camera/agent"), count("/bas/calibration")), (chunks, chunks), "{c}");
+        for topic in ["/piper/command", "/piper/joint_states", "/piper/timing"] {
+            assert_eq!(count(topic), commands, "{topic}");
+        }
     }
     // The arm path is part of the plan: resuming it on the other path is refused.
     let e = bas(&[
@@ -279,6 +294,8 @@ fn campaign_episodes_on_the_can_path_move_the_emulated_arm_through_the_driver() 
         s(&can_dir),
     ]);
     assert!(!e.status.success(), "{}", String::from_utf8_lossy(&e.stdout));
+    let e = bas(&["eval", "--record", s(&mcap), "--out", s(&d.join("x"))]);
+    assert!(String::from_utf8_lossy(&e.stderr).contains("add --arm-path can"));
     std::fs::remove_dir_all(&d).unwrap();
 }
 

@@ -17,15 +17,17 @@ use bas_piper::ee::EePlanner;
 use bas_piper::emulator::{Emulator, EmulatorConfig};
 use bas_piper::executor::{ChunkExecutor, JointChunk};
 use bas_piper::kinematics::Kinematics;
+use bas_piper::record::{CalibrationTrace, PiperRecorder};
 use bas_sim::emulated::PhysicsArm;
 use bas_sim::episode::{CONTROL_HZ, Episode};
 use bas_sim::intervention::Condition;
 use bas_sim::task::Task;
 use bas_sim::view::{CameraName, View};
 use serde::{Deserialize, Serialize};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
-use std::time::Duration;
+use std::time::{Duration, SystemTime};
 
 /// Which way the campaign's actions reach the arm.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -69,8 +71,17 @@ fn failed(what: &'static str, step: usize, e: impl Into<BoxError>) -> RolloutErr
     RolloutError::Backend { what, step, source: e.into() }
 }
 
-/// One episode as `carrier_episode` runs it, with the arm on the CAN path. `bus` names a virtual
-/// bus no other episode uses at the same time.
+/// Where one CAN-path episode's arm and recording go.
+#[derive(Clone, Copy, Debug)]
+pub struct CanSetup<'a> {
+    /// A virtual bus no other episode uses at the same time.
+    pub bus: &'a str,
+    /// An MCAP file for the episode: camera frames, measured joints, commands and their timing,
+    /// and each chunk's calibration trace.
+    pub record: Option<&'a Path>,
+}
+
+/// One episode as `carrier_episode` runs it, with the arm on the CAN path.
 #[allow(clippy::too_many_arguments)]
 pub fn can_episode(
     task: &Task,
@@ -81,8 +92,15 @@ pub fn can_episode(
     mode: Mode,
     backend: Option<Backend<'_>>,
     mask: MaskSource,
-    bus: &str,
+    setup: CanSetup<'_>,
 ) -> Result<EpisodeResult, RolloutError> {
+    let recorder = match setup.record {
+        Some(path) => {
+            Some(PiperRecorder::create(path).map_err(|e| failed("creating the recording", 0, e))?)
+        }
+        None => None,
+    };
+    let recorder = Mutex::new(recorder);
     let (ep, _) = Episode::reset(task, condition, seed)?;
     let mut source = ChunkSource::new(&ep, carrier, mode, backend, mask)?;
     // The first chunk is made from the episode as reset, as on the direct path; the world then
@@ -91,7 +109,7 @@ pub fn can_episode(
     let ep = Arc::new(Mutex::new(ep));
     let lock = || ep.lock().unwrap_or_else(|e| e.into_inner());
     let stop = Arc::new(AtomicBool::new(false));
-    let open = |what| VirtualBus::open(bus).map_err(|e| failed(what, 0, e));
+    let open = |what| VirtualBus::open(setup.bus).map_err(|e| failed(what, 0, e));
     let mut emulator = Emulator::with_body(
         Box::new(open("opening the emulator's bus")?),
         EmulatorConfig::default(),
@@ -111,13 +129,18 @@ pub fn can_episode(
             let (sent_tx, sent) = mpsc::channel::<()>();
             let exec =
                 ChunkExecutor { driver: &driver, control_hz: CONTROL_HZ, execute_rows: None };
+            let (driver, recorder) = (&driver, &recorder);
             let executor = s.spawn(move || {
-                exec.run_observed(&queue, |_| {
+                exec.run_observed(&queue, |sent| {
+                    if let Some(rec) = recorder.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+                        let (joints, gripper) = driver.joints();
+                        rec.log(sent, joints, gripper);
+                    }
                     let _ = sent_tx.send(());
                 })
             });
-            let played =
-                play(&driver, &lock, &mut source, view, carrier, first, chunks, &sent, &mut r);
+            let io = Io { chunks, sent: &sent, recorder };
+            let played = play(driver, &lock, &mut source, view, carrier, first, io, &mut r);
             // `play` dropped the chunk sender: the executor finishes what it holds and returns.
             let report = executor.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
             let report = report.map_err(|e| failed("executing the chunks", r.steps, e))?;
@@ -136,6 +159,9 @@ pub fn can_episode(
             driver_refusals: health.refusals,
         });
         drop(driver.shutdown());
+        if let Some(rec) = recorder.lock().unwrap_or_else(|e| e.into_inner()).take() {
+            rec.finish().map_err(|e| failed("finishing the recording", r.steps, e))?;
+        }
         Ok(r.finish(&lock()))
     };
     let result = run();
@@ -164,10 +190,10 @@ fn play<'e>(
     view: &mut View,
     carrier: &Carrier,
     first: Observed,
-    chunks: mpsc::Sender<JointChunk>,
-    sent: &mpsc::Receiver<()>,
+    io: Io<'_>,
     r: &mut EpisodeResult,
 ) -> Result<usize, RolloutError> {
+    let Io { chunks, sent, recorder } = io;
     let (limits, gripper) = driver.limits();
     let k = Kinematics::piper().within(&limits);
     let rows = carrier.config.execute;
@@ -187,6 +213,20 @@ fn play<'e>(
             }
         };
         let action = source.next(&frame, &state, step, reference, r)?;
+        if let Some(rec) = recorder.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+            let t = SystemTime::now();
+            rec.camera(t, frame.width, frame.height, &frame.rgb);
+            let trace = CalibrationTrace {
+                chunk: r.chunks - 1,
+                mode: source.mode().to_string(),
+                tau: r.tau.last().copied().unwrap_or(0.0),
+                residual_norm: r.residual_norm.last().copied().unwrap_or(0.0),
+                latency_us: (source.mode() != Mode::Frozen)
+                    .then(|| r.latency_us.last().copied())
+                    .flatten(),
+            };
+            rec.calibration(t, &trace);
+        }
         let rows64: Vec<[f64; 7]> = action
             .chunks(ACTION_DIM)
             .map(|row| std::array::from_fn(|i| f64::from(row[i])))
@@ -225,6 +265,13 @@ fn play<'e>(
             }
         }
     }
+}
+
+/// The loop's ends: chunks to the executor, its sent commands back, the recording.
+struct Io<'a> {
+    chunks: mpsc::Sender<JointChunk>,
+    sent: &'a mpsc::Receiver<()>,
+    recorder: &'a Mutex<Option<PiperRecorder>>,
 }
 
 /// What a chunk is made from: the agent view, the state, the step and the reference action.

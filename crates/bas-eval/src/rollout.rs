@@ -335,6 +335,10 @@ impl<'a, 'b> ChunkSource<'a, 'b> {
         self.uses_probe().then(|| self.reference.act(ep))
     }
 
+    pub(crate) fn mode(&self) -> Mode {
+        self.mode
+    }
+
     fn uses_probe(&self) -> bool {
         matches!(self.mode, Mode::Pres | Mode::Full)
     }

@@ -5,7 +5,7 @@
 //! run after the running episodes; the store keeps what finished, so the same plan resumes.
 
 use crate::campaign::{Plan, Row, SceneSeeds, Store, Summary, Treatment, digest_dir, summarize};
-use crate::can_path::{ArmPath, can_episode};
+use crate::can_path::{ArmPath, CanSetup, can_episode};
 use crate::carrier::Carrier;
 use crate::rollout::{Backend, MaskSource, RolloutError, carrier_episode, run_parallel};
 use bas_gate::{Calibrate, Calibrator, GateConfig, ProbeView};
@@ -64,6 +64,8 @@ pub struct Campaign<'a> {
     pub bas_exe: &'a Path,
     pub workers: usize,
     pub arm_path: ArmPath,
+    /// A directory for one MCAP per CAN-path episode.
+    pub record: Option<&'a Path>,
     /// Goes into the summary's meta (with `wall_s_this_run`).
     pub meta: serde_json::Value,
     /// The summary is rewritten to `campaign.json` every this many episodes.
@@ -121,6 +123,10 @@ pub struct EvalOptions {
     /// virtual CAN bus to the physics-backed PiPER emulator, in real time (about 14 s an episode).
     #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "direct"))]
     pub arm_path: ArmPath,
+    /// With --arm-path can: write an MCAP per episode here (camera, measured joints, commands and
+    /// their timing, the calibration trace; Foxglove schemas).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub record: Option<PathBuf>,
 }
 
 impl Default for EvalOptions {
@@ -141,6 +147,7 @@ impl Default for EvalOptions {
             serve_config: None,
             workers: 2,
             arm_path: ArmPath::Direct,
+            record: None,
         }
     }
 }
@@ -165,6 +172,15 @@ impl EvalOptions {
         }
         for c in &self.conditions {
             c.parse::<Condition>()?;
+        }
+        if self.record.is_some() && self.arm_path != ArmPath::Can {
+            return Err(RunError::Setup(
+                "--record writes the CAN path's episodes; add --arm-path can (the direct path records with `bas sim record`)".into(),
+            ));
+        }
+        if let Some(d) = &self.record {
+            std::fs::create_dir_all(d)
+                .map_err(|e| RunError::Setup(format!("--record {}: {e}", d.display())))?;
         }
         if self.seeds.is_empty() || self.episodes == 0 {
             return Err(RunError::Setup("--seeds and --episodes must not be empty or 0".into()));
@@ -234,6 +250,7 @@ impl Prepared {
             bas_exe,
             workers: o.workers,
             arm_path: o.arm_path,
+            record: o.record.as_deref(),
             meta: self.meta.clone(),
             summary_every: 100,
         };
@@ -346,7 +363,20 @@ impl Campaign<'_> {
                         static EPISODES: AtomicUsize = AtomicUsize::new(0);
                         let n = EPISODES.fetch_add(1, Ordering::Relaxed);
                         let bus = format!("bas-eval-{}-{n}", std::process::id());
-                        can_episode(task, condition, seed, c, v, arm.mode, backend, self.mask, &bus)
+                        let file = self.record.map(|d| {
+                            d.join(format!(
+                                "{}-{}-{}-{}-{}.mcap",
+                                key.task,
+                                key.condition.replace([':', '+'], "_"),
+                                key.treatment,
+                                key.seed,
+                                key.episode
+                            ))
+                        });
+                        let setup = CanSetup { bus: &bus, record: file.as_deref() };
+                        can_episode(
+                            task, condition, seed, c, v, arm.mode, backend, self.mask, setup,
+                        )
                     }
                 }
                 .map(|result| Row { key: key.clone(), result })
