@@ -22,6 +22,10 @@ pub struct DemoArgs {
     /// Episodes per condition and mode of the simulated campaign (0: skip it).
     #[arg(long, default_value_t = 10)]
     pub sim_episodes: usize,
+    /// Only the robot loop: one simulated episode whose calibrated chunks move the physics-backed
+    /// PiPER emulator through the driver over a virtual CAN bus, recorded to MCAP.
+    #[arg(long)]
+    pub robot: bool,
 }
 
 pub fn run(a: DemoArgs) -> Result<()> {
@@ -30,6 +34,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| std::env::temp_dir().join(format!("bas-demo-{}", std::process::id())));
     std::fs::create_dir_all(&dir)?;
+    if a.robot {
+        return robot(&dir);
+    }
     let records_path = dir.join("records.json");
     let synth =
         SynthOptions { states: a.states, shape: a.shape.clone(), seed: 7, no_break_expert: false };
@@ -113,5 +120,51 @@ pub fn run(a: DemoArgs) -> Result<()> {
             "(a small simulated learned carrier, not pi0.5; docs/reproduction.md for the full campaign)"
         );
     }
+    Ok(())
+}
+
+/// One episode of the whole robot loop (issue 17): the carrier's end-effector chunk calibrated by
+/// `bas serve` (core), turned into joint targets by the driver-side IK, played by the chunk
+/// executor through the driver over a virtual CAN bus to the physics-backed emulator, in real time.
+fn robot(dir: &std::path::Path) -> Result<()> {
+    use bas_eval::can_path::ArmPath;
+    let mcap = dir.join("robot");
+    let options = bas_eval::runner::EvalOptions {
+        tasks: vec!["object_milk".into()],
+        conditions: vec!["clean".into()],
+        arms: vec!["core".into()],
+        seeds: vec![7],
+        episodes: 1,
+        workers: 1,
+        arm_path: ArmPath::Can,
+        record: Some(mcap.clone()),
+        ..Default::default()
+    };
+    println!(
+        "robot loop: assets/carrier on object_milk (clean), each chunk calibrated by a `bas serve` for assets/sim-checkpoint (core),\n  planned by the driver-side IK, played by the chunk executor at 20 Hz through the PiPER driver over a virtual CAN bus\n  to the emulator moving the episode's Rapier arm (real time: at most 14 s)"
+    );
+    let mut campaign = options.prepare(&dir.join("campaign"))?;
+    let exe = std::env::current_exe()?;
+    let t = std::time::Instant::now();
+    campaign.run(&exe, &std::sync::atomic::AtomicBool::new(false), || {})?;
+    let row = campaign.store.rows.last().ok_or_else(|| anyhow::anyhow!("no episode ran"))?;
+    let (r, can) = (&row.result, row.result.can.clone().unwrap_or_default());
+    println!(
+        "{:?} after {} steps ({} chunks, {:.1} s); command lateness p50 {:.0} / p95 {:.0} / p99 {:.0} us; underruns {}; quick stops {}; rows refused by the planner {}",
+        r.outcome,
+        r.steps,
+        r.chunks,
+        t.elapsed().as_secs_f64(),
+        can.lateness_p50_us,
+        can.lateness_p95_us,
+        can.lateness_p99_us,
+        can.underruns,
+        can.quick_stops,
+        can.refused_rows
+    );
+    println!(
+        "recording (camera, joints, commands, calibration trace; opens in Foxglove): {}",
+        mcap.join("object_milk-clean-core-7-0.mcap").display()
+    );
     Ok(())
 }
