@@ -15,7 +15,7 @@ use bas_piper::bus::VirtualBus;
 use bas_piper::driver::{Driver, DriverConfig};
 use bas_piper::ee::EePlanner;
 use bas_piper::emulator::{Emulator, EmulatorConfig};
-use bas_piper::executor::{ChunkExecutor, JointChunk};
+use bas_piper::executor::{ChunkExecutor, ExecReport, JointChunk};
 use bas_piper::kinematics::Kinematics;
 use bas_piper::record::{CalibrationTrace, PiperRecorder};
 use bas_sim::emulated::PhysicsArm;
@@ -147,7 +147,7 @@ pub fn can_episode(
             played.map(|refused| (report, refused))
         })?;
         let health = driver.state().health;
-        let p = |q: f64| quantile(&exec_report.lateness_us, q);
+        let p = |q: f64| ExecReport::quantile(&exec_report.lateness_us, q);
         r.can = Some(CanStats {
             commands: exec_report.commands,
             lateness_p50_us: p(0.5),
@@ -232,11 +232,10 @@ fn play<'e>(
             .map(|row| std::array::from_fn(|i| f64::from(row[i])))
             .collect();
         let (measured, _) = driver.joints();
-        let p = match planner.take() {
+        let mut p = match planner.take() {
             Some(p) if (p.pose().0 - k.tcp_pose(&measured).0).length() < RESYNC_M => p,
             _ => EePlanner::new(k.clone(), measured, gripper),
         };
-        let mut p = p;
         // Checked whole before a row is sent; rows from the first refused one (out of reach, an
         // IK branch jump, a singularity) are not sent, and the arm holds at the last planned row.
         let (mut chunk, refusal) = p.prefix(r.chunks - 1, &rows64, rows);
@@ -284,14 +283,4 @@ fn observe(
 ) -> Result<Observed, RolloutError> {
     let frame = view.render(ep, CameraName::Agent)?;
     Ok((frame, ep.observation().state, ep.steps, source.reference_action(ep)))
-}
-
-/// Nearest-rank quantile (NaN for no values).
-fn quantile(v: &[f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    s[((s.len() - 1) as f64 * q).round() as usize]
 }

@@ -24,13 +24,17 @@ pub struct ExecReport {
 impl ExecReport {
     /// (p50, p95) of a sample, nearest rank.
     pub fn p50_p95(v: &[f64]) -> (f64, f64) {
+        (Self::quantile(v, 0.5), Self::quantile(v, 0.95))
+    }
+
+    /// The `q` quantile of a sample, nearest rank (NaN for an empty one).
+    pub fn quantile(v: &[f64], q: f64) -> f64 {
         if v.is_empty() {
-            return (f64::NAN, f64::NAN);
+            return f64::NAN;
         }
         let mut s = v.to_vec();
         s.sort_by(f64::total_cmp);
-        let at = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize];
-        (at(0.5), at(0.95))
+        s[((s.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize]
     }
 }
 
