@@ -90,6 +90,8 @@ pub struct Server {
     cfg: ServerConfig,
     out: Vec<u8>,
     cadence: Cadence<UniqueClientId>,
+    /// Whether requests taken now were waited for by spinning (their arrival time is exact).
+    spinning: bool,
 }
 
 /// The cadence wait starts spinning at least this long before a chunk is due.
@@ -130,6 +132,7 @@ impl Server {
             listener,
             handler,
             cadence: Cadence::new(cfg.max_clients),
+            spinning: false,
             cfg,
             out: Vec::with_capacity(ipc::INITIAL_SLICE),
         })
@@ -153,7 +156,7 @@ impl Server {
             };
             n += 1;
             if self.cfg.wait == WaitStrategy::Cadence {
-                self.cadence.arrived(req.origin(), Instant::now());
+                self.cadence.arrived(req.origin(), Instant::now(), self.spinning);
             }
             let header = *req.user_header();
             let resp = self.handler.handle(&header, req.payload(), &mut self.out);
@@ -224,7 +227,12 @@ impl Server {
                 WaitStrategy::Hybrid => self.block(),
                 WaitStrategy::Cadence => {
                     match self.cadence.next(Instant::now(), MIN_MARGIN, self.cfg.spin_window) {
-                        Next::SpinUntil(end) => self.spin_until(end),
+                        Next::SpinUntil(end) => {
+                            // A request that came may have another right behind it.
+                            if self.spin_until(end) {
+                                self.spin_for(self.cfg.spin_window);
+                            }
+                        }
                         Next::BlockUntil(start) => self.block_until(Some(start)),
                         Next::Block => self.block_until(None),
                     }
@@ -238,6 +246,7 @@ impl Server {
 
     /// Busy-polls for `window`, answering what arrives (and extending the window on each).
     fn spin_for(&mut self, window: Duration) {
+        self.spinning = true;
         let mut until = Instant::now() + window;
         while Instant::now() < until {
             if self.drain() > 0 {
@@ -245,16 +254,19 @@ impl Server {
             }
             std::hint::spin_loop();
         }
+        self.spinning = false;
     }
 
-    /// Busy-polls until `end` or the first request.
-    fn spin_until(&mut self, end: Instant) {
-        while Instant::now() < end {
-            if self.drain() > 0 {
-                return;
-            }
+    /// Busy-polls until `end` or the first request; returns whether one came.
+    fn spin_until(&mut self, end: Instant) -> bool {
+        self.spinning = true;
+        let mut served = false;
+        while !served && Instant::now() < end {
+            served = self.drain() > 0;
             std::hint::spin_loop();
         }
+        self.spinning = false;
+        served
     }
 
     fn block(&mut self) {
