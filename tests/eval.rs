@@ -226,25 +226,23 @@ fn campaign_episodes_on_the_can_path_move_the_emulated_arm_through_the_driver() 
     // CAN bus to the physics-backed emulator, in real time (at most 14 s an episode).
     let d = dir("can-path");
     let mcap = d.join("mcap");
+    let plan = [
+        "eval",
+        "--task",
+        "object_milk",
+        "--conditions",
+        "clean",
+        "--arms",
+        "frozen,core",
+        "--seeds",
+        "7",
+        "--episodes",
+        "1",
+    ];
     let run = |path: &str| {
         let out = d.join(path);
-        let mut args = vec![
-            "eval",
-            "--task",
-            "object_milk",
-            "--conditions",
-            "clean",
-            "--arms",
-            "frozen,core",
-            "--seeds",
-            "7",
-            "--episodes",
-            "1",
-            "--arm-path",
-            path,
-            "--out",
-            s(&out),
-        ];
+        let mut args = plan.to_vec();
+        args.extend(["--arm-path", path, "--out", s(&out)]);
         if path == "can" {
             args.extend(["--record", s(&mcap)]);
         }
@@ -278,21 +276,9 @@ fn campaign_episodes_on_the_can_path_move_the_emulated_arm_through_the_driver() 
         }
     }
     // The arm path is part of the plan: resuming it on the other path is refused.
-    let e = bas(&[
-        "eval",
-        "--task",
-        "object_milk",
-        "--conditions",
-        "clean",
-        "--arms",
-        "frozen,core",
-        "--seeds",
-        "7",
-        "--episodes",
-        "1",
-        "--out",
-        s(&can_dir),
-    ]);
+    let mut args = plan.to_vec();
+    args.extend(["--out", s(&can_dir)]);
+    let e = bas(&args);
     assert!(!e.status.success(), "{}", String::from_utf8_lossy(&e.stdout));
     let e = bas(&["eval", "--record", s(&mcap), "--out", s(&d.join("x"))]);
     assert!(String::from_utf8_lossy(&e.stderr).contains("add --arm-path can"));

@@ -563,6 +563,11 @@ fn carrier_chunks(
         .collect()
 }
 
+/// A control rewording of `task` drawn from `rng`.
+fn drawn_control(task: &Task, rng: &mut ChaCha8Rng) -> String {
+    task.instructions.control[rng.random_range(0..task.instructions.control.len())].clone()
+}
+
 /// The next `h` rows of `actions` from `step`, the last one repeated past the end.
 fn chunk_from(actions: &[[f32; 7]], step: usize, h: usize) -> Vec<f64> {
     (0..h).flat_map(|k| actions[(step + k).min(actions.len() - 1)]).map(f64::from).collect()
@@ -599,9 +604,7 @@ pub fn collect_triplets(
     while !ep.done {
         if ep.steps % stride == 0 {
             let frame = view.render(&ep, CameraName::Agent)?;
-            let control = task.instructions.control
-                [rng.random_range(0..task.instructions.control.len())]
-            .clone();
+            let control = drawn_control(task, &mut rng);
             let mut texts = vec![clean, control.as_str()];
             texts.extend(task.breaks.iter().map(|b| b.instruction.as_str()));
             let chunks = carrier_chunks(carrier, &frame.rgb, &obs.state, &texts)?;
@@ -693,9 +696,7 @@ fn changed_rollout(
     while !ep.done {
         if !grasped && ep.steps % stride == 0 {
             let frame = view.render(&ep, CameraName::Agent)?;
-            let control = task.instructions.control
-                [rng.random_range(0..task.instructions.control.len())]
-            .clone();
+            let control = drawn_control(task, &mut rng);
             let texts =
                 [task.instructions.clean.as_str(), control.as_str(), b.instruction.as_str()];
             let chunks = carrier_chunks(carrier, &frame.rgb, &obs.state, &texts)?;
