@@ -12,7 +12,7 @@ use std::f64::consts::PI;
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum CodecError {
-    #[error("frame {id:03X}: {len} data bytes, expected 8")]
+    #[error("frame {id:03X}: {len} data bytes, expected 8 (a classic CAN frame holds at most 8)")]
     Length { id: u16, len: u8 },
     #[error("{what} = {value}: out of range for the wire field ({range})")]
     Range { what: &'static str, value: f64, range: String },
@@ -420,9 +420,14 @@ impl Codec {
     /// a known id is an error.
     pub fn decode(&self, f: &CanFrame) -> Result<Message> {
         let known = self.known(f.id);
-        if known && f.len < 8 && f.id != id::FIRMWARE {
+        if f.len > 8 || (known && f.len < 8 && f.id != id::FIRMWARE) {
             return Err(CodecError::Length { id: f.id, len: f.len });
         }
+        // Only the frame's own bytes count: what a short frame's buffer holds past its length is
+        // not on the wire (found by fuzzing: a 0-byte 0x4AF read the stale bytes as a chunk).
+        let mut frame = *f;
+        frame.data[usize::from(f.len)..].fill(0);
+        let f = &frame;
         // Feedback ids first: with an offset a shifted id can meet a fixed one, and this order
         // decides which reading wins.
         Ok(self

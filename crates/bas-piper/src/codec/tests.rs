@@ -256,3 +256,19 @@ fn id_offset_shifts_feedback_and_control() {
         Message::DriverFast(DriverFast { motor: 1, .. })
     ));
 }
+
+#[test]
+fn only_a_frames_own_bytes_are_decoded() {
+    // Found by fuzzing: a 0-byte 0x4AF frame whose buffer still held 01 00 .. decoded as a chunk
+    // of those stale bytes (and one holding the request's bytes as the request).
+    let c = Codec::default();
+    let stale = CanFrame { id: id::FIRMWARE, len: 0, data: [1, 0, 0, 0, 0, 0, 0, 0] };
+    assert_eq!(c.decode(&stale).unwrap(), Message::FirmwareChunk([0; 8]));
+    let short = CanFrame { id: id::FIRMWARE, len: 3, data: *b"S-V1.8-2" };
+    assert_eq!(c.decode(&short).unwrap(), Message::FirmwareChunk(*b"S-V\0\0\0\0\0"));
+    let unknown = CanFrame { id: 0x123, len: 2, data: [9; 8] };
+    assert_eq!(c.decode(&unknown).unwrap(), Message::Unknown(CanFrame { data: [9, 9, 0, 0, 0, 0, 0, 0], ..unknown }));
+    // A classic CAN frame holds at most 8 bytes.
+    let long = CanFrame { id: id::STATUS, len: 9, data: [0; 8] };
+    assert!(c.decode(&long).unwrap_err().to_string().contains("at most 8"));
+}
