@@ -518,64 +518,19 @@ fn forward(
     obs: &[u8],
     chunk: u64,
 ) -> std::result::Result<Vec<u8>, String> {
-    let err = |m: String| format!("bas proxy: {m}");
     let t0 = Instant::now();
-    let observation = mnp::unpack(obs).map_err(err)?;
-    let prompt = get(&observation, "prompt")
-        .and_then(Value::as_str)
-        .ok_or_else(|| err("the observation has no `prompt` string to calibrate with".into()))?
-        .to_string();
-    if prompt.trim().is_empty() {
-        return Err(err(
-            "the observation's `prompt` is empty: calibration needs the instruction".into()
-        ));
-    }
+    let prompt = observation_prompt(obs)?;
     let t1 = Instant::now();
-    let resp = match up.exchange(&sh.upstream, &sh.ws_config, obs).map_err(err)? {
+    let resp = match up.exchange(&sh.upstream, &sh.ws_config, obs).map_err(refusal)? {
         Message::Binary(b) => b,
         Message::Text(t) => return Err(t.to_string()), // the upstream's own error, passed on
-        other => return Err(err(format!("the upstream sent {}", kind(&other)))),
+        other => return Err(refusal(format!("the upstream sent {}", kind(&other)))),
     };
     let t2 = Instant::now();
-    let mut v = mnp::unpack(&resp).map_err(err)?;
-    let arr = mnp::as_ndarray(
-        get(&v, "actions").ok_or_else(|| err("the upstream's response has no `actions`".into()))?,
-    )
-    .map_err(err)?;
-    let (h, d) = match arr.shape.as_slice() {
-        [h, d] => (*h, *d),
-        s => return Err(err(format!("`actions` must be [H, D], got shape {s:?}"))),
-    };
-    let f64_in = arr.dtype == "<f8";
-    let base =
-        ActionChunk::new(h, d, arr.to_f32().map_err(err)?).map_err(|e| err(e.to_string()))?;
-    let r = sh
-        .cal
-        .calibrate(&Request {
-            mode: sh.mode,
-            step: 0,
-            chunk_index: chunk,
-            episode_seed: 0,
-            base: &base,
-            instruction: Some(Instruction::Text(&prompt)),
-            probe_action: None,
-            visual: None,
-        })
-        .map_err(|e| err(e.to_string()))?;
+    let mut v = calibrated_response(&resp, &prompt, &sh.cal, sh.mode, chunk)?;
     let t3 = Instant::now();
-    // Keep the upstream's dtype.
-    let actions = if f64_in {
-        mnp::ndarray_f64(r.action.as_slice(), &[h, d])
-    } else {
-        mnp::ndarray_f32(r.action.as_slice(), &[h, d])
-    };
     let ms = |a: Instant, b: Instant| Value::F64((b - a).as_secs_f64() * 1e3);
     if let Value::Map(m) = &mut v {
-        for (k, val) in m.iter_mut() {
-            if k.as_str() == Some("actions") || k.as_slice() == Some(b"actions") {
-                *val = actions.clone();
-            }
-        }
         m.push((
             Value::from("bas_timing"),
             Value::Map(vec![
@@ -585,15 +540,83 @@ fn forward(
                 (Value::from("end_to_end"), ms(t0, Instant::now())),
             ]),
         ));
+    }
+    Ok(mnp::pack(&v))
+}
+
+fn refusal(m: String) -> String {
+    format!("bas proxy: {m}")
+}
+
+/// The `prompt` of a client's msgpack-numpy observation: what calibration needs from it.
+pub fn observation_prompt(obs: &[u8]) -> std::result::Result<String, String> {
+    let observation = mnp::unpack(obs).map_err(refusal)?;
+    let prompt = get(&observation, "prompt")
+        .and_then(Value::as_str)
+        .ok_or_else(|| refusal("the observation has no `prompt` string to calibrate with".into()))?;
+    if prompt.trim().is_empty() {
+        return Err(refusal(
+            "the observation's `prompt` is empty: calibration needs the instruction".into(),
+        ));
+    }
+    Ok(prompt.to_string())
+}
+
+/// The upstream's msgpack response with its `actions` [H, D] calibrated for `prompt` (in the
+/// upstream's dtype) and a `bas_trace` entry added; every other key is passed on as it came.
+pub fn calibrated_response(
+    resp: &[u8],
+    prompt: &str,
+    cal: &Calibrator,
+    mode: Mode,
+    chunk: u64,
+) -> std::result::Result<Value, String> {
+    let mut v = mnp::unpack(resp).map_err(refusal)?;
+    let arr = mnp::as_ndarray(
+        get(&v, "actions")
+            .ok_or_else(|| refusal("the upstream's response has no `actions`".into()))?,
+    )
+    .map_err(refusal)?;
+    let (h, d) = match arr.shape.as_slice() {
+        [h, d] => (*h, *d),
+        s => return Err(refusal(format!("`actions` must be [H, D], got shape {s:?}"))),
+    };
+    let f64_in = arr.dtype == "<f8";
+    let base = ActionChunk::new(h, d, arr.to_f32().map_err(refusal)?)
+        .map_err(|e| refusal(e.to_string()))?;
+    let r = cal
+        .calibrate(&Request {
+            mode,
+            step: 0,
+            chunk_index: chunk,
+            episode_seed: 0,
+            base: &base,
+            instruction: Some(Instruction::Text(prompt)),
+            probe_action: None,
+            visual: None,
+        })
+        .map_err(|e| refusal(e.to_string()))?;
+    // Keep the upstream's dtype.
+    let actions = if f64_in {
+        mnp::ndarray_f64(r.action.as_slice(), &[h, d])
+    } else {
+        mnp::ndarray_f32(r.action.as_slice(), &[h, d])
+    };
+    if let Value::Map(m) = &mut v {
+        for (k, val) in m.iter_mut() {
+            if k.as_str() == Some("actions") || k.as_slice() == Some(b"actions") {
+                *val = actions.clone();
+            }
+        }
         m.push((
             Value::from("bas_trace"),
             Value::Map(vec![
-                (Value::from("mode"), Value::from(sh.mode.as_str())),
+                (Value::from("mode"), Value::from(mode.as_str())),
                 (Value::from("residual_norm"), Value::F64(f64::from(r.trace.residual_norm))),
             ]),
         ));
     }
-    Ok(mnp::pack(&v))
+    Ok(v)
 }
 
 #[cfg(test)]
