@@ -31,11 +31,11 @@ pub const NAMES: [&str; 6] =
     ["request", "probe_size", "can_frame", "records", "checkpoint", "proxy_msgpack"];
 
 /// Each target's body, by name.
-pub const TARGETS: [fn(&[u8]); 6] = [request, probe_size, can_frame, records, checkpoint, proxy_msgpack];
+pub const TARGETS: [fn(&[u8]); 6] =
+    [request, probe_size, can_frame, records, checkpoint, proxy_msgpack];
 
 /// The default checkpoint, embedded so no iteration reads a file.
-const CHECKPOINT_JSON: &[u8] =
-    include_bytes!("../../../assets/default-checkpoint/calibrator.json");
+const CHECKPOINT_JSON: &[u8] = include_bytes!("../../../assets/default-checkpoint/calibrator.json");
 const CHECKPOINT_WEIGHTS: &[u8] =
     include_bytes!("../../../assets/default-checkpoint/calibrator.safetensors");
 /// The largest payload the fuzzed server accepts (`bas serve`'s limit is larger; the limit's
@@ -363,7 +363,10 @@ pub fn seeds() -> Vec<(String, Vec<u8>)> {
     probe.sections[section::MASK] = 16;
     let image: Vec<u8> = (0..48u8).chain((0..16).map(|i| i % 2)).collect();
     add("request/probe", request_bytes(&probe, &image));
-    add("request/info", request_bytes(&RequestHeader { kind: kind::INFO, ..Default::default() }, &[]));
+    add(
+        "request/info",
+        request_bytes(&RequestHeader { kind: kind::INFO, ..Default::default() }, &[]),
+    );
 
     let size = |w: u32, h: u32, selector: u8, rest: &[u8]| {
         [&w.to_le_bytes()[..], &h.to_le_bytes(), &[selector], rest].concat()
@@ -374,8 +377,18 @@ pub fn seeds() -> Vec<(String, Vec<u8>)> {
     let ids: Vec<u8> = (0..16u32).flat_map(|i| (i % 3).to_le_bytes()).collect();
     add("probe_size/ids-reference", size(4, 4, 0x82, &[&rgb[..], &ids].concat()));
 
-    for id in [0x2A1u16, 0x2A2, 0x2A5, 0x2A8, 0x251, 0x261, 0x150, 0x151, 0x155, 0x159, 0x15A, 0x471, 0x473, 0x4AF] {
-        let frame = [&[2u8][..], &id.to_le_bytes(), &[8], &[1, 2, 3, 4, 5, 6, 7, 8], b"2A5#0102030405060708"].concat();
+    for id in [
+        0x2A1u16, 0x2A2, 0x2A5, 0x2A8, 0x251, 0x261, 0x150, 0x151, 0x155, 0x159, 0x15A, 0x471,
+        0x473, 0x4AF,
+    ] {
+        let frame = [
+            &[2u8][..],
+            &id.to_le_bytes(),
+            &[8],
+            &[1, 2, 3, 4, 5, 6, 7, 8],
+            b"2A5#0102030405060708",
+        ]
+        .concat();
         add(&format!("can_frame/{id:03x}"), frame);
     }
 
@@ -386,7 +399,10 @@ pub fn seeds() -> Vec<(String, Vec<u8>)> {
             "clean_base_action": [0.1, 0.2, 0.3], "control_base_action": [0.1, 0.2, 0.3], "break_base_action": [0.1, 0.2, 0.3], "expert_action": [0.2, 0.2, 0.2]
         })
     };
-    add("records/two", serde_json::to_vec(&serde_json::json!([rec("a", "train"), rec("b", "val")])).expect("JSON"));
+    add(
+        "records/two",
+        serde_json::to_vec(&serde_json::json!([rec("a", "train"), rec("b", "val")])).expect("JSON"),
+    );
 
     add("checkpoint/default", two_parts_bytes(CHECKPOINT_JSON, CHECKPOINT_WEIGHTS));
 
@@ -398,8 +414,13 @@ pub fn seeds() -> Vec<(String, Vec<u8>)> {
         ("observation/state", mnp::ndarray_f32(&[0.0; 8], &[8])),
     ]));
     let base: Vec<f32> = (0..70).map(|i| (i as f32 * 0.1).sin()).collect();
-    for (name, actions) in [("f32", mnp::ndarray_f32(&base, &[10, 7])), ("f64", mnp::ndarray_f64(&base, &[10, 7]))] {
-        let resp = mnp::pack(&map(vec![("actions", actions), ("policy_timing", map(vec![("infer_ms", rmpv::Value::F64(1.0))]))]));
+    for (name, actions) in
+        [("f32", mnp::ndarray_f32(&base, &[10, 7])), ("f64", mnp::ndarray_f64(&base, &[10, 7]))]
+    {
+        let resp = mnp::pack(&map(vec![
+            ("actions", actions),
+            ("policy_timing", map(vec![("infer_ms", rmpv::Value::F64(1.0))])),
+        ]));
         add(&format!("proxy_msgpack/{name}"), two_parts_bytes(&obs, &resp));
     }
     out

@@ -42,32 +42,59 @@ fn the_seeds_are_what_the_targets_accept() {
         let accepted = match target {
             "request" => bas_fuzz::answer(&seed).0 == bas_service::wire::status::OK,
             "probe_size" => {
-                let (w, h) = (u32::from_le_bytes(seed[0..4].try_into().unwrap()), u32::from_le_bytes(seed[4..8].try_into().unwrap()));
+                let (w, h) = (
+                    u32::from_le_bytes(seed[0..4].try_into().unwrap()),
+                    u32::from_le_bytes(seed[4..8].try_into().unwrap()),
+                );
                 let rgb = &seed[9..9 + (w * h * 3) as usize];
-                bas_gate::Probe::default().apply(rgb, w as usize, h as usize, bas_gate::ProbeMask::None).is_ok()
+                bas_gate::Probe::default()
+                    .apply(rgb, w as usize, h as usize, bas_gate::ProbeMask::None)
+                    .is_ok()
             }
             "can_frame" => {
-                let f = bas_piper::CanFrame { id: u16::from_le_bytes([seed[1], seed[2]]), len: seed[3], data: seed[4..12].try_into().unwrap() };
-                bas_piper::Codec::default().decode(&f).is_ok() && bas_piper::CanFrame::parse(std::str::from_utf8(&seed[12..]).unwrap()).is_ok()
+                let f = bas_piper::CanFrame {
+                    id: u16::from_le_bytes([seed[1], seed[2]]),
+                    len: seed[3],
+                    data: seed[4..12].try_into().unwrap(),
+                };
+                bas_piper::Codec::default().decode(&f).is_ok()
+                    && bas_piper::CanFrame::parse(std::str::from_utf8(&seed[12..]).unwrap()).is_ok()
             }
             "records" => bas_core::records::RecordSet::from_json_bytes(&seed).is_ok(),
             "checkpoint" => {
                 let (json, weights) = bas_fuzz::two_parts(&seed).unwrap();
-                bas_core::checkpoint::Checkpoint::from_bytes(json, weights, std::path::Path::new("seed")).is_ok()
+                bas_core::checkpoint::Checkpoint::from_bytes(
+                    json,
+                    weights,
+                    std::path::Path::new("seed"),
+                )
+                .is_ok()
             }
             "proxy_msgpack" => {
                 let (obs, resp) = bas_fuzz::two_parts(&seed).unwrap();
-                let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/default-checkpoint");
+                let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("../../assets/default-checkpoint");
                 let ckpt = bas_core::checkpoint::Checkpoint::load(&dir).unwrap();
-                let cal = bas_gate::Calibrator::new(ckpt, None, bas_gate::GateConfig::default()).unwrap();
+                let cal =
+                    bas_gate::Calibrator::new(ckpt, None, bas_gate::GateConfig::default()).unwrap();
                 let prompt = bas_service::proxy::observation_prompt(obs).unwrap();
-                bas_service::proxy::calibrated_response(resp, &prompt, &cal, bas_gate::Mode::Core, 0).is_ok()
+                bas_service::proxy::calibrated_response(
+                    resp,
+                    &prompt,
+                    &cal,
+                    bas_gate::Mode::Core,
+                    0,
+                )
+                .is_ok()
             }
             other => panic!("no check for {other}"),
         };
         assert!(accepted, "seed {name} is refused");
     }
-    assert_eq!(bas_fuzz::two_parts(&bas_fuzz::two_parts_bytes(b"ab", b"cde")), Some((&b"ab"[..], &b"cde"[..])));
+    assert_eq!(
+        bas_fuzz::two_parts(&bas_fuzz::two_parts_bytes(b"ab", b"cde")),
+        Some((&b"ab"[..], &b"cde"[..]))
+    );
     assert_eq!(bas_fuzz::two_parts(&[5, 0, 1]), None, "a first part longer than the input");
 }
 
@@ -83,7 +110,13 @@ fn the_corpus_holds_the_seeds() {
             std::fs::create_dir_all(corpus(target)).expect("the corpus directory");
             std::fs::write(&path, &seed).expect("a seed file");
         }
-        let kept = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e} (BAS_WRITE_SEEDS=1 writes it)", path.display()));
-        assert_eq!(kept, seed, "{} differs from its seed (BAS_WRITE_SEEDS=1 rewrites it)", path.display());
+        let kept = std::fs::read(&path)
+            .unwrap_or_else(|e| panic!("{}: {e} (BAS_WRITE_SEEDS=1 writes it)", path.display()));
+        assert_eq!(
+            kept,
+            seed,
+            "{} differs from its seed (BAS_WRITE_SEEDS=1 rewrites it)",
+            path.display()
+        );
     }
 }
