@@ -69,6 +69,10 @@ pub struct CarrierReportArgs {
     pub suite: String,
     #[arg(long, default_value = "assets/carrier")]
     pub carrier: PathBuf,
+    /// Rows of each chunk executed before the carrier is queried again (default: the carrier's
+    /// own `execute`; at most its chunk length).
+    #[arg(long)]
+    pub execute: Option<usize>,
     /// Episodes per cell (task x clean / control / each break).
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
@@ -89,11 +93,13 @@ pub fn report(a: CarrierReportArgs) -> Result<()> {
     let cells: usize = tasks.iter().map(|t| 2 + t.breaks.len()).sum();
     let pb = bar((cells * a.episodes) as u64, "episodes");
     let started = std::time::Instant::now();
-    let p = measure(&tasks, &a.carrier, a.episodes, Measure::All, a.workers, || pb.inc(1))?;
+    let p =
+        measure(&tasks, &a.carrier, a.execute, a.episodes, Measure::All, a.workers, || pb.inc(1))?;
     pb.finish();
     println!(
-        "carrier {} on {} ({} episodes per cell, seeds from {}, {:.0} s)\n",
+        "carrier {}{} on {} ({} episodes per cell, seeds from {}, {:.0} s)\n",
         a.carrier.display(),
+        a.execute.map(|n| format!(" executing {n} rows a chunk")).unwrap_or_default(),
         a.suite,
         a.episodes,
         p.seed_start,

@@ -386,7 +386,7 @@ pub fn train_carrier(
     // Clean success of the frozen carrier, per task (measured on the saved weights).
     carrier.save(out)?;
     progress(TrainingProgress::Stage { name: "check", ticks: tasks.len() * o.eval_episodes });
-    let check = measure(tasks, out, o.eval_episodes, Measure::Clean, d.workers, || {
+    let check = measure(tasks, out, None, o.eval_episodes, Measure::Clean, d.workers, || {
         progress(TrainingProgress::Tick)
     })?;
     let success: serde_json::Map<String, serde_json::Value> = check
@@ -536,12 +536,13 @@ pub enum Measure {
 pub fn measure(
     tasks: &[Task],
     carrier_dir: &Path,
+    execute: Option<usize>,
     episodes: usize,
     measure: Measure,
     workers: usize,
     mut tick: impl FnMut(),
 ) -> Result<CarrierProperties, TrainingError> {
-    let image = Carrier::load(carrier_dir)?.config.image as u32;
+    let image = Carrier::load_executing(carrier_dir, execute)?.config.image as u32;
     // (task, condition) cells; a break cell per break of the task.
     let mut cells: Vec<(usize, Condition)> = Vec::new();
     for (t, task) in tasks.iter().enumerate() {
@@ -560,7 +561,7 @@ pub fn measure(
         &jobs,
         workers,
         || -> Result<_, RolloutError> {
-            Ok((Carrier::load(carrier_dir)?, View::new(image, image)?))
+            Ok((Carrier::load_executing(carrier_dir, execute)?, View::new(image, image)?))
         },
         |(c, v), &(cell, seed)| {
             let (t, condition) = cells[cell];

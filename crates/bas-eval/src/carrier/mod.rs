@@ -437,6 +437,22 @@ impl Carrier {
         Ok(carrier)
     }
 
+    /// `load`, then executing `rows` of each chunk before the carrier is queried again instead of
+    /// its own `execute` (an inference setting: OpenVLA-OFT executes its whole chunk on LIBERO).
+    pub fn load_executing(dir: &Path, rows: Option<usize>) -> Result<Carrier> {
+        let mut carrier = Carrier::load(dir)?;
+        if let Some(n) = rows {
+            let h = carrier.config.horizon;
+            if n == 0 || n > h {
+                return Err(CarrierError::Input(format!(
+                    "execute {n} rows of each chunk: expected 1 to {h} (the carrier's chunk length)"
+                )));
+            }
+            carrier.config.execute = n;
+        }
+        Ok(carrier)
+    }
+
     pub fn save(&self, dir: &Path) -> Result<()> {
         let err = |message: String| CarrierError::File { path: dir.display().to_string(), message };
         std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;

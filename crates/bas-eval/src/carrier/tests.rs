@@ -156,3 +156,17 @@ fn fit_learns_words_and_pixels() {
         &out.chunk[..7]
     );
 }
+
+#[test]
+fn rows_executed_per_query_can_be_set_within_the_chunk() {
+    let a = Carrier::new(CarrierConfig::new(vocab()), 3).unwrap();
+    let dir = std::env::temp_dir().join(format!("bas-carrier-execute-{}", std::process::id()));
+    a.save(&dir).unwrap();
+    assert_eq!(Carrier::load_executing(&dir, None).unwrap().config.execute, 4);
+    assert_eq!(Carrier::load_executing(&dir, Some(8)).unwrap().config.execute, 8);
+    for bad in [0, 9] {
+        let e = Carrier::load_executing(&dir, Some(bad)).err().unwrap().to_string();
+        assert!(e.contains(&format!("execute {bad} rows")) && e.contains("1 to 8"), "{e}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
