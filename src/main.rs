@@ -50,6 +50,8 @@ enum Command {
     },
     /// An evaluation campaign of the reference carrier in simulation, calibrated through the service.
     Eval(cmd::eval::EvalArgs),
+    /// What a Ray worker runs: some episodes of a campaign planned by `bas eval --executor ray`.
+    EvalShard(cmd::shard::ShardArgs),
     /// Markdown tables (the paper's shapes) from a campaign directory.
     Report(cmd::report::ReportArgs),
     /// Latency measurements (the reference's protocol).
@@ -82,6 +84,7 @@ fn main() -> Result<()> {
         Command::Sim { command } => cmd::sim::run(command),
         Command::Bench { command } => cmd::bench::run(command),
         Command::Eval(a) => cmd::eval::run(a),
+        Command::EvalShard(a) => cmd::shard::run(a),
         Command::Report(a) => cmd::report::run(a),
     }
 }

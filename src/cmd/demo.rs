@@ -114,6 +114,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 ..Default::default()
             },
             out: dir.join("campaign"),
+            executor: super::eval::Executor::Local,
+            ray_address: None,
+            shard_episodes: 4,
         };
         super::eval::run(eval)?;
         println!(

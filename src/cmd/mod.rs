@@ -9,6 +9,7 @@ pub mod piper;
 pub mod proxy;
 pub mod report;
 pub mod serve;
+pub mod shard;
 pub mod sim;
 pub mod synth;
 pub mod train;

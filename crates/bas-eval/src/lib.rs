@@ -6,4 +6,5 @@ pub mod plots;
 pub mod report;
 pub mod rollout;
 pub mod runner;
+pub mod shard;
 pub mod training;

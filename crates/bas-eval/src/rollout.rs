@@ -136,7 +136,7 @@ pub struct Backend<'a> {
 }
 
 /// How the probe's task mask is made; the mask-corruption study degrades the ground truth.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MaskSource {
     /// The arm and the objects the instruction names, from the renderer's id mask.

@@ -4,7 +4,9 @@
 //! stopped with SIGTERM when the run ends. A stop flag (SIGINT/SIGTERM in `bas eval`) ends the
 //! run after the running episodes; the store keeps what finished, so the same plan resumes.
 
-use crate::campaign::{Plan, Row, SceneSeeds, Store, Summary, Treatment, digest_dir, summarize};
+use crate::campaign::{
+    Key, Plan, Row, SceneSeeds, Store, Summary, Treatment, digest_dir, summarize,
+};
 use crate::can_path::{ArmPath, CanSetup, can_episode};
 use crate::carrier::Carrier;
 use crate::rollout::{Backend, MaskSource, RolloutError, carrier_episode, run_parallel};
@@ -21,7 +23,7 @@ use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 /// Where the treatments' chunks are calibrated.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum BackendKind {
     /// Through `bas serve` processes started from `Campaign::bas_exe`.
@@ -54,12 +56,16 @@ pub struct Campaign<'a> {
     /// The plan's tasks by name.
     pub tasks: &'a HashMap<String, Task>,
     pub carrier: &'a Path,
+    /// Rows of each chunk executed per query (None: the carrier's own).
+    pub execute: Option<usize>,
     pub backend: BackendKind,
     pub probe: ProbeView,
     pub mask: MaskSource,
     pub gate: &'a GateConfig,
     /// A `bas serve --config` file for the servers.
     pub serve_config: Option<&'a Path>,
+    /// Running servers to calibrate through, by checkpoint (a Ray node's); None: start them.
+    pub services: Option<&'a HashMap<PathBuf, String>>,
     /// The `bas` executable that `serve`s (service backend).
     pub bas_exe: &'a Path,
     pub workers: usize,
@@ -74,7 +80,7 @@ pub struct Campaign<'a> {
 
 /// A campaign as `bas eval` asks for it; [`EvalOptions::prepare`] makes its plan and opens (or
 /// resumes) its store.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "cli", derive(clap::Args))]
 // The fields' doc comments are the flags' --help text (`control[:K]`, `[gate]`), not rustdoc links.
 #[allow(rustdoc::broken_intra_doc_links)]
@@ -123,6 +129,10 @@ pub struct EvalOptions {
     /// virtual CAN bus to the physics-backed PiPER emulator, in real time (about 14 s an episode).
     #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "direct"))]
     pub arm_path: ArmPath,
+    /// Rows of each chunk executed before the carrier is queried again (default: the carrier's
+    /// own `execute`; at most its chunk length).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub execute: Option<usize>,
     /// With --arm-path can: write an MCAP per episode here (camera, measured joints, commands and
     /// their timing, the calibration trace; Foxglove schemas).
     #[cfg_attr(feature = "cli", arg(long))]
@@ -147,6 +157,7 @@ impl Default for EvalOptions {
             serve_config: None,
             workers: 2,
             arm_path: ArmPath::Direct,
+            execute: None,
             record: None,
         }
     }
@@ -165,7 +176,30 @@ impl EvalOptions {
     /// Checks every option, makes the plan (with the sha256 of the carrier's and each
     /// checkpoint's files) and opens the store in `out`, resuming what is there.
     pub fn prepare(&self, out: &Path) -> Result<Prepared, RunError> {
-        let all = bas_sim::task::load_dir(&self.tasks_dir)?;
+        let (plan, tasks, gate) = self.plan(&|p| p.to_path_buf())?;
+        if let Some(d) = &self.record {
+            std::fs::create_dir_all(d)
+                .map_err(|e| RunError::Setup(format!("--record {}: {e}", d.display())))?;
+        }
+        let carrier =
+            Carrier::load_executing(&self.carrier, self.execute).map_err(RolloutError::from)?;
+        let store = Store::open(out, &plan)?;
+        let meta = serde_json::json!({
+            "carrier": self.carrier.display().to_string(), "carrier_provenance": carrier.config.provenance.get("clean_success"),
+            "checkpoint": self.checkpoint.display().to_string(), "backend": format!("{:?}", self.backend), "probe": format!("{:?}", self.probe),
+            "mask": format!("{:?}", self.mask), "gate": &gate, "workers": self.workers,
+            "execute": carrier.config.execute,
+        });
+        Ok(Prepared { options: self.clone(), tasks, gate, store, meta })
+    }
+
+    /// The plan, its tasks and gate. Every file is read at `at(path)` (where a Ray worker keeps
+    /// the driver's files), while the plan names each path as the options do.
+    pub fn plan(
+        &self,
+        at: &dyn Fn(&Path) -> PathBuf,
+    ) -> Result<(Plan, HashMap<String, Task>, GateConfig), RunError> {
+        let all = bas_sim::task::load_dir(&at(&self.tasks_dir))?;
         let mut tasks = HashMap::new();
         for name in &self.tasks {
             tasks.insert(name.clone(), bas_sim::task::find(&all, name)?.clone());
@@ -177,10 +211,6 @@ impl EvalOptions {
             return Err(RunError::Setup(
                 "--record writes the CAN path's episodes; add --arm-path can (the direct path records with `bas sim record`)".into(),
             ));
-        }
-        if let Some(d) = &self.record {
-            std::fs::create_dir_all(d)
-                .map_err(|e| RunError::Setup(format!("--record {}: {e}", d.display())))?;
         }
         if self.seeds.is_empty() || self.episodes == 0 {
             return Err(RunError::Setup("--seeds and --episodes must not be empty or 0".into()));
@@ -194,17 +224,21 @@ impl EvalOptions {
         if let Some(dup) = treatments.iter().find(|t| !names.insert(t.name.clone())) {
             return Err(RunError::Setup(format!("arm `{}` is named twice", dup.name)));
         }
-        let gate = ServeFile::gate_of(self.serve_config.as_deref())?;
+        let gate = ServeFile::gate_of(self.serve_config.as_deref().map(at).as_deref())?;
         let mut settings = serde_json::json!({"carrier": self.carrier, "probe": format!("{:?}", self.probe), "mask": self.mask, "gate": &gate});
+        // Each only when not the default, so plans written before the option resume.
         if self.arm_path == ArmPath::Can {
-            // Only when not the default, so plans written before the CAN path resume.
             settings["arm_path"] = serde_json::json!(self.arm_path);
+        }
+        if let Some(n) = self.execute {
+            Carrier::load_executing(&at(&self.carrier), Some(n)).map_err(RolloutError::from)?;
+            settings["execute"] = n.into();
         }
         let mut files = std::collections::BTreeMap::new();
         for dir in std::iter::once(&self.carrier)
             .chain(treatments.iter().filter_map(|t| t.checkpoint.as_ref()))
         {
-            files.insert(dir.display().to_string(), digest_dir(dir)?);
+            files.insert(dir.display().to_string(), digest_dir(&at(dir))?);
         }
         let plan = Plan {
             tasks: self.tasks.clone(),
@@ -217,14 +251,7 @@ impl EvalOptions {
             files,
         };
         plan.validate()?;
-        let carrier = Carrier::load(&self.carrier).map_err(RolloutError::from)?;
-        let store = Store::open(out, &plan)?;
-        let meta = serde_json::json!({
-            "carrier": self.carrier.display().to_string(), "carrier_provenance": carrier.config.provenance.get("clean_success"),
-            "checkpoint": self.checkpoint.display().to_string(), "backend": format!("{:?}", self.backend), "probe": format!("{:?}", self.probe),
-            "mask": format!("{:?}", self.mask), "gate": &gate, "workers": self.workers,
-        });
-        Ok(Prepared { options: self.clone(), tasks, gate, store, meta })
+        Ok((plan, tasks, gate))
     }
 }
 
@@ -242,11 +269,13 @@ impl Prepared {
             plan: &plan,
             tasks: &self.tasks,
             carrier: &o.carrier,
+            execute: o.execute,
             backend: o.backend,
             probe: o.probe,
             mask: o.mask,
             gate: &self.gate,
             serve_config: o.serve_config.as_deref(),
+            services: None,
             bas_exe,
             workers: o.workers,
             arm_path: o.arm_path,
@@ -255,6 +284,19 @@ impl Prepared {
             summary_every: 100,
         };
         campaign.run(&mut self.store, stop, tick)
+    }
+}
+
+impl Prepared {
+    /// The summary of what the store holds now, saved to `campaign.json` (after another
+    /// process, a Ray driver, appended to the store).
+    pub fn summarize_store(&self, wall_s: f64) -> Result<Summary, RunError> {
+        let store = Store::open(self.store.dir(), &self.store.plan)?;
+        let mut meta = self.meta.clone();
+        meta["wall_s_this_run"] = wall_s.into();
+        let summary = summarize(&store.plan, &store.rows, meta);
+        summary.save(store.dir())?;
+        Ok(summary)
     }
 }
 
@@ -274,9 +316,57 @@ impl Campaign<'_> {
         stop: &AtomicBool,
         mut tick: impl FnMut(),
     ) -> Result<Finished, RunError> {
-        let setup = |e: String| RunError::Setup(e);
         let done = store.done();
         let todo: Vec<_> = self.plan.keys().into_iter().filter(|k| !done.contains(k)).collect();
+        let started = Instant::now();
+        let meta = |wall: f64| {
+            let mut m = self.meta.clone();
+            m["wall_s_this_run"] = wall.into();
+            m
+        };
+        let mut since_summary = 0;
+        let failure = self.run_keys(&todo, stop, |row| {
+            store.append(row).map_err(|e| e.to_string())?;
+            tick();
+            since_summary += 1;
+            if since_summary >= self.summary_every.max(1) {
+                since_summary = 0;
+                let s = summarize(self.plan, &store.rows, meta(started.elapsed().as_secs_f64()));
+                if let Err(e) = s.save(store.dir()) {
+                    tracing::warn!("{e}");
+                }
+            }
+            Ok(())
+        })?;
+        let wall_s = started.elapsed().as_secs_f64();
+        let summary = summarize(self.plan, &store.rows, meta(wall_s));
+        summary.save(store.dir())?;
+        if let Some(message) = failure {
+            return Err(RunError::Stopped {
+                message,
+                done: summary.episodes_done,
+                planned: summary.episodes_planned,
+                dir: store.dir().to_path_buf(),
+            });
+        }
+        Ok(Finished {
+            summary,
+            dir: store.dir().to_path_buf(),
+            wall_s,
+            stopped_by_flag: stop.load(Ordering::Relaxed),
+        })
+    }
+
+    /// Runs the episodes of `todo`, handing each finished one to `sink` (which may refuse it and
+    /// so end the run); servers are started here unless `services` names running ones. Returns
+    /// why the run ended early, if it did (an episode that could not run or a refused row).
+    pub fn run_keys(
+        &self,
+        todo: &[Key],
+        stop: &AtomicBool,
+        mut sink: impl FnMut(Row) -> Result<(), String>,
+    ) -> Result<Option<String>, RunError> {
+        let setup = |e: String| RunError::Setup(e);
         let conditions: HashMap<String, Condition> = self
             .plan
             .conditions
@@ -291,14 +381,14 @@ impl Campaign<'_> {
         }
         let image = Carrier::load(self.carrier).map_err(RolloutError::from)?.config.image as u32;
 
-        // One server per checkpoint (service backend).
-        let mut checkpoints: Vec<&PathBuf> =
-            self.plan.treatments.iter().filter_map(|a| a.checkpoint.as_ref()).collect();
-        checkpoints.sort();
-        checkpoints.dedup();
+        // One server per checkpoint (service backend), unless running ones were given.
         let mut servers = Servers::default();
-        let mut services: HashMap<PathBuf, String> = HashMap::new();
-        if self.backend == BackendKind::Service && !todo.is_empty() {
+        let mut services: HashMap<PathBuf, String> = self.services.cloned().unwrap_or_default();
+        if self.backend == BackendKind::Service && !todo.is_empty() && self.services.is_none() {
+            let mut checkpoints: Vec<&PathBuf> =
+                self.plan.treatments.iter().filter_map(|a| a.checkpoint.as_ref()).collect();
+            checkpoints.sort();
+            checkpoints.dedup();
             for (k, c) in checkpoints.iter().enumerate() {
                 load_checkpoint(Some(c))
                     .map_err(|e| setup(format!("checkpoint {}: {e}", c.display())))?;
@@ -315,15 +405,9 @@ impl Campaign<'_> {
             }
         }
 
-        let started = Instant::now();
-        let meta = |wall: f64| {
-            let mut m = self.meta.clone();
-            m["wall_s_this_run"] = wall.into();
-            m
-        };
         let init =
             || -> Result<(Carrier, View, HashMap<String, Box<dyn Calibrate>>), RolloutError> {
-                let c = Carrier::load(self.carrier)?;
+                let c = Carrier::load_executing(self.carrier, self.execute)?;
                 let v = View::new(image, image)?;
                 let mut backends: HashMap<String, Box<dyn Calibrate>> = HashMap::new();
                 for arm in &self.plan.treatments {
@@ -337,9 +421,8 @@ impl Campaign<'_> {
                 Ok((c, v, backends))
             };
         let mut failure = None;
-        let mut since_summary = 0;
         run_parallel(
-            &todo,
+            todo,
             self.workers,
             init,
             |(c, v, backends), key| {
@@ -382,52 +465,19 @@ impl Campaign<'_> {
                 .map(|result| Row { key: key.clone(), result })
             },
             |_, r| {
-                match r {
-                    Ok(row) => {
-                        if let Err(e) = store.append(row) {
-                            failure = Some(e.to_string());
-                            return false;
-                        }
-                        tick();
-                        since_summary += 1;
-                        if since_summary >= self.summary_every.max(1) {
-                            since_summary = 0;
-                            let s = summarize(
-                                self.plan,
-                                &store.rows,
-                                meta(started.elapsed().as_secs_f64()),
-                            );
-                            if let Err(e) = s.save(store.dir()) {
-                                tracing::warn!("{e}");
-                            }
-                        }
-                    }
-                    Err(e) => {
-                        failure = Some(e.to_string());
-                        return false;
-                    }
+                let refused = match r {
+                    Ok(row) => sink(row).err(),
+                    Err(e) => Some(e.to_string()),
+                };
+                if refused.is_some() {
+                    failure = refused;
+                    return false;
                 }
                 !stop.load(Ordering::Relaxed)
             },
         )?;
         drop(servers);
-        let wall_s = started.elapsed().as_secs_f64();
-        let summary = summarize(self.plan, &store.rows, meta(wall_s));
-        summary.save(store.dir())?;
-        if let Some(message) = failure {
-            return Err(RunError::Stopped {
-                message,
-                done: summary.episodes_done,
-                planned: summary.episodes_planned,
-                dir: store.dir().to_path_buf(),
-            });
-        }
-        Ok(Finished {
-            summary,
-            dir: store.dir().to_path_buf(),
-            wall_s,
-            stopped_by_flag: stop.load(Ordering::Relaxed),
-        })
+        Ok(failure)
     }
 
     fn backend_for(

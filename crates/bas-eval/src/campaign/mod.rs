@@ -131,6 +131,41 @@ impl Plan {
         Ok(())
     }
 
+    /// Refuses `now` unless it is this plan again: the same tasks, conditions, arms, seeds,
+    /// episodes and settings, and the same sha256 for every file this plan recorded (plans from
+    /// before digests were recorded have none to compare). `dir` names the campaign in errors.
+    pub fn check_same(&self, now: &Plan, dir: &Path) -> Result<(), CampaignError> {
+        let differ: Vec<&str> = [
+            ("tasks", self.tasks != now.tasks),
+            ("conditions", self.conditions != now.conditions),
+            ("arms", self.treatments != now.treatments),
+            ("seeds", self.seeds != now.seeds),
+            ("episodes", self.episodes != now.episodes),
+            ("settings", self.settings != now.settings),
+        ]
+        .iter()
+        .filter(|(_, d)| *d)
+        .map(|(n, _)| *n)
+        .collect();
+        if !differ.is_empty() {
+            return Err(CampaignError::OtherPlan {
+                path: dir.display().to_string(),
+                what: differ.join(", "),
+            });
+        }
+        for (file, was) in &self.files {
+            if let Some(now) = now.files.get(file).filter(|now| *now != was) {
+                return Err(CampaignError::Changed {
+                    path: dir.display().to_string(),
+                    file: file.clone(),
+                    was: was.clone(),
+                    now: now.clone(),
+                });
+            }
+        }
+        Ok(())
+    }
+
     pub fn keys(&self) -> Vec<Key> {
         let mut keys = Vec::new();
         for episode in 0..self.episodes {
@@ -232,35 +267,7 @@ impl Store {
         if plan_path.exists() {
             let text = std::fs::read_to_string(&plan_path).map_err(|e| file_err(&plan_path, e))?;
             let old: Plan = serde_json::from_str(&text).map_err(|e| file_err(&plan_path, e))?;
-            let differ: Vec<&str> = [
-                ("tasks", old.tasks != plan.tasks),
-                ("conditions", old.conditions != plan.conditions),
-                ("arms", old.treatments != plan.treatments),
-                ("seeds", old.seeds != plan.seeds),
-                ("episodes", old.episodes != plan.episodes),
-                ("settings", old.settings != plan.settings),
-            ]
-            .iter()
-            .filter(|(_, d)| *d)
-            .map(|(n, _)| *n)
-            .collect();
-            if !differ.is_empty() {
-                return Err(CampaignError::OtherPlan {
-                    path: dir.display().to_string(),
-                    what: differ.join(", "),
-                });
-            }
-            // Plans from before digests were recorded have none to compare.
-            for (file, was) in &old.files {
-                if let Some(now) = plan.files.get(file).filter(|now| *now != was) {
-                    return Err(CampaignError::Changed {
-                        path: dir.display().to_string(),
-                        file: file.clone(),
-                        was: was.clone(),
-                        now: now.clone(),
-                    });
-                }
-            }
+            old.check_same(plan, dir)?;
             stored = old;
         } else {
             std::fs::write(
