@@ -551,9 +551,9 @@ fn refusal(m: String) -> String {
 /// The `prompt` of a client's msgpack-numpy observation: what calibration needs from it.
 pub fn observation_prompt(obs: &[u8]) -> std::result::Result<String, String> {
     let observation = mnp::unpack(obs).map_err(refusal)?;
-    let prompt = get(&observation, "prompt")
-        .and_then(Value::as_str)
-        .ok_or_else(|| refusal("the observation has no `prompt` string to calibrate with".into()))?;
+    let prompt = get(&observation, "prompt").and_then(Value::as_str).ok_or_else(|| {
+        refusal("the observation has no `prompt` string to calibrate with".into())
+    })?;
     if prompt.trim().is_empty() {
         return Err(refusal(
             "the observation's `prompt` is empty: calibration needs the instruction".into(),

@@ -267,7 +267,10 @@ fn only_a_frames_own_bytes_are_decoded() {
     let short = CanFrame { id: id::FIRMWARE, len: 3, data: *b"S-V1.8-2" };
     assert_eq!(c.decode(&short).unwrap(), Message::FirmwareChunk(*b"S-V\0\0\0\0\0"));
     let unknown = CanFrame { id: 0x123, len: 2, data: [9; 8] };
-    assert_eq!(c.decode(&unknown).unwrap(), Message::Unknown(CanFrame { data: [9, 9, 0, 0, 0, 0, 0, 0], ..unknown }));
+    assert_eq!(
+        c.decode(&unknown).unwrap(),
+        Message::Unknown(CanFrame { data: [9, 9, 0, 0, 0, 0, 0, 0], ..unknown })
+    );
     // A classic CAN frame holds at most 8 bytes.
     let long = CanFrame { id: id::STATUS, len: 9, data: [0; 8] };
     assert!(c.decode(&long).unwrap_err().to_string().contains("at most 8"));
