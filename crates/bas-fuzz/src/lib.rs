@@ -1,18 +1,4 @@
-//! The bodies of bas's fuzz targets: everything that reads bytes from outside the process.
-//! `fuzz/` (cargo-fuzz, nightly) runs each under libFuzzer; `tests/corpus.rs` replays the
-//! committed corpus on stable in every test run. Each body panics when a property fails, which
-//! libFuzzer reports as a crash (its panic hook aborts even inside the handler's `catch_unwind`,
-//! so a panic the server would have survived is still found).
-//!
-//! The targets, by name (the directory of their corpus under `fuzz/corpus/`):
-//! - `request`: a request header and payload through the wire checks and `Handler::handle`
-//!   (calibrate, probe, info and unknown kinds);
-//! - `probe_size`: the probe's size arithmetic and buffers, any width, height, image and mask;
-//! - `can_frame`: CAN frames under every firmware profile and id offset, and frames as text;
-//! - `records`: triplet record files;
-//! - `checkpoint`: checkpoint files (JSON and safetensors), then a calibration with what loaded;
-//! - `proxy_msgpack`: the proxy's msgpack-numpy decoding of a client's observation and of the
-//!   upstream's response.
+#![doc = include_str!("../README.md")]
 
 use bas_core::checkpoint::Checkpoint;
 use bas_core::records::{RecordSet, Split};

@@ -94,3 +94,31 @@ def test_a_killed_ray_worker_loses_no_episode_and_counts_none_twice(tmp_path):
     keys = [key(r) for r in rows(out)]
     assert len(keys) == 12 and len(set(keys)) == 12, f"lost or repeated episodes: {sorted(keys)}"
     assert killed[1] < 12
+
+
+def test_a_training_sweep_runs_each_configuration_as_a_ray_task(tmp_path):
+    records = tmp_path / "records.json"
+    sweep = [
+        {"name": "synth", "args": ["records", "synth", "--states", "40", "--out", str(records)]},
+    ]
+    # The sweep's tasks run in the driver's working directory; the second depends on the first's file,
+    # so they run as two sweeps.
+    for configs in (sweep, [
+        {"name": f"train-{e}", "args": ["train", "--records", str(records), "--epochs", str(e), "--out", str(tmp_path / f"ckpt-{e}")]}
+        for e in (2, 3)
+    ] + [{"name": "bad", "args": ["train", "--records", str(tmp_path / "missing.json"), "--out", str(tmp_path / "x")]}]):
+        f = tmp_path / "sweep.json"
+        f.write_text(json.dumps(configs))
+        p = subprocess.run(
+            ["python3", "-m", "bas_py.cluster", "sweep", str(f), "--workers", "2", "--bas", str(BAS)],
+            cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300,
+        )
+        results = {r["name"]: r for r in map(json.loads, p.stdout.splitlines())}
+        assert set(results) == {c["name"] for c in configs}, p.stdout + p.stderr[-2000:]
+    assert results["train-2"]["returncode"] == 0 and results["train-3"]["returncode"] == 0
+    for e in (2, 3):
+        history = json.loads((tmp_path / f"ckpt-{e}" / "history.json").read_text())
+        assert len(history) == e, history
+    # A failing configuration is reported with its message, and fails the sweep.
+    assert results["bad"]["returncode"] != 0 and any("missing.json" in line for line in results["bad"]["tail"])
+    assert p.returncode == 1

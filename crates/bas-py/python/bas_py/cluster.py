@@ -336,7 +336,8 @@ def run_sweep(configs: List[dict], address: Optional[str] = None, workers: int =
     """Runs ``bas`` commands (training configurations) as Ray tasks. Each config is
     ``{"name": ..., "args": ["train", ...], "cpus": 1}``; paths in ``args`` are read and written
     on the worker, so a multi-node sweep needs a shared filesystem (one node: the driver's
-    working directory). Returns each config's name, exit code, wall time and last output lines."""
+    working directory). Returns each config's name, exit code, wall time and a few lines of output
+    (a failure's first lines of stderr, a success's last lines of stdout)."""
     ray = _ray()
     cwd = os.getcwd()
 
@@ -344,7 +345,8 @@ def run_sweep(configs: List[dict], address: Optional[str] = None, workers: int =
         exe = _bas(bas)
         t = time.time()
         p = subprocess.run([exe, *config["args"]], cwd=cwd, capture_output=True, text=True, preexec_fn=_die_with_parent)
-        tail = (p.stdout + p.stderr).strip().splitlines()[-5:]
+        # A failure's message opens its stderr (a backtrace may follow); a success ends its stdout.
+        tail = p.stderr.strip().splitlines()[:5] if p.returncode else p.stdout.strip().splitlines()[-5:]
         return {"name": config["name"], "returncode": p.returncode, "wall_s": round(time.time() - t, 1), "tail": tail}
 
     for c in configs:
