@@ -83,17 +83,21 @@ pub fn as_ndarray(v: &Value) -> Result<NdArray<'_>, String> {
             s.as_u64().map(|u| u as usize).ok_or("shape entries must be non-negative integers")
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let n: usize = shape.iter().product();
     let size = match dtype.as_str() {
         "<f4" | "<i4" => 4,
         "<f8" | "<i8" => 8,
         "|u1" | "|b1" => 1,
         other => return Err(format!("dtype `{other}` is not supported, expected <f4, <f8 or |u1")),
     };
-    if data.len() != n * size {
+    // Checked: a shape whose byte count wraps would otherwise match a short (even empty) buffer
+    // (found by fuzzing).
+    let bytes = shape
+        .iter()
+        .try_fold(size, |acc: usize, &s| acc.checked_mul(s))
+        .ok_or_else(|| format!("ndarray of shape {shape:?}: its byte count overflows"))?;
+    if data.len() != bytes {
         return Err(format!(
-            "ndarray of shape {shape:?} and dtype {dtype} needs {} bytes, has {}",
-            n * size,
+            "ndarray of shape {shape:?} and dtype {dtype} needs {bytes} bytes, has {}",
             data.len()
         ));
     }
@@ -146,5 +150,15 @@ mod tests {
         assert!(as_ndarray(&bad).unwrap_err().contains("data"));
         let short = ndarray_f32(&[1.0], &[2, 3]);
         assert!(as_ndarray(&short).unwrap_err().contains("needs 24 bytes"));
+    }
+
+    #[test]
+    fn a_shape_whose_byte_count_wraps_is_refused() {
+        // 2^32 x 2^32 elements wrap to 0 bytes: without the checked product an empty buffer
+        // passed as an array of that shape.
+        let huge = ndarray_f32(&[], &[1 << 32, 1 << 32]);
+        assert!(as_ndarray(&huge).unwrap_err().contains("overflows"));
+        let f8 = ndarray_f64(&[], &[1 << 61, 1]);
+        assert!(as_ndarray(&f8).unwrap_err().contains("overflows"));
     }
 }
