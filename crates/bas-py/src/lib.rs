@@ -294,6 +294,17 @@ impl PyClient {
         Ok(PyBytes::new(py, &out))
     }
 
+    /// Hints that the next calibrate comes in `within` seconds (no answer).
+    fn prepare(&mut self, py: Python<'_>, within: f64) -> PyResult<()> {
+        if !(within.is_finite() && within >= 0.0) {
+            return Err(PyValueError::new_err(format!(
+                "within must be a non-negative number of seconds, got {within}"
+            )));
+        }
+        let client = &mut self.inner;
+        py.detach(|| client.prepare(Duration::from_secs_f64(within.min(10.0)))).map_err(service_err)
+    }
+
     /// Server metadata as a JSON string.
     fn info(&mut self, py: Python<'_>) -> PyResult<String> {
         let client = &mut self.inner;

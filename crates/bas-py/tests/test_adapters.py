@@ -86,3 +86,30 @@ def test_lerobot_adapter_calibrates_chunks_and_serves_its_queue(cal):
         policy.predict_action_chunk({"observation.state": np.zeros((1, 8))})
     with pytest.raises(ValueError, match="1 task strings for a batch of 2"):
         policy.predict_action_chunk({"observation.state": np.zeros((2, 8)), "task": [INSTRUCTION]})
+
+
+def test_the_adapters_hint_a_cadence_server_before_each_chunk_after_the_first(request, cal):
+    from conftest import Serve
+
+    s = Serve(f"pytest/{__import__('os').getpid()}/{request.node.name}", "--wait", "cadence")
+    try:
+        client = bas_py.Client(s.service)
+        # A hint alone is answered by nothing, and the next chunk is calibrated as always.
+        client.prepare(0.005)
+        np.testing.assert_array_equal(client.calibrate(chunk(1), INSTRUCTION).action, cal.calibrate(chunk(1), INSTRUCTION).action)
+        assert client.info()["prepare_hints"] == 1
+        with pytest.raises(ValueError, match="non-negative"):
+            client.prepare(-1.0)
+        with pytest.raises(TypeError, match="seconds"):
+            client.prepare("soon")
+        # The openpi adapter times its inner policy and hints from the second chunk on.
+        policy = bas_py.openpi.CalibratedPolicy(StandInPolicy(), client)
+        obs = {"observation/state": np.zeros(8), "prompt": INSTRUCTION}
+        outs = [policy.infer(obs)["actions"] for _ in range(3)]
+        for k, out in enumerate(outs, start=1):
+            np.testing.assert_allclose(out, cal.calibrate(chunk(k), INSTRUCTION).action, atol=1e-7)
+        assert client.info()["prepare_hints"] == 1 + 2
+        # In process there is nothing to wake: no hint, no error.
+        bas_py.openpi.CalibratedPolicy(StandInPolicy(), cal).infer(obs)
+    finally:
+        s.stop()

@@ -7,6 +7,10 @@
 //! came; taken after a block, it is late by the wake-up, and so is the next expected arrival: a
 //! miss widens that client's margin (doubling), and each arrival caught while spinning narrows
 //! it again.
+//!
+//! A client may also say when its next chunk comes (`Client::prepare`, sent when its carrier's
+//! inference starts, so after its own wake-up): from its first hint on, that client is expected
+//! at its hints only, which scatter by the inference's jitter instead of the client's sleep.
 
 use std::collections::HashMap;
 use std::hash::Hash;
@@ -27,12 +31,18 @@ struct Client {
     jitter: f64,
     /// Extra margin after missed arrivals, s.
     slack: f64,
+    /// When the client said its next request comes (cleared by the request).
+    hint: Option<Instant>,
+    /// The client sends hints: it is expected at them, not a period after its last request.
+    hinted: bool,
 }
 
 /// A miss adds at least this much slack; the slack never exceeds half the period.
 const MISS_SLACK: f64 = 1e-3;
 /// Each arrival caught while spinning keeps this share of the slack.
 const SLACK_DECAY: f64 = 0.9;
+/// The most slack a hinted client without a learnt period gets, s.
+const MAX_HINT_SLACK: f64 = 0.02;
 
 /// The arrival model: one entry per client, at most `capacity` (the least recently seen goes).
 #[derive(Debug)]
@@ -64,11 +74,13 @@ impl<K: Eq + Hash + Copy> Cadence<K> {
         if let Some(c) = self.clients.get_mut(&client) {
             let dt = now.saturating_duration_since(c.last);
             c.last = now;
-            if let Some(p) = c.period {
+            let expected = c.period.is_some() || c.hint.take().is_some();
+            if expected {
+                let cap = c.period.map_or(MAX_HINT_SLACK, |p| p / 2.0);
                 c.slack = if on_time {
                     c.slack * SLACK_DECAY
                 } else {
-                    (2.0 * c.slack + MISS_SLACK).min(p / 2.0)
+                    (2.0 * c.slack + MISS_SLACK).min(cap)
                 };
             }
             if !(MIN_PERIOD..=MAX_PERIOD).contains(&dt) {
@@ -85,12 +97,31 @@ impl<K: Eq + Hash + Copy> Cadence<K> {
             }
             return;
         }
-        if self.clients.len() >= self.capacity
+        self.insert(client, now);
+    }
+
+    fn insert(&mut self, client: K, now: Instant) -> &mut Client {
+        if !self.clients.contains_key(&client)
+            && self.clients.len() >= self.capacity
             && let Some(oldest) = self.clients.iter().min_by_key(|(_, c)| c.last).map(|(k, _)| *k)
         {
             self.clients.remove(&oldest);
         }
-        self.clients.insert(client, Client { last: now, period: None, jitter: 0.0, slack: 0.0 });
+        self.clients.entry(client).or_insert(Client {
+            last: now,
+            period: None,
+            jitter: 0.0,
+            slack: 0.0,
+            hint: None,
+            hinted: false,
+        })
+    }
+
+    /// `client` said at `now` that its next request comes at `at`.
+    pub fn expect(&mut self, client: K, now: Instant, at: Instant) {
+        let c = self.insert(client, now);
+        c.hint = Some(at);
+        c.hinted = true;
     }
 
     /// A timed block asked to end at `deadline` returned at `now` with nothing to do.
@@ -104,6 +135,17 @@ impl<K: Eq + Hash + Copy> Cadence<K> {
     pub fn next(&self, now: Instant, min_margin: Duration, min_window: Duration) -> Next {
         let mut best: Option<(Instant, Instant)> = None;
         for c in self.clients.values() {
+            if c.hinted {
+                // Expected at its hint, give or take the wake-up's lateness and its misses.
+                let Some(at) = c.hint else { continue };
+                let slack = Duration::from_secs_f64(c.slack);
+                let margin = min_margin + Duration::from_secs_f64(2.0 * self.oversleep) + slack;
+                let end = at + min_window + slack;
+                if now <= end {
+                    best = earliest(best, (at.checked_sub(margin).unwrap_or(at), end));
+                }
+                continue;
+            }
             let Some(period) = c.period else { continue };
             let period = Duration::from_secs_f64(period);
             let spread = Duration::from_secs_f64(3.0 * c.jitter);
@@ -142,6 +184,28 @@ mod tests {
     use super::*;
 
     const MS: Duration = Duration::from_millis(1);
+
+    #[test]
+    fn a_client_that_hints_is_expected_at_its_hints_only() {
+        let t0 = Instant::now();
+        let mut c = Cadence::new(4);
+        c.expect(1u8, t0, t0 + 30 * MS);
+        assert_eq!(c.next(t0 + MS, MS, MS), Next::BlockUntil(t0 + 29 * MS));
+        assert_eq!(c.next(t0 + 29 * MS, MS, MS), Next::SpinUntil(t0 + 31 * MS));
+        // The request clears the hint; a steady period is not used for a hinting client.
+        for k in 1..6 {
+            c.arrived(1u8, t0 + 30 * k * MS, true);
+        }
+        assert_eq!(c.next(t0 + 151 * MS, MS, MS), Next::Block);
+        // A hinted request taken after a block widens the margin and the window by the slack.
+        c.expect(1u8, t0 + 160 * MS, t0 + 200 * MS);
+        c.arrived(1u8, t0 + 203 * MS, false);
+        c.expect(1u8, t0 + 210 * MS, t0 + 250 * MS);
+        assert_eq!(c.next(t0 + 211 * MS, MS, MS), Next::BlockUntil(t0 + 248 * MS));
+        assert_eq!(c.next(t0 + 248 * MS, MS, MS), Next::SpinUntil(t0 + 252 * MS));
+        // A hint that passed without its request is not waited for.
+        assert_eq!(c.next(t0 + 253 * MS, MS, MS), Next::Block);
+    }
 
     #[test]
     fn a_steady_client_is_expected_one_period_after_its_last_chunk() {

@@ -64,7 +64,21 @@ pub struct Client {
     conn: Option<Connection>,
     next_id: u64,
     buf: Vec<u8>,
+    /// The last `prepare` hint's pending answer (none comes): held so the hint stays live until
+    /// the server has taken it, which the next request's answer proves (requests are in order).
+    hint: Option<HeldHint>,
 }
+
+/// A held hint. Nothing reads it: it only has to live.
+struct HeldHint(#[allow(dead_code)] Pending);
+
+// SAFETY: a `HeldHint` has no method, so a shared `&HeldHint` (all that `Sync` hands to other
+// threads) gives no access to the pending response inside; it is only moved and dropped through
+// `&mut Client`.
+unsafe impl Sync for HeldHint {}
+
+type Pending =
+    iceoryx2::pending_response::PendingResponse<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
 
 impl Client {
     /// Connects to `service`, waiting up to the timeout for a server.
@@ -82,6 +96,7 @@ impl Client {
             conn: None,
             next_id,
             buf: Vec::with_capacity(ipc::INITIAL_SLICE),
+            hint: None,
         };
         let deadline = Instant::now() + c.opts.timeout;
         loop {
@@ -184,6 +199,24 @@ impl Client {
             .map_err(|e| ServiceError::Response(format!("info is not JSON: {e}")))
     }
 
+    /// Says that this client's next request comes in about `within` (send it when the carrier's
+    /// inference starts: the adapters do). A `--wait cadence` server then blocks until shortly
+    /// before it and spins only then; other servers ignore it. Nothing is answered, so this
+    /// returns as soon as the hint is in shared memory; no server, no hint.
+    pub fn prepare(&mut self, within: Duration) -> Result<()> {
+        self.next_id = self.next_id.wrapping_add(1);
+        let header = RequestHeader {
+            kind: kind::PREPARE,
+            request_id: self.next_id,
+            step: u64::try_from(within.as_micros()).unwrap_or(u64::MAX),
+            ..Default::default()
+        };
+        // Dropped before the server takes it, the hint would be withdrawn: keep it until the
+        // next request is answered (the previous hint's goes now; it was taken before this one).
+        self.hint = self.send(&header, &[0])?.map(HeldHint);
+        Ok(())
+    }
+
     /// Sends any header and payload (the request id is set here) and returns the raw answer;
     /// for tools and fault tests that need to send what the typed calls would not.
     pub fn request(&mut self, mut header: RequestHeader, payload: &[u8]) -> Result<RawResponse> {
@@ -215,6 +248,7 @@ impl Client {
                 match pending.receive() {
                     Ok(Some(resp)) => {
                         if resp.user_header().request_id == header.request_id {
+                            self.hint = None; // taken: it came before this request
                             return Ok(RawResponse {
                                 header: *resp.user_header(),
                                 payload: resp.payload().to_vec(),
@@ -253,6 +287,7 @@ impl Client {
                 }
             }
             // Forget the connection so the next send sees a restarted server.
+            self.hint = None;
             self.conn = None;
         }
     }
@@ -276,21 +311,7 @@ impl Client {
     }
 
     /// One send; `None` when no server is connected to receive it.
-    fn send(
-        &mut self,
-        header: &RequestHeader,
-        payload: &[u8],
-    ) -> Result<
-        Option<
-            iceoryx2::pending_response::PendingResponse<
-                Svc,
-                [u8],
-                RequestHeader,
-                [u8],
-                ResponseHeader,
-            >,
-        >,
-    > {
+    fn send(&mut self, header: &RequestHeader, payload: &[u8]) -> Result<Option<Pending>> {
         let conn = self.connection()?;
         let mut loan = conn.port.loan_slice_uninit(payload.len()).map_err(|e| {
             ServiceError::ipc(format!("loaning {} bytes of shared memory", payload.len()))(e)

@@ -34,6 +34,8 @@ pub struct Handler {
     served: u64,
     errors: u64,
     panicked: u64,
+    /// `prepare` hints taken (the server answers none).
+    hints: u64,
     /// The outcome of the last SIGHUP reload (None: none yet).
     last_reload: Option<serde_json::Value>,
     latency: LatencyWindow,
@@ -50,6 +52,7 @@ impl Handler {
             served: 0,
             errors: 0,
             panicked: 0,
+            hints: 0,
             last_reload: None,
             latency: LatencyWindow::new(1024),
         }
@@ -69,6 +72,11 @@ impl Handler {
         self.last_reload = Some(
             serde_json::json!({"ok": false, "error": error, "at_uptime_s": self.started.elapsed().as_secs_f64()}),
         );
+    }
+
+    /// A `prepare` hint was taken (counted for `bas info`).
+    pub fn hinted(&mut self) {
+        self.hints += 1;
     }
 
     pub fn info(&self) -> &ServerInfo {
@@ -220,6 +228,7 @@ impl Handler {
         v["requests_served"] = self.served.into();
         v["requests_refused"] = self.errors.into();
         v["requests_panicked"] = self.panicked.into();
+        v["prepare_hints"] = self.hints.into();
         v["last_reload"] = self.last_reload.clone().unwrap_or_default();
         v["uptime_s"] = self.started.elapsed().as_secs_f64().into();
         v

@@ -46,7 +46,8 @@ pub fn serve_rpc(node: &Node<Svc>, name: &str, max_clients: usize) -> Result<Rpc
         .max_servers(1)
         .max_clients(max_clients.max(1))
         .max_nodes(max_clients.max(1) + 4)
-        .max_active_requests_per_client(1)
+        // A request, and a `prepare` hint whose pending answer the client holds until it.
+        .max_active_requests_per_client(2)
         .max_loaned_requests(1)
         .max_response_buffer_size(1)
         .max_borrowed_responses_per_pending_response(1)

@@ -6,6 +6,7 @@ use crate::cadence::{Cadence, Next};
 use crate::error::{Result, ServiceError};
 use crate::handler::Handler;
 use crate::ipc::{self, Rpc, Svc, WakeListener};
+use crate::wire::{self, kind};
 use bas_gate::Calibrator;
 use iceoryx2::identifiers::UniqueClientId;
 use iceoryx2::port::server::Server as IoxServer;
@@ -27,7 +28,8 @@ pub enum WaitStrategy {
     /// when idle.
     Hybrid,
     /// Hybrid, and learn each client's period: block until shortly before its next chunk is
-    /// due, then spin until it comes, so a robot at 5-50 Hz finds the server awake.
+    /// due, then spin until it comes, so a robot at 5-50 Hz finds the server awake. A client
+    /// that sends `prepare` hints is expected at its hints instead.
     Cadence,
 }
 
@@ -96,6 +98,8 @@ pub struct Server {
 
 /// The cadence wait starts spinning at least this long before a chunk is due.
 const MIN_MARGIN: Duration = Duration::from_millis(1);
+/// The furthest a `prepare` hint may point ahead (10 s); a larger one counts as this.
+const MAX_HINT_US: u64 = 10_000_000;
 
 impl Server {
     /// Cleans up after crashed processes, opens the services and claims the single server slot.
@@ -154,11 +158,24 @@ impl Server {
                     return n;
                 }
             };
+            let header = *req.user_header();
+            if header.kind == kind::PREPARE
+                && header.magic == wire::MAGIC
+                && header.version == wire::PROTOCOL_VERSION
+            {
+                // A hint, not a request: nothing is answered, and only `bas info` counts it.
+                self.handler.hinted();
+                if self.cfg.wait == WaitStrategy::Cadence {
+                    let now = Instant::now();
+                    let within = Duration::from_micros(header.step.min(MAX_HINT_US));
+                    self.cadence.expect(req.origin(), now, now + within);
+                }
+                continue;
+            }
             n += 1;
             if self.cfg.wait == WaitStrategy::Cadence {
                 self.cadence.arrived(req.origin(), Instant::now(), self.spinning);
             }
-            let header = *req.user_header();
             let resp = self.handler.handle(&header, req.payload(), &mut self.out);
             if self.out.is_empty() {
                 self.out.push(0); // a loan needs at least one byte; the header says what it means

@@ -16,6 +16,8 @@ pub mod kind {
     pub const CALIBRATE: u16 = 1;
     pub const PROBE: u16 = 2;
     pub const INFO: u16 = 3;
+    /// No answer: the client's next request comes in `step` microseconds (`Client::prepare`).
+    pub const PREPARE: u16 = 4;
 }
 
 /// Response status codes.

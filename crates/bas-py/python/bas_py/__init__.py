@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Optional, Sequence, Union
 
@@ -132,9 +133,36 @@ class Client(_Calibrates):
     def __init__(self, service: str = "bas/calibrate", timeout: float = 2.0):
         self._native = _native.Client(service, float(timeout))
 
+    def prepare(self, within: float) -> None:
+        """Hint that the next ``calibrate`` comes in about ``within`` seconds: call it when the
+        carrier's inference starts (the openpi and LeRobot adapters do). A ``bas serve --wait
+        cadence`` server then wakes shortly before the chunk instead of when it arrives."""
+        if isinstance(within, bool) or not isinstance(within, (int, float)):
+            raise TypeError(f"within must be a number of seconds, got {type(within).__name__}")
+        self._native.prepare(float(within))
+
     def info(self) -> dict:
         """Server metadata: checkpoint, dims, layout, encoder, action space, modes, latency."""
         return json.loads(self._native.info())
+
+
+class _InferenceHint:
+    """Times the carrier's inference and, as each starts, tells a ``Client`` when the chunk will
+    come (``Client.prepare``, from a running mean of the past ones). In-process calibrators have
+    nothing to wake, so they get no hint."""
+
+    def __init__(self, calibrator: Any):
+        self._prepare = getattr(calibrator, "prepare", None)
+        self._mean: Optional[float] = None
+
+    def start(self) -> float:
+        if self._prepare is not None and self._mean is not None:
+            self._prepare(self._mean)
+        return time.perf_counter()
+
+    def done(self, started: float) -> None:
+        d = time.perf_counter() - started
+        self._mean = d if self._mean is None else self._mean + 0.2 * (d - self._mean)
 
 
 class Calibrator(_Calibrates):

@@ -15,6 +15,8 @@ from typing import Any, Deque, Dict, Optional
 
 import numpy as np
 
+from . import _InferenceHint
+
 
 def _to_numpy(x: Any) -> np.ndarray:
     if hasattr(x, "detach"):  # a torch tensor
@@ -41,6 +43,7 @@ class CalibratedPolicy:
         self._n = n_action_steps or getattr(getattr(policy, "config", None), "n_action_steps", None)
         self._queue: Deque[Any] = deque()
         self._chunk = 0
+        self._hint = _InferenceHint(calibrator)
 
     def _tasks(self, batch: Dict, size: int) -> list:
         if self._task_key not in batch:
@@ -52,7 +55,9 @@ class CalibratedPolicy:
         return tasks
 
     def predict_action_chunk(self, batch: Dict) -> Any:
+        t0 = self._hint.start()
         raw = self.policy.predict_action_chunk(batch)
+        self._hint.done(t0)
         chunk = _to_numpy(raw)
         if chunk.ndim != 3:
             raise ValueError(f"predict_action_chunk must return [B, chunk, dim], got shape {chunk.shape}")

@@ -15,6 +15,8 @@ from typing import Any, Dict
 
 import numpy as np
 
+from . import _InferenceHint
+
 try:  # openpi-client's interface when it is installed; a plain base otherwise.
     from openpi_client.base_policy import BasePolicy as _Base
 except ImportError:  # pragma: no cover - exercised only without openpi-client
@@ -23,7 +25,8 @@ except ImportError:  # pragma: no cover - exercised only without openpi-client
 
 class CalibratedPolicy(_Base):  # type: ignore[misc,valid-type]
     """An openpi ``BasePolicy`` whose ``infer`` returns calibrated ``actions`` plus ``bas_trace``
-    and ``bas_timing`` (ms, the reference's keys)."""
+    and ``bas_timing`` (ms, the reference's keys). With a ``bas_py.Client`` it hints the server
+    when each chunk will come (``Client.prepare``) as the inner policy's inference starts."""
 
     def __init__(self, inner: Any, calibrator: Any, mode: str = "core", prompt_key: str = "prompt"):
         if not hasattr(inner, "infer"):
@@ -35,12 +38,14 @@ class CalibratedPolicy(_Base):  # type: ignore[misc,valid-type]
         self._mode = mode
         self._prompt_key = prompt_key
         self._chunk = 0
+        self._hint = _InferenceHint(calibrator)
 
     def infer(self, obs: Dict) -> Dict:  # noqa: D401
         if self._prompt_key not in obs:
             raise KeyError(f"observation has no {self._prompt_key!r}: the instruction is needed to calibrate")
-        t0 = time.perf_counter()
+        t0 = self._hint.start()
         out = dict(self._inner.infer(obs))
+        self._hint.done(t0)
         t1 = time.perf_counter()
         if "actions" not in out:
             raise KeyError("the inner policy returned no 'actions'")
