@@ -3,7 +3,8 @@
 # [SECONDS] [TARGET...]`, SECONDS per target (default 600), all targets when none is named. Needs
 # the nightly toolchain and cargo-fuzz (both installed here when missing). New inputs that reach new
 # code go into fuzz/corpus/TARGET, which is then minimised (commit it); a crash leaves its input in
-# fuzz/artifacts/TARGET and makes this script fail. Prints each target's executions.
+# fuzz/artifacts/TARGET and makes this script fail (once fixed, copy it into fuzz/regressions/TARGET,
+# which every run also reads and the stable test replays). Prints each target's executions.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds="${1:-600}"
@@ -17,15 +18,18 @@ cargo +nightly fuzz build
 
 mkdir -p fuzz/logs
 for t in "${targets[@]}"; do
-    mkdir -p "fuzz/corpus/$t"
+    mkdir -p "fuzz/corpus/$t" "fuzz/regressions/$t"
     # 4 GiB is far above what any target needs: an input that makes one allocate that much is a bug.
-    cargo +nightly fuzz run "$t" "fuzz/corpus/$t" -- -max_total_time="$seconds" \
+    cargo +nightly fuzz run "$t" "fuzz/corpus/$t" "fuzz/regressions/$t" -- -max_total_time="$seconds" \
         -rss_limit_mb=4096 -timeout=10 -print_final_stats=1 > "fuzz/logs/$t.log" 2>&1 || {
         echo "$t: FAILED (input in fuzz/artifacts/$t, log fuzz/logs/$t.log)" >&2
         tail -30 "fuzz/logs/$t.log" >&2
         exit 1
     }
     cargo +nightly fuzz cmin "$t" "fuzz/corpus/$t" > "fuzz/logs/$t.cmin.log" 2>&1
+    # cmin renames what it keeps; the named seeds go back in (tests/corpus.rs checks them).
+    BAS_WRITE_SEEDS=1 cargo test --release --quiet -p bas-fuzz --test corpus the_corpus_holds_the_seeds \
+        > "fuzz/logs/$t.seeds.log" 2>&1
     runs=$(grep -o 'stat::number_of_executed_units: *[0-9]*' "fuzz/logs/$t.log" | grep -o '[0-9]*$')
     echo "$t: ${seconds} s, ${runs} executions, no crash; corpus $(ls "fuzz/corpus/$t" | wc -l) files"
 done

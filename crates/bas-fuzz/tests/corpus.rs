@@ -1,6 +1,7 @@
-//! Replays the committed corpus of every fuzz target (`fuzz/corpus/<target>/`) through its body
-//! on stable: what libFuzzer kept (the seeds, the inputs that reached new code, and the inputs of
-//! crashes found and fixed) must pass in every test run. Longer runs: `scripts/fuzz.sh`.
+//! Replays the committed corpus of every fuzz target (`fuzz/corpus/<target>/`: the seeds and the
+//! inputs that reached new code) and the inputs of crashes found and fixed
+//! (`fuzz/regressions/<target>/`) through its body on stable: each must pass in every test run.
+//! Longer runs: `scripts/fuzz.sh`.
 
 use std::path::{Path, PathBuf};
 
@@ -8,18 +9,30 @@ fn corpus(target: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/corpus").join(target)
 }
 
+/// Inputs of crashes found and fixed, kept under their own names (minimising the corpus renames
+/// what it keeps).
+fn regressions(target: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/regressions").join(target)
+}
+
+fn files(dir: &Path) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = match std::fs::read_dir(dir) {
+        Ok(d) => d.map(|e| e.expect("a corpus entry").path()).collect(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => panic!("{}: {e}", dir.display()),
+    };
+    files.sort();
+    files
+}
+
 #[test]
 fn every_target_passes_its_committed_corpus() {
     for (name, body) in bas_fuzz::NAMES.iter().zip(bas_fuzz::TARGETS) {
         let dir = corpus(name);
-        let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
-            .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-            .map(|e| e.expect("a corpus entry").path())
-            .collect();
-        files.sort();
+        let kept = files(&dir);
         // Every target has at least its seeds.
-        assert!(!files.is_empty(), "{name}: no corpus in {}", dir.display());
-        for f in &files {
+        assert!(!kept.is_empty(), "{name}: no corpus in {}", dir.display());
+        for f in kept.iter().chain(&files(&regressions(name))) {
             let data = std::fs::read(f).expect("a corpus file");
             let r = std::panic::catch_unwind(|| body(&data));
             assert!(r.is_ok(), "{name}: {} fails its property", f.display());
