@@ -172,13 +172,18 @@ impl Workload {
         Ok(s)
     }
 
-    /// One chunk over the shared-memory service (the probe request first in pres/full). With
-    /// `prepare`, the client first hints that its chunk comes in that long and sleeps it (the
-    /// carrier's inference stand-in); the timing starts after the sleep.
-    pub fn ipc(&self, c: &mut Client, prepare: Option<Duration>) -> Result<Sample> {
-        if let Some(lead) = prepare {
-            c.prepare(lead)?;
-            std::thread::sleep(lead);
+    /// One chunk over the shared-memory service (the probe request first in pres/full), after
+    /// `infer` of computing (a busy loop: the carrier's inference stand-in), hinted to the
+    /// server with `prepare` when that starts if `hint`; the timing starts after it.
+    pub fn ipc(&self, c: &mut Client, infer: Option<Duration>, hint: bool) -> Result<Sample> {
+        if let Some(lead) = infer {
+            if hint {
+                c.prepare(lead)?;
+            }
+            let end = Instant::now() + lead;
+            while Instant::now() < end {
+                std::hint::spin_loop();
+            }
         }
         let mut s = Sample::new();
         let t0 = Instant::now();
@@ -224,7 +229,8 @@ pub fn ipc(
     p: &Protocol,
     w: &Workload,
     idle_secs: f64,
-    prepare: Option<Duration>,
+    infer: Option<Duration>,
+    hint: bool,
 ) -> Result<serde_json::Value> {
     let service = format!("bas/bench-{}", std::process::id());
     let wait_name = wait.as_str();
@@ -236,9 +242,10 @@ pub fn ipc(
     let mut client = Client::connect(&service, opts)?;
     let io = |source| ServiceError::Io { what: "reading the server's CPU time".into(), source };
     let (c0, t0) = (cpu_seconds(pid).map_err(io)?, Instant::now());
-    let mut s = summarize(&p.run(|| w.ipc(&mut client, prepare))?);
+    let mut s = summarize(&p.run(|| w.ipc(&mut client, infer, hint))?);
     s["wait"] = wait_name.into();
-    s["prepare_ms"] = prepare.map(|d| d.as_secs_f64() * 1e3).into();
+    s["infer_ms"] = infer.map(|d| d.as_secs_f64() * 1e3).into();
+    s["prepare"] = hint.into();
     // The server's CPU while a client calls (at a cadence: what the waiting costs).
     let used = cpu_seconds(pid).map_err(io)? - c0;
     s["run_cpu_percent"] = (100.0 * used / t0.elapsed().as_secs_f64()).into();
@@ -369,10 +376,14 @@ pub struct LatencyOptions {
     /// reported beside the same client's trivial operation after the same sleep.
     #[cfg_attr(feature = "cli", arg(long))]
     pub period_ms: Option<f64>,
-    /// ipc: before each chunk the client sends `prepare` with this lead and sleeps it (the
-    /// carrier's inference stand-in); the chunk's timing starts after the sleep.
+    /// ipc: before each chunk the client computes this long (a busy loop, the carrier's
+    /// inference stand-in); the chunk's timing starts after it.
     #[cfg_attr(feature = "cli", arg(long))]
-    pub prepare_ms: Option<f64>,
+    pub infer_ms: Option<f64>,
+    /// ipc, with --infer-ms: the client sends `prepare` (the chunk comes in infer-ms) as its
+    /// inference starts, as the bas_py adapters do.
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub prepare: bool,
 }
 
 impl LatencyOptions {
@@ -390,14 +401,19 @@ impl LatencyOptions {
                 )));
             }
         };
-        let prepare = match self.prepare_ms {
+        let infer = match self.infer_ms {
+            None if self.prepare => {
+                return Err(ServiceError::Config(
+                    "--prepare hints the inference's end: give its length with --infer-ms".into(),
+                ));
+            }
             None => None,
             Some(ms) if ms.is_finite() && ms > 0.0 && ms <= 1_000.0 => {
                 Some(Duration::from_secs_f64(ms / 1e3))
             }
             Some(ms) => {
                 return Err(ServiceError::Config(format!(
-                    "--prepare-ms {ms}: expected a number of milliseconds in (0, 1000]"
+                    "--infer-ms {ms}: expected a number of milliseconds in (0, 1000]"
                 )));
             }
         };
@@ -434,7 +450,8 @@ impl LatencyOptions {
                     &p,
                     &w,
                     self.idle_secs,
-                    prepare,
+                    infer,
+                    self.prepare,
                 )?,
                 "websocket" => websocket(&cal, &p, &w, None)?,
                 "openpi" => websocket(&cal, &p, &w, Some(openpi_script))?,
@@ -449,7 +466,7 @@ impl LatencyOptions {
         let ratios = ratios(&transports);
         let first = names.first().and_then(|n| transports.get(*n)).cloned().unwrap_or_default();
         Ok(serde_json::json!({
-            "protocol": { "chunks_per_pass": self.chunks, "passes": self.passes, "warmup_per_pass": self.warmup, "period_ms": self.period_ms, "prepare_ms": self.prepare_ms, "shape": [h, d], "mode": w.mode, "image": if w.needs_probe() { Some(self.image) } else { None }, "complete": p.is_complete() },
+            "protocol": { "chunks_per_pass": self.chunks, "passes": self.passes, "warmup_per_pass": self.warmup, "period_ms": self.period_ms, "infer_ms": self.infer_ms, "prepare": self.prepare, "shape": [h, d], "mode": w.mode, "image": if w.needs_probe() { Some(self.image) } else { None }, "complete": p.is_complete() },
             "machine": { "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0) },
             "end_to_end": first["end_to_end"],
             "transports": transports,

@@ -208,7 +208,8 @@ impl Client {
         let header = RequestHeader {
             kind: kind::PREPARE,
             request_id: self.next_id,
-            step: u64::try_from(within.as_micros()).unwrap_or(u64::MAX),
+            step: wire::monotonic_ns()
+                .saturating_add(u64::try_from(within.as_nanos()).unwrap_or(u64::MAX)),
             ..Default::default()
         };
         // Dropped before the server takes it, the hint would be withdrawn: keep it until the

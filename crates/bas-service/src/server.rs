@@ -98,8 +98,8 @@ pub struct Server {
 
 /// The cadence wait starts spinning at least this long before a chunk is due.
 const MIN_MARGIN: Duration = Duration::from_millis(1);
-/// The furthest a `prepare` hint may point ahead (10 s); a larger one counts as this.
-const MAX_HINT_US: u64 = 10_000_000;
+/// The furthest a `prepare` hint may point ahead (10 s); a later one counts as this.
+const MAX_HINT_NS: u64 = 10_000_000_000;
 
 impl Server {
     /// Cleans up after crashed processes, opens the services and claims the single server slot.
@@ -166,9 +166,10 @@ impl Server {
                 // A hint, not a request: nothing is answered, and only `bas info` counts it.
                 self.handler.hinted();
                 if self.cfg.wait == WaitStrategy::Cadence {
-                    let now = Instant::now();
-                    let within = Duration::from_micros(header.step.min(MAX_HINT_US));
-                    self.cadence.expect(req.origin(), now, now + within);
+                    // On the client's clock: not late by however long this server took to wake.
+                    let (now, now_ns) = (Instant::now(), wire::monotonic_ns());
+                    let within = header.step.saturating_sub(now_ns).min(MAX_HINT_NS);
+                    self.cadence.expect(req.origin(), now, now + Duration::from_nanos(within));
                 }
                 continue;
             }

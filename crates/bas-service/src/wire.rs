@@ -16,8 +16,18 @@ pub mod kind {
     pub const CALIBRATE: u16 = 1;
     pub const PROBE: u16 = 2;
     pub const INFO: u16 = 3;
-    /// No answer: the client's next request comes in `step` microseconds (`Client::prepare`).
+    /// No answer: the client's next request comes at `step`, CLOCK_MONOTONIC nanoseconds
+    /// (`Client::prepare`; `monotonic_ns`).
     pub const PREPARE: u16 = 4;
+}
+
+/// CLOCK_MONOTONIC in nanoseconds: one clock for every process on the machine, so a client can
+/// say when its request comes and the server need not time the hint by when it woke to take it.
+pub fn monotonic_ns() -> u64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec to the valid pointer it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut t) };
+    u64::try_from(t.tv_sec).unwrap_or(0) * 1_000_000_000 + u64::try_from(t.tv_nsec).unwrap_or(0)
 }
 
 /// Response status codes.
