@@ -13,7 +13,7 @@ use crate::rollout::{Backend, ChunkSource, EpisodeResult, MaskSource, RolloutErr
 use bas_gate::{BoxError, Mode};
 use bas_piper::bus::VirtualBus;
 use bas_piper::driver::{Driver, DriverConfig};
-use bas_piper::ee::EePlanner;
+use bas_piper::ee::{self, EePlanner};
 use bas_piper::emulator::{Emulator, EmulatorConfig};
 use bas_piper::executor::{ChunkExecutor, ExecReport, JointChunk};
 use bas_piper::kinematics::Kinematics;
@@ -236,8 +236,10 @@ fn play<'e>(
             Some(p) if (p.pose().0 - k.tcp_pose(&measured).0).length() < RESYNC_M => p,
             _ => EePlanner::new(k.clone(), measured, gripper),
         };
-        // Checked whole before a row is sent; rows from the first refused one (out of reach, an
-        // IK branch jump, a singularity) are not sent, and the arm holds at the last planned row.
+        // Checked whole before a row is sent; from the first refused row (out of reach, an IK
+        // branch jump, a singularity) the arm holds the last planned joints, while the gripper
+        // still follows each row, as the simulator's controller does (a grasp just below reach
+        // still closes).
         let (mut chunk, refusal) = p.prefix(r.chunks - 1, &rows64, rows);
         if let Some(e) = refusal {
             tracing::debug!("step {step}: {e}");
@@ -250,6 +252,11 @@ fn play<'e>(
             let (j, g) = driver.joints();
             [j[0], j[1], j[2], j[3], j[4], j[5], g]
         });
+        for a in rows64.iter().take(rows).skip(chunk.len()) {
+            let mut held = here;
+            held[6] = ee::opening(a[6], gripper);
+            chunk.push(held);
+        }
         chunk.resize(rows, here);
         planner = Some(p);
         hold = chunk.last().copied();
