@@ -23,18 +23,18 @@ pub struct ShardArgs {
     #[arg(long)]
     pub keys: PathBuf,
     /// PATH=LOCAL: the files of PATH (as the options name it) are in LOCAL here. Repeatable.
-    #[arg(long = "file", value_parser = pair)]
+    #[arg(long = "file", value_parser = pair::<PathBuf>)]
     pub files: Vec<(PathBuf, PathBuf)>,
     /// CHECKPOINT=SERVICE: calibrate CHECKPOINT's arms through this running `bas serve`
     /// (the node's). Without any, the shard starts its own servers.
-    #[arg(long = "service", value_parser = pair)]
-    pub services: Vec<(PathBuf, PathBuf)>,
+    #[arg(long = "service", value_parser = pair::<String>)]
+    pub services: Vec<(PathBuf, String)>,
     /// Episodes at once in this process.
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
 }
 
-fn pair(s: &str) -> Result<(PathBuf, PathBuf), String> {
+fn pair<T: for<'a> From<&'a str>>(s: &str) -> Result<(PathBuf, T), String> {
     s.split_once('=')
         .map(|(a, b)| (a.into(), b.into()))
         .ok_or_else(|| format!("`{s}`: expected PATH=VALUE"))
@@ -50,8 +50,7 @@ pub fn run(a: ShardArgs) -> Result<()> {
     let plan: Plan = read_json(&a.plan, "a campaign plan")?;
     let options: EvalOptions = read_json(&a.options, "bas eval options")?;
     let keys: Vec<Key> = read_json(&a.keys, "a JSON list of episode keys")?;
-    let services: HashMap<PathBuf, String> =
-        a.services.iter().map(|(c, s)| (c.clone(), s.display().to_string())).collect();
+    let services: HashMap<PathBuf, String> = a.services.into_iter().collect();
     let shard = Shard {
         plan,
         options,

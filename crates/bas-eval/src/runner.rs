@@ -231,7 +231,7 @@ impl EvalOptions {
             settings["arm_path"] = serde_json::json!(self.arm_path);
         }
         if let Some(n) = self.execute {
-            Carrier::load_executing(&at(&self.carrier), Some(n)).map_err(RolloutError::from)?;
+            // Checked against the carrier's chunk length where it is loaded.
             settings["execute"] = n.into();
         }
         let mut files = std::collections::BTreeMap::new();

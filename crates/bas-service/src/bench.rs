@@ -390,33 +390,13 @@ impl LatencyOptions {
     /// Runs every transport in turn (`exe` serves the ipc run, `openpi_script` is the
     /// openpi-client baseline) and returns the report: protocol, per-transport stages, ratios.
     pub fn run(&self, exe: &Path, openpi_script: &Path) -> Result<serde_json::Value> {
-        let period = match self.period_ms {
-            None => None,
-            Some(ms) if ms.is_finite() && ms > 0.0 && ms <= 10_000.0 => {
-                Some(Duration::from_secs_f64(ms / 1e3))
-            }
-            Some(ms) => {
-                return Err(ServiceError::Config(format!(
-                    "--period-ms {ms}: expected a number of milliseconds in (0, 10000]"
-                )));
-            }
-        };
-        let infer = match self.infer_ms {
-            None if self.prepare => {
-                return Err(ServiceError::Config(
-                    "--prepare hints the inference's end: give its length with --infer-ms".into(),
-                ));
-            }
-            None => None,
-            Some(ms) if ms.is_finite() && ms > 0.0 && ms <= 1_000.0 => {
-                Some(Duration::from_secs_f64(ms / 1e3))
-            }
-            Some(ms) => {
-                return Err(ServiceError::Config(format!(
-                    "--infer-ms {ms}: expected a number of milliseconds in (0, 1000]"
-                )));
-            }
-        };
+        let period = millis("--period-ms", self.period_ms, 10_000.0)?;
+        if self.prepare && self.infer_ms.is_none() {
+            return Err(ServiceError::Config(
+                "--prepare hints the inference's end: give its length with --infer-ms".into(),
+            ));
+        }
+        let infer = millis("--infer-ms", self.infer_ms, 1_000.0)?;
         let p = Protocol {
             chunks_per_pass: self.chunks,
             passes: self.passes,
@@ -472,6 +452,19 @@ impl LatencyOptions {
             "transports": transports,
             "ratios": ratios,
         }))
+    }
+}
+
+/// A flag's milliseconds as a duration, refused unless in (0, max].
+fn millis(flag: &str, ms: Option<f64>, max: f64) -> Result<Option<Duration>> {
+    match ms {
+        None => Ok(None),
+        Some(ms) if ms.is_finite() && ms > 0.0 && ms <= max => {
+            Ok(Some(Duration::from_secs_f64(ms / 1e3)))
+        }
+        Some(ms) => Err(ServiceError::Config(format!(
+            "{flag} {ms}: expected a number of milliseconds in (0, {max}]"
+        ))),
     }
 }
 

@@ -270,8 +270,8 @@ def run_campaign(dir: Path, address: Optional[str] = None, workers: int = 2, sha
         shipped = {path: (digest, ray.put(content)) for path, (digest, content) in shipped.items()}
         plan_obj = json.loads(plan)
         checkpoints = sorted({a["checkpoint"] for a in plan_obj["arms"] if a.get("checkpoint")})
-        backend = json.loads(options).get("backend", "Service")
-        config_path = json.loads(options).get("serve_config")
+        opts = json.loads(options)
+        backend, config_path = opts.get("backend", "Service"), opts.get("serve_config")
         node_ids = [n["NodeID"] for n in ray.nodes() if n.get("Alive")]
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy  # noqa: PLC0415
 
