@@ -273,6 +273,26 @@ fn chunk_executor_plays_chunks_and_counts_underruns() {
         0,
         "holding the last target keeps the watchdog quiet"
     );
+    // Closed loop: each row becomes its target only when its deadline comes, from the joints the
+    // driver measures then (here: 0.05 rad past them on joint 1, so the arm keeps walking).
+    let (tx, rx) = std::sync::mpsc::channel::<Vec<f64>>();
+    tx.send(vec![0.05; 5]).unwrap();
+    tx.send(vec![0.05; 5]).unwrap();
+    drop(tx);
+    let mut made = Vec::new();
+    let mut sent = Vec::new();
+    let target = |step: &f64| {
+        let (j, g) = driver.joints();
+        made.push(j[0]);
+        [j[0] + step, j[1], j[2], j[3], j[4], j[5], g]
+    };
+    let r = exec.run_closed_loop(&rx, target, |s| sent.push(s.row[0])).unwrap();
+    assert_eq!((r.chunks, r.commands), (2, 10));
+    assert_eq!(sent.len(), 10);
+    for (k, (m, s)) in made.iter().zip(&sent).enumerate() {
+        assert!((s - m - 0.05).abs() < 1e-12, "row {k}: sent {s}, measured {m} just before");
+    }
+    assert!(made[9] > made[0] + 0.1, "the arm followed the rows: {made:?}");
 }
 
 fn bas(args: &[&str]) -> std::process::Output {

@@ -144,7 +144,7 @@ fn robot(dir: &std::path::Path) -> Result<()> {
         ..Default::default()
     };
     println!(
-        "robot loop: assets/carrier on object_milk (clean), each chunk calibrated by a `bas serve` for assets/sim-checkpoint (core),\n  planned by the driver-side IK, played by the chunk executor at 20 Hz through the PiPER driver over a virtual CAN bus\n  to the emulator moving the episode's Rapier arm (real time: at most 14 s)"
+        "robot loop: assets/carrier on object_milk (clean), each chunk calibrated by a `bas serve` for assets/sim-checkpoint (core),\n  played by the chunk executor at 20 Hz, each row planned by the driver-side IK as it is sent, through the PiPER driver over a virtual CAN bus\n  to the emulator moving the episode's Rapier arm (real time: at most 14 s)"
     );
     let mut campaign = options.prepare(&dir.join("campaign"))?;
     let exe = std::env::current_exe()?;
@@ -153,7 +153,7 @@ fn robot(dir: &std::path::Path) -> Result<()> {
     let row = campaign.store.rows.last().ok_or_else(|| anyhow::anyhow!("no episode ran"))?;
     let (r, can) = (&row.result, row.result.can.clone().unwrap_or_default());
     println!(
-        "{:?} after {} steps ({} chunks, {:.1} s); command lateness p50 {:.0} / p95 {:.0} / p99 {:.0} us; underruns {}; quick stops {}; rows refused by the planner {}",
+        "{:?} after {} steps ({} chunks, {:.1} s); command lateness p50 {:.0} / p95 {:.0} / p99 {:.0} us; underruns {}; quick stops {}; rows held by the IK {}",
         r.outcome,
         r.steps,
         r.chunks,

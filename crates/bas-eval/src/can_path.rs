@@ -1,8 +1,10 @@
 //! Campaign episodes on the real driver path (`bas eval --arm-path can`, issue 17): the
-//! carrier's chunks, calibrated as on the direct path, become joint targets through the
-//! driver-side IK (`bas_piper::ee::EePlanner`, refused whole before a row is sent), and the chunk
-//! executor plays them over a virtual CAN bus to bas-piper's emulator, whose body is the Rapier
-//! arm of this episode's own world. Camera frames and goal checks come from that same world.
+//! carrier's chunks, calibrated as on the direct path, are played by the chunk executor over a
+//! virtual CAN bus to bas-piper's emulator, whose body is the Rapier arm of this episode's own
+//! world. Each row becomes joint targets through the driver-side IK just before it is sent,
+//! against the joints the driver measures then (`bas_piper::ee::Follower`, the simulator's own
+//! controller plus the driver's singularity guard); a refused row holds. Camera frames and goal
+//! checks come from that same world.
 //!
 //! The episode runs in real time (one step per executed command, 20 Hz). The next chunk is
 //! made while the current chunk's last row runs, as a deployed client pipelines its inference,
@@ -13,10 +15,11 @@ use crate::rollout::{Backend, ChunkSource, EpisodeResult, MaskSource, RolloutErr
 use bas_gate::{BoxError, Mode};
 use bas_piper::bus::VirtualBus;
 use bas_piper::driver::{Driver, DriverConfig};
-use bas_piper::ee::{self, EePlanner};
+use bas_piper::ee::Follower;
 use bas_piper::emulator::{Emulator, EmulatorConfig};
-use bas_piper::executor::{ChunkExecutor, ExecReport, JointChunk};
+use bas_piper::executor::{ChunkExecutor, ExecReport};
 use bas_piper::kinematics::Kinematics;
+use bas_piper::model::PiperModel;
 use bas_piper::record::{CalibrationTrace, PiperRecorder};
 use bas_sim::emulated::PhysicsArm;
 use bas_sim::episode::{CONTROL_HZ, Episode};
@@ -25,7 +28,7 @@ use bas_sim::task::Task;
 use bas_sim::view::{CameraName, View};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 use std::time::{Duration, SystemTime};
 
@@ -53,16 +56,11 @@ pub struct CanStats {
     pub underruns: usize,
     /// Watchdog quick stops (no new target for the watchdog's time).
     pub quick_stops: u64,
-    /// Rows the planner refused (out of reach, an IK branch jump, a singularity) and the rows
-    /// after them in their chunk; the arm held instead.
+    /// Rows the IK refused (out of reach, an IK branch jump, a singularity); the arm held instead.
     pub refused_rows: usize,
     /// Targets the driver refused.
     pub driver_refusals: u64,
 }
-
-/// The commanded TCP is re-based on the measured one when they are further apart than this
-/// (something holds the arm back), as the direct path's controller does.
-const RESYNC_M: f64 = 0.02;
 
 /// Longest wait for one command to go out before the episode is abandoned.
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(2);
@@ -94,13 +92,12 @@ pub fn can_episode(
     mask: MaskSource,
     setup: CanSetup<'_>,
 ) -> Result<EpisodeResult, RolloutError> {
-    let recorder = match setup.record {
-        Some(path) => {
-            Some(PiperRecorder::create(path).map_err(|e| failed("creating the recording", 0, e))?)
-        }
+    let recording = match setup.record {
+        Some(path) => Some(Recording::start(
+            PiperRecorder::create(path).map_err(|e| failed("creating the recording", 0, e))?,
+        )),
         None => None,
     };
-    let recorder = Mutex::new(recorder);
     let (ep, _) = Episode::reset(task, condition, seed)?;
     let mut source = ChunkSource::new(&ep, carrier, mode, backend, mask)?;
     // The first chunk is made from the episode as reset, as on the direct path; the world then
@@ -124,28 +121,47 @@ pub fn can_episode(
         let driver = Driver::start(Box::new(open("opening the driver's bus")?), driver_config())
             .map_err(|e| failed("starting the driver", 0, e))?;
         let mut r = EpisodeResult::new(seed);
-        let (exec_report, refused_rows) = std::thread::scope(|s| {
-            let (chunks, queue) = mpsc::channel::<JointChunk>();
+        let refused = AtomicUsize::new(0);
+        let record = recording.as_ref().map(|r| r.entries.clone());
+        let exec_report = std::thread::scope(|s| {
+            let (chunks, queue) = mpsc::channel::<Vec<[f64; 7]>>();
             let (sent_tx, sent) = mpsc::channel::<()>();
             let exec =
                 ChunkExecutor { driver: &driver, control_hz: CONTROL_HZ, execute_rows: None };
-            let (driver, recorder) = (&driver, &recorder);
+            let (driver, refused, commands) = (&driver, &refused, record.clone());
             let executor = s.spawn(move || {
-                exec.run_observed(&queue, |sent| {
-                    if let Some(rec) = recorder.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+                let (limits, gripper) = driver.limits();
+                let k = Kinematics::piper().within(&limits);
+                let mut follower = Follower::guarded();
+                let mut seed: Option<[f64; 6]> = None;
+                let target = |a: &[f64; 7]| {
+                    let (measured, _) = driver.joints();
+                    let from = *seed.get_or_insert(measured);
+                    let (t, refusal) = follower.row(&k, &measured, from, a, gripper);
+                    if let Some(e) = refusal {
+                        tracing::debug!("row refused: {e}");
+                        refused.fetch_add(1, Ordering::Relaxed);
+                    }
+                    seed = Some(t.joints);
+                    let [j1, j2, j3, j4, j5, j6] = t.joints;
+                    [j1, j2, j3, j4, j5, j6, t.opening]
+                };
+                exec.run_closed_loop(&queue, target, |sent| {
+                    if let Some(rec) = &commands {
                         let (joints, gripper) = driver.joints();
-                        rec.log(sent, joints, gripper);
+                        let _ = rec.send(Entry::Command(*sent, joints, gripper));
                     }
                     let _ = sent_tx.send(());
                 })
             });
-            let io = Io { chunks, sent: &sent, recorder };
-            let played = play(driver, &lock, &mut source, view, carrier, first, io, &mut r);
+            let io = Io { chunks, sent: &sent, record };
+            let played = play(&lock, &mut source, view, carrier, first, io, &mut r);
             // `play` dropped the chunk sender: the executor finishes what it holds and returns.
             let report = executor.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
             let report = report.map_err(|e| failed("executing the chunks", r.steps, e))?;
-            played.map(|refused| (report, refused))
+            played.map(|()| report)
         })?;
+        let refused_rows = refused.into_inner();
         let health = driver.state().health;
         let p = |q: f64| ExecReport::quantile(&exec_report.lateness_us, q);
         r.can = Some(CanStats {
@@ -159,7 +175,7 @@ pub fn can_episode(
             driver_refusals: health.refusals,
         });
         drop(driver.shutdown());
-        if let Some(rec) = recorder.lock().unwrap_or_else(|e| e.into_inner()).take() {
+        if let Some(rec) = recording {
             rec.finish().map_err(|e| failed("finishing the recording", r.steps, e))?;
         }
         Ok(r.finish(&lock()))
@@ -173,18 +189,23 @@ pub fn can_episode(
     }
 }
 
-/// The driver as the campaign runs it: the defaults (joints at most 1.5 rad/s), with the watchdog
-/// at three control periods (a command goes out every 50 ms). Letting the joints move at the
-/// emulated firmware's 3 rad/s was tried on four episodes and lost both successes.
+/// The driver as the campaign runs it: joints as fast as the arm's sheet allows (its URDF
+/// velocity limits, the fastest 5 rad/s; the emulated firmware holds each joint to its own), with
+/// the watchdog at three control periods (a command goes out every 50 ms). The carrier learnt from
+/// the simulator's arm, which moves at those rates: at the driver's default 1.5 rad/s and a
+/// gripper at 0.1 m/s the direct path itself loses half its successes (measured, docs/piper.md).
 fn driver_config() -> DriverConfig {
-    DriverConfig { watchdog: Duration::from_secs_f64(3.0 / CONTROL_HZ), ..DriverConfig::default() }
+    let fastest = PiperModel::piper().velocity_limits.into_iter().fold(0.0, f64::max);
+    DriverConfig {
+        watchdog: Duration::from_secs_f64(3.0 / CONTROL_HZ),
+        max_joint_speed_rad_s: fastest,
+        ..DriverConfig::default()
+    }
 }
 
-/// Observes, makes and plans chunks and hands them to the executor until the episode is done;
-/// each command sent after the first ends a step. Returns the refused rows.
-#[allow(clippy::too_many_arguments)]
+/// Observes and makes chunks and hands their executed rows to the executor until the episode is
+/// done; each command sent after the first ends a step.
 fn play<'e>(
-    driver: &Driver,
     lock: &impl Fn() -> std::sync::MutexGuard<'e, Episode>,
     source: &mut ChunkSource<'_, '_>,
     view: &mut View,
@@ -192,14 +213,10 @@ fn play<'e>(
     first: Observed,
     io: Io<'_>,
     r: &mut EpisodeResult,
-) -> Result<usize, RolloutError> {
-    let Io { chunks, sent, recorder } = io;
-    let (limits, gripper) = driver.limits();
-    let k = Kinematics::piper().within(&limits);
+) -> Result<(), RolloutError> {
+    let Io { chunks, sent, record } = io;
     let rows = carrier.config.execute;
-    let mut planner: Option<EePlanner> = None;
-    let mut hold: Option<[f64; 7]> = None;
-    let (mut refused, mut started) = (0, false);
+    let mut started = false;
     let mut next = Some(first);
     loop {
         let (frame, state, step, reference) = match next.take() {
@@ -207,15 +224,14 @@ fn play<'e>(
             None => {
                 let ep = lock();
                 if ep.done {
-                    return Ok(refused);
+                    return Ok(());
                 }
                 observe(&ep, source, view)?
             }
         };
         let action = source.next(&frame, &state, step, reference, r)?;
-        if let Some(rec) = recorder.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+        if let Some(rec) = &record {
             let t = SystemTime::now();
-            rec.camera(t, frame.width, frame.height, &frame.rgb);
             let trace = CalibrationTrace {
                 chunk: r.chunks - 1,
                 mode: source.mode().to_string(),
@@ -225,49 +241,25 @@ fn play<'e>(
                     .then(|| r.latency_us.last().copied())
                     .flatten(),
             };
-            rec.calibration(t, &trace);
+            let _ = rec.send(Entry::Chunk(t, frame, trace));
         }
-        let rows64: Vec<[f64; 7]> = action
+        let chunk: Vec<[f64; 7]> = action
             .chunks(ACTION_DIM)
+            .take(rows)
             .map(|row| std::array::from_fn(|i| f64::from(row[i])))
             .collect();
-        let (measured, _) = driver.joints();
-        let mut p = match planner.take() {
-            Some(p) if (p.pose().0 - k.tcp_pose(&measured).0).length() < RESYNC_M => p,
-            _ => EePlanner::new(k.clone(), measured, gripper),
-        };
-        // Checked whole before a row is sent; from the first refused row (out of reach, an IK
-        // branch jump, a singularity) the arm holds the last planned joints, while the gripper
-        // still follows each row, as the simulator's controller does (a grasp just below reach
-        // still closes).
-        let (mut chunk, refusal) = p.prefix(r.chunks - 1, &rows64, rows);
-        if let Some(e) = refusal {
-            tracing::debug!("step {step}: {e}");
-            refused += rows - chunk.len();
-        }
-        for row in action.chunks(ACTION_DIM).take(chunk.len()) {
+        for row in action.chunks(ACTION_DIM).take(rows) {
             r.executed(&std::array::from_fn(|i| row[i]));
         }
-        let here = chunk.last().copied().or(hold).unwrap_or_else(|| {
-            let (j, g) = driver.joints();
-            [j[0], j[1], j[2], j[3], j[4], j[5], g]
-        });
-        for a in rows64.iter().take(rows).skip(chunk.len()) {
-            let mut held = here;
-            held[6] = ee::opening(a[6], gripper);
-            chunk.push(held);
-        }
-        chunk.resize(rows, here);
-        planner = Some(p);
-        hold = chunk.last().copied();
+        let n = chunk.len();
         if chunks.send(chunk).is_err() {
-            return Ok(refused); // the executor stopped; its error is reported by the caller
+            return Ok(()); // the executor stopped; its error is reported by the caller
         }
-        for _ in 0..rows {
+        for _ in 0..n {
             sent.recv_timeout(COMMAND_TIMEOUT)
                 .map_err(|e| failed("waiting for a command", step, e))?;
             if std::mem::replace(&mut started, true) && lock().advance_clock() {
-                return Ok(refused);
+                return Ok(());
             }
         }
     }
@@ -275,9 +267,49 @@ fn play<'e>(
 
 /// The loop's ends: chunks to the executor, its sent commands back, the recording.
 struct Io<'a> {
-    chunks: mpsc::Sender<JointChunk>,
+    chunks: mpsc::Sender<Vec<[f64; 7]>>,
     sent: &'a mpsc::Receiver<()>,
-    recorder: &'a Mutex<Option<PiperRecorder>>,
+    record: Option<mpsc::Sender<Entry>>,
+}
+
+/// What the recording thread writes.
+enum Entry {
+    /// A chunk's observation (the agent view) and its calibration trace.
+    Chunk(SystemTime, bas_render::Frame, CalibrationTrace),
+    /// A command as sent, with the joints and gripper the driver measured then.
+    Command(bas_piper::executor::Sent, [f64; 6], f64),
+}
+
+/// The episode's MCAP, written on a thread of its own, so that no file write (a camera frame per
+/// chunk) runs on the executor's thread between two commands or holds a lock the executor needs.
+struct Recording {
+    entries: mpsc::Sender<Entry>,
+    writer: std::thread::JoinHandle<Result<u64, BoxError>>,
+}
+
+impl Recording {
+    fn start(mut rec: PiperRecorder) -> Self {
+        let (entries, queue) = mpsc::channel();
+        let writer = std::thread::spawn(move || {
+            for e in queue {
+                match e {
+                    Entry::Chunk(t, frame, trace) => {
+                        rec.camera(t, frame.width, frame.height, &frame.rgb);
+                        rec.calibration(t, &trace);
+                    }
+                    Entry::Command(sent, joints, gripper) => rec.log(&sent, joints, gripper),
+                }
+            }
+            rec.finish().map_err(BoxError::from)
+        });
+        Self { entries, writer }
+    }
+
+    /// Writes what is queued (every other sender must be gone) and closes the file.
+    fn finish(self) -> Result<u64, BoxError> {
+        drop(self.entries);
+        self.writer.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
+    }
 }
 
 /// What a chunk is made from: the agent view, the state, the step and the reference action.

@@ -4,10 +4,11 @@
 //! range) and applied to a TCP pose in the arm's base frame, the new pose solved with the DLS IK
 //! seeded at the joints commanded last; g is the gripper, -1 open and +1 closed (LIBERO's sign).
 //!
-//! The simulator applies a row per control step to the pose it commanded last (or the measured one
-//! after a contact held the arm back) and holds when [`step`] refuses. The driver ([`EePlanner`])
-//! turns whole chunks into joint targets before their first row is sent, and refuses the chunk
-//! instead: the arm never starts a motion it cannot finish.
+//! A closed-loop controller ([`Follower`]: the simulator's, and the campaign's CAN path) applies a
+//! row per control step to the pose it commanded last (or the measured one after a contact held the
+//! arm back) and holds when [`step`] refuses. `bas piper run` ([`EePlanner`]) turns whole chunks
+//! into joint targets before their first row is sent, and refuses the chunk instead: the arm never
+//! starts a motion it cannot finish.
 
 use crate::driver::DriverError;
 use crate::executor::JointChunk;
@@ -27,6 +28,10 @@ pub const MAX_JOINT_STEP: f64 = 0.35;
 /// y +-0.2 m, 0.02-0.22 m above the table) stay above 0.025; the aligned wrist (joint 5 at 0)
 /// and the arm stretched straight up are below 0.0002 (tested).
 pub const MIN_SINGULAR_VALUE: f64 = 0.005;
+
+/// Commanded and measured TCP further apart than this (something holds the arm back): a
+/// [`Follower`] restarts from the measured pose.
+pub const RESYNC_M: f64 = 0.02;
 
 /// A TCP pose: position (m) and orientation, in the base frame.
 pub type Pose = (DVec3, DQuat);
@@ -106,6 +111,64 @@ pub fn step(
         return Err(EeRefusal::Jump { joint: joint + 1, rad });
     }
     Ok(EeTarget { joints: q, pose: (target_p, target_r), opening: opening(a[6], gripper) })
+}
+
+/// Rows applied one at a time as they are executed, each against the arm as measured then, as
+/// robosuite's OSC re-reads the pose every step: from the pose commanded last while the arm
+/// follows it, from the measured pose when something holds it back (a contact), so the target
+/// never runs away. A refused row holds the joints commanded last while the gripper still follows
+/// the row (a grasp just below reach still closes).
+#[derive(Clone, Debug)]
+pub struct Follower {
+    commanded: Option<Pose>,
+    /// Also refuse targets nearer a singularity than [`MIN_SINGULAR_VALUE`] (the driver's guard;
+    /// the simulated arm has none, and its tables are far from singularities).
+    refuse_singular: bool,
+}
+
+impl Follower {
+    /// The simulator's controller.
+    pub fn simulated() -> Self {
+        Self { commanded: None, refuse_singular: false }
+    }
+
+    /// The driver side's controller: singular targets are refused too.
+    pub fn guarded() -> Self {
+        Self { commanded: None, refuse_singular: true }
+    }
+
+    /// Where row `a` takes the arm, whose joints are `measured` and were commanded to `seed` last
+    /// (rad); `gripper` is the opening range, m. On a refusal the target holds `seed` and the
+    /// refusal says why.
+    pub fn row(
+        &mut self,
+        k: &Kinematics,
+        measured: &[f64; 6],
+        seed: [f64; 6],
+        a: &[f64; 7],
+        gripper: (f64, f64),
+    ) -> (EeTarget, Option<EeRefusal>) {
+        let now = k.tcp_pose(measured);
+        let from = match self.commanded {
+            Some(p) if (p.0 - now.0).length() < RESYNC_M => p,
+            _ => now,
+        };
+        let planned = step(k, from, now.1, seed, a, gripper).and_then(|t| {
+            let sigma = if self.refuse_singular { k.min_singular_value(&t.joints) } else { 1.0 };
+            if sigma < MIN_SINGULAR_VALUE { Err(EeRefusal::Singular { sigma }) } else { Ok(t) }
+        });
+        match planned {
+            Ok(t) => {
+                self.commanded = Some(t.pose);
+                (t, None)
+            }
+            Err(e) => {
+                let g = if a[6].is_finite() { a[6] } else { 0.0 };
+                let held = EeTarget { joints: seed, pose: from, opening: opening(g, gripper) };
+                (held, Some(e))
+            }
+        }
+    }
 }
 
 /// Turns end-effector delta chunks into joint chunks on the driver's side, chunk by chunk, each
@@ -238,6 +301,37 @@ mod tests {
         let mut s = EePlanner::new(k.clone(), [0.0; 6], (0.0, 0.07));
         let e = s.chunk(0, &[[0.0; 7]], 1).unwrap_err().to_string();
         assert!(e.contains("singularity"), "{e}");
+    }
+
+    #[test]
+    fn a_follower_re_bases_on_the_measured_arm_and_holds_refused_rows() {
+        let k = Kinematics::piper();
+        let g = (0.0, 0.07);
+        let (start, _) = k.tcp_pose(&READY);
+        let down = [0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0];
+        let mut f = Follower::guarded();
+        // The arm follows: the second row applies to the first row's commanded pose.
+        let (t1, none) = f.row(&k, &READY, READY, &down, g);
+        assert!(none.is_none());
+        let (t2, _) = f.row(&k, &t1.joints, t1.joints, &down, g);
+        assert!((t2.pose.0 - start + DVec3::new(0.0, 0.0, 0.1)).length() < 1e-9);
+        // Held back (a contact: the arm still measures READY): the third row starts from the
+        // measured pose, 5 cm below it, not 15 cm below the start.
+        let (t3, _) = f.row(&k, &READY, t2.joints, &down, g);
+        assert!((t3.pose.0 - start + DVec3::new(0.0, 0.0, 0.05)).length() < 1e-9, "{}", t3.pose.0);
+        assert!((k.tcp_pose(&t3.joints).0 - t3.pose.0).length() < IK_TOLERANCE_M);
+        // A refused row (here a NaN) holds the joints commanded last; the gripper follows the row
+        // and the next good row plans from where the follower was.
+        let nan = [f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+        let (held, why) = f.row(&k, &t3.joints, t3.joints, &nan, g);
+        assert!(matches!(why, Some(EeRefusal::NonFinite { index: 0, .. })), "{why:?}");
+        assert_eq!((held.joints, held.opening), (t3.joints, 0.07));
+        let (t4, _) = f.row(&k, &t3.joints, t3.joints, &down, g);
+        assert!((t4.pose.0 - t3.pose.0 + DVec3::new(0.0, 0.0, 0.05)).length() < 1e-9);
+        // The guarded follower refuses singular targets; the simulated one does not.
+        let (_, why) = Follower::guarded().row(&k, &[0.0; 6], [0.0; 6], &[0.0; 7], g);
+        assert!(matches!(why, Some(EeRefusal::Singular { .. })), "{why:?}");
+        assert!(Follower::simulated().row(&k, &[0.0; 6], [0.0; 6], &[0.0; 7], g).1.is_none());
     }
 
     #[test]

@@ -11,6 +11,7 @@
 use crate::bus::{BusError, CanBus};
 use crate::codec::*;
 use crate::kinematics::Kinematics;
+use crate::model::PiperModel;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -35,8 +36,13 @@ pub struct EmulatorConfig {
     /// Driver slow frames (0x261-0x266) every this many periods (40 Hz at 200 Hz).
     #[cfg_attr(feature = "cli", arg(skip = 5u64))]
     pub slow_every: u64,
-    #[cfg_attr(feature = "cli", arg(skip = 3.0))]
-    pub max_speed_rad_s: f64,
+    /// How fast the firmware moves each joint's set point toward its target, rad/s (the arm's
+    /// URDF velocity limits; reported in the 0x473 limit replies).
+    #[cfg_attr(feature = "cli", arg(skip = PiperModel::piper().velocity_limits))]
+    pub max_speed_rad_s: [f64; 6],
+    /// How fast the gripper's set point moves, m/s of opening (the URDF's fingers).
+    #[cfg_attr(feature = "cli", arg(skip = PiperModel::piper().gripper_speed_m_s))]
+    pub gripper_speed_m_s: f64,
     /// Report swapped (min > max) limits, as an ex-leader arm can.
     #[cfg_attr(feature = "cli", arg(long))]
     pub nonsense_limits: bool,
@@ -44,12 +50,14 @@ pub struct EmulatorConfig {
 
 impl Default for EmulatorConfig {
     fn default() -> Self {
+        let model = PiperModel::piper();
         Self {
             firmware: "S-V1.8-2".into(),
             enable_after: 2,
             period: Duration::from_millis(5),
             slow_every: 5,
-            max_speed_rad_s: 3.0,
+            max_speed_rad_s: model.velocity_limits,
+            gripper_speed_m_s: model.gripper_speed_m_s,
             nonsense_limits: false,
         }
     }
@@ -228,7 +236,7 @@ impl Emulator {
                             motor: m,
                             max_angle_rad: Some(hi),
                             min_angle_rad: Some(lo),
-                            max_speed_rad_s: Some(self.cfg.max_speed_rad_s),
+                            max_speed_rad_s: Some(self.cfg.max_speed_rad_s[usize::from(m - 1)]),
                         })
                     } else {
                         Message::MotorMaxAccReply { motor: m, max_acc_rad_s2: 5.0 }
@@ -256,13 +264,12 @@ impl Emulator {
         let moving =
             st.enabled && !st.quick_stopped && st.can_mode && st.move_mode == Some(MoveMode::J);
         if moving {
-            let max = self.cfg.max_speed_rad_s * dt;
-            for (j, t) in st.joints.iter_mut().zip(st.target) {
-                *j += (t - *j).clamp(-max, max);
+            for ((j, t), v) in st.joints.iter_mut().zip(st.target).zip(self.cfg.max_speed_rad_s) {
+                *j += (t - *j).clamp(-v * dt, v * dt);
             }
         }
         if st.gripper_enabled {
-            let max = 0.1 * dt;
+            let max = self.cfg.gripper_speed_m_s * dt;
             st.gripper += (st.gripper_target - st.gripper).clamp(-max, max);
         }
         self.last_joints = self.body.joints();

@@ -66,6 +66,18 @@ impl ChunkExecutor<'_> {
     pub fn run_observed(
         &self,
         chunks: &Receiver<JointChunk>,
+        observe: impl FnMut(&Sent),
+    ) -> Result<ExecReport, DriverError> {
+        self.run_closed_loop(chunks, |row| *row, observe)
+    }
+
+    /// `run_observed` for chunks whose rows become joint targets only when their deadline comes:
+    /// `target` turns a row into [j1..j6 (rad), gripper (m)] just before it is sent, so it can read
+    /// the arm as it is then (a closed-loop controller; its time counts in the lateness).
+    pub fn run_closed_loop<R>(
+        &self,
+        chunks: &Receiver<Vec<R>>,
+        mut target: impl FnMut(&R) -> [f64; 7],
         mut observe: impl FnMut(&Sent),
     ) -> Result<ExecReport, DriverError> {
         let period = Duration::from_secs_f64(1.0 / self.control_hz);
@@ -116,6 +128,7 @@ impl ChunkExecutor<'_> {
                 if next > now {
                     std::thread::sleep(next - now);
                 }
+                let row = &target(row);
                 let lateness_us =
                     Instant::now().saturating_duration_since(next).as_secs_f64() * 1e6;
                 report.lateness_us.push(lateness_us);

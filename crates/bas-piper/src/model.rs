@@ -25,6 +25,8 @@ pub struct PiperModel {
     pub velocity_limits: [f64; 6],
     /// Total opening of the two fingers, m.
     pub gripper_range: (f64, f64),
+    /// How fast the opening can change: the sum of the fingers' velocity limits, m/s.
+    pub gripper_speed_m_s: f64,
 }
 
 impl PiperModel {
@@ -57,8 +59,9 @@ impl PiperModel {
             joint_limits[k] = (lo, hi);
             velocity_limits[k] = v;
         }
-        // Two prismatic fingers; the opening is the sum of their strokes.
-        let stroke: f64 = ["joint7", "joint8"]
+        // Two prismatic fingers; the opening is the sum of their strokes and moves as fast as
+        // both fingers together.
+        let fingers: Vec<&urdf_rs::Joint> = ["joint7", "joint8"]
             .iter()
             .filter_map(|n| {
                 robot
@@ -66,12 +69,21 @@ impl PiperModel {
                     .iter()
                     .find(|j| j.name == *n && j.joint_type == urdf_rs::JointType::Prismatic)
             })
-            .map(|j| j.limit.upper - j.limit.lower)
-            .sum();
+            .collect();
+        let stroke: f64 = fingers.iter().map(|j| j.limit.upper - j.limit.lower).sum();
+        let speed: f64 = fingers.iter().map(|j| j.limit.velocity).sum();
+        if !(speed.is_finite() && speed >= 0.0) {
+            return Err(ModelError::BadLimit {
+                joint: "joint7/joint8".into(),
+                message: format!("finger velocity limits sum to {speed}: expected >= 0"),
+            });
+        }
         Ok(Self {
             joint_limits,
             velocity_limits,
             gripper_range: (0.0, if stroke > 0.0 { stroke } else { 0.07 }),
+            // The sheet's fingers move at 1 m/s each; a URDF without them gets the same.
+            gripper_speed_m_s: if speed > 0.0 { speed } else { 2.0 },
         })
     }
 }
@@ -86,6 +98,7 @@ mod tests {
         assert_eq!(m.joint_limits, crate::emulator::SHEET_LIMITS);
         assert_eq!(m.velocity_limits, [5.0, 5.0, 5.0, 5.0, 5.0, 3.0]);
         assert!((m.gripper_range.1 - 0.07).abs() < 1e-12);
+        assert_eq!(m.gripper_speed_m_s, 2.0);
     }
 
     #[test]

@@ -21,8 +21,6 @@ use serde::{Deserialize, Serialize};
 
 pub const CONTROL_HZ: f64 = 20.0;
 pub const SUBSTEPS: usize = 12;
-/// Commanded and measured TCP further apart than this: restart from the measured pose.
-const RESYNC_M: f64 = 0.02;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -78,7 +76,7 @@ pub struct Episode {
     pub steps: usize,
     /// The TCP pose the EE-delta controller last commanded (deltas accumulate on it, so a held
     /// zero action does not sag under the servo's steady-state error).
-    ee_target: Option<(DVec3, DQuat)>,
+    ee: ee::Follower,
     clean: GoalTracker,
     changed: Option<GoalTracker>,
     others: Vec<GoalTracker>,
@@ -112,7 +110,7 @@ impl Episode {
             scene,
             placed,
             steps: 0,
-            ee_target: None,
+            ee: ee::Follower::simulated(),
             clean: GoalTracker::new(task.goal.clone()),
             changed,
             others,
@@ -165,30 +163,17 @@ impl Episode {
         let physics = &mut self.scene.physics;
         let (q_target, opening) = match controller {
             Controller::Joint => {
-                self.ee_target = None;
+                self.ee = ee::Follower::simulated();
                 (std::array::from_fn(|i| f64::from(action[i])), f64::from(action[6]))
             }
             Controller::EeDelta => {
                 let a: [f64; 7] = std::array::from_fn(|i| f64::from(action[i]));
                 let q = physics.arm.joints(&physics.world);
-                let measured = physics.arm.kinematics.tcp_pose(&q);
-                // From the last command while the arm follows it; from the measured pose when
-                // something holds it back (contact), so the target never runs away.
-                let from = match self.ee_target {
-                    Some((p, r)) if (p - measured.0).length() < RESYNC_M => (p, r),
-                    _ => measured,
-                };
                 let (seed, _) = physics.arm.target();
-                let gripper = (0.0, GRIPPER_MAX);
-                match ee::step(&physics.arm.kinematics, from, measured.1, seed, &a, gripper) {
-                    Ok(t) => {
-                        self.ee_target = Some(t.pose);
-                        (t.joints, t.opening)
-                    }
-                    // Out of reach (or a jump to another IK branch): hold, as a real arm's
-                    // limits would.
-                    Err(_) => (seed, ee::opening(a[6], gripper)),
-                }
+                // Out of reach (or a jump to another IK branch): holds, as a real arm's limits
+                // would.
+                let (t, _) = self.ee.row(&physics.arm.kinematics, &q, seed, &a, (0.0, GRIPPER_MAX));
+                (t.joints, t.opening)
             }
         };
         physics.arm.set_targets(&mut physics.world, q_target, opening);
