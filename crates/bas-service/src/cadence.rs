@@ -124,6 +124,11 @@ impl<K: Eq + Hash + Copy> Cadence<K> {
         c.hinted = true;
     }
 
+    /// When `client` said its next request comes (None: no hint outstanding).
+    pub fn hint(&self, client: &K) -> Option<Instant> {
+        self.clients.get(client).and_then(|c| c.hint)
+    }
+
     /// A timed block asked to end at `deadline` returned at `now` with nothing to do.
     pub fn woke(&mut self, deadline: Instant, now: Instant) {
         let late = now.saturating_duration_since(deadline).as_secs_f64();
@@ -190,12 +195,14 @@ mod tests {
         let t0 = Instant::now();
         let mut c = Cadence::new(4);
         c.expect(1u8, t0, t0 + 30 * MS);
+        assert_eq!(c.hint(&1u8), Some(t0 + 30 * MS));
         assert_eq!(c.next(t0 + MS, MS, MS), Next::BlockUntil(t0 + 29 * MS));
         assert_eq!(c.next(t0 + 29 * MS, MS, MS), Next::SpinUntil(t0 + 31 * MS));
         // The request clears the hint; a steady period is not used for a hinting client.
         for k in 1..6 {
             c.arrived(1u8, t0 + 30 * k * MS, true);
         }
+        assert_eq!(c.hint(&1u8), None, "the request took its hint");
         assert_eq!(c.next(t0 + 151 * MS, MS, MS), Next::Block);
         // A hinted request taken after a block widens the margin and the window by the slack.
         c.expect(1u8, t0 + 160 * MS, t0 + 200 * MS);

@@ -94,6 +94,8 @@ pub struct Server {
     cadence: Cadence<UniqueClientId>,
     /// Whether requests taken now were waited for by spinning (their arrival time is exact).
     spinning: bool,
+    /// The last block on the wake event: asked to end at, returned at, woken by an event.
+    last_block: Option<(Instant, Instant, bool)>,
 }
 
 /// The cadence wait starts spinning at least this long before a chunk is due.
@@ -137,6 +139,7 @@ impl Server {
             handler,
             cadence: Cadence::new(cfg.max_clients),
             spinning: false,
+            last_block: None,
             cfg,
             out: Vec::with_capacity(ipc::INITIAL_SLICE),
         })
@@ -175,7 +178,11 @@ impl Server {
             }
             n += 1;
             if self.cfg.wait == WaitStrategy::Cadence {
-                self.cadence.arrived(req.origin(), Instant::now(), self.spinning);
+                let now = Instant::now();
+                if !self.spinning {
+                    self.log_miss(req.origin(), now);
+                }
+                self.cadence.arrived(req.origin(), now, self.spinning);
             }
             let resp = self.handler.handle(&header, req.payload(), &mut self.out);
             if self.out.is_empty() {
@@ -305,9 +312,34 @@ impl Server {
         let end = deadline.map_or(poll_end, |d| d.min(poll_end));
         let mut woken = false;
         let _ = self.listener.timed_wait(|_| woken = true, end.saturating_duration_since(now));
+        self.last_block = Some((end, Instant::now(), woken));
         if !woken && deadline.is_some_and(|d| d <= poll_end) {
             self.cadence.woke(end, Instant::now());
         }
+    }
+
+    /// `RUST_LOG=bas_service=debug`: a request the cadence wait did not catch spinning, against
+    /// its hint and the block the server was in.
+    fn log_miss(&self, client: UniqueClientId, now: Instant) {
+        if !tracing::enabled!(tracing::Level::DEBUG) {
+            return;
+        }
+        let us = |a: Instant, b: Instant| match a.checked_duration_since(b) {
+            Some(d) => d.as_secs_f64() * 1e6,
+            None => -(b.duration_since(a).as_secs_f64() * 1e6),
+        };
+        let hint = self.cadence.hint(&client);
+        let (until, returned, woken) = match self.last_block {
+            Some((u, r, w)) => (Some(u), Some(r), w),
+            None => (None, None, false),
+        };
+        tracing::debug!(
+            after_hint_us = hint.map(|h| us(now, h)),
+            block_end_before_hint_us = hint.zip(until).map(|(h, u)| us(h, u)),
+            block_returned_late_us = until.zip(returned).map(|(u, r)| us(r, u)),
+            woken_by_event = woken,
+            "cadence: a request taken after a block"
+        );
     }
 
     pub fn node(&self) -> &Node<Svc> {
