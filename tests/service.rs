@@ -192,6 +192,8 @@ fn the_cadence_wait_answers_a_robot_rate_client_bursts_and_a_client_back_from_a_
     let name = service("cadence");
     let _s = Serve::start(&name, &["--wait", "cadence"]);
     let mut c = client(&name);
+    let served = |c: &mut Client| c.info().unwrap()["requests_served"].as_u64().unwrap();
+    let before = served(&mut c);
     let cal = inproc();
     let mut seed = 0;
     let mut call = |c: &mut Client| {
@@ -215,6 +217,9 @@ fn the_cadence_wait_answers_a_robot_rate_client_bursts_and_a_client_back_from_a_
     let t = Instant::now();
     call(&mut c);
     assert!(t.elapsed() < Duration::from_secs(1), "answered after the pause: {:?}", t.elapsed());
+    // Every chunk was sent once: the client never took an answered request for a dropped one
+    // (it did, for a third of the chunks at a 50 ms cadence on a slow VM, and sent them again).
+    assert_eq!(served(&mut c), before + 1 + seed, "{seed} chunks");
 }
 
 #[test]

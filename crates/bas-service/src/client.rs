@@ -246,6 +246,11 @@ impl Client {
             let mut next_check = Instant::now() + self.opts.liveness_check;
             let mut spins = 0u32;
             loop {
+                // Read before receiving: a server that answers and then drops the request between
+                // a receive and this check would otherwise look like one that dropped it unanswered,
+                // and the answer was thrown away and the request sent again (43 of 129 chunks at a
+                // 50 ms cadence on a slow VM).
+                let connected = pending.is_connected();
                 match pending.receive() {
                     Ok(Some(resp)) => {
                         if resp.user_header().request_id == header.request_id {
@@ -268,8 +273,8 @@ impl Client {
                         ms: (now - start).as_millis(),
                     });
                 }
-                if !pending.is_connected() {
-                    break; // the server dropped the request or went away cleanly
+                if !connected {
+                    break; // the server dropped the request unanswered or went away cleanly
                 }
                 if now >= next_check {
                     if !self.server_alive() {

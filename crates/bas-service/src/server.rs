@@ -180,7 +180,7 @@ impl Server {
             if self.cfg.wait == WaitStrategy::Cadence {
                 let now = Instant::now();
                 if !self.spinning {
-                    self.log_miss(req.origin(), now);
+                    self.log_miss(req.origin(), &header, now);
                 }
                 self.cadence.arrived(req.origin(), now, self.spinning);
             }
@@ -320,7 +320,7 @@ impl Server {
 
     /// `RUST_LOG=bas_service=debug`: a request the cadence wait did not catch spinning, against
     /// its hint and the block the server was in.
-    fn log_miss(&self, client: UniqueClientId, now: Instant) {
+    fn log_miss(&self, client: UniqueClientId, header: &wire::RequestHeader, now: Instant) {
         if !tracing::enabled!(tracing::Level::DEBUG) {
             return;
         }
@@ -334,6 +334,8 @@ impl Server {
             None => (None, None, false),
         };
         tracing::debug!(
+            kind = header.kind,
+            request_id = header.request_id,
             after_hint_us = hint.map(|h| us(now, h)),
             block_end_before_hint_us = hint.zip(until).map(|(h, u)| us(h, u)),
             block_returned_late_us = until.zip(returned).map(|(u, r)| us(r, u)),
