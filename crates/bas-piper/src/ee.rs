@@ -113,6 +113,14 @@ pub fn step(
     Ok(EeTarget { joints: q, pose: (target_p, target_r), opening: opening(a[6], gripper) })
 }
 
+/// `t`, unless its joints are nearer a singularity than [`MIN_SINGULAR_VALUE`] (the driver's guard).
+fn off_singularities(k: &Kinematics, t: EeTarget) -> Result<EeTarget, EeRefusal> {
+    match k.min_singular_value(&t.joints) {
+        sigma if sigma < MIN_SINGULAR_VALUE => Err(EeRefusal::Singular { sigma }),
+        _ => Ok(t),
+    }
+}
+
 /// Rows applied one at a time as they are executed, each against the arm as measured then, as
 /// robosuite's OSC re-reads the pose every step: from the pose commanded last while the arm
 /// follows it, from the measured pose when something holds it back (a contact), so the target
@@ -153,10 +161,8 @@ impl Follower {
             Some(p) if (p.0 - now.0).length() < RESYNC_M => p,
             _ => now,
         };
-        let planned = step(k, from, now.1, seed, a, gripper).and_then(|t| {
-            let sigma = if self.refuse_singular { k.min_singular_value(&t.joints) } else { 1.0 };
-            if sigma < MIN_SINGULAR_VALUE { Err(EeRefusal::Singular { sigma }) } else { Ok(t) }
-        });
+        let planned = step(k, from, now.1, seed, a, gripper)
+            .and_then(|t| if self.refuse_singular { off_singularities(k, t) } else { Ok(t) });
         match planned {
             Ok(t) => {
                 self.commanded = Some(t.pose);
@@ -203,49 +209,26 @@ impl EePlanner {
         chunk: &[[f64; 7]],
         rows: usize,
     ) -> Result<JointChunk, DriverError> {
-        let before = (self.joints, self.pose);
-        match self.prefix(index, chunk, rows) {
-            (out, None) => Ok(out),
-            (_, Some(e)) => {
-                (self.joints, self.pose) = before;
-                Err(e)
-            }
-        }
-    }
-
-    /// The joint targets of the executed rows up to the first refused one, and why that one was
-    /// refused (None: all planned). The planner moves on to the last planned row. A closed-loop
-    /// client sends the planned rows and holds there, as a controller holds a row it cannot reach.
-    pub fn prefix(
-        &mut self,
-        index: usize,
-        chunk: &[[f64; 7]],
-        rows: usize,
-    ) -> (JointChunk, Option<DriverError>) {
+        let (joints, pose) = (self.joints, self.pose);
         let mut out = Vec::with_capacity(rows.min(chunk.len()));
         for (row, a) in chunk.iter().take(rows).enumerate() {
             let refused =
                 |e: EeRefusal| DriverError::Plan { chunk: index, row, problem: e.to_string() };
-            let t = match step(
-                &self.kinematics,
-                self.pose,
-                self.pose.1,
-                self.joints,
-                a,
-                self.gripper,
-            ) {
+            let k = &self.kinematics;
+            let planned = step(k, self.pose, self.pose.1, self.joints, a, self.gripper)
+                .and_then(|t| off_singularities(k, t));
+            let t = match planned {
                 Ok(t) => t,
-                Err(e) => return (out, Some(refused(e))),
+                Err(e) => {
+                    (self.joints, self.pose) = (joints, pose);
+                    return Err(refused(e));
+                }
             };
-            let sigma = self.kinematics.min_singular_value(&t.joints);
-            if sigma < MIN_SINGULAR_VALUE {
-                return (out, Some(refused(EeRefusal::Singular { sigma })));
-            }
             (self.joints, self.pose) = (t.joints, t.pose);
             let [j1, j2, j3, j4, j5, j6] = t.joints;
             out.push([j1, j2, j3, j4, j5, j6, t.opening]);
         }
-        (out, None)
+        Ok(out)
     }
 }
 
