@@ -312,9 +312,10 @@ impl Server {
         let end = deadline.map_or(poll_end, |d| d.min(poll_end));
         let mut woken = false;
         let _ = self.listener.timed_wait(|_| woken = true, end.saturating_duration_since(now));
-        self.last_block = Some((end, Instant::now(), woken));
+        let returned = Instant::now();
+        self.last_block = Some((end, returned, woken));
         if !woken && deadline.is_some_and(|d| d <= poll_end) {
-            self.cadence.woke(end, Instant::now());
+            self.cadence.woke(end, returned);
         }
     }
 

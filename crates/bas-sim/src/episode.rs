@@ -74,8 +74,8 @@ pub struct Episode {
     pub scene: Scene,
     pub placed: Vec<Placed>,
     pub steps: usize,
-    /// The TCP pose the EE-delta controller last commanded (deltas accumulate on it, so a held
-    /// zero action does not sag under the servo's steady-state error).
+    /// The EE-delta controller. Deltas accumulate on the TCP pose it commanded last, so a held
+    /// zero action does not sag under the servo's steady-state error.
     ee: ee::Follower,
     clean: GoalTracker,
     changed: Option<GoalTracker>,
