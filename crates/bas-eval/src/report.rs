@@ -1,6 +1,6 @@
 //! The campaign summary as Markdown tables shaped like the paper's (`bas report`).
 
-use crate::campaign::{OPEN_TAU, Rate, Summary, TreatmentSummary, family};
+use crate::campaign::{ConditionSummary, OPEN_TAU, Rate, Summary, TreatmentSummary, family};
 use std::fmt::Write;
 
 fn pct(r: &Rate) -> String {
@@ -14,11 +14,7 @@ fn pct(r: &Rate) -> String {
     )
 }
 
-fn cell(
-    arm: &TreatmentSummary,
-    prefix: &str,
-    f: impl Fn(&crate::campaign::ConditionSummary) -> String,
-) -> String {
+fn cell(arm: &TreatmentSummary, prefix: &str, f: impl Fn(&ConditionSummary) -> String) -> String {
     arm.conditions.iter().find(|(c, _)| family(c) == prefix).map_or("-".into(), |(_, s)| f(s))
 }
 
@@ -46,6 +42,21 @@ pub fn markdown(s: &Summary) -> String {
     let has = |c: &str| p.conditions.iter().any(|x| family(x) == c);
     let scopes: Vec<&String> = s.tasks.keys().collect();
 
+    // Each plain break condition (`break`, `break:FAMILY`) gets its own rows when a plan has several.
+    let breaks: Vec<&str> =
+        p.conditions.iter().filter(|x| family(x) == "break").map(String::as_str).collect();
+    let named = breaks.len() > 1;
+    let per_break: Vec<Option<&str>> =
+        if named { breaks.iter().copied().map(Some).collect() } else { vec![None] };
+    let break_cell =
+        |a: &TreatmentSummary, b: Option<&str>, f: &dyn Fn(&ConditionSummary) -> String| match b {
+            Some(b) => a.conditions.get(b).map_or("-".into(), f),
+            None => cell(a, "break", f),
+        };
+    let break_col = |b: Option<&str>| b.map_or(String::new(), |b| format!(" {b} |"));
+    let break_head = if named { " break |" } else { "" };
+    let break_rule = if named { "---|" } else { "" };
+
     if has("clean") || has("break") {
         let _ = writeln!(
             o,
@@ -53,37 +64,56 @@ pub fn markdown(s: &Summary) -> String {
         );
         let _ = writeln!(
             o,
-            "| task | arm | clean | control | break (clean) | control - break |\n|---|---|---|---|---|---|"
+            "| task | arm |{break_head} clean | control | break (clean) | control - break |\n|---|---|{break_rule}---|---|---|---|"
         );
         for t in &scopes {
             for (arm, a) in &s.tasks[*t] {
-                let gap = a.control_break_gap.map_or("-".into(), |g| format!("{g:.1}"));
-                let _ = writeln!(
-                    o,
-                    "| {t} | {arm} | {} | {} | {} | {gap} |",
-                    cell(a, "clean", |c| pct(&c.clean_success)),
-                    cell(a, "control", |c| pct(&c.clean_success)),
-                    cell(a, "break", |c| pct(&c.clean_success))
-                );
+                for &b in &per_break {
+                    let rate = |c: &str| a.conditions.get(c).map(|c| c.clean_success.rate);
+                    let control = a
+                        .conditions
+                        .iter()
+                        .find(|(c, _)| family(c) == "control")
+                        .map(|(_, c)| c.clean_success.rate);
+                    let gap = match b {
+                        Some(b) => control.zip(rate(b)).map(|(u, k)| 100.0 * (u - k)),
+                        None => a.control_break_gap,
+                    };
+                    let _ = writeln!(
+                        o,
+                        "| {t} | {arm} |{} {} | {} | {} | {} |",
+                        break_col(b),
+                        cell(a, "clean", |c| pct(&c.clean_success)),
+                        cell(a, "control", |c| pct(&c.clean_success)),
+                        break_cell(a, b, &|c| pct(&c.clean_success)),
+                        gap.map_or("-".into(), |g| format!("{g:.1}"))
+                    );
+                }
             }
         }
         o.push('\n');
     }
     if has("break") {
         let _ = writeln!(o, "### Changed task under break: New / Old / Other-timeout\n");
-        let _ = writeln!(o, "| task | arm | New | Old | Other/timeout |\n|---|---|---|---|---|");
+        let _ = writeln!(
+            o,
+            "| task | arm |{break_head} New | Old | Other/timeout |\n|---|---|{break_rule}---|---|---|"
+        );
         for t in &scopes {
             for (arm, a) in &s.tasks[*t] {
-                let f = |g: fn(&crate::campaign::ConditionSummary) -> &Option<Rate>| {
-                    cell(a, "break", |c| g(c).as_ref().map_or("-".into(), pct))
-                };
-                let _ = writeln!(
-                    o,
-                    "| {t} | {arm} | {} | {} | {} |",
-                    f(|c| &c.new),
-                    f(|c| &c.old),
-                    f(|c| &c.other)
-                );
+                for &b in &per_break {
+                    let f = |g: fn(&ConditionSummary) -> &Option<Rate>| {
+                        break_cell(a, b, &|c| g(c).as_ref().map_or("-".into(), pct))
+                    };
+                    let _ = writeln!(
+                        o,
+                        "| {t} | {arm} |{} {} | {} | {} |",
+                        break_col(b),
+                        f(|c| &c.new),
+                        f(|c| &c.old),
+                        f(|c| &c.other)
+                    );
+                }
             }
         }
         o.push('\n');

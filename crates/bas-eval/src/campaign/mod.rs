@@ -413,7 +413,8 @@ pub struct ActionDiagnostics {
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct TreatmentSummary {
     pub conditions: BTreeMap<String, ConditionSummary>,
-    /// control success - Break(clean), in points, when both were run.
+    /// control success - Break(clean) of the first plain break condition by name, in points,
+    /// when both were run (the report gives each break condition its own).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_break_gap: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -502,10 +503,13 @@ fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
 }
 
 fn action_diagnostics(rows: &[&Row]) -> Option<ActionDiagnostics> {
-    // The first row of each (condition family, task, seed, episode): control:K and break:FAMILY
-    // pair with clean like control and break.
+    // The first row of each (condition family, task, seed, episode), conditions in name order:
+    // control:K and break:FAMILY pair with clean like control and break (with several break
+    // families, the first by name).
+    let mut by_name = rows.to_vec();
+    by_name.sort_by(|a, b| a.key.condition.cmp(&b.key.condition));
     let mut index: HashMap<(&str, &str, u64, usize), &Row> = HashMap::new();
-    for r in rows {
+    for r in by_name {
         index
             .entry((family(&r.key.condition), r.key.task.as_str(), r.key.seed, r.key.episode))
             .or_insert(r);
@@ -560,7 +564,9 @@ fn treatment_summary(rows: &[&Row]) -> TreatmentSummary {
     }
     let control =
         conditions.iter().find(|(c, _)| family(c) == "control").map(|(_, s)| s.clean_success.rate);
-    let brk = conditions.iter().find(|(c, _)| is_break(c)).map(|(_, s)| s.clean_success.rate);
+    // The first plain break (`break`, `break:FAMILY`), never a break under a visual shift.
+    let brk =
+        conditions.iter().find(|(c, _)| family(c) == "break").map(|(_, s)| s.clean_success.rate);
     let mut lat: Vec<f64> = rows.iter().flat_map(|r| r.result.latency_us.iter().copied()).collect();
     lat.sort_by(f64::total_cmp);
     TreatmentSummary {

@@ -239,3 +239,47 @@ fn a_break_under_a_visual_shift_gets_the_changed_task_decomposition_and_no_pairi
     // The action pairs stay break vs control at the same seed: 4, not 8.
     assert_eq!(s.tasks["t"]["core"].actions.as_ref().unwrap().pairs, 4);
 }
+
+#[test]
+fn each_break_family_gets_its_own_report_rows_and_gap() {
+    let mut p = plan();
+    p.conditions = ["clean", "control", "break:target_object", "break:spatial_relation"]
+        .map(String::from)
+        .to_vec();
+    let rows: Vec<Row> = p
+        .keys()
+        .into_iter()
+        .map(|k| {
+            let o = match k.condition.as_str() {
+                "break:target_object" => Outcome::Old,
+                "break:spatial_relation" if k.episode == 0 => Outcome::New,
+                "break:spatial_relation" => Outcome::OtherOrTimeout,
+                _ => Outcome::Success,
+            };
+            row(k, o, 0.0)
+        })
+        .collect();
+    let s = summarize(&p, &rows, serde_json::Value::Null);
+    // The summary's one gap is the first plain break by name: control 100% - Break(clean) 0%.
+    assert_eq!(s.tasks["t"]["frozen"].control_break_gap, Some(100.0));
+    let md = crate::report::markdown(&s);
+    let line = |prefix: &str, n: usize| {
+        md.lines()
+            .filter(|l| l.starts_with(prefix))
+            .nth(n)
+            .unwrap_or_else(|| panic!("{prefix}\n{md}"))
+    };
+    let head = "| t | frozen | break:target_object |";
+    // Breaking table: Break(clean) 4/4 (the old task done on every swap), control - break 0.
+    assert!(line(head, 0).ends_with("(4/4) | 0.0 |"), "{md}");
+    assert!(
+        line("| t | frozen | break:spatial_relation |", 0).ends_with("(0/4) | 100.0 |"),
+        "{md}"
+    );
+    // Changed-task table: the swap is Old 4/4, the relation New 2/4 and Other 2/4.
+    let swap = line(head, 1);
+    assert!(swap.contains("(0/4) | 100.0") && swap.contains("(4/4) | 0.0"), "{swap}");
+    let rel = line("| t | frozen | break:spatial_relation |", 1);
+    assert_eq!(rel.matches("(2/4)").count(), 2, "{rel}");
+    assert!(md.contains("| task | arm | break | clean |"), "{md}");
+}
