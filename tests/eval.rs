@@ -194,10 +194,14 @@ fn redirect_targets_from_the_changed_rollout_are_its_expert_chunks_before_the_gr
     ]));
     assert!(stdout.contains("records from 2 rollouts"), "{stdout}");
     let set = bas_core::records::RecordSet::load(&records).unwrap();
-    let (changed, clean): (Vec<_>, Vec<_>) = set
-        .records
-        .iter()
-        .partition(|r| r.record_id.as_deref().is_some_and(|id| id.contains("/changed0/")));
+    // changed0: the target swap's own rollout; changed1: the spatial relation's; the rest: the
+    // clean path.
+    let on = |r: &&bas_core::records::TripletRecord, part: &str| {
+        r.record_id.as_deref().is_some_and(|id| id.contains(part))
+    };
+    let changed: Vec<_> = set.records.iter().filter(|r| on(r, "/changed0/")).collect();
+    let clean: Vec<_> = set.records.iter().filter(|r| !on(r, "/changed")).collect();
+    assert!(set.records.iter().any(|r| on(&r, "/changed1/")), "one rollout per break");
     assert!(!changed.is_empty() && !clean.is_empty());
     assert!(clean.iter().all(|r| r.break_expert_action.is_none()), "no held targets");
     for r in &changed {

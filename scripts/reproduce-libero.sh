@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# The paper's campaigns on the carrier stale by training (docs/sim-results/libero-campaigns.md):
+# its properties, the breaking campaign with a target swap and a spatial relation, the ablations and
+# the redirect term, and the preserving side (style, the gate's 2 x 2 design). Resumable: run it again
+# after a kill and every campaign continues where it stopped.
+#   scripts/reproduce-libero.sh [OUT]         (default OUT=runs/libero)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-runs/libero}
+mkdir -p "$OUT"
+export XDG_RUNTIME_DIR=${XDG_RUNTIME_DIR:-/tmp}
+cargo build --release
+BAS=target/release/bas
+CARRIER=assets/carrier-libero-grid4-lf10-d80
+TASKS=object_bbq_sauce,object_butter,object_chocolate_pudding,object_milk
+BREAKS=break:target_object,break:spatial_relation
+EXECUTE=8 # the whole chunk per query, as OpenVLA-OFT on LIBERO
+
+# 1. What the carrier is: clean / control per task, New / Old / Other under each break (800 episodes).
+[[ -f $OUT/properties.json ]] ||
+  $BAS sim carrier-report --carrier $CARRIER --execute $EXECUTE --episodes 20 --json "$OUT/properties.json"
+
+# 2. Triplets on the four tasks, the core, its ablations and the redirect term (seconds each).
+[[ -f $OUT/records.json ]] || $BAS sim collect --carrier $CARRIER --task $TASKS --rollouts 40 --out "$OUT/records.json"
+train() { [[ -f $OUT/$1/calibrator.json ]] || $BAS train --records "$OUT/records.json" --out "$OUT/$1" --action-dim 7 --quiet "${@:2}"; }
+train ckpt
+train ckpt-without-consistency --preset paper_without_consistency
+train ckpt-without-separation --preset paper_without_separation
+train ckpt-margin-only --lambda-imitation 0 --lambda-consistency 0
+train ckpt-redirect --lambda-redirect 1
+
+# 3. Breaking: 4 tasks x clean / control / both breaks x frozen / core / random, 4 seeds x 50.
+$BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --conditions clean,control,$BREAKS \
+  --arms frozen,core,random --execute $EXECUTE --out "$OUT/swap"
+# 4. The ablations and the redirect term on the same scenes (the core's own cells are in 3).
+$BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --conditions clean,control,$BREAKS \
+  --arms "without_consistency=core@$OUT/ckpt-without-consistency,without_separation=core@$OUT/ckpt-without-separation,margin_only=core@$OUT/ckpt-margin-only,redirect=core@$OUT/ckpt-redirect" \
+  --execute $EXECUTE --out "$OUT/ablations"
+# 5. Preserving and the gate's 2 x 2 design: meaning kept or changed, with and without the style shift.
+$BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS \
+  --conditions clean,style,illumination,break:target_object,break:target_object+style \
+  --arms frozen,pres --execute $EXECUTE --out "$OUT/preserving"
+for d in swap ablations preserving; do
+  $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md" --plots "$OUT/$d"
+done
+echo "reports: $OUT/{swap,ablations,preserving}/report.md; carrier: $OUT/properties.json"
