@@ -38,7 +38,7 @@ $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --conditions
   --execute $EXECUTE --out "$OUT/ablations"
 # 5. Preserving and the gate's 2 x 2 design: meaning kept or changed, with and without the style shift.
 $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS \
-  --conditions clean,style,illumination,break:target_object,break:target_object+style \
+  --conditions clean,style,break:target_object,break:target_object+style \
   --arms frozen,pres --execute $EXECUTE --out "$OUT/preserving"
 for d in swap ablations preserving; do
   $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md" --plots "$OUT/$d"

@@ -68,15 +68,16 @@ pub fn markdown(s: &Summary) -> String {
         );
         for t in &scopes {
             for (arm, a) in &s.tasks[*t] {
+                let control = a
+                    .conditions
+                    .iter()
+                    .find(|(c, _)| family(c) == "control")
+                    .map(|(_, c)| c.clean_success.rate);
                 for &b in &per_break {
-                    let rate = |c: &str| a.conditions.get(c).map(|c| c.clean_success.rate);
-                    let control = a
-                        .conditions
-                        .iter()
-                        .find(|(c, _)| family(c) == "control")
-                        .map(|(_, c)| c.clean_success.rate);
                     let gap = match b {
-                        Some(b) => control.zip(rate(b)).map(|(u, k)| 100.0 * (u - k)),
+                        Some(b) => control
+                            .zip(a.conditions.get(b))
+                            .map(|(u, k)| 100.0 * (u - k.clean_success.rate)),
                         None => a.control_break_gap,
                     };
                     let _ = writeln!(
