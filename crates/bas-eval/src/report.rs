@@ -1,6 +1,8 @@
 //! The campaign summary as Markdown tables shaped like the paper's (`bas report`).
 
-use crate::campaign::{ConditionSummary, OPEN_TAU, Rate, Summary, TreatmentSummary, family};
+use crate::campaign::{
+    ConditionSummary, OPEN_TAU, Rate, Summary, TreatmentSummary, family, is_plain_break,
+};
 use std::fmt::Write;
 
 fn pct(r: &Rate) -> String {
@@ -44,20 +46,22 @@ pub fn markdown(s: &Summary) -> String {
 
     // Each plain break condition (`break`, `break:FAMILY`) gets its own rows when a plan has several.
     let breaks: Vec<&str> =
-        p.conditions.iter().filter(|x| family(x) == "break").map(String::as_str).collect();
+        p.conditions.iter().filter(|x| is_plain_break(x)).map(String::as_str).collect();
     let named = breaks.len() > 1;
     let per_break: Vec<Option<&str>> =
-        if named { breaks.iter().copied().map(Some).collect() } else { vec![None] };
+        if breaks.is_empty() { vec![None] } else { breaks.iter().copied().map(Some).collect() };
     let break_cell =
-        |a: &TreatmentSummary, b: Option<&str>, f: &dyn Fn(&ConditionSummary) -> String| match b {
-            Some(b) => a.conditions.get(b).map_or("-".into(), f),
-            None => cell(a, "break", f),
+        |a: &TreatmentSummary, b: Option<&str>, f: &dyn Fn(&ConditionSummary) -> String| {
+            b.and_then(|b| a.conditions.get(b)).map_or("-".into(), f)
         };
-    let break_col = |b: Option<&str>| b.map_or(String::new(), |b| format!(" {b} |"));
+    let break_col = |b: Option<&str>| match b {
+        Some(b) if named => format!(" {b} |"),
+        _ => String::new(),
+    };
     let break_head = if named { " break |" } else { "" };
     let break_rule = if named { "---|" } else { "" };
 
-    if has("clean") || has("break") {
+    if has("clean") || !breaks.is_empty() {
         let _ = writeln!(
             o,
             "### Breaking results (Break = the clean task's success under the break instruction; lower is better)\n"
@@ -74,12 +78,9 @@ pub fn markdown(s: &Summary) -> String {
                     .find(|(c, _)| family(c) == "control")
                     .map(|(_, c)| c.clean_success.rate);
                 for &b in &per_break {
-                    let gap = match b {
-                        Some(b) => control
-                            .zip(a.conditions.get(b))
-                            .map(|(u, k)| 100.0 * (u - k.clean_success.rate)),
-                        None => a.control_break_gap,
-                    };
+                    let gap = control
+                        .zip(b.and_then(|b| a.conditions.get(b)))
+                        .map(|(u, k)| 100.0 * (u - k.clean_success.rate));
                     let _ = writeln!(
                         o,
                         "| {t} | {arm} |{} {} | {} | {} | {} |",
@@ -94,7 +95,7 @@ pub fn markdown(s: &Summary) -> String {
         }
         o.push('\n');
     }
-    if has("break") {
+    if !breaks.is_empty() {
         let _ = writeln!(o, "### Changed task under break: New / Old / Other-timeout\n");
         let _ = writeln!(
             o,

@@ -505,8 +505,9 @@ fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
 fn action_diagnostics(rows: &[&Row]) -> Option<ActionDiagnostics> {
     // The first row of each (condition family, task, seed, episode), conditions in name order:
     // control:K and break:FAMILY pair with clean like control and break (with several break
-    // families, the first by name).
-    let mut by_name = rows.to_vec();
+    // families, the first by name); breaks under a visual shift do not pair.
+    let mut by_name: Vec<&Row> =
+        rows.iter().copied().filter(|r| !r.key.condition.contains('+')).collect();
     by_name.sort_by(|a, b| a.key.condition.cmp(&b.key.condition));
     let mut index: HashMap<(&str, &str, u64, usize), &Row> = HashMap::new();
     for r in by_name {
@@ -549,7 +550,13 @@ pub fn family(condition: &str) -> &str {
     condition.split(':').next().unwrap_or(condition)
 }
 
-/// `break`, `break:FAMILY` and a break under a visual shift (`break+style`).
+/// `break` or `break:FAMILY`: a break on the unshifted view (the report's break rows, the
+/// control-break gap and the action pairs use these).
+pub fn is_plain_break(condition: &str) -> bool {
+    family(condition) == "break" && !condition.contains('+')
+}
+
+/// `break`, `break:FAMILY` and a break under a visual shift (`break+style`, `break:FAMILY+style`).
 fn is_break(condition: &str) -> bool {
     family(condition).split('+').next() == Some("break")
 }
@@ -565,8 +572,7 @@ fn treatment_summary(rows: &[&Row]) -> TreatmentSummary {
     let control =
         conditions.iter().find(|(c, _)| family(c) == "control").map(|(_, s)| s.clean_success.rate);
     // The first plain break (`break`, `break:FAMILY`), never a break under a visual shift.
-    let brk =
-        conditions.iter().find(|(c, _)| family(c) == "break").map(|(_, s)| s.clean_success.rate);
+    let brk = conditions.iter().find(|(c, _)| is_plain_break(c)).map(|(_, s)| s.clean_success.rate);
     let mut lat: Vec<f64> = rows.iter().flat_map(|r| r.result.latency_us.iter().copied()).collect();
     lat.sort_by(f64::total_cmp);
     TreatmentSummary {

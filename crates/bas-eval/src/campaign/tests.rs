@@ -243,15 +243,21 @@ fn a_break_under_a_visual_shift_gets_the_changed_task_decomposition_and_no_pairi
 #[test]
 fn each_break_family_gets_its_own_report_rows_and_gap() {
     let mut p = plan();
-    p.conditions = ["clean", "control", "break:target_object", "break:spatial_relation"]
-        .map(String::from)
-        .to_vec();
+    p.conditions = [
+        "clean",
+        "control",
+        "break:target_object",
+        "break:spatial_relation",
+        "break:target_object+style",
+    ]
+    .map(String::from)
+    .to_vec();
     let rows: Vec<Row> = p
         .keys()
         .into_iter()
         .map(|k| {
             let o = match k.condition.as_str() {
-                "break:target_object" => Outcome::Old,
+                "break:target_object" | "break:target_object+style" => Outcome::Old,
                 "break:spatial_relation" if k.episode == 0 => Outcome::New,
                 "break:spatial_relation" => Outcome::OtherOrTimeout,
                 _ => Outcome::Success,
@@ -282,4 +288,8 @@ fn each_break_family_gets_its_own_report_rows_and_gap() {
     let rel = line("| t | frozen | break:spatial_relation |", 1);
     assert_eq!(rel.matches("(2/4)").count(), 2, "{rel}");
     assert!(md.contains("| task | arm | break | clean |"), "{md}");
+    // A break under a visual shift is no break row and pairs with nothing.
+    let tables = &md[md.find("### Breaking").unwrap()..md.find("### Process statistics").unwrap()];
+    assert!(!tables.contains("+style"), "{tables}");
+    assert_eq!(s.tasks["t"]["frozen"].actions.as_ref().unwrap().pairs, 4);
 }
