@@ -1,7 +1,7 @@
 //! The campaign summary as Markdown tables shaped like the paper's (`bas report`).
 
 use crate::campaign::{
-    ConditionSummary, OPEN_TAU, Rate, Summary, TreatmentSummary, family, is_plain_break,
+    ConditionSummary, OPEN_TAU, Rate, Summary, TreatmentSummary, family, is_break, is_plain_break,
 };
 use std::fmt::Write;
 
@@ -27,6 +27,40 @@ fn is_semantic(c: &str) -> bool {
     family(c).split('+').next().is_some_and(|f| SEMANTIC.contains(&f))
 }
 
+/// The break conditions a table's rows go over; a `break` column names them when there are several.
+struct BreakRows<'a> {
+    list: Vec<&'a str>,
+}
+
+impl<'a> BreakRows<'a> {
+    fn of(conditions: impl Iterator<Item = &'a String>) -> Self {
+        Self { list: conditions.map(String::as_str).collect() }
+    }
+    fn named(&self) -> bool {
+        self.list.len() > 1
+    }
+    fn head(&self) -> &'static str {
+        if self.named() { " break |" } else { "" }
+    }
+    fn rule(&self) -> &'static str {
+        if self.named() { "---|" } else { "" }
+    }
+    fn col(&self, b: Option<&str>) -> String {
+        match b {
+            Some(b) if self.named() => format!(" {b} |"),
+            _ => String::new(),
+        }
+    }
+    /// One row per break, or one row of dashes when the plan has none.
+    fn rows(&self) -> Vec<Option<&'a str>> {
+        if self.list.is_empty() {
+            vec![None]
+        } else {
+            self.list.iter().copied().map(Some).collect()
+        }
+    }
+}
+
 /// The report: one section per table, every rate as percent [Wilson 95%] (count/n).
 pub fn markdown(s: &Summary) -> String {
     let mut o = String::new();
@@ -44,31 +78,25 @@ pub fn markdown(s: &Summary) -> String {
     let has = |c: &str| p.conditions.iter().any(|x| family(x) == c);
     let scopes: Vec<&String> = s.tasks.keys().collect();
 
-    // Each plain break condition (`break`, `break:FAMILY`) gets its own rows when a plan has several.
-    let breaks: Vec<&str> =
-        p.conditions.iter().filter(|x| is_plain_break(x)).map(String::as_str).collect();
-    let named = breaks.len() > 1;
-    let per_break: Vec<Option<&str>> =
-        if breaks.is_empty() { vec![None] } else { breaks.iter().copied().map(Some).collect() };
+    // The breaking table's rows go over the plain breaks (`break`, `break:FAMILY`), the changed-task
+    // table's over every break, those under a visual shift included.
+    let plain = BreakRows::of(p.conditions.iter().filter(|c| is_plain_break(c)));
+    let every = BreakRows::of(p.conditions.iter().filter(|c| is_break(c)));
     let break_cell =
         |a: &TreatmentSummary, b: Option<&str>, f: &dyn Fn(&ConditionSummary) -> String| {
             b.and_then(|b| a.conditions.get(b)).map_or("-".into(), f)
         };
-    let break_col = |b: Option<&str>| match b {
-        Some(b) if named => format!(" {b} |"),
-        _ => String::new(),
-    };
-    let break_head = if named { " break |" } else { "" };
-    let break_rule = if named { "---|" } else { "" };
 
-    if has("clean") || !breaks.is_empty() {
+    if has("clean") || !plain.list.is_empty() {
         let _ = writeln!(
             o,
             "### Breaking results (Break = the clean task's success under the break instruction; lower is better)\n"
         );
         let _ = writeln!(
             o,
-            "| task | arm |{break_head} clean | control | break (clean) | control - break |\n|---|---|{break_rule}---|---|---|---|"
+            "| task | arm |{} clean | control | break (clean) | control - break |\n|---|---|{}---|---|---|---|",
+            plain.head(),
+            plain.rule()
         );
         for t in &scopes {
             for (arm, a) in &s.tasks[*t] {
@@ -77,14 +105,14 @@ pub fn markdown(s: &Summary) -> String {
                     .iter()
                     .find(|(c, _)| family(c) == "control")
                     .map(|(_, c)| c.clean_success.rate);
-                for &b in &per_break {
+                for b in plain.rows() {
                     let gap = control
                         .zip(b.and_then(|b| a.conditions.get(b)))
                         .map(|(u, k)| 100.0 * (u - k.clean_success.rate));
                     let _ = writeln!(
                         o,
                         "| {t} | {arm} |{} {} | {} | {} | {} |",
-                        break_col(b),
+                        plain.col(b),
                         cell(a, "clean", |c| pct(&c.clean_success)),
                         cell(a, "control", |c| pct(&c.clean_success)),
                         break_cell(a, b, &|c| pct(&c.clean_success)),
@@ -95,22 +123,24 @@ pub fn markdown(s: &Summary) -> String {
         }
         o.push('\n');
     }
-    if !breaks.is_empty() {
+    if !every.list.is_empty() {
         let _ = writeln!(o, "### Changed task under break: New / Old / Other-timeout\n");
         let _ = writeln!(
             o,
-            "| task | arm |{break_head} New | Old | Other/timeout |\n|---|---|{break_rule}---|---|---|"
+            "| task | arm |{} New | Old | Other/timeout |\n|---|---|{}---|---|---|",
+            every.head(),
+            every.rule()
         );
         for t in &scopes {
             for (arm, a) in &s.tasks[*t] {
-                for &b in &per_break {
+                for b in every.rows() {
                     let f = |g: fn(&ConditionSummary) -> &Option<Rate>| {
                         break_cell(a, b, &|c| g(c).as_ref().map_or("-".into(), pct))
                     };
                     let _ = writeln!(
                         o,
                         "| {t} | {arm} |{} {} | {} | {} |",
-                        break_col(b),
+                        every.col(b),
                         f(|c| &c.new),
                         f(|c| &c.old),
                         f(|c| &c.other)

@@ -557,7 +557,7 @@ pub fn is_plain_break(condition: &str) -> bool {
 }
 
 /// `break`, `break:FAMILY` and a break under a visual shift (`break+style`, `break:FAMILY+style`).
-fn is_break(condition: &str) -> bool {
+pub fn is_break(condition: &str) -> bool {
     family(condition).split('+').next() == Some("break")
 }
 

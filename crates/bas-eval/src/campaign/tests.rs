@@ -288,8 +288,14 @@ fn each_break_family_gets_its_own_report_rows_and_gap() {
     let rel = line("| t | frozen | break:spatial_relation |", 1);
     assert_eq!(rel.matches("(2/4)").count(), 2, "{rel}");
     assert!(md.contains("| task | arm | break | clean |"), "{md}");
-    // A break under a visual shift is no break row and pairs with nothing.
-    let tables = &md[md.find("### Breaking").unwrap()..md.find("### Process statistics").unwrap()];
-    assert!(!tables.contains("+style"), "{tables}");
+    // A break under a visual shift has no breaking row (no control to pair with), but its own
+    // changed-task row, and no action pair.
+    let cut = |from: &str, to: &str| &md[md.find(from).unwrap()..md.find(to).unwrap()];
+    assert!(!cut("### Breaking", "### Changed").contains("+style"), "{md}");
+    let shifted = cut("### Changed", "### Process")
+        .lines()
+        .find(|l| l.starts_with("| t | frozen | break:target_object+style |"))
+        .unwrap_or_else(|| panic!("{md}"));
+    assert!(shifted.contains("(4/4) | 0.0"), "{shifted}");
     assert_eq!(s.tasks["t"]["frozen"].actions.as_ref().unwrap().pairs, 4);
 }
