@@ -400,6 +400,9 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
     let err = String::from_utf8_lossy(&e.stderr);
     assert!(!e.status.success() && err.contains("changed since this campaign started"), "{err}");
     std::fs::write(&history, kept).unwrap();
+    // A finished campaign run again does nothing and rewrites its summary.
+    std::fs::remove_file(camp.join("campaign.json")).unwrap();
+    assert!(ok(&bas(&args)).contains("27 of 27 episodes"));
 
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(camp.join("campaign.json")).unwrap()).unwrap();
