@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The paper's campaigns on the carrier stale by training (docs/sim-results/libero-campaigns.md):
 # its properties, the breaking campaign with a target swap and a spatial relation, the ablations and
-# the redirect term, and the preserving side (style, the gate's 2 x 2 design). Resumable: run it again
-# after a kill and every campaign continues where it stopped.
+# the redirect term, and the preserving side (style, the gate's 2 x 2 design, every preserving family,
+# the mask study). Resumable: run it again after a kill and every campaign continues where it stopped.
 #   scripts/reproduce-libero.sh [OUT]         (default OUT=runs/libero)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -40,7 +40,17 @@ $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --conditions
 $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS \
   --conditions clean,style,break:target_object,break:target_object+style \
   --arms frozen,pres --execute $EXECUTE --out "$OUT/preserving"
-for d in swap ablations preserving; do
+# 6. Every preserving family with the gate's phase counted per chunk (assets/serve/gate-chunks.toml), and
+#    the mask-corruption study under style (1 seed x 50 per task).
+GATE=assets/serve/gate-chunks.toml
+$BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --seeds 7 --serve-config $GATE \
+  --conditions clean,illumination,style,clutter,noise_margin,noise_hard,viewpoint,layout,paraphrase,redundant \
+  --arms frozen,pres --execute $EXECUTE --out "$OUT/families"
+for m in ground-truth iou:0.5 missed-target random none; do
+  $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --seeds 7 --serve-config $GATE \
+    --conditions style --arms pres --mask "$m" --execute $EXECUTE --out "$OUT/mask-${m/:/-}"
+done
+for d in swap ablations preserving families; do
   $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md" --plots "$OUT/$d"
 done
-echo "reports: $OUT/{swap,ablations,preserving}/report.md; carrier: $OUT/properties.json"
+echo "reports: $OUT/{swap,ablations,preserving,families}/report.md; masks: $OUT/mask-*/campaign.json; carrier: $OUT/properties.json"
