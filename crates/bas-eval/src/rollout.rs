@@ -475,7 +475,8 @@ pub fn run_parallel<J: Send + Sync, S, R: Send, E: Send>(
     // A rendezvous channel: a worker is at most one job ahead of the caller, so a stop is prompt.
     let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, R), E>>(0);
     std::thread::scope(|s| {
-        let handles: Vec<_> = (0..workers.max(1).min(jobs.len().max(1)))
+        // No jobs, no workers: `init` may need what only a run with work sets up (servers).
+        let handles: Vec<_> = (0..workers.max(1).min(jobs.len()))
             .map(|_| {
                 let tx = tx.clone();
                 let (next, stop, init, work) = (&next, &stop, &init, &work);
@@ -788,6 +789,12 @@ mod tests {
                 "{bad}"
             );
         }
+    }
+
+    #[test]
+    fn run_parallel_starts_no_worker_without_jobs() {
+        let r = run_parallel(&[] as &[u64], 2, || Err::<(), _>("init ran"), |_, _| 0, |_, _| true);
+        assert_eq!(r, Ok(()));
     }
 
     #[test]

@@ -379,16 +379,12 @@ impl Campaign<'_> {
                 return Err(setup(format!("the plan's task `{t}` was not given")));
             }
         }
-        if todo.is_empty() {
-            // A finished campaign run again: no servers, no workers (their backends need both).
-            return Ok(None);
-        }
         let image = Carrier::load(self.carrier).map_err(RolloutError::from)?.config.image as u32;
 
         // One server per checkpoint (service backend), unless running ones were given.
         let mut servers = Servers::default();
         let mut services: HashMap<PathBuf, String> = self.services.cloned().unwrap_or_default();
-        if self.backend == BackendKind::Service && self.services.is_none() {
+        if self.backend == BackendKind::Service && !todo.is_empty() && self.services.is_none() {
             let mut checkpoints: Vec<&PathBuf> =
                 self.plan.treatments.iter().filter_map(|a| a.checkpoint.as_ref()).collect();
             checkpoints.sort();
