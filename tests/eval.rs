@@ -68,6 +68,8 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
         "1",
         "--eval-episodes",
         "1",
+        "--horizon",
+        "12",
         "--out",
         s(&out),
     ]));
@@ -92,10 +94,49 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     assert!(cache.contains_key("pick up the tomato sauce and place it in the basket"));
     assert!(cache.values().all(|v| v.as_array().unwrap().len() == 384));
     let carrier = bas_eval::carrier::Carrier::load(&out).unwrap();
-    assert_eq!(carrier.config.horizon, 8);
+    // A 12-row chunk, half of it executed per query unless --execute says otherwise.
+    assert_eq!((carrier.config.horizon, carrier.config.execute), (12, 6));
+    assert_eq!(meta["provenance"]["horizon"], 12);
     let z = carrier.instruction_features("pick up the milk and place it in the basket").unwrap();
     assert!((z.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-4, "unit length");
+    // Fine-tuning from it: --init keeps its network, so the flags must ask for the same one.
+    let tuned = d.join("tuned");
+    let e = bas(&["sim", "train-carrier", "--init", s(&out), "--out", s(&tuned)]);
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(!e.status.success() && err.contains("--init") && err.contains("horizon 12"), "{err}");
+    ok(&bas(&[
+        "sim",
+        "train-carrier",
+        "--init",
+        s(&out),
+        "--horizon",
+        "12",
+        "--demos",
+        "2",
+        "--val-demos",
+        "1",
+        "--epochs",
+        "1",
+        "--probe-view-frames",
+        "0.5",
+        "--eval-episodes",
+        "1",
+        "--out",
+        s(&tuned),
+    ]));
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tuned.join("carrier.json")).unwrap()).unwrap();
+    let p = &meta["provenance"];
+    assert_eq!((p["init"].as_str(), p["probe_view_frames"].as_f64()), (Some(s(&out)), Some(0.5)));
+    assert!(p["init_provenance"]["command"].as_str().unwrap().contains("--pretrain-layouts 1"));
+    let weights = |dir: &std::path::Path| std::fs::read(dir.join("carrier.safetensors")).unwrap();
+    assert_ne!(weights(&tuned), weights(&out), "trained further");
     // Refusals name what was wrong.
+    let e = bas(&["sim", "train-carrier", "--probe-view-frames", "2", "--out", s(&out)]);
+    assert!(
+        !e.status.success()
+            && String::from_utf8_lossy(&e.stderr).contains("--probe-view-frames 2: expected")
+    );
     let e = bas(&["sim", "train-carrier", "--demos", "2", "--val-demos", "2", "--out", s(&out)]);
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--val-demos 2"));
     let e = bas(&[
@@ -110,6 +151,11 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     ]);
     assert!(
         !e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--pretrain-demos 1")
+    );
+    let e = bas(&["sim", "train-carrier", "--horizon", "8", "--execute", "9", "--out", s(&out)]);
+    assert!(
+        !e.status.success()
+            && String::from_utf8_lossy(&e.stderr).contains("--horizon 8 --execute 9: expected")
     );
     let e = bas(&["sim", "train-carrier", "--suite", "nope", "--out", s(&out)]);
     assert!(

@@ -5,7 +5,8 @@
 use crate::carrier::{ACTION_DIM, Carrier, CarrierError, CarrierOutput};
 use bas_core::action::ActionChunk;
 use bas_gate::{
-    BoxError, Calibrate, Instruction, Mode, ProbeMask, ProbeView, Request, VisualFeatures,
+    BoxError, Calibrate, GateError, Instruction, Mode, Probe, ProbeMask, ProbeView, Request,
+    VisualFeatures,
 };
 use bas_render::RenderError;
 use bas_sim::SimError;
@@ -31,6 +32,8 @@ pub enum RolloutError {
     Carrier(#[from] CarrierError),
     #[error(transparent)]
     Core(#[from] bas_core::CoreError),
+    #[error(transparent)]
+    Gate(#[from] GateError),
     #[error("mode {0} needs a calibration backend (the service or the calibrator in process)")]
     NoBackend(Mode),
     /// The backend (service client or in-process calibrator) refused or failed a call.
@@ -83,17 +86,24 @@ fn demo_condition(seed: u64, wordings: DemoWordings) -> (Condition, ChaCha8Rng) 
 /// Runs the expert on `task` (clean scene) from `seed`, rendering the agent view at the view's
 /// size before every step, under the instruction `wordings` gives. `noise` (EE-delta units) is
 /// added to the executed xyz, not to the recorded action (DART), so the demos show how the
-/// expert recovers from the drift a learned policy will have.
+/// expert recovers from the drift a learned policy will have. Each frame is recorded as its
+/// probe view (Eq. 5, the reference attenuation, the ground-truth mask of the arm and the goal's
+/// objects) with probability `probe_frames`, drawn from a stream of its own so that the rest of
+/// the demo is the same for every `probe_frames`.
 pub fn expert_demo(
     task: &Task,
     seed: u64,
     view: &mut View,
     noise: f32,
     wordings: DemoWordings,
+    probe_frames: f32,
 ) -> Result<Demo, RolloutError> {
     let (condition, mut rng) = demo_condition(seed, wordings);
     let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
     let mut expert = Expert::new(&ep.applied.goal.clone());
+    let probe = Probe::new(ProbeView::Reference.attenuation());
+    let keep = task_ids(&ep);
+    let mut probe_draw = ChaCha8Rng::seed_from_u64(seed ^ 0x9b0e);
     let mut demo = Demo {
         instruction: ep.instruction().to_string(),
         frames: Vec::new(),
@@ -105,13 +115,25 @@ pub fn expert_demo(
         let frame = view.render(&ep, CameraName::Agent)?;
         let a = expert.act(&ep);
         let executed = perturb(a, noise, &mut rng);
-        demo.frames.push(frame.rgb);
+        let rgb = if probe_frames > 0.0 && probe_draw.random::<f32>() < probe_frames {
+            let mask = ProbeMask::Ids { ids: &frame.mask, keep: &keep };
+            probe.apply(&frame.rgb, frame.width as usize, frame.height as usize, mask)?
+        } else {
+            frame.rgb
+        };
+        demo.frames.push(rgb);
         demo.states.push(obs.state);
         demo.actions.push(a);
         obs = ep.step(&executed, Controller::EeDelta)?.observation;
     }
     demo.success = ep.outcome() == bas_sim::episode::Outcome::Success;
     Ok(demo)
+}
+
+/// The ids the probe keeps: the arm, then every object the episode's goal names (target first).
+fn task_ids(ep: &Episode) -> Vec<u32> {
+    let goal = ep.applied.goal.all.iter().flat_map(|p| p.objects());
+    std::iter::once(ARM_ID).chain(goal.filter_map(|n| ep.scene.object(n)).map(|o| o.id)).collect()
 }
 
 /// DART: the executed action is the expert's plus Gaussian noise of `noise` on xyz.
@@ -305,17 +327,8 @@ impl<'a, 'b> ChunkSource<'a, 'b> {
         }
         let instruction = ep.instruction().to_string();
         let z = carrier.instruction_features(&instruction)?;
-        let goal_ids: Vec<u32> = ep
-            .applied
-            .goal
-            .all
-            .iter()
-            .flat_map(|p| p.objects())
-            .filter_map(|n| ep.scene.object(n))
-            .map(|o| o.id)
-            .collect();
-        let target_id = goal_ids.first().copied();
-        let keep_ids = std::iter::once(ARM_ID).chain(goal_ids).collect();
+        let keep_ids = task_ids(ep);
+        let target_id = keep_ids.get(1).copied();
         Ok(Self {
             carrier,
             mode,
@@ -741,6 +754,35 @@ mod tests {
             (16..=48).contains(&reworded),
             "about half reworded in the mixed regime: {reworded}/64"
         );
+    }
+
+    #[test]
+    fn probe_view_frames_are_the_probe_of_the_same_frame_and_change_nothing_else() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../assets/tasks/object_milk.toml");
+        let task = Task::load(&path).unwrap();
+        let mut view = View::new(64, 64).unwrap();
+        let plain = expert_demo(&task, 7, &mut view, 0.03, DemoWordings::Clean, 0.0).unwrap();
+        let all = expert_demo(&task, 7, &mut view, 0.03, DemoWordings::Clean, 1.0).unwrap();
+        let half = expert_demo(&task, 7, &mut view, 0.03, DemoWordings::Clean, 0.5).unwrap();
+        // The draw has its own stream: the same trajectory whatever the probability.
+        assert_eq!((&all.actions, &all.states), (&plain.actions, &plain.states));
+        assert_eq!((&half.actions, half.success), (&plain.actions, plain.success));
+        // Every frame of `all` is the probe view of `plain`'s: the arm and the goal's objects
+        // (milk, basket) as rendered, the rest attenuated.
+        let (ep, _) = Episode::reset(&task, Condition::Clean, 7).unwrap();
+        let f = view.render(&ep, CameraName::Agent).unwrap();
+        let keep = task_ids(&ep);
+        assert_eq!(keep.len(), 3, "the arm, the milk and the basket");
+        let probe = Probe::new(ProbeView::Reference.attenuation())
+            .apply(&f.rgb, 64, 64, ProbeMask::Ids { ids: &f.mask, keep: &keep })
+            .unwrap();
+        assert_eq!((&plain.frames[0], &all.frames[0]), (&f.rgb, &probe));
+        assert_ne!(probe, f.rgb);
+        let probed = |d: &Demo| d.frames.iter().zip(&plain.frames).filter(|(a, b)| a != b).count();
+        assert_eq!(probed(&all), plain.frames.len());
+        let n = probed(&half) as f64 / plain.frames.len() as f64;
+        assert!((0.35..0.65).contains(&n), "about half the frames probed, got {n:.2}");
     }
 
     #[test]

@@ -94,6 +94,11 @@ pub struct DemoOptions {
     /// clean-and-control (half of them a control rewording).
     #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "clean-and-control"))]
     pub wordings: DemoWordings,
+    /// Probability that a demo frame is recorded as its probe view (Eq. 5: the reference
+    /// attenuation outside the ground-truth mask of the arm and the goal's objects), an
+    /// augmentation that lets the carrier act on the view the preserving auxiliary shows it.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0.0))]
+    pub probe_view_frames: f32,
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 2))]
     pub workers: usize,
 }
@@ -104,6 +109,12 @@ impl DemoOptions {
             return Err(TrainingError::Options(format!(
                 "--val-demos {} with --demos {}: expected at least 1 and fewer than the demos",
                 self.val_demos, self.demos
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.probe_view_frames) {
+            return Err(TrainingError::Options(format!(
+                "--probe-view-frames {}: expected a probability in [0, 1]",
+                self.probe_view_frames
             )));
         }
         Ok(())
@@ -145,7 +156,9 @@ pub fn collect_demos(
         &jobs,
         o.workers,
         || View::new(image as u32, image as u32).map_err(RolloutError::from),
-        |view, &(t, seed)| expert_demo(&tasks[t], seed, view, o.noise, o.wordings),
+        |view, &(t, seed)| {
+            expert_demo(&tasks[t], seed, view, o.noise, o.wordings, o.probe_view_frames)
+        },
         |i, r| {
             tick();
             let (t, seed) = jobs[i];
@@ -295,6 +308,19 @@ pub struct CarrierTraining {
     /// (0: the spatial softmax only). 64 px images: G in 1, 2, 3, 4, 6, 12.
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
     pub appearance_grid: usize,
+    /// Chunk length H: rows of EE deltas predicted per query (pi0.5 and OpenVLA-OFT predict
+    /// chunks; 1 to 64).
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 8))]
+    pub horizon: usize,
+    /// Rows of each chunk executed before the carrier is queried again (default: half the chunk;
+    /// `--execute` at evaluation overrides it).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub execute: Option<usize>,
+    /// Start from this carrier's weights instead of a fresh network (fine-tuning, as a VLA is
+    /// fine-tuned from its pretrained weights). Its network must be the one the other flags ask
+    /// for (--horizon, --appearance-grid, z(x)'s kind).
+    #[cfg_attr(feature = "cli", arg(long))]
+    pub init: Option<PathBuf>,
     /// Clean episodes per task run with the trained carrier (its success goes in the provenance).
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 10))]
     pub eval_episodes: usize,
@@ -319,6 +345,13 @@ pub fn train_carrier(
 ) -> Result<(Carrier, CarrierProperties), TrainingError> {
     o.fit.validate()?;
     o.demos.validate()?;
+    let execute = o.execute.unwrap_or(o.horizon.div_ceil(2));
+    if !(1..=64).contains(&o.horizon) || execute == 0 || execute > o.horizon {
+        return Err(TrainingError::Options(format!(
+            "--horizon {} --execute {execute}: expected a chunk of 1 to 64 rows and 1 to H rows executed",
+            o.horizon
+        )));
+    }
     let p = &o.pretrain;
     if p.layouts > 0 && (p.demos < 2 || p.epochs == 0) {
         return Err(TrainingError::Options(format!(
@@ -335,9 +368,16 @@ pub fn train_carrier(
         .collect::<Result<_, _>>()?;
     let seen: Vec<Task> = all.iter().chain(&pretraining).cloned().collect();
     let instruction = instruction_feature(&seen, o.instruction_feature, o.minilm_dir.as_deref())?;
-    let config =
-        CarrierConfig { appearance_grid: o.appearance_grid, ..CarrierConfig::new(instruction) };
-    let mut carrier = Carrier::new(config.clone(), o.fit.seed)?;
+    let config = CarrierConfig {
+        appearance_grid: o.appearance_grid,
+        horizon: o.horizon,
+        execute,
+        ..CarrierConfig::new(instruction)
+    };
+    let mut carrier = match &o.init {
+        None => Carrier::new(config.clone(), o.fit.seed)?,
+        Some(dir) => fine_tuned(dir, &config)?,
+    };
     // Demos of `stage_tasks`, then `fit` on them: one stage of the training.
     let mut stage = |name: &'static str,
                      stage_tasks: &[Task],
@@ -406,18 +446,46 @@ pub fn train_carrier(
         })
         .collect();
     let f = &o.fit;
+    let init_provenance = std::mem::take(&mut carrier.config.provenance);
     carrier.config.provenance = serde_json::json!({
         "command": command, "suite": tasks.first().map(|t| t.suite.as_str()),
         "demos_per_task": d.demos, "val_demos_per_task": d.val_demos, "noise": d.noise,
         "wordings": format!("{:?}", d.wordings), "instruction_feature": format!("{:?}", o.instruction_feature).to_lowercase(),
         "gripper_weight": f.gripper_weight, "epochs": f.epochs, "batch": f.batch, "lr": f.lr, "seed": f.seed,
         "z_dropout": f.z_dropout, "language_free_epochs": f.language_free_epochs, "appearance_grid": o.appearance_grid,
-        "demo_seed_start": DEMO_SEED, "demos": demos, "history": history, "clean_success": success,
+        "horizon": o.horizon, "execute": execute, "demo_seed_start": DEMO_SEED, "demos": demos, "history": history, "clean_success": success,
         "pretrain": p, "pretrain_seed_start": PRETRAIN_SEED, "pretrain_history": pretrain_history,
-        "clean_success_seed_start": CHECK_SEED,
+        "clean_success_seed_start": CHECK_SEED, "probe_view_frames": d.probe_view_frames,
+        "init": o.init.as_ref().map(|p| p.display().to_string()), "init_provenance": init_provenance,
     });
     carrier.save(out)?;
     Ok((carrier, check))
+}
+
+/// The carrier in `dir`, to be trained further as `config`: the same network, and z(x) from the
+/// same frozen encoder (a MiniLM cache may grow; a bag of words must be the same vocabulary). Its
+/// provenance is kept (the caller files it under `init_provenance`).
+fn fine_tuned(dir: &Path, config: &CarrierConfig) -> Result<Carrier, TrainingError> {
+    let mut c = Carrier::load(dir)?;
+    let same_z = match (&c.config.instruction, &config.instruction) {
+        (InstructionFeature::Minilm { .. }, InstructionFeature::Minilm { .. }) => true,
+        (a, b) => a == b,
+    };
+    let net = |c: &CarrierConfig| (c.image, c.horizon, c.hidden, c.appearance_grid);
+    if !same_z || net(&c.config) != net(config) {
+        let (image, h, hidden, g) = net(&c.config);
+        return Err(TrainingError::Options(format!(
+            "--init {}: its network (image {image}, horizon {h}, hidden {hidden}, appearance grid {g}, z(x) {}) is not the one asked for (horizon {}, appearance grid {}, z(x) {}); give its --horizon, --appearance-grid and --instruction-feature",
+            dir.display(),
+            c.config.instruction.kind(),
+            config.horizon,
+            config.appearance_grid,
+            config.instruction.kind(),
+        )));
+    }
+    c.config =
+        CarrierConfig { provenance: std::mem::take(&mut c.config.provenance), ..config.clone() };
+    Ok(c)
 }
 
 #[derive(Clone, Debug)]

@@ -1,5 +1,5 @@
 //! The paper's interventions as typed, seeded transforms of a clean episode. Preserving ones keep
-//! the task's meaning and change how it looks or is worded: illumination, style, clutter, noise
+//! the task's meaning and change how it looks or is worded: illumination, style, background, clutter, noise
 //! (margin and hard band), layout/viewpoint, wording (paraphrase, redundant). Breaking ones change
 //! the meaning: target object, destination, spatial relation, subgoal order, executability. Each
 //! application records what it changed.
@@ -19,6 +19,9 @@ use std::str::FromStr;
 pub enum Preserving {
     Illumination,
     Style,
+    /// The table's colour and texture only (LIBERO-Plus's background-texture shift): the arm and
+    /// every object keep their look, so this is the shift Eq. 5's probe view can undo.
+    Background,
     Clutter,
     NoiseMargin,
     NoiseHard,
@@ -29,9 +32,10 @@ pub enum Preserving {
 }
 
 impl Preserving {
-    pub const ALL: [Preserving; 9] = [
+    pub const ALL: [Preserving; 10] = [
         Self::Illumination,
         Self::Style,
+        Self::Background,
         Self::Clutter,
         Self::NoiseMargin,
         Self::NoiseHard,
@@ -45,6 +49,7 @@ impl Preserving {
         match self {
             Self::Illumination => "illumination",
             Self::Style => "style",
+            Self::Background => "background",
             Self::Clutter => "clutter",
             Self::NoiseMargin => "noise_margin",
             Self::NoiseHard => "noise_hard",
@@ -165,6 +170,8 @@ pub struct Appearance {
     pub light_tint: [f32; 3],
     /// Style: a palette seed (object colours hue-rotated, procedural textures) or none.
     pub style_seed: Option<u64>,
+    /// Background: a palette seed for the table alone, or none.
+    pub background_seed: Option<u64>,
     /// Camera eye and target offsets, m.
     pub eye_offset: [f32; 3],
     pub target_offset: [f32; 3],
@@ -179,6 +186,7 @@ impl Default for Appearance {
             light_intensity: 1.0,
             light_tint: [1.0; 3],
             style_seed: None,
+            background_seed: None,
             eye_offset: [0.0; 3],
             target_offset: [0.0; 3],
             noise_sigma: 0.0,
@@ -287,6 +295,11 @@ impl Applied {
                 let s = rng.random();
                 self.appearance.style_seed = Some(s);
                 self.changes.push(format!("palette and textures swapped (style seed {s})"));
+            }
+            Preserving::Background => {
+                let s = rng.random();
+                self.appearance.background_seed = Some(s);
+                self.changes.push(format!("table colour and texture swapped (seed {s})"));
             }
             Preserving::Clutter => {
                 let used: Vec<Kind> = task.objects.iter().map(|o| o.kind).collect();

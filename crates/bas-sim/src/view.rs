@@ -131,8 +131,11 @@ impl View {
         let mut bowl_drawn = std::collections::HashSet::new();
         for (_, c) in w.colliders.iter() {
             let id = c.user_data as u32;
-            let mat =
-                material(id, colors.get(&id).copied().unwrap_or([0.5; 3]), appearance.style_seed);
+            let style = match appearance.background_seed {
+                Some(seed) if id == TABLE_ID => Some(seed),
+                _ => appearance.style_seed,
+            };
+            let mat = material(id, colors.get(&id).copied().unwrap_or([0.5; 3]), style);
             if let Some(&(body, r, h)) = bowls.get(&id) {
                 if bowl_drawn.insert(id) {
                     let mesh =
@@ -314,6 +317,19 @@ mod tests {
                 diff as f64 / f.rgb.len() as f64
             );
         }
+        // Background restyles the table and nothing else: every other pixel is the clean one.
+        let (ep, _) = Episode::reset(&t, Condition::Preserve(Preserving::Background), 7).unwrap();
+        let f = view.render(&ep, CameraName::Agent).unwrap();
+        assert_eq!(f.mask, base.mask);
+        let (mut table, mut rest) = (0u64, 0u64);
+        for (i, id) in f.mask.iter().enumerate() {
+            let d: u64 =
+                (0..3).map(|c| u64::from(f.rgb[3 * i + c].abs_diff(base.rgb[3 * i + c]))).sum();
+            if *id == TABLE_ID { table += d } else { rest += d }
+        }
+        let table_px = f.mask.iter().filter(|&&m| m == TABLE_ID).count() as u64;
+        assert!(table > 3 * table_px, "the table is restyled (mean diff {})", table / table_px);
+        assert_eq!(rest, 0, "the arm, the objects and the sky are untouched");
         let (ep, _) = Episode::reset(&t, Condition::Preserve(Preserving::Viewpoint), 7).unwrap();
         assert_ne!(
             view.render(&ep, CameraName::Agent).unwrap().mask,

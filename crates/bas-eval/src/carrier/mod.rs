@@ -89,6 +89,13 @@ pub enum InstructionFeature {
 }
 
 impl InstructionFeature {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Bow { .. } => "bow",
+            Self::Minilm { .. } => "minilm",
+        }
+    }
+
     pub fn dim(&self) -> usize {
         match self {
             Self::Bow { vocabulary } => vocabulary.len(),
