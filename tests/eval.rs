@@ -119,6 +119,8 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
         "1",
         "--probe-view-frames",
         "0.5",
+        "--probe-view",
+        "canonical",
         "--eval-episodes",
         "1",
         "--out",
@@ -128,6 +130,7 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
         serde_json::from_slice(&std::fs::read(tuned.join("carrier.json")).unwrap()).unwrap();
     let p = &meta["provenance"];
     assert_eq!((p["init"].as_str(), p["probe_view_frames"].as_f64()), (Some(s(&out)), Some(0.5)));
+    assert_eq!(p["probe_view"], "canonical");
     assert!(p["init_provenance"]["command"].as_str().unwrap().contains("--pretrain-layouts 1"));
     let weights = |dir: &std::path::Path| std::fs::read(dir.join("carrier.safetensors")).unwrap();
     assert_ne!(weights(&tuned), weights(&out), "trained further");

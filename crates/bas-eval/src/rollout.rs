@@ -87,9 +87,9 @@ fn demo_condition(seed: u64, wordings: DemoWordings) -> (Condition, ChaCha8Rng) 
 /// size before every step, under the instruction `wordings` gives. `noise` (EE-delta units) is
 /// added to the executed xyz, not to the recorded action (DART), so the demos show how the
 /// expert recovers from the drift a learned policy will have. Each frame is recorded as its
-/// probe view (Eq. 5, the reference attenuation, the ground-truth mask of the arm and the goal's
-/// objects) with probability `probe_frames`, drawn from a stream of its own so that the rest of
-/// the demo is the same for every `probe_frames`.
+/// probe view (Eq. 5 under `probe_view`, the ground-truth mask of the arm and the goal's objects)
+/// with probability `probe_frames`, drawn from a stream of its own so that the rest of the demo
+/// is the same for every `probe_frames`.
 pub fn expert_demo(
     task: &Task,
     seed: u64,
@@ -97,11 +97,12 @@ pub fn expert_demo(
     noise: f32,
     wordings: DemoWordings,
     probe_frames: f32,
+    probe_view: ProbeView,
 ) -> Result<Demo, RolloutError> {
     let (condition, mut rng) = demo_condition(seed, wordings);
     let (mut ep, mut obs) = Episode::reset(task, condition, seed)?;
     let mut expert = Expert::new(&ep.applied.goal.clone());
-    let probe = Probe::new(ProbeView::Reference.attenuation());
+    let probe = Probe::new(probe_view.attenuation());
     let keep = task_ids(&ep);
     let mut probe_draw = ChaCha8Rng::seed_from_u64(seed ^ 0x9b0e);
     let mut demo = Demo {
@@ -762,9 +763,11 @@ mod tests {
             .join("../../assets/tasks/object_milk.toml");
         let task = Task::load(&path).unwrap();
         let mut view = View::new(64, 64).unwrap();
-        let plain = expert_demo(&task, 7, &mut view, 0.03, DemoWordings::Clean, 0.0).unwrap();
-        let all = expert_demo(&task, 7, &mut view, 0.03, DemoWordings::Clean, 1.0).unwrap();
-        let half = expert_demo(&task, 7, &mut view, 0.03, DemoWordings::Clean, 0.5).unwrap();
+        let mut demo = |p| {
+            let r = ProbeView::Reference;
+            expert_demo(&task, 7, &mut view, 0.03, DemoWordings::Clean, p, r).unwrap()
+        };
+        let (plain, all, half) = (demo(0.0), demo(1.0), demo(0.5));
         // The draw has its own stream: the same trajectory whatever the probability.
         assert_eq!((&all.actions, &all.states), (&plain.actions, &plain.states));
         assert_eq!((&half.actions, half.success), (&plain.actions, plain.success));

@@ -10,7 +10,7 @@ use crate::rollout::{
     carrier_episode, collect_triplets, expert_demo, run_parallel,
 };
 use bas_core::records::{Split, TripletRecord};
-use bas_gate::Mode;
+use bas_gate::{Mode, ProbeView};
 use bas_sim::episode::Outcome;
 use bas_sim::intervention::Condition;
 use bas_sim::task::{BreakFamily, Task};
@@ -99,6 +99,10 @@ pub struct DemoOptions {
     /// augmentation that lets the carrier act on the view the preserving auxiliary shows it.
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 0.0))]
     pub probe_view_frames: f32,
+    /// The probe view of those frames: reference (the paper's background attenuation) or
+    /// canonical (bas's); the one the campaign's `--probe` will show it.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "reference"))]
+    pub probe_view: ProbeView,
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 2))]
     pub workers: usize,
 }
@@ -157,7 +161,8 @@ pub fn collect_demos(
         o.workers,
         || View::new(image as u32, image as u32).map_err(RolloutError::from),
         |view, &(t, seed)| {
-            expert_demo(&tasks[t], seed, view, o.noise, o.wordings, o.probe_view_frames)
+            let (p, kind) = (o.probe_view_frames, o.probe_view);
+            expert_demo(&tasks[t], seed, view, o.noise, o.wordings, p, kind)
         },
         |i, r| {
             tick();
@@ -455,7 +460,7 @@ pub fn train_carrier(
         "z_dropout": f.z_dropout, "language_free_epochs": f.language_free_epochs, "appearance_grid": o.appearance_grid,
         "horizon": o.horizon, "execute": execute, "demo_seed_start": DEMO_SEED, "demos": demos, "history": history, "clean_success": success,
         "pretrain": p, "pretrain_seed_start": PRETRAIN_SEED, "pretrain_history": pretrain_history,
-        "clean_success_seed_start": CHECK_SEED, "probe_view_frames": d.probe_view_frames,
+        "clean_success_seed_start": CHECK_SEED, "probe_view_frames": d.probe_view_frames, "probe_view": d.probe_view,
         "init": o.init.as_ref().map(|p| p.display().to_string()), "init_provenance": init_provenance,
     });
     carrier.save(out)?;
