@@ -2,7 +2,7 @@
 # The paper's campaigns on the carrier stale by training (docs/sim-results/libero-campaigns.md):
 # its properties, the breaking campaign with a target swap and a spatial relation, the ablations and
 # the redirect term, and the preserving side (style, the gate's 2 x 2 design, every preserving family,
-# the mask study). Resumable: run it again after a kill and every campaign continues where it stopped.
+# the mask study, and the background shift on a carrier fine-tuned on its probe view). Resumable: run it again after a kill and every campaign continues where it stopped.
 #   scripts/reproduce-libero.sh [OUT]         (default OUT=runs/libero)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -50,7 +50,24 @@ for m in ground-truth iou:0.5 missed-target random none; do
   $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --seeds 7 --serve-config $GATE \
     --conditions style --arms pres --mask "$m" --execute $EXECUTE --out "$OUT/mask-${m/:/-}"
 done
-for d in swap ablations preserving families; do
+# The preserving side on a carrier that has seen its probe view (d80 fine-tuned with half its demo
+# frames as canonical probe views, docs/sim-results/libero-campaigns.md): the background shift (the
+# table alone restyled, what Eq. 5 can undo) and style, with breaks for the gate's 2 x 2 design; then
+# its probe view's action executed on every chunk (what an always-right gate could give).
+PROBE_CARRIER=assets/carrier-libero-d80-probe
+[[ -f $OUT/probe-properties.json ]] ||
+  $BAS sim carrier-report --carrier $PROBE_CARRIER --execute $EXECUTE --episodes 20 --json "$OUT/probe-properties.json"
+[[ -f $OUT/probe-records.json ]] ||
+  $BAS sim collect --carrier $PROBE_CARRIER --task $TASKS --rollouts 40 --out "$OUT/probe-records.json"
+[[ -f $OUT/probe-ckpt/calibrator.json ]] ||
+  $BAS train --records "$OUT/probe-records.json" --out "$OUT/probe-ckpt" --action-dim 7 --quiet
+$BAS eval --carrier $PROBE_CARRIER --checkpoint "$OUT/probe-ckpt" --task $TASKS --seeds 7 --serve-config $GATE \
+  --probe canonical --conditions clean,background,style,break:target_object,break:target_object+background \
+  --arms frozen,pres --execute $EXECUTE --out "$OUT/background"
+$BAS eval --carrier $PROBE_CARRIER --checkpoint "$OUT/probe-ckpt" --task $TASKS --seeds 7 --episodes 10 \
+  --serve-config assets/serve/probe-always.toml --probe canonical --conditions clean,background --arms pres \
+  --execute $EXECUTE --backend in-process --out "$OUT/probe-always"
+for d in swap ablations preserving families background; do
   $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md" --plots "$OUT/$d"
 done
-echo "reports: $OUT/{swap,ablations,preserving,families}/report.md; masks: $OUT/mask-*/campaign.json; carrier: $OUT/properties.json"
+echo "reports: $OUT/{swap,ablations,preserving,families,background}/report.md; masks: $OUT/mask-*/campaign.json; carriers: $OUT/{,probe-}properties.json"

@@ -94,9 +94,10 @@ pub struct DemoOptions {
     /// clean-and-control (half of them a control rewording).
     #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "clean-and-control"))]
     pub wordings: DemoWordings,
-    /// Probability that a demo frame is recorded as its probe view (Eq. 5: the reference
-    /// attenuation outside the ground-truth mask of the arm and the goal's objects), an
-    /// augmentation that lets the carrier act on the view the preserving auxiliary shows it.
+    /// Probability that a demo frame is recorded as its probe view (Eq. 5: the background
+    /// outside the ground-truth mask of the arm and the goal's objects attenuated as
+    /// --probe-view says), an augmentation that lets the carrier act on the view the preserving
+    /// auxiliary shows it.
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 0.0))]
     pub probe_view_frames: f32,
     /// The probe view of those frames: reference (the paper's background attenuation) or
