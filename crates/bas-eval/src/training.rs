@@ -162,8 +162,15 @@ pub fn collect_demos(
         o.workers,
         || View::new(image as u32, image as u32).map_err(RolloutError::from),
         |view, &(t, seed)| {
-            let (p, kind) = (o.probe_view_frames, o.probe_view);
-            expert_demo(&tasks[t], seed, view, o.noise, o.wordings, p, kind)
+            expert_demo(
+                &tasks[t],
+                seed,
+                view,
+                o.noise,
+                o.wordings,
+                o.probe_view_frames,
+                o.probe_view,
+            )
         },
         |i, r| {
             tick();
