@@ -231,11 +231,11 @@ pub fn markdown(s: &Summary) -> String {
         );
         let _ = writeln!(
             o,
-            "The gate is open on a chunk when tau > {OPEN_TAU}. False activation: the gate opened although the probe action was not strictly closer to the reference, over all chunks. False negative: the probe action was closer but the gate stayed shut, over the chunks where it was closer. tau p10 / p50 / p90 / max over the cell's chunks.\n"
+            "The gate is open on a chunk when tau > {OPEN_TAU}. False activation: the gate opened although the probe action was not strictly closer to the reference, over all chunks. False negative: the probe action was closer but the gate stayed shut, over the chunks where it was closer. tau p10 / p50 / p90 / max over the cell's chunks. Evidence AUC: for the visual, semantic and action gaps of Eq. 7, P(a chunk where the probe was closer has the larger gap); 0.5 means the gap does not tell those chunks (the gate wants visual and action above 0.5, semantic below).\n"
         );
         let _ = writeln!(
             o,
-            "| task | arm | condition | mean tau | tau p10 / p50 / p90 / max | gate open | false activation | false negative |\n|---|---|---|---|---|---|---|---|"
+            "| task | arm | condition | mean tau | tau p10 / p50 / p90 / max | gate open | false activation | false negative | evidence AUC vis / sem / act |\n|---|---|---|---|---|---|---|---|---|"
         );
         for t in &scopes {
             for arm in &gated {
@@ -245,9 +245,12 @@ pub fn markdown(s: &Summary) -> String {
                         let q = cs.tau_quantiles.map_or("-".into(), |q| {
                             format!("{:.3} / {:.3} / {:.3} / {:.3}", q[0], q[1], q[2], q[3])
                         });
+                        let auc = cs.evidence.as_ref().map_or("-".into(), |e| {
+                            format!("{:.2} / {:.2} / {:.2}", e.auc[0], e.auc[1], e.auc[2])
+                        });
                         let _ = writeln!(
                             o,
-                            "| {t} | {} | {c} | {:.4} | {q} | {} | {} | {} |",
+                            "| {t} | {} | {c} | {:.4} | {q} | {} | {} | {} | {auc} |",
                             arm.name,
                             cs.mean_tau,
                             pct(&cs.gate_open),

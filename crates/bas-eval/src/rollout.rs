@@ -256,6 +256,10 @@ pub struct EpisodeResult {
     /// reference (the instruction's expert at that state)?
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub probe_closer: Vec<bool>,
+    /// pres/full, per chunk: the gate's evidence, the gaps (visual, semantic, action) between the
+    /// original and probe views' features and actions (Eq. 7), to fit its kappas to a carrier.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub gaps: Vec<[f32; 3]>,
     /// The CAN path's driver-side figures (`--arm-path can`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub can: Option<crate::can_path::CanStats>,
@@ -278,6 +282,7 @@ impl EpisodeResult {
             residual_norm: Vec::new(),
             latency_us: Vec::new(),
             probe_closer: Vec::new(),
+            gaps: Vec::new(),
             can: None,
         }
     }
@@ -418,6 +423,9 @@ impl<'a, 'b> ChunkSource<'a, 'b> {
                     .calibrate(&req)
                     .map_err(|e| backend_error("calibrating the chunk", e))?;
                 r.latency_us.push(t.elapsed().as_secs_f64() * 1e6);
+                if let Some(g) = c.trace.gaps {
+                    r.gaps.push([g.visual, g.semantic, g.action]);
+                }
                 (c.action.into_vec(), c.trace.tau, c.trace.residual_norm)
             }
             _ => (base.chunk.clone(), 0.0, 0.0),

@@ -465,7 +465,7 @@ pub fn train_carrier(
         "demos_per_task": d.demos, "val_demos_per_task": d.val_demos, "noise": d.noise,
         "wordings": format!("{:?}", d.wordings), "instruction_feature": format!("{:?}", o.instruction_feature).to_lowercase(),
         "gripper_weight": f.gripper_weight, "epochs": f.epochs, "batch": f.batch, "lr": f.lr, "seed": f.seed,
-        "z_dropout": f.z_dropout, "language_free_epochs": f.language_free_epochs, "appearance_grid": o.appearance_grid,
+        "z_dropout": f.z_dropout, "color_jitter": f.color_jitter, "language_free_epochs": f.language_free_epochs, "appearance_grid": o.appearance_grid,
         "horizon": o.horizon, "execute": execute, "demo_seed_start": DEMO_SEED, "demos": demos, "history": history, "clean_success": success,
         "pretrain": p, "pretrain_seed_start": PRETRAIN_SEED, "pretrain_history": pretrain_history,
         "clean_success_seed_start": CHECK_SEED, "probe_view_frames": d.probe_view_frames, "probe_view": d.probe_view,

@@ -391,7 +391,75 @@ pub struct ConditionSummary {
     /// chunks where it was closer.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub false_negative: Option<Rate>,
+    /// pres/full: whether the gate's evidence tells the chunks where the probe action helps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub evidence: Option<GateEvidence>,
     pub mean_residual_norm: f64,
+}
+
+/// The gaps of Eq. 7 (visual, semantic, action) on the chunks where the probe action's first row
+/// was closer to the reference than a0's ("closer") and on the others: medians of each, and the
+/// AUC P(a closer chunk's gap > another chunk's gap), ties counted half. 0.5: the gap says nothing
+/// about whether the probe helps; the gate wants visual and action above 0.5, semantic below.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct GateEvidence {
+    pub closer_chunks: usize,
+    pub other_chunks: usize,
+    pub closer_p50: [f64; 3],
+    pub other_p50: [f64; 3],
+    pub auc: [f64; 3],
+}
+
+/// Mann-Whitney AUC of `pos` over `neg` (ties count half); None when either is empty.
+fn auc(pos: &[f64], neg: &[f64]) -> Option<f64> {
+    if pos.is_empty() || neg.is_empty() {
+        return None;
+    }
+    let mut all: Vec<(f64, bool)> =
+        pos.iter().map(|&v| (v, true)).chain(neg.iter().map(|&v| (v, false))).collect();
+    all.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // Sum of the positives' ranks (1-based), tied values sharing their mean rank.
+    let (mut rank_sum, mut i) = (0.0, 0);
+    while i < all.len() {
+        let j = i + all[i..].iter().take_while(|x| x.0 == all[i].0).count();
+        let mean_rank = (i + 1 + j) as f64 / 2.0;
+        rank_sum += mean_rank * all[i..j].iter().filter(|x| x.1).count() as f64;
+        i = j;
+    }
+    let (np, nn) = (pos.len() as f64, neg.len() as f64);
+    Some((rank_sum - np * (np + 1.0) / 2.0) / (np * nn))
+}
+
+fn gate_evidence(rows: &[&Row]) -> Option<GateEvidence> {
+    let (mut closer, mut other): (Vec<[f32; 3]>, Vec<[f32; 3]>) = (Vec::new(), Vec::new());
+    for r in rows {
+        let r = &r.result;
+        if r.gaps.len() != r.probe_closer.len() {
+            return None;
+        }
+        for (g, &c) in r.gaps.iter().zip(&r.probe_closer) {
+            if c { closer.push(*g) } else { other.push(*g) }
+        }
+    }
+    let column = |v: &[[f32; 3]], k: usize| -> Vec<f64> {
+        let mut c: Vec<f64> = v.iter().map(|g| f64::from(g[k])).collect();
+        c.sort_by(f64::total_cmp);
+        c
+    };
+    let mut e = GateEvidence {
+        closer_chunks: closer.len(),
+        other_chunks: other.len(),
+        closer_p50: [0.0; 3],
+        other_p50: [0.0; 3],
+        auc: [0.0; 3],
+    };
+    for k in 0..3 {
+        let (c, o) = (column(&closer, k), column(&other, k));
+        e.closer_p50[k] = percentile(&c, 0.5);
+        e.other_p50[k] = percentile(&o, 0.5);
+        e.auc[k] = auc(&c, &o)?;
+    }
+    Some(e)
 }
 
 /// Action-space diagnostics of an arm on a task: the first calibrated chunk and the executed
@@ -496,6 +564,7 @@ fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
         }),
         false_negative: (!gated.is_empty())
             .then(|| Rate::new(gated.iter().filter(|(t, c)| *t <= OPEN_TAU && *c).count(), closer)),
+        evidence: gate_evidence(rows),
         mean_residual_norm: mean(
             rows.iter().flat_map(|r| r.result.residual_norm.iter().map(|&x| f64::from(x))),
         ),

@@ -46,6 +46,19 @@ fn the_gate_is_open_above_the_stated_tau_and_the_cell_reports_its_distribution()
     // Open while not closer: the 0.9 chunk; closer while shut: the 0.05 and 0.1 chunks.
     assert_eq!(s.false_activation.map(|r| (r.count, r.n)), Some((1, 5)));
     assert_eq!(s.false_negative.map(|r| (r.count, r.n)), Some((2, 3)));
+    // No gaps recorded (records older than the field): no evidence.
+    assert_eq!(s.evidence, None);
+    // The visual gap is larger on every closer chunk: AUC 1; the semantic gap is the same
+    // everywhere: 0.5; the action gap is smaller on the closer chunks: 0.
+    r.result.gaps =
+        vec![[0.1, 0.2, 0.9], [0.5, 0.2, 0.1], [0.6, 0.2, 0.2], [0.7, 0.2, 0.3], [0.2, 0.2, 0.8]];
+    let e = condition_summary(&[&r], false).evidence.unwrap();
+    assert_eq!((e.closer_chunks, e.other_chunks), (3, 2));
+    assert_eq!(e.auc, [1.0, 0.5, 0.0]);
+    assert_eq!(e.closer_p50.map(|v| v as f32), [0.6, 0.2, 0.2]);
+    // Half the pairs ordered: 0.5.
+    assert_eq!(auc(&[1.0, 3.0], &[2.0, 2.0]), Some(0.5));
+    assert_eq!(auc(&[1.0], &[]), None);
 }
 
 #[test]
@@ -114,6 +127,7 @@ fn row(key: Key, outcome: Outcome, first: f32) -> Row {
         residual_norm: vec![0.1],
         latency_us: vec![5.0],
         probe_closer: Vec::new(),
+        gaps: Vec::new(),
         can: None,
     };
     Row { key, result }

@@ -343,6 +343,80 @@ pub struct FitOptions {
     /// demos before the instruction is given).
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
     pub language_free_epochs: usize,
+    /// Photometric augmentation "B,C,S": per training image, brightness, contrast and saturation
+    /// factors drawn in [1 - B, 1 + B], ... (openpi trains pi0 and pi0.5 with augmax
+    /// ColorJitter(0.3, 0.4, 0.5)); "0,0,0" is off.
+    #[cfg_attr(feature = "cli", arg(long, default_value = "0,0,0"))]
+    pub color_jitter: ColorJitter,
+}
+
+/// Colour jitter ranges (brightness, contrast, saturation), each in [0, 1].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ColorJitter {
+    pub brightness: f32,
+    pub contrast: f32,
+    pub saturation: f32,
+}
+
+impl ColorJitter {
+    /// openpi's training augmentation for pi0 / pi0.5 (non-wrist cameras).
+    pub const OPENPI: ColorJitter = ColorJitter { brightness: 0.3, contrast: 0.4, saturation: 0.5 };
+
+    fn is_off(&self) -> bool {
+        *self == ColorJitter::default()
+    }
+
+    /// One image's jitter: the three factors drawn uniformly in [1 - x, 1 + x], then applied in
+    /// place (see `jitter_image`).
+    fn apply(&self, img: &mut [u8], rng: &mut ChaCha8Rng) {
+        let mut draw = |x: f32| if x > 0.0 { rng.random_range(1.0 - x..=1.0 + x) } else { 1.0 };
+        let (b, c, s) = (draw(self.brightness), draw(self.contrast), draw(self.saturation));
+        jitter_image(img, b, c, s);
+    }
+}
+
+impl std::str::FromStr for ColorJitter {
+    type Err = String;
+    fn from_str(text: &str) -> std::result::Result<Self, String> {
+        let v: Vec<f32> = text
+            .split(',')
+            .map(|x| x.trim().parse::<f32>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| format!("color jitter {text:?}: {e}, expected B,C,S"))?;
+        match v[..] {
+            [brightness, contrast, saturation] if v.iter().all(|x| (0.0..=1.0).contains(x)) => {
+                Ok(ColorJitter { brightness, contrast, saturation })
+            }
+            _ => Err(format!("color jitter {text:?}, expected three ranges B,C,S, each in [0, 1]")),
+        }
+    }
+}
+
+impl std::fmt::Display for ColorJitter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{},{},{}", self.brightness, self.contrast, self.saturation)
+    }
+}
+
+/// Brightness `b` scales every value; contrast `c` blends with the image's mean luma; saturation
+/// `s` blends each pixel with its own luma (ITU-R 601); values clipped to [0, 1] after each step,
+/// as torchvision's and augmax's ColorJitter do (in this fixed order).
+pub(crate) fn jitter_image(img: &mut [u8], b: f32, c: f32, s: f32) {
+    let luma = |p: &[f32]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
+    let mut x: Vec<f32> = img.iter().map(|&v| (f32::from(v) / 255.0 * b).clamp(0.0, 1.0)).collect();
+    let mean = x.chunks_exact(3).map(luma).sum::<f32>() / (x.len() / 3).max(1) as f32;
+    for v in &mut x {
+        *v = (mean + c * (*v - mean)).clamp(0.0, 1.0);
+    }
+    for p in x.chunks_exact_mut(3) {
+        let y = luma(p);
+        for v in p {
+            *v = (y + s * (*v - y)).clamp(0.0, 1.0);
+        }
+    }
+    for (o, v) in img.iter_mut().zip(x) {
+        *o = (v * 255.0).round() as u8;
+    }
 }
 
 impl Default for FitOptions {
@@ -355,6 +429,7 @@ impl Default for FitOptions {
             seed: 0,
             z_dropout: 0.0,
             language_free_epochs: 0,
+            color_jitter: ColorJitter::default(),
         }
     }
 }
@@ -378,6 +453,10 @@ impl FitOptions {
         }
         if !(0.0..1.0).contains(&self.z_dropout) {
             return bad(format!("z dropout {}, expected 0 <= p < 1", self.z_dropout));
+        }
+        let j = self.color_jitter;
+        if ![j.brightness, j.contrast, j.saturation].iter().all(|x| (0.0..=1.0).contains(x)) {
+            return bad(format!("color jitter {j}, expected each range in [0, 1]"));
         }
         if self.language_free_epochs >= self.epochs {
             return bad(format!(
@@ -530,13 +609,15 @@ impl Carrier {
 
     /// A batch; with `shift`, each image is translated by a random offset of up to `SHIFT_PX`
     /// (edge pixels repeated), the augmentation that keeps a BC policy from keying on exact pixels;
-    /// where `keep_z` is false the sample's z(x) is the null feature (conditioning dropout).
+    /// with `jitter`, its colours are jittered too; where `keep_z` is false the sample's z(x) is
+    /// the null feature (conditioning dropout).
     fn batch(
         &self,
         s: &Samples,
         idx: &[usize],
         z_table: &[Vec<f32>],
         mut shift: Option<&mut ChaCha8Rng>,
+        mut jitter: Option<(&ColorJitter, &mut ChaCha8Rng)>,
         keep_z: Option<&[bool]>,
     ) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
         let px = s.image * s.image * 3;
@@ -561,6 +642,10 @@ impl Carrier {
                     }
                 }
             }
+            if let Some((j, rng)) = jitter.as_mut() {
+                let start = images.len() - px;
+                j.apply(&mut images[start..], rng);
+            }
             state.extend_from_slice(&s.states[i * STATE_DIM..(i + 1) * STATE_DIM]);
             let zi = &z_table[s.instructions[i]];
             match keep_z.is_none_or(|k| k[j]) {
@@ -580,7 +665,8 @@ impl Carrier {
 
     /// Behaviour cloning: MSE on the chunk (the gripper weighted by `o.gripper_weight`), AdamW
     /// with a cosine-decayed learning rate, `o.epochs` passes over `train` in shuffled, randomly
-    /// shifted batches; `val` is evaluated (unshifted, with every z(x) given) after each epoch.
+    /// shifted (with `o.color_jitter`, colour-jittered) batches; `val` is evaluated (unchanged
+    /// images, every z(x) given) after each epoch.
     /// Conditioning dropout replaces a sample's z(x) with the null feature (zeros); the first
     /// `o.language_free_epochs` drop every z(x) (a task-agnostic pretraining stage on the same
     /// demos). `progress` is called once per batch.
@@ -620,6 +706,8 @@ impl Carrier {
         let mut history = Vec::new();
         let mut aug = ChaCha8Rng::seed_from_u64(o.seed ^ 0xa06);
         let mut drop_rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0xd20);
+        // Its own stream, so the shifts and dropouts are the same with and without jitter.
+        let mut jitter_rng = ChaCha8Rng::seed_from_u64(o.seed ^ 0xc01);
         let weights = self.loss_weights(o.gripper_weight)?;
         let total_steps = o.epochs * train.len().div_ceil(o.batch);
         let mut step = 0;
@@ -636,8 +724,10 @@ impl Carrier {
                     .iter()
                     .map(|_| p_drop <= 0.0 || drop_rng.random::<f32>() >= p_drop)
                     .collect();
+                let jitter =
+                    (!o.color_jitter.is_off()).then_some((&o.color_jitter, &mut jitter_rng));
                 let (x, st, z, y) =
-                    self.batch(train, idx, &z_train, Some(&mut aug), Some(&keep))?;
+                    self.batch(train, idx, &z_train, Some(&mut aug), jitter, Some(&keep))?;
                 let (pred, _, _) = self.net.forward(&x, &st, &z)?;
                 let loss = weighted_mse(&pred, &y, &weights)?;
                 opt.backward_step(&loss)?;
@@ -667,7 +757,7 @@ impl Carrier {
         let idx: Vec<usize> = (0..s.len()).collect();
         let mut sum = 0.0;
         for b in idx.chunks(batch) {
-            let (x, st, z, y) = self.batch(s, b, z_table, None, None)?;
+            let (x, st, z, y) = self.batch(s, b, z_table, None, None, None)?;
             let (pred, _, _) = self.net.forward(&x, &st, &z)?;
             sum +=
                 f64::from(weighted_mse(&pred, &y, &weights)?.to_scalar::<f32>()?) * b.len() as f64;

@@ -87,9 +87,9 @@ fn dropped_instructions_are_the_null_feature_and_bad_fit_options_are_refused() {
         s.push_demo(w, &[vec![0u8; 64 * 64 * 3]], &[[0.0; 8]], &[[0.0; 7]]);
     }
     let table: Vec<Vec<f32>> = s.texts.iter().map(|t| c.instruction_features(t).unwrap()).collect();
-    let (_, _, z, _) = c.batch(&s, &[0, 1], &table, None, Some(&[false, true])).unwrap();
+    let (_, _, z, _) = c.batch(&s, &[0, 1], &table, None, None, Some(&[false, true])).unwrap();
     assert_eq!(z.to_vec2::<f32>().unwrap(), vec![vec![0.0; 5], vec![1.0, 1.0, 1.0, 0.0, 1.0]]);
-    let (_, _, z, _) = c.batch(&s, &[0, 1], &table, None, None).unwrap();
+    let (_, _, z, _) = c.batch(&s, &[0, 1], &table, None, None, None).unwrap();
     assert_eq!(z.to_vec2::<f32>().unwrap()[0], vec![1.0, 1.0, 1.0, 1.0, 0.0]);
     for (o, msg) in [
         (FitOptions { z_dropout: 1.0, ..Default::default() }, "z dropout 1"),
@@ -100,6 +100,13 @@ fn dropped_instructions_are_the_null_feature_and_bad_fit_options_are_refused() {
         ),
         (FitOptions { batch: 0, ..Default::default() }, "batch 0"),
         (FitOptions { lr: -1.0, ..Default::default() }, "learning rate -1"),
+        (
+            FitOptions {
+                color_jitter: ColorJitter { contrast: 1.5, ..ColorJitter::OPENPI },
+                ..Default::default()
+            },
+            "color jitter 0.3,1.5,0.5",
+        ),
     ] {
         let e = o.validate().unwrap_err().to_string();
         assert!(e.contains(msg), "{e}");
@@ -169,4 +176,44 @@ fn rows_executed_per_query_can_be_set_within_the_chunk() {
         assert!(e.contains(&format!("execute {bad} rows")) && e.contains("1 to 8"), "{e}");
     }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Colour jitter as openpi's augmax ColorJitter: each factor does what its name says, factors of 1
+/// change nothing, and the jittered batch keeps its geometry (a uniform image stays uniform).
+#[test]
+fn color_jitter_scales_brightness_contrast_and_saturation() {
+    let img: Vec<u8> = (0..16 * 16 * 3).map(|i| ((i * 37) % 256) as u8).collect();
+    let mut same = img.clone();
+    jitter_image(&mut same, 1.0, 1.0, 1.0);
+    assert_eq!(same, img);
+    let mut dark = img.clone();
+    jitter_image(&mut dark, 0.5, 1.0, 1.0);
+    assert!(
+        dark.iter().zip(&img).all(|(&d, &v)| (f32::from(d) - f32::from(v) * 0.5).abs() <= 0.51)
+    );
+    let mut grey = img.clone();
+    jitter_image(&mut grey, 1.0, 1.0, 0.0);
+    assert!(grey.chunks_exact(3).all(|p| p[0] == p[1] && p[1] == p[2]));
+    assert_ne!(grey, img);
+    let mut flat = img.clone();
+    jitter_image(&mut flat, 1.0, 0.0, 1.0);
+    assert!(flat.iter().all(|&v| v == flat[0]), "contrast 0 leaves the mean luma everywhere");
+    // Drawn factors: off draws nothing and changes nothing; OPENPI changes the image and stays
+    // within its ranges (a mid grey moves by at most 30% of its value through brightness).
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut off = img.clone();
+    ColorJitter::default().apply(&mut off, &mut rng);
+    assert_eq!(off, img);
+    let mut mid = vec![128u8; 8 * 8 * 3];
+    ColorJitter::OPENPI.apply(&mut mid, &mut rng);
+    assert!(mid.iter().all(|&v| v == mid[0]) && (89..=167).contains(&mid[0]), "{}", mid[0]);
+    let mut j = img.clone();
+    ColorJitter::OPENPI.apply(&mut j, &mut rng);
+    assert_ne!(j, img);
+    // The flag's text.
+    assert_eq!("0.3,0.4,0.5".parse::<ColorJitter>().unwrap(), ColorJitter::OPENPI);
+    for bad in ["0.3,0.4", "0.3,0.4,x", "0.3,-0.1,0.5", "2,0,0"] {
+        let e = bad.parse::<ColorJitter>().unwrap_err();
+        assert!(e.contains("expected"), "{bad}: {e}");
+    }
 }
