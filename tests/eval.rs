@@ -583,13 +583,38 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
     let ablation = small("ablation", "break", &arms, &[]);
     let t = &ablation["tasks"]["object_milk"];
     assert!(t["redirect"]["conditions"]["break"]["new"]["n"] == 1 && t["core"].is_object(), "{t}");
-    let pres = small("preserving", "style,illumination", "frozen,pres", &[]);
+    let pres = small("preserving", "style,illumination", "frozen,pres,oracle", &[]);
     let style = &pres["tasks"]["object_milk"]["pres"]["conditions"]["style"];
     assert!(
         style["gate_open"]["n"].as_u64().unwrap() > 0,
         "the gate is measured per chunk: {style}"
     );
     assert!(style["tau_quantiles"].as_array().is_some_and(|q| q.len() == 4), "{style}");
+    // Every gated chunk keeps the gate's gaps; the oracle arm executes the probe chunk (tau 1)
+    // exactly where it was closer to the expert.
+    let episodes = std::fs::read_to_string(d.join("preserving").join("episodes.jsonl")).unwrap();
+    let mut oracle_chunks = 0;
+    for line in episodes.lines() {
+        let e: serde_json::Value = serde_json::from_str(line).unwrap();
+        let chunks = e["chunks"].as_u64().unwrap() as usize;
+        match e["arm"].as_str().unwrap() {
+            "frozen" => assert!(e.get("gaps").is_none(), "{e}"),
+            arm => {
+                assert_eq!(e["gaps"].as_array().unwrap().len(), chunks, "{arm}");
+                if arm == "oracle" {
+                    let tau: Vec<f64> = serde_json::from_value(e["tau"].clone()).unwrap();
+                    let closer: Vec<bool> =
+                        serde_json::from_value(e["probe_closer"].clone()).unwrap();
+                    assert_eq!(
+                        tau,
+                        closer.iter().map(|&c| f64::from(u8::from(c))).collect::<Vec<_>>()
+                    );
+                    oracle_chunks += chunks;
+                }
+            }
+        }
+    }
+    assert!(oracle_chunks > 0);
     let gate = small("gate-2x2", "clean,style,break,break+style", "pres", &[]);
     let cells = gate["tasks"]["object_milk"]["pres"]["conditions"].as_object().unwrap();
     assert_eq!(cells.len(), 4, "{cells:?}");

@@ -156,6 +156,9 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
 pub struct Backend<'a> {
     pub calibrate: &'a mut dyn Calibrate,
     pub probe: ProbeView,
+    /// pres only: execute the probe chunk exactly where its first row is closer to the expert's
+    /// (`Treatment::oracle_gate`); the backend still computes the gate, whose gaps are recorded.
+    pub oracle_gate: bool,
 }
 
 /// How the probe's task mask is made; the mask-corruption study degrades the ground truth.
@@ -411,9 +414,11 @@ impl<'a, 'b> ChunkSource<'a, 'b> {
                 probe_late: &p.late,
             }),
         };
+        let mut closer = None;
         if let (Some((p, _)), Some(want)) = (&probe, reference) {
             let d = |row: &[f32]| row.iter().zip(want).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
-            r.probe_closer.push(d(&p.chunk[..ACTION_DIM]) < d(&base.chunk[..ACTION_DIM]));
+            closer = Some(d(&p.chunk[..ACTION_DIM]) < d(&base.chunk[..ACTION_DIM]));
+            r.probe_closer.extend(closer);
         }
         let (action, tau, residual_norm) = match self.backend.as_mut() {
             Some(b) if self.mode != Mode::Frozen => {
@@ -426,7 +431,11 @@ impl<'a, 'b> ChunkSource<'a, 'b> {
                 if let Some(g) = c.trace.gaps {
                     r.gaps.push([g.visual, g.semantic, g.action]);
                 }
-                (c.action.into_vec(), c.trace.tau, c.trace.residual_norm)
+                match (b.oracle_gate, closer, &probe) {
+                    (true, Some(true), Some((p, _))) => (p.chunk.clone(), 1.0, 0.0),
+                    (true, _, _) => (base.chunk.clone(), 0.0, 0.0),
+                    _ => (c.action.into_vec(), c.trace.tau, c.trace.residual_norm),
+                }
             }
             _ => (base.chunk.clone(), 0.0, 0.0),
         };

@@ -95,7 +95,9 @@ pub struct EvalOptions {
     #[cfg_attr(feature = "cli", arg(long, value_delimiter = ',', default_values_t = ["clean".to_string(), "control".to_string(), "break".to_string()]))]
     pub conditions: Vec<String>,
     /// Arms: MODE, or NAME=MODE, or NAME=MODE@CHECKPOINT_DIR (an ablation's checkpoint).
-    /// Modes: frozen, core, random, pres, full.
+    /// Modes: frozen, core, random, pres, full, and oracle (pres whose gate is the expert's
+    /// per-chunk judgement, the one false activation and false negative are counted against;
+    /// simulation only).
     #[cfg_attr(feature = "cli", arg(long, value_delimiter = ',', default_values_t = ["frozen".to_string(), "core".to_string(), "random".to_string()]))]
     pub arms: Vec<String>,
     #[cfg_attr(feature = "cli", arg(long, value_delimiter = ',', default_values_t = [7u64, 11, 19, 23]))]
@@ -432,9 +434,11 @@ impl Campaign<'_> {
                     .iter()
                     .find(|arm| arm.name == key.treatment)
                     .expect("keys come from the arms");
-                let backend = backends
-                    .get_mut(&arm.name)
-                    .map(|b| Backend { calibrate: b.as_mut(), probe: self.probe });
+                let backend = backends.get_mut(&arm.name).map(|b| Backend {
+                    calibrate: b.as_mut(),
+                    probe: self.probe,
+                    oracle_gate: arm.oracle_gate,
+                });
                 let (task, condition) = (&self.tasks[&key.task], conditions[&key.condition]);
                 let seed = self.plan.scene_seed(key);
                 match self.arm_path {

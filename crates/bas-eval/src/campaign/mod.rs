@@ -22,23 +22,32 @@ pub struct Treatment {
     pub mode: bas_gate::Mode,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checkpoint: Option<PathBuf>,
+    /// pres with the expert as its gate (`oracle`): the probe view's chunk is executed on exactly
+    /// the chunks where its first row is closer to the instruction's expert than a0's, a0
+    /// elsewhere: the gate that is always right by the criterion of `false_activation` and
+    /// `false_negative` (both 0). Simulation only; a greedy choice per chunk, so not a bound on
+    /// what a gate can reach in closed loop.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub oracle_gate: bool,
 }
 
 impl Treatment {
-    /// `MODE`, `NAME=MODE` or `NAME=MODE@CHECKPOINT_DIR`; a mode that uses the core without a
-    /// checkpoint of its own uses `default_checkpoint`.
+    /// `MODE`, `NAME=MODE` or `NAME=MODE@CHECKPOINT_DIR` (MODE `oracle`: pres with the expert as
+    /// its gate); a mode that uses the core without a checkpoint of its own uses
+    /// `default_checkpoint`.
     pub fn parse(s: &str, default_checkpoint: &Path) -> Result<Treatment, CampaignError> {
         let (name, rest) = s.split_once('=').unwrap_or((s, s));
         let (mode, ckpt) =
             rest.split_once('@').map_or((rest, None), |(m, c)| (m, Some(PathBuf::from(c))));
-        let mode: bas_gate::Mode = mode
+        let oracle_gate = mode == "oracle";
+        let mode: bas_gate::Mode = if oracle_gate { "pres" } else { mode }
             .parse()
             .map_err(|source| CampaignError::Treatment { arm: s.to_string(), source })?;
         let checkpoint = match mode {
             bas_gate::Mode::Frozen => None,
             _ => Some(ckpt.unwrap_or_else(|| default_checkpoint.to_path_buf())),
         };
-        Ok(Treatment { name: name.to_string(), mode, checkpoint })
+        Ok(Treatment { name: name.to_string(), mode, checkpoint, oracle_gate })
     }
 }
 

@@ -13,7 +13,8 @@ fn wilson_matches_known_values() {
 }
 
 fn plan() -> Plan {
-    let arm = |n: &str, m| Treatment { name: n.into(), mode: m, checkpoint: None };
+    let arm =
+        |n: &str, m| Treatment { name: n.into(), mode: m, checkpoint: None, oracle_gate: false };
     Plan {
         tasks: vec!["t".into()],
         conditions: vec!["clean".into(), "control".into(), "break".into()],
@@ -312,4 +313,21 @@ fn each_break_family_gets_its_own_report_rows_and_gap() {
         .unwrap_or_else(|| panic!("{md}"));
     assert!(shifted.contains("(4/4) | 0.0"), "{shifted}");
     assert_eq!(s.tasks["t"]["frozen"].actions.as_ref().unwrap().pairs, 4);
+}
+
+#[test]
+fn an_oracle_arm_is_pres_with_the_expert_as_its_gate() {
+    let ckpt = Path::new("ckpt");
+    let o = Treatment::parse("oracle", ckpt).unwrap();
+    assert_eq!((o.name.as_str(), o.mode, o.oracle_gate), ("oracle", bas_gate::Mode::Pres, true));
+    assert_eq!(o.checkpoint.as_deref(), Some(ckpt));
+    let named = Treatment::parse("upper=oracle@other", ckpt).unwrap();
+    assert_eq!((named.name.as_str(), named.oracle_gate), ("upper", true));
+    assert_eq!(named.checkpoint.as_deref(), Some(Path::new("other")));
+    assert!(!Treatment::parse("pres", ckpt).unwrap().oracle_gate);
+    let e = Treatment::parse("oracles", ckpt).unwrap_err().to_string();
+    assert!(e.contains("oracles"), "{e}");
+    // A plan written before the field reads as no oracle.
+    let old: Treatment = serde_json::from_str(r#"{"name":"pres","mode":"pres"}"#).unwrap();
+    assert!(!old.oracle_gate);
 }
