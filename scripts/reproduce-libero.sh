@@ -2,7 +2,8 @@
 # The paper's campaigns on the carrier stale by training (docs/sim-results/libero-campaigns.md):
 # its properties, the breaking campaign with a target swap and a spatial relation, the ablations and
 # the redirect term, and the preserving side (style, the gate's 2 x 2 design, every preserving family,
-# the mask study, and the background shift on a carrier fine-tuned on its probe view). Resumable: run it again after a kill and every campaign continues where it stopped.
+# the mask study, the background shift on a carrier fine-tuned on its probe view, and the shifts on a
+# carrier trained with colour jitter and probe views). Resumable: run it again after a kill and every campaign continues where it stopped.
 #   scripts/reproduce-libero.sh [OUT]         (default OUT=runs/libero)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -67,7 +68,30 @@ $BAS eval --carrier $PROBE_CARRIER --checkpoint "$OUT/probe-ckpt" --task $TASKS 
 $BAS eval --carrier $PROBE_CARRIER --checkpoint "$OUT/probe-ckpt" --task $TASKS --seeds 7 --episodes 10 \
   --serve-config assets/serve/probe-always.toml --probe canonical --conditions clean,background --arms pres \
   --execute $EXECUTE --backend in-process --out "$OUT/probe-always"
-for d in swap ablations preserving families background; do
+# The carrier trained from scratch with openpi's colour jitter and half its demo frames as canonical
+# probe views (session 15): a calibration run on seed 3 (its gaps give assets/serve/gate-action.toml),
+# then clean / background / style with the reference gate, the fitted gate and the probe view always.
+JIT_CARRIER=assets/carrier-libero-probe-jitter
+[[ -f $OUT/jitter-properties.json ]] ||
+  $BAS sim carrier-report --carrier $JIT_CARRIER --execute $EXECUTE --episodes 20 --json "$OUT/jitter-properties.json"
+[[ -f $OUT/jitter-records.json ]] ||
+  $BAS sim collect --carrier $JIT_CARRIER --task $TASKS --rollouts 40 --out "$OUT/jitter-records.json"
+[[ -f $OUT/jitter-ckpt/calibrator.json ]] ||
+  $BAS train --records "$OUT/jitter-records.json" --out "$OUT/jitter-ckpt" --action-dim 7 --quiet
+JIT="--carrier $JIT_CARRIER --checkpoint $OUT/jitter-ckpt --task $TASKS --probe canonical --conditions clean,background,style --execute $EXECUTE"
+$BAS eval $JIT --seeds 3 --episodes 10 --serve-config $GATE --arms pres --backend in-process --out "$OUT/jitter-fit"
+$BAS eval $JIT --seeds 7 --serve-config $GATE --arms frozen,pres --out "$OUT/jitter-reference-gate"
+$BAS eval $JIT --seeds 7 --serve-config assets/serve/gate-action.toml --arms pres --out "$OUT/jitter-action-gate"
+$BAS eval $JIT --seeds 7 --serve-config assets/serve/probe-always.toml --arms pres --out "$OUT/jitter-probe-always"
+# The gate that passes the probe view on (action gap only, alpha 1, no phase limit): seed 7, the
+# held-out seed 11, and with the core under a meaning change (the 2 x 2 design, full = core + pres).
+ALPHA1=assets/serve/gate-action-alpha1.toml
+$BAS eval $JIT --seeds 7 --serve-config $ALPHA1 --arms pres --out "$OUT/jitter-action-gate-alpha1"
+$BAS eval $JIT --seeds 11 --serve-config $ALPHA1 --arms frozen,pres --out "$OUT/jitter-action-gate-alpha1-seed11"
+$BAS eval --carrier $JIT_CARRIER --checkpoint "$OUT/jitter-ckpt" --task $TASKS --probe canonical --execute $EXECUTE \
+  --seeds 7 --conditions clean,background,break:spatial_relation,break:spatial_relation+background \
+  --serve-config $ALPHA1 --arms frozen,core,full --out "$OUT/jitter-2x2"
+for d in swap ablations preserving families background jitter-{reference-gate,action-gate,probe-always,action-gate-alpha1,action-gate-alpha1-seed11,2x2}; do
   $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md" --plots "$OUT/$d"
 done
-echo "reports: $OUT/{swap,ablations,preserving,families,background}/report.md; masks: $OUT/mask-*/campaign.json; carriers: $OUT/{,probe-}properties.json"
+echo "reports: $OUT/{swap,ablations,preserving,families,background,jitter-*}/report.md; masks: $OUT/mask-*/campaign.json; carriers: $OUT/{,probe-,jitter-}properties.json"

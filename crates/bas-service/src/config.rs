@@ -231,4 +231,19 @@ mod tests {
         let (_, info) = load_checkpoint(None).unwrap();
         assert_eq!(info["source"], "embedded default");
     }
+
+    /// The gate configurations the README and the reproduction scripts name load as written.
+    #[test]
+    fn the_shipped_serve_configs_load_and_say_what_they_change() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/serve");
+        let gate = |name: &str| ServeFile::load(&dir.join(name)).unwrap().gate.unwrap();
+        assert_eq!(gate("gate-chunks.toml").kappa_sem, GateConfig::default().kappa_sem);
+        assert_eq!(gate("probe-always.toml").alpha, 1.0);
+        let action = gate("gate-action.toml");
+        assert_eq!((action.kappa_act, action.alpha, action.horizon), (0.083, 0.25, 8.0));
+        let alpha1 = gate("gate-action-alpha1.toml");
+        assert_eq!((alpha1.kappa_act, alpha1.alpha), (0.083, 1.0));
+        assert!(alpha1.horizon >= 1e6 && alpha1.kappa_vis <= 1e-9 && alpha1.kappa_sem >= 1e9);
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 4, "a new config gets a line here");
+    }
 }
