@@ -39,6 +39,16 @@ pub struct Handler {
     /// The outcome of the last SIGHUP reload (None: none yet).
     last_reload: Option<serde_json::Value>,
     latency: LatencyWindow,
+    /// With `keep_for_warmup`: the last calibrate request answered, which `warm` computes again
+    /// (and its scratch output).
+    warmup: Option<Warmup>,
+}
+
+#[derive(Default)]
+struct Warmup {
+    header: Option<RequestHeader>,
+    payload: Vec<u8>,
+    out: Vec<u8>,
 }
 
 impl Handler {
@@ -55,7 +65,26 @@ impl Handler {
             hints: 0,
             last_reload: None,
             latency: LatencyWindow::new(1024),
+            warmup: None,
         }
+    }
+
+    /// Keeps a copy of each calibrate request answered so that `warm` can compute it again (the
+    /// cadence wait warms the forward just before a client's next chunk is due).
+    pub fn keep_for_warmup(&mut self) {
+        self.warmup.get_or_insert_with(Warmup::default);
+    }
+
+    /// Computes the last calibrate request again and throws the answer away, so that the next
+    /// one finds the calibrator's weights and scratch in cache (after 50-200 ms of idling the
+    /// forward takes 10-20x its back-to-back time). Counted nowhere; nothing without a request yet.
+    pub fn warm(&mut self) {
+        let Some(mut w) = self.warmup.take() else { return };
+        if let Some(h) = w.header {
+            let mut resp = ResponseHeader::default();
+            let _ = guarded(&h, || self.calibrate(&h, &w.payload, &mut w.out, &mut resp));
+        }
+        self.warmup = Some(w);
     }
 
     /// Swaps in a reloaded checkpoint; requests after this call use it.
@@ -137,6 +166,11 @@ impl Handler {
                 resp.trace.server_us = us as f32;
                 if h.kind == kind::CALIBRATE {
                     self.latency.push(us);
+                    if let Some(w) = &mut self.warmup {
+                        w.header = Some(*h);
+                        w.payload.clear();
+                        w.payload.extend_from_slice(payload);
+                    }
                 }
             }
             Err(e) => {

@@ -96,6 +96,8 @@ pub struct Server {
     spinning: bool,
     /// The last block on the wake event: asked to end at, returned at, woken by an event.
     last_block: Option<(Instant, Instant, bool)>,
+    /// Cadence: the forward was warmed since the last request served.
+    warmed: bool,
 }
 
 /// The cadence wait starts spinning at least this long before a chunk is due.
@@ -105,7 +107,10 @@ const MAX_HINT_NS: u64 = 10_000_000_000;
 
 impl Server {
     /// Cleans up after crashed processes, opens the services and claims the single server slot.
-    pub fn start(cfg: ServerConfig, handler: Handler) -> Result<Self> {
+    pub fn start(cfg: ServerConfig, mut handler: Handler) -> Result<Self> {
+        if cfg.wait == WaitStrategy::Cadence {
+            handler.keep_for_warmup();
+        }
         let node = ipc::node(&format!("bas-serve-{}", std::process::id()))?;
         let removed = ipc::cleanup_dead_nodes(&node);
         if removed > 0 {
@@ -140,6 +145,7 @@ impl Server {
             cadence: Cadence::new(cfg.max_clients),
             spinning: false,
             last_block: None,
+            warmed: false,
             cfg,
             out: Vec::with_capacity(ipc::INITIAL_SLICE),
         })
@@ -177,6 +183,7 @@ impl Server {
                 continue;
             }
             n += 1;
+            self.warmed = false;
             if self.cfg.wait == WaitStrategy::Cadence {
                 let now = Instant::now();
                 if !self.spinning {
@@ -253,6 +260,11 @@ impl Server {
                 WaitStrategy::Cadence => {
                     match self.cadence.next(Instant::now(), MIN_MARGIN, self.cfg.spin_window) {
                         Next::SpinUntil(end) => {
+                            // The chunk is due: bring the forward back into cache first.
+                            if !self.warmed {
+                                self.handler.warm();
+                                self.warmed = true;
+                            }
                             // A request that came may have another right behind it.
                             if self.spin_until(end) {
                                 self.spin_for(self.cfg.spin_window);

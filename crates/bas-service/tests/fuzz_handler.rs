@@ -140,3 +140,26 @@ proptest! {
             }
     }
 }
+
+/// The cadence wait's warm-up (`Handler::warm`) computes the last answered calibrate request again:
+/// it counts nothing, and the next request is answered exactly as before.
+#[test]
+fn warming_recomputes_the_last_request_and_counts_nothing() {
+    let mut hd = handler();
+    hd.warm(); // not asked to keep requests: nothing to do
+    hd.keep_for_warmup();
+    hd.warm(); // no request yet
+    let (g, p) = good();
+    let mut out = Vec::new();
+    assert_eq!(hd.handle(&g, &p, &mut out).status, status::OK);
+    let (first, before) = (out.clone(), hd.info_json());
+    for _ in 0..3 {
+        hd.warm();
+    }
+    let after = hd.info_json();
+    assert_eq!(after["requests_served"], before["requests_served"]);
+    assert_eq!(after["latency"]["window"], before["latency"]["window"]);
+    assert_eq!(hd.handle(&g, &p, &mut out).status, status::OK);
+    assert_eq!(out, first);
+    assert_eq!(hd.info_json()["requests_served"], 2);
+}
