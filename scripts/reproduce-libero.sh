@@ -55,13 +55,17 @@ done
 # frames as canonical probe views, docs/sim-results/libero-campaigns.md): the background shift (the
 # table alone restyled, what Eq. 5 can undo) and style, with breaks for the gate's 2 x 2 design; then
 # its probe view's action executed on every chunk (what an always-right gate could give).
+# A second carrier's properties, triplet records and core, each once: prepare NAME CARRIER.
+prepare() {
+  [[ -f $OUT/$1-properties.json ]] ||
+    $BAS sim carrier-report --carrier "$2" --execute $EXECUTE --episodes 20 --json "$OUT/$1-properties.json"
+  [[ -f $OUT/$1-records.json ]] ||
+    $BAS sim collect --carrier "$2" --task $TASKS --rollouts 40 --out "$OUT/$1-records.json"
+  [[ -f $OUT/$1-ckpt/calibrator.json ]] ||
+    $BAS train --records "$OUT/$1-records.json" --out "$OUT/$1-ckpt" --action-dim 7 --quiet
+}
 PROBE_CARRIER=assets/carrier-libero-d80-probe
-[[ -f $OUT/probe-properties.json ]] ||
-  $BAS sim carrier-report --carrier $PROBE_CARRIER --execute $EXECUTE --episodes 20 --json "$OUT/probe-properties.json"
-[[ -f $OUT/probe-records.json ]] ||
-  $BAS sim collect --carrier $PROBE_CARRIER --task $TASKS --rollouts 40 --out "$OUT/probe-records.json"
-[[ -f $OUT/probe-ckpt/calibrator.json ]] ||
-  $BAS train --records "$OUT/probe-records.json" --out "$OUT/probe-ckpt" --action-dim 7 --quiet
+prepare probe $PROBE_CARRIER
 $BAS eval --carrier $PROBE_CARRIER --checkpoint "$OUT/probe-ckpt" --task $TASKS --seeds 7 --serve-config $GATE \
   --probe canonical --conditions clean,background,style,break:target_object,break:target_object+background \
   --arms frozen,pres --execute $EXECUTE --out "$OUT/background"
@@ -72,12 +76,7 @@ $BAS eval --carrier $PROBE_CARRIER --checkpoint "$OUT/probe-ckpt" --task $TASKS 
 # probe views (session 15): a calibration run on seed 3 (its gaps give assets/serve/gate-action.toml),
 # then clean / background / style with the reference gate, the fitted gate and the probe view always.
 JIT_CARRIER=assets/carrier-libero-probe-jitter
-[[ -f $OUT/jitter-properties.json ]] ||
-  $BAS sim carrier-report --carrier $JIT_CARRIER --execute $EXECUTE --episodes 20 --json "$OUT/jitter-properties.json"
-[[ -f $OUT/jitter-records.json ]] ||
-  $BAS sim collect --carrier $JIT_CARRIER --task $TASKS --rollouts 40 --out "$OUT/jitter-records.json"
-[[ -f $OUT/jitter-ckpt/calibrator.json ]] ||
-  $BAS train --records "$OUT/jitter-records.json" --out "$OUT/jitter-ckpt" --action-dim 7 --quiet
+prepare jitter $JIT_CARRIER
 JIT="--carrier $JIT_CARRIER --checkpoint $OUT/jitter-ckpt --task $TASKS --probe canonical --conditions clean,background,style --execute $EXECUTE"
 $BAS eval $JIT --seeds 3 --episodes 10 --serve-config $GATE --arms pres --backend in-process --out "$OUT/jitter-fit"
 $BAS eval $JIT --seeds 7 --serve-config $GATE --arms frozen,pres --out "$OUT/jitter-reference-gate"
