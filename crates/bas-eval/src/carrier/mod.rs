@@ -366,6 +366,11 @@ impl ColorJitter {
         *self == ColorJitter::default()
     }
 
+    /// Every range in [0, 1] (a factor can neither go negative nor exceed 2).
+    fn in_range(&self) -> bool {
+        [self.brightness, self.contrast, self.saturation].iter().all(|x| (0.0..=1.0).contains(x))
+    }
+
     /// One image's jitter: the three factors drawn uniformly in [1 - x, 1 + x], then applied in
     /// place (see `jitter_image`).
     fn apply(&self, img: &mut [u8], rng: &mut ChaCha8Rng) {
@@ -384,11 +389,15 @@ impl std::str::FromStr for ColorJitter {
             .collect::<std::result::Result<_, _>>()
             .map_err(|e| format!("color jitter {text:?}: {e}, expected B,C,S"))?;
         match v[..] {
-            [brightness, contrast, saturation] if v.iter().all(|x| (0.0..=1.0).contains(x)) => {
-                Ok(ColorJitter { brightness, contrast, saturation })
+            [brightness, contrast, saturation] => {
+                Some(ColorJitter { brightness, contrast, saturation })
             }
-            _ => Err(format!("color jitter {text:?}, expected three ranges B,C,S, each in [0, 1]")),
+            _ => None,
         }
+        .filter(ColorJitter::in_range)
+        .ok_or_else(|| {
+            format!("color jitter {text:?}, expected three ranges B,C,S, each in [0, 1]")
+        })
     }
 }
 
@@ -454,9 +463,11 @@ impl FitOptions {
         if !(0.0..1.0).contains(&self.z_dropout) {
             return bad(format!("z dropout {}, expected 0 <= p < 1", self.z_dropout));
         }
-        let j = self.color_jitter;
-        if ![j.brightness, j.contrast, j.saturation].iter().all(|x| (0.0..=1.0).contains(x)) {
-            return bad(format!("color jitter {j}, expected each range in [0, 1]"));
+        if !self.color_jitter.in_range() {
+            return bad(format!(
+                "color jitter {}, expected each range in [0, 1]",
+                self.color_jitter
+            ));
         }
         if self.language_free_epochs >= self.epochs {
             return bad(format!(
