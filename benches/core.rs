@@ -9,7 +9,7 @@ use bas_core::records::RecordSet;
 use bas_core::synth::{SynthConfig, generate};
 use bas_core::train::{EncoderChoice, TrainConfig, fit_encoder, train};
 use bas_core::{ActionChunk, Layout, ResidualCalibrator};
-use bas_gate::gate::{Gaps, factors, fuse};
+use bas_gate::gate::{Gaps, factors, fuse_into};
 use bas_gate::{
     BackgroundAttenuation, Calibrator, GateConfig, Instruction, Mode, Probe, ProbeMask, Request,
     VisualFeatures,
@@ -95,9 +95,9 @@ fn calibrator_core_mode(b: &mut Bench) {
             step: 0,
             chunk_index: 0,
             episode_seed: 0,
-            base: &base,
+            base: base.view(),
             instruction: Some(Instruction::Text(INSTRUCTION)),
-            probe_action: Some(&probe),
+            probe_action: Some(probe.view()),
             visual: Some(vis),
         };
         b.run(&format!("calibrator_10x7_bow/{}", mode.as_str()), || {
@@ -105,6 +105,7 @@ fn calibrator_core_mode(b: &mut Bench) {
         });
     }
     let cfg = GateConfig::default();
+    let mut out = base.as_slice().to_vec();
     b.run("gate_fusion_10x7_1024d", || {
         let gaps = Gaps {
             visual: bas_gate::gate::feature_gap("mid", &mid, &pmid, false).unwrap(),
@@ -112,7 +113,9 @@ fn calibrator_core_mode(b: &mut Bench) {
             action: bas_gate::gate::action_gap(base.as_slice(), probe.as_slice(), 7),
         };
         let tau = factors(&cfg, 0, 0, &gaps).gate();
-        fuse(base.as_slice(), probe.as_slice(), cfg.alpha, tau)
+        out.copy_from_slice(base.as_slice());
+        fuse_into(&mut out, probe.as_slice(), cfg.alpha, tau);
+        out[0]
     });
 }
 

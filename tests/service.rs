@@ -165,7 +165,7 @@ fn served_results_equal_the_in_process_calibrator() {
     let r = c
         .calibrate(&Request {
             mode: Mode::Pres,
-            probe_action: Some(&ac(&probe_action)),
+            probe_action: Some(ac(&probe_action).view()),
             visual: Some(bas_gate::VisualFeatures {
                 mid: &mid,
                 late: &late,
@@ -178,7 +178,9 @@ fn served_results_equal_the_in_process_calibrator() {
     assert_eq!(r.trace.probe_used, 1);
     assert!(r.trace.tau > 0.0 && r.trace.fusion_weight > 0.0);
     let info = c.info().unwrap();
-    assert_eq!(info["protocol_version"], 1);
+    assert_eq!(info["protocol_version"], 2);
+    // Zero-copy: every f32 section of these requests was read in place from shared memory.
+    assert_eq!(info["sections_copied"], 0);
     assert_eq!(info["checkpoint"]["source"], "embedded default");
     assert_eq!(info["checkpoint"]["encoder"], "bow");
     assert_eq!(info["checkpoint"]["action_space"], "libero_env");

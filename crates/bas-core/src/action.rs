@@ -66,10 +66,60 @@ impl ActionChunk {
         &self.data[t * self.dim..(t + 1) * self.dim]
     }
 
+    /// The chunk borrowed, as a request carries it.
+    pub fn view(&self) -> ChunkView<'_> {
+        ChunkView { horizon: self.horizon, dim: self.dim, data: &self.data }
+    }
+
     /// Built by code that already guarantees the invariants (calibrator outputs).
     pub(crate) fn from_trusted(horizon: usize, dim: usize, data: Vec<f32>) -> Self {
         debug_assert_eq!(data.len(), horizon * dim);
         Self { horizon, dim, data }
+    }
+}
+
+impl<'a> From<&'a ActionChunk> for ChunkView<'a> {
+    fn from(c: &'a ActionChunk) -> Self {
+        c.view()
+    }
+}
+
+/// An action chunk borrowed from memory the caller owns (a request read in place from shared
+/// memory, a numpy buffer): the same invariants as [`ActionChunk`], checked at construction.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ChunkView<'a> {
+    horizon: usize,
+    dim: usize,
+    data: &'a [f32],
+}
+
+impl<'a> ChunkView<'a> {
+    /// A view of row-major values; rejects a wrong length or any non-finite value.
+    pub fn new(horizon: usize, dim: usize, data: &'a [f32]) -> Result<Self> {
+        if horizon == 0 || dim == 0 {
+            return Err(CoreError::Config(format!(
+                "action chunk shape {horizon} x {dim}: both sides must be >= 1"
+            )));
+        }
+        check_len("action chunk", horizon.saturating_mul(dim), data.len())?;
+        check_finite("action chunk", data)?;
+        Ok(Self { horizon, dim, data })
+    }
+
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+    pub fn as_slice(&self) -> &'a [f32] {
+        self.data
+    }
+    pub fn row(&self, t: usize) -> &'a [f32] {
+        &self.data[t * self.dim..(t + 1) * self.dim]
+    }
+    pub fn to_chunk(&self) -> ActionChunk {
+        ActionChunk { horizon: self.horizon, dim: self.dim, data: self.data.to_vec() }
     }
 }
 
@@ -141,6 +191,20 @@ mod tests {
         assert!(e.contains("value 1 is NaN"), "{e}");
         assert!(ActionChunk::new(1, 2, vec![0.0, f32::INFINITY]).is_err());
         assert!(ActionChunk::new(0, 2, vec![]).is_err());
+    }
+
+    #[test]
+    fn a_view_has_the_chunks_invariants() {
+        let c = ActionChunk::new(2, 2, vec![1.0, 2.0, 3.0, 4.0]).unwrap();
+        let v = c.view();
+        assert_eq!((v.horizon(), v.dim(), v.row(1)), (2, 2, &[3.0, 4.0][..]));
+        assert_eq!(v.to_chunk(), c);
+        let e = ChunkView::new(2, 3, &[0.0; 5]).unwrap_err().to_string();
+        assert!(e.contains("expected 6") && e.contains("5 values"), "{e}");
+        assert!(ChunkView::new(1, 2, &[0.0, f32::NAN]).unwrap_err().to_string().contains("NaN"));
+        assert!(ChunkView::new(0, 2, &[]).is_err());
+        // A shape whose product overflows is refused, not wrapped around to a small length.
+        assert!(ChunkView::new(usize::MAX, 2, &[0.0; 2]).is_err());
     }
 
     #[test]

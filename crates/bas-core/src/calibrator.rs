@@ -1,7 +1,7 @@
 //! The residual calibrator r_theta and the breaking-centered core output
 //! a_br = a0 + lambda * (cal(a0, z) - a0), cal = a0 + delta_scale * tanh(mlp([a0, z]))   (Eq. 1)
 
-use crate::action::{ActionChunk, Layout, check_finite, check_len};
+use crate::action::{ActionChunk, ChunkView, Layout, check_finite, check_len};
 use crate::error::{CoreError, Result};
 use crate::mlp::{Mlp, MlpShape, tanh};
 use faer::{Accum, MatMut, MatRef, Par};
@@ -171,7 +171,8 @@ impl ResidualCalibrator {
 
     /// Checks a chunk against the layout: per_step needs D == action_dim, flattened_chunk needs
     /// H*D == action_dim. Nothing is padded or truncated.
-    pub fn check_chunk(&self, base: &ActionChunk) -> Result<()> {
+    pub fn check_chunk<'a>(&self, base: impl Into<ChunkView<'a>>) -> Result<()> {
+        let base = base.into();
         match self.layout {
             Layout::PerStep if base.dim() != self.action_dim => Err(CoreError::Dimension {
                 what: format!(

@@ -13,7 +13,7 @@ pub mod records;
 pub mod synth;
 pub mod train;
 
-pub use action::{ActionChunk, Layout};
+pub use action::{ActionChunk, ChunkView, Layout};
 pub use calibrator::ResidualCalibrator;
 pub use checkpoint::Checkpoint;
 pub use error::{CoreError, Result};

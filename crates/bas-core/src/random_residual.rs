@@ -3,7 +3,7 @@
 //! from the base), clipped to the action range. It separates "any change of this size" from
 //! "the change the calibrator learned".
 
-use crate::action::ActionChunk;
+use crate::action::{ActionChunk, ChunkView};
 use crate::calibrator::ResidualCalibrator;
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
@@ -36,13 +36,14 @@ impl RandomResidual {
 
 /// Per row t: n_t = ||ref_t[..D-1] - base_t[..D-1]||, out_t[..D-1] = clip(base + n_t u_t),
 /// u_t uniform on the unit sphere (normalised Gaussian), out_t[D-1] = base_t[D-1].
-pub fn randomize(
-    base: &ActionChunk,
-    reference: &ActionChunk,
+pub fn randomize<'a>(
+    base: impl Into<ChunkView<'a>>,
+    reference: impl Into<ChunkView<'a>>,
     low: f32,
     high: f32,
     seed: u64,
 ) -> ActionChunk {
+    let (base, reference) = (base.into(), reference.into());
     let d = base.dim();
     let cont = d.saturating_sub(1).max(1).min(d);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);

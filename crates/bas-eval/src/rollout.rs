@@ -404,9 +404,9 @@ impl<'a, 'b> ChunkSource<'a, 'b> {
             step: step as u64,
             chunk_index: r.chunks as u64,
             episode_seed: self.seed,
-            base: &base_chunk,
+            base: base_chunk.view(),
             instruction: Some(Instruction::Text(&self.instruction)),
-            probe_action: probe.as_ref().map(|(_, c)| c),
+            probe_action: probe.as_ref().map(|(_, c)| c.view()),
             visual: probe.as_ref().map(|(p, _)| VisualFeatures {
                 mid: &base.mid,
                 late: &base.late,

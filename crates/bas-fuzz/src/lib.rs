@@ -293,7 +293,7 @@ pub fn checkpoint(data: &[u8]) {
                 step: 0,
                 chunk_index: 0,
                 episode_seed: 0,
-                base: &base,
+                base: base.view(),
                 instruction: Some(bas_gate::Instruction::Text("pick up the milk")),
                 probe_action: None,
                 visual: None,

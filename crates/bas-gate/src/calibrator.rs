@@ -10,11 +10,11 @@
 //!   otherwise: out = anchor
 
 use crate::error::{GateError, Result, check_finite};
-use crate::gate::{Gaps, GateConfig, GateFactors, action_gap, factors, feature_gap, fuse};
+use crate::gate::{Gaps, GateConfig, GateFactors, action_gap, factors, feature_gap, fuse_into};
 use bas_core::checkpoint::Checkpoint;
 use bas_core::features::CachedEncoder;
 use bas_core::random_residual::randomize;
-use bas_core::{ActionChunk, InstructionFeatures};
+use bas_core::{ActionChunk, ChunkView, InstructionFeatures};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
@@ -102,21 +102,21 @@ pub struct Request<'a> {
     /// The episode's seed (0: none given): the random-residual control draws new directions per
     /// episode from it, so episodes are independent draws.
     pub episode_seed: u64,
-    pub base: &'a ActionChunk,
+    pub base: ChunkView<'a>,
     pub instruction: Option<Instruction<'a>>,
     /// a_sty: the carrier's action on the probe view (pres, full).
-    pub probe_action: Option<&'a ActionChunk>,
+    pub probe_action: Option<ChunkView<'a>>,
     pub visual: Option<VisualFeatures<'a>>,
 }
 
 impl<'a> Request<'a> {
-    pub fn core(base: &'a ActionChunk, instruction: &'a str) -> Self {
+    pub fn core(base: impl Into<ChunkView<'a>>, instruction: &'a str) -> Self {
         Self {
             mode: Mode::Core,
             step: 0,
             chunk_index: 0,
             episode_seed: 0,
-            base,
+            base: base.into(),
             instruction: Some(Instruction::Text(instruction)),
             probe_action: None,
             visual: None,
@@ -231,17 +231,20 @@ impl Calibrator {
         &self.gate
     }
 
-    fn features(
+    /// z(x): the cached encoding of the text, or the carrier's own features checked against the
+    /// checkpoint (borrowed, so a request read in place is not copied).
+    fn features<'z>(
         &self,
         core: &Core,
-        instruction: Option<Instruction<'_>>,
-    ) -> Result<InstructionFeatures> {
+        instruction: Option<Instruction<'z>>,
+        cached: &'z mut Option<InstructionFeatures>,
+    ) -> Result<&'z [f32]> {
         match instruction {
             None => Err(GateError::MissingInput {
                 mode: "core",
                 what: "an instruction (text or features)",
             }),
-            Some(Instruction::Text(t)) => Ok(core.encoder.features(t)?),
+            Some(Instruction::Text(t)) => Ok(cached.insert(core.encoder.features(t)?)),
             Some(Instruction::Features(z)) => {
                 let want = core.checkpoint.calibrator.feature_dim();
                 if z.len() != want {
@@ -255,44 +258,66 @@ impl Calibrator {
                     });
                 }
                 check_finite("instruction features", z)?;
-                Ok(z.into())
+                Ok(z)
             }
         }
     }
 
     pub fn calibrate(&self, req: &Request<'_>) -> Result<CalibrateResult> {
+        let mut out = vec![0f32; req.base.as_slice().len()];
+        let trace = self.calibrate_into(req, &mut out)?;
+        let action = ActionChunk::new(req.base.horizon(), req.base.dim(), out)?;
+        Ok(CalibrateResult { action, trace })
+    }
+
+    /// Algorithm 1 for one chunk, the action written into `out` (H x D slots, row-major): what
+    /// `bas serve` calls with its response's shared memory. In the core and gate modes nothing
+    /// is allocated once the thread has served a chunk of this size and the instruction is cached
+    /// (or given as features).
+    pub fn calibrate_into(&self, req: &Request<'_>, out: &mut [f32]) -> Result<Trace> {
         let t0 = Instant::now();
         let base = req.base;
         let mode = req.mode;
+        if out.len() != base.as_slice().len() {
+            return Err(GateError::Shape {
+                what: "output slots".into(),
+                expected: format!(
+                    "{} (the base chunk's {} x {})",
+                    base.as_slice().len(),
+                    base.horizon(),
+                    base.dim()
+                ),
+                got: out.len().to_string(),
+            });
+        }
         let mut instruction_unknown = false;
-        let anchor = if mode.uses_core() {
+        if mode.uses_core() {
             let core = self.core.as_ref().ok_or(GateError::MissingInput {
                 mode: mode.as_str(),
                 what: "a trained checkpoint (this calibrator is preserving-only)",
             })?;
-            let z = self.features(core, req.instruction)?;
+            let mut cached = None;
+            let z = self.features(core, req.instruction, &mut cached)?;
             instruction_unknown = z.iter().all(|&v| v == 0.0);
-            let a_br = core.checkpoint.calibrator.calibrate(base, &z, self.residual_scale)?;
+            let residual = &core.checkpoint.calibrator;
+            residual.check_chunk(base)?;
+            residual.calibrate_into(base.as_slice(), z, self.residual_scale, out)?; // a_br, Eq. 1
             if mode == Mode::Random {
                 let seed = self.random_seed
                     ^ req.episode_seed.wrapping_mul(0xd1b5_4a32_d192_ed03)
                     ^ req.chunk_index.wrapping_mul(0x9e37_79b9_7f4a_7c15)
                     ^ req.step;
-                randomize(base, &a_br, -1.0, 1.0, seed)
-            } else {
-                a_br
+                let a_br = ChunkView::new(base.horizon(), base.dim(), out)?;
+                let random = randomize(base, a_br, -1.0, 1.0, seed);
+                out.copy_from_slice(random.as_slice());
             }
         } else {
-            base.clone()
-        };
+            out.copy_from_slice(base.as_slice());
+        }
+        // `out` holds the anchor now.
         let t1 = Instant::now();
-        let residual_norm = anchor
-            .as_slice()
-            .iter()
-            .zip(base.as_slice())
-            .map(|(a, b)| (a - b) * (a - b))
-            .sum::<f32>()
-            .sqrt();
+        let residual_norm =
+            out.iter().zip(base.as_slice()).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
 
         let mut trace = Trace {
             mode,
@@ -309,7 +334,7 @@ impl Calibrator {
             instruction_unknown,
             timing_ms: Timing::default(),
         };
-        let action = if mode.uses_gate() {
+        if mode.uses_gate() {
             let probe = req.probe_action.ok_or(GateError::MissingInput {
                 mode: mode.as_str(),
                 what: "probe_action (the carrier's action on the probe view)",
@@ -337,20 +362,17 @@ impl Calibrator {
             };
             let f = factors(&self.gate, req.step, req.chunk_index, &gaps);
             let tau = f.gate();
-            let fused = fuse(anchor.as_slice(), probe.as_slice(), self.gate.alpha, tau);
+            fuse_into(out, probe.as_slice(), self.gate.alpha, tau);
             trace.probe_used = true;
             trace.tau = tau;
             trace.fusion_weight = self.gate.alpha * tau;
             trace.factors = Some(f);
             trace.gaps = Some(gaps);
-            ActionChunk::new(base.horizon(), base.dim(), fused).map_err(GateError::from)?
-        } else {
-            anchor
-        };
+        }
         let t2 = Instant::now();
         trace.timing_ms.calibration = (t1 - t0).as_secs_f64() * 1e3;
         trace.timing_ms.gate_fusion = (t2 - t1).as_secs_f64() * 1e3;
         trace.timing_ms.end_to_end = (t2 - t0).as_secs_f64() * 1e3;
-        Ok(CalibrateResult { action, trace })
+        Ok(trace)
     }
 }

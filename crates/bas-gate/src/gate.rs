@@ -168,10 +168,11 @@ pub fn action_gap(base: &[f32], probe: &[f32], dim: usize) -> f32 {
     (total / rows.max(1) as f64) as f32
 }
 
-/// Weak fusion: (1 - alpha tau) anchor + alpha tau probe   (Eq. 8 with anchor a0, Eq. 9 with a_br)
-pub fn fuse(anchor: &[f32], probe: &[f32], alpha: f32, tau: f32) -> Vec<f32> {
+/// Weak fusion in place: anchor <- (1 - alpha tau) anchor + alpha tau probe   (Eq. 8 with anchor
+/// a0, Eq. 9 with a_br)
+pub fn fuse_into(anchor: &mut [f32], probe: &[f32], alpha: f32, tau: f32) {
     let w = alpha * tau;
-    anchor.iter().zip(probe).map(|(&a, &p)| (1.0 - w) * a + w * p).collect()
+    anchor.iter_mut().zip(probe).for_each(|(a, &p)| *a = (1.0 - w) * *a + w * p);
 }
 
 #[cfg(test)]
@@ -192,7 +193,9 @@ mod tests {
     #[test]
     fn fusion_worked_value() {
         // anchor 2, probe 4, tau 1, alpha 0.25 -> 2.5
-        assert_eq!(fuse(&[2.0], &[4.0], 0.25, 1.0), [2.5]);
+        let mut anchor = [2.0, 0.0];
+        fuse_into(&mut anchor, &[4.0, 1.0], 0.25, 1.0);
+        assert_eq!(anchor, [2.5, 0.25]);
     }
 
     #[test]

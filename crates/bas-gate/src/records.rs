@@ -96,7 +96,7 @@ pub fn calibrate_records(
                 step: 0,
                 chunk_index: i as u64,
                 episode_seed: 0,
-                base: &chunk,
+                base: chunk.view(),
                 instruction: Some(Instruction::Text(text)),
                 probe_action: None,
                 visual: None,

@@ -68,9 +68,9 @@ fn request<'a>(
         step,
         chunk_index: step / 8,
         episode_seed: 0,
-        base,
+        base: base.view(),
         instruction: Some(Instruction::Text("pick up the ketchup")),
-        probe_action: Some(probe),
+        probe_action: Some(probe.view()),
         visual: Some(vis),
     }
 }
@@ -198,13 +198,13 @@ fn modes_need_their_inputs_and_name_what_is_missing() {
     req.mode = Mode::Pres;
     let e = cal.calibrate(&req).err().unwrap().to_string();
     assert!(e.contains("mode pres needs probe_action"), "{e}");
-    req.probe_action = Some(&bad);
+    req.probe_action = Some(bad.view());
     let f = [0.0f32; 3];
     req.visual = Some(VisualFeatures { mid: &f, late: &f, probe_mid: &f, probe_late: &f });
     let e = cal.calibrate(&req).err().unwrap().to_string();
     assert!(e.contains("probe_action") && e.contains("2 x 7"), "{e}");
     let short = [0.0f32; 2];
-    req.probe_action = Some(&base);
+    req.probe_action = Some(base.view());
     req.visual = Some(VisualFeatures { mid: &f, late: &f, probe_mid: &short, probe_late: &f });
     assert!(cal.calibrate(&req).err().unwrap().to_string().contains("mid-level visual features"));
     let z = [0.0f32; 5];

@@ -14,8 +14,9 @@ use pyo3::buffer::{Element, PyBuffer};
 use pyo3::exceptions::{
     PyConnectionError, PyRuntimeError, PyTimeoutError, PyTypeError, PyValueError,
 };
+use pyo3::intern;
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyDict};
+use pyo3::types::{PyBytes, PyDict, PyString};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -71,16 +72,6 @@ fn parse_mode(mode: &str) -> PyResult<Mode> {
     mode.parse().map_err(value_err)
 }
 
-/// f32 values as little-endian bytes, one copy (numpy.frombuffer reads them without another).
-fn f32_bytes<'py>(py: Python<'py>, xs: &[f32]) -> PyResult<Bound<'py, PyBytes>> {
-    PyBytes::new_with(py, xs.len() * 4, |out| {
-        for (o, v) in out.chunks_exact_mut(4).zip(xs) {
-            o.copy_from_slice(&v.to_le_bytes());
-        }
-        Ok(())
-    })
-}
-
 /// Image, optional u8 mask, optional id image, ids to keep, read from Python buffers.
 type ProbeArgs = (Vec<u8>, Option<Vec<u8>>, Option<Vec<u32>>, Vec<u32>);
 
@@ -98,49 +89,62 @@ fn probe_args(
     ))
 }
 
-/// Fixed-size trace as a dict.
+/// Fixed-size trace as a dict (interned keys: a calibrate call from Python costs microseconds,
+/// and making fresh key strings was a good part of them).
 fn trace_dict<'py>(
     py: Python<'py>,
     t: &bas_service::wire::WireTrace,
     mode: Mode,
 ) -> PyResult<Bound<'py, PyDict>> {
+    let sub = |items: &[(&Bound<'py, PyString>, f32)]| -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for (k, v) in items {
+            d.set_item(k, v)?;
+        }
+        Ok(d)
+    };
+    let (visual, semantic, action) =
+        (intern!(py, "visual"), intern!(py, "semantic"), intern!(py, "action"));
     let d = PyDict::new(py);
-    d.set_item("mode", mode.as_str())?;
-    d.set_item("probe_used", t.probe_used != 0)?;
-    d.set_item("tau", t.tau)?;
-    d.set_item("fusion_weight", t.fusion_weight)?;
+    d.set_item(intern!(py, "mode"), mode.as_str())?;
+    d.set_item(intern!(py, "probe_used"), t.probe_used != 0)?;
+    d.set_item(intern!(py, "tau"), t.tau)?;
+    d.set_item(intern!(py, "fusion_weight"), t.fusion_weight)?;
+    let [phase, fv, fs, fa] = t.factors;
     d.set_item(
-        "factors",
-        [
-            ("phase", t.factors[0]),
-            ("visual", t.factors[1]),
-            ("semantic", t.factors[2]),
-            ("action", t.factors[3]),
-        ]
-        .into_py_dict(py)?,
+        intern!(py, "factors"),
+        sub(&[(intern!(py, "phase"), phase), (visual, fv), (semantic, fs), (action, fa)])?,
     )?;
+    let [gv, gs, ga] = t.gaps;
+    d.set_item(intern!(py, "gaps"), sub(&[(visual, gv), (semantic, gs), (action, ga)])?)?;
+    d.set_item(intern!(py, "residual_norm"), t.residual_norm)?;
+    d.set_item(intern!(py, "residual_scale"), t.residual_scale)?;
+    d.set_item(intern!(py, "instruction_unknown"), t.instruction_unknown != 0)?;
     d.set_item(
-        "gaps",
-        [("visual", t.gaps[0]), ("semantic", t.gaps[1]), ("action", t.gaps[2])].into_py_dict(py)?,
-    )?;
-    d.set_item("residual_norm", t.residual_norm)?;
-    d.set_item("residual_scale", t.residual_scale)?;
-    d.set_item("instruction_unknown", t.instruction_unknown != 0)?;
-    d.set_item(
-        "timing_us",
-        [
-            ("calibration", t.calibration_us),
-            ("gate_fusion", t.gate_fusion_us),
-            ("server", t.server_us),
-        ]
-        .into_py_dict(py)?,
+        intern!(py, "timing_us"),
+        sub(&[
+            (intern!(py, "calibration"), t.calibration_us),
+            (intern!(py, "gate_fusion"), t.gate_fusion_us),
+            (intern!(py, "server"), t.server_us),
+        ])?,
     )?;
     Ok(d)
 }
 
-use pyo3::types::IntoPyDict;
+/// Writes the action into the caller's float32 array (`out`, the base's shape, made by the
+/// Python wrapper): no bytes object and no second numpy view per call.
+fn write_out(py: Python<'_>, out: &Bound<'_, PyAny>, action: &[f32]) -> PyResult<()> {
+    let buf = PyBuffer::<f32>::get(out).map_err(|e| PyTypeError::new_err(format!("out: {e}")))?;
+    if buf.item_count() != action.len() {
+        return Err(PyValueError::new_err(format!(
+            "out holds {} values, the action {}",
+            buf.item_count(),
+            action.len()
+        )));
+    }
+    buf.copy_from_slice(py, action)
+}
 
-/// The arguments every calibrate call takes, read once.
 /// One calibrate call's arguments, checked and owned; both paths (the service's client and the
 /// in-process calibrator) send the `bas_gate::Request` that borrows them.
 struct Call {
@@ -209,9 +213,9 @@ impl Call {
             step: self.step,
             chunk_index: self.chunk_index,
             episode_seed: self.episode_seed,
-            base: &self.base,
+            base: self.base.view(),
             instruction,
-            probe_action: self.probe_action.as_ref(),
+            probe_action: self.probe_action.as_ref().map(ActionChunk::view),
             visual: self.visual.as_ref().map(VisualFeatures::of),
         })
     }
@@ -221,6 +225,8 @@ impl Call {
 #[pyclass(name = "Client")]
 struct PyClient {
     inner: Client,
+    /// The last answer, read out of shared memory with the GIL released.
+    action: Vec<f32>,
 }
 
 #[pymethods]
@@ -237,15 +243,16 @@ impl PyClient {
             ClientOptions { timeout: Duration::from_secs_f64(timeout), ..ClientOptions::default() };
         let service = service.to_string();
         let inner = py.detach(move || Client::connect(&service, opts)).map_err(service_err)?;
-        Ok(Self { inner })
+        Ok(Self { inner, action: Vec::new() })
     }
 
-    /// Returns (action bytes, horizon, dim, trace dict).
-    #[pyo3(signature = (base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None, episode_seed = 0))]
+    /// Writes the action into `out` (float32, the base's shape); returns the trace dict.
+    #[pyo3(signature = (out, base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None, episode_seed = 0))]
     #[allow(clippy::too_many_arguments)]
     fn calibrate<'py>(
         &mut self,
         py: Python<'py>,
+        out: &Bound<'py, PyAny>,
         base: &Bound<'py, PyAny>,
         instruction: Option<&str>,
         features: Option<&Bound<'py, PyAny>>,
@@ -255,14 +262,15 @@ impl PyClient {
         probe_action: Option<&Bound<'py, PyAny>>,
         visual: Option<[Bound<'py, PyAny>; 4]>,
         episode_seed: u64,
-    ) -> PyResult<(Bound<'py, PyBytes>, usize, usize, Bound<'py, PyDict>)> {
+    ) -> PyResult<Bound<'py, PyDict>> {
         let call =
             Call::new(mode, step, chunk_index, episode_seed, base, features, probe_action, visual)?;
         let req = call.request(instruction)?;
-        let client = &mut self.inner;
-        let r = py.detach(|| client.calibrate(&req)).map_err(service_err)?;
-        let mode = call.mode;
-        Ok((f32_bytes(py, &r.action)?, r.horizon, r.dim, trace_dict(py, &r.trace, mode)?))
+        let (client, action) = (&mut self.inner, &mut self.action);
+        action.resize(req.base.as_slice().len(), 0.0);
+        let trace = py.detach(|| client.calibrate_into(&req, action)).map_err(service_err)?;
+        write_out(py, out, action)?;
+        trace_dict(py, &trace, call.mode)
     }
 
     /// The probe view (bytes, H x W x 3).
@@ -345,11 +353,13 @@ impl PyCalibrator {
         Ok(Self { inner })
     }
 
-    #[pyo3(signature = (base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None, episode_seed = 0))]
+    /// Writes the action into `out` (float32, the base's shape); returns the trace dict.
+    #[pyo3(signature = (out, base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None, episode_seed = 0))]
     #[allow(clippy::too_many_arguments)]
     fn calibrate<'py>(
         &self,
         py: Python<'py>,
+        out: &Bound<'py, PyAny>,
         base: &Bound<'py, PyAny>,
         instruction: Option<&str>,
         features: Option<&Bound<'py, PyAny>>,
@@ -359,15 +369,13 @@ impl PyCalibrator {
         probe_action: Option<&Bound<'py, PyAny>>,
         visual: Option<[Bound<'py, PyAny>; 4]>,
         episode_seed: u64,
-    ) -> PyResult<(Bound<'py, PyBytes>, usize, usize, Bound<'py, PyDict>)> {
+    ) -> PyResult<Bound<'py, PyDict>> {
         let call =
             Call::new(mode, step, chunk_index, episode_seed, base, features, probe_action, visual)?;
         let req = call.request(instruction)?;
-        let mode = call.mode;
         let r = self.inner.calibrate(&req).map_err(value_err)?;
-        let wt = bas_service::wire::WireTrace::from(&r.trace);
-        let bytes = f32_bytes(py, r.action.as_slice())?;
-        Ok((bytes, r.action.horizon(), r.action.dim(), trace_dict(py, &wt, mode)?))
+        write_out(py, out, r.action.as_slice())?;
+        trace_dict(py, &bas_service::wire::WireTrace::from(&r.trace), call.mode)
     }
 
     #[pyo3(signature = (image, width, height, mask = None, id_image = None, keep = None, reference = false))]

@@ -21,7 +21,7 @@ def test_service_and_in_process_give_identical_results(serve):
     mask = (np.arange(224 * 224).reshape(224, 224) % 3 == 0).astype(np.uint8)
     assert np.array_equal(client.probe(img, mask), cal.probe(img, mask))
     info = client.info()
-    assert info["protocol_version"] == 1 and info["checkpoint"]["encoder"] == "bow"
+    assert info["protocol_version"] == 2 and info["sections_copied"] == 0 and info["checkpoint"]["encoder"] == "bow"
     assert info["requests_served"] >= 4
 
 

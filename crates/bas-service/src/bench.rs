@@ -144,9 +144,9 @@ impl Workload {
             step: 0,
             chunk_index: 0,
             episode_seed: 0,
-            base: &self.base,
+            base: self.base.view(),
             instruction: Some(Instruction::Text(self.instruction)),
-            probe_action: self.needs_probe().then_some(&self.probe_action),
+            probe_action: self.needs_probe().then_some(self.probe_action.view()),
             visual: self.needs_probe().then(|| self.visual()),
         }
     }

@@ -63,7 +63,6 @@ pub struct Client {
     opts: ClientOptions,
     conn: Option<Connection>,
     next_id: u64,
-    buf: Vec<u8>,
     /// The last `prepare` hint's pending answer (none comes): held so the hint stays live until
     /// the server has taken it, which the next request's answer proves (requests are in order).
     hint: Option<HeldHint>,
@@ -89,15 +88,7 @@ impl Client {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.subsec_nanos());
         let next_id = (u64::from(std::process::id()) << 32) | u64::from(nanos & 0xffff) << 16;
-        let mut c = Self {
-            node,
-            service: service.into(),
-            opts,
-            conn: None,
-            next_id,
-            buf: Vec::with_capacity(ipc::INITIAL_SLICE),
-            hint: None,
-        };
+        let mut c = Self { node, service: service.into(), opts, conn: None, next_id, hint: None };
         let deadline = Instant::now() + c.opts.timeout;
         loop {
             match c.connection() {
@@ -138,21 +129,45 @@ impl Client {
 
     /// Calibrates `req` on the server (the same request the in-process `Calibrator` takes).
     pub fn calibrate(&mut self, req: &Request<'_>) -> Result<Calibrated> {
-        let mut payload = std::mem::take(&mut self.buf);
-        let h = wire::encode_calibrate(req, &mut payload);
-        let r = self.request(h, &payload);
-        self.buf = payload;
-        let r = ok(r?)?;
-        let action = wire::f32s("response action", &r.payload)
-            .map_err(|e| ServiceError::Response(e.message))?;
+        let mut action = vec![0f32; req.base.as_slice().len()];
+        let trace = self.calibrate_into(req, &mut action)?;
+        Ok(Calibrated { action, horizon: req.base.horizon(), dim: req.base.dim(), trace })
+    }
+
+    /// `calibrate` with the action written into `out` (H x D slots): the request goes straight
+    /// into this client's shared-memory loan and the answer is read once, out of the server's.
+    pub fn calibrate_into(&mut self, req: &Request<'_>, out: &mut [f32]) -> Result<WireTrace> {
+        let (h, len) = wire::calibrate_header(req).map_err(|e| ServiceError::Invalid(e.message))?;
         let (horizon, dim) = (req.base.horizon(), req.base.dim());
-        if action.len() != horizon * dim {
-            return Err(ServiceError::Response(format!(
-                "it holds {} values, expected {horizon} x {dim}",
-                action.len(),
+        if out.len() != horizon * dim {
+            return Err(ServiceError::Invalid(format!(
+                "{} output slots for a {horizon} x {dim} chunk",
+                out.len()
             )));
         }
-        Ok(Calibrated { action, horizon, dim, trace: r.header.trace })
+        self.exchange(
+            h,
+            len,
+            |dst| wire::write_calibrate(req, dst),
+            |resp, payload| {
+                if resp.status != status::OK {
+                    return Err(refused(resp, payload));
+                }
+                let want = out.len() * 4;
+                if (resp.rows as usize, resp.cols as usize) != (horizon, dim)
+                    || payload.len() < want
+                {
+                    return Err(ServiceError::Response(format!(
+                        "it holds a {} x {} action in {} bytes, expected {horizon} x {dim}",
+                        resp.rows,
+                        resp.cols,
+                        payload.len()
+                    )));
+                }
+                wire::read_f32s(&payload[..want], out);
+                Ok(resp.trace)
+            },
+        )?
     }
 
     /// The probe view of an RGB u8 image (width x height x 3). `reference` picks the reference
@@ -214,21 +229,36 @@ impl Client {
         };
         // Dropped before the server takes it, the hint would be withdrawn: keep it until the
         // next request is answered (the previous hint's goes now; it was taken before this one).
-        self.hint = self.send(&header, &[0])?.map(HeldHint);
+        self.hint = self.send(&header, 0, &|_| {})?.map(HeldHint);
         Ok(())
     }
 
     /// Sends any header and payload (the request id is set here) and returns the raw answer;
     /// for tools and fault tests that need to send what the typed calls would not.
-    pub fn request(&mut self, mut header: RequestHeader, payload: &[u8]) -> Result<RawResponse> {
+    pub fn request(&mut self, header: RequestHeader, payload: &[u8]) -> Result<RawResponse> {
+        self.exchange(
+            header,
+            payload.len(),
+            |dst| dst.copy_from_slice(payload),
+            |h, p| RawResponse { header: *h, payload: p.to_vec() },
+        )
+    }
+
+    /// One request: `write` fills the loan's `len` payload bytes (again on each resend), `read`
+    /// takes the answer while it is still in shared memory.
+    fn exchange<R>(
+        &mut self,
+        mut header: RequestHeader,
+        len: usize,
+        write: impl Fn(&mut [u8]),
+        read: impl FnOnce(&ResponseHeader, &[u8]) -> R,
+    ) -> Result<R> {
         let start = Instant::now();
         let deadline = start + self.opts.timeout;
-        // A loan needs at least one byte; the sections in the header say how much is real.
-        let payload: &[u8] = if payload.is_empty() { &[0] } else { payload };
         loop {
             self.next_id = self.next_id.wrapping_add(1);
             header.request_id = self.next_id;
-            let pending = match self.send(&header, payload) {
+            let pending = match self.send(&header, len, &write) {
                 Ok(Some(p)) => p,
                 Ok(None) | Err(ServiceError::Unavailable(_)) => {
                     if Instant::now() >= deadline {
@@ -255,10 +285,7 @@ impl Client {
                     Ok(Some(resp)) => {
                         if resp.user_header().request_id == header.request_id {
                             self.hint = None; // taken: it came before this request
-                            return Ok(RawResponse {
-                                header: *resp.user_header(),
-                                payload: resp.payload().to_vec(),
-                            });
+                            return Ok(read(resp.user_header(), resp.payload()));
                         }
                     }
                     Ok(None) => {}
@@ -316,17 +343,23 @@ impl Client {
         alive
     }
 
-    /// One send; `None` when no server is connected to receive it.
-    fn send(&mut self, header: &RequestHeader, payload: &[u8]) -> Result<Option<Pending>> {
+    /// One send of `len` payload bytes that `write` puts straight into the loan; `None` when no
+    /// server is connected to receive it.
+    fn send(
+        &mut self,
+        header: &RequestHeader,
+        len: usize,
+        write: &dyn Fn(&mut [u8]),
+    ) -> Result<Option<Pending>> {
         let conn = self.connection()?;
-        let mut loan = conn.port.loan_slice_uninit(payload.len()).map_err(|e| {
-            ServiceError::ipc(format!("loaning {} bytes of shared memory", payload.len()))(e)
-        })?;
+        // A loan needs at least one byte; the sections in the header say how many are meant.
+        let mut loan = conn
+            .port
+            .loan_slice(len.max(1))
+            .map_err(|e| ServiceError::ipc(format!("loaning {len} bytes of shared memory"))(e))?;
         *loan.user_header_mut() = *header;
-        let pending = loan
-            .write_from_slice(payload)
-            .send()
-            .map_err(ServiceError::ipc("sending the request"))?;
+        write(&mut loan.payload_mut()[..len]);
+        let pending = loan.send().map_err(ServiceError::ipc("sending the request"))?;
         if pending.number_of_server_connections() == 0 {
             return Ok(None);
         }
@@ -374,13 +407,13 @@ impl Calibrate for Client {
 
 /// An error status becomes `ServiceError::Refused` with the server's message.
 fn ok(r: RawResponse) -> Result<RawResponse> {
-    if r.header.status == status::OK {
-        Ok(r)
-    } else {
-        Err(ServiceError::Refused {
-            status: r.header.status,
-            status_name: status::name(r.header.status),
-            message: String::from_utf8_lossy(&r.payload).into_owned(),
-        })
+    if r.header.status == status::OK { Ok(r) } else { Err(refused(&r.header, &r.payload)) }
+}
+
+fn refused(h: &ResponseHeader, payload: &[u8]) -> ServiceError {
+    ServiceError::Refused {
+        status: h.status,
+        status_name: status::name(h.status),
+        message: String::from_utf8_lossy(payload).into_owned(),
     }
 }

@@ -11,6 +11,22 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
 use std::time::Instant;
 
+/// Where the handler writes a response payload: the server's shared-memory loan, or a `Vec` (the
+/// other transports, tests).
+pub trait ResponseSink {
+    /// `len` bytes to write the response payload into; asking again replaces the earlier ones
+    /// (an error found after the action's slots were taken).
+    fn payload(&mut self, len: usize) -> Result<&mut [u8], WireError>;
+}
+
+impl ResponseSink for Vec<u8> {
+    fn payload(&mut self, len: usize) -> Result<&mut [u8], WireError> {
+        self.clear();
+        self.resize(len, 0);
+        Ok(self)
+    }
+}
+
 /// Static facts about the served checkpoint and configuration, answered by `info`.
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct ServerInfo {
@@ -39,16 +55,32 @@ pub struct Handler {
     /// The outcome of the last SIGHUP reload (None: none yet).
     last_reload: Option<serde_json::Value>,
     latency: LatencyWindow,
-    /// With `keep_for_warmup`: the last calibrate request answered, which `warm` computes again
-    /// (and its scratch output).
+    /// With `keep_for_warmup`: the last calibrate request answered, which `warm` computes again.
     warmup: Option<Warmup>,
+    /// Reused while reading a request: its text, and sections that had to be copied.
+    scratch: wire::DecodeScratch,
+    /// The action, for a sink whose bytes are not 4-byte aligned (and the warm-up).
+    action: Vec<f32>,
 }
 
+/// The kept request, in u64 words so that its f32 sections are read in place as a loan's are.
 #[derive(Default)]
 struct Warmup {
     header: Option<RequestHeader>,
-    payload: Vec<u8>,
+    words: Vec<u64>,
+    len: usize,
     out: Vec<u8>,
+}
+
+impl Warmup {
+    fn keep(&mut self, h: &RequestHeader, payload: &[u8]) {
+        self.header = Some(*h);
+        self.words.clear();
+        self.words.resize(payload.len().div_ceil(8), 0);
+        self.len = payload.len();
+        bytemuck::cast_slice_mut::<u64, u8>(&mut self.words)[..payload.len()]
+            .copy_from_slice(payload);
+    }
 }
 
 impl Handler {
@@ -66,6 +98,8 @@ impl Handler {
             last_reload: None,
             latency: LatencyWindow::new(1024),
             warmup: None,
+            scratch: wire::DecodeScratch::default(),
+            action: Vec::new(),
         }
     }
 
@@ -82,7 +116,8 @@ impl Handler {
         let Some(mut w) = self.warmup.take() else { return };
         if let Some(h) = w.header {
             let mut resp = ResponseHeader::default();
-            let _ = guarded(&h, || self.calibrate(&h, &w.payload, &mut w.out, &mut resp));
+            let payload = &bytemuck::cast_slice(&w.words)[..w.len];
+            let _ = guarded(&h, || self.calibrate(&h, payload, &mut w.out, &mut resp));
         }
         self.warmup = Some(w);
     }
@@ -112,15 +147,14 @@ impl Handler {
         &self.info
     }
 
-    /// Handles one request; the response payload goes into `out` (cleared first).
+    /// Handles one request; the response payload goes into `out`.
     pub fn handle(
         &mut self,
         h: &RequestHeader,
         payload: &[u8],
-        out: &mut Vec<u8>,
+        out: &mut impl ResponseSink,
     ) -> ResponseHeader {
         let t0 = Instant::now();
-        out.clear();
         let mut resp = ResponseHeader {
             magic: wire::MAGIC,
             version: wire::PROTOCOL_VERSION,
@@ -144,8 +178,8 @@ impl Handler {
                 kind::CALIBRATE => self.calibrate(h, payload, out, &mut resp),
                 kind::PROBE => self.probe(h, payload, out, &mut resp),
                 kind::INFO => {
-                    let v = self.info_json();
-                    out.extend_from_slice(v.to_string().as_bytes());
+                    let v = self.info_json().to_string();
+                    out.payload(v.len())?.copy_from_slice(v.as_bytes());
                     Ok(())
                 }
                 k => Err(WireError::new(
@@ -167,9 +201,7 @@ impl Handler {
                 if h.kind == kind::CALIBRATE {
                     self.latency.push(us);
                     if let Some(w) = &mut self.warmup {
-                        w.header = Some(*h);
-                        w.payload.clear();
-                        w.payload.extend_from_slice(payload);
+                        w.keep(h, payload);
                     }
                 }
             }
@@ -185,30 +217,43 @@ impl Handler {
                 resp.status = e.status;
                 resp.rows = 0;
                 resp.cols = 0;
-                out.clear();
-                out.extend_from_slice(e.message.as_bytes());
+                resp.trace = WireTrace::default();
+                match out.payload(e.message.len()) {
+                    Ok(dst) => dst.copy_from_slice(e.message.as_bytes()),
+                    Err(no) => tracing::warn!(request_id = h.request_id, "{}", no.message),
+                }
             }
         }
         resp
     }
 
+    /// Reads the request in place and writes the action straight into the response's slots.
     fn calibrate(
-        &self,
+        &mut self,
         h: &RequestHeader,
         payload: &[u8],
-        out: &mut Vec<u8>,
+        out: &mut impl ResponseSink,
         resp: &mut ResponseHeader,
     ) -> Result<(), WireError> {
-        let decoded = wire::decode_calibrate(h, payload)?;
-        let r = self
-            .calibrator
-            .calibrate(&decoded.request())
-            .map_err(|e| WireError::new(status::BAD_REQUEST, e.to_string()))?;
-        wire::put_f32s(out, r.action.as_slice());
+        let req = wire::decode_calibrate(h, payload, &mut self.scratch)?;
+        let n = req.base.as_slice().len();
+        let dst = out.payload(n * 4)?; // n * 4 is the base section's length, a u32
+        let refused = |e: bas_gate::GateError| WireError::new(status::BAD_REQUEST, e.to_string());
+        let trace = match bytemuck::try_cast_slice_mut::<u8, f32>(dst) {
+            Ok(slots) if cfg!(target_endian = "little") => {
+                self.calibrator.calibrate_into(&req, slots).map_err(refused)?
+            }
+            _ => {
+                self.action.resize(n, 0.0);
+                let t = self.calibrator.calibrate_into(&req, &mut self.action).map_err(refused)?;
+                wire::write_f32s(out.payload(n * 4)?, &self.action);
+                t
+            }
+        };
         resp.rows = h.rows;
         resp.cols = h.cols;
         // server_us is set when the response goes out.
-        resp.trace = WireTrace { server_us: 0.0, ..WireTrace::from(&r.trace) };
+        resp.trace = WireTrace { server_us: 0.0, ..WireTrace::from(&trace) };
         Ok(())
     }
 
@@ -216,7 +261,7 @@ impl Handler {
         &self,
         h: &RequestHeader,
         payload: &[u8],
-        out: &mut Vec<u8>,
+        out: &mut impl ResponseSink,
         resp: &mut ResponseHeader,
     ) -> Result<(), WireError> {
         let bad = |m: String| WireError::new(status::BAD_REQUEST, m);
@@ -247,8 +292,8 @@ impl Handler {
                 )));
             }
         };
-        out.resize(s[section::IMAGE].len(), 0);
-        probe.apply_into(s[section::IMAGE], w, hh, mask, out).map_err(|e| bad(e.to_string()))?;
+        let dst = out.payload(s[section::IMAGE].len())?;
+        probe.apply_into(s[section::IMAGE], w, hh, mask, dst).map_err(|e| bad(e.to_string()))?;
         resp.rows = h.rows;
         resp.cols = h.cols;
         Ok(())
@@ -263,6 +308,7 @@ impl Handler {
         v["requests_refused"] = self.errors.into();
         v["requests_panicked"] = self.panicked.into();
         v["prepare_hints"] = self.hints.into();
+        v["sections_copied"] = self.scratch.copied_sections.into();
         v["last_reload"] = self.last_reload.clone().unwrap_or_default();
         v["uptime_s"] = self.started.elapsed().as_secs_f64().into();
         v

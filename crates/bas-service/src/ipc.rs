@@ -20,6 +20,11 @@ pub type WakeListener = Listener<Svc>;
 /// First size of the payload slices; they grow in powers of two when a bigger message comes.
 pub const INITIAL_SLICE: usize = 4096;
 
+/// Payloads start 8-byte aligned, so the f32 sections (`wire::section`) are read in place.
+fn payload_alignment() -> Alignment {
+    Alignment::new(8).expect("8 is a power of two")
+}
+
 pub fn node(name: &str) -> Result<Node<Svc>, ServiceError> {
     // iceoryx2 warns on every start that no config file exists; bas configures it in code.
     set_log_level(LogLevel::Error);
@@ -43,6 +48,8 @@ pub fn serve_rpc(node: &Node<Svc>, name: &str, max_clients: usize) -> Result<Rpc
         .request_response::<[u8], [u8]>()
         .request_user_header::<RequestHeader>()
         .response_user_header::<ResponseHeader>()
+        .request_payload_alignment(payload_alignment())
+        .response_payload_alignment(payload_alignment())
         .max_servers(1)
         .max_clients(max_clients.max(1))
         .max_nodes(max_clients.max(1) + 4)
@@ -62,6 +69,8 @@ pub fn open_rpc(node: &Node<Svc>, name: &str) -> Result<Rpc, ServiceError> {
         .request_response::<[u8], [u8]>()
         .request_user_header::<RequestHeader>()
         .response_user_header::<ResponseHeader>()
+        .request_payload_alignment(payload_alignment())
+        .response_payload_alignment(payload_alignment())
         .open()
         .map_err(|e| {
             ServiceError::Unavailable(format!("service `{name}` is not being served ({e:?})"))

@@ -590,7 +590,7 @@ pub fn calibrated_response(
             step: 0,
             chunk_index: chunk,
             episode_seed: 0,
-            base: &base,
+            base: base.view(),
             instruction: Some(Instruction::Text(prompt)),
             probe_action: None,
             visual: None,

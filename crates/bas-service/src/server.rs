@@ -4,7 +4,7 @@
 
 use crate::cadence::{Cadence, Next};
 use crate::error::{Result, ServiceError};
-use crate::handler::Handler;
+use crate::handler::{Handler, ResponseSink};
 use crate::ipc::{self, Rpc, Svc, WakeListener};
 use crate::wire::{self, kind};
 use bas_gate::Calibrator;
@@ -90,7 +90,6 @@ pub struct Server {
     listener: WakeListener,
     handler: Handler,
     cfg: ServerConfig,
-    out: Vec<u8>,
     cadence: Cadence<UniqueClientId>,
     /// Whether requests taken now were waited for by spinning (their arrival time is exact).
     spinning: bool,
@@ -147,7 +146,6 @@ impl Server {
             last_block: None,
             warmed: false,
             cfg,
-            out: Vec::with_capacity(ipc::INITIAL_SLICE),
         })
     }
 
@@ -191,14 +189,18 @@ impl Server {
                 }
                 self.cadence.arrived(req.origin(), now, self.spinning);
             }
-            let resp = self.handler.handle(&header, req.payload(), &mut self.out);
-            if self.out.is_empty() {
-                self.out.push(0); // a loan needs at least one byte; the header says what it means
-            }
-            match req.loan_slice_uninit(self.out.len()) {
+            // The response is written straight into its loan.
+            let mut sink = LoanSink { request: &req, loan: None, failed: None };
+            let resp = self.handler.handle(&header, req.payload(), &mut sink);
+            let loan = match (sink.loan, sink.failed) {
+                (Some(loan), _) => Ok(loan),
+                (None, Some(e)) => Err(e),
+                (None, None) => req.loan_slice(1).map_err(|e| format!("{e:?}")), // nothing to say
+            };
+            match loan {
                 Ok(mut loan) => {
                     *loan.user_header_mut() = resp;
-                    if let Err(e) = loan.write_from_slice(&self.out).send() {
+                    if let Err(e) = loan.send() {
                         tracing::warn!(
                             request_id = header.request_id,
                             "sending the response failed: {e:?}"
@@ -207,8 +209,7 @@ impl Server {
                 }
                 Err(e) => tracing::warn!(
                     request_id = header.request_id,
-                    "no memory for a {}-byte response: {e:?}",
-                    self.out.len()
+                    "no shared memory for the response, the request goes unanswered: {e}"
                 ),
             }
         }
@@ -359,5 +360,37 @@ impl Server {
 
     pub fn node(&self) -> &Node<Svc> {
         &self.node
+    }
+}
+
+type ActiveRequest = iceoryx2::active_request::ActiveRequest<
+    Svc,
+    [u8],
+    wire::RequestHeader,
+    [u8],
+    wire::ResponseHeader,
+>;
+type ResponseLoan = iceoryx2::response_mut::ResponseMut<Svc, [u8], wire::ResponseHeader>;
+
+/// The response's shared memory, loaned when the handler knows its size (one loan per request at
+/// a time: asking again gives the first back).
+struct LoanSink<'r> {
+    request: &'r ActiveRequest,
+    loan: Option<ResponseLoan>,
+    failed: Option<String>,
+}
+
+impl ResponseSink for LoanSink<'_> {
+    fn payload(&mut self, len: usize) -> std::result::Result<&mut [u8], wire::WireError> {
+        self.loan = None;
+        // A loan needs at least one byte; the header says how many are meant.
+        match self.request.loan_slice(len.max(1)) {
+            Ok(loan) => Ok(&mut self.loan.insert(loan).payload_mut()[..len]),
+            Err(e) => {
+                let m = format!("no shared memory for a {len}-byte response: {e:?}");
+                self.failed = Some(m.clone());
+                Err(wire::WireError::new(wire::status::INTERNAL, m))
+            }
+        }
     }
 }

@@ -106,7 +106,7 @@ fn answer(cal: &Calibrator, bytes: &[u8], t0: Instant) -> std::result::Result<Va
         step,
         chunk_index,
         episode_seed,
-        base: &base,
+        base: base.view(),
         instruction: Some(Instruction::Text(prompt)),
         probe_action: None,
         visual: None,

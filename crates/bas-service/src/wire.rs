@@ -3,14 +3,26 @@
 //! sections back to back, little-endian, in the order the header lists them. Parsing checks
 //! every length against the payload before reading, so a malformed or truncated request is
 //! answered with an error, never a panic.
+//!
+//! Zero-copy: the client writes a request's sections straight into its shared-memory loan
+//! (`write_calibrate`), the server reads the f32 sections in place as `&[f32]` (`decode_calibrate`)
+//! and the handler writes the action straight into the response's loan. What is still copied, and
+//! why: the instruction text, into the server's own memory before it is checked as UTF-8 (the
+//! sender can still write its loan, and a `&str` that changes after the check is undefined
+//! behaviour); a section that is not 4-byte aligned (a payload from a foreign writer), decoded into
+//! reused scratch; and the response, once, out of shared memory into the caller's slots (the loan
+//! goes back to the server's pool when the client drops it). An f32 value the sender changes while
+//! the server computes changes only that sender's answer; the shapes come from the header, which
+//! is copied first.
 
-use bas_core::ActionChunk;
-use bas_gate::{Instruction, Mode, Request, VisualFeatures};
+use bas_core::ChunkView;
+use bas_gate::{Instruction, Request, VisualFeatures};
 use iceoryx2::prelude::ZeroCopySend;
 
 /// "BAS1" little-endian.
 pub const MAGIC: u32 = u32::from_le_bytes(*b"BAS1");
-pub const PROTOCOL_VERSION: u16 = 1;
+/// 2: the instruction text moved behind the f32 sections (version 1 had it second).
+pub const PROTOCOL_VERSION: u16 = 2;
 
 pub mod kind {
     pub const CALIBRATE: u16 = 1;
@@ -69,16 +81,18 @@ pub fn mode_from_code(c: u32) -> Option<bas_gate::Mode> {
     bas_gate::calibrator::MODES.into_iter().find(|m| mode_code(*m) == c)
 }
 
-/// Sections of a calibrate request payload, in order. Lengths are in bytes.
+/// Sections of a calibrate request payload, in payload order. Lengths are in bytes. Every f32
+/// section comes before the text, so in a payload that starts 8-byte aligned (the services ask
+/// iceoryx2 for that) each of them starts 4-byte aligned and the server reads it in place.
 pub mod section {
     pub const BASE: usize = 0;
-    pub const INSTRUCTION: usize = 1;
-    pub const FEATURES: usize = 2;
-    pub const PROBE_ACTION: usize = 3;
-    pub const MID: usize = 4;
-    pub const LATE: usize = 5;
-    pub const PROBE_MID: usize = 6;
-    pub const PROBE_LATE: usize = 7;
+    pub const FEATURES: usize = 1;
+    pub const PROBE_ACTION: usize = 2;
+    pub const MID: usize = 3;
+    pub const LATE: usize = 4;
+    pub const PROBE_MID: usize = 5;
+    pub const PROBE_LATE: usize = 6;
+    pub const INSTRUCTION: usize = 7;
     /// Probe request: RGB image, mask (u8 per pixel or u32 ids per pixel), ids to keep (u32).
     pub const IMAGE: usize = 0;
     pub const MASK: usize = 1;
@@ -275,17 +289,7 @@ pub fn split_sections<'a>(
     Ok(out)
 }
 
-/// f32 values of a section (little-endian); `what` names it in errors.
-pub fn f32s(what: &str, bytes: &[u8]) -> Result<Vec<f32>, WireError> {
-    if !bytes.len().is_multiple_of(4) {
-        return Err(WireError::new(
-            status::BAD_REQUEST,
-            format!("{what}: {} bytes is not a whole number of f32 values", bytes.len()),
-        ));
-    }
-    Ok(bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
-}
-
+/// u32 values of a section (little-endian); `what` names it in errors.
 pub fn u32s(what: &str, bytes: &[u8]) -> Result<Vec<u32>, WireError> {
     if !bytes.len().is_multiple_of(4) {
         return Err(WireError::new(
@@ -304,83 +308,102 @@ pub fn put_f32s(out: &mut Vec<u8>, xs: &[f32]) {
     }
 }
 
-/// A calibrate request as the wire carries it: the header (its id left 0 for the client to set)
-/// and the payload, written into `payload` (cleared first).
-pub fn encode_calibrate(req: &Request<'_>, payload: &mut Vec<u8>) -> RequestHeader {
-    let mut h = RequestHeader {
-        kind: kind::CALIBRATE,
-        mode: mode_code(req.mode),
-        step: req.step,
-        chunk_index: req.chunk_index,
-        episode_seed: req.episode_seed,
-        rows: req.base.horizon() as u32,
-        cols: req.base.dim() as u32,
-        ..Default::default()
-    };
+/// Writes f32 values little-endian into `dst` (exactly `4 * xs.len()` bytes).
+pub fn write_f32s(dst: &mut [u8], xs: &[f32]) {
+    debug_assert_eq!(dst.len(), xs.len() * 4);
+    for (d, x) in dst.chunks_exact_mut(4).zip(xs) {
+        d.copy_from_slice(&x.to_le_bytes());
+    }
+}
+
+/// Reads little-endian f32 values into `out` (exactly `bytes.len() / 4` slots).
+pub fn read_f32s(bytes: &[u8], out: &mut [f32]) {
+    debug_assert_eq!(bytes.len(), out.len() * 4);
+    for (o, b) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+        *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    }
+}
+
+/// The f32 sections of a calibrate request in payload order, then the text.
+fn calibrate_sections<'r>(req: &Request<'r>) -> ([&'r [f32]; 7], &'r str) {
     let (text, features) = match req.instruction {
         Some(Instruction::Text(t)) => (t, &[][..]),
         Some(Instruction::Features(f)) => ("", f),
         None => ("", &[][..]),
     };
     let v = req.visual;
-    // In the sections' order: base, text, then the f32 sections.
-    payload.clear();
-    put_f32s(payload, req.base.as_slice());
-    payload.extend_from_slice(text.as_bytes());
-    h.sections[section::BASE] = (req.base.as_slice().len() * 4) as u32;
-    h.sections[section::INSTRUCTION] = text.len() as u32;
-    for (k, xs) in [
-        (section::FEATURES, features),
-        (section::PROBE_ACTION, req.probe_action.map_or(&[][..], |c| c.as_slice())),
-        (section::MID, v.map_or(&[][..], |v| v.mid)),
-        (section::LATE, v.map_or(&[][..], |v| v.late)),
-        (section::PROBE_MID, v.map_or(&[][..], |v| v.probe_mid)),
-        (section::PROBE_LATE, v.map_or(&[][..], |v| v.probe_late)),
-    ] {
-        h.sections[k] = (xs.len() * 4) as u32;
-        put_f32s(payload, xs);
+    let f32s = [
+        req.base.as_slice(),
+        features,
+        req.probe_action.map_or(&[][..], |c| c.as_slice()),
+        v.map_or(&[][..], |v| v.mid),
+        v.map_or(&[][..], |v| v.late),
+        v.map_or(&[][..], |v| v.probe_mid),
+        v.map_or(&[][..], |v| v.probe_late),
+    ];
+    (f32s, text)
+}
+
+/// The header of a calibrate request (its id left 0 for the client to set) and its payload's
+/// size in bytes, for the loan `write_calibrate` then fills. A section over 4 GiB is refused.
+pub fn calibrate_header(req: &Request<'_>) -> Result<(RequestHeader, usize), WireError> {
+    let mut h = RequestHeader {
+        kind: kind::CALIBRATE,
+        mode: mode_code(req.mode),
+        step: req.step,
+        chunk_index: req.chunk_index,
+        episode_seed: req.episode_seed,
+        ..Default::default()
+    };
+    let too_big = |what: &str| {
+        WireError::new(status::TOO_LARGE, format!("{what} does not fit the wire's 32-bit sizes"))
+    };
+    h.rows = u32::try_from(req.base.horizon()).map_err(|_| too_big("the chunk's horizon"))?;
+    h.cols = u32::try_from(req.base.dim()).map_err(|_| too_big("the chunk's action dim"))?;
+    let (f32s, text) = calibrate_sections(req);
+    let mut total = 0usize;
+    for (k, xs) in f32s.iter().enumerate() {
+        let bytes = xs.len().checked_mul(4).ok_or_else(|| too_big("a section"))?;
+        h.sections[k] = u32::try_from(bytes).map_err(|_| too_big("a section"))?;
+        total = total.checked_add(bytes).ok_or_else(|| too_big("the request"))?;
     }
-    h
+    h.sections[section::INSTRUCTION] =
+        u32::try_from(text.len()).map_err(|_| too_big("the instruction"))?;
+    let total = total.checked_add(text.len()).ok_or_else(|| too_big("the request"))?;
+    Ok((h, total))
 }
 
-/// A calibrate request read off the wire: owns what its [`Request`] borrows (the text stays in
-/// the payload). Every section is checked against the header before it is read.
-pub struct DecodedCalibrate<'p> {
-    pub mode: Mode,
-    pub step: u64,
-    pub chunk_index: u64,
-    pub episode_seed: u64,
-    pub base: ActionChunk,
-    text: Option<&'p str>,
-    features: Option<Vec<f32>>,
-    probe_action: Option<ActionChunk>,
-    visual: Option<[Vec<f32>; 4]>,
-}
-
-impl DecodedCalibrate<'_> {
-    pub fn request(&self) -> Request<'_> {
-        let instruction = match (self.text, &self.features) {
-            (Some(t), _) => Some(Instruction::Text(t)),
-            (None, Some(f)) => Some(Instruction::Features(f)),
-            (None, None) => None,
-        };
-        Request {
-            mode: self.mode,
-            step: self.step,
-            chunk_index: self.chunk_index,
-            episode_seed: self.episode_seed,
-            base: &self.base,
-            instruction,
-            probe_action: self.probe_action.as_ref(),
-            visual: self.visual.as_ref().map(VisualFeatures::of),
-        }
+/// Writes a calibrate request's payload into `dst`, of the size `calibrate_header` gave: the
+/// client's shared-memory loan.
+pub fn write_calibrate(req: &Request<'_>, dst: &mut [u8]) {
+    let (f32s, text) = calibrate_sections(req);
+    let mut at = 0;
+    for xs in f32s {
+        write_f32s(&mut dst[at..at + xs.len() * 4], xs);
+        at += xs.len() * 4;
     }
+    dst[at..at + text.len()].copy_from_slice(text.as_bytes());
 }
 
+/// Owned memory the server reuses while reading a calibrate request: the instruction text, copied
+/// before it is checked, and the f32 sections a foreign writer did not align.
+#[derive(Default)]
+pub struct DecodeScratch {
+    text: Vec<u8>,
+    f32s: [Vec<f32>; 7],
+    /// f32 sections read by copying since this scratch was made (0 when every request came from
+    /// a bas client through shared memory).
+    pub copied_sections: u64,
+}
+
+/// A calibrate request read off the wire: the f32 sections borrowed in place from the payload
+/// (copied into `scratch` only when misaligned), the text copied into `scratch` first. Every
+/// section is checked against the header before it is read.
 pub fn decode_calibrate<'p>(
     h: &RequestHeader,
     payload: &'p [u8],
-) -> Result<DecodedCalibrate<'p>, WireError> {
+    scratch: &'p mut DecodeScratch,
+) -> Result<Request<'p>, WireError> {
     let bad = |m: String| WireError::new(status::BAD_REQUEST, m);
     let mode = mode_from_code(h.mode).ok_or_else(|| {
         bad(format!(
@@ -390,59 +413,94 @@ pub fn decode_calibrate<'p>(
     })?;
     let s = split_sections(&h.sections, payload)?;
     let (rows, cols) = (h.rows as usize, h.cols as usize);
-    let base = f32s("base action", s[section::BASE])?;
-    if rows == 0 || cols == 0 || base.len() != rows * cols {
+    let DecodeScratch { text, f32s: [b, f, p, m, l, pm, pl], copied_sections } = scratch;
+    let mut view = |what: &str, k: usize, fallback: &'p mut Vec<f32>| {
+        let (v, copied) = f32_view(what, s[k], fallback)?;
+        *copied_sections += u64::from(copied);
+        Ok::<_, WireError>(v)
+    };
+    let base = view("base action", section::BASE, b)?;
+    if rows == 0 || cols == 0 || Some(base.len()) != rows.checked_mul(cols) {
         return Err(bad(format!(
             "base action: header says {rows} x {cols}, payload holds {} values",
             base.len()
         )));
     }
-    let base = ActionChunk::new(rows, cols, base).map_err(|e| bad(e.to_string()))?;
-    let (text, features) =
-        match (s[section::INSTRUCTION].is_empty(), s[section::FEATURES].is_empty()) {
-            (false, false) => {
-                return Err(bad(
-                    "send either the instruction text or its features, not both".into()
-                ));
-            }
-            (false, true) => {
-                let t = std::str::from_utf8(s[section::INSTRUCTION])
-                    .map_err(|e| bad(format!("instruction is not UTF-8: {e}")))?;
-                (Some(t), None)
-            }
-            (true, false) => (None, Some(f32s("instruction features", s[section::FEATURES])?)),
-            (true, true) => (None, None),
-        };
-    let probe_action = if s[section::PROBE_ACTION].is_empty() {
+    let base = ChunkView::new(rows, cols, base).map_err(|e| bad(e.to_string()))?;
+    let features = view("instruction features", section::FEATURES, f)?;
+    let instruction = match (s[section::INSTRUCTION].is_empty(), features.is_empty()) {
+        (false, false) => {
+            return Err(bad("send either the instruction text or its features, not both".into()));
+        }
+        (false, true) => {
+            // Copied first: the sender can still write its loan after the check.
+            text.clear();
+            text.extend_from_slice(s[section::INSTRUCTION]);
+            let t = std::str::from_utf8(text)
+                .map_err(|e| bad(format!("instruction is not UTF-8: {e}")))?;
+            Some(Instruction::Text(t))
+        }
+        (true, false) => Some(Instruction::Features(features)),
+        (true, true) => None,
+    };
+    let probe = view("probe action", section::PROBE_ACTION, p)?;
+    let probe_action = if probe.is_empty() {
         None
     } else {
-        let v = f32s("probe action", s[section::PROBE_ACTION])?;
-        if v.len() != rows * cols {
+        if probe.len() != base.as_slice().len() {
             return Err(bad(format!(
                 "probe action holds {} values, expected {rows} x {cols} (the base chunk's shape)",
-                v.len()
+                probe.len()
             )));
         }
-        Some(ActionChunk::new(rows, cols, v).map_err(|e| bad(format!("probe action: {e}")))?)
+        Some(ChunkView::new(rows, cols, probe).map_err(|e| bad(format!("probe action: {e}")))?)
     };
     let vis = [
-        f32s("mid features", s[section::MID])?,
-        f32s("late features", s[section::LATE])?,
-        f32s("probe mid features", s[section::PROBE_MID])?,
-        f32s("probe late features", s[section::PROBE_LATE])?,
+        view("mid features", section::MID, m)?,
+        view("late features", section::LATE, l)?,
+        view("probe mid features", section::PROBE_MID, pm)?,
+        view("probe late features", section::PROBE_LATE, pl)?,
     ];
-    let visual = vis.iter().all(|v| !v.is_empty()).then_some(vis);
-    Ok(DecodedCalibrate {
+    let visual = vis.iter().all(|v| !v.is_empty()).then(|| VisualFeatures {
+        mid: vis[0],
+        late: vis[1],
+        probe_mid: vis[2],
+        probe_late: vis[3],
+    });
+    Ok(Request {
         mode,
         step: h.step,
         chunk_index: h.chunk_index,
         episode_seed: h.episode_seed,
         base,
-        text,
-        features,
+        instruction,
         probe_action,
         visual,
     })
+}
+
+/// A section's f32 values: borrowed in place when the bytes are 4-byte aligned (and the machine
+/// little-endian, as the wire is), else decoded into `fallback`; the flag says it was copied.
+fn f32_view<'p>(
+    what: &str,
+    bytes: &'p [u8],
+    fallback: &'p mut Vec<f32>,
+) -> Result<(&'p [f32], bool), WireError> {
+    if !bytes.len().is_multiple_of(4) {
+        return Err(WireError::new(
+            status::BAD_REQUEST,
+            format!("{what}: {} bytes is not a whole number of f32 values", bytes.len()),
+        ));
+    }
+    if cfg!(target_endian = "little")
+        && let Ok(v) = bytemuck::try_cast_slice::<u8, f32>(bytes)
+    {
+        return Ok((v, false));
+    }
+    fallback.clear();
+    fallback.resize(bytes.len() / 4, 0.0);
+    read_f32s(bytes, fallback);
+    Ok((fallback, !bytes.is_empty()))
 }
 
 /// Checks magic and version of a request header.
@@ -468,6 +526,8 @@ pub fn check_request_header(h: &RequestHeader) -> Result<(), WireError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bas_core::ActionChunk;
+    use bas_gate::Mode;
 
     #[test]
     fn a_trace_survives_the_wire() {
@@ -521,6 +581,23 @@ mod tests {
         assert!(WireTrace { mode: 99, ..WireTrace::from(&core) }.to_trace(0, 0, 0).is_none());
     }
 
+    /// A payload as a bas client's loan holds it: 8-byte aligned.
+    fn encode(req: &Request<'_>) -> (RequestHeader, Vec<u64>) {
+        let (h, len) = calibrate_header(req).unwrap();
+        let mut words = vec![0u64; len.div_ceil(8)];
+        write_calibrate(req, &mut bytemuck::cast_slice_mut(&mut words)[..len]);
+        (h, words)
+    }
+
+    fn bytes(words: &[u64], len: usize) -> &[u8] {
+        &bytemuck::cast_slice(words)[..len]
+    }
+
+    fn inside(part: &[f32], whole: &[u8]) -> bool {
+        let (p, w) = (part.as_ptr() as usize, whole.as_ptr() as usize);
+        p >= w && p < w + whole.len()
+    }
+
     #[test]
     fn a_calibrate_request_survives_the_wire() {
         let base = ActionChunk::new(2, 3, vec![0.5, -1.0, 2.0, 0.25, 0.0, -0.75]).unwrap();
@@ -528,7 +605,7 @@ mod tests {
         let (mid, late, pmid, plate) = (vec![1.0f32; 4], vec![2.0; 5], vec![3.0; 4], vec![4.0; 5]);
         let visual =
             VisualFeatures { mid: &mid, late: &late, probe_mid: &pmid, probe_late: &plate };
-        let mut payload = Vec::new();
+        let mut scratch = DecodeScratch::default();
         for instruction in [
             Some(Instruction::Text("pick up the milk")),
             Some(Instruction::Features(&[0.5, 0.25][..])),
@@ -539,42 +616,71 @@ mod tests {
                 step: 40,
                 chunk_index: 4,
                 episode_seed: 9,
-                base: &base,
+                base: base.view(),
                 instruction,
-                probe_action: Some(&probe),
+                probe_action: Some(probe.view()),
                 visual: Some(visual),
             };
-            let h = encode_calibrate(&req, &mut payload);
-            let d = decode_calibrate(&h, &payload).unwrap();
-            let back = d.request();
+            let (h, words) = encode(&req);
+            let len = h.sections.iter().map(|&s| s as usize).sum();
+            let payload = bytes(&words, len);
+            let back = decode_calibrate(&h, payload, &mut scratch).unwrap();
             assert_eq!(
                 (back.mode, back.step, back.chunk_index, back.episode_seed),
                 (Mode::Full, 40, 4, 9)
             );
-            assert_eq!(back.base, &base);
-            assert_eq!(back.probe_action, Some(&probe));
+            assert_eq!(back.base, base.view());
+            assert_eq!(back.probe_action, Some(probe.view()));
             let v = back.visual.unwrap();
             assert_eq!(
                 (v.mid, v.late, v.probe_mid, v.probe_late),
                 (&mid[..], &late[..], &pmid[..], &plate[..])
             );
+            // Read in place: every f32 section points into the payload itself.
+            assert!(inside(back.base.as_slice(), payload) && inside(v.probe_late, payload));
             match (instruction, back.instruction) {
-                (Some(Instruction::Text(a)), Some(Instruction::Text(b))) => assert_eq!(a, b),
+                (Some(Instruction::Text(a)), Some(Instruction::Text(b))) => {
+                    assert_eq!(a, b);
+                    // The text is the server's copy, not the sender's memory.
+                    let (p, w) = (b.as_ptr() as usize, payload.as_ptr() as usize);
+                    assert!(p < w || p >= w + payload.len(), "the text was read in place");
+                }
                 (Some(Instruction::Features(a)), Some(Instruction::Features(b))) => {
-                    assert_eq!(a, b)
+                    assert_eq!(a, b);
+                    assert!(inside(b, payload));
                 }
                 (None, None) => {}
                 (a, b) => panic!("{a:?} came back as {b:?}"),
             }
         }
+        assert_eq!(scratch.copied_sections, 0);
         // Without a probe or visual features, those sections are empty and decode to None.
-        let h = encode_calibrate(&Request::core(&base, "x"), &mut payload);
-        let d = decode_calibrate(&h, &payload).unwrap();
-        assert!(d.request().probe_action.is_none() && d.request().visual.is_none());
+        let (h, words) = encode(&Request::core(&base, "x"));
+        let payload = bytes(&words, 25);
+        let d = decode_calibrate(&h, payload, &mut scratch).unwrap();
+        assert!(d.probe_action.is_none() && d.visual.is_none());
         // A header whose shape disagrees with the payload is refused, naming both.
         let wrong = RequestHeader { rows: 3, ..h };
-        let e = decode_calibrate(&wrong, &payload).err().unwrap();
+        let e = decode_calibrate(&wrong, payload, &mut scratch).err().unwrap();
         assert!(e.message.contains("header says 3 x 3, payload holds 6 values"), "{}", e.message);
+        // So is a shape whose product overflows.
+        let wrong = RequestHeader { rows: u32::MAX, cols: u32::MAX, ..h };
+        assert!(decode_calibrate(&wrong, payload, &mut scratch).is_err());
+    }
+
+    #[test]
+    fn a_misaligned_payload_is_read_by_copying() {
+        let base = ActionChunk::new(1, 3, vec![0.5, -1.0, 2.0]).unwrap();
+        let (h, words) = encode(&Request::core(&base, "lift"));
+        // The same bytes one byte further on: no f32 section is aligned any more.
+        let mut shifted = vec![0u8; 17];
+        shifted[1..].copy_from_slice(bytes(&words, 16));
+        let mut scratch = DecodeScratch::default();
+        let d = decode_calibrate(&h, &shifted[1..], &mut scratch).unwrap();
+        assert_eq!(d.base, base.view());
+        assert!(!inside(d.base.as_slice(), &shifted));
+        assert!(matches!(d.instruction, Some(Instruction::Text("lift"))));
+        assert_eq!(scratch.copied_sections, 1); // the base; empty sections cost nothing
     }
 
     #[test]
@@ -598,8 +704,12 @@ mod tests {
     fn numbers_round_trip_and_bad_lengths_are_named() {
         let mut b = Vec::new();
         put_f32s(&mut b, &[1.5, -2.0]);
-        assert_eq!(f32s("base", &b).unwrap(), [1.5, -2.0]);
-        assert!(f32s("base", &b[..7]).unwrap_err().message.contains("base: 7 bytes"));
+        let mut back = [0f32; 2];
+        read_f32s(&b, &mut back);
+        assert_eq!(back, [1.5, -2.0]);
+        let mut fallback = Vec::new();
+        let e = f32_view("base", &b[..7], &mut fallback).unwrap_err();
+        assert!(e.message.contains("base: 7 bytes"), "{}", e.message);
         assert!(
             check_request_header(&RequestHeader { version: 9, ..Default::default() })
                 .unwrap_err()

@@ -114,8 +114,9 @@ class _Calibrates:
                 raise ValueError(f"probe_action must have the base's shape {b.shape}, got {p.shape}")
         if isinstance(episode_seed, bool) or not isinstance(episode_seed, int) or not 0 <= episode_seed < 2**64:
             raise ValueError(f"episode_seed must be an int in [0, 2**64), got {episode_seed!r}")
-        raw, h, d, trace = self._native.calibrate(b, instruction, z, int(step), int(chunk_index), _mode(mode), p, _visual(visual), episode_seed)
-        return Result(np.frombuffer(raw, dtype=np.float32).reshape(b.shape), trace)
+        out = np.empty(b.shape, np.float32)
+        trace = self._native.calibrate(out, b, instruction, z, int(step), int(chunk_index), _mode(mode), p, _visual(visual), episode_seed)
+        return Result(out, trace)
 
     def probe(self, image: np.ndarray, mask: Optional[np.ndarray] = None, ids: Optional[Iterable[int]] = None, reference: bool = False) -> np.ndarray:
         """The probe view of an RGB uint8 image (H, W, 3): pixels where ``mask`` is non-zero (or,

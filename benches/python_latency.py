@@ -1,0 +1,99 @@
+#!/usr/bin/env python3
+"""Latency of bas from Python, as a carrier's process sees it (issue 16).
+
+    bas serve --service bench/py &
+    python3 benches/python_latency.py --service bench/py [--chunks 2000 --passes 3] [--period-ms 50]
+
+Times `bas_py.Client.calibrate` against the running server and `bas_py.Calibrator.calibrate` in
+process (the same checkpoint: the embedded default is `assets/default-checkpoint`), 10 x 7 core
+requests with a text instruction. With `--period-ms P` one call is made every P ms, and on the
+ticks between the same process times a trivial numpy operation after the same sleep (the
+machine's own cold path), so that what bas adds is the difference. Prints p50 / p95 in µs per
+pass and their medians over the passes; `--json FILE` writes them.
+"""
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+import bas_py
+
+
+def percentiles(xs):
+    xs = sorted(xs)
+    at = lambda q: xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+    return at(0.50), at(0.95)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--service", default="bas/calibrate")
+    ap.add_argument("--checkpoint", default="assets/default-checkpoint")
+    ap.add_argument("--chunks", type=int, default=2000)
+    ap.add_argument("--passes", type=int, default=3)
+    ap.add_argument("--warmup", type=int, default=50)
+    ap.add_argument("--period-ms", type=float, default=0.0)
+    ap.add_argument("--json")
+    a = ap.parse_args()
+    if a.chunks < 1 or a.passes < 1 or a.warmup < 0 or a.period_ms < 0:
+        ap.error("--chunks and --passes must be >= 1, --warmup and --period-ms >= 0")
+
+    rng = np.random.default_rng(0)
+    base = rng.uniform(-0.5, 0.5, (10, 7)).astype(np.float32)
+    text = "pick up the milk and place it in the basket"
+    arms = {
+        "client": bas_py.Client(a.service, timeout=5.0),
+        "in_process": bas_py.Calibrator.load(a.checkpoint),
+    }
+    trivial = lambda: base + 1.0
+    period = a.period_ms / 1e3
+    rows = {}
+    for name, cal in arms.items():
+        call = lambda: cal.calibrate(base, instruction=text)
+        for _ in range(a.warmup):
+            call()
+        per_pass = {"call": [], "trivial": []}
+        for _ in range(a.passes):
+            times = {"call": [], "trivial": []}
+            tick = time.perf_counter()
+            for _ in range(a.chunks):
+                for what, f in (("call", call), ("trivial", trivial)):
+                    if period:
+                        tick += period
+                        time.sleep(max(0.0, tick - time.perf_counter()))
+                    elif what == "trivial":
+                        continue
+                    t0 = time.perf_counter_ns()
+                    f()
+                    times[what].append((time.perf_counter_ns() - t0) / 1e3)
+            for what, xs in times.items():
+                if xs:
+                    per_pass[what].append(percentiles(xs))
+        rows[name] = {
+            what: {
+                "p50_us": [round(p[0], 2) for p in ps],
+                "p95_us": [round(p[1], 2) for p in ps],
+                "median_p50_us": round(statistics.median(p[0] for p in ps), 2),
+                "median_p95_us": round(statistics.median(p[1] for p in ps), 2),
+            }
+            for what, ps in per_pass.items()
+            if ps
+        }
+    where = f"one call every {2 * a.period_ms:g} ms" if period else "back to back"
+    print(f"bas_py, 10 x 7 core, {where}; {a.passes} passes x {a.chunks} chunks; µs")
+    print("| what | p50 per pass | p95 per pass | median p50 | median p95 |")
+    print("|---|---|---|---|---|")
+    for name, r in rows.items():
+        for what, s in r.items():
+            label = name if what == "call" else f"{name}: trivial numpy op after the same sleep"
+            print(f"| {label} | {s['p50_us']} | {s['p95_us']} | {s['median_p50_us']} | {s['median_p95_us']} |")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"period_ms": a.period_ms, "chunks": a.chunks, "passes": a.passes, "rows": rows}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
