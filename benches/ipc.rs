@@ -1,11 +1,17 @@
 //! Bench of the shared-memory round trip: the real `bas serve` in its own process (one
 //! per wait strategy), the Rust client here; core mode 10 x 7, and a 224 x 224 probe request.
+//!
+//! And the wake-up a blocked server pays when a chunk comes after an idle period (issue 16: is
+//! a futex faster than iceoryx2's event?): `wake_after_idle/{spin,futex,iceoryx2_event}/P ms`,
+//! the time from the notify to the waiting thread running again, after P ms of idling.
 
 use bas_gate::Request;
 use bas_service::{Client, ClientOptions, ProbeMaskArg};
 use std::hint::black_box;
 use std::process::{Command, Stdio};
-use std::time::Duration;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
 
 mod support;
 use support::Bench;
@@ -56,4 +62,110 @@ fn main() {
         let _ = Command::new("kill").args(["-TERM", &server.id().to_string()]).status();
         let _ = server.wait();
     }
+    for idle_ms in [20u64, 50, 200] {
+        for how in [Wake::Spin, Wake::Futex, Wake::Event] {
+            let name = format!("wake_after_idle/{}/{idle_ms} ms", how.name());
+            if b.wants(&name) {
+                // Idle 1 ms twice when only smoke-testing.
+                let (idle, n) = if b.measuring() {
+                    let n = (b.time().as_millis() as u64 / idle_ms).max(20);
+                    (Duration::from_millis(idle_ms), n as usize)
+                } else {
+                    (Duration::from_millis(1), 2)
+                };
+                let samples = wake_after_idle(how, idle, n);
+                b.record(&name, samples);
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+enum Wake {
+    /// The waiter busy-polls (the floor: a cache line moving between cores).
+    Spin,
+    /// FUTEX_WAIT / FUTEX_WAKE on a word (the shared, not the process-private, futex, as two
+    /// processes would use on a word in shared memory).
+    Futex,
+    /// An iceoryx2 event, as `bas serve` blocks on (a Unix datagram socket under a bit set).
+    Event,
+}
+
+impl Wake {
+    fn name(self) -> &'static str {
+        match self {
+            Wake::Spin => "spin",
+            Wake::Futex => "futex",
+            Wake::Event => "iceoryx2_event",
+        }
+    }
+}
+
+fn futex(word: &AtomicU32, op: libc::c_int, val: u32) {
+    // SAFETY: the futex syscall reads the aligned u32 behind a valid reference; no timeout.
+    unsafe {
+        libc::syscall(libc::SYS_futex, word.as_ptr(), op, val, std::ptr::null::<libc::timespec>())
+    };
+}
+
+/// `n` wake-ups after `idle` each: the nanoseconds from the notify to the woken thread's clock.
+fn wake_after_idle(how: Wake, idle: Duration, n: usize) -> Vec<f64> {
+    use iceoryx2::prelude::*;
+    let epoch = Instant::now();
+    let word = Arc::new(AtomicU32::new(0)); // the futex word / the spin flag: the round number
+    let woke_at = Arc::new(AtomicU64::new(0)); // ns after epoch, 0 until the waiter ran
+    let node = NodeBuilder::new().create::<ipc_threadsafe::Service>().unwrap();
+    let name = format!("bas/bench-wake-{}", std::process::id());
+    let events =
+        node.service_builder(&name.as_str().try_into().unwrap()).event().open_or_create().unwrap();
+    let listener = events.listener_builder().create().unwrap();
+    let notifier = events.notifier_builder().create().unwrap();
+    let waiter = {
+        let (word, woke_at) = (word.clone(), woke_at.clone());
+        std::thread::spawn(move || {
+            for round in 1..=n as u32 {
+                match how {
+                    Wake::Spin => {
+                        while word.load(Ordering::Acquire) < round {
+                            std::hint::spin_loop();
+                        }
+                    }
+                    Wake::Futex => {
+                        while word.load(Ordering::Acquire) < round {
+                            futex(&word, libc::FUTEX_WAIT, round - 1);
+                        }
+                    }
+                    Wake::Event => {
+                        let _ = listener.blocking_wait(|_| {});
+                    }
+                }
+                woke_at.store(epoch.elapsed().as_nanos() as u64, Ordering::Release);
+            }
+        })
+    };
+    let mut samples = Vec::with_capacity(n);
+    for round in 1..=n as u32 {
+        std::thread::sleep(idle);
+        woke_at.store(0, Ordering::Release);
+        let sent = epoch.elapsed().as_nanos() as u64;
+        match how {
+            Wake::Spin => word.store(round, Ordering::Release),
+            Wake::Futex => {
+                word.store(round, Ordering::Release);
+                futex(&word, libc::FUTEX_WAKE, 1);
+            }
+            Wake::Event => {
+                notifier.notify().unwrap();
+            }
+        }
+        let woke = loop {
+            match woke_at.load(Ordering::Acquire) {
+                0 => std::hint::spin_loop(),
+                t => break t,
+            }
+        };
+        samples.push(woke.saturating_sub(sent) as f64);
+    }
+    waiter.join().unwrap();
+    samples
 }

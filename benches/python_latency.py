@@ -3,17 +3,20 @@
 
     bas serve --service bench/py &
     python3 benches/python_latency.py --service bench/py [--chunks 2000 --passes 3] [--period-ms 50]
+        [--arms client,in_process] [--server-pid PID]
 
 Times `bas_py.Client.calibrate` against the running server and `bas_py.Calibrator.calibrate` in
 process (the same checkpoint: the embedded default is `assets/default-checkpoint`), 10 x 7 core
 requests with a text instruction. With `--period-ms P` one call is made every P ms, and on the
 ticks between the same process times a trivial numpy operation after the same sleep (the
 machine's own cold path), so that what bas adds is the difference. Prints p50 / p95 in µs per
-pass and their medians over the passes; `--json FILE` writes them.
+pass and their medians over the passes, and with `--server-pid` the server's CPU (% of one core)
+while the client ran; `--json FILE` writes them.
 """
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -36,25 +39,33 @@ def main():
     ap.add_argument("--passes", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=50)
     ap.add_argument("--period-ms", type=float, default=0.0)
+    ap.add_argument("--arms", default="client,in_process")
+    ap.add_argument("--server-pid", type=int)
     ap.add_argument("--json")
     a = ap.parse_args()
     if a.chunks < 1 or a.passes < 1 or a.warmup < 0 or a.period_ms < 0:
         ap.error("--chunks and --passes must be >= 1, --warmup and --period-ms >= 0")
+    arms = [x for x in a.arms.split(",") if x]
+    if not arms or any(x not in ("client", "in_process") for x in arms):
+        ap.error(f"--arms takes client and/or in_process, got {a.arms!r}")
 
     rng = np.random.default_rng(0)
     base = rng.uniform(-0.5, 0.5, (10, 7)).astype(np.float32)
     text = "pick up the milk and place it in the basket"
-    arms = {
-        "client": bas_py.Client(a.service, timeout=5.0),
-        "in_process": bas_py.Calibrator.load(a.checkpoint),
+    make = {
+        "client": lambda: bas_py.Client(a.service, timeout=5.0),
+        "in_process": lambda: bas_py.Calibrator.load(a.checkpoint),
     }
+    arms = {x: make[x]() for x in arms}
     trivial = lambda: base + 1.0
     period = a.period_ms / 1e3
     rows = {}
+    cpu = {}
     for name, cal in arms.items():
         call = lambda: cal.calibrate(base, instruction=text)
         for _ in range(a.warmup):
             call()
+        started = (time.perf_counter(), server_cpu_s(a.server_pid))
         per_pass = {"call": [], "trivial": []}
         for _ in range(a.passes):
             times = {"call": [], "trivial": []}
@@ -72,6 +83,9 @@ def main():
             for what, xs in times.items():
                 if xs:
                     per_pass[what].append(percentiles(xs))
+        if a.server_pid and name == "client":
+            wall = time.perf_counter() - started[0]
+            cpu[name] = round(100 * (server_cpu_s(a.server_pid) - started[1]) / wall, 1)
         rows[name] = {
             what: {
                 "p50_us": [round(p[0], 2) for p in ps],
@@ -90,9 +104,20 @@ def main():
         for what, s in r.items():
             label = name if what == "call" else f"{name}: trivial numpy op after the same sleep"
             print(f"| {label} | {s['p50_us']} | {s['p95_us']} | {s['median_p50_us']} | {s['median_p95_us']} |")
+    for name, c in cpu.items():
+        print(f"server CPU while the {name} ran: {c}% of one core")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"period_ms": a.period_ms, "chunks": a.chunks, "passes": a.passes, "rows": rows}, f, indent=1)
+            json.dump({"period_ms": a.period_ms, "chunks": a.chunks, "passes": a.passes, "rows": rows, "server_cpu_percent": cpu}, f, indent=1)
+
+
+def server_cpu_s(pid):
+    """User + system CPU seconds of a process (0 without a pid)."""
+    if not pid:
+        return 0.0
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 if __name__ == "__main__":

@@ -55,9 +55,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         step: 0,
         chunk_index: 0,
         episode_seed: 0,
-        base: &base,
+        base: base.view(),
         instruction: Some(Instruction::Text(&r.clean_instruction)),
-        probe_action: Some(&probe_action),
+        probe_action: Some(probe_action.view()),
         visual: Some(VisualFeatures {
             mid: &mid,
             late: &late,

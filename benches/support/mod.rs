@@ -99,7 +99,30 @@ impl Bench {
             }
             samples.push(t.elapsed().as_nanos() as f64 / batch as f64);
         }
-        let stats = Stats::of(samples, batch);
+        Some(self.print(name, Stats::of(samples, batch)))
+    }
+
+    /// Prints the row of samples the caller timed itself (nanoseconds; for what a closure timed
+    /// back to back cannot show, such as a wake-up after an idle period).
+    pub fn record(&mut self, name: &str, samples: Vec<f64>) -> Option<Stats> {
+        if !self.measure {
+            println!("{name} ... ok");
+            return None;
+        }
+        Some(self.print(name, Stats::of(samples, 1)))
+    }
+
+    /// Whether this run measures (`cargo bench`) or only smoke-tests (`cargo test --benches`).
+    pub fn measuring(&self) -> bool {
+        self.measure
+    }
+
+    /// The measuring time (`--time`).
+    pub fn time(&self) -> Duration {
+        self.time
+    }
+
+    fn print(&mut self, name: &str, stats: Stats) -> Stats {
         if !self.header {
             println!(
                 "{:<48} {:>10} {:>10} {:>10}  samples x calls",
@@ -115,7 +138,7 @@ impl Bench {
             stats.samples,
             stats.batch
         );
-        Some(stats)
+        stats
     }
 }
 
