@@ -188,6 +188,34 @@ fn served_results_equal_the_in_process_calibrator() {
     assert!(info["modes"].as_array().unwrap().len() == 5);
 }
 
+/// A blocked server is woken by its doorbell, not found by its poll interval: with `--wait event`
+/// and `--poll-ms 60000`, every request after an idle pause is answered (the client gives up
+/// after 5 s); also by the next server after a clean stop (the client opens the new bell) and
+/// after a kill (the next server reuses the bell).
+#[test]
+fn a_sleeping_server_is_woken_by_its_doorbell_across_restarts() {
+    let name = service("doorbell");
+    let args = ["--wait", "event", "--poll-ms", "60000"];
+    let mut s = Serve::start(&name, &args);
+    let mut c = client(&name);
+    let base = ac(&chunk(2));
+    let ask = |c: &mut Client| {
+        for _ in 0..3 {
+            std::thread::sleep(Duration::from_millis(30));
+            let t = Instant::now();
+            c.calibrate(&Request::core(&base, INSTRUCTION)).expect("answered");
+            assert!(t.elapsed() < Duration::from_secs(3), "took {:?}", t.elapsed());
+        }
+    };
+    for stop in ["-TERM", "-KILL"] {
+        ask(&mut c);
+        let _ = Command::new("kill").args([stop, &s.child.id().to_string()]).status();
+        let _ = s.child.wait();
+        s = Serve::start(&name, &args);
+    }
+    ask(&mut c);
+}
+
 /// Re-run by `many_client_processes_get_exactly_their_own_responses` as a client process.
 #[test]
 fn the_cadence_wait_answers_a_robot_rate_client_bursts_and_a_client_back_from_a_pause() {

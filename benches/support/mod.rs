@@ -102,6 +102,9 @@ impl Bench {
         Some(self.print(name, Stats::of(samples, batch)))
     }
 
+    // `record`, `measuring` and `time` serve the benches that time samples themselves (ipc); every
+    // bench compiles this module.
+    #[allow(dead_code)]
     /// Prints the row of samples the caller timed itself (nanoseconds; for what a closure timed
     /// back to back cannot show, such as a wake-up after an idle period).
     pub fn record(&mut self, name: &str, samples: Vec<f64>) -> Option<Stats> {
@@ -113,11 +116,13 @@ impl Bench {
     }
 
     /// Whether this run measures (`cargo bench`) or only smoke-tests (`cargo test --benches`).
+    #[allow(dead_code)]
     pub fn measuring(&self) -> bool {
         self.measure
     }
 
     /// The measuring time (`--time`).
+    #[allow(dead_code)]
     pub fn time(&self) -> Duration {
         self.time
     }

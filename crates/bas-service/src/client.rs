@@ -3,8 +3,9 @@
 //! long it computes; it is sent again (to the restarted server) only when that server is gone.
 //! Responses to older ids are ignored.
 
+use crate::doorbell::Doorbell;
 use crate::error::{Result, ServiceError};
-use crate::ipc::{self, Rpc, Svc, WakeNotifier};
+use crate::ipc::{self, Rpc, Svc};
 use crate::wire::{
     self, RequestHeader, ResponseHeader, WireTrace, kind, mask_kind, section, status,
 };
@@ -49,9 +50,12 @@ pub struct RawResponse {
 
 struct Connection {
     rpc: Rpc,
-    _events: ipc::Events,
     port: IoxClient<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
-    notifier: Option<WakeNotifier>,
+    /// The server's doorbell, rung after each request (None: not there yet, or this user may not
+    /// open it; the server then finds the request within its poll interval). Looked for again
+    /// at most every `BELL_RETRY`.
+    bell: Option<Doorbell>,
+    bell_retry: Instant,
     /// The nodes of the servers this connection's requests reach, read at the first request that
     /// found one (the liveness check asks about exactly these).
     servers: Vec<UniqueNodeId>,
@@ -75,6 +79,9 @@ struct HeldHint(#[allow(dead_code)] Pending);
 // threads) gives no access to the pending response inside; it is only moved and dropped through
 // `&mut Client`.
 unsafe impl Sync for HeldHint {}
+
+/// How often a client without a doorbell looks for one.
+const BELL_RETRY: Duration = Duration::from_millis(100);
 
 type Pending =
     iceoryx2::pending_response::PendingResponse<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
@@ -119,10 +126,11 @@ impl Client {
                     )),
                     other => ServiceError::ipc("creating the client port")(other),
                 })?;
-            let events = ipc::open_events(&self.node, &self.service)?;
-            let notifier = events.notifier_builder().create().ok();
-            self.conn =
-                Some(Connection { rpc, _events: events, port, notifier, servers: Vec::new() });
+            let bell = Doorbell::open(&self.service)
+                .inspect_err(|e| tracing::warn!("no doorbell, the server wakes by polling: {e}"))
+                .ok();
+            let bell_retry = Instant::now() + BELL_RETRY;
+            self.conn = Some(Connection { rpc, port, bell, bell_retry, servers: Vec::new() });
         }
         Ok(self.conn.as_mut().expect("connection was just opened"))
     }
@@ -369,8 +377,19 @@ impl Client {
                 CallbackProgression::Continue
             });
         }
-        if let Some(n) = &conn.notifier {
-            let _ = n.notify();
+        let look_again = match &conn.bell {
+            Some(bell) => bell.ring(), // true: that server stopped, another took the service
+            None => Instant::now() >= conn.bell_retry,
+        };
+        if look_again {
+            let bell = Doorbell::open(&self.service).ok();
+            if let Some(b) = &bell {
+                b.ring();
+            }
+            if let Some(conn) = self.conn.as_mut() {
+                conn.bell = bell;
+                conn.bell_retry = Instant::now() + BELL_RETRY;
+            }
         }
         Ok(Some(pending))
     }

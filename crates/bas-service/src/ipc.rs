@@ -1,21 +1,14 @@
-//! The iceoryx2 services both ends open the same way: a request/response service with byte-slice
-//! payloads and the `wire` headers, and an event service the clients notify after each request so
-//! a blocked server wakes up.
+//! The iceoryx2 service both ends open the same way: request/response with byte-slice payloads
+//! and the `wire` headers. (A blocked server is woken by the `doorbell`, not an iceoryx2 event.)
 
 use crate::error::ServiceError;
 use crate::wire::{RequestHeader, ResponseHeader};
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::request_response::PortFactory as RpcFactory;
 
 // The thread-safe flavour: ports are Send, so a client can wait with the Python GIL released.
 pub type Svc = ipc_threadsafe::Service;
 pub type Rpc = RpcFactory<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
-pub type Events = EventFactory<Svc>;
-pub type WakeNotifier = Notifier<Svc>;
-pub type WakeListener = Listener<Svc>;
 
 /// First size of the payload slices; they grow in powers of two when a bigger message comes.
 pub const INITIAL_SLICE: usize = 4096;
@@ -75,30 +68,6 @@ pub fn open_rpc(node: &Node<Svc>, name: &str) -> Result<Rpc, ServiceError> {
         .map_err(|e| {
             ServiceError::Unavailable(format!("service `{name}` is not being served ({e:?})"))
         })
-}
-
-fn wake_name(name: &str) -> String {
-    format!("{name}.wake")
-}
-
-pub fn serve_events(
-    node: &Node<Svc>,
-    name: &str,
-    max_clients: usize,
-) -> Result<Events, ServiceError> {
-    node.service_builder(&service_name(&wake_name(name))?)
-        .event()
-        .max_notifiers(max_clients.max(1) + 2)
-        .max_listeners(2)
-        .max_nodes(max_clients.max(1) + 4)
-        .open_or_create()
-        .map_err(ServiceError::ipc(format!("opening event service of `{name}`")))
-}
-
-pub fn open_events(node: &Node<Svc>, name: &str) -> Result<Events, ServiceError> {
-    node.service_builder(&service_name(&wake_name(name))?).event().open().map_err(|e| {
-        ServiceError::Unavailable(format!("event service of `{name}` is not being served ({e:?})"))
-    })
 }
 
 /// Removes what crashed processes left behind (their nodes and ports).

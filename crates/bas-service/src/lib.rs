@@ -3,6 +3,7 @@ pub mod bench;
 pub mod cadence;
 pub mod client;
 pub mod config;
+pub mod doorbell;
 pub mod error;
 pub mod handler;
 pub mod ipc;

@@ -3,9 +3,10 @@
 //! dropping what is queued; stop on request.
 
 use crate::cadence::{Cadence, Next};
+use crate::doorbell::Doorbell;
 use crate::error::{Result, ServiceError};
 use crate::handler::{Handler, ResponseSink};
-use crate::ipc::{self, Rpc, Svc, WakeListener};
+use crate::ipc::{self, Rpc, Svc};
 use crate::wire::{self, kind};
 use bas_gate::Calibrator;
 use iceoryx2::identifiers::UniqueClientId;
@@ -85,9 +86,9 @@ pub type Reloader = Arc<
 pub struct Server {
     node: Node<Svc>,
     _rpc: Rpc,
-    _events: ipc::Events,
     port: IoxServer<Svc, [u8], crate::wire::RequestHeader, [u8], crate::wire::ResponseHeader>,
-    listener: WakeListener,
+    /// What a blocked server sleeps on; clients ring it after each request.
+    bell: Doorbell,
     handler: Handler,
     cfg: ServerConfig,
     cadence: Cadence<UniqueClientId>,
@@ -112,8 +113,9 @@ impl Server {
         }
         let node = ipc::node(&format!("bas-serve-{}", std::process::id()))?;
         let removed = ipc::cleanup_dead_nodes(&node);
-        if removed > 0 {
-            tracing::info!(removed, "cleaned up dead nodes");
+        let bells = Doorbell::remove_dead();
+        if removed + bells > 0 {
+            tracing::info!(removed, bells, "cleaned up dead nodes and their doorbells");
         }
         let rpc = ipc::serve_rpc(&node, &cfg.service, cfg.max_clients)?;
         let port = rpc
@@ -129,17 +131,13 @@ impl Server {
                 )),
                 other => ServiceError::ipc("creating the server port")(other),
             })?;
-        let events = ipc::serve_events(&node, &cfg.service, cfg.max_clients)?;
-        let listener = events
-            .listener_builder()
-            .create()
-            .map_err(ServiceError::ipc("creating the wake listener"))?;
+        // Made after the server slot is claimed, so a refused second server leaves it alone.
+        let bell = Doorbell::create(&cfg.service)?;
         Ok(Self {
             node,
             _rpc: rpc,
-            _events: events,
             port,
-            listener,
+            bell,
             handler,
             cadence: Cadence::new(cfg.max_clients),
             spinning: false,
@@ -311,20 +309,20 @@ impl Server {
         self.block_until(None);
     }
 
-    /// Blocks on the wake event until `deadline` (at most the poll interval). Stale wake-ups are
-    /// consumed and the queue checked once more first, so a request that arrived in between is
-    /// never left waiting for the next one. A block that ran to its deadline tells the cadence
+    /// Sleeps on the doorbell until `deadline` (at most the poll interval). Marked asleep first,
+    /// then the queue checked once more, so a request that arrived in between is never left
+    /// waiting for the next one (`doorbell`). A sleep that ran to its deadline tells the cadence
     /// model how late the wake-up came.
     fn block_until(&mut self, deadline: Option<Instant>) {
-        let _ = self.listener.try_wait(|_| {});
+        let armed = self.bell.arm();
         if self.drain() > 0 {
+            self.bell.disarm();
             return;
         }
         let now = Instant::now();
         let poll_end = now + self.cfg.poll_interval;
         let end = deadline.map_or(poll_end, |d| d.min(poll_end));
-        let mut woken = false;
-        let _ = self.listener.timed_wait(|_| woken = true, end.saturating_duration_since(now));
+        let woken = self.bell.sleep(armed, end.saturating_duration_since(now));
         let returned = Instant::now();
         self.last_block = Some((end, returned, woken));
         if !woken && deadline.is_some_and(|d| d <= poll_end) {
