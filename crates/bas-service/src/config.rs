@@ -33,7 +33,8 @@ pub struct ServeFile {
     /// spin | event | hybrid | cadence
     #[cfg_attr(feature = "cli", arg(long))]
     pub wait: Option<String>,
-    /// Hybrid: how long to spin after a request before blocking (microseconds).
+    /// Hybrid: how long to spin after a request before blocking (microseconds; default 20, and
+    /// 500 under cadence).
     #[cfg_attr(feature = "cli", arg(long))]
     pub spin_window_us: Option<u64>,
     /// Longest block between checks for stop and reload (milliseconds).
@@ -104,6 +105,12 @@ impl ServeFile {
     }
 
     /// The defaults filled in and the limits checked.
+    ///
+    /// Hybrid spins 20 µs after a request: enough for a client's next call back to back (Python's
+    /// gap between two calls is 5-10 µs), and a longer spin makes the *next* wake-up slower at a
+    /// robot's cadence (50 ms ticks, 2-core AMD EPYC VM, bas_py client: p50 850 µs after a 500 µs
+    /// spin, 410 after 50, 320 after 20; docs/performance.md). Cadence keeps 500 µs, what it was
+    /// measured with.
     pub fn settings(self) -> Result<ServeSettings> {
         let wait: WaitStrategy = self.wait.unwrap_or_else(|| "hybrid".into()).parse()?;
         let max_clients = self.max_clients.unwrap_or(16);
@@ -118,7 +125,13 @@ impl ServeFile {
                 service: self.service.unwrap_or_else(|| DEFAULT_SERVICE.into()),
                 max_clients,
                 wait,
-                spin_window: Duration::from_micros(self.spin_window_us.unwrap_or(500)),
+                spin_window: Duration::from_micros(self.spin_window_us.unwrap_or(
+                    if wait == WaitStrategy::Cadence {
+                        CADENCE_SPIN_WINDOW_US
+                    } else {
+                        HYBRID_SPIN_WINDOW_US
+                    },
+                )),
                 poll_interval: Duration::from_millis(self.poll_ms.unwrap_or(100).max(1)),
             },
             max_request_bytes: self.max_request_bytes.unwrap_or(16 << 20),
@@ -198,6 +211,9 @@ pub fn load_checkpoint(dir: Option<&Path>) -> Result<(Checkpoint, serde_json::Va
     });
     Ok((ckpt, info))
 }
+
+const HYBRID_SPIN_WINDOW_US: u64 = 20;
+const CADENCE_SPIN_WINDOW_US: u64 = 500;
 
 #[cfg(test)]
 mod tests {
