@@ -233,6 +233,14 @@ mod tests {
         );
         let e = ServeFile { max_clients: Some(0), ..Default::default() }.settings().unwrap_err();
         assert!(e.to_string().contains("max_clients 0: expected 1..=256"), "{e}");
+        // The spin window's default follows the wait; a value given is kept.
+        let window = |wait: &str, us: Option<u64>| {
+            let f = ServeFile { wait: Some(wait.into()), spin_window_us: us, ..Default::default() };
+            f.settings().unwrap().server.spin_window
+        };
+        assert_eq!(window("hybrid", None), Duration::from_micros(20));
+        assert_eq!(window("cadence", None), Duration::from_micros(500));
+        assert_eq!(window("hybrid", Some(300)), Duration::from_micros(300));
     }
 
     #[test]
