@@ -2,10 +2,12 @@
 //! per wait strategy), the Rust client here; core mode 10 x 7, and a 224 x 224 probe request.
 //!
 //! And the wake-up a blocked server pays when a chunk comes after an idle period (issue 16: is
-//! a futex faster than iceoryx2's event?): `wake_after_idle/{spin,futex,iceoryx2_event}/P ms`,
-//! the time from the notify to the waiting thread running again, after P ms of idling.
+//! the futex doorbell faster than iceoryx2's event?):
+//! `wake_after_idle/{spin,futex,iceoryx2_event}/P ms`, the time from the notify to the waiting
+//! thread running again, after P ms of idling.
 
 use bas_gate::Request;
+use bas_service::doorbell::Doorbell;
 use bas_service::{Client, ClientOptions, ProbeMaskArg};
 use std::hint::black_box;
 use std::process::{Command, Stdio};
@@ -84,8 +86,7 @@ fn main() {
 enum Wake {
     /// The waiter busy-polls (the floor: a cache line moving between cores).
     Spin,
-    /// FUTEX_WAIT / FUTEX_WAKE on a word (the shared, not the process-private, futex, as two
-    /// processes would use on a word in shared memory).
+    /// The futex doorbell `bas serve` sleeps on (`bas_service::doorbell`).
     Futex,
     /// An iceoryx2 event, as `bas serve` blocks on (a Unix datagram socket under a bit set).
     Event,
@@ -101,18 +102,11 @@ impl Wake {
     }
 }
 
-fn futex(word: &AtomicU32, op: libc::c_int, val: u32) {
-    // SAFETY: the futex syscall reads the aligned u32 behind a valid reference; no timeout.
-    unsafe {
-        libc::syscall(libc::SYS_futex, word.as_ptr(), op, val, std::ptr::null::<libc::timespec>())
-    };
-}
-
 /// `n` wake-ups after `idle` each: the nanoseconds from the notify to the woken thread's clock.
 fn wake_after_idle(how: Wake, idle: Duration, n: usize) -> Vec<f64> {
     use iceoryx2::prelude::*;
     let epoch = Instant::now();
-    let word = Arc::new(AtomicU32::new(0)); // the futex word / the spin flag: the round number
+    let word = Arc::new(AtomicU32::new(0)); // the round number the waiter waits for
     let woke_at = Arc::new(AtomicU64::new(0)); // ns after epoch, 0 until the waiter ran
     let node = NodeBuilder::new().create::<ipc_threadsafe::Service>().unwrap();
     let name = format!("bas/bench-wake-{}", std::process::id());
@@ -120,8 +114,9 @@ fn wake_after_idle(how: Wake, idle: Duration, n: usize) -> Vec<f64> {
         node.service_builder(&name.as_str().try_into().unwrap()).event().open_or_create().unwrap();
     let listener = events.listener_builder().create().unwrap();
     let notifier = events.notifier_builder().create().unwrap();
+    let bell = Arc::new(Doorbell::create(&name).unwrap());
     let waiter = {
-        let (word, woke_at) = (word.clone(), woke_at.clone());
+        let (word, woke_at, bell) = (word.clone(), woke_at.clone(), bell.clone());
         std::thread::spawn(move || {
             for round in 1..=n as u32 {
                 match how {
@@ -132,7 +127,10 @@ fn wake_after_idle(how: Wake, idle: Duration, n: usize) -> Vec<f64> {
                     }
                     Wake::Futex => {
                         while word.load(Ordering::Acquire) < round {
-                            futex(&word, libc::FUTEX_WAIT, round - 1);
+                            let armed = bell.arm();
+                            if word.load(Ordering::Acquire) < round {
+                                bell.sleep(armed, Duration::from_secs(10));
+                            }
                         }
                     }
                     Wake::Event => {
@@ -152,7 +150,7 @@ fn wake_after_idle(how: Wake, idle: Duration, n: usize) -> Vec<f64> {
             Wake::Spin => word.store(round, Ordering::Release),
             Wake::Futex => {
                 word.store(round, Ordering::Release);
-                futex(&word, libc::FUTEX_WAKE, 1);
+                bell.ring();
             }
             Wake::Event => {
                 notifier.notify().unwrap();
