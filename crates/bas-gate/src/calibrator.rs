@@ -4,7 +4,8 @@
 //! Algorithm 1, per chunk:  a0 = carrier(o, x)
 //!   anchor = a0                          (frozen, pres)
 //!   anchor = a0 + lambda r(a0, z(x))     (core, full)          Eq. 1
-//!   anchor = norm-matched random residual (random, a control)
+//!   anchor = a0 + Q (a_br - a0), Q a random rotation per episode (random, a control)
+//!   anchor = a per-row random direction of a_br's row norms (random_per_row, the earlier control)
 //!   pres/full: gaps from (v_mid, v~_mid), (v_late, v~_late), (a0, a_sty); tau (Eq. 6-7);
 //!              out = (1 - alpha tau) anchor + alpha tau a_sty   (Eq. 8-9)
 //!   otherwise: out = anchor
@@ -13,7 +14,7 @@ use crate::error::{GateError, Result, check_finite};
 use crate::gate::{Gaps, GateConfig, GateFactors, action_gap, factors, feature_gap, fuse_into};
 use bas_core::checkpoint::Checkpoint;
 use bas_core::features::CachedEncoder;
-use bas_core::random_residual::randomize;
+use bas_core::random_residual::{randomize, rotate};
 use bas_core::{ActionChunk, ChunkView, InstructionFeatures};
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -27,15 +28,20 @@ pub enum Mode {
     Frozen,
     /// The breaking-centered core a_br (the default).
     Core,
-    /// Control: a residual of the core's per-step norm in a random direction.
+    /// Control: the core's residual turned by a random rotation of the continuous dims, one per
+    /// episode (same norm, time course and gripper share, random direction).
     Random,
+    /// The earlier control: per row a fresh random direction of the core's row norm, the gripper
+    /// kept from a0.
+    RandomPerRow,
     /// Preserving: weak fusion of a0 with the probe action.
     Pres,
     /// Full composition: weak fusion of a_br with the probe action (ablation).
     Full,
 }
 
-pub const MODES: [Mode; 5] = [Mode::Frozen, Mode::Core, Mode::Random, Mode::Pres, Mode::Full];
+pub const MODES: [Mode; 6] =
+    [Mode::Frozen, Mode::Core, Mode::Random, Mode::RandomPerRow, Mode::Pres, Mode::Full];
 
 impl Mode {
     pub fn as_str(self) -> &'static str {
@@ -43,12 +49,13 @@ impl Mode {
             Mode::Frozen => "frozen",
             Mode::Core => "core",
             Mode::Random => "random",
+            Mode::RandomPerRow => "random_per_row",
             Mode::Pres => "pres",
             Mode::Full => "full",
         }
     }
     fn uses_core(self) -> bool {
-        matches!(self, Mode::Core | Mode::Full | Mode::Random)
+        matches!(self, Mode::Core | Mode::Full | Mode::Random | Mode::RandomPerRow)
     }
     fn uses_gate(self) -> bool {
         matches!(self, Mode::Pres | Mode::Full)
@@ -302,13 +309,30 @@ impl Calibrator {
             let residual = &core.checkpoint.calibrator;
             residual.check_chunk(base)?;
             residual.calibrate_into(base.as_slice(), z, self.residual_scale, out)?; // a_br, Eq. 1
-            if mode == Mode::Random {
-                let seed = self.random_seed
-                    ^ req.episode_seed.wrapping_mul(0xd1b5_4a32_d192_ed03)
-                    ^ req.chunk_index.wrapping_mul(0x9e37_79b9_7f4a_7c15)
-                    ^ req.step;
-                let a_br = ChunkView::new(base.horizon(), base.dim(), out)?;
-                let random = randomize(base, a_br, -1.0, 1.0, seed);
+            let episode = self.random_seed ^ req.episode_seed.wrapping_mul(0xd1b5_4a32_d192_ed03);
+            let random = match mode {
+                // One rotation for the whole episode.
+                Mode::Random => Some(rotate(
+                    base,
+                    ChunkView::new(base.horizon(), base.dim(), out)?,
+                    -1.0,
+                    1.0,
+                    episode,
+                )),
+                Mode::RandomPerRow => {
+                    let seed =
+                        episode ^ req.chunk_index.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ req.step;
+                    Some(randomize(
+                        base,
+                        ChunkView::new(base.horizon(), base.dim(), out)?,
+                        -1.0,
+                        1.0,
+                        seed,
+                    ))
+                }
+                _ => None,
+            };
+            if let Some(random) = random {
                 out.copy_from_slice(random.as_slice());
             }
         } else {

@@ -17,7 +17,9 @@ pub enum GateError {
     #[error("{what}: value {index} is {value}, expected a finite number")]
     NonFinite { what: String, index: usize, value: f32 },
 
-    #[error("unknown mode `{0}`, expected one of: frozen, core, random, pres, full")]
+    #[error(
+        "unknown mode `{0}`, expected one of: frozen, core, random, random_per_row, pres, full"
+    )]
     UnknownMode(String),
 
     #[error("invalid gate configuration: {0}")]

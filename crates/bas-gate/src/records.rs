@@ -37,7 +37,7 @@ impl CalibrateOptions {
     /// Loads the checkpoint and the records, refuses a mismatch (encoder, each record's action
     /// space, naming the record) and calibrates every record.
     pub fn run(&self) -> Result<CalibrateOutput, GateError> {
-        if !matches!(self.mode, Mode::Frozen | Mode::Core | Mode::Random) {
+        if !matches!(self.mode, Mode::Frozen | Mode::Core | Mode::Random | Mode::RandomPerRow) {
             return Err(GateError::OfflineMode(self.mode));
         }
         let ckpt = Checkpoint::load(&self.checkpoint)?;

@@ -233,44 +233,51 @@ fn modes_need_their_inputs_and_name_what_is_missing() {
             .parse::<Mode>()
             .unwrap_err()
             .to_string()
-            .contains("frozen, core, random, pres, full")
+            .contains("frozen, core, random, random_per_row, pres, full")
     );
 }
 
 #[test]
-fn random_mode_matches_core_norm_with_another_direction() {
+fn random_modes_match_core_norm_with_another_direction() {
     let params: Vec<f32> = (0..n_params(8)).map(|i| ((i as f32) * 0.618).sin()).collect();
     let cal = Calibrator::new(checkpoint(params, 8), None, GateConfig::default()).unwrap();
     let base =
         ActionChunk::new(3, D, (0..3 * D).map(|i| (i as f32 * 0.1).sin() * 0.5).collect()).unwrap();
     let core = cal.calibrate(&Request::core(&base, "pick up the ketchup")).unwrap();
-    let random = cal
-        .calibrate(&Request { mode: Mode::Random, ..Request::core(&base, "pick up the ketchup") })
-        .unwrap();
-    assert_ne!(random.action, core.action);
-    for t in 0..3 {
-        let n = |a: &ActionChunk| l2(&a.row(t)[..6], &base.row(t)[..6]);
-        assert!(
-            (n(&core.action) - n(&random.action)).abs() < 1e-4
-                || random.action.row(t)[..6].iter().any(|v| v.abs() == 1.0)
-        );
-        assert_eq!(random.action.row(t)[6], base.row(t)[6]);
-    }
-    assert!(core.trace.residual_norm > 0.0);
-    // Each episode draws its own directions: another episode seed, another action; the same
-    // seed, the same action (and the trace records the seed).
-    let in_episode = |seed: u64| {
+    let with = |mode: Mode, seed: u64, chunk_index: u64| {
         let req = Request {
-            mode: Mode::Random,
+            mode,
             episode_seed: seed,
+            chunk_index,
             ..Request::core(&base, "pick up the ketchup")
         };
         cal.calibrate(&req).unwrap()
     };
-    let (a, b) = (in_episode(1_000_007), in_episode(1_000_008));
-    assert_ne!(a.action, b.action);
-    assert_eq!(in_episode(1_000_007).action, a.action);
-    assert_eq!(a.trace.episode_seed, 1_000_007);
+    for mode in [Mode::Random, Mode::RandomPerRow] {
+        let random = with(mode, 0, 0);
+        assert_ne!(random.action, core.action, "{mode}");
+        for t in 0..3 {
+            let n = |a: &ActionChunk| l2(&a.row(t)[..6], &base.row(t)[..6]);
+            assert!(
+                (n(&core.action) - n(&random.action)).abs() < 1e-4
+                    || random.action.row(t)[..6].iter().any(|v| v.abs() == 1.0),
+                "{mode} row {t}: the core's norm"
+            );
+            // random keeps the core's gripper residual, random_per_row the carrier's gripper.
+            let gripper = if mode == Mode::Random { &core.action } else { &base };
+            assert_eq!(random.action.row(t)[6], gripper.row(t)[6], "{mode} row {t}");
+        }
+        // Each episode draws its own directions: another episode seed, another action; the
+        // same seed, the same action (and the trace records the seed).
+        let (a, b) = (with(mode, 1_000_007, 0), with(mode, 1_000_008, 0));
+        assert_ne!(a.action, b.action, "{mode}");
+        assert_eq!(with(mode, 1_000_007, 0).action, a.action, "{mode}");
+        assert_eq!(a.trace.episode_seed, 1_000_007);
+        // random turns every chunk of an episode by the same rotation; random_per_row redraws.
+        let later = with(mode, 1_000_007, 5);
+        assert_eq!(later.action == a.action, mode == Mode::Random, "{mode}");
+    }
+    assert!(core.trace.residual_norm > 0.0);
     let json = serde_json::to_value(&core.trace).unwrap();
     for key in ["calibration", "gate_fusion", "end_to_end"] {
         assert!(json["timing_ms"][key].is_number(), "{key}");

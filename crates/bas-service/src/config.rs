@@ -265,9 +265,10 @@ mod tests {
         assert_eq!(gate("probe-always.toml").alpha, 1.0);
         let action = gate("gate-action.toml");
         assert_eq!((action.kappa_act, action.alpha, action.horizon), (0.083, 0.25, 8.0));
-        let alpha1 = gate("gate-action-alpha1.toml");
-        assert_eq!((alpha1.kappa_act, alpha1.alpha), (0.083, 1.0));
-        assert!(alpha1.horizon >= 1e6 && alpha1.kappa_vis <= 1e-9 && alpha1.kappa_sem >= 1e9);
+        // Always open: no phase limit, the visual factor saturated, the semantic factor 1.
+        let blend = gate("blend-action-gap.toml");
+        assert_eq!((blend.kappa_act, blend.alpha), (0.083, 1.0));
+        assert!(blend.horizon >= 1e6 && blend.kappa_vis <= 1e-9 && blend.kappa_sem >= 1e9);
         assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 4, "a new config gets a line here");
     }
 }

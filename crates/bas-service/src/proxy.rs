@@ -67,9 +67,9 @@ struct Shared {
 /// go into the metadata frame).
 pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) -> Result<()> {
     let invalid = |m: String| Err(ServiceError::Config(m));
-    if !matches!(cfg.mode, Mode::Frozen | Mode::Core | Mode::Random) {
+    if !matches!(cfg.mode, Mode::Frozen | Mode::Core | Mode::Random | Mode::RandomPerRow) {
         return invalid(format!(
-            "bas proxy calibrates with --mode frozen, core or random, not {} (pres and full need the carrier's probe-view action)",
+            "bas proxy calibrates with --mode frozen, core, random or random_per_row, not {} (pres and full need the carrier's probe-view action)",
             cfg.mode
         ));
     }

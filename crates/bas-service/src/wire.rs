@@ -74,6 +74,7 @@ pub fn mode_code(m: bas_gate::Mode) -> u32 {
         bas_gate::Mode::Random => 2,
         bas_gate::Mode::Pres => 3,
         bas_gate::Mode::Full => 4,
+        bas_gate::Mode::RandomPerRow => 5,
     }
 }
 
@@ -407,7 +408,7 @@ pub fn decode_calibrate<'p>(
     let bad = |m: String| WireError::new(status::BAD_REQUEST, m);
     let mode = mode_from_code(h.mode).ok_or_else(|| {
         bad(format!(
-            "mode code {} is unknown, expected 0..=4 (frozen, core, random, pres, full)",
+            "mode code {} is unknown, expected 0..=5 (frozen, core, random, pres, full, random_per_row)",
             h.mode
         ))
     })?;

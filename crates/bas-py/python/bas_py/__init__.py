@@ -22,7 +22,7 @@ from . import _native
 __all__ = ["Client", "Calibrator", "Result", "train", "triplet_record", "save_records", "MODES"]
 __version__ = _native.__version__
 
-MODES = ("frozen", "core", "random", "pres", "full")
+MODES = ("frozen", "core", "random", "random_per_row", "pres", "full")
 
 
 @dataclass
