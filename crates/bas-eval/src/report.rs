@@ -1,7 +1,8 @@
 //! The campaign summary as Markdown tables shaped like the paper's (`bas report`).
 
 use crate::campaign::{
-    ConditionSummary, OPEN_TAU, Rate, Summary, TreatmentSummary, family, is_break, is_plain_break,
+    ConditionSummary, OPEN_TAU, Rate, STALL_RADIUS_M, STALL_STEPS, Summary, TreatmentSummary,
+    family, is_break, is_plain_break,
 };
 use std::fmt::Write;
 
@@ -14,6 +15,22 @@ fn pct(r: &Rate) -> String {
         r.count,
         r.n
     )
+}
+
+/// A p-value as a table shows it: three significant digits, tiny ones in scientific notation.
+fn p_value(p: f64) -> String {
+    if p < 1e-4 { format!("{p:.1e}") } else { format!("{p:.4}") }
+}
+
+/// A break's Other split into stall / timeout (still moving) / ended otherwise, counts of n.
+fn other_split(c: &ConditionSummary) -> String {
+    let (Some(other), Some(stall)) = (&c.other, &c.stall) else {
+        return "- | - | -".into();
+    };
+    let n = other.n;
+    let moving = c.timeout.count.saturating_sub(stall.count);
+    let early = other.count.saturating_sub(c.timeout.count);
+    format!("{} | {} | {}", pct(stall), pct(&Rate::new(moving, n)), pct(&Rate::new(early, n)))
 }
 
 fn cell(arm: &TreatmentSummary, prefix: &str, f: impl Fn(&ConditionSummary) -> String) -> String {
@@ -124,10 +141,15 @@ pub fn markdown(s: &Summary) -> String {
         o.push('\n');
     }
     if !every.list.is_empty() {
-        let _ = writeln!(o, "### Changed task under break: New / Old / Other-timeout\n");
+        let _ = writeln!(o, "### Changed task under break: New / Old / Other\n");
         let _ = writeln!(
             o,
-            "| task | arm |{} New | Old | Other/timeout |\n|---|---|{}---|---|---|",
+            "Other = stall + timeout + ended otherwise. Stall: ran out of steps with the arm's TCP within {:.0} cm of where it ended for the last {STALL_STEPS} steps; timeout: ran out of steps still moving; ended otherwise: no goal reached before the end (- : rows recorded without the arm's track).\n",
+            100.0 * STALL_RADIUS_M
+        );
+        let _ = writeln!(
+            o,
+            "| task | arm |{} New | Old | Other | stall | timeout | ended otherwise |\n|---|---|{}---|---|---|---|---|---|",
             every.head(),
             every.rule()
         );
@@ -137,9 +159,11 @@ pub fn markdown(s: &Summary) -> String {
                     let f = |g: fn(&ConditionSummary) -> &Option<Rate>| {
                         break_cell(a, b, &|c| g(c).as_ref().map_or("-".into(), pct))
                     };
+                    let split =
+                        b.and_then(|b| a.conditions.get(b)).map_or("- | - | -".into(), other_split);
                     let _ = writeln!(
                         o,
-                        "| {t} | {arm} |{} {} | {} | {} |",
+                        "| {t} | {arm} |{} {} | {} | {} | {split} |",
                         every.col(b),
                         f(|c| &c.new),
                         f(|c| &c.old),
@@ -153,17 +177,18 @@ pub fn markdown(s: &Summary) -> String {
     let _ = writeln!(o, "### Process statistics (steps per episode; timeout = ran out of steps)\n");
     let _ = writeln!(
         o,
-        "| task | arm | condition | mean steps | median steps | timeout |\n|---|---|---|---|---|---|"
+        "| task | arm | condition | mean steps | median steps | timeout | of which stalled |\n|---|---|---|---|---|---|---|"
     );
     for t in &scopes {
         for (arm, a) in &s.tasks[*t] {
             for (c, cs) in &a.conditions {
                 let _ = writeln!(
                     o,
-                    "| {t} | {arm} | {c} | {:.1} | {:.0} | {} |",
+                    "| {t} | {arm} | {c} | {:.1} | {:.0} | {} | {} |",
                     cs.mean_steps,
                     cs.median_steps,
-                    pct(&cs.timeout)
+                    pct(&cs.timeout),
+                    cs.stall.as_ref().map_or("-".into(), pct)
                 );
             }
         }
@@ -260,6 +285,37 @@ pub fn markdown(s: &Summary) -> String {
                     }
                 }
             }
+        }
+        o.push('\n');
+    }
+    if !s.paired.is_empty() {
+        let _ = writeln!(
+            o,
+            "### Paired comparisons (same scenes: task, seed, episode; McNemar's exact test, pooled over tasks)\n"
+        );
+        let _ = writeln!(
+            o,
+            "Each pair of episodes is scored on one outcome; `A only` / `B only` are the discordant pairs, p is two-sided.\n"
+        );
+        let _ = writeln!(
+            o,
+            "| condition | outcome | A | B | pairs | both | A only | B only | A - B (points) | p |\n|---|---|---|---|---|---|---|---|---|---|"
+        );
+        for t in &s.paired {
+            let diff = 100.0 * (t.a_only as f64 - t.b_only as f64) / t.pairs as f64;
+            let _ = writeln!(
+                o,
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {diff:+.1} | {} |",
+                t.condition,
+                t.outcome,
+                t.a,
+                t.b,
+                t.pairs,
+                t.both,
+                t.a_only,
+                t.b_only,
+                p_value(t.p)
+            );
         }
         o.push('\n');
     }

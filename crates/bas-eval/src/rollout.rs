@@ -263,6 +263,10 @@ pub struct EpisodeResult {
     /// original and probe views' features and actions (Eq. 7), to fit its kappas to a carrier.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub gaps: Vec<[f32; 3]>,
+    /// The TCP position (m) with its step at every query and at the episode's end: whether a
+    /// timed-out arm still moved (`campaign::ended_still`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tcp_track: Vec<(usize, [f32; 3])>,
     /// The CAN path's driver-side figures (`--arm-path can`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub can: Option<crate::can_path::CanStats>,
@@ -286,6 +290,7 @@ impl EpisodeResult {
             latency_us: Vec::new(),
             probe_closer: Vec::new(),
             gaps: Vec::new(),
+            tcp_track: Vec::new(),
             can: None,
         }
     }
@@ -297,7 +302,18 @@ impl EpisodeResult {
         }
     }
 
+    /// Where the TCP is at `step` (LIBERO's state starts with the TCP position), to 0.1 mm: the
+    /// stall test needs centimetres, and a campaign's rows stay small enough to commit.
+    pub(crate) fn track(&mut self, step: usize, state: &[f32; 8]) {
+        let mm = |v: f32| (v * 1e4).round() / 1e4;
+        self.tcp_track.push((step, [mm(state[0]), mm(state[1]), mm(state[2])]));
+    }
+
     pub(crate) fn finish(mut self, ep: &Episode) -> Self {
+        let end = ep.observation();
+        if self.tcp_track.last().is_none_or(|(s, _)| *s != end.step) {
+            self.track(end.step, &end.state);
+        }
         self.outcome = ep.outcome();
         self.steps = ep.steps;
         self.timed_out = self.outcome == Outcome::OtherOrTimeout && ep.steps >= ep.task.max_steps;
@@ -377,6 +393,7 @@ impl<'a, 'b> ChunkSource<'a, 'b> {
     ) -> Result<Vec<f32>, RolloutError> {
         let backend_error =
             |what: &'static str, source: BoxError| RolloutError::Backend { what, step, source };
+        r.track(step, state);
         let cfg = &self.carrier.config;
         let base: CarrierOutput = self.carrier.act(&frame.rgb, state, &self.z)?;
         let base_chunk = ActionChunk::new(cfg.horizon, ACTION_DIM, base.chunk.clone())?;
@@ -427,7 +444,8 @@ impl<'a, 'b> ChunkSource<'a, 'b> {
                     .calibrate
                     .calibrate(&req)
                     .map_err(|e| backend_error("calibrating the chunk", e))?;
-                r.latency_us.push(t.elapsed().as_secs_f64() * 1e6);
+                // To 0.1 us, as the report shows it.
+                r.latency_us.push((t.elapsed().as_secs_f64() * 1e7).round() / 10.0);
                 if let Some(g) = c.trace.gaps {
                     r.gaps.push([g.visual, g.semantic, g.action]);
                 }

@@ -95,7 +95,8 @@ pub struct EvalOptions {
     #[cfg_attr(feature = "cli", arg(long, value_delimiter = ',', default_values_t = ["clean".to_string(), "control".to_string(), "break".to_string()]))]
     pub conditions: Vec<String>,
     /// Arms: MODE, or NAME=MODE, or NAME=MODE@CHECKPOINT_DIR (an ablation's checkpoint).
-    /// Modes: frozen, core, random, pres, full, and oracle (pres whose gate is the expert's
+    /// Modes: frozen, core, random (the core's residual turned by a random rotation per episode),
+    /// random_per_row (the earlier control: a fresh direction per row), pres, full, and oracle (pres whose gate is the expert's
     /// per-chunk judgement, the one false activation and false negative are counted against;
     /// simulation only).
     #[cfg_attr(feature = "cli", arg(long, value_delimiter = ',', default_values_t = ["frozen".to_string(), "core".to_string(), "random".to_string()]))]

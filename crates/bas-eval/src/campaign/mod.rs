@@ -241,16 +241,23 @@ fn file_err(path: &Path, e: impl std::fmt::Display) -> CampaignError {
 }
 
 /// The summary of the campaign in `dir`, recomputed from its `plan.json` and `episodes.jsonl`
-/// (lines that do not parse are skipped with a warning), with the meta of its `campaign.json`.
+/// (or `episodes.jsonl.gz`, a finished campaign's rows as committed; lines that do not parse are
+/// skipped with a warning), with the meta of its `campaign.json`.
 pub fn load_summary(dir: &Path) -> Result<Summary, CampaignError> {
     let plan_path = dir.join("plan.json");
     let text = std::fs::read_to_string(&plan_path).map_err(|e| file_err(&plan_path, e))?;
     let plan: Plan = serde_json::from_str(&text)
         .map_err(|e| file_err(&plan_path, format!("not a campaign plan: {e}")))?;
-    let rows_path = dir.join("episodes.jsonl");
-    let f = std::fs::File::open(&rows_path).map_err(|e| file_err(&rows_path, e))?;
+    let (plain, gz) = (dir.join("episodes.jsonl"), dir.join("episodes.jsonl.gz"));
+    let (rows_path, reader): (PathBuf, Box<dyn BufRead>) = if !plain.exists() && gz.exists() {
+        let f = std::fs::File::open(&gz).map_err(|e| file_err(&gz, e))?;
+        (gz, Box::new(std::io::BufReader::new(flate2::read::GzDecoder::new(f))))
+    } else {
+        let f = std::fs::File::open(&plain).map_err(|e| file_err(&plain, e))?;
+        (plain, Box::new(std::io::BufReader::new(f)))
+    };
     let mut rows = Vec::new();
-    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
+    for (i, line) in reader.lines().enumerate() {
         let line = line.map_err(|e| file_err(&rows_path, e))?;
         match serde_json::from_str::<Row>(&line) {
             Ok(r) => rows.push(r),
@@ -385,6 +392,10 @@ pub struct ConditionSummary {
     pub median_steps: f64,
     /// Episodes that ran out of steps.
     pub timeout: Rate,
+    /// Of those, the ones whose arm ended still (`ended_still`): a stall. None when the rows
+    /// carry no TCP track (campaigns recorded before it was kept).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stall: Option<Rate>,
     /// Mean gate value tau over chunks (pres/full) and the share of chunks where it opened
     /// (tau > `OPEN_TAU`).
     pub mean_tau: f64,
@@ -515,9 +526,116 @@ pub struct Summary {
     pub episodes_planned: usize,
     /// task -> arm -> summary; "all" pools the tasks.
     pub tasks: BTreeMap<String, BTreeMap<String, TreatmentSummary>>,
+    /// Every pair of arms on the same scenes, pooled over the tasks: McNemar's exact test per
+    /// condition and outcome.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub paired: Vec<Paired>,
     /// Free-form facts of the run (carrier, checkpoint, backend, machine, wall time).
     #[serde(default)]
     pub meta: serde_json::Value,
+}
+
+/// Two arms on the same scenes: the episodes of arm `a` and arm `b` under one condition paired by
+/// (task, seed, episode), each pair scored on one outcome (`success`; under a break `new`, `old`
+/// and `stall`), with McNemar's exact two-sided p-value on the discordant pairs.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Paired {
+    pub condition: String,
+    pub outcome: String,
+    pub a: String,
+    pub b: String,
+    pub pairs: usize,
+    pub both: usize,
+    pub a_only: usize,
+    pub b_only: usize,
+    pub p: f64,
+}
+
+/// McNemar's exact test: the two-sided binomial p-value of `b` against `c` discordant pairs,
+/// min(1, 2 P(X <= min(b, c))) with X ~ Binomial(b + c, 1/2); 1 without discordant pairs.
+pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
+    let n = b + c;
+    if n == 0 {
+        return 1.0;
+    }
+    // ln C(n, k) term by term, so that large n neither overflows nor underflows the sum.
+    let (mut ln_choose, mut tail) = (0.0f64, 0.0f64);
+    let ln_half_n = -(n as f64) * std::f64::consts::LN_2;
+    for k in 0..=b.min(c) {
+        if k > 0 {
+            ln_choose += ((n - k + 1) as f64).ln() - (k as f64).ln();
+        }
+        tail += (ln_choose + ln_half_n).exp();
+    }
+    (2.0 * tail).min(1.0)
+}
+
+/// The outcomes a condition's pairs are scored on: `success` (the condition's own task), and
+/// under a break the changed-task outcomes and the stall.
+fn scored(condition: &str) -> &'static [&'static str] {
+    if is_break(condition) { &["new", "old", "stall"] } else { &["success"] }
+}
+
+fn score(r: &EpisodeResult, outcome: &str) -> Option<bool> {
+    Some(match outcome {
+        "success" => r.outcome == Outcome::Success,
+        "new" => r.outcome == Outcome::New,
+        "old" => r.outcome == Outcome::Old,
+        _ => r.timed_out && ended_still(r)?,
+    })
+}
+
+fn paired_tests(plan: &Plan, rows: &[Row]) -> Vec<Paired> {
+    let mut by: HashMap<(&str, &str, &str, u64, usize), &EpisodeResult> = HashMap::new();
+    for r in rows {
+        let k = &r.key;
+        by.insert((&k.treatment, &k.condition, &k.task, k.seed, k.episode), &r.result);
+    }
+    let arms = &plan.treatments;
+    let mut out = Vec::new();
+    for condition in &plan.conditions {
+        for outcome in scored(condition) {
+            for (i, a) in arms.iter().enumerate() {
+                for b in &arms[i + 1..] {
+                    let (mut t, mut both, mut a_only, mut b_only, mut complete) =
+                        (0, 0, 0, 0, true);
+                    for ((arm, c, task, seed, ep), ra) in &by {
+                        if *arm != a.name || c != condition {
+                            continue;
+                        }
+                        let Some(rb) = by.get(&(b.name.as_str(), c, task, *seed, *ep)) else {
+                            continue;
+                        };
+                        let (Some(x), Some(y)) = (score(ra, outcome), score(rb, outcome)) else {
+                            complete = false;
+                            break;
+                        };
+                        t += 1;
+                        match (x, y) {
+                            (true, true) => both += 1,
+                            (true, false) => a_only += 1,
+                            (false, true) => b_only += 1,
+                            _ => {}
+                        }
+                    }
+                    if complete && t > 0 {
+                        out.push(Paired {
+                            condition: condition.clone(),
+                            outcome: outcome.to_string(),
+                            a: a.name.clone(),
+                            b: b.name.clone(),
+                            pairs: t,
+                            both,
+                            a_only,
+                            b_only,
+                            p: mcnemar_exact(a_only, b_only),
+                        });
+                    }
+                }
+            }
+        }
+    }
+    out
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -535,6 +653,30 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
 
 fn l2(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(x, y)| f64::from(x - y).powi(2)).sum::<f64>().sqrt()
+}
+
+/// A timed-out episode stalled when its TCP stayed within `STALL_RADIUS_M` of where it ended over
+/// its last `STALL_STEPS` steps (2 s at 20 Hz): the arm stood still rather than searched.
+pub const STALL_STEPS: usize = 40;
+pub const STALL_RADIUS_M: f32 = 0.02;
+
+/// Whether the arm ended still: every TCP position recorded in the last `STALL_STEPS` steps of
+/// the episode (at its queries, every `execute` steps, and at its end) lies within
+/// `STALL_RADIUS_M` of the last one, and the track reaches back to the window's start. None for
+/// rows recorded without a track.
+pub fn ended_still(r: &EpisodeResult) -> Option<bool> {
+    let &(end, last) = r.tcp_track.last()?;
+    let from = end.saturating_sub(STALL_STEPS);
+    let dist =
+        |p: &[f32; 3]| p.iter().zip(&last).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
+    let covered = r.tcp_track.iter().any(|(s, _)| *s <= from);
+    Some(
+        covered
+            && r.tcp_track
+                .iter()
+                .filter(|(s, _)| *s >= from)
+                .all(|(_, p)| dist(p) <= STALL_RADIUS_M),
+    )
 }
 
 /// The gate counts as open on a chunk when tau exceeds this: below it the probe action's weight
@@ -561,6 +703,12 @@ fn condition_summary(rows: &[&Row], is_break: bool) -> ConditionSummary {
         mean_steps: mean(steps.iter().copied()),
         median_steps: percentile(&steps, 0.5),
         timeout: Rate::new(rows.iter().filter(|r| r.result.timed_out).count(), n),
+        stall: rows
+            .iter()
+            .filter(|r| r.result.timed_out)
+            .map(|r| ended_still(&r.result))
+            .collect::<Option<Vec<bool>>>()
+            .map(|s| Rate::new(s.iter().filter(|&&b| b).count(), n)),
         mean_tau: mean(taus.iter().map(|&t| f64::from(t))),
         gate_open: Rate::new(taus.iter().filter(|&&t| t > OPEN_TAU).count(), taus.len()),
         tau_quantiles: (!taus.is_empty()).then(|| {
@@ -697,6 +845,7 @@ pub fn summarize(plan: &Plan, rows: &[Row], meta: serde_json::Value) -> Summary 
         episodes_done: rows.len(),
         episodes_planned: plan.keys().len(),
         tasks,
+        paired: paired_tests(plan, rows),
         meta,
     }
 }

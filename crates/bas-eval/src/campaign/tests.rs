@@ -129,9 +129,139 @@ fn row(key: Key, outcome: Outcome, first: f32) -> Row {
         latency_us: vec![5.0],
         probe_closer: Vec::new(),
         gaps: Vec::new(),
+        tcp_track: Vec::new(),
         can: None,
     };
     Row { key, result }
+}
+
+/// A timed-out row whose TCP moves `speed` m per step (sampled every 8 steps) until it ends at
+/// step 280.
+fn timed_out_moving(key: Key, speed: f32) -> Row {
+    let mut r = row(key, Outcome::OtherOrTimeout, 0.0);
+    r.result.steps = 280;
+    r.result.tcp_track =
+        (0..=35).map(|k| (k * 8, [0.1 + speed * (k * 8) as f32, 0.0, 0.2])).collect();
+    r
+}
+
+#[test]
+fn a_stall_is_a_timeout_whose_arm_stayed_put_over_the_last_steps() {
+    let key = || plan().keys()[0].clone();
+    // Still: 1 mm per step is 4 cm in 40 steps (moving); 0.1 mm per step is 4 mm (still).
+    assert_eq!(ended_still(&timed_out_moving(key(), 0.001).result), Some(false));
+    assert_eq!(ended_still(&timed_out_moving(key(), 0.0001).result), Some(true));
+    // Moving early, still for the last 40 steps: a stall.
+    let mut r = timed_out_moving(key(), 0.0);
+    for (s, p) in r.result.tcp_track.iter_mut() {
+        if *s < 240 {
+            p[0] = 0.5;
+        }
+    }
+    assert_eq!(ended_still(&r.result), Some(true));
+    // One excursion of 3 cm inside the window is not a stall.
+    r.result.tcp_track[32].1[2] += 0.03;
+    assert_eq!(ended_still(&r.result), Some(false));
+    // A track that does not reach back over the window says nothing about it: not a stall.
+    r.result.tcp_track = vec![(270, [0.0; 3]), (280, [0.0; 3])];
+    assert_eq!(ended_still(&r.result), Some(false));
+    // Rows recorded before the track was kept: unknown.
+    r.result.tcp_track.clear();
+    assert_eq!(ended_still(&r.result), None);
+}
+
+#[test]
+fn mcnemar_exact_matches_the_binomial_tail() {
+    // 0 vs 5 discordant: 2 / 2^5; 1 vs 9: 2 (1 + 10) / 2^10; symmetric; no discordance: 1.
+    assert!((mcnemar_exact(0, 5) - 0.0625).abs() < 1e-12);
+    assert!((mcnemar_exact(1, 9) - 22.0 / 1024.0).abs() < 1e-12);
+    assert_eq!(mcnemar_exact(9, 1), mcnemar_exact(1, 9));
+    assert_eq!(mcnemar_exact(4, 4), 1.0);
+    assert_eq!(mcnemar_exact(0, 0), 1.0);
+    // Large counts neither overflow nor vanish: 0 vs 1000 is 2^-999 (a normal f64), 500 vs 600
+    // about 0.0028.
+    let tiny = mcnemar_exact(0, 1000);
+    assert!(tiny > 0.0 && (tiny.log2() + 999.0).abs() < 1e-6, "{tiny}");
+    let mid = mcnemar_exact(500, 600);
+    assert!((0.002..0.004).contains(&mid), "{mid}");
+}
+
+#[test]
+fn breaks_split_other_into_stall_and_timeout_and_arms_are_compared_on_the_same_scenes() {
+    let p = plan();
+    // frozen does the old task on every break; core stalls on seed 7 and keeps moving on seed
+    // 11; clean: core loses episode 0 of seed 7 that frozen wins.
+    let rows: Vec<Row> = p
+        .keys()
+        .into_iter()
+        .map(|k| match (k.condition.as_str(), k.treatment.as_str()) {
+            ("break", "frozen") => row(k, Outcome::Old, 0.0),
+            ("break", _) if k.seed == 7 => timed_out_moving(k, 0.0),
+            ("break", _) => timed_out_moving(k, 0.01),
+            ("clean", "core") if k.seed == 7 && k.episode == 0 => timed_out_moving(k, 0.01),
+            _ => row(k, Outcome::Success, 0.0),
+        })
+        .collect();
+    let s = summarize(&p, &rows, serde_json::Value::Null);
+    let core = &s.tasks["t"]["core"].conditions;
+    assert_eq!(core["break"].timeout.count, 4);
+    assert_eq!(core["break"].stall.as_ref().map(|r| r.count), Some(2));
+    assert_eq!(core["clean"].stall.as_ref().map(|r| (r.count, r.n)), Some((0, 4)));
+    let test = |c: &str, o: &str| {
+        s.paired
+            .iter()
+            .find(|t| t.condition == c && t.outcome == o)
+            .unwrap_or_else(|| panic!("{c} {o}"))
+    };
+    let old = test("break", "old");
+    assert_eq!((old.a.as_str(), old.b.as_str()), ("frozen", "core"));
+    assert_eq!((old.pairs, old.both, old.a_only, old.b_only), (4, 0, 4, 0));
+    assert!((old.p - 0.125).abs() < 1e-12);
+    let clean = test("clean", "success");
+    assert_eq!((clean.both, clean.a_only, clean.b_only), (3, 1, 0));
+    assert_eq!(clean.p, 1.0);
+    assert_eq!((test("break", "stall").b_only, test("break", "new").pairs), (2, 4));
+    let md = crate::report::markdown(&s);
+    let split = md
+        .lines()
+        .find(|l| {
+            l.starts_with("| t | core |") && l.contains("(4/4)") && l.matches('|').count() == 9
+        })
+        .unwrap_or_else(|| panic!("{md}"));
+    // New 0, Old 0, Other 4: stall 2, timeout 2, ended otherwise 0.
+    assert!(
+        split.ends_with(
+            "| 50.0 [15.0, 85.0] (2/4) | 50.0 [15.0, 85.0] (2/4) | 0.0 [0.0, 49.0] (0/4) |"
+        ),
+        "{split}"
+    );
+    assert!(
+        md.contains("| break | old | frozen | core | 4 | 0 | 4 | 0 | +100.0 | 0.1250 |"),
+        "{md}"
+    );
+}
+
+#[test]
+fn a_committed_campaigns_gzipped_rows_give_the_same_summary() {
+    use std::io::Write;
+    let dir = std::env::temp_dir().join(format!("bas-campaign-gz-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let p = plan();
+    let mut store = Store::open(&dir, &p).unwrap();
+    for k in p.keys() {
+        store.append(timed_out_moving(k, 0.0)).unwrap();
+    }
+    drop(store);
+    let plain = load_summary(&dir).unwrap();
+    let text = std::fs::read(dir.join("episodes.jsonl")).unwrap();
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::best());
+    gz.write_all(&text).unwrap();
+    std::fs::write(dir.join("episodes.jsonl.gz"), gz.finish().unwrap()).unwrap();
+    std::fs::remove_file(dir.join("episodes.jsonl")).unwrap();
+    let packed = load_summary(&dir).unwrap();
+    assert_eq!(packed, plain);
+    assert_eq!(packed.episodes_done, p.keys().len());
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
