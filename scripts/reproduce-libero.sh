@@ -21,7 +21,25 @@ EXECUTE=8 # the whole chunk per query, as OpenVLA-OFT on LIBERO
 [[ -f $OUT/properties.json ]] ||
   $BAS sim carrier-report --carrier $CARRIER --execute $EXECUTE --episodes 20 --json "$OUT/properties.json"
 
-# 2. Triplets on the four tasks, the core, its ablations and the redirect term (seconds each).
+# 2. The headline breaking campaign (README, docs/sim-results/breaking-ten): all ten LIBERO-Object tasks
+#    (the set fixed before looking), clean / control / both breaks, frozen / core / random (the core's
+#    residual turned by one random rotation per episode) / random_per_row (the earlier control), seeds
+#    {7, 11, 19, 23} x 15 episodes (n = 60 per task and cell, 600 pooled; the budget that fits one session here). The core is the committed one; it was made
+#    by the two commands below (set REMAKE_CORE=1 to make it again into $OUT/ckpt-ten and use that).
+ALL=$(cd assets/tasks && ls object_*.toml | sed 's/\.toml$//' | paste -sd, -)
+CORE_TEN=assets/sim-checkpoint-libero-d80
+if [[ ${REMAKE_CORE:-0} == 1 ]]; then
+  [[ -f $OUT/records-ten.json ]] || $BAS sim collect --carrier $CARRIER --task "$ALL" --rollouts 40 --out "$OUT/records-ten.json"
+  [[ -f $OUT/ckpt-ten/calibrator.json ]] || $BAS train --records "$OUT/records-ten.json" --out "$OUT/ckpt-ten" --action-dim 7 --quiet
+  CORE_TEN=$OUT/ckpt-ten
+fi
+$BAS eval --carrier $CARRIER --checkpoint $CORE_TEN --task "$ALL" --conditions clean,control,$BREAKS \
+  --arms frozen,core,random,random_per_row --episodes 15 --execute $EXECUTE --out "$OUT/breaking-ten"
+$BAS report --campaign "$OUT/breaking-ten" --out "$OUT/breaking-ten/report.md"
+
+# 3. The earlier campaigns on four tasks (bbq sauce, butter, chocolate pudding, milk: chosen in session 13
+#    as the four most stale of the ten; their rows were not kept). Triplets on the four tasks, the core,
+#    its ablations and the redirect term (seconds each).
 [[ -f $OUT/records.json ]] || $BAS sim collect --carrier $CARRIER --task $TASKS --rollouts 40 --out "$OUT/records.json"
 train() { [[ -f $OUT/$1/calibrator.json ]] || $BAS train --records "$OUT/records.json" --out "$OUT/$1" --action-dim 7 --quiet "${@:2}"; }
 train ckpt
@@ -30,18 +48,18 @@ train ckpt-without-separation --preset paper_without_separation
 train ckpt-margin-only --lambda-imitation 0 --lambda-consistency 0
 train ckpt-redirect --lambda-redirect 1
 
-# 3. Breaking: 4 tasks x clean / control / both breaks x frozen / core / random, 4 seeds x 50.
+# Breaking: 4 tasks x clean / control / both breaks x frozen / core / random, 4 seeds x 50.
 $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --conditions clean,control,$BREAKS \
   --arms frozen,core,random --execute $EXECUTE --out "$OUT/swap"
-# 4. The ablations and the redirect term on the same scenes (the core's own cells are in 3).
+# The ablations and the redirect term on the same scenes (the core's own cells are in 3).
 $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --conditions clean,control,$BREAKS \
   --arms "without_consistency=core@$OUT/ckpt-without-consistency,without_separation=core@$OUT/ckpt-without-separation,margin_only=core@$OUT/ckpt-margin-only,redirect=core@$OUT/ckpt-redirect" \
   --execute $EXECUTE --out "$OUT/ablations"
-# 5. Preserving and the gate's 2 x 2 design: meaning kept or changed, with and without the style shift.
+# Preserving and the gate's 2 x 2 design: meaning kept or changed, with and without the style shift.
 $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS \
   --conditions clean,style,break:target_object,break:target_object+style \
   --arms frozen,pres --execute $EXECUTE --out "$OUT/preserving"
-# 6. Every preserving family with the gate's phase counted per chunk (assets/serve/gate-chunks.toml), and
+# Every preserving family with the gate's phase counted per chunk (assets/serve/gate-chunks.toml), and
 #    the mask-corruption study under style (1 seed x 50 per task).
 GATE=assets/serve/gate-chunks.toml
 $BAS eval --carrier $CARRIER --checkpoint "$OUT/ckpt" --task $TASKS --seeds 7 --serve-config $GATE \
@@ -82,15 +100,15 @@ $BAS eval $JIT --seeds 3 --episodes 10 --serve-config $GATE --arms pres --backen
 $BAS eval $JIT --seeds 7 --serve-config $GATE --arms frozen,pres --out "$OUT/jitter-reference-gate"
 $BAS eval $JIT --seeds 7 --serve-config assets/serve/gate-action.toml --arms pres --out "$OUT/jitter-action-gate"
 $BAS eval $JIT --seeds 7 --serve-config assets/serve/probe-always.toml --arms pres --out "$OUT/jitter-probe-always"
-# The gate that passes the probe view on (action gap only, alpha 1, no phase limit): seed 7, the
+# The always-open blend by the action gap (alpha 1, no phase limit: tau > 0 on every chunk): seed 7, the
 # held-out seed 11, and with the core under a meaning change (the 2 x 2 design, full = core + pres).
-ALPHA1=assets/serve/gate-action-alpha1.toml
-$BAS eval $JIT --seeds 7 --serve-config $ALPHA1 --arms pres --out "$OUT/jitter-action-gate-alpha1"
-$BAS eval $JIT --seeds 11 --serve-config $ALPHA1 --arms frozen,pres --out "$OUT/jitter-action-gate-alpha1-seed11"
+BLEND=assets/serve/blend-action-gap.toml # always open (not an evidence gate)
+$BAS eval $JIT --seeds 7 --serve-config $BLEND --arms pres --out "$OUT/jitter-blend-action-gap"
+$BAS eval $JIT --seeds 11 --serve-config $BLEND --arms frozen,pres --out "$OUT/jitter-blend-action-gap-seed11"
 $BAS eval --carrier $JIT_CARRIER --checkpoint "$OUT/jitter-ckpt" --task $TASKS --probe canonical --execute $EXECUTE \
   --seeds 7 --conditions clean,background,break:spatial_relation,break:spatial_relation+background \
-  --serve-config $ALPHA1 --arms frozen,core,full --out "$OUT/jitter-2x2"
-for d in swap ablations preserving families background jitter-{reference-gate,action-gate,probe-always,action-gate-alpha1,action-gate-alpha1-seed11,2x2}; do
+  --serve-config $BLEND --arms frozen,core,full --out "$OUT/jitter-2x2"
+for d in swap ablations preserving families background jitter-{reference-gate,action-gate,probe-always,blend-action-gap,blend-action-gap-seed11,2x2}; do
   $BAS report --campaign "$OUT/$d" --out "$OUT/$d/report.md" --plots "$OUT/$d"
 done
 echo "reports: $OUT/{swap,ablations,preserving,families,background,jitter-*}/report.md; masks: $OUT/mask-*/campaign.json; carriers: $OUT/{,probe-,jitter-}properties.json"

@@ -275,17 +275,31 @@ fn bad_inputs_give_clear_errors() {
 fn demo_prints_the_table() {
     let t = tmp("demo");
     let out = ok(&["demo", "--out", s(&t), "--states", "160", "--sim-episodes", "2"]);
-    // The simulated campaign through `bas serve`: 3 conditions x 3 modes x 2 episodes.
+    // The simulated campaign on the stale carrier through `bas serve`: 2 conditions x 3 modes x 2
+    // episodes, with what each arm did under the swap, the stalls counted.
     for row in [
         "| frozen |",
         "| core |",
         "| random |",
         "| core + redirect |",
-        "18 of 18 episodes",
-        "| object_milk | core |",
+        "12 of 12 episodes",
+        "| object_butter | core | break:target_object |",
+        "| stall | timeout | ended otherwise |",
+        "Paired comparisons",
         "Calibration latency",
     ] {
         assert!(out.contains(row), "{row} missing from:\n{out}");
+    }
+    for arm in ["frozen", "core", "random"] {
+        let line = out
+            .lines()
+            .find(|l| l.trim_start().starts_with(&format!("{arm} ")) && l.contains("New "))
+            .unwrap_or_else(|| panic!("{arm}'s outcome line missing from:\n{out}"));
+        // New + Old + Other is every episode of the cell.
+        let n: Vec<usize> =
+            line.split(|c: char| !c.is_ascii_digit()).filter_map(|w| w.parse().ok()).collect();
+        assert_eq!(n[0] + n[1] + n[2], 2, "{line}");
+        assert!(n[3] <= n[2], "stalls are among Other: {line}");
     }
 }
 

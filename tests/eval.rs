@@ -509,7 +509,9 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
         "Breaking results",
         "| object_milk | frozen |",
         "| object_milk | random |",
-        "New / Old / Other-timeout",
+        "Changed task under break: New / Old / Other",
+        "| stall | timeout | ended otherwise |",
+        "Paired comparisons",
         "Action-space diagnostics",
         "Calibration latency",
     ] {

@@ -185,7 +185,7 @@ fn served_results_equal_the_in_process_calibrator() {
     assert_eq!(info["checkpoint"]["encoder"], "bow");
     assert_eq!(info["checkpoint"]["action_space"], "libero_env");
     assert!(info["latency"]["p50_us"].as_f64().unwrap() > 0.0);
-    assert!(info["modes"].as_array().unwrap().len() == 5);
+    assert_eq!(info["modes"].as_array().unwrap().len(), bas_gate::calibrator::MODES.len());
 }
 
 /// A blocked server is woken by its doorbell, not found by its poll interval: with `--wait event`

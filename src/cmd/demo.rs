@@ -28,6 +28,10 @@ pub struct DemoArgs {
     pub robot: bool,
 }
 
+/// The demo's simulated part: the carrier stale by training and the core trained on its triplets.
+const STALE_CARRIER: &str = "assets/carrier-libero-grid4-lf10-d80";
+const STALE_CORE: &str = "assets/sim-checkpoint-libero-d80";
+
 pub fn run(a: DemoArgs) -> Result<()> {
     let dir = a
         .out
@@ -104,23 +108,56 @@ pub fn run(a: DemoArgs) -> Result<()> {
             return Ok(());
         }
         println!(
-            "\n4. in simulation: the learned reference carrier (assets/carrier) on object_milk, its chunks calibrated through a `bas serve` started for assets/sim-checkpoint"
+            "\n4. in simulation: a carrier stale by training ({STALE_CARRIER}, LIBERO's data regime) on object_butter under a target swap,\n   its chunks calibrated through a `bas serve` started for the core trained on its triplets ({STALE_CORE})"
         );
+        let out = dir.join("campaign");
         let eval = super::eval::EvalArgs {
             options: bas_eval::runner::EvalOptions {
-                tasks: vec!["object_milk".into()],
+                tasks: vec!["object_butter".into()],
+                conditions: vec!["clean".into(), "break:target_object".into()],
                 seeds: vec![7],
                 episodes: a.sim_episodes,
+                carrier: STALE_CARRIER.into(),
+                checkpoint: STALE_CORE.into(),
                 ..Default::default()
             },
-            out: dir.join("campaign"),
+            out: out.clone(),
             executor: super::eval::Executor::Local,
             ray_address: None,
             shard_episodes: 4,
         };
         super::eval::run(eval)?;
+        let s = bas_eval::campaign::load_summary(&out)?;
+        let cell = |arm: &str| {
+            s.tasks
+                .get("object_butter")
+                .and_then(|t| t.get(arm))
+                .and_then(|a| a.conditions.get("break:target_object"))
+        };
+        let task =
+            bas_sim::task::Task::load(std::path::Path::new("assets/tasks/object_butter.toml"))?;
+        let swap = task
+            .breaks
+            .iter()
+            .find(|b| b.family == bas_sim::task::BreakFamily::TargetObject)
+            .map_or("", |b| b.instruction.as_str());
         println!(
-            "(a small simulated learned carrier, not pi0.5; docs/reproduction.md for the full campaign)"
+            "\nWhat each arm did to the old task under the swap (\"{swap}\" in the butter scene), of {}:",
+            a.sim_episodes
+        );
+        for arm in ["frozen", "core", "random"] {
+            let Some(c) = cell(arm) else { continue };
+            let count = |r: &Option<bas_eval::campaign::Rate>| r.as_ref().map_or(0, |r| r.count);
+            println!(
+                "  {arm:<6} New {} / Old {} / Other {} (stalled: ran out of steps with the arm still, {})",
+                count(&c.new),
+                count(&c.old),
+                count(&c.other),
+                c.stall.as_ref().map_or(0, |r| r.count)
+            );
+        }
+        println!(
+            "(a small simulated carrier, not pi0.5, and a few episodes: the README's reproduction section has the ten-task campaign)"
         );
     }
     Ok(())
