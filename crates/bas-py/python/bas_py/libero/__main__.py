@@ -1,0 +1,139 @@
+"""python -m bas_py.libero {cases,eval,collect,standin}: bas on real LIBERO (docs/libero.md)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import List, Optional
+
+#: MuJoCo renders headless through EGL (Mesa's llvmpipe on a machine without a GPU).
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
+def _ints(s: str) -> List[int]:
+    try:
+        return [int(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{s!r}: expected comma-separated integers") from None
+
+
+def _list(s: str) -> List[str]:
+    return [x.strip() for x in s.split(",") if x.strip()]
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", default="libero_object", help="LIBERO suite (default libero_object)")
+    p.add_argument("--task", type=_ints, default=[0], help="task indices, comma-separated (default 0)")
+
+
+def _run(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", required=True, help="ws://HOST:PORT (an openpi-protocol server) or MODULE:ATTR (an object with infer(obs))")
+    p.add_argument("--replan-steps", type=int, default=5, help="rows of each chunk executed per query (openpi's LIBERO default 5; OFT 8)")
+    p.add_argument("--max-steps", type=int, default=None, help="step budget per episode (default the suite's: object 280, spatial 220, goal 300, 10 520)")
+    p.add_argument("--cameras", type=_list, default=["observation/image", "observation/wrist_image"], help="the images the policy reads (default both)")
+    p.add_argument("--render-size", type=int, default=256, help="MuJoCo render size (openpi's LIBERO example: 256)")
+    p.add_argument("--image-size", type=int, default=224, help="the size sent, padded resize (openpi: 224)")
+    p.add_argument("--privileged", action="store_true", help="also send every object's position as bas/object/<name> (the stand-in policy reads them)")
+    p.add_argument("--connect-timeout", type=float, default=60.0, help="seconds to wait for the policy server's /healthz (default 60)")
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bas_py.libero", description=__doc__)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    c = sub.add_parser("cases", help="list every generated case with its BDDL diff")
+    _common(c)
+    c.add_argument("--conditions", type=_list, default=None, help="default: every condition")
+    c.add_argument("--no-diff", action="store_true")
+
+    e = sub.add_parser("eval", help="a campaign: arms x conditions x seeds x episodes, resumable")
+    _common(e)
+    _run(e)
+    e.add_argument("--arms", type=_list, default=["frozen", "core"])
+    e.add_argument("--conditions", type=_list, default=["clean", "control", "break:target_object"])
+    e.add_argument("--seeds", type=_ints, default=[7])
+    e.add_argument("--episodes", type=int, default=10, help="per task, condition, arm and seed (init state = episode mod 50)")
+    e.add_argument("--service", default=None, help="calibrate through this running `bas serve` (e.g. bas/calibrate); default in process")
+    e.add_argument("--checkpoint", default=None, help="the core's checkpoint for arms without @DIR (in process)")
+    e.add_argument("--out", required=True)
+    e.add_argument("--limit", type=int, default=None, help="run at most this many episodes now (the rest on the next run)")
+
+    k = sub.add_parser("collect", help="triplet records from the policy on LIBERO states")
+    _common(k)
+    _run(k)
+    k.add_argument("--break", dest="break_", default="break:target_object", help="the break family queried")
+    k.add_argument("--rollouts", type=int, default=10, help="clean rollouts per task (init states 0..)")
+    k.add_argument("--stride", type=int, default=2, help="query the three instructions every STRIDE-th query of a rollout")
+    k.add_argument("--val-fraction", type=float, default=0.2)
+    k.add_argument("--out", required=True, help="records JSON (the reference format; then bas train --records)")
+
+    s = sub.add_parser("standin", help="serve the STAND-IN scripted policy (tests only) with openpi's server")
+    s.add_argument("--suite", default="libero_object")
+    s.add_argument("--task", type=int, default=0)
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--horizon", type=int, default=10)
+
+    a = ap.parse_args(argv)
+    from .cases import CaseError
+    from .policy import PolicyError
+    from .store import StoreError
+
+    try:
+        return _dispatch(a)
+    except (CaseError, PolicyError, StoreError, ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(a) -> int:
+    from . import cases as cm
+
+    if a.cmd == "cases":
+        for t in a.task:
+            original = open(cm.bddl_path(a.suite, t)).read()
+            for cond in a.conditions or cm.CONDITIONS:
+                try:
+                    found = cm.cases(a.suite, t, cond)
+                except cm.CaseError as err:
+                    print(f"# {a.suite}/{t} {cond}: none ({err})")
+                    continue
+                for case in found:
+                    print(f"{case.id}\t{case.what}\t{case.language!r}")
+                    if not a.no_diff and case.bddl != original:
+                        print(case.diff(original))
+        return 0
+    if a.cmd == "standin":
+        from .standin import serve
+
+        serve(a.suite, a.task, a.host, a.port, a.horizon)
+        return 0
+    if a.replan_steps < 1:
+        raise ValueError(f"--replan-steps {a.replan_steps}: expected at least 1")
+    from .policy import connect
+
+    if a.cmd == "eval":
+        import bas_py
+
+        from .campaign import Calibration, make_plan, run_campaign
+        from .store import Store
+
+        settings = {"libero": {"suite": a.suite, "replan_steps": a.replan_steps, "max_steps": a.max_steps, "cameras": a.cameras, "render_size": a.render_size, "image_size": a.image_size, "privileged": a.privileged}}
+        plan = make_plan(a.suite, a.task, a.conditions, a.arms, a.seeds, a.episodes, a.checkpoint, settings, bas_py.MODES)
+        Store(a.out, plan).close()  # another plan in --out is refused before the policy is asked
+        policy = connect(a.policy, a.connect_timeout)
+        store = run_campaign(a.out, plan, policy, Calibration(a.service), a.replan_steps, a.cameras, a.render_size, a.image_size, a.max_steps, a.privileged, limit=a.limit)
+        print(f"{len(store.rows)} episodes in {a.out}; `bas report --campaign {a.out}` prints the tables")
+        return 0
+    from .collect import collect
+
+    policy = connect(a.policy, a.connect_timeout)
+    n = collect(a.suite, a.task, policy, a.break_, a.rollouts, a.stride, a.val_fraction, a.out, a.replan_steps, a.cameras, a.render_size, a.image_size, a.max_steps, a.privileged)
+    print(f"{n} triplet records in {a.out}; then: bas train --records {a.out} --out CKPT --action-dim 7")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

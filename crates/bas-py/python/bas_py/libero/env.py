@@ -1,0 +1,128 @@
+"""One LIBERO case's MuJoCo environment, and the observation openpi's LIBERO example sends.
+
+Rendering is the cost on a CPU (llvmpipe: ~80 ms per 224 x 224 camera against ~14 ms of physics
+per step), so the camera observables are switched off and the cameras a policy reads are rendered
+by hand, only on the steps where the policy is asked, at the size it reads.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+
+from .cases import Case, _suite
+
+#: The policy's cameras as openpi's LIBERO example names them -> MuJoCo camera.
+CAMERAS = {"observation/image": "agentview", "observation/wrist_image": "robot0_eye_in_hand"}
+#: openpi's LIBERO example: 10 steps of a still, open arm first while the objects settle.
+WAIT_STEPS = 10
+STILL = np.array([0.0] * 6 + [-1.0])
+#: Step budgets per suite (vla-eval's and openpi's): an episode that reaches it timed out.
+MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
+
+
+def max_steps(suite: str) -> int:
+    base = next((b for b in sorted(MAX_STEPS, key=len, reverse=True) if suite.startswith(b)), None)
+    if base is None:
+        raise ValueError(f"no step budget for suite {suite!r}; expected a suite of {', '.join(MAX_STEPS)} (or pass max_steps)")
+    return MAX_STEPS[base]
+
+
+def quat2axisangle(q: np.ndarray) -> np.ndarray:
+    """robosuite's (x, y, z, w) quaternion as an axis-angle vector, as openpi's example computes it."""
+    q = np.asarray(q, dtype=np.float64)
+    w = float(np.clip(q[3], -1.0, 1.0))
+    den = np.sqrt(1.0 - w * w)
+    if np.isclose(den, 0.0):
+        return np.zeros(3)
+    return q[:3] * 2.0 * np.arccos(w) / den
+
+
+def resize_with_pad(img: np.ndarray, size: int) -> np.ndarray:
+    """openpi_client.image_tools.resize_with_pad to a square (imported lazily: its PIL)."""
+    if img.shape[0] == size and img.shape[1] == size:
+        return img
+    from openpi_client import image_tools
+
+    return image_tools.convert_to_uint8(image_tools.resize_with_pad(img, size, size))
+
+
+class LiberoEnv:
+    """A case's environment, built once and reset per episode (LIBERO's soft reset)."""
+
+    def __init__(self, case: Case, cameras: Sequence[str] = tuple(CAMERAS), render_size: int = 256, image_size: int = 224, workdir: Optional[str] = None):
+        from libero.libero.envs import OffScreenRenderEnv
+
+        unknown = [c for c in cameras if c not in CAMERAS]
+        if unknown:
+            raise ValueError(f"unknown camera key {unknown[0]!r}, expected among {', '.join(CAMERAS)}")
+        if not (16 <= render_size <= 1024 and 16 <= image_size <= 1024):
+            raise ValueError(f"render_size {render_size} / image_size {image_size}: expected 16..1024 pixels")
+        self.case, self.cameras, self.render_size, self.image_size = case, list(cameras), render_size, image_size
+        workdir = workdir or tempfile.mkdtemp(prefix="bas_libero_")
+        os.makedirs(workdir, exist_ok=True)
+        self.bddl_path = os.path.join(workdir, f"{case.name}.{case.digest()[:16]}.bddl")
+        with open(self.bddl_path, "w") as f:
+            f.write(case.bddl)
+        self.env = OffScreenRenderEnv(
+            bddl_file_name=self.bddl_path,
+            camera_names=[CAMERAS[c] for c in self.cameras] or ["agentview"],
+            camera_heights=render_size,
+            camera_widths=render_size,
+            hard_reset=False,
+        )
+        inner = self.env.env
+        for cam in inner.camera_names:
+            inner.modify_observable(observable_name=f"{cam}_image", attribute="enabled", modifier=False)
+        suite = _suite(case.init_suite)
+        names = [suite.get_task(i).name for i in range(suite.n_tasks)]
+        self.init_states = suite.get_task_init_states(names.index(case.name))
+        self.obs: Dict = {}
+
+    def close(self) -> None:
+        self.env.close()
+
+    def reset(self, env_seed: int, init_index: int) -> Dict:
+        """The episode's start: LIBERO's fixtures are placed from the global numpy seed on every
+        reset, so the seed and the init state together fix the scene (the same in every arm)."""
+        if not 0 <= init_index < len(self.init_states):
+            raise ValueError(f"init state {init_index} of {self.case.name}: expected 0..{len(self.init_states) - 1}")
+        self.env.seed(int(env_seed) % 2**32)
+        self.env.reset()
+        self.obs = self.env.set_init_state(self.init_states[init_index])
+        return self.obs
+
+    def step(self, action: np.ndarray) -> Dict:
+        self.obs, _, _, _ = self.env.step(np.asarray(action, dtype=np.float64).tolist())
+        return self.obs
+
+    def goal_holds(self, goal) -> bool:
+        """A goal (LIBERO's parsed predicates) on the current state, with LIBERO's own predicates."""
+        return all(self.env.env._eval_predicate(list(p)) for p in goal)
+
+    def state8(self) -> np.ndarray:
+        o = self.obs
+        return np.concatenate([o["robot0_eef_pos"], quat2axisangle(o["robot0_eef_quat"]), o["robot0_gripper_qpos"]]).astype(np.float32)
+
+    def object_positions(self) -> Dict[str, np.ndarray]:
+        """Every BDDL object's position (m): the stand-in policy's privileged input."""
+        inner = self.env.env
+        return {name: np.array(inner.sim.data.body_xpos[inner.obj_body_id[name]], dtype=np.float32) for name in inner.objects_dict}
+
+    def observation(self, prompt: str, privileged: bool = False) -> Dict:
+        """openpi's LIBERO observation: both images upright (flipped on both axes) and padded to
+        ``image_size``, the 8-d state, the prompt; rendered now."""
+        sim = self.env.env.sim
+        out: Dict = {}
+        for key in self.cameras:
+            img = sim.render(camera_name=CAMERAS[key], width=self.render_size, height=self.render_size)
+            out[key] = resize_with_pad(np.ascontiguousarray(img[::-1, ::-1]), self.image_size)
+        out["observation/state"] = self.state8()
+        out["prompt"] = prompt
+        if privileged:
+            for name, pos in self.object_positions().items():
+                out[f"bas/object/{name}"] = pos
+        return out

@@ -1,0 +1,223 @@
+"""bas_py.libero against real LIBERO (MuJoCo, EGL), run in the LIBERO venv scripts/test.sh makes.
+
+The policy here is the STAND-IN (bas_py.libero.standin: scripted from privileged object
+positions, does the scene's original task whatever the prompt says), served by openpi's own
+server code: a pipeline check, never a result. Small images (64 px, one camera), one task,
+a handful of episodes.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[3]
+BAS = Path(os.environ.get("BAS_BIN", ROOT / "target" / "release" / "bas"))
+SUITE, TASK = "libero_object", 0
+SMALL = ["--cameras", "observation/image", "--render-size", "64", "--image-size", "64"]
+ENV = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", "XDG_RUNTIME_DIR": os.environ.get("XDG_RUNTIME_DIR", "/tmp")}
+
+from bas_py.libero import campaign, cases, env as lenv, policy as lpolicy, standin, store  # noqa: E402
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def libero(*args, check=True, timeout=900):
+    p = subprocess.run([sys.executable, "-m", "bas_py.libero", *args], env=ENV, capture_output=True, text=True, timeout=timeout)
+    if check and p.returncode != 0:
+        raise AssertionError(f"python -m bas_py.libero {' '.join(args)} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
+    return p
+
+
+@pytest.fixture
+def standin_server():
+    """The stand-in behind openpi-server's WebsocketPolicyServer, in its own process."""
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "bas_py.libero", "standin", "--suite", SUITE, "--task", str(TASK), "--port", str(port)], env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lpolicy.WebsocketPolicy(f"ws://127.0.0.1:{port}", connect_timeout=120)  # waits on /healthz
+    yield proc, f"ws://127.0.0.1:{port}"
+    if proc.poll() is None:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+@pytest.fixture
+def serve_for():
+    procs = []
+
+    def start(checkpoint, service):
+        p = subprocess.Popen([str(BAS), "serve", "--service", service, "--checkpoint", str(checkpoint)], env=ENV, stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            if "serving" in p.stderr.readline():
+                procs.append(p)
+                return p
+        p.kill()
+        raise AssertionError("bas serve did not start")
+
+    yield start
+    for p in procs:
+        p.terminate()
+        p.wait(timeout=10)
+
+
+def rows(out):
+    return [json.loads(l) for l in open(Path(out) / "episodes.jsonl")]
+
+
+# ---- cases from the task files -------------------------------------------------------------
+
+
+def test_generated_cases_rewrite_three_blocks_and_libero_parses_their_goals(tmp_path):
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    original = open(cases.bddl_path(SUITE, TASK)).read()
+    swaps = cases.cases(SUITE, TASK, "break:target_object")
+    # libero_object task 0 (alphabet soup): the five other objects of its scene, one swap each.
+    assert sorted(c.goal[0][1] for c in swaps) == ["butter_1", "cream_cheese_1", "milk_1", "salad_dressing_1", "tomato_sauce_1"]
+    for c in swaps + cases.cases(SUITE, TASK, "control"):
+        path = tmp_path / f"{c.variant}-{c.condition.replace(':', '_')}.bddl"
+        path.write_text(c.bddl)
+        parsed = robosuite_parse_problem(str(path))
+        assert [tuple(p) for p in parsed["goal_state"]] == list(c.goal)
+        assert " ".join(parsed["language_instruction"]) == c.language.lower()
+        # Everything but the language, the objects of interest and the goal is byte-identical.
+        for block in ("(:regions", "(:objects", "(:init", "(:fixtures"):
+            s, e = cases.find_block(original, block)
+            assert original[s:e] in c.bddl
+    for c in swaps:
+        noun = c.goal[0][1][:-2].replace("_", " ")
+        assert noun in c.language and "alphabet soup" not in c.language
+        assert c.original_goal == (("in", "alphabet_soup_1", "basket_1_contain_region"),)
+    controls = cases.cases(SUITE, TASK, "control")
+    assert all(c.goal == c.original_goal and "alphabet soup" in c.language and c.language != "pick up the alphabet soup and place it in the basket" for c in controls)
+
+
+def test_conditions_a_scene_cannot_give_are_refused_by_name():
+    with pytest.raises(cases.CaseError, match="gives no break:destination"):
+        cases.cases(SUITE, TASK, "break:destination")
+    with pytest.raises(cases.CaseError, match="unknown condition 'break:colour'"):
+        cases.cases(SUITE, TASK, "break:colour")
+    with pytest.raises(cases.CaseError, match="task 10 is not in libero_object, expected 0..9"):
+        cases.cases(SUITE, 10, "clean")
+    # A break can name its object (the paper's per-object swaps): one case, renumbered.
+    milk = cases.cases(SUITE, TASK, "break:target_object=milk")
+    assert [(c.variant, c.goal, c.condition) for c in milk] == [(0, (("in", "milk_1", "basket_1_contain_region"),), "break:target_object=milk")]
+    with pytest.raises(cases.CaseError, match="no break:target_object names 'ketchup'; expected one of butter, cream_cheese, milk, salad_dressing, tomato_sauce"):
+        cases.cases(SUITE, TASK, "break:target_object=ketchup")
+    # libero_spatial: the other black bowl, named by where it stands (a spatial relation).
+    rel = cases.cases("libero_spatial", 0, "break:spatial_relation")
+    assert [c.goal for c in rel] == [(("on", "akita_black_bowl_2", "plate_1"),)]
+    assert rel[0].language == "pick up the black bowl next to the ramekin and place it on the plate"
+
+
+def test_cases_cli_lists_every_case_with_its_diff():
+    out = libero("cases", "--suite", SUITE, "--task", "0", "--conditions", "break:target_object,break:pro_task").stdout
+    assert sum(line.startswith(f"{SUITE}/0/break:target_object/") for line in out.splitlines()) == 5
+    assert "+    (And (in milk_1 basket_1_contain_region))" in out
+    # LIBERO-PRO's task perturbation of task 0, prompted with its own BDDL language.
+    assert f"{SUITE}/0/break:pro_task/0" in out and "'pick the cream cheese and place it in the basket'" in out
+
+
+# ---- episodes: outcomes by LIBERO's predicates ----------------------------------------------
+
+
+def test_the_stand_in_does_the_original_task_so_a_swap_counts_old_not_new():
+    clean = cases.cases(SUITE, TASK, "clean")[0]
+    swap = cases.cases(SUITE, TASK, "break:target_object")[0]
+    pol = standin.StandInPolicy(SUITE, TASK)
+    e1 = lenv.LiberoEnv(clean, ["observation/image"], 64, 64)
+    e2 = lenv.LiberoEnv(swap, ["observation/image"], 64, 64)
+    try:
+        a = campaign.run_episode(e1, clean, pol, None, "frozen", 7, 0, 5, 280, privileged=True)
+        b = campaign.run_episode(e2, swap, pol, None, "frozen", 7, 0, 5, 280, privileged=True)
+    finally:
+        e1.close()
+        e2.close()
+    assert a["outcome"] == "success" and not a["timed_out"]
+    assert b["outcome"] == "old" and not b["timed_out"]
+    # Same scene, same policy, same actions: the episode is the same up to its end.
+    assert a["tcp_track"][0] == b["tcp_track"][0] and a["steps"] == b["steps"]
+
+
+def test_a_malformed_answer_from_the_policy_is_refused_by_name():
+    with pytest.raises(lpolicy.PolicyError, match=r"'actions' has shape \(10, 6\); expected \(H, 7\)"):
+        lpolicy.check_actions({"actions": np.zeros((10, 6))}, "x")
+    with pytest.raises(lpolicy.PolicyError, match="no 'actions'"):
+        lpolicy.check_actions({"action": np.zeros((10, 7))}, "x")
+    with pytest.raises(lpolicy.PolicyError, match="NaN"):
+        lpolicy.check_actions({"actions": np.full((2, 7), np.nan)}, "x")
+    with pytest.raises(lpolicy.PolicyError, match="expected ws://HOST:PORT"):
+        lpolicy.WebsocketPolicy("http://localhost")
+    with pytest.raises(lpolicy.PolicyError, match="no policy server answered"):
+        lpolicy.WebsocketPolicy(f"ws://127.0.0.1:{free_port()}", connect_timeout=0.5)
+
+
+# ---- the whole loop ---------------------------------------------------------------------------
+
+
+def test_collect_train_evaluate_through_bas_serve_and_report(tmp_path, standin_server, serve_for):
+    _, url = standin_server
+    records = tmp_path / "records.json"
+    libero("collect", "--suite", SUITE, "--task", "0", "--policy", url, "--rollouts", "2", "--stride", "2", "--privileged", *SMALL, "--out", str(records))
+    recs = json.load(open(records))
+    assert len(recs) >= 10 and {r["split"] for r in recs} == {"train", "val"}
+    assert all(len(r["clean_base_action"]) == 70 and r["clean_instruction"] != r["break_instruction"] for r in recs)
+    ckpt = tmp_path / "ckpt"
+    t = subprocess.run([str(BAS), "train", "--records", str(records), "--out", str(ckpt), "--action-dim", "7", "--epochs", "5", "--quiet"], env=ENV, capture_output=True, text=True, timeout=600)
+    assert t.returncode == 0, t.stderr
+    service = f"pytest/libero/{os.getpid()}"
+    serve_for(ckpt, service)
+    out = tmp_path / "campaign"
+    libero("eval", "--suite", SUITE, "--task", "0", "--policy", url, "--service", service, "--checkpoint", str(ckpt), "--arms", "frozen,core", "--conditions", "clean,break:target_object", "--episodes", "2", "--privileged", *SMALL, "--out", str(out))
+    rs = rows(out)
+    assert len(rs) == 8
+    # Paired: every arm met the same init state and scene seed, and started from the same pose.
+    by = {}
+    for r in rs:
+        by.setdefault((r["condition"], r["seed"], r["episode"]), []).append(r)
+    for group in by.values():
+        assert len(group) == 2 and len({(r["init_state"], r["episode_seed"], json.dumps(r["tcp_track"][0])) for r in group}) == 1
+    frozen_swaps = [r for r in rs if r["arm"] == "frozen" and r["condition"] == "break:target_object"]
+    assert all(r["outcome"] in ("old", "other_or_timeout") for r in frozen_swaps)
+    assert all(len(r["latency_us"]) == r["chunks"] for r in rs)
+    rep = subprocess.run([str(BAS), "report", "--campaign", str(out)], env=ENV, capture_output=True, text=True, timeout=120)
+    assert rep.returncode == 0, rep.stderr
+    assert "| libero_object/0 | core | break:target_object |" in rep.stdout and "8 of 8 episodes" in rep.stdout
+
+
+def test_resume_after_a_kill_and_a_dead_server_lose_no_finished_episode(tmp_path, standin_server):
+    proc, url = standin_server
+    out = tmp_path / "c"
+    args = ["eval", "--suite", SUITE, "--task", "0", "--policy", url, "--arms", "frozen", "--conditions", "clean", "--episodes", "4", "--privileged", *SMALL, "--out", str(out)]
+    libero(*args, "--limit", "1")
+    assert len(rows(out)) == 1
+    # A torn last line (killed mid-write) is cut off and that episode runs again.
+    with open(out / "episodes.jsonl", "a") as f:
+        f.write('{"task": "libero_object/0", "cond')
+    libero(*args, "--limit", "1")
+    assert [r["episode"] for r in rows(out)] == [0, 1]
+    # The server dies in the middle of the campaign: it stops with an error naming the server;
+    # every episode finished before stays, none is half-written.
+    run = subprocess.Popen([sys.executable, "-m", "bas_py.libero", *args], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while len(rows(out)) < 3 and time.time() < deadline and run.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    _, err = run.communicate(timeout=120)
+    assert run.returncode == 2 and f"the policy server at {url} went away" in err, err
+    assert [r["episode"] for r in rows(out)] == [0, 1, 2]
+    # Another plan in the same directory is refused by what differs.
+    p = libero(*[a if a != "4" else "5" for a in args], "--connect-timeout", "1", check=False)
+    assert p.returncode == 2 and "episodes differ" in p.stderr, p.stderr
