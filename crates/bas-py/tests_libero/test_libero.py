@@ -221,3 +221,14 @@ def test_resume_after_a_kill_and_a_dead_server_lose_no_finished_episode(tmp_path
     # Another plan in the same directory is refused by what differs.
     p = libero(*[a if a != "4" else "5" for a in args], "--connect-timeout", "1", check=False)
     assert p.returncode == 2 and "episodes differ" in p.stderr, p.stderr
+
+
+def test_workers_run_the_same_episodes_as_one_process(tmp_path, standin_server):
+    _, url = standin_server
+    common = ["eval", "--suite", SUITE, "--task", "0", "--policy", url, "--arms", "frozen", "--conditions", "clean,break:target_object", "--episodes", "2", "--privileged", *SMALL]
+    libero(*common, "--out", str(tmp_path / "one"))
+    libero(*common, "--workers", "2", "--out", str(tmp_path / "two"))
+    same = lambda r: (r["task"], r["condition"], r["arm"], r["seed"], r["episode"], r["outcome"], r["steps"], r["init_state"], r["case"], json.dumps(r["tcp_track"]))  # noqa: E731
+    one, two = sorted(map(same, rows(tmp_path / "one"))), sorted(map(same, rows(tmp_path / "two")))
+    assert len(one) == 4 and one == two
+    assert json.load(open(tmp_path / "two" / "meta.json"))["workers"] == 2

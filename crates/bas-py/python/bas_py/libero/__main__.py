@@ -59,6 +59,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     e.add_argument("--checkpoint", default=None, help="the core's checkpoint for arms without @DIR (in process)")
     e.add_argument("--out", required=True)
     e.add_argument("--limit", type=int, default=None, help="run at most this many episodes now (the rest on the next run)")
+    e.add_argument("--workers", type=int, default=1, help="episodes in parallel processes, each with its own environments and policy connection (default 1)")
 
     k = sub.add_parser("collect", help="triplet records from the policy on LIBERO states")
     _common(k)
@@ -117,14 +118,14 @@ def _dispatch(a) -> int:
     if a.cmd == "eval":
         import bas_py
 
-        from .campaign import Calibration, make_plan, run_campaign
+        from .campaign import make_plan, run_campaign
         from .store import Store
 
         settings = {"libero": {"suite": a.suite, "replan_steps": a.replan_steps, "max_steps": a.max_steps, "cameras": a.cameras, "render_size": a.render_size, "image_size": a.image_size, "privileged": a.privileged}}
         plan = make_plan(a.suite, a.task, a.conditions, a.arms, a.seeds, a.episodes, a.checkpoint, settings, bas_py.MODES)
         Store(a.out, plan).close()  # another plan in --out is refused before the policy is asked
-        policy = connect(a.policy, a.connect_timeout)
-        store = run_campaign(a.out, plan, policy, Calibration(a.service), a.replan_steps, a.cameras, a.render_size, a.image_size, a.max_steps, a.privileged, limit=a.limit)
+        connect(a.policy, a.connect_timeout)  # a policy that is not there is named before any worker starts
+        store = run_campaign(a.out, plan, a.policy, a.service, a.replan_steps, a.cameras, a.render_size, a.image_size, a.max_steps, a.privileged, limit=a.limit, workers=a.workers, connect_timeout=a.connect_timeout)
         print(f"{len(store.rows)} episodes in {a.out}; `bas report --campaign {a.out}` prints the tables")
         return 0
     from .collect import collect

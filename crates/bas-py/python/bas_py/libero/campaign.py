@@ -140,40 +140,136 @@ def make_plan(suite: str, tasks: Sequence[int], conditions: Sequence[str], arms:
     }
 
 
-def run_campaign(out: str, plan: Dict, policy, calibration: Calibration, replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int] = None, privileged: bool = False, progress: Callable[[str], None] = print, limit: Optional[int] = None) -> Store:
-    """Runs every episode of ``plan`` not yet in ``out`` (``limit``: at most that many now)."""
+class EpisodeRunner:
+    """Runs keys of a plan: one environment per case (built on first use), the policy, the
+    arms' calibration. A worker process holds one of its own."""
+
+    def __init__(self, out: str, plan: Dict, policy_spec: str, connect_timeout: float, service: Optional[str], replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int], privileged: bool, policy=None):
+        from .policy import connect
+
+        self.out, self.plan = out, plan
+        self.policy = policy if policy is not None else connect(policy_spec, connect_timeout)
+        self.calibration = Calibration(service)
+        self.by_arm = {a["name"]: a for a in plan["arms"]}
+        self.envs: Dict[str, LiberoEnv] = {}
+        self.opts = (replan_steps, cameras, render_size, image_size, budget, privileged)
+
+    def run(self, key) -> Dict:
+        task, condition, arm_name, seed, episode = key
+        replan_steps, cameras, render_size, image_size, budget, privileged = self.opts
+        suite, t = parse_task_label(task)
+        cs = cases_mod.cases(suite, t, condition)
+        case = cs[episode % len(cs)]
+        if case.id not in self.envs:
+            self.envs[case.id] = LiberoEnv(case, cameras, render_size, image_size, workdir=os.path.join(self.out, "bddl"))
+        a = self.by_arm[arm_name]
+        row = run_episode(self.envs[case.id], case, self.policy, self.calibration.for_arm(a), a["mode"], seed, episode, replan_steps, budget or max_steps(suite), privileged)
+        return {"task": task, "condition": condition, "arm": arm_name, "seed": seed, "episode": episode, **row}
+
+    def close(self) -> None:
+        for e in self.envs.values():
+            e.close()
+        self.envs.clear()
+
+
+#: What a worker's error is raised as in the driver.
+_ERRORS = {"PolicyError": PolicyError, "CaseError": cases_mod.CaseError}
+
+
+def _worker(kwargs: Dict, todo, results) -> None:
+    runner = None
+    try:
+        runner = EpisodeRunner(**kwargs)
+        while True:
+            key = todo.get()
+            if key is None:
+                break
+            results.put(("row", runner.run(tuple(key))))
+    except Exception as e:  # reported to the driver, which stops the campaign with it
+        results.put(("error", type(e).__name__, str(e)))
+    finally:
+        if runner is not None:
+            runner.close()
+        results.put(("done", None))
+
+
+def run_campaign(out: str, plan: Dict, policy_spec: str, service: Optional[str], replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int] = None, privileged: bool = False, progress: Callable[[str], None] = print, limit: Optional[int] = None, workers: int = 1, connect_timeout: float = 60.0) -> Store:
+    """Runs every episode of ``plan`` not yet in ``out`` (``limit``: at most that many now), in
+    ``workers`` processes, each with its own environments and policy connection; the driver
+    alone appends finished episodes to the store, so a failure in one worker loses none."""
+    if workers < 1:
+        raise ValueError(f"--workers {workers}: expected at least 1")
     store = Store(out, plan)
     plan = store.plan
-    envs: Dict[str, LiberoEnv] = {}
-    by_arm = {a["name"]: a for a in plan["arms"]}
-    todo = [k for k in keys(plan) if k not in store.done]
-    progress(f"{len(store.done)} of {len(store.done) + len(todo)} episodes already done in {out}")
+    todo = [k for k in keys(plan) if k not in store.done][: limit if limit is not None else None]
+    progress(f"{len(store.done)} episodes already done in {out}; running {len(todo)} in {workers} worker(s)")
+    kwargs = dict(out=out, plan=plan, policy_spec=policy_spec, connect_timeout=connect_timeout, service=service, replan_steps=replan_steps, cameras=list(cameras), render_size=render_size, image_size=image_size, budget=budget, privileged=privileged)
     t_start = time.perf_counter()
     ran = 0
+
+    def done(row: Dict) -> None:
+        nonlocal ran
+        store.append(row)
+        ran += 1
+        progress(f"{row['task']} {row['condition']} {row['arm']} seed {row['seed']} episode {row['episode']}: {row['outcome']} in {row['steps']} steps")
+
     try:
-        for task, condition, arm_name, seed, episode in todo:
-            if limit is not None and ran >= limit:
-                break
-            suite, t = parse_task_label(task)
-            cs = cases_mod.cases(suite, t, condition)
-            case = cs[episode % len(cs)]
-            if case.id not in envs:
-                envs[case.id] = LiberoEnv(case, cameras, render_size, image_size, workdir=os.path.join(out, "bddl"))
-            a = by_arm[arm_name]
-            cal = calibration.for_arm(a)
-            row = run_episode(envs[case.id], case, policy, cal, a["mode"], seed, episode, replan_steps, budget or max_steps(suite), privileged)
-            store.append({"task": task, "condition": condition, "arm": arm_name, "seed": seed, "episode": episode, **row})
-            ran += 1
-            progress(f"{task} {condition} {arm_name} seed {seed} episode {episode}: {row['outcome']} in {row['steps']} steps")
+        if workers == 1:
+            runner = EpisodeRunner(**kwargs)
+            try:
+                for key in todo:
+                    done(runner.run(key))
+            finally:
+                runner.close()
+        else:
+            _run_parallel(kwargs, todo, workers, done)
     finally:
-        for e in envs.values():
-            e.close()
         wall = time.perf_counter() - t_start
-        meta = {"runner": "bas_py.libero", "machine": platform.processor() or platform.machine(), "wall_s": round(wall, 1), "episodes_run": ran}
+        meta = {"runner": "bas_py.libero", "machine": platform.processor() or platform.machine(), "workers": workers, "wall_s": round(wall, 1), "episodes_run": ran}
         with open(os.path.join(out, "meta.json"), "w") as f:
             json.dump(meta, f, indent=2)
         store.close()
     return store
 
 
-__all__ = ["Calibration", "run_episode", "make_plan", "run_campaign", "PolicyError"]
+def _run_parallel(kwargs: Dict, todo, workers: int, done: Callable[[Dict], None]) -> None:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # MuJoCo's GL context and the websocket do not survive a fork
+    q_todo, q_res = ctx.Queue(), ctx.Queue()
+    for k in todo:
+        q_todo.put(list(k))
+    for _ in range(workers):
+        q_todo.put(None)
+    procs = [ctx.Process(target=_worker, args=(kwargs, q_todo, q_res), daemon=True) for _ in range(workers)]
+    for p in procs:
+        p.start()
+    error = None
+    running = workers
+    try:
+        while running:
+            msg = q_res.get()
+            if msg[0] == "row":
+                done(msg[1])
+            elif msg[0] == "error":
+                if error is None:
+                    error = msg[1:]
+                    while True:  # the others stop after their current episode
+                        try:
+                            q_todo.get_nowait()
+                        except Exception:
+                            break
+                    for _ in range(workers):
+                        q_todo.put(None)
+            else:
+                running -= 1
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.terminate()
+    if error is not None:
+        raise _ERRORS.get(error[0], RuntimeError)(error[1])
+
+
+__all__ = ["Calibration", "EpisodeRunner", "run_episode", "make_plan", "run_campaign", "PolicyError"]
