@@ -232,3 +232,26 @@ def test_workers_run_the_same_episodes_as_one_process(tmp_path, standin_server):
     one, two = sorted(map(same, rows(tmp_path / "one"))), sorted(map(same, rows(tmp_path / "two")))
     assert len(one) == 4 and one == two
     assert json.load(open(tmp_path / "two" / "meta.json"))["workers"] == 2
+
+
+def test_appearance_shifts_change_the_image_not_the_scene_and_are_drawn_per_episode():
+    def looks(condition, seeds):
+        case = cases.cases(SUITE, TASK, condition)[0]
+        e = lenv.LiberoEnv(case, ["observation/image"], 64, 64)
+        try:
+            out = []
+            for seed in seeds:  # one environment, soft-reset: each episode's shift replaces the last
+                e.reset(seed, 0)
+                o = e.observation(case.language)
+                out.append((o["observation/image"].astype(float), o["observation/state"]))
+            return out, case
+        finally:
+            e.close()
+
+    [(clean, state)], _ = looks("clean", [7])
+    for shift in cases.SHIFTS:
+        [(a, sa), (b, _), (again, _)], case = looks(shift, [7, 8, 7])
+        assert case.goal == case.original_goal and not case.is_break
+        assert np.allclose(sa, state), shift  # the same scene and arm
+        assert np.abs(a - clean).mean() > 2.0, shift  # another appearance
+        assert np.array_equal(a, again) and not np.array_equal(a, b), shift  # drawn from the episode's seed

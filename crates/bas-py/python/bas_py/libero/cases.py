@@ -11,6 +11,9 @@ the changed goal (New) and the original one (Old) on the same state.
 - ``break:target_object``: another object of the scene becomes the goal's object.
 - ``break:destination``: the object goes to another place of the scene.
 - ``break:spatial_relation``: another instance of the same kind, named by where it stands.
+- ``shift:light`` / ``shift:background`` / ``shift:camera_noise``: the task as shipped, its
+  appearance shifted through MuJoCo's model (the lights' diffuse strength; the floor's and walls'
+  colour) or the camera (Gaussian pixel noise), drawn per episode from its scene seed.
 - ``break:pro_task`` / ``pro:lan`` / ``pro:swap`` / ``pro:object``: LIBERO-PRO's suites of the
   same task (``<suite>_task`` ...), with their own BDDL files and init states, as LIBERO-PRO
   defines them; its task perturbation changes the goal (a break: Old = the original's), the
@@ -32,7 +35,10 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 BREAKS = ("break:target_object", "break:destination", "break:spatial_relation")
 PRO = {"break:pro_task": "_task", "pro:lan": "_lan", "pro:swap": "_swap", "pro:object": "_object"}
-CONDITIONS = ("clean", "control") + BREAKS + tuple(PRO)
+#: Appearance shifts through MuJoCo's model and the camera (env.py applies them): the task and
+#: its words unchanged, so success is the clean goal's.
+SHIFTS = ("shift:light", "shift:background", "shift:camera_noise")
+CONDITIONS = ("clean", "control") + BREAKS + tuple(PRO) + SHIFTS
 
 #: What a LIBERO object category is called in an instruction, where its name is not that.
 NOUNS = {
@@ -389,6 +395,8 @@ def _cases(suite: str, task: int, condition: str) -> List[Case]:
     base = dict(suite=suite, task=task, name=t.name, original_goal=goal, init_suite=suite)
     if condition == "clean":
         return [Case(condition="clean", variant=0, language=t.language, bddl=text, goal=goal, what="the task as shipped", **base)]
+    if condition in SHIFTS:
+        return [Case(condition=condition, variant=0, language=t.language, bddl=text, goal=goal, what=f"the task as shipped, {condition[6:].replace('_', ' ')} shifted", **base)]
     if condition in PRO:
         pro = suite + PRO[condition]
         ps = _suite(pro)

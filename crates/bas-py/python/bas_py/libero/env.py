@@ -21,6 +21,11 @@ CAMERAS = {"observation/image": "agentview", "observation/wrist_image": "robot0_
 WAIT_STEPS = 10
 STILL = np.array([0.0] * 6 + [-1.0])
 #: Step budgets per suite (vla-eval's and openpi's): an episode that reaches it timed out.
+#: The appearance shifts (cases.SHIFTS): the lights' diffuse strength scaled into one of these
+#: ranges, the background's materials recoloured, Gaussian pixel noise of this sigma (of 255).
+LIGHT_DIM, LIGHT_BRIGHT = (0.25, 0.5), (1.5, 2.0)
+BACKGROUND_MATERIALS = {"floorplane", "walls_mat", "floor", "table_mat", "table_texture"}
+NOISE_SIGMA = 12.0
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
 
 
@@ -81,6 +86,10 @@ class LiberoEnv:
         names = [suite.get_task(i).name for i in range(suite.n_tasks)]
         self.init_states = suite.get_task_init_states(names.index(case.name))
         self.obs: Dict = {}
+        model = self.env.env.sim.model
+        self._light = np.array(model.light_diffuse)
+        self._rgba = np.array(model.mat_rgba)
+        self._noise: Optional[np.random.Generator] = None
 
     def close(self) -> None:
         self.env.close()
@@ -93,7 +102,28 @@ class LiberoEnv:
         self.env.seed(int(env_seed) % 2**32)
         self.env.reset()
         self.obs = self.env.set_init_state(self.init_states[init_index])
+        self._shift(np.random.default_rng([int(env_seed) % 2**63, init_index, 0xB45]))
         return self.obs
+
+    def _shift(self, rng: np.random.Generator) -> None:
+        """The case's appearance shift for this episode (the model restored first: a soft reset
+        keeps the model, so an earlier episode's shift would stay)."""
+        import mujoco
+
+        model = self.env.env.sim.model
+        model.light_diffuse[:] = self._light
+        model.mat_rgba[:] = self._rgba
+        self._noise = None
+        shift = self.case.condition
+        if shift == "shift:light":
+            model.light_diffuse[:] = self._light * rng.choice([rng.uniform(*LIGHT_DIM), rng.uniform(*LIGHT_BRIGHT)])
+        elif shift == "shift:background":
+            raw = model._model
+            for i in range(raw.nmat):
+                if mujoco.mj_id2name(raw, mujoco.mjtObj.mjOBJ_MATERIAL, i) in BACKGROUND_MATERIALS:
+                    model.mat_rgba[i, :3] = rng.uniform(0.15, 1.0, size=3)
+        elif shift == "shift:camera_noise":
+            self._noise = rng
 
     def step(self, action: np.ndarray) -> Dict:
         self.obs, _, _, _ = self.env.step(np.asarray(action, dtype=np.float64).tolist())
@@ -119,7 +149,10 @@ class LiberoEnv:
         out: Dict = {}
         for key in self.cameras:
             img = sim.render(camera_name=CAMERAS[key], width=self.render_size, height=self.render_size)
-            out[key] = resize_with_pad(np.ascontiguousarray(img[::-1, ::-1]), self.image_size)
+            img = resize_with_pad(np.ascontiguousarray(img[::-1, ::-1]), self.image_size)
+            if self._noise is not None:
+                img = np.clip(img + self._noise.normal(0.0, NOISE_SIGMA, img.shape), 0, 255).astype(np.uint8)
+            out[key] = img
         out["observation/state"] = self.state8()
         out["prompt"] = prompt
         if privileged:
