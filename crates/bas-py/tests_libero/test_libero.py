@@ -24,7 +24,7 @@ SUITE, TASK = "libero_object", 0
 SMALL = ["--cameras", "observation/image", "--render-size", "64", "--image-size", "64"]
 ENV = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", "XDG_RUNTIME_DIR": os.environ.get("XDG_RUNTIME_DIR", "/tmp")}
 
-from bas_py.libero import campaign, cases, env as lenv, policy as lpolicy, standin, store  # noqa: E402
+from bas_py.libero import campaign, cases, env as lenv, policy as lpolicy, standin  # noqa: E402
 
 
 def free_port() -> int:

@@ -17,7 +17,7 @@ import os
 import platform
 import time
 from collections import deque
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, Optional, Sequence
 
 import numpy as np
 
@@ -74,7 +74,8 @@ def run_episode(env: LiberoEnv, case: cases_mod.Case, policy, calibrator, mode: 
         raise cases_mod.CaseError(f"{case.id}: its goal already holds at init state {init_index}; the case cannot tell New from a still arm")
     row = {"outcome": "other_or_timeout", "episode_seed": ep_seed, "steps": 0, "timed_out": False, "chunks": 0, "first_chunk": [], "prefix": [], "tau": [], "residual_norm": [], "latency_us": [], "tcp_track": [], "case": case.id, "init_state": init_index, "policy_ms": []}
     plan: deque = deque()
-    policy.reset() if hasattr(policy, "reset") else None
+    if hasattr(policy, "reset"):
+        policy.reset()
     for t in range(budget):
         if not plan:
             row["tcp_track"].append([t, [round(float(x), 4) for x in env.obs["robot0_eef_pos"]]])

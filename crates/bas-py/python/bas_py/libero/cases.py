@@ -361,11 +361,6 @@ def _check_task(s, suite: str, task: int) -> None:
         raise CaseError(f"task {task} is not in {suite}, expected 0..{s.n_tasks - 1}")
 
 
-def task_names(suite: str) -> List[str]:
-    s = _suite(suite)
-    return [s.get_task(i).name for i in range(s.n_tasks)]
-
-
 def cases(suite: str, task: int, condition: str) -> List[Case]:
     """Every case of ``condition`` on ``suite``'s task ``task``, in a fixed order (episode e of a
     campaign uses case e mod len). ``break:...=NAME`` keeps the cases whose changed goal names
@@ -427,14 +422,3 @@ def _cases(suite: str, task: int, condition: str) -> List[Case]:
         Case(condition=condition, variant=k, language=l, bddl=rewrite(text, l, g, interest), goal=tuple(tuple(p) for p in g), what=w, **base)
         for k, (l, g, interest, w) in enumerate(made)
     ]
-
-
-def available(suite: str, task: int) -> Dict[str, int]:
-    """How many cases each condition has on this task (0 where the scene gives none)."""
-    out = {}
-    for c in CONDITIONS:
-        try:
-            out[c] = len(cases(suite, task, c))
-        except CaseError:
-            out[c] = 0
-    return out

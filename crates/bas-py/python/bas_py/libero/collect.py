@@ -12,7 +12,6 @@ import os
 from collections import deque
 from typing import Optional, Sequence
 
-import numpy as np
 
 from . import cases as cm
 from .env import STILL, WAIT_STEPS, LiberoEnv, max_steps
