@@ -255,3 +255,24 @@ def test_appearance_shifts_change_the_image_not_the_scene_and_are_drawn_per_epis
         assert np.allclose(sa, state), shift  # the same scene and arm
         assert np.abs(a - clean).mean() > 2.0, shift  # another appearance
         assert np.array_equal(a, again) and not np.array_equal(a, b), shift  # drawn from the episode's seed
+
+
+def test_a_worker_killed_mid_episode_stops_the_campaign_by_name_and_loses_nothing(tmp_path, standin_server):
+    _, url = standin_server
+    out = tmp_path / "w"
+    args = ["eval", "--suite", SUITE, "--task", "0", "--policy", url, "--arms", "frozen", "--conditions", "clean", "--episodes", "6", "--workers", "2", "--privileged", *SMALL, "--out", str(out)]
+    run = subprocess.Popen([sys.executable, "-m", "bas_py.libero", *args], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while (not (out / "episodes.jsonl").exists() or len(rows(out)) < 1) and time.time() < deadline and run.poll() is None:
+        time.sleep(0.2)
+    children = subprocess.run(["pgrep", "-P", str(run.pid)], capture_output=True, text=True).stdout.split()
+    workers = [int(p) for p in children if "spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes().decode(errors="replace")]
+    assert len(workers) == 2, children
+    os.kill(workers[0], signal.SIGKILL)
+    _, err = run.communicate(timeout=300)
+    assert run.returncode == 2 and "exited with code -9 in the middle of its episode" in err, err
+    done = rows(out)
+    assert 1 <= len(done) < 6 and len({r["episode"] for r in done}) == len(done)
+    # The campaign resumes where it stopped and ends with every episode once.
+    libero(*args)
+    assert sorted(r["episode"] for r in rows(out)) == [0, 1, 2, 3, 4, 5]

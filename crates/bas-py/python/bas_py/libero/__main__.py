@@ -78,13 +78,14 @@ def main(argv: Optional[List[str]] = None) -> int:
     s.add_argument("--horizon", type=int, default=10)
 
     a = ap.parse_args(argv)
+    from .campaign import WorkerError
     from .cases import CaseError
     from .policy import PolicyError
     from .store import StoreError
 
     try:
         return _dispatch(a)
-    except (CaseError, PolicyError, StoreError, ValueError, FileNotFoundError) as err:
+    except (CaseError, PolicyError, StoreError, WorkerError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 

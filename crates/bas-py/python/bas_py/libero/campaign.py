@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import queue
 import time
 from collections import deque
 from typing import Callable, Dict, Optional, Sequence
@@ -173,11 +174,15 @@ class EpisodeRunner:
         self.envs.clear()
 
 
+class WorkerError(RuntimeError):
+    """A worker process failed with something other than the policy or a case."""
+
+
 #: What a worker's error is raised as in the driver.
 _ERRORS = {"PolicyError": PolicyError, "CaseError": cases_mod.CaseError}
 
 
-def _worker(kwargs: Dict, todo, results) -> None:
+def _worker(index: int, kwargs: Dict, todo, results) -> None:
     runner = None
     try:
         runner = EpisodeRunner(**kwargs)
@@ -191,7 +196,7 @@ def _worker(kwargs: Dict, todo, results) -> None:
     finally:
         if runner is not None:
             runner.close()
-        results.put(("done", None))
+        results.put(("done", index))
 
 
 def run_campaign(out: str, plan: Dict, policy_spec: str, service: Optional[str], replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int] = None, privileged: bool = False, progress: Callable[[str], None] = print, limit: Optional[int] = None, workers: int = 1, connect_timeout: float = 60.0) -> Store:
@@ -242,35 +247,48 @@ def _run_parallel(kwargs: Dict, todo, workers: int, done: Callable[[Dict], None]
         q_todo.put(list(k))
     for _ in range(workers):
         q_todo.put(None)
-    procs = [ctx.Process(target=_worker, args=(kwargs, q_todo, q_res), daemon=True) for _ in range(workers)]
+    procs = [ctx.Process(target=_worker, args=(i, kwargs, q_todo, q_res), daemon=True) for i in range(workers)]
     for p in procs:
         p.start()
     error = None
-    running = workers
+    running = set(range(workers))
+
+    def stop() -> None:  # the others stop after their current episode
+        while True:
+            try:
+                q_todo.get_nowait()
+            except queue.Empty:
+                break
+        for _ in range(workers):
+            q_todo.put(None)
+
     try:
         while running:
-            msg = q_res.get()
+            try:
+                msg = q_res.get(timeout=1.0)
+            except queue.Empty:
+                # A worker that died without a word (killed, crashed in MuJoCo) stops the campaign.
+                for i in [i for i in running if not procs[i].is_alive() and procs[i].exitcode not in (0, None)]:
+                    running.discard(i)
+                    if error is None:
+                        error = ("WorkerError", f"LIBERO worker {i} exited with code {procs[i].exitcode} in the middle of its episode")
+                        stop()
+                continue
             if msg[0] == "row":
                 done(msg[1])
             elif msg[0] == "error":
                 if error is None:
                     error = msg[1:]
-                    while True:  # the others stop after their current episode
-                        try:
-                            q_todo.get_nowait()
-                        except Exception:
-                            break
-                    for _ in range(workers):
-                        q_todo.put(None)
+                    stop()
             else:
-                running -= 1
+                running.discard(msg[1])
     finally:
         for p in procs:
             p.join(timeout=30)
             if p.is_alive():
                 p.terminate()
     if error is not None:
-        raise _ERRORS.get(error[0], RuntimeError)(error[1])
+        raise _ERRORS.get(error[0], WorkerError)(error[1])
 
 
-__all__ = ["Calibration", "EpisodeRunner", "run_episode", "make_plan", "run_campaign", "PolicyError"]
+__all__ = ["Calibration", "EpisodeRunner", "WorkerError", "run_episode", "make_plan", "run_campaign", "PolicyError"]
