@@ -164,6 +164,28 @@ def test_a_malformed_answer_from_the_policy_is_refused_by_name():
         lpolicy.WebsocketPolicy(f"ws://127.0.0.1:{free_port()}", connect_timeout=0.5)
 
 
+def test_a_policy_that_does_not_answer_in_time_is_given_up_on_by_name():
+    import threading
+
+    from openpi_client.base_policy import BasePolicy
+    from openpi_server import WebsocketPolicyServer
+
+    class Slow(BasePolicy):
+        def infer(self, obs):
+            time.sleep(3.0)
+            return {"actions": np.zeros((10, 7), np.float32)}
+
+    port = free_port()
+    threading.Thread(target=WebsocketPolicyServer(Slow(), host="127.0.0.1", port=port).serve_forever, daemon=True).start()
+    pol = lpolicy.WebsocketPolicy(f"ws://127.0.0.1:{port}", connect_timeout=30, infer_timeout=0.5)
+    t0 = time.time()
+    with pytest.raises(lpolicy.PolicyError, match=r"^the policy server at ws://127.0.0.1:\d+ gave no answer within 0.5 s \(--infer-timeout\)$"):
+        pol.infer({"prompt": "x"})
+    assert time.time() - t0 < 2.0
+    with pytest.raises(lpolicy.PolicyError, match="expected seconds > 0"):
+        lpolicy.WebsocketPolicy(f"ws://127.0.0.1:{port}", infer_timeout=0)
+
+
 # ---- the whole loop ---------------------------------------------------------------------------
 
 

@@ -37,6 +37,7 @@ def _run(p: argparse.ArgumentParser) -> None:
     p.add_argument("--image-size", type=int, default=224, help="the size sent, padded resize (openpi: 224)")
     p.add_argument("--privileged", action="store_true", help="also send every object's position as bas/object/<name> (the stand-in policy reads them)")
     p.add_argument("--connect-timeout", type=float, default=60.0, help="seconds to wait for the policy server's /healthz (default 60)")
+    p.add_argument("--infer-timeout", type=float, default=300.0, help="seconds one inference may take before the run stops (default 300: a JAX policy compiles on its first call)")
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -125,13 +126,13 @@ def _dispatch(a) -> int:
         settings = {"libero": {"suite": a.suite, "replan_steps": a.replan_steps, "max_steps": a.max_steps, "cameras": a.cameras, "render_size": a.render_size, "image_size": a.image_size, "privileged": a.privileged}}
         plan = make_plan(a.suite, a.task, a.conditions, a.arms, a.seeds, a.episodes, a.checkpoint, settings, bas_py.MODES)
         Store(a.out, plan).close()  # another plan in --out is refused before the policy is asked
-        connect(a.policy, a.connect_timeout)  # a policy that is not there is named before any worker starts
-        store = run_campaign(a.out, plan, a.policy, a.service, a.replan_steps, a.cameras, a.render_size, a.image_size, a.max_steps, a.privileged, limit=a.limit, workers=a.workers, connect_timeout=a.connect_timeout)
+        connect(a.policy, a.connect_timeout, a.infer_timeout)  # a policy that is not there is named before any worker starts
+        store = run_campaign(a.out, plan, a.policy, a.service, a.replan_steps, a.cameras, a.render_size, a.image_size, a.max_steps, a.privileged, limit=a.limit, workers=a.workers, connect_timeout=a.connect_timeout, infer_timeout=a.infer_timeout)
         print(f"{len(store.rows)} episodes in {a.out}; `bas report --campaign {a.out}` prints the tables")
         return 0
     from .collect import collect
 
-    policy = connect(a.policy, a.connect_timeout)
+    policy = connect(a.policy, a.connect_timeout, a.infer_timeout)
     n = collect(a.suite, a.task, policy, a.break_, a.rollouts, a.stride, a.val_fraction, a.out, a.replan_steps, a.cameras, a.render_size, a.image_size, a.max_steps, a.privileged)
     print(f"{n} triplet records in {a.out}; then: bas train --records {a.out} --out CKPT --action-dim 7")
     return 0

@@ -146,11 +146,11 @@ class EpisodeRunner:
     """Runs keys of a plan: one environment per case (built on first use), the policy, the
     arms' calibration. A worker process holds one of its own."""
 
-    def __init__(self, out: str, plan: Dict, policy_spec: str, connect_timeout: float, service: Optional[str], replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int], privileged: bool, policy=None):
+    def __init__(self, out: str, plan: Dict, policy_spec: str, connect_timeout: float, infer_timeout: float, service: Optional[str], replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int], privileged: bool):
         from .policy import connect
 
         self.out, self.plan = out, plan
-        self.policy = policy if policy is not None else connect(policy_spec, connect_timeout)
+        self.policy = connect(policy_spec, connect_timeout, infer_timeout)
         self.calibration = Calibration(service)
         self.by_arm = {a["name"]: a for a in plan["arms"]}
         self.envs: Dict[str, LiberoEnv] = {}
@@ -199,7 +199,7 @@ def _worker(index: int, kwargs: Dict, todo, results) -> None:
         results.put(("done", index))
 
 
-def run_campaign(out: str, plan: Dict, policy_spec: str, service: Optional[str], replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int] = None, privileged: bool = False, progress: Callable[[str], None] = print, limit: Optional[int] = None, workers: int = 1, connect_timeout: float = 60.0) -> Store:
+def run_campaign(out: str, plan: Dict, policy_spec: str, service: Optional[str], replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int] = None, privileged: bool = False, progress: Callable[[str], None] = print, limit: Optional[int] = None, workers: int = 1, connect_timeout: float = 60.0, infer_timeout: float = 300.0) -> Store:
     """Runs every episode of ``plan`` not yet in ``out`` (``limit``: at most that many now), in
     ``workers`` processes, each with its own environments and policy connection; the driver
     alone appends finished episodes to the store, so a failure in one worker loses none."""
@@ -209,7 +209,7 @@ def run_campaign(out: str, plan: Dict, policy_spec: str, service: Optional[str],
     plan = store.plan
     todo = [k for k in keys(plan) if k not in store.done][: limit if limit is not None else None]
     progress(f"{len(store.done)} episodes already done in {out}; running {len(todo)} in {workers} worker(s)")
-    kwargs = dict(out=out, plan=plan, policy_spec=policy_spec, connect_timeout=connect_timeout, service=service, replan_steps=replan_steps, cameras=list(cameras), render_size=render_size, image_size=image_size, budget=budget, privileged=privileged)
+    kwargs = dict(out=out, plan=plan, policy_spec=policy_spec, connect_timeout=connect_timeout, infer_timeout=infer_timeout, service=service, replan_steps=replan_steps, cameras=list(cameras), render_size=render_size, image_size=image_size, budget=budget, privileged=privileged)
     t_start = time.perf_counter()
     ran = 0
 

@@ -9,6 +9,7 @@ written stay written.
 from __future__ import annotations
 
 import importlib
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -20,6 +21,9 @@ import numpy as np
 ACTION_DIM = 7
 #: How long to wait for a server's /healthz before giving up (s).
 CONNECT_TIMEOUT_S = 60.0
+#: How long one inference may take before the campaign stops (s): generous, a JAX policy compiles
+#: on its first call.
+INFER_TIMEOUT_S = 300.0
 
 
 class PolicyError(RuntimeError):
@@ -47,7 +51,10 @@ def check_actions(out: Any, where: str) -> np.ndarray:
 class WebsocketPolicy:
     """A policy behind openpi's websocket protocol (openpi-client as the client)."""
 
-    def __init__(self, url: str, connect_timeout: float = CONNECT_TIMEOUT_S):
+    def __init__(self, url: str, connect_timeout: float = CONNECT_TIMEOUT_S, infer_timeout: float = INFER_TIMEOUT_S):
+        if not infer_timeout > 0:
+            raise PolicyError(f"infer timeout {infer_timeout}: expected seconds > 0")
+        self.infer_timeout = infer_timeout
         u = urlparse(url)
         if u.scheme not in ("ws", "wss") or not u.hostname or not u.port:
             raise PolicyError(f"policy address {url!r}: expected ws://HOST:PORT")
@@ -73,11 +80,34 @@ class WebsocketPolicy:
             raise PolicyError(f"policy server at {url}: {e}") from None
         self.metadata = self._client.get_server_metadata()
 
+    def _call(self, obs: Dict) -> Dict:
+        """openpi-client's infer, on a daemon thread: its recv has no timeout, so a call that
+        overruns is given up on (and cannot hold the process at exit)."""
+        out: list = []
+
+        def call():
+            try:
+                out.append((True, self._client.infer(obs)))
+            except BaseException as e:  # handed to the caller's thread
+                out.append((False, e))
+
+        t = threading.Thread(target=call, daemon=True)
+        t.start()
+        t.join(self.infer_timeout)
+        if not out:
+            raise PolicyError(f"the policy server at {self.url} gave no answer within {self.infer_timeout:g} s (--infer-timeout)")
+        ok, value = out[0]
+        if not ok:
+            raise value
+        return value
+
     def infer(self, obs: Dict) -> Dict:
         import websockets.exceptions
 
         try:
-            return self._client.infer(obs)
+            return self._call(obs)
+        except PolicyError:
+            raise
         except RuntimeError as e:
             # openpi's server sends its traceback as a text frame; its last line is the error.
             last = str(e).strip().splitlines()[-1] if str(e).strip() else "no message"
@@ -110,8 +140,8 @@ class InProcessPolicy:
             self.inner.reset()
 
 
-def connect(spec: str, connect_timeout: float = CONNECT_TIMEOUT_S):
+def connect(spec: str, connect_timeout: float = CONNECT_TIMEOUT_S, infer_timeout: float = INFER_TIMEOUT_S):
     """``ws://HOST:PORT`` or ``MODULE:ATTR``."""
     if spec.startswith(("ws://", "wss://")):
-        return WebsocketPolicy(spec, connect_timeout)
+        return WebsocketPolicy(spec, connect_timeout, infer_timeout)
     return InProcessPolicy(spec)
