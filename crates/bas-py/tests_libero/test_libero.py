@@ -24,7 +24,7 @@ SUITE, TASK = "libero_object", 0
 SMALL = ["--cameras", "observation/image", "--render-size", "64", "--image-size", "64"]
 ENV = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl", "XDG_RUNTIME_DIR": os.environ.get("XDG_RUNTIME_DIR", "/tmp")}
 
-from bas_py.libero import campaign, cases, env as lenv, policy as lpolicy, standin  # noqa: E402
+from bas_py.libero import campaign, cases, env as lenv, policy as lpolicy, preserve, standin  # noqa: E402
 
 
 def free_port() -> int:
@@ -202,21 +202,28 @@ def test_collect_train_evaluate_through_bas_serve_and_report(tmp_path, standin_s
     service = f"pytest/libero/{os.getpid()}"
     serve_for(ckpt, service)
     out = tmp_path / "campaign"
-    libero("eval", "--suite", SUITE, "--task", "0", "--policy", url, "--service", service, "--checkpoint", str(ckpt), "--arms", "frozen,core", "--conditions", "clean,break:target_object", "--episodes", "2", "--privileged", *SMALL, "--out", str(out))
+    libero("eval", "--suite", SUITE, "--task", "0", "--policy", url, "--service", service, "--checkpoint", str(ckpt), "--arms", "frozen,core,full", "--conditions", "clean,break:target_object", "--episodes", "2", "--privileged", *SMALL, "--out", str(out))
     rs = rows(out)
-    assert len(rs) == 8
+    assert len(rs) == 12
     # Paired: every arm met the same init state and scene seed, and started from the same pose.
     by = {}
     for r in rs:
         by.setdefault((r["condition"], r["seed"], r["episode"]), []).append(r)
     for group in by.values():
-        assert len(group) == 2 and len({(r["init_state"], r["episode_seed"], json.dumps(r["tcp_track"][0])) for r in group}) == 1
+        assert len(group) == 3 and len({(r["init_state"], r["episode_seed"], json.dumps(r["tcp_track"][0])) for r in group}) == 1
     frozen_swaps = [r for r in rs if r["arm"] == "frozen" and r["condition"] == "break:target_object"]
     assert all(r["outcome"] in ("old", "other_or_timeout") for r in frozen_swaps)
     assert all(len(r["latency_us"]) == r["chunks"] for r in rs)
+    # full through the service: the probe view came from `bas serve`, the stand-in (blind to
+    # images) answered it with the same chunk, so the views differ and the actions do not.
+    full = [r for r in rs if r["arm"] == "full"]
+    assert all(len(r["gaps"]) == len(r["probe_ms"]) == r["chunks"] for r in full)
+    assert all(g[0] > 0 and g[2] == 0 for r in full for g in r["gaps"])
+    assert json.load(open(out / "plan.json"))["settings"]["libero"]["preserve"] == {"mask": "ground-truth", "visual_features": "pixels", "probe_view": "canonical"}
     rep = subprocess.run([str(BAS), "report", "--campaign", str(out)], env=ENV, capture_output=True, text=True, timeout=120)
     assert rep.returncode == 0, rep.stderr
-    assert "| libero_object/0 | core | break:target_object |" in rep.stdout and "8 of 8 episodes" in rep.stdout
+    assert "| libero_object/0 | core | break:target_object |" in rep.stdout and "12 of 12 episodes" in rep.stdout
+    assert "| libero_object/0 | full | clean |" in rep.stdout
 
 
 def test_resume_after_a_kill_and_a_dead_server_lose_no_finished_episode(tmp_path, standin_server):
@@ -298,3 +305,117 @@ def test_a_worker_killed_mid_episode_stops_the_campaign_by_name_and_loses_nothin
     # The campaign resumes where it stopped and ends with every episode once.
     libero(*args)
     assert sorted(r["episode"] for r in rows(out)) == [0, 1, 2, 3, 4, 5]
+
+
+# ---- the preserving modes: probe view, second query, features, fusion --------------------------
+
+
+class SeeingPolicy:
+    """TEST DOUBLE: the stand-in's chunk moved along x by the third-person image's brightness, so
+    the probe view changes the action; records every observation and answer. ``features``: the
+    answer also carries its own visual features (bas/visual_mid, bas/visual_late)."""
+
+    def __init__(self, features=False):
+        self.inner, self.features, self.seen = standin.StandInPolicy(SUITE, TASK), features, []
+
+    def infer(self, obs):
+        out = self.inner.infer(obs)
+        img = obs["observation/image"].astype(np.float32) / 255
+        out["actions"][:, 0] += 0.5 * (img.mean() - 0.5)
+        if self.features:
+            out[preserve.MID_KEY] = img.mean(axis=(0, 1))
+            out[preserve.LATE_KEY] = img.std(axis=(0, 1))
+        self.seen.append((obs, {k: np.array(v) for k, v in out.items()}))
+        return out
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    """A core trained in seconds on synthetic records: pres/full need a calibrator, not a good one."""
+    import bas_py
+
+    d = tmp_path_factory.mktemp("tiny")
+    rng = np.random.default_rng(0)
+    recs = []
+    for i in range(20):
+        a = rng.normal(0, 0.3, 70).astype(np.float32)
+        recs.append(bas_py.triplet_record(clean_instruction="pick up the alphabet soup and place it in the basket", control_instruction="put the alphabet soup in the basket", break_instruction="pick up the milk and place it in the basket", clean_base_action=a, control_base_action=a, break_base_action=a + 0.1, expert_action=a, case_id=f"c{i % 4}", family="target", split="train" if i < 15 else "val", source_state_id=f"s{i}"))
+    bas_py.save_records(recs, str(d / "records.json"))
+    t = subprocess.run([str(BAS), "train", "--records", str(d / "records.json"), "--out", str(d / "ckpt"), "--action-dim", "7", "--epochs", "2", "--quiet"], env=ENV, capture_output=True, text=True, timeout=300)
+    assert t.returncode == 0, t.stderr
+    return d / "ckpt"
+
+
+def test_pres_asks_the_policy_again_on_the_probe_of_the_third_person_view_and_executes_the_blend(tiny_checkpoint):
+    import bas_py
+
+    case = cases.cases(SUITE, TASK, "clean")[0]
+    e = lenv.LiberoEnv(case, ["observation/image", "observation/wrist_image"], 64, 64)
+    masks, instances = [], e.instances
+    e.instances = lambda: masks.append(instances()) or masks[-1]
+    pol = SeeingPolicy()
+    # kappa_sem opened wide: the pixels' late gap would shut the gate (its factor is the test's subject elsewhere).
+    cal = bas_py.Calibrator.load(str(tiny_checkpoint), gate={"kappa_sem": 1e6})
+    try:
+        row = campaign.run_episode(e, case, pol, cal, "pres", 7, 0, 5, 40, privileged=True, preserve=preserve.Preserve())
+    finally:
+        e.close()
+    assert row["chunks"] == 8 and len(pol.seen) == 16 and len(masks) == 8
+    assert len(row["gaps"]) == len(row["probe_ms"]) == len(row["tau"]) == 8
+    for q in range(8):
+        (o, _), (p, _) = pol.seen[2 * q], pol.seen[2 * q + 1]
+        # Only the third-person view is probed: wrist, state and prompt are the original's.
+        assert np.array_equal(o["observation/wrist_image"], p["observation/wrist_image"])
+        assert np.array_equal(o["observation/state"], p["observation/state"]) and o["prompt"] == p["prompt"]
+        inst, task, target = masks[q]
+        keep = np.isin(inst, task)
+        changed = (o["observation/image"] != p["observation/image"]).any(-1)
+        assert keep.sum() > 100 and not changed[keep].any()  # the robot, the soup and the basket kept exactly
+        assert changed[~keep].mean() > 0.5  # the rest canonicalised
+        # The gate's evidence is the features of the two views and the two chunks (Eq. 7).
+        mid, late = preserve.pixel_features(o["observation/image"])
+        pmid, plate = preserve.pixel_features(p["observation/image"])
+        g = row["gaps"][q]
+        assert np.isclose(g[0], np.linalg.norm(mid - pmid), rtol=1e-4) and np.isclose(g[1], np.linalg.norm(late - plate), rtol=1e-4)
+    # The first chunk executed is the gate's blend of the two answers (Eq. 8), with its tau.
+    tau, a0, a_sty = row["tau"][0], pol.seen[0][1]["actions"], pol.seen[1][1]["actions"]
+    assert tau > 0.05
+    assert np.allclose(np.array(row["first_chunk"]).reshape(-1, 7), (1 - 0.25 * tau) * a0 + 0.25 * tau * a_sty, atol=1e-6)
+    assert row["tau"][-1] == 0.0  # the phase factor: late in the episode the gate is shut
+
+
+def test_the_gate_reads_the_policys_own_features_when_asked_and_names_them_when_missing(tiny_checkpoint):
+    import bas_py
+
+    case = cases.cases(SUITE, TASK, "clean")[0]
+    cal = bas_py.Calibrator.load(str(tiny_checkpoint))
+    e = lenv.LiberoEnv(case, ["observation/image"], 64, 64)
+    try:
+        pol = SeeingPolicy(features=True)
+        row = campaign.run_episode(e, case, pol, cal, "full", 7, 0, 5, 10, privileged=True, preserve=preserve.Preserve(visual_features="policy"))
+        (_, a), (_, b) = pol.seen[0], pol.seen[1]
+        assert np.isclose(row["gaps"][0][0], np.linalg.norm(a[preserve.MID_KEY] - b[preserve.MID_KEY]), rtol=1e-4)
+        assert np.isclose(row["gaps"][0][1], np.linalg.norm(a[preserve.LATE_KEY] - b[preserve.LATE_KEY]), rtol=1e-4)
+        with pytest.raises(lpolicy.PolicyError, match="has no 'bas/visual_mid'.*or use --visual-features pixels"):
+            campaign.run_episode(e, case, SeeingPolicy(), cal, "pres", 7, 0, 5, 10, privileged=True, preserve=preserve.Preserve(visual_features="policy"))
+    finally:
+        e.close()
+
+
+def test_probe_masks_degrade_the_ground_truth_as_bas_eval_does():
+    rng = np.random.default_rng(1)
+    inst = rng.integers(-1, 6, size=(64, 64))
+    task, target = [0, 2, 3], 2
+    truth = np.isin(inst, task)
+    gt = preserve.keep_mask("ground-truth", inst, task, target, rng)
+    assert gt.dtype == np.uint8 and np.array_equal(gt.astype(bool), truth)
+    missed = preserve.keep_mask("missed-target", inst, task, target, rng).astype(bool)
+    assert np.array_equal(missed, truth & (inst != target))
+    half = preserve.keep_mask("iou:0.5", inst, task, target, rng).astype(bool)
+    assert not (half & ~truth).any() and 0.45 < half.sum() / truth.sum() < 0.55  # a subset: IoU = |S| / |T|
+    rand = preserve.keep_mask("random", inst, task, target, rng)
+    assert rand.sum() == truth.sum() and not np.array_equal(rand.astype(bool), truth)
+    assert preserve.keep_mask("none", inst, task, target, rng) is None
+    for bad in ("iou:0", "iou:1.5", "iou:x", "truth"):
+        with pytest.raises(ValueError, match="expected ground-truth, iou:X with 0 < X <= 1, missed-target, random or none"):
+            preserve.parse_mask(bad)

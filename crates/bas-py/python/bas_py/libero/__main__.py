@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from typing import List, Optional
@@ -17,6 +18,16 @@ def _ints(s: str) -> List[int]:
         return [int(x) for x in s.split(",") if x.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"{s!r}: expected comma-separated integers") from None
+
+
+def _json(s: str) -> dict:
+    try:
+        v = json.loads(s)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{s!r}: not JSON ({err})") from None
+    if not isinstance(v, dict):
+        raise argparse.ArgumentTypeError(f"{s!r}: expected a JSON object of gate settings")
+    return v
 
 
 def _list(s: str) -> List[str]:
@@ -61,6 +72,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     e.add_argument("--out", required=True)
     e.add_argument("--limit", type=int, default=None, help="run at most this many episodes now (the rest on the next run)")
     e.add_argument("--workers", type=int, default=1, help="episodes in parallel processes, each with its own environments and policy connection (default 1)")
+    e.add_argument("--executor", default="local", choices=["local", "ray"], help="local: --workers processes here; ray: --workers Ray tasks at once, on --address or a local Ray instance (default local)")
+    e.add_argument("--address", default=None, help="--executor ray: a running Ray cluster (default: a local instance for the run)")
+    e.add_argument("--mask", default="ground-truth", help="pres/full: the probe's task mask: ground-truth (MuJoCo's segmentation: the robot and the case's objects of interest), iou:X, missed-target, random or none (default ground-truth)")
+    e.add_argument("--visual-features", default="pixels", choices=["policy", "pixels"], help="pres/full: the gate's mid/late features: policy (its answers carry bas/visual_mid and bas/visual_late) or pixels (bas's image statistics, for a policy that returns only actions; default)")
+    e.add_argument("--probe-view", default="canonical", choices=["canonical", "reference"], help="pres/full: bas's canonical probe view or the reference's background attenuation (default canonical)")
+    e.add_argument("--gate", type=_json, default=None, help="in process only: the gate's settings as JSON (bas_gate::GateConfig keys, e.g. '{\"phase_unit\": \"chunks\"}'); a `bas serve` uses its own [gate]")
 
     k = sub.add_parser("collect", help="triplet records from the policy on LIBERO states")
     _common(k)
@@ -120,14 +137,25 @@ def _dispatch(a) -> int:
     if a.cmd == "eval":
         import bas_py
 
-        from .campaign import make_plan, run_campaign
+        from .campaign import GATED, make_plan, run_campaign
+        from .preserve import Preserve
         from .store import Store
 
+        if a.gate is not None and a.service:
+            raise ValueError("--gate sets an in-process calibrator's gate; a running `bas serve` uses its own (bas serve --config FILE, its [gate] table)")
         settings = {"libero": {"suite": a.suite, "replan_steps": a.replan_steps, "max_steps": a.max_steps, "cameras": a.cameras, "render_size": a.render_size, "image_size": a.image_size, "privileged": a.privileged}}
         plan = make_plan(a.suite, a.task, a.conditions, a.arms, a.seeds, a.episodes, a.checkpoint, settings, bas_py.MODES)
+        if any(arm["mode"] in GATED for arm in plan["arms"]):
+            if "observation/image" not in a.cameras:
+                raise ValueError("pres/full probe the third-person view: --cameras must include observation/image")
+            plan["settings"]["libero"]["preserve"] = Preserve(a.mask, a.visual_features, a.probe_view).settings()
+        if a.gate is not None:
+            plan["settings"]["libero"]["gate"] = a.gate
+            for ck in plan["files"]:  # a gate setting bas does not know is refused now, by name
+                bas_py.Calibrator.load(ck, gate=a.gate)
         Store(a.out, plan).close()  # another plan in --out is refused before the policy is asked
         connect(a.policy, a.connect_timeout, a.infer_timeout)  # a policy that is not there is named before any worker starts
-        store = run_campaign(a.out, plan, a.policy, a.service, a.replan_steps, a.cameras, a.render_size, a.image_size, a.max_steps, a.privileged, limit=a.limit, workers=a.workers, connect_timeout=a.connect_timeout, infer_timeout=a.infer_timeout)
+        store = run_campaign(a.out, plan, a.policy, a.service, limit=a.limit, workers=a.workers, connect_timeout=a.connect_timeout, infer_timeout=a.infer_timeout, executor=a.executor, address=a.address)
         print(f"{len(store.rows)} episodes in {a.out}; `bas report --campaign {a.out}` prints the tables")
         return 0
     from .collect import collect

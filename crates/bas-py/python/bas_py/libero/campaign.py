@@ -25,8 +25,11 @@ import numpy as np
 from . import cases as cases_mod
 from .env import STILL, WAIT_STEPS, LiberoEnv, max_steps
 from .policy import PolicyError, check_actions
-from .store import Store, arm, digest_dir, keys, scene_seed
+from .preserve import Preserve
+from .store import Store, arm, digest_dir, key_of, keys, scene_seed
 
+#: The modes that blend in the policy's action on the probe view through the gate (Eq. 8-9).
+GATED = ("pres", "full")
 #: Executed rows kept per episode for the prefix diagnostic (`bas_eval::rollout::PREFIX_STEPS`).
 PREFIX_STEPS = 16
 
@@ -41,11 +44,11 @@ def parse_task_label(label: str):
 
 
 class Calibration:
-    """The arms' calibration: through a running `bas serve` (``service``) or in process (one
-    ``bas_py.Calibrator`` per checkpoint)."""
+    """The arms' calibration: through a running `bas serve` (``service``; its own gate
+    settings) or in process (one ``bas_py.Calibrator`` per checkpoint, with ``gate``)."""
 
-    def __init__(self, service: Optional[str] = None, timeout: float = 2.0):
-        self.service, self.timeout = service, timeout
+    def __init__(self, service: Optional[str] = None, timeout: float = 2.0, gate: Optional[Dict] = None):
+        self.service, self.timeout, self.gate = service, timeout, gate
         self._by_ckpt: Dict[str, object] = {}
         self._client = None
 
@@ -60,12 +63,16 @@ class Calibration:
         if ck is None:
             return None
         if ck not in self._by_ckpt:
-            self._by_ckpt[ck] = bas_py.Calibrator.load(ck)
+            self._by_ckpt[ck] = bas_py.Calibrator.load(ck, gate=self.gate)
         return self._by_ckpt[ck]
 
 
-def run_episode(env: LiberoEnv, case: cases_mod.Case, policy, calibrator, mode: str, seed: int, episode: int, replan_steps: int, budget: int, privileged: bool = False) -> Dict:
-    """One episode; the row `bas report` reads (`bas_eval::rollout::EpisodeResult` fields)."""
+def run_episode(env: LiberoEnv, case: cases_mod.Case, policy, calibrator, mode: str, seed: int, episode: int, replan_steps: int, budget: int, privileged: bool = False, preserve: Optional[Preserve] = None) -> Dict:
+    """One episode; the row `bas report` reads (`bas_eval::rollout::EpisodeResult` fields).
+    pres/full also query the policy on the probe view of every query's observation (``preserve``)."""
+    gated = mode in GATED
+    if gated and (calibrator is None or preserve is None):
+        raise ValueError(f"mode {mode}: needs a calibrator and the probe settings")
     ep_seed = scene_seed(seed, episode)
     init_index = episode % len(env.init_states)
     env.reset(ep_seed, init_index)
@@ -74,6 +81,8 @@ def run_episode(env: LiberoEnv, case: cases_mod.Case, policy, calibrator, mode: 
     if case.is_break and env.goal_holds(case.goal):
         raise cases_mod.CaseError(f"{case.id}: its goal already holds at init state {init_index}; the case cannot tell New from a still arm")
     row = {"outcome": "other_or_timeout", "episode_seed": ep_seed, "steps": 0, "timed_out": False, "chunks": 0, "first_chunk": [], "prefix": [], "tau": [], "residual_norm": [], "latency_us": [], "tcp_track": [], "case": case.id, "init_state": init_index, "policy_ms": []}
+    if gated:
+        row.update(gaps=[], probe_ms=[])
     plan: deque = deque()
     if hasattr(policy, "reset"):
         policy.reset()
@@ -82,16 +91,28 @@ def run_episode(env: LiberoEnv, case: cases_mod.Case, policy, calibrator, mode: 
             row["tcp_track"].append([t, [round(float(x), 4) for x in env.obs["robot0_eef_pos"]]])
             obs = env.observation(case.language, privileged)
             t0 = time.perf_counter()
-            base = check_actions(policy.infer(obs), f"{case.id} step {t}")
+            answer = policy.infer(obs)
+            base = check_actions(answer, f"{case.id} step {t}")
             row["policy_ms"].append(round((time.perf_counter() - t0) * 1e3, 3))
             chunk = base
+            probe: Dict = {}
+            if gated:
+                t1 = time.perf_counter()
+                probe_chunk, visual, _ = preserve.query(env, obs, answer, policy, calibrator, ep_seed, t, f"{case.id} step {t}")
+                if probe_chunk.shape != base.shape:
+                    raise PolicyError(f"{case.id} step {t}: the chunk on the probe view has shape {probe_chunk.shape}, the one on the original view {base.shape}; expected one shape")
+                row["probe_ms"].append(round((time.perf_counter() - t1) * 1e3, 3))
+                probe = {"probe_action": probe_chunk, "visual": visual}
             if calibrator is not None:
                 t1 = time.perf_counter()
-                r = calibrator.calibrate(np.ascontiguousarray(base), instruction=case.language, step=t, mode=mode, chunk_index=row["chunks"], episode_seed=ep_seed)
+                r = calibrator.calibrate(np.ascontiguousarray(base), instruction=case.language, step=t, mode=mode, chunk_index=row["chunks"], episode_seed=ep_seed, **probe)
                 row["latency_us"].append(round((time.perf_counter() - t1) * 1e6, 1))
                 chunk = r.action
                 row["residual_norm"].append(float(r.trace.get("residual_norm", 0.0)))
                 row["tau"].append(float(r.trace.get("tau", 0.0)))
+                g = r.trace.get("gaps")
+                if gated:
+                    row["gaps"].append([float(g["visual"]), float(g["semantic"]), float(g["action"])])
             if row["chunks"] == 0:
                 row["first_chunk"] = [float(x) for x in chunk.reshape(-1)]
             row["chunks"] += 1
@@ -144,28 +165,31 @@ def make_plan(suite: str, tasks: Sequence[int], conditions: Sequence[str], arms:
 
 class EpisodeRunner:
     """Runs keys of a plan: one environment per case (built on first use), the policy, the
-    arms' calibration. A worker process holds one of its own."""
+    arms' calibration, all as the plan's ``settings["libero"]`` say. A worker process holds one
+    of its own."""
 
-    def __init__(self, out: str, plan: Dict, policy_spec: str, connect_timeout: float, infer_timeout: float, service: Optional[str], replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int], privileged: bool):
+    def __init__(self, out: str, plan: Dict, policy_spec: str, connect_timeout: float, infer_timeout: float, service: Optional[str]):
         from .policy import connect
 
         self.out, self.plan = out, plan
+        self.opts = plan["settings"]["libero"]
+        self.preserve = Preserve.from_settings(self.opts.get("preserve"))
         self.policy = connect(policy_spec, connect_timeout, infer_timeout)
-        self.calibration = Calibration(service)
+        self.calibration = Calibration(service, gate=self.opts.get("gate"))
         self.by_arm = {a["name"]: a for a in plan["arms"]}
         self.envs: Dict[str, LiberoEnv] = {}
-        self.opts = (replan_steps, cameras, render_size, image_size, budget, privileged)
 
     def run(self, key) -> Dict:
         task, condition, arm_name, seed, episode = key
-        replan_steps, cameras, render_size, image_size, budget, privileged = self.opts
+        o = self.opts
         suite, t = parse_task_label(task)
         cs = cases_mod.cases(suite, t, condition)
         case = cs[episode % len(cs)]
         if case.id not in self.envs:
-            self.envs[case.id] = LiberoEnv(case, cameras, render_size, image_size, workdir=os.path.join(self.out, "bddl"))
+            self.envs[case.id] = LiberoEnv(case, o["cameras"], o["render_size"], o["image_size"], workdir=os.path.join(self.out, "bddl"))
         a = self.by_arm[arm_name]
-        row = run_episode(self.envs[case.id], case, self.policy, self.calibration.for_arm(a), a["mode"], seed, episode, replan_steps, budget or max_steps(suite), privileged)
+        budget = o.get("max_steps") or max_steps(suite)
+        row = run_episode(self.envs[case.id], case, self.policy, self.calibration.for_arm(a), a["mode"], seed, episode, o["replan_steps"], budget, o.get("privileged", False), self.preserve)
         return {"task": task, "condition": condition, "arm": arm_name, "seed": seed, "episode": episode, **row}
 
     def close(self) -> None:
@@ -199,17 +223,23 @@ def _worker(index: int, kwargs: Dict, todo, results) -> None:
         results.put(("done", index))
 
 
-def run_campaign(out: str, plan: Dict, policy_spec: str, service: Optional[str], replan_steps: int, cameras: Sequence[str], render_size: int, image_size: int, budget: Optional[int] = None, privileged: bool = False, progress: Callable[[str], None] = print, limit: Optional[int] = None, workers: int = 1, connect_timeout: float = 60.0, infer_timeout: float = 300.0) -> Store:
+def run_campaign(out: str, plan: Dict, policy_spec: str, service: Optional[str], progress: Callable[[str], None] = print, limit: Optional[int] = None, workers: int = 1, connect_timeout: float = 60.0, infer_timeout: float = 300.0, executor: str = "local", address: Optional[str] = None) -> Store:
     """Runs every episode of ``plan`` not yet in ``out`` (``limit``: at most that many now), in
-    ``workers`` processes, each with its own environments and policy connection; the driver
-    alone appends finished episodes to the store, so a failure in one worker loses none."""
+    ``workers`` processes, each with its own environments and policy connection (``executor``
+    ``local``: processes here; ``ray``: Ray tasks, on the cluster at ``address`` or a local
+    instance); the driver alone appends finished episodes to the store, so a failure in one
+    worker loses none."""
     if workers < 1:
         raise ValueError(f"--workers {workers}: expected at least 1")
+    if executor not in ("local", "ray"):
+        raise ValueError(f"--executor {executor!r}: expected local or ray")
+    if executor == "ray" and service:
+        raise ValueError("--executor ray calibrates in process on every worker (the checkpoints travel with the tasks); drop --service")
     store = Store(out, plan)
     plan = store.plan
     todo = [k for k in keys(plan) if k not in store.done][: limit if limit is not None else None]
     progress(f"{len(store.done)} episodes already done in {out}; running {len(todo)} in {workers} worker(s)")
-    kwargs = dict(out=out, plan=plan, policy_spec=policy_spec, connect_timeout=connect_timeout, infer_timeout=infer_timeout, service=service, replan_steps=replan_steps, cameras=list(cameras), render_size=render_size, image_size=image_size, budget=budget, privileged=privileged)
+    kwargs = dict(out=out, plan=plan, policy_spec=policy_spec, connect_timeout=connect_timeout, infer_timeout=infer_timeout, service=service)
     t_start = time.perf_counter()
     ran = 0
 
@@ -220,7 +250,9 @@ def run_campaign(out: str, plan: Dict, policy_spec: str, service: Optional[str],
         progress(f"{row['task']} {row['condition']} {row['arm']} seed {row['seed']} episode {row['episode']}: {row['outcome']} in {row['steps']} steps")
 
     try:
-        if workers == 1:
+        if executor == "ray":
+            _run_ray(kwargs, todo, workers, address, done, store.done)
+        elif workers == 1:
             runner = EpisodeRunner(**kwargs)
             try:
                 for key in todo:
@@ -231,7 +263,7 @@ def run_campaign(out: str, plan: Dict, policy_spec: str, service: Optional[str],
             _run_parallel(kwargs, todo, workers, done)
     finally:
         wall = time.perf_counter() - t_start
-        meta = {"runner": "bas_py.libero", "machine": platform.processor() or platform.machine(), "workers": workers, "wall_s": round(wall, 1), "episodes_run": ran}
+        meta = {"runner": "bas_py.libero", "executor": executor, "machine": platform.processor() or platform.machine(), "workers": workers, "wall_s": round(wall, 1), "episodes_run": ran}
         with open(os.path.join(out, "meta.json"), "w") as f:
             json.dump(meta, f, indent=2)
         store.close()
@@ -289,6 +321,73 @@ def _run_parallel(kwargs: Dict, todo, workers: int, done: Callable[[Dict], None]
                 p.terminate()
     if error is not None:
         raise _ERRORS.get(error[0], WorkerError)(error[1])
+
+
+# ---- Ray ---------------------------------------------------------------------------------------
+
+#: Attempts per episode when Ray loses its worker (an error the episode raises is not retried).
+RAY_ATTEMPTS = 3
+#: A Ray worker process keeps its runner (environments, policy connection) for the next task.
+_RAY_RUNNERS: Dict[str, "EpisodeRunner"] = {}
+
+
+def _ray_episode(kwargs: Dict, key, shipped: Dict) -> Dict:
+    """One episode on a Ray worker: the arms' checkpoints unpacked here by their sha256 (once
+    per node), the BDDL files in this node's temp directory."""
+    import tempfile
+
+    from .. import cluster
+
+    tag = json.dumps([kwargs["plan"], kwargs["policy_spec"]], sort_keys=True)
+    runner = _RAY_RUNNERS.get(tag)
+    if runner is None:
+        plan = json.loads(json.dumps(kwargs["plan"]))
+        for a in plan["arms"]:
+            if a.get("checkpoint"):
+                digest, ref = shipped[a["checkpoint"]]
+                a["checkpoint"] = str(cluster.unpack(digest, cluster._ray().get(ref)))
+        local = dict(kwargs, plan=plan, out=os.path.join(tempfile.gettempdir(), "bas-libero-ray"))
+        runner = _RAY_RUNNERS[tag] = EpisodeRunner(**local)
+    return runner.run(tuple(key))
+
+
+def _run_ray(kwargs: Dict, todo, workers: int, address: Optional[str], done: Callable[[Dict], None], held) -> None:
+    from pathlib import Path
+
+    from .. import cluster
+
+    ray = cluster._ray()
+    started_here = cluster._start(ray, address, workers)
+    try:
+        shipped = {}
+        for ck in sorted({a["checkpoint"] for a in kwargs["plan"]["arms"] if a.get("checkpoint")}):
+            digest, content = cluster.pack(Path(ck))
+            shipped[ck] = (digest, ray.put(content))
+        fn = ray.remote(num_cpus=1, max_retries=RAY_ATTEMPTS)(_ray_episode)
+        pending, in_flight = list(todo), {}
+        while pending or in_flight:
+            while pending and len(in_flight) < 2 * workers:  # a queue per worker, not the whole campaign
+                key = pending.pop(0)
+                in_flight[fn.remote(kwargs, list(key), shipped)] = key
+            ready, _ = ray.wait(list(in_flight), num_returns=1)
+            for ref in ready:
+                key = in_flight.pop(ref)
+                try:
+                    row = ray.get(ref)
+                except ray.exceptions.RayTaskError as e:
+                    cause = getattr(e, "cause", None) or e
+                    for r in in_flight:
+                        ray.cancel(r, force=True)
+                    raise _ERRORS.get(type(cause).__name__, WorkerError)(str(cause)) from None
+                except ray.exceptions.RayError as e:  # the worker was lost RAY_ATTEMPTS times
+                    for r in in_flight:
+                        ray.cancel(r, force=True)
+                    raise WorkerError(f"Ray lost the worker of {key} {RAY_ATTEMPTS} times: {e}") from None
+                if key_of(row) not in held:  # a task Ray reran after losing its worker counts once
+                    done(row)
+    finally:
+        if started_here:
+            ray.shutdown()
 
 
 __all__ = ["Calibration", "EpisodeRunner", "WorkerError", "run_episode", "make_plan", "run_campaign", "PolicyError"]

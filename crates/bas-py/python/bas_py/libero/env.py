@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import os
 import tempfile
-from typing import Dict, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from .cases import Case, _suite
+from .preserve import MJ_OBJ_GEOM, ROBOT_MARKER
 
 #: The policy's cameras as openpi's LIBERO example names them -> MuJoCo camera.
 CAMERAS = {"observation/image": "agentview", "observation/wrist_image": "robot0_eye_in_hand"}
@@ -90,6 +91,7 @@ class LiberoEnv:
         self._light = np.array(model.light_diffuse)
         self._rgba = np.array(model.mat_rgba)
         self._noise: Optional[np.random.Generator] = None
+        self._instances: Optional[Tuple[np.ndarray, List[int], Optional[int]]] = None
 
     def close(self) -> None:
         self.env.close()
@@ -141,6 +143,38 @@ class LiberoEnv:
         """Every BDDL object's position (m): the stand-in policy's privileged input."""
         inner = self.env.env
         return {name: np.array(inner.sim.data.body_xpos[inner.obj_body_id[name]], dtype=np.float32) for name in inner.objects_dict}
+
+    def _instance_table(self) -> Tuple[np.ndarray, List[int], Optional[int]]:
+        """geom id -> instance index (-1: none), the task's instances (the robot and the case's
+        ``:obj_of_interest``) and the target's (the first object its goal names)."""
+        inner = self.env.env
+        g2i = inner.model.geom_ids_to_instances
+        names = sorted(set(g2i.values()))
+        lut = np.full(inner.sim.model.ngeom, -1, dtype=np.int32)
+        for g, n in g2i.items():
+            lut[g] = names.index(n)
+        interest = list(inner.obj_of_interest)
+        missing = [o for o in interest if o not in names]
+        if missing:
+            raise ValueError(f"{self.case.id}: its :obj_of_interest {missing} has no geoms in the scene")
+        task = [i for i, n in enumerate(names) if ROBOT_MARKER in n or n in interest]
+        first = next((a for p in self.case.goal for a in p[1:] if a in names), None)
+        return lut, task, None if first is None else names.index(first)
+
+    def instances(self) -> Tuple[np.ndarray, List[int], Optional[int]]:
+        """The third-person view's instance-index image at the size sent (aligned with
+        ``observation/image``: same flip, nearest-neighbour resize), the task's instances and the
+        target's. One segmentation render: only pres/full ask for it, on query steps."""
+        if self._instances is None:
+            self._instances = self._instance_table()
+        lut, task, target = self._instances
+        n = self.render_size
+        seg = self.env.env.sim.render(camera_name=CAMERAS["observation/image"], width=n, height=n, segmentation=True)
+        seg = seg[::-1, ::-1]
+        ids = np.where((seg[..., 0] == MJ_OBJ_GEOM) & (seg[..., 1] >= 0) & (seg[..., 1] < lut.size), seg[..., 1], -1)
+        inst = np.where(ids >= 0, lut[np.clip(ids, 0, lut.size - 1)], -1)
+        pick = ((np.arange(self.image_size) + 0.5) * n / self.image_size).astype(int)
+        return np.ascontiguousarray(inst[np.ix_(pick, pick)]), task, target
 
     def observation(self, prompt: str, privileged: bool = False) -> Dict:
         """openpi's LIBERO observation: both images upright (flipped on both axes) and padded to
