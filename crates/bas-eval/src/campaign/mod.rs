@@ -11,7 +11,7 @@ use crate::rollout::{EpisodeResult, PREFIX_STEPS};
 use bas_sim::episode::Outcome;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap, HashSet};
-use std::io::{BufRead, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// One treatment of a campaign (an "arm" on the command line and in its files): a name, the
@@ -119,6 +119,16 @@ pub struct Key {
     pub episode: usize,
 }
 
+impl std::fmt::Display for Key {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "episode (task {}, condition {}, arm {}, seed {}, episode {})",
+            self.task, self.condition, self.treatment, self.seed, self.episode
+        )
+    }
+}
+
 impl Plan {
     pub fn scene_seed(&self, key: &Key) -> u64 {
         match self.scene_seeds {
@@ -175,6 +185,15 @@ impl Plan {
         Ok(())
     }
 
+    /// Whether `key` is one of this plan's episodes (`keys` holds it).
+    pub fn has(&self, key: &Key) -> bool {
+        self.tasks.contains(&key.task)
+            && self.conditions.contains(&key.condition)
+            && self.treatments.iter().any(|t| t.name == key.treatment)
+            && self.seeds.contains(&key.seed)
+            && key.episode < self.episodes
+    }
+
     pub fn keys(&self) -> Vec<Key> {
         let mut keys = Vec::new();
         for episode in 0..self.episodes {
@@ -225,6 +244,18 @@ pub enum CampaignError {
     SeedTooLarge { seed: u64 },
     #[error("{episodes} episodes: expected fewer than 2^32")]
     TooManyEpisodes { episodes: usize },
+    #[error(
+        "{path} line {line}: not a row ({message}); only a torn last line is cut, so nothing was deleted: repair or remove that line"
+    )]
+    BadLine { path: String, line: usize, message: String },
+    #[error(
+        "{path} line {line}: {key} is not an episode of this campaign's plan; nothing was deleted: remove that line or use the plan it belongs to"
+    )]
+    OutOfPlan { path: String, line: usize, key: String },
+    #[error(
+        "{path} line {line}: a second row for {key} (the first is on line {first}); nothing was deleted: keep one row per episode"
+    )]
+    Duplicate { path: String, line: usize, first: usize, key: String },
 }
 
 /// The campaign directory: `plan.json`, `episodes.jsonl`.
@@ -241,41 +272,146 @@ fn file_err(path: &Path, e: impl std::fmt::Display) -> CampaignError {
 }
 
 /// The summary of the campaign in `dir`, recomputed from its `plan.json` and `episodes.jsonl`
-/// (or `episodes.jsonl.gz`, a finished campaign's rows as committed; lines that do not parse are
-/// skipped with a warning), with the meta of its `campaign.json`.
+/// (or `episodes.jsonl.gz`, a finished campaign's rows as committed), with the meta of its
+/// `campaign.json`. The rows are read as [`Store::open`] reads them, without changing the file: a
+/// line that does not parse, other than a torn last line (skipped with a warning on stderr), a row
+/// outside the plan and a second row for a key are refused with their line number, so every
+/// planned episode counts once.
 pub fn load_summary(dir: &Path) -> Result<Summary, CampaignError> {
     let plan_path = dir.join("plan.json");
     let text = std::fs::read_to_string(&plan_path).map_err(|e| file_err(&plan_path, e))?;
     let plan: Plan = serde_json::from_str(&text)
         .map_err(|e| file_err(&plan_path, format!("not a campaign plan: {e}")))?;
     let (plain, gz) = (dir.join("episodes.jsonl"), dir.join("episodes.jsonl.gz"));
-    let (rows_path, reader): (PathBuf, Box<dyn BufRead>) = if !plain.exists() && gz.exists() {
+    let (rows_path, bytes) = if !plain.exists() && gz.exists() {
         let f = std::fs::File::open(&gz).map_err(|e| file_err(&gz, e))?;
-        (gz, Box::new(std::io::BufReader::new(flate2::read::GzDecoder::new(f))))
+        let mut bytes = Vec::new();
+        std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(f), &mut bytes)
+            .map_err(|e| file_err(&gz, e))?;
+        (gz, bytes)
     } else {
-        let f = std::fs::File::open(&plain).map_err(|e| file_err(&plain, e))?;
-        (plain, Box::new(std::io::BufReader::new(f)))
+        (plain.clone(), std::fs::read(&plain).map_err(|e| file_err(&plain, e))?)
     };
-    let mut rows = Vec::new();
-    for (i, line) in reader.lines().enumerate() {
-        let line = line.map_err(|e| file_err(&rows_path, e))?;
-        match serde_json::from_str::<Row>(&line) {
-            Ok(r) => rows.push(r),
-            Err(e) => tracing::warn!("{} line {}: {e} (skipped)", rows_path.display(), i + 1),
-        }
+    let parsed = parse_rows(&rows_path, &bytes, &plan)?;
+    if let Some(t) = &parsed.torn {
+        eprintln!(
+            "{} line {}: torn last line ({}), {} bytes not counted (the file is left as it is)",
+            rows_path.display(),
+            t.line,
+            t.reason,
+            bytes.len() - t.start
+        );
     }
     let meta = std::fs::read_to_string(dir.join("campaign.json"))
         .ok()
         .and_then(|t| serde_json::from_str::<Summary>(&t).ok())
         .map(|s| s.meta)
         .unwrap_or_default();
-    Ok(summarize(&plan, &rows, meta))
+    Ok(summarize(&plan, &parsed.rows, meta))
+}
+
+/// A rows file read line by line: its rows (each in the plan, each key once) and, when its last
+/// line is torn, where that line starts.
+struct Parsed {
+    rows: Vec<Row>,
+    torn: Option<Torn>,
+    /// The last row parsed but its newline was never written.
+    unterminated: bool,
+}
+
+struct Torn {
+    /// 1-based line number.
+    line: usize,
+    /// Byte offset of the torn line.
+    start: usize,
+    reason: String,
+}
+
+/// Reads the rows in `bytes` (the contents of `path`, named in errors). Only the last line may be
+/// torn (no newline and not a row, or not a row at all); any other line that is not a row, a row
+/// whose key is not in `plan`, and a second row for a key are errors naming their line.
+fn parse_rows(path: &Path, bytes: &[u8], plan: &Plan) -> Result<Parsed, CampaignError> {
+    let mut first: HashMap<Key, usize> = HashMap::new();
+    let (mut start, mut line) = (0, 0);
+    let mut out = Parsed { rows: Vec::new(), torn: None, unterminated: false };
+    while start < bytes.len() {
+        line += 1;
+        let (end, next) = match bytes[start..].iter().position(|&b| b == b'\n') {
+            Some(i) => (start + i, start + i + 1),
+            None => (bytes.len(), bytes.len()),
+        };
+        let last = next == bytes.len();
+        match serde_json::from_slice::<Row>(&bytes[start..end]) {
+            Ok(row) => {
+                if !plan.has(&row.key) {
+                    return Err(CampaignError::OutOfPlan {
+                        path: path.display().to_string(),
+                        line,
+                        key: row.key.to_string(),
+                    });
+                }
+                if let Some(&was) = first.get(&row.key) {
+                    return Err(CampaignError::Duplicate {
+                        path: path.display().to_string(),
+                        line,
+                        first: was,
+                        key: row.key.to_string(),
+                    });
+                }
+                first.insert(row.key.clone(), line);
+                out.rows.push(row);
+                out.unterminated = end == bytes.len();
+            }
+            Err(e) if last => {
+                let reason = if end == bytes.len() {
+                    format!("no end of line and not a row: {e}")
+                } else {
+                    format!("not a row: {e}")
+                };
+                out.torn = Some(Torn { line, start, reason });
+            }
+            Err(e) => {
+                return Err(CampaignError::BadLine {
+                    path: path.display().to_string(),
+                    line,
+                    message: e.to_string(),
+                });
+            }
+        }
+        start = next;
+    }
+    Ok(out)
+}
+
+/// Writes `bytes` to a new file beside `path` (`NAME.torn-<unix time>`, a counter added when that
+/// exists), synced before it returns its name.
+fn keep_copy(path: &Path, bytes: &[u8]) -> Result<PathBuf, CampaignError> {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    for n in 0..1000 {
+        let suffix = if n == 0 { String::new() } else { format!(".{n}") };
+        let copy = path.with_file_name(format!("{name}.torn-{now}{suffix}"));
+        match std::fs::OpenOptions::new().write(true).create_new(true).open(&copy) {
+            Ok(mut f) => {
+                f.write_all(bytes).and_then(|_| f.sync_all()).map_err(|e| file_err(&copy, e))?;
+                return Ok(copy);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(file_err(&copy, e)),
+        }
+    }
+    Err(file_err(path, format!("no free name {name}.torn-{now}.N for the torn line's copy")))
 }
 
 impl Store {
     /// Opens (or starts) the campaign in `dir` for `plan`: a directory holding another plan, or
-    /// whose files changed, is refused; rows of this plan already there are kept, a torn last
-    /// line is cut off. A resumed campaign keeps its own scene seeding.
+    /// whose files changed, is refused; rows of this plan already there are kept. Only a torn
+    /// last line (a line being written when the campaign was killed) is cut off, its bytes first
+    /// copied to `episodes.jsonl.torn-<unix time>` (said on stderr); any other line that is not a
+    /// row, a row outside the plan and a second row for a key are refused with their line number,
+    /// the file left as it is. A resumed campaign keeps its own scene seeding.
     pub fn open(dir: &Path, plan: &Plan) -> Result<Store, CampaignError> {
         std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
         let plan_path = dir.join("plan.json");
@@ -293,35 +429,44 @@ impl Store {
             .map_err(|e| file_err(&plan_path, e))?;
         }
         let path = dir.join("episodes.jsonl");
-        let mut rows = Vec::new();
-        let mut good_len = 0u64;
-        if path.exists() {
-            let f = std::fs::File::open(&path).map_err(|e| file_err(&path, e))?;
-            let mut reader = std::io::BufReader::new(f);
-            let mut line = String::new();
-            let mut seen = HashSet::new();
-            loop {
-                line.clear();
-                let n = reader.read_line(&mut line).map_err(|e| file_err(&path, e))?;
-                if n == 0 || !line.ends_with('\n') {
-                    break;
+        let parsed = match std::fs::read(&path) {
+            Ok(bytes) => {
+                let parsed = parse_rows(&path, &bytes, &stored)?;
+                if let Some(t) = &parsed.torn {
+                    let copy = keep_copy(&path, &bytes[t.start..])?;
+                    let f = std::fs::OpenOptions::new()
+                        .write(true)
+                        .open(&path)
+                        .map_err(|e| file_err(&path, e))?;
+                    f.set_len(t.start as u64)
+                        .and_then(|_| f.sync_all())
+                        .map_err(|e| file_err(&path, e))?;
+                    eprintln!(
+                        "{} line {}: torn last line ({}) cut; its {} bytes are kept in {}",
+                        path.display(),
+                        t.line,
+                        t.reason,
+                        bytes.len() - t.start,
+                        copy.display()
+                    );
                 }
-                match serde_json::from_str::<Row>(&line) {
-                    Ok(r) if seen.insert(r.key.clone()) => rows.push(r),
-                    Ok(_) => {}
-                    Err(_) => break,
-                }
-                good_len += n as u64;
+                parsed
             }
-        }
-        let file = std::fs::OpenOptions::new()
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                Parsed { rows: Vec::new(), torn: None, unterminated: false }
+            }
+            Err(e) => return Err(file_err(&path, e)),
+        };
+        let mut file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(&path)
             .map_err(|e| file_err(&path, e))?;
-        // Cut a torn tail (a line being written when the campaign was killed).
-        file.set_len(good_len).map_err(|e| file_err(&path, e))?;
-        Ok(Store { dir: dir.to_path_buf(), file, plan: stored, rows })
+        if parsed.unterminated {
+            // A whole row whose newline was never written: kept, its line ended.
+            file.write_all(b"\n").and_then(|_| file.flush()).map_err(|e| file_err(&path, e))?;
+        }
+        Ok(Store { dir: dir.to_path_buf(), file, plan: stored, rows: parsed.rows })
     }
 
     pub fn dir(&self) -> &Path {

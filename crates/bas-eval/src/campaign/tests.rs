@@ -461,3 +461,258 @@ fn an_oracle_arm_is_pres_with_the_expert_as_its_gate() {
     let old: Treatment = serde_json::from_str(r#"{"name":"pres","mode":"pres"}"#).unwrap();
     assert!(!old.oracle_gate);
 }
+
+/// A fresh campaign directory holding `n` rows of `plan()` (its first keys), and the bytes of its
+/// `episodes.jsonl`.
+fn store_with_rows(name: &str, n: usize) -> (PathBuf, Vec<u8>) {
+    let dir = std::env::temp_dir().join(format!("bas-store-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let p = plan();
+    let mut s = Store::open(&dir, &p).unwrap();
+    for k in &p.keys()[..n] {
+        s.append(row(k.clone(), Outcome::Success, 0.0)).unwrap();
+    }
+    drop(s);
+    let bytes = std::fs::read(dir.join("episodes.jsonl")).unwrap();
+    (dir, bytes)
+}
+
+/// The lines of `bytes`, each with its newline.
+fn lines_of(bytes: &[u8]) -> Vec<Vec<u8>> {
+    bytes.split_inclusive(|&b| b == b'\n').map(<[u8]>::to_vec).collect()
+}
+
+/// The files `episodes.jsonl.torn-*` in `dir`, sorted.
+fn torn_copies(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("episodes.jsonl.torn-"))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn a_bad_line_in_the_middle_is_refused_by_its_number_and_nothing_is_deleted() {
+    let (dir, bytes) = store_with_rows("middle", 6);
+    let mut lines = lines_of(&bytes);
+    lines[2] = b"{\"task\":\"t\",\"condi\n".to_vec();
+    let corrupt = lines.concat();
+    let path = dir.join("episodes.jsonl");
+    std::fs::write(&path, &corrupt).unwrap();
+    let e = Store::open(&dir, &plan()).err().expect("a bad middle line is refused").to_string();
+    assert!(e.contains(&format!("{} line 3:", path.display())), "{e}");
+    assert!(e.contains("nothing was deleted"), "{e}");
+    assert_eq!(std::fs::read(&path).unwrap(), corrupt, "the file is unchanged byte for byte");
+    assert!(torn_copies(&dir).is_empty());
+    // bas report refuses it the same way.
+    let e = load_summary(&dir).expect_err("the report refuses it too").to_string();
+    assert!(e.contains("line 3:"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_torn_last_line_is_cut_its_bytes_kept_beside_the_file_and_the_rows_before_kept() {
+    let (dir, bytes) = store_with_rows("torn", 5);
+    let path = dir.join("episodes.jsonl");
+    for tail in [&b"{\"task\":\"t\",\"cond"[..], &b"garbage that ends its line\n"[..]] {
+        std::fs::write(&path, [&bytes[..], tail].concat()).unwrap();
+        // The report counts the rows before and leaves the file as it is.
+        assert_eq!(load_summary(&dir).unwrap().episodes_done, 5);
+        assert_eq!(std::fs::read(&path).unwrap(), [&bytes[..], tail].concat());
+        let s = Store::open(&dir, &plan()).unwrap();
+        assert_eq!(s.rows.len(), 5);
+        drop(s);
+        assert_eq!(std::fs::read(&path).unwrap(), bytes, "only the torn line was cut");
+        let copies = torn_copies(&dir);
+        assert_eq!(copies.len(), 1, "{copies:?}");
+        assert_eq!(std::fs::read(&copies[0]).unwrap(), tail, "the cut bytes are kept");
+        std::fs::remove_file(&copies[0]).unwrap();
+    }
+    // A whole row whose newline was never written is a row: kept, its line ended.
+    let lines = lines_of(&bytes);
+    let unended = [&lines[..4].concat()[..], lines[4].strip_suffix(b"\n").unwrap()].concat();
+    std::fs::write(&path, &unended).unwrap();
+    let s = Store::open(&dir, &plan()).unwrap();
+    assert_eq!(s.rows.len(), 5);
+    drop(s);
+    assert_eq!(std::fs::read(&path).unwrap(), bytes);
+    assert!(torn_copies(&dir).is_empty());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_second_row_for_an_episode_is_refused_with_its_line_on_open_and_in_the_report() {
+    let (dir, bytes) = store_with_rows("dup", 4);
+    let mut lines = lines_of(&bytes);
+    lines.insert(3, lines[1].clone()); // line 4 repeats line 2's key
+    let dup = lines.concat();
+    let path = dir.join("episodes.jsonl");
+    std::fs::write(&path, &dup).unwrap();
+    let e = Store::open(&dir, &plan()).err().expect("a duplicate is refused").to_string();
+    assert!(e.contains("line 4: a second row for episode (task t"), "{e}");
+    assert!(e.contains("the first is on line 2"), "{e}");
+    assert_eq!(std::fs::read(&path).unwrap(), dup);
+    // bas report refuses it too rather than count 5 of 4 episodes, also from the .gz.
+    let e = load_summary(&dir).expect_err("the report refuses a duplicate").to_string();
+    assert!(e.contains("line 4: a second row"), "{e}");
+    let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+    gz.write_all(&dup).unwrap();
+    std::fs::write(dir.join("episodes.jsonl.gz"), gz.finish().unwrap()).unwrap();
+    std::fs::remove_file(&path).unwrap();
+    let e = load_summary(&dir).expect_err("the report refuses a duplicate").to_string();
+    assert!(e.contains("episodes.jsonl.gz line 4: a second row"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_row_outside_the_plan_is_refused_with_its_line_on_open_and_in_the_report() {
+    let (dir, bytes) = store_with_rows("outside", 3);
+    let path = dir.join("episodes.jsonl");
+    for (what, key) in [
+        ("seed 99", Key { seed: 99, ..plan().keys()[0].clone() }),
+        ("episode 2", Key { episode: 2, ..plan().keys()[0].clone() }),
+        ("arm pres", Key { treatment: "pres".into(), ..plan().keys()[0].clone() }),
+        ("task u", Key { task: "u".into(), ..plan().keys()[0].clone() }),
+        ("condition shift", Key { condition: "shift".into(), ..plan().keys()[0].clone() }),
+    ] {
+        let mut line = serde_json::to_vec(&row(key, Outcome::Success, 0.0)).unwrap();
+        line.push(b'\n');
+        let more = serde_json::to_vec(&row(plan().keys()[5].clone(), Outcome::Success, 0.0));
+        let bad = [&bytes[..], &line, &more.unwrap(), b"\n"].concat();
+        std::fs::write(&path, &bad).unwrap();
+        let e = Store::open(&dir, &plan()).err().expect("an out-of-plan row is refused");
+        let e = e.to_string();
+        assert!(
+            e.contains("line 4:") && e.contains("not an episode of this campaign's plan"),
+            "{e}"
+        );
+        assert!(e.contains(what), "{what}: {e}");
+        assert_eq!(std::fs::read(&path).unwrap(), bad, "{what}");
+        let e = load_summary(&dir).expect_err("the report refuses it").to_string();
+        assert!(e.contains("line 4:"), "{e}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+mod corruption {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// One way a rows file gets damaged.
+    #[derive(Clone, Debug)]
+    enum Damage {
+        /// Overwrite the byte at this fraction of the file.
+        Byte(f64, u8),
+        /// Cut the file at this fraction (a kill mid-write, or a lost tail).
+        Truncate(f64),
+        /// Insert bytes at this fraction.
+        Insert(f64, Vec<u8>),
+        /// Append bytes (a torn or foreign tail).
+        Append(Vec<u8>),
+        /// Repeat line i (mod the number of lines) after line j.
+        Repeat(usize, usize),
+    }
+
+    fn damage() -> impl Strategy<Value = Damage> {
+        let frac = 0.0..1.0f64;
+        let bytes = prop::collection::vec(
+            prop_oneof![Just(b'\n'), Just(b'{'), Just(b'}'), Just(b'"'), any::<u8>()],
+            0..12,
+        );
+        prop_oneof![
+            (frac.clone(), any::<u8>()).prop_map(|(f, b)| Damage::Byte(f, b)),
+            frac.clone().prop_map(Damage::Truncate),
+            (frac, bytes.clone()).prop_map(|(f, b)| Damage::Insert(f, b)),
+            bytes.prop_map(Damage::Append),
+            (any::<usize>(), any::<usize>()).prop_map(|(i, j)| Damage::Repeat(i, j)),
+        ]
+    }
+
+    fn apply(bytes: &mut Vec<u8>, d: &Damage) {
+        let at = |f: f64, len: usize| ((f * len as f64) as usize).min(len);
+        match d {
+            Damage::Byte(f, b) if !bytes.is_empty() => {
+                let i = at(*f, bytes.len() - 1);
+                bytes[i] = *b;
+            }
+            Damage::Byte(..) => {}
+            Damage::Truncate(f) => bytes.truncate(at(*f, bytes.len())),
+            Damage::Insert(f, b) => {
+                let i = at(*f, bytes.len());
+                bytes.splice(i..i, b.iter().copied());
+            }
+            Damage::Append(b) => bytes.extend_from_slice(b),
+            Damage::Repeat(i, j) => {
+                let mut lines = lines_of(bytes);
+                if !lines.is_empty() {
+                    let l = lines[i % lines.len()].clone();
+                    let j = j % lines.len();
+                    lines.insert(j + 1, l);
+                    *bytes = lines.concat();
+                }
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+        /// Random damage never loses a valid row: either the store opens with every complete
+        /// valid row (newline ended, a row of the plan) kept, the file cut at most by its torn last
+        /// line whose bytes are kept in a copy; or it refuses naming a line and the file is
+        /// untouched.
+        #[test]
+        fn random_corruption_never_loses_a_valid_row(
+            damages in prop::collection::vec(damage(), 1..4), n in 0usize..8,
+        ) {
+            let (dir, clean) = store_with_rows("prop", n);
+            let mut bytes = clean;
+            for d in &damages {
+                apply(&mut bytes, d);
+            }
+            let path = dir.join("episodes.jsonl");
+            std::fs::write(&path, &bytes).unwrap();
+            let p = plan();
+            let complete: Vec<serde_json::Value> = lines_of(&bytes)
+                .iter()
+                .filter_map(|l| l.strip_suffix(b"\n"))
+                .filter_map(|l| serde_json::from_slice::<Row>(l).ok())
+                .filter(|r| p.has(&r.key))
+                .map(|r| serde_json::to_value(&r).unwrap())
+                .collect();
+            match Store::open(&dir, &p) {
+                Ok(s) => {
+                    let kept: Vec<serde_json::Value> =
+                        s.rows.iter().map(|r| serde_json::to_value(r).unwrap()).collect();
+                    drop(s);
+                    for r in &complete {
+                        prop_assert!(kept.contains(r), "a complete row was lost: {r}");
+                    }
+                    let after = std::fs::read(&path).unwrap();
+                    let copies = torn_copies(&dir);
+                    prop_assert!(copies.len() <= 1);
+                    let cut: Vec<u8> = copies.first().map(|c| std::fs::read(c).unwrap()).unwrap_or_default();
+                    // Nothing is gone: what stays and what was copied make up the damaged file
+                    // (a whole last row may have had its newline added).
+                    let whole = [&after[..], &cut[..]].concat();
+                    prop_assert!(
+                        whole == bytes || (cut.is_empty() && after == [&bytes[..], b"\n"].concat()),
+                        "the file and its copy are not the damaged file"
+                    );
+                    // And a second open finds the same rows, nothing more to cut.
+                    let again = Store::open(&dir, &p).unwrap();
+                    prop_assert_eq!(again.rows.len(), kept.len());
+                    prop_assert_eq!(torn_copies(&dir).len(), copies.len());
+                }
+                Err(e) => {
+                    let e = e.to_string();
+                    prop_assert!(e.contains(&format!("{} line ", path.display())), "{}", e);
+                    prop_assert_eq!(std::fs::read(&path).unwrap(), bytes, "a refusal changed the file");
+                    prop_assert!(torn_copies(&dir).is_empty());
+                }
+            }
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
+    }
+}
