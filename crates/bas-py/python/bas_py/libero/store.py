@@ -1,8 +1,11 @@
 """The campaign store `bas eval` writes and `bas report` reads (`bas_eval::campaign`), kept the
 same from Python: ``plan.json`` (tasks, conditions, arms, seeds, episodes, settings, file
 digests) and ``episodes.jsonl``, one finished episode per line, flushed before it counts. A
-killed campaign resumes where it stopped: an episode counts once, by its key; a torn last line
-is cut off and run again; a directory holding another plan, or whose files changed, is refused.
+killed campaign resumes where it stopped: an episode counts once, by its key; only a torn last
+line (a line being written when the campaign was killed) is cut off and run again, its bytes first
+copied to ``episodes.jsonl.torn-<unix time>``; any other line that is not a row, a row outside the
+plan and a second row for a key are refused with their line number, the file left as it is; a
+directory holding another plan, or whose files changed, is refused.
 """
 
 from __future__ import annotations
@@ -10,6 +13,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
+import time
 from typing import Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 Key = Tuple[str, str, str, int, int]  # task, condition, arm, seed, episode
@@ -59,26 +64,24 @@ class Store:
                 json.dump(plan, f, indent=2)
             self.plan = dict(plan)
         self.path = os.path.join(out, "episodes.jsonl")
-        self.rows: List[dict] = []
-        seen = set()
-        good = 0
+        data = b""
         if os.path.exists(self.path):
             with open(self.path, "rb") as f:
-                for raw in f:
-                    if not raw.endswith(b"\n"):
-                        break
-                    try:
-                        row = json.loads(raw)
-                    except ValueError:
-                        break
-                    k = key_of(row)
-                    if k not in seen:
-                        seen.add(k)
-                        self.rows.append(row)
-                    good += len(raw)
+                data = f.read()
+        self.rows, torn, unterminated = parse_rows(self.path, data, self.plan)
+        if torn is not None:
+            line, start, reason = torn
+            copy = _keep_copy(self.path, data[start:])
+            with open(self.path, "r+b") as f:
+                f.truncate(start)
+                f.flush()
+                os.fsync(f.fileno())
+            sys.stderr.write(f"{self.path} line {line}: torn last line ({reason}) cut; its {len(data) - start} bytes are kept in {copy}\n")
         self._file = open(self.path, "ab")
-        self._file.truncate(good)  # a torn tail: a line being written when the campaign was killed
-        self.done = seen
+        if unterminated:  # a whole row whose newline was never written: kept, its line ended
+            self._file.write(b"\n")
+            self._file.flush()
+        self.done = {key_of(r) for r in self.rows}
 
     def append(self, row: dict) -> None:
         line = (json.dumps(row, separators=(",", ":")) + "\n").encode()
@@ -94,6 +97,84 @@ class Store:
 
 def key_of(row: Mapping) -> Key:
     return (row["task"], row["condition"], row["arm"], int(row["seed"]), int(row["episode"]))
+
+
+def _row_key(raw: bytes) -> Optional[Tuple[dict, Key]]:
+    """The row on one line and its key, or None when the line is not a row (not JSON, not an
+    object, or without a key of the right types)."""
+    try:
+        row = json.loads(raw)
+    except ValueError:
+        return None
+    if not isinstance(row, dict):
+        return None
+    t, c, a, s, e = (row.get(f) for f in ("task", "condition", "arm", "seed", "episode"))
+    if not (isinstance(t, str) and isinstance(c, str) and isinstance(a, str)):
+        return None
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (s, e)):
+        return None
+    return row, (t, c, a, s, e)
+
+
+def in_plan(plan: Mapping, k: Key) -> bool:
+    """Whether ``k`` is one of the plan's episodes (``keys(plan)`` yields it)."""
+    t, c, a, s, e = k
+    return t in plan["tasks"] and c in plan["conditions"] and any(x["name"] == a for x in plan["arms"]) and s in plan["seeds"] and e < plan["episodes"]
+
+
+def _show(k: Key) -> str:
+    return f"episode (task {k[0]}, condition {k[1]}, arm {k[2]}, seed {k[3]}, episode {k[4]})"
+
+
+def parse_rows(path: str, data: bytes, plan: Mapping) -> Tuple[List[dict], Optional[Tuple[int, int, str]], bool]:
+    """The rows in ``data`` (the contents of ``path``, named in errors), as `bas_eval::campaign`
+    reads them: ``(rows, torn, unterminated)``, ``torn`` the (line number, byte offset, reason)
+    of a torn last line, ``unterminated`` when the last row's newline was never written. Only the
+    last line may be torn; any other line that is not a row, a row whose key is not in ``plan``
+    and a second row for a key raise `StoreError` naming the line."""
+    rows: List[dict] = []
+    first: Dict[Key, int] = {}
+    torn = None
+    unterminated = False
+    start, line = 0, 0
+    while start < len(data):
+        line += 1
+        nl = data.find(b"\n", start)
+        end, nxt = (len(data), len(data)) if nl < 0 else (nl, nl + 1)
+        got = _row_key(data[start:end])
+        if got is None:
+            if nxt == len(data):
+                torn = (line, start, "no end of line and not a row" if nl < 0 else "not a row")
+                break
+            raise StoreError(f"{path} line {line}: not a row; only a torn last line is cut, so nothing was deleted: repair or remove that line")
+        row, k = got
+        if not in_plan(plan, k):
+            raise StoreError(f"{path} line {line}: {_show(k)} is not an episode of this campaign's plan; nothing was deleted: remove that line or use the plan it belongs to")
+        if k in first:
+            raise StoreError(f"{path} line {line}: a second row for {_show(k)} (the first is on line {first[k]}); nothing was deleted: keep one row per episode")
+        first[k] = line
+        rows.append(row)
+        unterminated = nl < 0
+        start = nxt
+    return rows, torn, unterminated
+
+
+def _keep_copy(path: str, data: bytes) -> str:
+    """Writes ``data`` to a new file ``PATH.torn-<unix time>`` (a counter added when that exists),
+    synced before it returns the name."""
+    now = int(time.time())
+    for n in range(1000):
+        copy = f"{path}.torn-{now}" + (f".{n}" if n else "")
+        try:
+            fd = os.open(copy, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            continue
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        return copy
+    raise StoreError(f"no free name {path}.torn-{now}.N for the torn line's copy")
 
 
 def keys(plan: Mapping) -> Iterator[Key]:
