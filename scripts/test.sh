@@ -39,7 +39,7 @@ python3 -m pytest -q crates/bas-py/tests
 # Real LIBERO (MuJoCo, rendered headless through EGL) in a venv of its own (its numpy pin), made
 # once and reused: bas_py.libero's tests, with the wheel above installed into it.
 LIBERO_VENV=${LIBERO_VENV:-target/libero-venv}
-if ! "$LIBERO_VENV/bin/python" -c "import libero.libero, openpi_server, pytest" 2>/dev/null; then
+if ! "$LIBERO_VENV/bin/python" -c "import libero.libero, openpi_server, pytest, ray" 2>/dev/null; then
     python3 -m venv "$LIBERO_VENV"
     "$LIBERO_VENV/bin/python" -m pip install --quiet --disable-pip-version-check -r crates/bas-py/tests_libero/requirements.txt
 fi

@@ -252,15 +252,38 @@ def test_resume_after_a_kill_and_a_dead_server_lose_no_finished_episode(tmp_path
     assert p.returncode == 2 and "episodes differ" in p.stderr, p.stderr
 
 
-def test_workers_run_the_same_episodes_as_one_process(tmp_path, standin_server):
+def test_workers_and_ray_run_the_same_episodes_as_one_process(tmp_path, standin_server, tiny_checkpoint):
     _, url = standin_server
-    common = ["eval", "--suite", SUITE, "--task", "0", "--policy", url, "--arms", "frozen", "--conditions", "clean,break:target_object", "--episodes", "2", "--privileged", *SMALL]
+    common = ["eval", "--suite", SUITE, "--task", "0", "--policy", url, "--arms", "frozen,core", "--checkpoint", str(tiny_checkpoint), "--conditions", "clean,break:target_object", "--episodes", "2", "--privileged", *SMALL]
     libero(*common, "--out", str(tmp_path / "one"))
     libero(*common, "--workers", "2", "--out", str(tmp_path / "two"))
+    # On Ray the core's checkpoint travels through the object store to the workers.
+    libero(*common, "--executor", "ray", "--workers", "2", "--out", str(tmp_path / "ray"))
     same = lambda r: (r["task"], r["condition"], r["arm"], r["seed"], r["episode"], r["outcome"], r["steps"], r["init_state"], r["case"], json.dumps(r["tcp_track"]))  # noqa: E731
-    one, two = sorted(map(same, rows(tmp_path / "one"))), sorted(map(same, rows(tmp_path / "two")))
-    assert len(one) == 4 and one == two
+    one, two, ray = (sorted(map(same, rows(tmp_path / d))) for d in ("one", "two", "ray"))
+    assert len(one) == 8 and one == two == ray
+    # The core's chunks agree to float32 rounding (the matmul's summation order is not fixed across processes).
+    chunks = [{same(r)[:5]: np.array(r["first_chunk"]) for r in rows(tmp_path / d)} for d in ("one", "two", "ray")]
+    assert all(np.allclose(c[k], chunks[0][k], atol=1e-5) for c in chunks[1:] for k in chunks[0])
     assert json.load(open(tmp_path / "two" / "meta.json"))["workers"] == 2
+    assert json.load(open(tmp_path / "ray" / "meta.json"))["executor"] == "ray"
+    p = libero(*common, "--executor", "ray", "--service", "bas/x", "--out", str(tmp_path / "refused"), check=False)
+    assert p.returncode == 2 and "--executor ray calibrates in process on every worker" in p.stderr, p.stderr
+
+
+def test_a_ray_campaign_whose_policy_goes_away_stops_by_name_and_loses_nothing(tmp_path, standin_server):
+    proc, url = standin_server
+    out = tmp_path / "r"
+    args = ["eval", "--suite", SUITE, "--task", "0", "--policy", url, "--arms", "frozen", "--conditions", "clean", "--episodes", "8", "--executor", "ray", "--workers", "2", "--privileged", *SMALL, "--out", str(out)]
+    run = subprocess.Popen([sys.executable, "-m", "bas_py.libero", *args], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while (not (out / "episodes.jsonl").exists() or len(rows(out)) < 1) and time.time() < deadline and run.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    _, err = run.communicate(timeout=300)
+    assert run.returncode == 2 and f"the policy server at {url} went away" in err, err
+    done = rows(out)
+    assert 1 <= len(done) < 8 and len({r["episode"] for r in done}) == len(done)
 
 
 def test_appearance_shifts_change_the_image_not_the_scene_and_are_drawn_per_episode():
