@@ -122,6 +122,20 @@ def test_conditions_a_scene_cannot_give_are_refused_by_name():
     assert rel[0].language == "pick up the black bowl next to the ramekin and place it on the plate"
 
 
+def test_every_task_of_the_five_suites_has_controls_and_a_two_step_task_keeps_its_second_step():
+    for suite in ("libero_object", "libero_spatial", "libero_goal", "libero_10", "libero_90"):
+        s = cases._suite(suite)
+        for t in range(s.n_tasks):
+            language = s.get_task(t).language
+            assert len(set(cases.rewordings(language)) - {language}) >= 2, (suite, t)
+    assert cases.rewordings("turn on the stove and put the moka pot on it") == ["switch on the stove and put the moka pot on it", "turn the stove on and put the moka pot on it"]
+    # "pick up X and place it ..." is one step, not two.
+    assert cases.rewordings("pick up the book and place it in the back compartment of the caddy")[0] == "grab the book and put it in the back compartment of the caddy"
+    both = cases.cases("libero_10", 0, "control")
+    assert [c.language for c in both][0] == "place the alphabet soup and the tomato sauce in the basket"
+    assert all(c.goal == c.original_goal and len(c.goal) == 2 for c in both)
+
+
 def test_cases_cli_lists_every_case_with_its_diff():
     out = libero("cases", "--suite", SUITE, "--task", "0", "--conditions", "break:target_object,break:pro_task").stdout
     assert sum(line.startswith(f"{SUITE}/0/break:target_object/") for line in out.splitlines()) == 5

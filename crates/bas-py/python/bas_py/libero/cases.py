@@ -81,6 +81,29 @@ REWORDINGS = (
         r"^put the (.+) (on|in|into|onto) the (.+)$",
         ("place the {0} {1} the {2}", "move the {0} {1} the {2}", "take the {0} and put it {1} the {2}"),
     ),
+    (
+        r"^pick up the (.+) and put it (in|on|into|onto) the (.+)$",
+        ("grab the {0} and place it {1} the {2}", "take the {0} and set it {1} the {2}", "move the {0} {1} the {2}"),
+    ),
+    (
+        r"^pick up the (.+) and place it (to the \w+ of|on top of|under) the (.+)$",
+        ("grab the {0} and put it {1} the {2}", "take the {0} and set it {1} the {2}", "move the {0} {1} the {2}"),
+    ),
+    # LIBERO-10's two-object placements.
+    (
+        r"^put both the (.+) and the (.+) (in|on) the (.+)$",
+        ("place the {0} and the {1} {2} the {3}", "move the {0} and the {1} {2} the {3}", "put the {0} and the {1} both {2} the {3}"),
+    ),
+    (r"^put both (.+) (in|on) the (.+)$", ("place both {0} {1} the {2}", "move both {0} {1} the {2}", "set both {0} {1} the {2}")),
+    (
+        r"^put the (.+) (on top of|under|to the \w+ of) the (.+)$",
+        ("place the {0} {1} the {2}", "move the {0} {1} the {2}", "set the {0} {1} the {2}"),
+    ),
+    (r"^push the (.+) to the (.+)$", ("slide the {0} to the {1}", "move the {0} to the {1} by pushing it")),
+    (
+        r"^stack the (.+) on the (.+?)( and place them in the .+)?$",
+        ("put the {0} on top of the {1}{2}", "place the {0} onto the {1}{2}"),
+    ),
     (r"^open the (.+)$", ("pull open the {0}", "open up the {0}")),
     (r"^close the (.+)$", ("shut the {0}", "push the {0} closed")),
     (r"^turn on the (.+)$", ("switch on the {0}", "turn the {0} on")),
@@ -226,12 +249,19 @@ def _moved(goal: Sequence[Sequence[str]], scene: Scene) -> List[Tuple[int, str, 
     return [(i, p[1], p[2]) for i, p in enumerate(goal) if p[0] in ("in", "on") and len(p) == 3 and p[1] in scene.categories]
 
 
+#: A two-step instruction (LIBERO-10, libero_goal): its first clause is reworded, the rest kept.
+#: "pick up X and put it ..." is one step, so "put it" / "place it" do not start a clause.
+COMPOUND = re.compile(r"^(.+?) and ((?:put the|put both|close|turn|open)\b.+)$")
+
+
 def rewordings(language: str) -> List[str]:
     low = language.strip().lower()
+    m = COMPOUND.match(low)
+    head, tail = (m.group(1), " and " + m.group(2)) if m else (low, "")
     for pattern, outs in REWORDINGS:
-        m = re.match(pattern, low)
+        m = re.match(pattern, head)
         if m:
-            return [o.format(*m.groups()) for o in outs]
+            return [o.format(*(g or "" for g in m.groups())) + tail for o in outs]
     raise CaseError(f"no rewording template matches {language!r}; expected an instruction of the form " + " / ".join(p for p, _ in REWORDINGS))
 
 
