@@ -764,3 +764,162 @@ fn the_driver_moves_the_physics_backed_arm_through_a_calibrated_chunk_an_estop_a
     driver.shutdown();
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Reads away every frame `sniffer` holds.
+fn drain(sniffer: &mut VirtualBus) {
+    while let Ok(Some(_)) = sniffer.recv_timeout(Duration::ZERO) {}
+}
+
+/// Sends `signal` (STOP, CONT, KILL) to a child process.
+fn signal(p: &Process, signal: &str) {
+    let ok = Command::new("kill").args([&format!("-{signal}"), &p.0.id().to_string()]).status();
+    assert!(ok.is_ok_and(|s| s.success()), "kill -{signal}");
+}
+
+#[test]
+fn the_driver_stops_for_good_when_the_arm_stops_answering() {
+    // Issue 35 item 7: the emulator killed mid-stream; the driver must notice (no joint
+    // feedback for its 200 ms feedback watchdog), quick-stop, and refuse every later target.
+    let name = bus_name("killed");
+    let emu = Emulator::start(&name, &[]);
+    let mut sniffer = VirtualBus::open(&name).unwrap();
+    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
+        .expect("start-up");
+    let goal = [0.1, 0.4, -0.4, 0.0, 0.0, 0.0];
+    for _ in 0..40 {
+        driver.set_target(goal, 0.02).unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(!driver.state().feedback_lost);
+    drain(&mut sniffer);
+    let killed = Instant::now();
+    drop(emu); // SIGKILL
+    let mut refused = None;
+    while killed.elapsed() < Duration::from_secs(2) {
+        if let Err(e) = driver.set_target(goal, 0.02) {
+            refused = Some((e, killed.elapsed()));
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let (e, after) = refused.expect("targets were still taken 2 s after the arm went silent");
+    assert!(matches!(e, DriverError::FeedbackLost { ms: 200 }), "{e}");
+    assert!(after >= Duration::from_millis(190), "the fault came before its 200 ms: {after:?}");
+    eprintln!("feedback lost noticed {} ms after the arm went silent", after.as_millis());
+    let s = driver.state();
+    assert!(s.feedback_lost && s.quick_stopped && s.health.feedback_losses == 1, "{s:?}");
+    assert!(wait_for(&mut sniffer, Duration::from_millis(100), quick_stop).is_some());
+    // Nothing moves the arm after the fault: no target frame in the next 300 ms.
+    let target = wait_for(&mut sniffer, Duration::from_millis(300), |m| {
+        matches!(m, Message::JointTarget { .. })
+    });
+    assert!(target.is_none(), "a joint target was sent after the arm went silent");
+    driver.shutdown();
+}
+
+#[test]
+fn cli_run_whose_arm_pauses_stops_motion_and_fails_and_reports_an_unreached_target() {
+    let name = bus_name("paused");
+    let bus = format!("virtual:{name}");
+    let dir = std::env::temp_dir().join(format!("bas-piper-paused-{}", std::process::id()));
+    let emu = Emulator::start(&name, &[]);
+    // 6 chunks x 10 rows at 10 Hz: 6 s of slow motion of joint 1.
+    let chunks: Vec<Vec<[f64; 7]>> = (0..6)
+        .map(|k| {
+            (0..10)
+                .map(|t| [0.005 * (k * 10 + t) as f64, 0.3, -0.3, 0.0, 0.0, 0.0, 0.035])
+                .collect()
+        })
+        .collect();
+    let file = write_chunks(&dir, &chunks);
+    let mut sniffer = VirtualBus::open(&name).unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_bas"))
+        .args(["piper", "run", "--bus", &bus, "--chunks", file.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The arm (the emulator process) freezes for 1 s once the run is under way.
+    assert!(
+        wait_for(&mut sniffer, Duration::from_secs(10), |m| matches!(
+            m,
+            Message::JointTarget { .. }
+        ))
+        .is_some()
+    );
+    std::thread::sleep(Duration::from_millis(1000));
+    drain(&mut sniffer);
+    signal(&emu, "STOP");
+    let paused = Instant::now();
+    let stop_at =
+        wait_for(&mut sniffer, Duration::from_secs(2), quick_stop).expect("no quick stop");
+    let after = stop_at.saturating_duration_since(paused);
+    eprintln!("quick stop {} ms after the arm froze (feedback watchdog 200 ms)", after.as_millis());
+    assert!(
+        after >= Duration::from_millis(150) && after < Duration::from_millis(1000),
+        "{after:?}"
+    );
+    // No motion after the fault, while frozen and after the arm answers again.
+    let moved = |sniffer: &mut VirtualBus| {
+        wait_for(sniffer, Duration::from_millis(400), |m| matches!(m, Message::JointTarget { .. }))
+    };
+    assert!(moved(&mut sniffer).is_none(), "motion sent while the arm was silent");
+    std::thread::sleep(Duration::from_millis(1000).saturating_sub(paused.elapsed()));
+    signal(&emu, "CONT");
+    assert!(moved(&mut sniffer).is_none(), "motion resumed after the fault");
+    let out = run.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("the arm stopped answering after"), "{err}");
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).expect("the run's summary");
+    assert_eq!(r["feedback_lost"], true, "{r}");
+    assert_eq!(r["feedback_watchdog_ms"], 200, "{r}");
+    assert!(r["commands"].as_u64().unwrap() < 60, "{r}");
+
+    // A first row far from the arm is ramped under --max-joint-speed, never jumped to; a target
+    // the arm cannot reach in the settle time is reported (rc 0: reported, not a fault).
+    let far = vec![vec![[0.8, 0.3, -0.3, 0.0, 0.0, 0.0, 0.035]; 3]];
+    let file = dir.join("far.json");
+    std::fs::write(&file, serde_json::to_string(&far).unwrap()).unwrap();
+    let mut sniffer = VirtualBus::open(&name).unwrap();
+    let codec = Codec::default();
+    let run = std::thread::spawn({
+        let (bus, file) = (bus.clone(), file.clone());
+        move || {
+            bas(&[
+                "piper",
+                "run",
+                "--bus",
+                &bus,
+                "--chunks",
+                file.to_str().unwrap(),
+                "--max-joint-speed",
+                "0.1",
+            ])
+        }
+    });
+    let mut joint1 = Vec::new();
+    let t0 = Instant::now();
+    while !run.is_finished() && t0.elapsed() < Duration::from_secs(20) {
+        if let Ok(Some(r)) = sniffer.recv_timeout(Duration::from_millis(5))
+            && let Ok(Message::JointTarget { pair: 0, a, .. }) = codec.decode(&r.frame)
+        {
+            joint1.push(a);
+        }
+    }
+    let out = run.join().unwrap();
+    let r = json_of(&out);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(r["target_reached"], false, "{r}");
+    let e = r["final_error_rad"].as_f64().unwrap();
+    assert!((0.5..0.8).contains(&e), "0.1 rad/s for ~1.3 s leaves most of 0.8 rad: {r}");
+    assert!(
+        // The first run left joint 1 below 0.07 rad.
+        joint1.len() > 50 && joint1[0] < 0.07,
+        "the first command is next to where the arm is, not at 0.8 rad: {:?}",
+        &joint1[..3.min(joint1.len())]
+    );
+    // 0.1 rad/s at 200 Hz: at most 0.5 mrad per command (the codec's 0.001-degree steps aside).
+    let step = joint1.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f64::max);
+    assert!(step < 0.0005 + 1e-4, "largest step {step} rad");
+    let _ = std::fs::remove_dir_all(&dir);
+}

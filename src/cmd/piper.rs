@@ -264,6 +264,13 @@ fn run_chunks(a: &RunArgs) -> Result<()> {
         crate::cmd::write_json(p, &report)?;
     }
     println!("{}", serde_json::to_string_pretty(&report)?);
+    if let (Some(false), Some(e)) = (report.target_reached, report.final_error_rad) {
+        eprintln!(
+            "warning: the last target was not reached within {} s of holding it: largest joint error {e:.4} rad (tolerance {} rad)",
+            bas_piper::run::SETTLE.as_secs_f64(),
+            bas_piper::run::REACHED_TOLERANCE_RAD
+        );
+    }
     Ok(report.check()?)
 }
 

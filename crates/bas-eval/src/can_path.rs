@@ -159,6 +159,9 @@ pub fn can_episode(
             // `play` dropped the chunk sender: the executor finishes what it holds and returns.
             let report = executor.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
             let report = report.map_err(|e| failed("executing the chunks", r.steps, e))?;
+            if let Some(fault) = report.fault.clone() {
+                return Err(failed("executing the chunks", r.steps, fault));
+            }
             played.map(|()| report)
         })?;
         let refused_rows = refused.into_inner();

@@ -35,6 +35,10 @@ pub enum DriverError {
     Plan { chunk: usize, row: usize, problem: String },
     #[error("e-stop is engaged: release it before sending targets")]
     EStopped,
+    #[error(
+        "no joint feedback from the arm for more than {ms} ms: motion stopped (is it powered and on the bus?); restart the driver to move again"
+    )]
+    FeedbackLost { ms: u128 },
     #[error("refusing to send {0}: it writes the arm's flash (set allow_flash_writes)")]
     FlashWrite(String),
     #[error(transparent)]
@@ -48,7 +52,11 @@ pub struct DriverConfig {
     pub rate_hz: f64,
     /// Quick stop when no new target arrived for this long.
     pub watchdog: Duration,
+    /// Start-up: how long to wait for the arm's first feedback.
     pub feedback_timeout: Duration,
+    /// While streaming: joint feedback older than this is a fault (the arm stopped answering):
+    /// quick stop, no motion until the driver restarts.
+    pub feedback_watchdog: Duration,
     pub enable_timeout: Duration,
     /// 0x151 speed, percent.
     pub speed_percent: u8,
@@ -68,6 +76,8 @@ impl Default for DriverConfig {
             rate_hz: 200.0,
             watchdog: Duration::from_millis(100),
             feedback_timeout: Duration::from_secs(1),
+            // 40 of the arm's 5 ms feedback periods.
+            feedback_watchdog: Duration::from_millis(200),
             enable_timeout: Duration::from_secs(5),
             speed_percent: 50,
             max_joint_speed_rad_s: 1.5,
@@ -88,6 +98,8 @@ pub struct Health {
     pub bus_off_recoveries: u64,
     pub watchdog_trips: u64,
     pub refusals: u64,
+    /// Times the arm's joint feedback went stale while streaming (0 or 1: the fault latches).
+    pub feedback_losses: u64,
 }
 
 /// The aggregated arm state; every `*_age_s` is how old that value is (None: never received).
@@ -105,6 +117,8 @@ pub struct ArmState {
     pub limits: [(f64, f64); 6],
     pub quick_stopped: bool,
     pub estop: bool,
+    /// The arm stopped answering while streaming (`DriverConfig::feedback_watchdog`).
+    pub feedback_lost: bool,
     pub health: Health,
     /// Start lateness of the streaming cycles (us), most recent last.
     #[serde(skip)]
@@ -133,6 +147,7 @@ struct Shared {
     state: Mutex<ArmState>,
     estop: AtomicBool,
     stop: AtomicBool,
+    feedback_lost: AtomicBool,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -197,6 +212,7 @@ fn update(rx: &mut Received, m: &Message, at: Instant) {
 
 pub struct Driver {
     gripper_range: (f64, f64),
+    feedback_watchdog: Duration,
     shared: Arc<Shared>,
     thread: Option<std::thread::JoinHandle<Box<dyn CanBus>>>,
 }
@@ -221,16 +237,18 @@ impl Driver {
             state: Mutex::new(state),
             estop: AtomicBool::new(false),
             stop: AtomicBool::new(false),
+            feedback_lost: AtomicBool::new(false),
         });
         let s2 = shared.clone();
         let gripper_range = cfg.gripper_range;
+        let feedback_watchdog = cfg.feedback_watchdog;
         let thread = std::thread::Builder::new()
             .name("piper-stream".into())
             .spawn(move || stream(link, cfg, s2))
             .map_err(|e| {
                 DriverError::Bus(BusError::Io { name: bus_name, message: e.to_string() })
             })?;
-        Ok(Self { gripper_range, shared, thread: Some(thread) })
+        Ok(Self { gripper_range, feedback_watchdog, shared, thread: Some(thread) })
     }
 
     /// A new joint (rad) + gripper (m) target. Checked here; the streaming thread approaches it
@@ -241,6 +259,9 @@ impl Driver {
             tracing::warn!("refused target: {e}");
             Err(e)
         };
+        if self.shared.feedback_lost.load(Ordering::Relaxed) {
+            return Err(DriverError::FeedbackLost { ms: self.feedback_watchdog.as_millis() });
+        }
         if self.shared.estop.load(Ordering::Relaxed) {
             return refuse(DriverError::EStopped);
         }
@@ -291,6 +312,7 @@ impl Driver {
         let base = self.lock_state().clone();
         let mut s = snapshot(&self.shared.rx.lock().unwrap_or_else(|e| e.into_inner()), base);
         s.estop = self.shared.estop.load(Ordering::Relaxed);
+        s.feedback_lost = self.shared.feedback_lost.load(Ordering::Relaxed);
         s.lateness_us = self
             .shared
             .lateness_us
@@ -630,10 +652,32 @@ fn stream(mut link: Link, cfg: DriverConfig, shared: Arc<Shared>) -> Box<dyn Can
                 }
             }
         }
+        // Feedback freshness: the oldest of the three joint-pair frames. A fault latches: an arm
+        // that stopped answering is not moved again by this driver.
+        let feedback_age = {
+            let rx = shared.rx.lock().unwrap_or_else(|e| e.into_inner());
+            rx.joints_at.iter().map(|a| a.map_or(Duration::MAX, |t| t.elapsed())).max()
+        };
+        let lost = shared.feedback_lost.load(Ordering::Relaxed);
+        if !lost && feedback_age.is_some_and(|age| age > cfg.feedback_watchdog) {
+            health.feedback_losses += 1;
+            tracing::error!(
+                "no joint feedback from the arm for more than {} ms: quick stop, motion stopped",
+                cfg.feedback_watchdog.as_millis()
+            );
+            shared.feedback_lost.store(true, Ordering::Relaxed);
+            let _ = link.send(
+                &Message::MotionCtrl1 { stop: StopAction::QuickStop, track_ctrl: 0, drag_teach: 0 },
+                &mut health,
+            );
+            stopped_sent = true;
+        }
         let target = *shared.target.lock().unwrap_or_else(|e| e.into_inner());
         let estop = shared.estop.load(Ordering::Relaxed);
         let fresh = target.filter(|(_, at)| at.elapsed() <= cfg.watchdog);
-        if estop || fresh.is_none() {
+        if shared.feedback_lost.load(Ordering::Relaxed) {
+            // Stopped for good: nothing more is sent until the driver restarts.
+        } else if estop || fresh.is_none() {
             if !stopped_sent && (estop || target.is_some()) {
                 if !estop {
                     health.watchdog_trips += 1;

@@ -19,6 +19,12 @@ pub struct ExecReport {
     pub lateness_us: Vec<f64>,
     /// Per chunk after the first: from asking for it to having it, us.
     pub chunk_wait_us: Vec<f64>,
+    /// The last row sent (the run's final target).
+    #[serde(skip)]
+    pub last_row: Option<[f64; 7]>,
+    /// Why the run ended before its chunks did: the arm stopped answering
+    /// (`DriverError::FeedbackLost`); the rows not yet sent were not.
+    pub fault: Option<String>,
 }
 
 impl ExecReport {
@@ -108,8 +114,10 @@ impl ChunkExecutor<'_> {
                                 }
                                 Err(RecvTimeoutError::Disconnected) => return Ok(report),
                                 Err(RecvTimeoutError::Timeout) => {
-                                    if let Some(row) = last {
-                                        self.driver.set_target(joints(&row), row[6])?;
+                                    if let Some(row) = last
+                                        && let Err(e) = self.driver.set_target(joints(&row), row[6])
+                                    {
+                                        return stopped(report, e);
                                     }
                                     next = Instant::now();
                                 }
@@ -132,7 +140,10 @@ impl ChunkExecutor<'_> {
                 let lateness_us =
                     Instant::now().saturating_duration_since(next).as_secs_f64() * 1e6;
                 report.lateness_us.push(lateness_us);
-                self.driver.set_target(joints(row), row[6])?;
+                if let Err(e) = self.driver.set_target(joints(row), row[6]) {
+                    report.lateness_us.pop();
+                    return stopped(report, e);
+                }
                 observe(&Sent {
                     chunk: report.chunks - 1,
                     row: *row,
@@ -141,10 +152,22 @@ impl ChunkExecutor<'_> {
                 });
                 report.commands += 1;
                 last = Some(*row);
+                report.last_row = last;
                 next += period;
             }
         }
         Ok(report)
+    }
+}
+
+/// A run the arm ended: a lost arm is a report with its fault; any other refusal is an error.
+fn stopped(mut report: ExecReport, e: DriverError) -> Result<ExecReport, DriverError> {
+    match e {
+        DriverError::FeedbackLost { .. } => {
+            report.fault = Some(e.to_string());
+            Ok(report)
+        }
+        e => Err(e),
     }
 }
 

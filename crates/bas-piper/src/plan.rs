@@ -48,6 +48,12 @@ pub enum PlanError {
         "--watchdog-ms {ms} cannot hold: a new target comes every {period_ms} ms, so the watchdog needs at least {need_ms} ms (two periods); raise it or leave it unset (three periods)"
     )]
     Watchdog { ms: u64, period_ms: u128, need_ms: u128 },
+    #[error(
+        "--feedback-watchdog-ms {0}: expected {min}..={max} ms (the arm sends feedback every 5 ms)",
+        min = FEEDBACK_WATCHDOG_MS.start(),
+        max = FEEDBACK_WATCHDOG_MS.end()
+    )]
+    FeedbackWatchdog(u64),
     #[error("--control-hz {control_hz}: expected (0, --rate-hz {rate_hz}]")]
     ControlHz { control_hz: f64, rate_hz: f64 },
     #[error("--execute-rows 0: expected at least one row per chunk")]
@@ -111,7 +117,14 @@ pub struct Motion {
     /// 0x151 speed, percent.
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 50))]
     pub speed_percent: u8,
+    /// Joint feedback older than this while streaming is a fault: quick stop, the run stops
+    /// sending motion and fails.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = 200))]
+    pub feedback_watchdog_ms: u64,
 }
+
+/// What --feedback-watchdog-ms accepts: at least four of the arm's 5 ms feedback periods.
+pub const FEEDBACK_WATCHDOG_MS: std::ops::RangeInclusive<u64> = 20..=10_000;
 
 impl Motion {
     /// The driver's configuration for targets that come every `target_period`. The watchdog must
@@ -126,6 +139,9 @@ impl Motion {
         }
         if !(1..=100).contains(&self.speed_percent) {
             return Err(PlanError::SpeedPercent(self.speed_percent));
+        }
+        if !FEEDBACK_WATCHDOG_MS.contains(&self.feedback_watchdog_ms) {
+            return Err(PlanError::FeedbackWatchdog(self.feedback_watchdog_ms));
         }
         let watchdog = match self.watchdog_ms {
             Some(ms) => {
@@ -146,6 +162,7 @@ impl Motion {
             max_joint_speed_rad_s: speed,
             watchdog,
             speed_percent: self.speed_percent,
+            feedback_watchdog: Duration::from_millis(self.feedback_watchdog_ms),
             ..DriverConfig::default()
         })
     }

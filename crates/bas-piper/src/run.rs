@@ -67,6 +67,10 @@ pub enum RunError {
     WatchdogTripped { trips: u64, watchdog_ms: u64 },
     #[error("the safety layer refused {0} target(s) during the run")]
     Refused(u64),
+    #[error(
+        "the arm stopped answering after {commands} command(s): no joint feedback for more than {ms} ms, motion stopped (--feedback-watchdog-ms)"
+    )]
+    FeedbackLost { commands: usize, ms: u64 },
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -86,11 +90,26 @@ pub struct RunReport {
     pub watchdog_trips: u64,
     pub refusals: u64,
     pub watchdog_ms: u64,
+    /// The arm stopped answering mid-run (joint feedback older than `feedback_watchdog_ms`): the
+    /// driver quick-stopped it and sent no motion after; the run fails.
+    pub feedback_lost: bool,
+    pub feedback_watchdog_ms: u64,
+    /// After the last row the run holds it for up to `SETTLE` (s): the largest joint error then
+    /// (rad), and whether every joint came within `REACHED_TOLERANCE_RAD` (reported, not a failure:
+    /// a slow arm or a blocked one; None when the run ended on a fault).
+    pub final_error_rad: Option<f64>,
+    pub target_reached: Option<bool>,
 }
 
 impl RunReport {
     /// A run that tripped the watchdog or had targets refused failed, though it finished.
     pub fn check(&self) -> Result<(), RunError> {
+        if self.feedback_lost {
+            return Err(RunError::FeedbackLost {
+                commands: self.commands,
+                ms: self.feedback_watchdog_ms,
+            });
+        }
         if self.watchdog_trips != 0 {
             return Err(RunError::WatchdogTripped {
                 trips: self.watchdog_trips,
@@ -115,6 +134,7 @@ impl RunPlan {
     ) -> Result<RunReport, RunError> {
         let RunPlan { path, space, chunks, config, limits: plan } = self;
         let watchdog_ms = config.watchdog.as_millis() as u64;
+        let feedback_watchdog_ms = config.feedback_watchdog.as_millis() as u64;
         // End-effector chunks become joint targets from where the arm is, read (with its own
         // limits) before it is enabled; calibrated ones are planned again one by one as they come.
         let (bus, chunks, planner) = match space {
@@ -164,7 +184,12 @@ impl RunPlan {
         });
         drop(rx);
         let rtt_us = producer.join().map_err(|_| RunError::ProducerPanicked)?;
-        let health = driver.state().health;
+        let settled = match &result {
+            Ok(ExecReport { fault: None, last_row: Some(row), .. }) => Some(settle(&driver, row)),
+            _ => None,
+        };
+        let state = driver.state();
+        let health = state.health;
         driver.shutdown();
         if let Some(r) = recorder {
             r.finish()?;
@@ -188,6 +213,10 @@ impl RunPlan {
             watchdog_trips: health.watchdog_trips,
             refusals: health.refusals,
             watchdog_ms,
+            feedback_lost: state.feedback_lost,
+            feedback_watchdog_ms,
+            final_error_rad: settled,
+            target_reached: settled.map(|e| e <= REACHED_TOLERANCE_RAD),
         })
     }
 }
@@ -237,6 +266,28 @@ fn produce(
         }
     }
     Ok(rtt_us)
+}
+
+/// How long a run holds its last row for the arm to reach it, and how close counts as reached.
+pub const SETTLE: Duration = Duration::from_secs(1);
+pub const REACHED_TOLERANCE_RAD: f64 = 0.02;
+
+/// Holds `row` (every `HOME_PERIOD`) until each joint is within `REACHED_TOLERANCE_RAD` or
+/// `SETTLE` has passed; the largest joint error at the end (rad).
+fn settle(driver: &Driver, row: &[f64; 7]) -> f64 {
+    let target: [f64; 6] = std::array::from_fn(|j| row[j]);
+    let t0 = Instant::now();
+    loop {
+        let (j, _) = driver.joints();
+        let err = j.iter().zip(target).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        if err <= REACHED_TOLERANCE_RAD
+            || t0.elapsed() >= SETTLE
+            || driver.set_target(target, row[6]).is_err()
+        {
+            return err;
+        }
+        std::thread::sleep(HOME_PERIOD);
+    }
 }
 
 /// How long the arm's feedback is read before end-effector chunks are planned from it.
