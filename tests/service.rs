@@ -519,6 +519,41 @@ fn clients_reconnect_within_a_second_after_a_server_restart() {
 }
 
 #[test]
+fn a_restarted_server_with_other_limits_is_refused_while_clients_hold_the_old_ones() {
+    // Issue 35 item 4: iceoryx2 keeps a service its clients hold open, with the limits it was
+    // created with; a new server must not report one --max-clients and enforce another.
+    let name = service("limits");
+    let first = Serve::start(&name, &["--max-clients", "4"]);
+    let mut c = client(&name);
+    let base = chunk(5);
+    let want = expected(&inproc(), &base, Mode::Core);
+    assert_eq!(c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action, want);
+    first.signal("-KILL");
+    drop(first);
+    for other in ["8", "2"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_bas"))
+            .args(["serve", "--service", &name, "--max-clients", other])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "--max-clients {other} was served: {err}");
+        assert!(
+            err.contains(&format!("is still open with max_clients 4 (1 client(s) of the previous server still connected), so --max-clients {other} cannot be enforced: serve it with --max-clients 4")),
+            "{err}"
+        );
+    }
+    // The same limits serve, and the connected client goes on.
+    let _second = Serve::start(&name, &["--max-clients", "4"]);
+    assert_eq!(c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action, want);
+    assert_eq!(c.info().unwrap()["max_clients"], 4);
+    // Once every client is gone the service goes with the server, and any limit serves.
+    drop(c);
+    drop(_second);
+    let _third = Serve::start(&name, &["--max-clients", "8"]);
+    assert_eq!(client(&name).info().unwrap()["max_clients"], 8);
+}
+
+#[test]
 fn a_second_server_on_the_same_service_is_refused() {
     let name = service("second");
     let _s = Serve::start(&name, &[]);

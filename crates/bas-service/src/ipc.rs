@@ -4,6 +4,7 @@
 use crate::error::ServiceError;
 use crate::wire::{RequestHeader, ResponseHeader};
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::request_response::RequestResponseOpenError;
 use iceoryx2::service::port_factory::request_response::PortFactory as RpcFactory;
 
 // The thread-safe flavour: ports are Send, so a client can wait with the Python GIL released.
@@ -35,25 +36,46 @@ fn service_name(name: &str) -> Result<ServiceName, ServiceError> {
     ServiceName::new(name).map_err(ServiceError::ipc(format!("service name `{name}`")))
 }
 
-/// The server creates (or reopens, after a crash) the service with its limits.
+/// The server creates the service with its limits, or reopens the one a previous server left
+/// open (clients still connected keep an iceoryx2 service alive). A reopened service keeps the
+/// limits it was created with, so one created with another `max_clients` is refused by name:
+/// serving it would admit a number of clients other than the one configured and reported.
 pub fn serve_rpc(node: &Node<Svc>, name: &str, max_clients: usize) -> Result<Rpc, ServiceError> {
-    node.service_builder(&service_name(name)?)
-        .request_response::<[u8], [u8]>()
-        .request_user_header::<RequestHeader>()
-        .response_user_header::<ResponseHeader>()
-        .request_payload_alignment(payload_alignment())
-        .response_payload_alignment(payload_alignment())
-        .max_servers(1)
-        .max_clients(max_clients.max(1))
-        .max_nodes(max_clients.max(1) + 4)
-        // A request, and a `prepare` hint whose pending answer the client holds until it.
-        .max_active_requests_per_client(2)
-        .max_loaned_requests(1)
-        .max_response_buffer_size(1)
-        .max_borrowed_responses_per_pending_response(1)
-        .enable_fire_and_forget_requests(false)
-        .open_or_create()
-        .map_err(ServiceError::ipc(format!("opening service `{name}`")))
+    let want = max_clients.max(1);
+    let builder = || -> Result<_, ServiceError> {
+        Ok(node
+            .service_builder(&service_name(name)?)
+            .request_response::<[u8], [u8]>()
+            .request_user_header::<RequestHeader>()
+            .response_user_header::<ResponseHeader>()
+            .request_payload_alignment(payload_alignment())
+            .response_payload_alignment(payload_alignment()))
+    };
+    match builder()?.open() {
+        Ok(rpc) => {
+            let have = rpc.static_config().max_clients();
+            if have != want {
+                let connected = rpc.dynamic_config().number_of_clients();
+                return Err(ServiceError::Config(format!(
+                    "service `{name}` is still open with max_clients {have} ({connected} client(s) of the previous server still connected), so --max-clients {want} cannot be enforced: serve it with --max-clients {have}, or stop those clients first (they reconnect to the new server)"
+                )));
+            }
+            Ok(rpc)
+        }
+        Err(RequestResponseOpenError::DoesNotExist) => builder()?
+            .max_servers(1)
+            .max_clients(want)
+            .max_nodes(want + 4)
+            // A request, and a `prepare` hint whose pending answer the client holds until it.
+            .max_active_requests_per_client(2)
+            .max_loaned_requests(1)
+            .max_response_buffer_size(1)
+            .max_borrowed_responses_per_pending_response(1)
+            .enable_fire_and_forget_requests(false)
+            .create()
+            .map_err(ServiceError::ipc(format!("creating service `{name}`"))),
+        Err(e) => Err(ServiceError::ipc(format!("opening service `{name}`"))(e)),
+    }
 }
 
 /// Clients only open: the server owns the limits.
