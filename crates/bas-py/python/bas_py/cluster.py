@@ -193,33 +193,27 @@ def _key(row: dict) -> Tuple:
 
 
 class Store:
-    """The campaign's ``episodes.jsonl``, appended here only: whole lines, each key once. A torn
-    last line (a driver killed mid-write) is cut off on open, as ``bas eval`` does."""
+    """The campaign's ``episodes.jsonl``, appended here only: whole lines, each key once. Opened
+    with ``bas_py.store``'s rules, `bas eval`'s: only a torn last line is cut (its bytes copied
+    aside); a bad line elsewhere, a row outside the plan or a second row for a key stops the
+    driver with its line number, nothing deleted."""
 
     def __init__(self, dir: Path):
+        from .store import key_of, open_rows
+
         self.path = Path(dir) / "episodes.jsonl"
-        self.done = set()
-        good = 0
-        if self.path.exists():
-            with open(self.path, "rb") as f:
-                for line in f:
-                    if not line.endswith(b"\n"):
-                        break
-                    try:
-                        self.done.add(_key(json.loads(line)))
-                    except (ValueError, KeyError):
-                        break
-                    good += len(line)
-            os.truncate(self.path, good)
-        self.file = open(self.path, "a")
+        plan = json.loads((Path(dir) / "plan.json").read_text())
+        rows, self.file = open_rows(str(self.path), plan)
+        self.done = {key_of(r) for r in rows}
 
     def append(self, line: str) -> bool:
         """Appends a row unless its key is already held; False when it was a repeat."""
         k = _key(json.loads(line))
         if k in self.done:
             return False
-        self.file.write(line.rstrip("\n") + "\n")
+        self.file.write((line.rstrip("\n") + "\n").encode())
         self.file.flush()
+        os.fsync(self.file.fileno())
         self.done.add(k)
         return True
 

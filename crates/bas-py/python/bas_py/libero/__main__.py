@@ -99,7 +99,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     from .campaign import WorkerError
     from .cases import CaseError
     from .policy import PolicyError
-    from .store import StoreError
+    from ..store import StoreError
 
     try:
         return _dispatch(a)
@@ -139,7 +139,7 @@ def _dispatch(a) -> int:
 
         from .campaign import GATED, make_plan, run_campaign
         from .preserve import Preserve
-        from .store import Store
+        from ..store import Store
 
         if a.gate is not None and a.service:
             raise ValueError("--gate sets an in-process calibrator's gate; a running `bas serve` uses its own (bas serve --config FILE, its [gate] table)")

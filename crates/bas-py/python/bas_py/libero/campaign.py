@@ -26,7 +26,7 @@ from . import cases as cases_mod
 from .env import STILL, WAIT_STEPS, LiberoEnv, max_steps
 from .policy import PolicyError, check_actions
 from .preserve import Preserve
-from .store import Store, arm, digest_dir, key_of, keys, scene_seed
+from ..store import Store, arm, digest_dir, key_of, keys, scene_seed
 
 #: The modes that blend in the policy's action on the probe view through the gate (Eq. 8-9).
 GATED = ("pres", "full")

@@ -16,7 +16,7 @@ from typing import Optional, Sequence
 from . import cases as cm
 from .env import STILL, WAIT_STEPS, LiberoEnv, max_steps
 from .policy import check_actions
-from .store import scene_seed
+from ..store import scene_seed
 
 
 def collect(suite: str, tasks: Sequence[int], policy, break_condition: str, rollouts: int, stride: int, val_fraction: float, out: str, replan_steps: int, cameras, render_size: int, image_size: int, budget: Optional[int] = None, privileged: bool = False, progress=print) -> int:

@@ -1,5 +1,5 @@
 """The campaign store `bas eval` writes and `bas report` reads (`bas_eval::campaign`), kept the
-same from Python: ``plan.json`` (tasks, conditions, arms, seeds, episodes, settings, file
+same from Python (`bas_py.libero` campaigns and the Ray driver `bas_py.cluster` append to it): ``plan.json`` (tasks, conditions, arms, seeds, episodes, settings, file
 digests) and ``episodes.jsonl``, one finished episode per line, flushed before it counts. A
 killed campaign resumes where it stopped: an episode counts once, by its key; only a torn last
 line (a line being written when the campaign was killed) is cut off and run again, its bytes first
@@ -15,7 +15,7 @@ import json
 import os
 import sys
 import time
-from typing import Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
+from typing import BinaryIO, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 Key = Tuple[str, str, str, int, int]  # task, condition, arm, seed, episode
 
@@ -64,23 +64,7 @@ class Store:
                 json.dump(plan, f, indent=2)
             self.plan = dict(plan)
         self.path = os.path.join(out, "episodes.jsonl")
-        data = b""
-        if os.path.exists(self.path):
-            with open(self.path, "rb") as f:
-                data = f.read()
-        self.rows, torn, unterminated = parse_rows(self.path, data, self.plan)
-        if torn is not None:
-            line, start, reason = torn
-            copy = _keep_copy(self.path, data[start:])
-            with open(self.path, "r+b") as f:
-                f.truncate(start)
-                f.flush()
-                os.fsync(f.fileno())
-            sys.stderr.write(f"{self.path} line {line}: torn last line ({reason}) cut; its {len(data) - start} bytes are kept in {copy}\n")
-        self._file = open(self.path, "ab")
-        if unterminated:  # a whole row whose newline was never written: kept, its line ended
-            self._file.write(b"\n")
-            self._file.flush()
+        self.rows, self._file = open_rows(self.path, self.plan)
         self.done = {key_of(r) for r in self.rows}
 
     def append(self, row: dict) -> None:
@@ -93,6 +77,29 @@ class Store:
 
     def close(self) -> None:
         self._file.close()
+
+
+def open_rows(path: str, plan: Mapping) -> Tuple[List[dict], BinaryIO]:
+    """The rows of the episodes file at ``path`` (``parse_rows``'s rules; a torn last line cut
+    after its bytes are copied aside) and the file, open to append after them."""
+    data = b""
+    if os.path.exists(path):
+        with open(path, "rb") as f:
+            data = f.read()
+    rows, torn, unterminated = parse_rows(path, data, plan)
+    if torn is not None:
+        line, start, reason = torn
+        copy = _keep_copy(path, data[start:])
+        with open(path, "r+b") as f:
+            f.truncate(start)
+            f.flush()
+            os.fsync(f.fileno())
+        sys.stderr.write(f"{path} line {line}: torn last line ({reason}) cut; its {len(data) - start} bytes are kept in {copy}\n")
+    out = open(path, "ab")
+    if unterminated:  # a whole row whose newline was never written: kept, its line ended
+        out.write(b"\n")
+        out.flush()
+    return rows, out
 
 
 def key_of(row: Mapping) -> Key:

@@ -1,4 +1,4 @@
-"""bas_py.libero.store: the campaign store never drops a row. Only a torn last line is cut (its
+"""bas_py.store: the campaign store never drops a row. Only a torn last line is cut (its
 bytes kept beside the file); a bad line elsewhere, a row outside the plan and a second row for a key
 are refused by line number with the file untouched, as `bas report` (bas_eval::campaign) does.
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from bas_py.libero.store import Store, StoreError, in_plan, key_of, keys
+from bas_py.store import Store, StoreError, in_plan, key_of, keys
 
 ROOT = Path(__file__).resolve().parents[3]
 BAS = Path(os.environ.get("BAS_BIN", ROOT / "target" / "release" / "bas"))
@@ -196,3 +196,22 @@ def test_random_corruption_never_loses_a_valid_row(tmp_path):
         outcomes["cut" if cs else "opened"] += 1
         assert len(Store(str(d), PLAN).rows) == len(s.rows), "a second open finds the same rows"
     assert all(n > 20 for n in outcomes.values()), outcomes  # every branch was exercised
+
+
+def test_the_ray_driver_opens_the_store_by_the_same_rules(tmp_path):
+    from bas_py import cluster
+
+    path, data = store_with(tmp_path, 4)
+    ls = lines(data)
+    # A bad middle line stops the driver by its number; before, it cut the file there.
+    path.write_bytes(b"".join(ls[:1] + [b"not a row\n"] + ls[1:]))
+    with pytest.raises(StoreError, match=rf"{path} line 2: not a row"):
+        cluster.Store(tmp_path)
+    assert len(lines(path.read_bytes())) == 5
+    # A torn tail is cut, copied aside; the driver drops a row it already holds.
+    path.write_bytes(data + b'{"task":"libero_o')
+    s = cluster.Store(tmp_path)
+    assert len(s.done) == 4 and path.read_bytes() == data and len(copies(tmp_path)) == 1
+    ks = list(keys(PLAN))
+    assert s.append(json.dumps(row(ks[4]))) and not s.append(json.dumps(row(ks[0])))
+    assert [key_of(json.loads(l)) for l in lines(path.read_bytes())] == ks[:5]
