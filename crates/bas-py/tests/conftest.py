@@ -66,36 +66,69 @@ class StandInOpenPIServer:
     the observation's `observation/state[0]` (so a reply shows which observation it answers), an
     error text frame when the prompt is "fail", and closing the connection when it is "close".
     `ping_interval` / `ping_timeout` are websockets' keepalive (openpi's server: 20 s / 20 s);
-    `delay` holds each answer back, so pings arrive while a request is pending."""
+    `delay` holds each answer back, so pings arrive while a request is pending.
 
-    def __init__(self, ping_interval=None, ping_timeout=None, delay=0.0):
+    Misbehaviour on request, by the observation's `stand_in` key: "twice" sends the answer and
+    then a second frame (the chunk + 1000); "late" sends the answer, then the second frame after
+    `late` s; "slow" answers after `slow` s; "hang" never answers (`hanging` counts them); "garbage"
+    answers with bytes that are not msgpack. `log` records which connection carried each
+    observation."""
+
+    def __init__(self, ping_interval=None, ping_timeout=None, delay=0.0, late=0.25, slow=1.0):
         from openpi_client import msgpack_numpy
+        from websockets.exceptions import ConnectionClosed
         from websockets.sync.server import serve as ws_serve
 
         self.actions = chunk(5).astype(np.float64)
         self.connections = 0
+        self.hanging = 0
+        self.log = []  # per observation: (connection number, when it opened, observation/state[0])
+        self._stopped = threading.Event()
         packer = msgpack_numpy.Packer()
 
         def handler(ws):
             self.connections += 1
+            conn, opened = self.connections, time.monotonic()
             ws.send(packer.pack({"policy": "stand-in", "action_horizon": 10}))
-            for msg in ws:
-                obs = msgpack_numpy.unpackb(msg)
-                if obs.get("prompt") == "fail":
-                    ws.send("stand-in upstream error: told to fail")
-                    continue
-                if obs.get("prompt") == "close":
-                    ws.close()
-                    return
-                time.sleep(delay)
-                tag = float(obs["observation/state"][0]) if "observation/state" in obs else 0.0
-                ws.send(packer.pack({"actions": self.actions + tag, "server_timing": {"infer_ms": 0.0}}))
+            try:
+                for msg in ws:
+                    obs = msgpack_numpy.unpackb(msg)
+                    self.log.append((conn, opened, float(obs["observation/state"][0]) if "observation/state" in obs else None))
+                    if obs.get("prompt") == "fail":
+                        ws.send("stand-in upstream error: told to fail")
+                        continue
+                    if obs.get("prompt") == "close":
+                        ws.close()
+                        return
+                    how = obs.get("stand_in")
+                    if how == "hang":
+                        self.hanging += 1
+                        self._stopped.wait(60)
+                        return
+                    if how == "garbage":
+                        ws.send(b"hello, I am not msgpack")
+                        continue
+                    time.sleep(delay + (slow if how == "slow" else 0.0))
+                    tag = float(obs["observation/state"][0]) if "observation/state" in obs else 0.0
+                    ws.send(packer.pack({"actions": self.actions + tag, "server_timing": {"infer_ms": 0.0}}))
+                    if how in ("twice", "late"):
+                        if how == "late":
+                            time.sleep(late)
+                        ws.send(packer.pack({"actions": self.actions + tag + 1000, "server_timing": {"infer_ms": 0.0}}))
+            except ConnectionClosed:
+                return
 
         self.server = ws_serve(handler, "127.0.0.1", 0, compression=None, max_size=None, ping_interval=ping_interval, ping_timeout=ping_timeout)
         self.port = self.server.socket.getsockname()[1]
         threading.Thread(target=self.server.serve_forever, daemon=True).start()
 
+    def observations_per_connection(self):
+        from collections import Counter
+
+        return Counter(c for c, _, _ in self.log)
+
     def stop(self):
+        self._stopped.set()
         self.server.shutdown()
 
 

@@ -132,12 +132,32 @@ pub fn pack(v: &Value) -> Vec<u8> {
 
 pub fn unpack(bytes: &[u8]) -> Result<Value, String> {
     let mut r = bytes;
-    rmpv::decode::read_value(&mut r).map_err(|e| format!("not msgpack: {e}"))
+    let v = rmpv::decode::read_value(&mut r).map_err(|e| format!("not msgpack: {e}"))?;
+    if !r.is_empty() {
+        // One value is a message; bytes after it (text read as a fixint, say) mean it was not.
+        return Err(format!(
+            "not msgpack: {} of its {} bytes follow the first value",
+            r.len(),
+            bytes.len()
+        ));
+    }
+    Ok(v)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bytes_after_the_first_value_are_not_msgpack() {
+        // Text reads as a positive fixint ('h' = 104) and the rest used to be ignored.
+        let e = unpack(b"hello, I am not msgpack").unwrap_err();
+        assert!(e.contains("not msgpack: 22 of its 23 bytes follow the first value"), "{e}");
+        let mut two = pack(&Value::from(1));
+        two.extend(pack(&Value::from(2)));
+        assert!(unpack(&two).is_err());
+        assert_eq!(unpack(&pack(&Value::from("x"))).unwrap(), Value::from("x"));
+    }
 
     #[test]
     fn ndarray_round_trip() {

@@ -2,21 +2,40 @@
 //! upstream OpenPI server. Each observation is forwarded as is; the upstream's `actions` come back calibrated
 //! with the observation's `prompt`, so any openpi client works unchanged.
 //!
-//! Limits (all stated in `--help`): at most `--max-clients` connections (one thread and one
-//! upstream connection each; more are answered HTTP 503), frames up to `--max-message-mib`
-//! (a larger one is answered with an error text frame and a close frame 1009), an optional shared
-//! secret checked on the handshake. The upstream's pings are answered while the client is idle,
-//! and a closed upstream is reconnected on the next observation (the client gets an error frame for
-//! the one that failed, never another observation's actions).
+//! Limits (all stated in `--help` and in docs/robustness.md): a new connection must finish its
+//! WebSocket handshake (and the `--token` check) within `--handshake-timeout`, at most
+//! `--max-handshakes` of them at once (a newer one evicts the oldest), and only then takes one of
+//! the `--max-clients` slots (one thread and one upstream connection each; more are answered HTTP
+//! 503); frames up to `--max-message-mib` (a larger one is answered with an error text frame and a
+//! close frame 1009); the upstream has `--upstream-timeout` to answer an observation (its pings do
+//! not extend it), else the client gets an error frame. A client that goes away while its
+//! observation is upstream frees its slot at once.
+//!
+//! A reply is tied to its request by giving each observation an upstream connection of its own,
+//! since openpi's protocol has no request id: the observation is sent on a fresh connection, its
+//! answer is the first data frame that comes back, and the connection is closed after it, so
+//! whatever else the upstream sends (a second answer, an answer after the timeout, a frame nobody
+//! asked for) has nowhere to go but the closed connection, and a frame on a connection can only be
+//! about that connection's one observation. The next connection is opened on a thread as soon as
+//! an observation is sent (its pings answered once it is open, and replaced if it sends a data
+//! frame before carrying anything), so its handshake overlaps the upstream's inference. Not chosen:
+//! keeping one connection and dropping it when a stray frame is found before an observation: a
+//! stray frame that arrives after the next observation was sent cannot be told from its answer,
+//! and a second answer sent right after the first does arrive then (seen in the tests). The price:
+//! the upstream sees one connection per observation, so a policy server that kept state per
+//! connection would keep it per observation (openpi's keeps none but its timing). A closed
+//! upstream is reconnected on the next observation (the client gets an error frame for the one
+//! that failed, never another observation's actions).
 
 use crate::error::{Result, ServiceError};
 use crate::msgpack_numpy::{self as mnp, get};
 use bas_core::ActionChunk;
 use bas_gate::{Calibrator, Instruction, Mode, Request};
 use rmpv::Value;
+use std::collections::VecDeque;
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tungstenite::handshake::server::{
     ErrorResponse, Request as HttpRequest, Response as HttpResponse,
@@ -50,7 +69,26 @@ pub struct ProxyConfig {
     /// openpi-client's `api_key` does, or `Bearer TOKEN`).
     #[cfg_attr(feature = "cli", arg(long, env = "BAS_PROXY_TOKEN", hide_env_values = true))]
     pub token: Option<String>,
+    /// Longest wait for the upstream's answer to one observation, seconds (its pings do not
+    /// extend it; a policy's first inference can compile for a while). Then the client gets an
+    /// error frame and the upstream connection is dropped, so a late answer is never passed on.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = DEFAULT_UPSTREAM_TIMEOUT_S))]
+    pub upstream_timeout: f64,
+    /// Longest time a new connection has to finish its WebSocket handshake and --token check,
+    /// seconds; until then it does not count toward --max-clients.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = DEFAULT_HANDSHAKE_TIMEOUT_S))]
+    pub handshake_timeout: f64,
+    /// Most connections in their handshake at once; a newer one closes the oldest.
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = DEFAULT_MAX_HANDSHAKES))]
+    pub max_handshakes: usize,
 }
+
+/// `--upstream-timeout`'s default, seconds.
+pub const DEFAULT_UPSTREAM_TIMEOUT_S: f64 = 120.0;
+/// `--handshake-timeout`'s default, seconds.
+pub const DEFAULT_HANDSHAKE_TIMEOUT_S: f64 = 2.0;
+/// `--max-handshakes`' default.
+pub const DEFAULT_MAX_HANDSHAKES: usize = 8;
 
 /// What every connection shares.
 struct Shared {
@@ -61,6 +99,9 @@ struct Shared {
     token: Option<String>,
     ws_config: WebSocketConfig,
     clients: AtomicUsize,
+    max_clients: usize,
+    upstream_timeout: Duration,
+    handshake_timeout: Duration,
 }
 
 /// Serves until the process ends. `info` describes the checkpoint (its `id` and `action_space`
@@ -79,6 +120,20 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
     if !(1..=1024).contains(&cfg.max_message_mib) {
         return invalid(format!("--max-message-mib {}: expected 1..=1024", cfg.max_message_mib));
     }
+    let seconds = |flag: &str, v: f64, max: f64| {
+        if v.is_finite() && v > 0.0 && v <= max {
+            Ok(Duration::from_secs_f64(v))
+        } else {
+            Err(ServiceError::Config(format!(
+                "{flag} {v}: expected seconds above 0, at most {max}"
+            )))
+        }
+    };
+    let upstream_timeout = seconds("--upstream-timeout", cfg.upstream_timeout, 86_400.0)?;
+    let handshake_timeout = seconds("--handshake-timeout", cfg.handshake_timeout, 60.0)?;
+    if !(1..=1024).contains(&cfg.max_handshakes) {
+        return invalid(format!("--max-handshakes {}: expected 1..=1024", cfg.max_handshakes));
+    }
     if cfg.token.as_deref() == Some("") {
         return invalid(
             "--token (or BAS_PROXY_TOKEN) is empty: give a secret or leave it unset".into(),
@@ -95,7 +150,7 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
     if !local.ip().is_loopback() && cfg.token.is_none() {
         tracing::warn!(listen = %local, "listening beyond loopback without --token: anyone who can reach this port can drive the policy");
     }
-    match upstream.connect(&WebSocketConfig::default()) {
+    match upstream.connect(&WebSocketConfig::default(), upstream_timeout) {
         Ok((mut ws, _)) => {
             let _ = ws.close(None);
             let _ = ws.flush();
@@ -116,8 +171,27 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
         token: cfg.token,
         ws_config,
         clients: AtomicUsize::new(0),
+        max_clients,
+        upstream_timeout,
+        handshake_timeout,
     });
-    tracing::info!(listen = %local, upstream = %shared.upstream, mode = %shared.mode, checkpoint = %shared.info["id"], max_clients, auth = shared.token.is_some(), "proxying");
+    tracing::info!(listen = %local, upstream = %shared.upstream, mode = %shared.mode, checkpoint = %shared.info["id"], max_clients, max_handshakes = cfg.max_handshakes, handshake_timeout_s = cfg.handshake_timeout, upstream_timeout_s = cfg.upstream_timeout, auth = shared.token.is_some(), "proxying");
+    let handshakes = Arc::new(Handshakes::default());
+    {
+        let (h, limit) = (handshakes.clone(), handshake_timeout);
+        std::thread::Builder::new()
+            .name("proxy-handshakes".into())
+            .spawn(move || {
+                loop {
+                    std::thread::sleep((limit / 4).min(Duration::from_millis(100)));
+                    h.close_overdue(limit);
+                }
+            })
+            .map_err(|source| ServiceError::Io {
+                what: "starting the handshake deadline thread".into(),
+                source,
+            })?;
+    }
     let mut backoff = AcceptBackoff::default();
     loop {
         let stream = match listener.accept() {
@@ -131,18 +205,17 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
                 continue;
             }
         };
-        if shared.clients.fetch_add(1, Ordering::AcqRel) >= max_clients {
-            shared.clients.fetch_sub(1, Ordering::AcqRel);
-            refuse_busy(stream, max_clients);
+        let Some(state) = handshakes.admit(&stream, cfg.max_handshakes) else {
             continue;
-        }
-        // The slot is given back when the thread ends, however it ends (a panic included).
-        let slot = Slot(shared.clone());
+        };
+        let sh = shared.clone();
         let spawned = std::thread::Builder::new().name("proxy-client".into()).spawn(move || {
             let peer = stream.peer_addr().ok();
-            if let Err(e) = connection(stream, &slot.0) {
+            if let Err(e) = connection(stream, &sh, &state) {
                 tracing::info!(?peer, "connection closed: {e}");
             }
+            // Not finished as a client: out of the handshake set (a no-op once it was a client).
+            let _ = state.compare_exchange(PENDING, DONE, Ordering::AcqRel, Ordering::Acquire);
         });
         if let Err(e) = spawned {
             tracing::warn!("no thread for a new client: {e}");
@@ -150,13 +223,107 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
     }
 }
 
-/// One of the `--max-clients` slots, held by a client's thread.
-struct Slot(Arc<Shared>);
+/// A connection's place in the handshake set: in its handshake, a client, closed by the proxy
+/// (over the deadline or evicted), or ended otherwise.
+const PENDING: u8 = 0;
+const CLIENT: u8 = 1;
+const CLOSED: u8 = 2;
+const DONE: u8 = 3;
 
-impl Drop for Slot {
+/// The connections still in their handshake (the oldest first): a clone of each socket, to shut it
+/// down when it is over `--handshake-timeout` or evicted by a newer one over `--max-handshakes`.
+#[derive(Default)]
+struct Handshakes {
+    pending: Mutex<VecDeque<(TcpStream, Instant, Arc<AtomicU8>)>>,
+}
+
+impl Handshakes {
+    /// Adds a new connection, closing the oldest pending ones while `max` are pending. None when
+    /// the socket cannot be tracked (it is dropped: closed).
+    fn admit(&self, stream: &TcpStream, max: usize) -> Option<Arc<AtomicU8>> {
+        let clone = match stream.try_clone() {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::warn!("refused a connection: {e}");
+                return None;
+            }
+        };
+        let state = Arc::new(AtomicU8::new(PENDING));
+        let mut q = self.pending.lock().unwrap_or_else(|p| p.into_inner());
+        q.retain(|(_, _, s)| s.load(Ordering::Acquire) == PENDING);
+        while q.len() >= max {
+            let Some((old, _, s)) = q.pop_front() else { break };
+            if close(&old, &s) {
+                tracing::warn!(
+                    "closed a connection still in its handshake: {max} were (--max-handshakes)"
+                );
+            }
+        }
+        q.push_back((clone, Instant::now(), state.clone()));
+        Some(state)
+    }
+
+    /// Closes the connections whose handshake has run over `limit`.
+    fn close_overdue(&self, limit: Duration) {
+        let mut q = self.pending.lock().unwrap_or_else(|p| p.into_inner());
+        q.retain(|(stream, since, s)| {
+            if s.load(Ordering::Acquire) != PENDING {
+                return false;
+            }
+            if since.elapsed() < limit {
+                return true;
+            }
+            if close(stream, s) {
+                tracing::info!(
+                    "closed a connection that did not finish its handshake within {} s (--handshake-timeout)",
+                    limit.as_secs_f64()
+                );
+            }
+            false
+        });
+    }
+}
+
+/// Shuts a pending connection down unless it became a client meanwhile; whether it did.
+fn close(stream: &TcpStream, state: &AtomicU8) -> bool {
+    let won = state.compare_exchange(PENDING, CLOSED, Ordering::AcqRel, Ordering::Acquire).is_ok();
+    if won {
+        let _ = stream.shutdown(std::net::Shutdown::Both);
+    }
+    won
+}
+
+/// One of the `--max-clients` slots, held by a client's thread.
+struct Slot<'a>(&'a Shared);
+
+impl<'a> Slot<'a> {
+    /// A free slot, or the HTTP 503 that says there is none.
+    fn take(sh: &'a Shared) -> std::result::Result<Slot<'a>, ErrorResponse> {
+        if sh.clients.fetch_add(1, Ordering::AcqRel) < sh.max_clients {
+            return Ok(Slot(sh));
+        }
+        sh.clients.fetch_sub(1, Ordering::AcqRel);
+        tracing::warn!("refused a client: {} connected (--max-clients)", sh.max_clients);
+        Err(http_error(
+            tungstenite::http::StatusCode::SERVICE_UNAVAILABLE,
+            format!(
+                "bas proxy: {} clients are connected, the most it serves (--max-clients)\n",
+                sh.max_clients
+            ),
+        ))
+    }
+}
+
+impl Drop for Slot<'_> {
     fn drop(&mut self) {
         self.0.clients.fetch_sub(1, Ordering::AcqRel);
     }
+}
+
+fn http_error(status: tungstenite::http::StatusCode, body: String) -> ErrorResponse {
+    let mut resp = ErrorResponse::new(Some(body));
+    *resp.status_mut() = status;
+    resp
 }
 
 /// Exponential backoff for a failing accept loop, logging at most once a second.
@@ -188,32 +355,6 @@ impl AcceptBackoff {
     }
 }
 
-/// Over the connection limit: an HTTP 503 instead of the WebSocket handshake. The request is
-/// read first (for at most 200 ms, on the accept thread: no thread per refused client), so that
-/// closing does not reset the connection before the client has read the answer.
-fn refuse_busy(mut stream: TcpStream, max: usize) {
-    use std::io::{Read, Write};
-    let _ = stream.set_read_timeout(Some(Duration::from_millis(200)));
-    let _ = stream.set_write_timeout(Some(Duration::from_millis(200)));
-    let mut request = Vec::new();
-    let mut buf = [0u8; 1024];
-    while request.len() < 8192 && !request.windows(4).any(|w| w == b"\r\n\r\n") {
-        match stream.read(&mut buf) {
-            Ok(n) if n > 0 => request.extend_from_slice(&buf[..n]),
-            _ => break,
-        }
-    }
-    let body =
-        format!("bas proxy: {max} clients are connected, the most it serves (--max-clients)\n");
-    let _ = write!(
-        stream,
-        "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-        body.len()
-    );
-    let _ = stream.shutdown(std::net::Shutdown::Write);
-    tracing::warn!("refused a client: {max} connected (--max-clients)");
-}
-
 /// Checks the shared secret on the handshake, if one is set.
 fn authorize(token: Option<&str>, req: &HttpRequest) -> std::result::Result<(), ErrorResponse> {
     let Some(token) = token else { return Ok(()) };
@@ -225,41 +366,52 @@ fn authorize(token: Option<&str>, req: &HttpRequest) -> std::result::Result<(), 
     if sent.is_some_and(|s| constant_time_eq(s.as_bytes(), token.as_bytes())) {
         return Ok(());
     }
-    let mut resp = ErrorResponse::new(Some(
+    Err(http_error(
+        tungstenite::http::StatusCode::UNAUTHORIZED,
         "bas proxy: a valid `Authorization: Api-Key TOKEN` header is required (--token)\n".into(),
-    ));
-    *resp.status_mut() = tungstenite::http::StatusCode::UNAUTHORIZED;
-    Err(resp)
+    ))
 }
 
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// Longest wait for the upstream's answer (a policy's first inference can compile for a while).
-const UPSTREAM_TIMEOUT: Duration = Duration::from_secs(120);
-
-/// Longest wait for a client's WebSocket handshake.
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+/// How often a wait for the upstream's answer looks at its deadline and at whether the client is
+/// still there.
+const UPSTREAM_POLL: Duration = Duration::from_millis(50);
 
 /// How often an idle client's connection stops waiting to answer the upstream's pings.
 const IDLE_POLL: Duration = Duration::from_millis(200);
 
 /// One client, until it closes; the error says why it ended otherwise.
-fn connection(stream: TcpStream, sh: &Shared) -> std::result::Result<(), String> {
+fn connection(stream: TcpStream, sh: &Shared, state: &AtomicU8) -> std::result::Result<(), String> {
     stream.set_nodelay(true).map_err(|e| e.to_string())?;
-    // A client that never finishes its handshake must not hold a slot for ever.
-    stream.set_read_timeout(Some(HANDSHAKE_TIMEOUT)).map_err(|e| e.to_string())?;
+    // The handshake thread shuts the socket down at --handshake-timeout; this bounds each read.
+    stream.set_read_timeout(Some(sh.handshake_timeout)).map_err(|e| e.to_string())?;
     let token = sh.token.as_deref();
+    let mut slot = None;
     let mut client = tungstenite::accept_hdr_with_config(
         stream,
-        |req: &HttpRequest, resp: HttpResponse| authorize(token, req).map(|()| resp),
+        |req: &HttpRequest, resp: HttpResponse| {
+            authorize(token, req)?;
+            // Authorised: out of the handshake set, then a client if a slot is free.
+            if state.compare_exchange(PENDING, CLIENT, Ordering::AcqRel, Ordering::Acquire).is_err()
+            {
+                return Err(http_error(
+                    tungstenite::http::StatusCode::REQUEST_TIMEOUT,
+                    "bas proxy: the handshake took too long (--handshake-timeout)\n".into(),
+                ));
+            }
+            slot = Some(Slot::take(sh)?);
+            Ok(resp)
+        },
         Some(sh.ws_config),
     )
     .map_err(|e| format!("websocket handshake with the client: {e}"))?;
+    let _slot = slot;
     let mut up = UpstreamConnection::default();
     // The upstream's metadata, with what the proxy adds.
-    let meta = match up.ensure(&sh.upstream, &sh.ws_config) {
+    let meta = match up.ensure(&sh.upstream, &sh.ws_config, sh.upstream_timeout) {
         Ok(m) => m,
         Err(e) => {
             let _ = client.send(Message::text(format!("bas proxy: {e}")));
@@ -315,7 +467,13 @@ fn connection(stream: TcpStream, sh: &Shared) -> std::result::Result<(), String>
             }
             Err(e) => return Err(e.to_string()),
         };
-        let reply = forward(&mut up, sh, &obs, chunk);
+        let reply = match forward(&mut up, sh, &obs, chunk, client.get_ref()) {
+            Err(Failure::ClientGone) => {
+                return Err("the client went away while its observation was upstream".into());
+            }
+            Err(Failure::Reply(t)) => Err(t),
+            Ok(b) => Ok(b),
+        };
         chunk += 1;
         client
             .send(match reply {
@@ -349,7 +507,7 @@ fn drain(stream: &mut TcpStream) {
 }
 
 /// The upstream's address, checked when the proxy starts.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 struct Upstream {
     host_port: String,
     path: String,
@@ -374,11 +532,24 @@ impl Upstream {
     fn connect(
         &self,
         cfg: &WebSocketConfig,
+        timeout: Duration,
     ) -> std::result::Result<(WebSocket<TcpStream>, Value), String> {
-        let stream = TcpStream::connect(&self.host_port)
-            .map_err(|e| format!("connecting to the upstream {self}: {e}"))?;
+        let addrs: Vec<SocketAddr> = self
+            .host_port
+            .to_socket_addrs()
+            .map_err(|e| format!("resolving the upstream {self}: {e}"))?
+            .collect();
+        let mut last = None;
+        let stream = addrs
+            .iter()
+            .find_map(|a| TcpStream::connect_timeout(a, timeout).map_err(|e| last = Some(e)).ok())
+            .ok_or_else(|| {
+                let e = last.map_or_else(|| "no address".to_string(), |e| e.to_string());
+                format!("connecting to the upstream {self}: {e}")
+            })?;
         stream.set_nodelay(true).map_err(|e| e.to_string())?;
-        stream.set_read_timeout(Some(UPSTREAM_TIMEOUT)).map_err(|e| e.to_string())?;
+        stream.set_read_timeout(Some(timeout)).map_err(|e| e.to_string())?;
+        stream.set_write_timeout(Some(timeout)).map_err(|e| e.to_string())?;
         let (mut ws, _) = tungstenite::client::client_with_config(
             format!("ws://{}{}", self.host_port, self.path),
             stream,
@@ -418,95 +589,209 @@ fn kind(m: &Message) -> &'static str {
     }
 }
 
-/// One client's upstream connection: opened on demand, dropped on any failure, so a reply can
-/// never belong to another observation.
+/// One client's upstream connections: each carries one observation and its answer and is then
+/// closed, so a frame on it can only be about that observation; the next one is opened on a thread
+/// of its own as soon as an observation is sent, its pings answered until it is used. See the
+/// module's docs for why.
 #[derive(Default)]
 struct UpstreamConnection {
-    ws: Option<WebSocket<TcpStream>>,
+    spare: Spare,
+}
+
+/// The next observation's connection.
+#[derive(Default)]
+enum Spare {
+    #[default]
+    None,
+    Opening(std::thread::JoinHandle<std::result::Result<(WebSocket<TcpStream>, Value), String>>),
+    Ready(Box<WebSocket<TcpStream>>),
+}
+
+/// Why an observation got no upstream answer.
+enum Failure {
+    /// An error text frame for the client (already prefixed as a refusal where it is the proxy's).
+    Reply(String),
+    /// The client closed its connection while waiting: nothing to answer.
+    ClientGone,
+}
+
+/// Reads what the upstream has sent without waiting: pings are answered, anything else (a data
+/// frame nobody asked for, a close, an error) is an error naming it.
+fn quiet(ws: &mut WebSocket<TcpStream>) -> std::result::Result<(), String> {
+    ws.get_ref().set_nonblocking(true).map_err(|e| e.to_string())?;
+    let r = loop {
+        match ws.read() {
+            Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_)) => continue,
+            Ok(m) => break Err(format!("the upstream sent {} nobody asked for", kind(&m))),
+            // Nothing more to read: send the queued pongs (a full socket buffer is fine too).
+            Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                break match ws.flush() {
+                    Ok(()) => Ok(()),
+                    Err(tungstenite::Error::Io(e))
+                        if e.kind() == std::io::ErrorKind::WouldBlock =>
+                    {
+                        Ok(())
+                    }
+                    Err(e) => Err(format!("writing to the upstream: {e}")),
+                };
+            }
+            Err(e) => break Err(format!("the upstream connection failed: {e}")),
+        }
+    };
+    ws.get_ref().set_nonblocking(false).map_err(|e| e.to_string())?;
+    r
+}
+
+/// Whether the client has closed its connection (end of stream or an error; data it sent ahead
+/// stays unread).
+fn client_gone(client: &TcpStream) -> bool {
+    if client.set_nonblocking(true).is_err() {
+        return true;
+    }
+    let gone = match client.peek(&mut [0u8; 1]) {
+        Ok(0) => true,
+        Ok(_) => false,
+        Err(e) => e.kind() != std::io::ErrorKind::WouldBlock,
+    };
+    client.set_nonblocking(false).is_err() || gone
 }
 
 impl UpstreamConnection {
-    /// Connects if needed; returns the metadata of a new connection (Nil when already connected).
+    /// Makes sure a connection is ready (waiting for the one being opened, or opening one);
+    /// returns the metadata of a connection opened now or on the thread (Nil when one was ready).
     fn ensure(
         &mut self,
         up: &Upstream,
         cfg: &WebSocketConfig,
+        timeout: Duration,
     ) -> std::result::Result<Value, String> {
-        if self.ws.is_some() {
-            return Ok(Value::Nil);
-        }
-        let (ws, meta) = up.connect(cfg)?;
-        self.ws = Some(ws);
+        let opened = match std::mem::take(&mut self.spare) {
+            Spare::Ready(ws) => {
+                self.spare = Spare::Ready(ws);
+                return Ok(Value::Nil);
+            }
+            Spare::Opening(h) => {
+                h.join().unwrap_or_else(|_| Err("the thread opening it panicked".into()))
+            }
+            Spare::None => up.connect(cfg, timeout),
+        };
+        let (ws, meta) = opened?;
+        self.spare = Spare::Ready(Box::new(ws));
         Ok(meta)
     }
 
-    /// Sends one observation and returns the upstream's answer to it: pings and pongs on the way
-    /// are answered and skipped, a close or an error drops the connection.
+    /// Starts opening the next observation's connection on a thread of its own (a failure is
+    /// left for that observation to report).
+    fn open_next(&mut self, up: &Upstream, cfg: &WebSocketConfig, timeout: Duration) {
+        if !matches!(self.spare, Spare::None) {
+            return;
+        }
+        let (up, cfg) = (up.clone(), *cfg);
+        match std::thread::Builder::new()
+            .name("proxy-upstream".into())
+            .spawn(move || up.connect(&cfg, timeout))
+        {
+            Ok(h) => self.spare = Spare::Opening(h),
+            Err(e) => tracing::debug!("no thread to open the next upstream connection: {e}"),
+        }
+    }
+
+    /// Sends one observation on a connection of its own and returns the upstream's answer to it,
+    /// within `timeout` (pings answered on the way do not extend it); the connection is closed
+    /// after, whatever happened. A spare that sent a data frame before it carried anything is
+    /// replaced first. The client going away (`client`) ends the wait.
     fn exchange(
         &mut self,
         up: &Upstream,
         cfg: &WebSocketConfig,
         obs: &[u8],
-    ) -> std::result::Result<Message, String> {
-        self.ensure(up, cfg).map_err(|e| format!("{e} (will retry on the next observation)"))?;
-        let ws = self.ws.as_mut().expect("connected above");
-        let result = ws
-            .send(Message::Binary(obs.to_vec().into()))
-            .map_err(|e| format!("sending to the upstream: {e}"))
+        timeout: Duration,
+        client: &TcpStream,
+    ) -> std::result::Result<Message, Failure> {
+        let reply = |m: String| Failure::Reply(refusal(m));
+        let deadline = Instant::now() + timeout;
+        self.ensure(up, cfg, timeout)
+            .map_err(|e| reply(format!("{e} (will retry on the next observation)")))?;
+        self.keepalive();
+        self.ensure(up, cfg, timeout)
+            .map_err(|e| reply(format!("{e} (will retry on the next observation)")))?;
+        let Spare::Ready(mut ws) = std::mem::take(&mut self.spare) else {
+            return Err(reply("no upstream connection".into()));
+        };
+        let sent = ws.send(Message::Binary(obs.to_vec().into()));
+        self.open_next(up, cfg, timeout);
+        let result = sent
+            .map_err(|e| reply(format!("sending to the upstream: {e}")))
             .and_then(|()| {
+                let mut checked = Instant::now();
                 loop {
+                    if checked.elapsed() >= UPSTREAM_POLL {
+                        if client_gone(client) {
+                            break Err(Failure::ClientGone);
+                        }
+                        checked = Instant::now();
+                    }
+                    let left = deadline.saturating_duration_since(Instant::now());
+                    if left.is_zero() {
+                        break Err(reply(format!(
+                            "the upstream {up} did not answer within {} s (--upstream-timeout); its connection is closed, so a late answer is never passed on",
+                            timeout.as_secs_f64()
+                        )));
+                    }
+                    if let Err(e) = ws.get_ref().set_read_timeout(Some(left.min(UPSTREAM_POLL))) {
+                        break Err(reply(e.to_string()));
+                    }
                     match ws.read() {
                         Ok(m @ (Message::Binary(_) | Message::Text(_))) => break Ok(m),
                         Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_)) => continue,
                         Ok(Message::Close(c)) => {
-                            break Err(format!("the upstream closed the connection ({c:?})"));
+                            break Err(reply(format!(
+                                "the upstream closed the connection ({c:?})"
+                            )));
                         }
-                        Err(e) => break Err(format!("reading from the upstream: {e}")),
+                        Err(tungstenite::Error::Io(e))
+                            if matches!(
+                                e.kind(),
+                                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                            ) => {}
+                        Err(e) => break Err(reply(format!("reading from the upstream: {e}"))),
                     }
                 }
             });
-        if result.is_err() {
-            self.ws = None;
-        }
-        result.map_err(|e| format!("{e}; reconnecting on the next observation"))
+        // Done with: whatever the upstream still sends on it (a second answer, a late one) goes
+        // nowhere. A close frame without waiting for the upstream's.
+        let _ = ws.get_ref().set_write_timeout(Some(UPSTREAM_POLL));
+        let _ = ws.close(None);
+        let _ = ws.flush();
+        let _ = ws.get_ref().shutdown(std::net::Shutdown::Both);
+        result.map_err(|f| match f {
+            Failure::Reply(m) => {
+                Failure::Reply(format!("{m}; reconnecting on the next observation"))
+            }
+            gone => gone,
+        })
     }
 
-    /// While the client is idle: answer the upstream's pings (OpenPI's server pings every 20 s and
-    /// drops a connection that does not answer). An unsolicited data frame or a close drops it.
+    /// While the client is idle: answer the spare's pings (OpenPI's server pings every 20 s and
+    /// drops a connection that does not answer). A data frame or a close drops it.
     fn keepalive(&mut self) {
-        let Some(ws) = self.ws.as_mut() else { return };
-        if ws.get_ref().set_nonblocking(true).is_err() {
-            self.ws = None;
-            return;
-        }
-        let healthy = loop {
-            match ws.read() {
-                Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_)) => continue,
-                Ok(m) => {
-                    tracing::warn!(
-                        "the upstream sent {} while no observation was pending; reconnecting",
-                        kind(&m)
-                    );
-                    break false;
-                }
-                // Nothing more to read: send the queued pongs (a full socket buffer is fine too).
-                Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                    break match ws.flush() {
-                        Ok(()) => true,
-                        Err(tungstenite::Error::Io(e)) => {
-                            e.kind() == std::io::ErrorKind::WouldBlock
-                        }
-                        Err(_) => false,
-                    };
-                }
-                Err(e) => {
-                    tracing::info!("upstream connection lost while idle: {e}");
-                    break false;
+        if let Spare::Opening(h) = &self.spare
+            && h.is_finished()
+            && let Spare::Opening(h) = std::mem::take(&mut self.spare)
+        {
+            match h.join() {
+                Ok(Ok((ws, _))) => self.spare = Spare::Ready(Box::new(ws)),
+                Ok(Err(e)) => tracing::debug!("the next upstream connection: {e}"),
+                Err(_) => {
+                    tracing::warn!("the thread opening the next upstream connection panicked")
                 }
             }
-        };
-        if !healthy || ws.get_ref().set_nonblocking(false).is_err() {
-            self.ws = None;
+        }
+        if let Spare::Ready(ws) = &mut self.spare
+            && let Err(e) = quiet(ws)
+        {
+            tracing::warn!("{e} before carrying an observation; opening another");
+            self.spare = Spare::None;
         }
     }
 }
@@ -517,17 +802,22 @@ fn forward(
     sh: &Shared,
     obs: &[u8],
     chunk: u64,
-) -> std::result::Result<Vec<u8>, String> {
+    client: &TcpStream,
+) -> std::result::Result<Vec<u8>, Failure> {
     let t0 = Instant::now();
-    let prompt = observation_prompt(obs)?;
+    let prompt = observation_prompt(obs).map_err(Failure::Reply)?;
     let t1 = Instant::now();
-    let resp = match up.exchange(&sh.upstream, &sh.ws_config, obs).map_err(refusal)? {
+    let resp = match up.exchange(&sh.upstream, &sh.ws_config, obs, sh.upstream_timeout, client)? {
         Message::Binary(b) => b,
-        Message::Text(t) => return Err(t.to_string()), // the upstream's own error, passed on
-        other => return Err(refusal(format!("the upstream sent {}", kind(&other)))),
+        // The upstream's own error, passed on.
+        Message::Text(t) => return Err(Failure::Reply(t.to_string())),
+        other => {
+            return Err(Failure::Reply(refusal(format!("the upstream sent {}", kind(&other)))));
+        }
     };
     let t2 = Instant::now();
-    let mut v = calibrated_response(&resp, &prompt, &sh.cal, sh.mode, chunk)?;
+    let mut v =
+        calibrated_response(&resp, &prompt, &sh.cal, sh.mode, chunk).map_err(Failure::Reply)?;
     let t3 = Instant::now();
     let ms = |a: Instant, b: Instant| Value::F64((b - a).as_secs_f64() * 1e3);
     if let Value::Map(m) = &mut v {
@@ -542,6 +832,20 @@ fn forward(
         ));
     }
     Ok(mnp::pack(&v))
+}
+
+fn value_kind(v: &Value) -> &'static str {
+    match v {
+        Value::Nil => "nil",
+        Value::Boolean(_) => "boolean",
+        Value::Integer(_) => "integer",
+        Value::F32(_) | Value::F64(_) => "float",
+        Value::String(_) => "string",
+        Value::Binary(_) => "binary",
+        Value::Array(_) => "array",
+        Value::Map(_) => "map",
+        Value::Ext(..) => "extension",
+    }
 }
 
 fn refusal(m: String) -> String {
@@ -571,7 +875,14 @@ pub fn calibrated_response(
     mode: Mode,
     chunk: u64,
 ) -> std::result::Result<Value, String> {
-    let mut v = mnp::unpack(resp).map_err(refusal)?;
+    let mut v = mnp::unpack(resp)
+        .map_err(|e| refusal(format!("the upstream's response is not msgpack-numpy ({e})")))?;
+    if !matches!(v, Value::Map(_)) {
+        return Err(refusal(format!(
+            "the upstream's response is a msgpack {}, not a map with `actions`",
+            value_kind(&v)
+        )));
+    }
     let arr = mnp::as_ndarray(
         get(&v, "actions")
             .ok_or_else(|| refusal("the upstream's response has no `actions`".into()))?,
@@ -635,6 +946,18 @@ mod tests {
         assert!(e.contains("expected ws://HOST:PORT"), "{e}");
         let e = Upstream::parse("ws://no-port-here").unwrap_err().to_string();
         assert!(e.contains("HOST:PORT"), "{e}");
+    }
+
+    #[test]
+    fn an_upstream_reply_that_is_not_msgpack_is_reported_as_such() {
+        let cal = Calibrator::preserving_only(bas_gate::GateConfig::default()).unwrap();
+        let answer = |b: &[u8]| calibrated_response(b, "x", &cal, Mode::Core, 0).unwrap_err();
+        let e = answer(b"hello, I am not msgpack");
+        assert!(e.contains("the upstream's response is not msgpack-numpy (not msgpack"), "{e}");
+        let e = answer(&mnp::pack(&Value::from(7)));
+        assert!(e.contains("is a msgpack integer, not a map with `actions`"), "{e}");
+        let e = answer(&mnp::pack(&Value::Map(vec![])));
+        assert!(e.contains("has no `actions`"), "{e}");
     }
 
     #[test]
