@@ -251,6 +251,10 @@ impl Calibrator {
                 mode: "core",
                 what: "an instruction (text or features)",
             }),
+            Some(Instruction::Text(t)) if t.trim().is_empty() => Err(GateError::MissingInput {
+                mode: "core",
+                what: "an instruction (text or features); a text of only whitespace is none",
+            }),
             Some(Instruction::Text(t)) => Ok(cached.insert(core.encoder.features(t)?)),
             Some(Instruction::Features(z)) => {
                 let want = core.checkpoint.calibrator.feature_dim();

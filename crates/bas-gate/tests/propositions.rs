@@ -238,6 +238,26 @@ fn modes_need_their_inputs_and_name_what_is_missing() {
 }
 
 #[test]
+fn an_instruction_of_only_whitespace_is_no_instruction() {
+    let cal = Calibrator::new(checkpoint(vec![0.1; n_params(4)], 4), None, GateConfig::default())
+        .unwrap();
+    let base = ActionChunk::new(2, D, vec![0.0; 2 * D]).unwrap();
+    for text in ["", "   ", "\t\n "] {
+        for mode in [Mode::Core, Mode::Random, Mode::RandomPerRow] {
+            let req = Request { mode, ..Request::core(&base, text) };
+            let e = cal.calibrate(&req).err().map(|e| e.to_string()).unwrap_or_default();
+            assert!(
+                e.contains("needs an instruction") && e.contains("only whitespace"),
+                "{text:?} {mode}: {e}"
+            );
+        }
+    }
+    let frozen = Request { mode: Mode::Frozen, ..Request::core(&base, " ") };
+    assert_eq!(cal.calibrate(&frozen).unwrap().action.as_slice(), base.as_slice());
+    assert!(cal.calibrate(&Request::core(&base, " pick up the milk ")).is_ok());
+}
+
+#[test]
 fn random_modes_match_core_norm_with_another_direction() {
     let params: Vec<f32> = (0..n_params(8)).map(|i| ((i as f32) * 0.618).sin()).collect();
     let cal = Calibrator::new(checkpoint(params, 8), None, GateConfig::default()).unwrap();

@@ -37,6 +37,18 @@ def test_server_errors_arrive_as_value_errors(serve):
     assert client.calibrate(chunk(0), INSTRUCTION).action.shape == (10, 7)
 
 
+def test_an_instruction_of_only_whitespace_is_no_instruction(serve):
+    # Issue 35 item 8: "   " used to be encoded (all-zero features) and calibrated as an unknown
+    # instruction; now it is refused as a missing one, as the proxy refuses such a prompt.
+    client = bas_py.Client(serve.service)
+    for text in ("   ", "\t\n"):
+        for mode in ("core", "random"):
+            with pytest.raises(ValueError, match="needs an instruction .*only whitespace is none"):
+                client.calibrate(chunk(0), text, mode=mode)
+    assert np.array_equal(client.calibrate(chunk(0), "  ", mode="frozen").action, chunk(0))  # frozen needs none
+    assert client.calibrate(chunk(0), INSTRUCTION).action.shape == (10, 7)
+
+
 def test_a_service_that_is_down_raises_connection_error_after_the_timeout():
     t = time.perf_counter()
     with pytest.raises(ConnectionError, match="not being served"):
