@@ -380,7 +380,7 @@ fn latency_bench_writes_the_protocol_json() {
         "bench",
         "latency",
         "--transport",
-        "inproc,ipc,openpi",
+        "floor,inproc,ipc,openpi",
         "--chunks",
         "4",
         "--passes",
@@ -398,7 +398,12 @@ fn latency_bench_writes_the_protocol_json() {
     for t in ["inproc", "ipc", "openpi"] {
         assert_eq!(v["transports"][t]["trivial_after_sleep"]["n"], 4, "{t}");
         assert!(v["transports"][t]["added_over_trivial_p50_us"].is_number(), "{t}");
+        // Divided by the floor measured in the same run: a pipe round trip to another process.
+        let r = &v["ratios"][format!("{t}_added_p50_over_floor_p50")];
+        assert!(r.as_f64().is_some_and(|r| r.is_finite() && r > 0.0), "{t}: {r}");
     }
+    assert_eq!(v["transports"]["floor"]["end_to_end"]["n"], 4);
+    assert!(v["transports"]["floor"]["end_to_end"]["p50_us"].as_f64().unwrap() > 1.0);
     assert!(fails(&["bench", "latency", "--period-ms", "0"]).contains("--period-ms 0"));
 }
 

@@ -10,6 +10,9 @@ use std::path::PathBuf;
 pub enum BenchCommand {
     /// p50/p95 latency per stage and end to end, per transport.
     Latency(LatencyArgs),
+    /// The `floor` transport's other process: echoes each 8 bytes from stdin to stdout.
+    #[command(hide = true)]
+    PipeEcho,
 }
 
 #[derive(Args, Clone, Debug)]
@@ -21,7 +24,10 @@ pub struct LatencyArgs {
 }
 
 pub fn run(cmd: BenchCommand) -> Result<()> {
-    let BenchCommand::Latency(a) = cmd;
+    let a = match cmd {
+        BenchCommand::Latency(a) => a,
+        BenchCommand::PipeEcho => return Ok(bas_service::bench::pipe_echo()?),
+    };
     // The openpi-client baseline script, run with the system's python3.
     let openpi =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/openpi_client_baseline.py");

@@ -347,7 +347,9 @@ pub struct LatencyOptions {
     pub checkpoint: Option<std::path::PathBuf>,
     /// Comma-separated: inproc, ipc, websocket (Rust client and server, WebSocket +
     /// msgpack-numpy), openpi (openpi-client's own Python WebsocketClientPolicy against the same
-    /// server; needs `pip install openpi-client`).
+    /// server; needs `pip install openpi-client`), floor (8 bytes to another process blocked
+    /// in read() on a pipe and back: the machine's own cross-process wake-up, the floor a
+    /// cadence figure is divided by).
     #[cfg_attr(feature = "cli", arg(long, default_value = "inproc,ipc,websocket"))]
     pub transport: String,
     /// frozen | core | random | pres | full (pres and full include a probe request per chunk).
@@ -435,9 +437,10 @@ impl LatencyOptions {
                 )?,
                 "websocket" => websocket(&cal, &p, &w, None)?,
                 "openpi" => websocket(&cal, &p, &w, Some(openpi_script))?,
+                "floor" => floor(exe, &p)?,
                 other => {
                     return Err(ServiceError::Config(format!(
-                        "unknown transport `{other}`, expected inproc, ipc, websocket or openpi"
+                        "unknown transport `{other}`, expected inproc, ipc, websocket, openpi or floor"
                     )));
                 }
             };
@@ -452,6 +455,50 @@ impl LatencyOptions {
             "transports": transports,
             "ratios": ratios,
         }))
+    }
+}
+
+/// The floor: the protocol's chunks as 8 bytes written to a pipe that another process (`bas
+/// bench pipe-echo`) is blocked reading, and its 8 bytes back, timed by the sender: what this
+/// machine's scheduler takes to wake a process and answer, at the same cadence as the others.
+pub fn floor(exe: &Path, p: &Protocol) -> Result<serde_json::Value> {
+    use std::io::{Read, Write};
+    use std::process::{Command, Stdio};
+    let io = |what: &'static str| move |source| ServiceError::Io { what: what.into(), source };
+    let mut child = Command::new(exe)
+        .args(["bench", "pipe-echo"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .map_err(io("starting bas bench pipe-echo"))?;
+    let (mut to, mut from) =
+        (child.stdin.take().expect("piped"), child.stdout.take().expect("piped"));
+    let mut buf = [0u8; 8];
+    let result = p.run(|| {
+        let t0 = Instant::now();
+        to.write_all(&buf)
+            .and_then(|()| to.flush())
+            .and_then(|()| from.read_exact(&mut buf))
+            .map_err(io("the floor's pipe"))?;
+        Ok(Sample::from([("end_to_end", t0.elapsed().as_secs_f64() * 1e6)]))
+    });
+    drop(to); // EOF: the echo ends
+    let _ = child.wait();
+    Ok(summarize(&result?))
+}
+
+/// `bas bench pipe-echo`: each 8 bytes from stdin back to stdout, until stdin closes.
+pub fn pipe_echo() -> Result<()> {
+    use std::io::{Read, Write};
+    let io = |source| ServiceError::Io { what: "the floor's pipe".into(), source };
+    let (mut i, mut o) = (std::io::stdin().lock(), std::io::stdout().lock());
+    let mut buf = [0u8; 8];
+    loop {
+        match i.read_exact(&mut buf) {
+            Ok(()) => o.write_all(&buf).and_then(|()| o.flush()).map_err(io)?,
+            Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(()),
+            Err(e) => return Err(io(e)),
+        }
     }
 }
 
@@ -530,7 +577,8 @@ fn with_added(mut s: serde_json::Value) -> serde_json::Value {
 }
 
 /// End-to-end p50 of each baseline (websocket, openpi) over each fast path (ipc, inproc) measured
-/// in the same run, keyed `BASELINE_p50_over_FAST_p50`.
+/// in the same run, keyed `BASELINE_p50_over_FAST_p50`; with the `floor` transport, what each
+/// transport adds at the cadence over the floor's p50 and p95, `T_added_p50_over_floor_p50`.
 pub fn ratios(
     transports: &serde_json::Map<String, serde_json::Value>,
 ) -> serde_json::Map<String, serde_json::Value> {
@@ -540,6 +588,16 @@ pub fn ratios(
         for fast in ["ipc", "inproc"] {
             if let (Some(b), Some(f)) = (p50(baseline), p50(fast)) {
                 out.insert(format!("{baseline}_p50_over_{fast}_p50"), (b / f).into());
+            }
+        }
+    }
+    // At a cadence: what each transport adds over the trivial operation, in floors.
+    let floor = |q: &str| transports.get("floor").and_then(|v| v["end_to_end"][q].as_f64());
+    for (name, t) in transports.iter().filter(|(n, _)| n.as_str() != "floor") {
+        for q in ["p50_us", "p95_us"] {
+            if let (Some(a), Some(f)) = (t[format!("added_over_trivial_{q}")].as_f64(), floor(q)) {
+                let q = q.trim_end_matches("_us");
+                out.insert(format!("{name}_added_{q}_over_floor_{q}"), (a / f).into());
             }
         }
     }

@@ -70,6 +70,8 @@ pub struct Client {
     /// The last `prepare` hint's pending answer (none comes): held so the hint stays live until
     /// the server has taken it, which the next request's answer proves (requests are in order).
     hint: Option<HeldHint>,
+    /// The last request's ring woke a sleeping server (`exchange` then sleeps, not spins).
+    woke_server: bool,
 }
 
 /// A held hint. Nothing reads it: it only has to live.
@@ -79,6 +81,14 @@ struct HeldHint(#[allow(dead_code)] Pending);
 // threads) gives no access to the pending response inside; it is only moved and dropped through
 // `&mut Client`.
 unsafe impl Sync for HeldHint {}
+
+/// How a client waits for an answer: spin first (answers come in microseconds), then yield,
+/// then sleep between looks.
+const SPINS_UNTIL: u32 = 20_000;
+const YIELDS_UNTIL: u32 = 40_000;
+/// Between looks after a ring woke the server: short, so the answer is seen within a timer
+/// tick of its arrival (the kernel's default timer slack, 50 us, comes on top).
+const WOKEN_LOOK: Duration = Duration::from_micros(10);
 
 /// How often a client without a doorbell looks for one.
 const BELL_RETRY: Duration = Duration::from_millis(100);
@@ -95,7 +105,15 @@ impl Client {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.subsec_nanos());
         let next_id = (u64::from(std::process::id()) << 32) | u64::from(nanos & 0xffff) << 16;
-        let mut c = Self { node, service: service.into(), opts, conn: None, next_id, hint: None };
+        let mut c = Self {
+            node,
+            service: service.into(),
+            opts,
+            conn: None,
+            next_id,
+            hint: None,
+            woke_server: false,
+        };
         let deadline = Instant::now() + c.opts.timeout;
         loop {
             match c.connection() {
@@ -282,7 +300,11 @@ impl Client {
                 Err(e) => return Err(e),
             };
             let mut next_check = Instant::now() + self.opts.liveness_check;
-            let mut spins = 0u32;
+            // A server this request woke from its futex is often put on this thread's core
+            // (the kernel's wake-affine placement): spinning or yielding here then keeps it
+            // off that core for the rest of the slice, 2-4 ms measured (`perf sched timehist`,
+            // issue 37). So after waking it the client sleeps between looks from the start.
+            let mut spins = if self.woke_server { YIELDS_UNTIL } else { 0 };
             loop {
                 // Read before receiving: a server that answers and then drops the request between
                 // a receive and this check would otherwise look like one that dropped it unanswered,
@@ -318,11 +340,13 @@ impl Client {
                     next_check = now + self.opts.liveness_check;
                 }
                 // Spin first (answers come in microseconds), then give the core back.
-                spins += 1;
-                if spins < 20_000 {
+                spins = spins.saturating_add(1);
+                if spins < SPINS_UNTIL {
                     std::hint::spin_loop();
-                } else if spins < 40_000 {
+                } else if spins < YIELDS_UNTIL {
                     std::thread::yield_now();
+                } else if self.woke_server {
+                    std::thread::sleep(WOKEN_LOOK);
                 } else {
                     std::thread::sleep(Duration::from_micros(50));
                 }
@@ -377,14 +401,19 @@ impl Client {
                 CallbackProgression::Continue
             });
         }
-        let look_again = match &conn.bell {
-            Some(bell) => bell.ring(), // true: that server stopped, another took the service
-            None => Instant::now() >= conn.bell_retry,
+        let (look_again, woke) = match &conn.bell {
+            // closed: that server stopped, another took the service
+            Some(bell) => {
+                let r = bell.ring();
+                (r.closed, r.woke)
+            }
+            None => (Instant::now() >= conn.bell_retry, false),
         };
+        self.woke_server = woke;
         if look_again {
             let bell = Doorbell::open(&self.service).ok();
             if let Some(b) = &bell {
-                b.ring();
+                self.woke_server = b.ring().woke;
             }
             if let Some(conn) = self.conn.as_mut() {
                 conn.bell = bell;

@@ -192,14 +192,15 @@ impl Doorbell {
     }
 
     /// A client's ring, after its request is in the server's queue: a syscall only when the
-    /// server sleeps. Returns whether this bell's server has stopped (open the current one).
-    pub fn ring(&self) -> bool {
+    /// server sleeps.
+    pub fn ring(&self) -> Ring {
         let b = self.bell();
         b.rings.fetch_add(1, Ordering::SeqCst);
-        if b.sleeping.load(Ordering::SeqCst) != 0 {
+        let woke = b.sleeping.load(Ordering::SeqCst) != 0;
+        if woke {
             futex(&b.rings, libc::FUTEX_WAKE, u32::MAX >> 1, None);
         }
-        b.closed.load(Ordering::SeqCst) != 0
+        Ring { closed: b.closed.load(Ordering::SeqCst) != 0, woke }
     }
 
     /// The server's first step before it sleeps: marks it sleeping and returns the ring count,
@@ -237,6 +238,15 @@ impl Drop for Doorbell {
         // SAFETY: unmapping the mapping made in `map`, once; nothing refers to it after drop.
         unsafe { libc::munmap(self.bell.as_ptr().cast(), std::mem::size_of::<Bell>()) };
     }
+}
+
+/// What a ring found.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ring {
+    /// This bell's server has stopped: open the current one.
+    pub closed: bool,
+    /// The server was asleep and this ring woke it: it may run on the ringing client's core.
+    pub woke: bool,
 }
 
 /// FUTEX_WAIT (while `*word == val`, at most `timeout`) or FUTEX_WAKE (up to `val` waiters) on a
@@ -281,7 +291,9 @@ mod tests {
         });
         assert!(server.sleep(armed, Duration::from_secs(10)));
         assert!(t.elapsed() < Duration::from_secs(5), "woken by the ring, not the timeout");
-        assert!(!ringer.join().unwrap(), "the server is still there");
+        let rang = ringer.join().unwrap();
+        assert!(!rang.closed, "the server is still there");
+        assert!(rang.woke, "the ring found the server asleep and woke it");
         // A ring between `arm` and `sleep` (the request came during the last check) is not lost.
         let client = Doorbell::open(&name).unwrap();
         let armed = server.arm();
@@ -296,12 +308,12 @@ mod tests {
         let name = unique("restart");
         let first = Doorbell::create(&name).unwrap();
         let client = Doorbell::open(&name).unwrap();
-        assert!(!client.ring());
+        assert!(!client.ring().closed);
         drop(first);
-        assert!(client.ring(), "the bell of a server that stopped says it is closed");
+        assert!(client.ring().closed, "the bell of a server that stopped says it is closed");
         assert!(Doorbell::open(&name).is_err(), "a stopped server's bell is gone");
         let _second = Doorbell::create(&name).unwrap();
-        assert!(!Doorbell::open(&name).unwrap().ring());
+        assert!(!Doorbell::open(&name).unwrap().ring().closed);
     }
 
     #[test]
