@@ -723,15 +723,23 @@ fn the_client_and_the_in_process_calibrator_are_the_same_calibrate() {
 
 #[test]
 fn an_instruction_with_no_known_word_is_flagged_in_the_trace() {
-    // Issue 13 item 9: whitespace, "xyzzy" or another script under bow are calibrated with
-    // all-zero features; the trace now says so, in process and over the service.
+    // Issue 13 item 9: "xyzzy" or another script under bow are calibrated with all-zero
+    // features; the trace now says so, in process and over the service. Whitespace alone is no
+    // instruction (issue 35 item 8): refused by name, over the service and in process.
     let name = service("unknown");
     let _s = Serve::start(&name, &[]);
     let mut c = client(&name);
     let base = chunk(3);
     let local = inproc();
+    for text in ["   ", "\t\n"] {
+        let e = c.calibrate(&Request::core(&ac(&base), text)).unwrap_err().to_string();
+        assert!(e.contains("needs an instruction") && e.contains("only whitespace"), "{e}");
+        let b = ActionChunk::new(10, 7, base.clone()).unwrap();
+        let e = local.calibrate(&Request::core(&b, text)).unwrap_err().to_string();
+        assert!(e.contains("needs an instruction") && e.contains("only whitespace"), "{e}");
+    }
     for (text, unknown) in
-        [("xyzzy", true), ("   ", true), ("牛乳をバスケットに入れて", true), (INSTRUCTION, false)]
+        [("xyzzy", true), ("牛乳をバスケットに入れて", true), (INSTRUCTION, false)]
     {
         let r = c.calibrate(&Request::core(&ac(&base), text)).unwrap();
         assert_eq!(r.trace.instruction_unknown != 0, unknown, "{text:?} over the service");
