@@ -710,6 +710,15 @@ impl UpstreamConnection {
     ) -> std::result::Result<Message, Failure> {
         let reply = |m: String| Failure::Reply(refusal(m));
         let deadline = Instant::now() + timeout;
+        // The connection being opened: waited for while the client is there.
+        while let Spare::Opening(h) = &self.spare
+            && !h.is_finished()
+        {
+            if client_gone(client) {
+                return Err(Failure::ClientGone);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
         self.ensure(up, cfg, timeout)
             .map_err(|e| reply(format!("{e} (will retry on the next observation)")))?;
         self.keepalive();
