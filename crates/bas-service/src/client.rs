@@ -86,9 +86,9 @@ unsafe impl Sync for HeldHint {}
 /// then sleep between looks.
 const SPINS_UNTIL: u32 = 20_000;
 const YIELDS_UNTIL: u32 = 40_000;
-/// Between looks after a ring woke the server: short, so the answer is seen within a timer
-/// tick of its arrival (the kernel's default timer slack, 50 us, comes on top).
-const WOKEN_LOOK: Duration = Duration::from_micros(10);
+/// After a ring woke the server the client blocks on the doorbell's answer count, at most this
+/// long before it looks again (liveness, timeout).
+const WOKEN_LOOK: Duration = Duration::from_millis(5);
 
 /// How often a client without a doorbell looks for one.
 const BELL_RETRY: Duration = Duration::from_millis(100);
@@ -303,7 +303,7 @@ impl Client {
             // A server this request woke from its futex is often put on this thread's core
             // (the kernel's wake-affine placement): spinning or yielding here then keeps it
             // off that core for the rest of the slice, 2-4 ms measured (`perf sched timehist`,
-            // issue 37). So after waking it the client sleeps between looks from the start.
+            // issue 37). So after waking it the client blocks until the server answers.
             let mut spins = if self.woke_server { YIELDS_UNTIL } else { 0 };
             loop {
                 // Read before receiving: a server that answers and then drops the request between
@@ -345,8 +345,10 @@ impl Client {
                     std::hint::spin_loop();
                 } else if spins < YIELDS_UNTIL {
                     std::thread::yield_now();
-                } else if self.woke_server {
-                    std::thread::sleep(WOKEN_LOOK);
+                } else if let Some(bell) =
+                    self.conn.as_ref().and_then(|c| c.bell.as_ref()).filter(|_| self.woke_server)
+                {
+                    bell.await_answer(|| pending.has_response(), WOKEN_LOOK);
                 } else {
                     std::thread::sleep(Duration::from_micros(50));
                 }

@@ -40,6 +40,10 @@ struct Bell {
     closed: AtomicU32,
     /// The serving process (0: not yet written).
     pid: AtomicU32,
+    /// Bumped after every answer the server sends; the futex word clients wait on.
+    answers: AtomicU32,
+    /// Clients blocked in `await_answer` (the server wakes them only when there are any).
+    waiting: AtomicU32,
 }
 
 pub struct Doorbell {
@@ -226,6 +230,31 @@ impl Doorbell {
     pub fn disarm(&self) {
         self.bell().sleeping.store(0, Ordering::SeqCst);
     }
+
+    /// The server's step after it sent answers: wakes the clients waiting for one (a syscall
+    /// only when some wait).
+    pub fn answered(&self) {
+        let b = self.bell();
+        b.answers.fetch_add(1, Ordering::SeqCst);
+        if b.waiting.load(Ordering::SeqCst) != 0 {
+            futex(&b.answers, libc::FUTEX_WAKE, u32::MAX >> 1, None);
+        }
+    }
+
+    /// A client's wait for its answer after its ring woke the server: blocks until the server
+    /// sends an answer (to any client) or `timeout`, unless `ready` says it is there. Blocking,
+    /// not spinning: the woken server may run on this client's core. No lost wake-up, as for
+    /// `ring`: the client counts itself waiting before it reads the answer count and looks once
+    /// more; the server bumps the count after its answer is out, then reads the waiters.
+    pub fn await_answer(&self, ready: impl FnOnce() -> bool, timeout: Duration) {
+        let b = self.bell();
+        b.waiting.fetch_add(1, Ordering::SeqCst);
+        let seen = b.answers.load(Ordering::SeqCst);
+        if !ready() {
+            futex(&b.answers, libc::FUTEX_WAIT, seen, Some(timeout));
+        }
+        b.waiting.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 impl Drop for Doorbell {
@@ -270,6 +299,31 @@ mod tests {
 
     fn unique(what: &str) -> String {
         format!("bas/test-bell-{what}-{}", std::process::id())
+    }
+
+    #[test]
+    fn an_answer_wakes_a_waiting_client_and_one_already_there_is_not_waited_for() {
+        let name = unique("answer");
+        let server = Doorbell::create(&name).unwrap();
+        let client = Doorbell::open(&name).unwrap();
+        // Nothing answered: the wait runs to its timeout.
+        let t = Instant::now();
+        client.await_answer(|| false, Duration::from_millis(30));
+        assert!(t.elapsed() >= Duration::from_millis(25));
+        // An answer from another process's thread ends a 10 s wait.
+        let t = Instant::now();
+        let answerer = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(20));
+            server.answered();
+            server
+        });
+        client.await_answer(|| false, Duration::from_secs(10));
+        assert!(t.elapsed() < Duration::from_secs(5), "woken by the answer, not the timeout");
+        let _server = answerer.join().unwrap();
+        // An answer already there is not waited for.
+        let t = Instant::now();
+        client.await_answer(|| true, Duration::from_secs(10));
+        assert!(t.elapsed() < Duration::from_secs(1));
     }
 
     #[test]

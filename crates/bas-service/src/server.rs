@@ -153,6 +153,15 @@ impl Server {
 
     /// Answers every request waiting now; returns how many.
     pub fn drain(&mut self) -> usize {
+        let n = self.answer_all();
+        if n > 0 {
+            self.bell.answered();
+        }
+        n
+    }
+
+    /// Receives and answers every request in the queue; returns how many were answered.
+    fn answer_all(&mut self) -> usize {
         let mut n = 0;
         loop {
             let req = match self.port.receive() {
