@@ -86,6 +86,12 @@ fn assert_nothing_sent(sniffer: &mut VirtualBus) {
     assert!(sent.is_none(), "the refused plan sent an enable or a target");
 }
 
+/// The driver with its defaults on `bus`, started up.
+fn start_driver(bus: &str) -> Driver {
+    Driver::start(Box::new(VirtualBus::open(bus).unwrap()), DriverConfig::default())
+        .expect("start-up")
+}
+
 fn quick_stop(m: &Message) -> bool {
     matches!(m, Message::MotionCtrl1 { stop: StopAction::QuickStop, .. })
 }
@@ -95,8 +101,7 @@ fn start_up_streaming_watchdog_and_refusals() {
     let name = bus_name("main");
     let _emu = Emulator::start(&name, &[]);
     let mut sniffer = VirtualBus::open(&name).unwrap();
-    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
-        .expect("start-up");
+    let driver = start_driver(&name);
     let s = driver.state();
     assert_eq!(s.firmware.as_deref(), Some("S-V1.8-2"));
     // The arm reports 0.1-degree steps: its 179.9 deg is tighter than the project's 3.14 rad and wins.
@@ -178,8 +183,7 @@ fn start_up_streaming_watchdog_and_refusals() {
 fn bus_off_is_recovered() {
     let name = bus_name("busoff");
     let _emu = Emulator::start(&name, &[]);
-    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
-        .expect("start-up");
+    let driver = start_driver(&name);
     let out = bas(&["piper", "inject", "--bus", &format!("virtual:{name}"), "bus-off"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     std::thread::sleep(Duration::from_millis(300));
@@ -217,8 +221,7 @@ fn chunk_executor_plays_chunks_and_counts_underruns() {
     use bas_piper::executor::{ChunkExecutor, ExecReport, JointChunk};
     let name = bus_name("exec");
     let _emu = Emulator::start(&name, &[]);
-    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
-        .expect("start-up");
+    let driver = start_driver(&name);
     let chunk = |k: usize| -> JointChunk {
         (0..10).map(|t| [0.01 * (k * 10 + t) as f64, 0.5, -0.5, 0.0, 0.0, 0.0, 0.02]).collect()
     };
@@ -732,8 +735,7 @@ fn the_driver_moves_the_physics_backed_arm_through_a_calibrated_chunk_an_estop_a
 
     // The driver in this process: a joint move, an e-stop that holds, bus-off, then a move again.
     let mut sniffer = VirtualBus::open(&name).unwrap();
-    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
-        .expect("start-up");
+    let driver = start_driver(&name);
     let (here, _) = driver.joints();
     let stream = |goal: [f64; 6], ms: u64| {
         let t0 = Instant::now();
@@ -783,8 +785,7 @@ fn the_driver_stops_for_good_when_the_arm_stops_answering() {
     let name = bus_name("killed");
     let emu = Emulator::start(&name, &[]);
     let mut sniffer = VirtualBus::open(&name).unwrap();
-    let driver = Driver::start(Box::new(VirtualBus::open(&name).unwrap()), DriverConfig::default())
-        .expect("start-up");
+    let driver = start_driver(&name);
     let goal = [0.1, 0.4, -0.4, 0.0, 0.0, 0.0];
     for _ in 0..40 {
         driver.set_target(goal, 0.02).unwrap();
