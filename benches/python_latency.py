@@ -3,7 +3,7 @@
 
     bas serve --service bench/py &
     python3 benches/python_latency.py --service bench/py [--chunks 2000 --passes 3] [--period-ms 50]
-        [--arms client,in_process] [--server-pid PID]
+        [--arms client,in_process,floor] [--server-pid PID]
 
 Times `bas_py.Client.calibrate` against the running server and `bas_py.Calibrator.calibrate` in
 process (the same checkpoint: the embedded default is `assets/default-checkpoint`), 10 x 7 core
@@ -11,13 +11,17 @@ requests with a text instruction. With `--period-ms P` one call is made every P 
 ticks between the same process times a trivial numpy operation after the same sleep (the
 machine's own cold path), so that what bas adds is the difference. Prints p50 / p95 in µs per
 pass and their medians over the passes, and with `--server-pid` the server's CPU (% of one core)
-while the client ran; `--json FILE` writes them.
+while the client ran; `--json FILE` writes them. The `floor` arm is the machine's own cross-process
+wake-up at the same cadence: 8 bytes to a child process blocked in read() on a pipe and 8 bytes back;
+with it, each arm's added latency (over its trivial operation) is printed in floors.
 """
 
 import argparse
 import json
 import os
 import statistics
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -29,6 +33,22 @@ def percentiles(xs):
     xs = sorted(xs)
     at = lambda q: xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
     return at(0.50), at(0.95)
+
+
+class PipeFloor:
+    """A child process that echoes 8 bytes; `calibrate` is one round trip to it."""
+
+    ECHO = "import os\nwhile True:\n    b = os.read(0, 8)\n    if not b:\n        break\n    os.write(1, b)\n"
+
+    def __init__(self):
+        self.child = subprocess.Popen([sys.executable, "-c", self.ECHO], stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)
+        self.w, self.r = self.child.stdin.fileno(), self.child.stdout.fileno()
+
+    def calibrate(self, base, instruction=None):
+        os.write(self.w, b"12345678")
+        got = b""
+        while len(got) < 8:
+            got += os.read(self.r, 8 - len(got))
 
 
 def main():
@@ -46,8 +66,8 @@ def main():
     if a.chunks < 1 or a.passes < 1 or a.warmup < 0 or a.period_ms < 0:
         ap.error("--chunks and --passes must be >= 1, --warmup and --period-ms >= 0")
     arms = [x for x in a.arms.split(",") if x]
-    if not arms or any(x not in ("client", "in_process") for x in arms):
-        ap.error(f"--arms takes client and/or in_process, got {a.arms!r}")
+    if not arms or any(x not in ("client", "in_process", "floor") for x in arms):
+        ap.error(f"--arms takes client, in_process and/or floor, got {a.arms!r}")
 
     rng = np.random.default_rng(0)
     base = rng.uniform(-0.5, 0.5, (10, 7)).astype(np.float32)
@@ -55,6 +75,7 @@ def main():
     make = {
         "client": lambda: bas_py.Client(a.service, timeout=5.0),
         "in_process": lambda: bas_py.Calibrator.load(a.checkpoint),
+        "floor": PipeFloor,
     }
     arms = {x: make[x]() for x in arms}
     trivial = lambda: base + 1.0
@@ -106,6 +127,14 @@ def main():
             print(f"| {label} | {s['p50_us']} | {s['p95_us']} | {s['median_p50_us']} | {s['median_p95_us']} |")
     for name, c in cpu.items():
         print(f"server CPU while the {name} ran: {c}% of one core")
+    floor = rows.get("floor", {}).get("call")
+    if floor and period:
+        for name, r in rows.items():
+            if name != "floor" and "trivial" in r:
+                for q in ("p50", "p95"):
+                    added = r["call"][f"median_{q}_us"] - r["trivial"][f"median_{q}_us"]
+                    rows[name][f"added_{q}_over_floor_{q}"] = round(added / floor[f"median_{q}_us"], 2)
+                    print(f"{name}: added {q} {added:.1f} µs = {added / floor[f'median_{q}_us']:.2f}x the floor's {floor[f'median_{q}_us']:.1f}")
     if a.json:
         with open(a.json, "w") as f:
             json.dump({"period_ms": a.period_ms, "chunks": a.chunks, "passes": a.passes, "rows": rows, "server_cpu_percent": cpu}, f, indent=1)
