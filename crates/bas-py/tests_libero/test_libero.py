@@ -433,6 +433,11 @@ def test_the_gate_reads_the_policys_own_features_when_asked_and_names_them_when_
         (_, a), (_, b) = pol.seen[0], pol.seen[1]
         assert np.isclose(row["gaps"][0][0], np.linalg.norm(a[preserve.MID_KEY] - b[preserve.MID_KEY]), rtol=1e-4)
         assert np.isclose(row["gaps"][0][1], np.linalg.norm(a[preserve.LATE_KEY] - b[preserve.LATE_KEY]), rtol=1e-4)
+        # A mask-free probe canonicalises the whole frame (and renders no segmentation).
+        whole = SeeingPolicy()
+        campaign.run_episode(e, case, whole, cal, "pres", 7, 0, 5, 5, privileged=True, preserve=preserve.Preserve(mask="none"))
+        (o, _), (p, _) = whole.seen[0], whole.seen[1]
+        assert (o["observation/image"] != p["observation/image"]).any(-1).mean() > 0.9
         with pytest.raises(lpolicy.PolicyError, match="has no 'bas/visual_mid'.*or use --visual-features pixels"):
             campaign.run_episode(e, case, SeeingPolicy(), cal, "pres", 7, 0, 5, 10, privileged=True, preserve=preserve.Preserve(visual_features="policy"))
     finally:

@@ -98,7 +98,7 @@ def run_episode(env: LiberoEnv, case: cases_mod.Case, policy, calibrator, mode: 
             probe: Dict = {}
             if gated:
                 t1 = time.perf_counter()
-                probe_chunk, visual, _ = preserve.query(env, obs, answer, policy, calibrator, ep_seed, t, f"{case.id} step {t}")
+                probe_chunk, visual = preserve.query(env, obs, answer, policy, calibrator, ep_seed, t, f"{case.id} step {t}")
                 if probe_chunk.shape != base.shape:
                     raise PolicyError(f"{case.id} step {t}: the chunk on the probe view has shape {probe_chunk.shape}, the one on the original view {base.shape}; expected one shape")
                 row["probe_ms"].append(round((time.perf_counter() - t1) * 1e3, 3))
@@ -110,8 +110,8 @@ def run_episode(env: LiberoEnv, case: cases_mod.Case, policy, calibrator, mode: 
                 chunk = r.action
                 row["residual_norm"].append(float(r.trace.get("residual_norm", 0.0)))
                 row["tau"].append(float(r.trace.get("tau", 0.0)))
-                g = r.trace.get("gaps")
                 if gated:
+                    g = r.trace["gaps"]
                     row["gaps"].append([float(g["visual"]), float(g["semantic"]), float(g["action"])])
             if row["chunks"] == 0:
                 row["first_chunk"] = [float(x) for x in chunk.reshape(-1)]

@@ -124,16 +124,18 @@ class Preserve:
         return {"mask": self.mask, "visual_features": self.visual_features, "probe_view": self.probe_view}
 
     def query(self, env, obs: Dict, answer: Dict, policy, calibrator, ep_seed: int, step: int, where: str):
-        """The probe view of ``obs``'s third-person image, the policy's chunk on it and the four
-        feature vectors: (probe chunk, visual dict, probe image)."""
+        """The policy's chunk on the probe view of ``obs``'s third-person image, and the four
+        feature vectors: (probe chunk, visual dict)."""
         from .policy import check_actions
 
         key = "observation/image"
         if key not in obs:
             raise ValueError(f"{where}: pres/full probe the third-person view, so --cameras must include {key}")
-        instances, task, target = env.instances()
-        rng = np.random.default_rng([ep_seed % 2**63, step, 0x9B0E])
-        mask = keep_mask(self.mask, instances, task, target, rng)
+        mask = None
+        if self.mask != "none":  # no segmentation render for a mask-free probe
+            instances, task, target = env.instances()
+            rng = np.random.default_rng([ep_seed % 2**63, step, 0x9B0E])
+            mask = keep_mask(self.mask, instances, task, target, rng)
         probe_img = calibrator.probe(obs[key], mask=mask, reference=self.probe_view == "reference")
         probe_obs = dict(obs)
         probe_obs[key] = probe_img
@@ -144,4 +146,4 @@ class Preserve:
             pmid, plate = policy_features(probe_answer, f"{where} (probe view)")
         else:
             (mid, late), (pmid, plate) = pixel_features(obs[key]), pixel_features(probe_img)
-        return probe_chunk, {"mid": mid, "late": late, "probe_mid": pmid, "probe_late": plate}, probe_img
+        return probe_chunk, {"mid": mid, "late": late, "probe_mid": pmid, "probe_late": plate}
