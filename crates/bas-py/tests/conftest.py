@@ -74,7 +74,7 @@ class StandInOpenPIServer:
     answers with bytes that are not msgpack. `log` records which connection carried each
     observation."""
 
-    def __init__(self, ping_interval=None, ping_timeout=None, delay=0.0, late=0.25, slow=1.0):
+    def __init__(self, ping_interval=None, ping_timeout=None, delay=0.0, late=0.25, slow=1.0, port=0):
         from openpi_client import msgpack_numpy
         from websockets.exceptions import ConnectionClosed
         from websockets.sync.server import serve as ws_serve
@@ -118,7 +118,7 @@ class StandInOpenPIServer:
             except ConnectionClosed:
                 return
 
-        self.server = ws_serve(handler, "127.0.0.1", 0, compression=None, max_size=None, ping_interval=ping_interval, ping_timeout=ping_timeout)
+        self.server = ws_serve(handler, "127.0.0.1", port, compression=None, max_size=None, ping_interval=ping_interval, ping_timeout=ping_timeout)
         self.port = self.server.socket.getsockname()[1]
         threading.Thread(target=self.server.serve_forever, daemon=True).start()
 
