@@ -404,7 +404,8 @@ mod tests {
             libc::close(fd);
         }
         let e = Doorbell::open(&name).err().unwrap().to_string();
-        assert!(e.contains("holds 0 bytes, a doorbell 20"), "{e}");
+        let want = format!("holds 0 bytes, a doorbell {}", std::mem::size_of::<Bell>());
+        assert!(e.contains(&want), "{e}");
         // SAFETY: removing the test's segment.
         unsafe { libc::shm_unlink(c.as_ptr()) };
     }
