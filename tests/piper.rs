@@ -924,3 +924,84 @@ fn cli_run_whose_arm_pauses_stops_motion_and_fails_and_reports_an_unreached_targ
     assert!(step < 0.0005 + 1e-4, "largest step {step} rad");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Streams `goal` for `d`, one target every 5 ms, while the driver takes them.
+fn stream_for(driver: &Driver, goal: [f64; 6], d: Duration) -> Result<(), DriverError> {
+    let t0 = Instant::now();
+    while t0.elapsed() < d {
+        driver.set_target(goal, 0.02)?;
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok(())
+}
+
+#[test]
+fn frames_lost_on_the_bus_stop_motion_within_the_feedback_watchdog_and_only_then() {
+    // Fault injection on the driver's receive side (LossyBus over the virtual bus, the emulator
+    // in its own process). The property: motion stops within the stated 200 ms feedback watchdog
+    // (plus 100 ms of scheduling slack for a loaded 2-core test machine; ~205 ms when idle) of
+    // the arm's feedback going missing, and a
+    // loss that leaves every joint pair fresh does not stop it.
+    use bas_piper::bus::{LossyBus, RxLoss};
+    use std::sync::Arc;
+    use std::sync::atomic::Ordering::Relaxed;
+    let name = bus_name("lossy");
+    let _emu = Emulator::start(&name, &[]);
+    let mut sniffer = VirtualBus::open(&name).unwrap();
+    let start = |loss: &Arc<RxLoss>| {
+        let bus = LossyBus::new(Box::new(VirtualBus::open(&name).unwrap()), loss.clone(), 7);
+        Driver::start(Box::new(bus), DriverConfig::default()).expect("start-up")
+    };
+    let goal = [0.2, 0.5, -0.4, 0.1, 0.0, 0.2];
+
+    // Half of all frames lost at random, and 100 ms of silence (half the watchdog: slack for a
+    // loaded machine): the arm is still driven to its target.
+    let loss = Arc::new(RxLoss::default());
+    let driver = start(&loss);
+    loss.per_mille.store(500, Relaxed);
+    stream_for(&driver, goal, Duration::from_millis(600))
+        .expect("half the frames lost is no fault");
+    loss.all.store(true, Relaxed);
+    stream_for(&driver, goal, Duration::from_millis(100)).expect("100 ms of silence is no fault");
+    loss.all.store(false, Relaxed);
+    stream_for(&driver, goal, Duration::from_millis(400)).expect("feedback came back");
+    let s = driver.state();
+    assert!(!s.feedback_lost && s.health.feedback_losses == 0, "{s:?}");
+    assert!(loss.lost.load(Relaxed) > 100, "{} frames lost", loss.lost.load(Relaxed));
+    for j in 0..6 {
+        assert!((s.joints_rad[j] - goal[j]).abs() < 2e-2, "joint {}: {:?}", j + 1, s.joints_rad);
+    }
+    driver.shutdown();
+
+    // Losing every frame of one joint pair (joints 3 and 4, id 0x2A6) is losing the feedback:
+    // the other frames still arrive, the fault comes all the same.
+    let pair: fn(&RxLoss) = |l| l.id.store(0x2A6, Relaxed);
+    let all: fn(&RxLoss) = |l| l.all.store(true, Relaxed);
+    for (what, lose) in [("one joint pair's frames", pair), ("every frame", all)] {
+        let loss = Arc::new(RxLoss::default());
+        let driver = start(&loss);
+        stream_for(&driver, goal, Duration::from_millis(200)).unwrap();
+        drain(&mut sniffer);
+        let lost_at = Instant::now();
+        lose(&loss);
+        let e = stream_for(&driver, goal, Duration::from_secs(2))
+            .expect_err("targets were taken 2 s after the feedback went");
+        assert!(matches!(e, DriverError::FeedbackLost { ms: 200 }), "{what}: {e}");
+        let stop_at = wait_for(&mut sniffer, Duration::from_millis(500), quick_stop)
+            .unwrap_or_else(|| panic!("{what}: no quick stop"));
+        let after = stop_at.saturating_duration_since(lost_at);
+        eprintln!(
+            "{what} lost: quick stop after {} ms (feedback watchdog 200 ms)",
+            after.as_millis()
+        );
+        assert!(
+            after >= Duration::from_millis(190) && after <= Duration::from_millis(300),
+            "{what}: quick stop {after:?} after the loss began"
+        );
+        let moved = wait_for(&mut sniffer, Duration::from_millis(300), |m| {
+            matches!(m, Message::JointTarget { .. })
+        });
+        assert!(moved.is_none(), "{what}: a joint target was sent after the fault");
+        driver.shutdown();
+    }
+}

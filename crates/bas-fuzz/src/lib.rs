@@ -12,13 +12,23 @@ use bas_service::wire::{self, RequestHeader, kind, section, status};
 use std::path::Path;
 use std::sync::{Mutex, OnceLock};
 
+mod conversation;
+pub use conversation::proxy_conversation;
+
 /// The target names, in the order of `TARGETS`.
-pub const NAMES: [&str; 6] =
-    ["request", "probe_size", "can_frame", "records", "checkpoint", "proxy_msgpack"];
+pub const NAMES: [&str; 7] = [
+    "request",
+    "probe_size",
+    "can_frame",
+    "records",
+    "checkpoint",
+    "proxy_msgpack",
+    "proxy_conversation",
+];
 
 /// Each target's body, by name.
-pub const TARGETS: [fn(&[u8]); 6] =
-    [request, probe_size, can_frame, records, checkpoint, proxy_msgpack];
+pub const TARGETS: [fn(&[u8]); 7] =
+    [request, probe_size, can_frame, records, checkpoint, proxy_msgpack, proxy_conversation];
 
 /// The default checkpoint, embedded so no iteration reads a file.
 const CHECKPOINT_JSON: &[u8] = include_bytes!("../../../assets/default-checkpoint/calibrator.json");
@@ -409,6 +419,7 @@ pub fn seeds() -> Vec<(String, Vec<u8>)> {
         ]));
         add(&format!("proxy_msgpack/{name}"), two_parts_bytes(&obs, &resp));
     }
+    out.extend(conversation::seeds());
     out
 }
 

@@ -100,6 +100,11 @@ fn the_seeds_are_what_the_targets_accept() {
                 )
                 .is_ok()
             }
+            // A conversation's seed passes its own property (the corpus test runs it).
+            "proxy_conversation" => {
+                bas_fuzz::proxy_conversation(&seed);
+                true
+            }
             other => panic!("no check for {other}"),
         };
         assert!(accepted, "seed {name} is refused");

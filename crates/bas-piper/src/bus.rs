@@ -221,6 +221,75 @@ impl CanBus for VirtualBus {
     }
 }
 
+/// What a `LossyBus` loses of the frames it receives, changeable while the bus is in use (from
+/// another thread, through the `Arc`): a share of all frames at random, every frame of one id,
+/// or everything. Fault injection for tests and drills, on any bus.
+#[derive(Debug, Default)]
+pub struct RxLoss {
+    /// Frames lost at random, per thousand (0 ..= 1000).
+    pub per_mille: std::sync::atomic::AtomicU32,
+    /// Every frame of this id is lost (0: none).
+    pub id: std::sync::atomic::AtomicU32,
+    /// Every frame is lost.
+    pub all: std::sync::atomic::AtomicBool,
+    /// Frames lost so far.
+    pub lost: std::sync::atomic::AtomicU64,
+}
+
+/// A bus whose received frames are lost as its `RxLoss` says (sending is untouched).
+pub struct LossyBus {
+    inner: Box<dyn CanBus>,
+    loss: std::sync::Arc<RxLoss>,
+    /// xorshift64 state: a seeded, repeatable loss pattern.
+    rng: u64,
+}
+
+impl LossyBus {
+    pub fn new(inner: Box<dyn CanBus>, loss: std::sync::Arc<RxLoss>, seed: u64) -> Self {
+        Self { inner, loss, rng: seed | 1 }
+    }
+
+    fn lose(&mut self, f: &CanFrame) -> bool {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.rng ^= self.rng << 13;
+        self.rng ^= self.rng >> 7;
+        self.rng ^= self.rng << 17;
+        let lost = self.loss.all.load(Relaxed)
+            || self.loss.id.load(Relaxed) == u32::from(f.id)
+            || self.rng % 1000 < u64::from(self.loss.per_mille.load(Relaxed));
+        if lost {
+            self.loss.lost.fetch_add(1, Relaxed);
+        }
+        lost
+    }
+}
+
+impl CanBus for LossyBus {
+    fn send(&mut self, frame: &CanFrame) -> Result<(), BusError> {
+        self.inner.send(frame)
+    }
+
+    fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<Received>, BusError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.inner.recv_timeout(left)? {
+                // Lost: wait for the next one within what is left of the timeout.
+                Some(r) if self.lose(&r.frame) => continue,
+                other => return Ok(other),
+            }
+        }
+    }
+
+    fn restart(&mut self) -> Result<(), BusError> {
+        self.inner.restart()
+    }
+
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+}
+
 /// A real CAN interface through SocketCAN (Linux). Error frames are received (the error filter
 /// accepts all classes); bus-off is reported as `BusError::BusOff` until `restart`, which asks
 /// the kernel to restart the controller (needs CAP_NET_ADMIN, or `restart-ms` set on the

@@ -40,7 +40,7 @@ pub struct ServeFile {
     /// Longest block between checks for stop and reload (milliseconds).
     #[cfg_attr(feature = "cli", arg(long))]
     pub poll_ms: Option<u64>,
-    /// Largest request payload accepted (bytes).
+    /// Largest request payload accepted, bytes: 4 KiB ..= 1 GiB, default 16 MiB.
     #[cfg_attr(feature = "cli", arg(long))]
     pub max_request_bytes: Option<usize>,
     /// lambda of the core (finite, >= 0).
@@ -119,6 +119,18 @@ impl ServeFile {
                 "max_clients {max_clients}: expected 1..=256"
             )));
         }
+        let max_request_bytes = self.max_request_bytes.unwrap_or(DEFAULT_MAX_REQUEST_BYTES);
+        if !(MIN_REQUEST_BYTES..=MAX_REQUEST_BYTES).contains(&max_request_bytes) {
+            let b = crate::error::bytes;
+            return Err(ServiceError::Config(format!(
+                "max_request_bytes {} ({}): expected {} ..= {} (a smaller limit refuses even a \
+                 chunk with its instruction)",
+                max_request_bytes,
+                b(max_request_bytes),
+                b(MIN_REQUEST_BYTES),
+                b(MAX_REQUEST_BYTES)
+            )));
+        }
         Ok(ServeSettings {
             checkpoint: self.checkpoint,
             server: ServerConfig {
@@ -134,7 +146,7 @@ impl ServeFile {
                 )),
                 poll_interval: Duration::from_millis(self.poll_ms.unwrap_or(100).max(1)),
             },
-            max_request_bytes: self.max_request_bytes.unwrap_or(16 << 20),
+            max_request_bytes,
             residual_scale: self.residual_scale.unwrap_or(1.0),
             minilm_dir: self.minilm_dir,
             gate: self.gate.unwrap_or_default(),
@@ -212,6 +224,11 @@ pub fn load_checkpoint(dir: Option<&Path>) -> Result<(Checkpoint, serde_json::Va
     Ok((ckpt, info))
 }
 
+/// `--max-request-bytes`: its default and the range accepted.
+pub const DEFAULT_MAX_REQUEST_BYTES: usize = 16 << 20;
+pub const MIN_REQUEST_BYTES: usize = 4 << 10;
+pub const MAX_REQUEST_BYTES: usize = 1 << 30;
+
 const HYBRID_SPIN_WINDOW_US: u64 = 20;
 const CADENCE_SPIN_WINDOW_US: u64 = 500;
 
@@ -233,6 +250,18 @@ mod tests {
         );
         let e = ServeFile { max_clients: Some(0), ..Default::default() }.settings().unwrap_err();
         assert!(e.to_string().contains("max_clients 0: expected 1..=256"), "{e}");
+        // A request limit of 0 refused every request, `bas info` included.
+        for n in [0, 4095, (1 << 30) + 1] {
+            let f = ServeFile { max_request_bytes: Some(n), ..Default::default() };
+            let e = f.settings().unwrap_err().to_string();
+            assert!(
+                e.contains(&format!("max_request_bytes {n} ("))
+                    && e.contains("expected 4 KiB ..= 1 GiB"),
+                "{e}"
+            );
+        }
+        let f = ServeFile { max_request_bytes: Some(4096), ..Default::default() };
+        assert_eq!(f.settings().unwrap().max_request_bytes, 4096);
         // The spin window's default follows the wait; a value given is kept.
         let window = |wait: &str, us: Option<u64>| {
             let f = ServeFile { wait: Some(wait.into()), spin_window_us: us, ..Default::default() };

@@ -60,3 +60,49 @@ impl ServiceError {
         move |e| ServiceError::Ipc { what, source: Box::new(e) }
     }
 }
+
+/// A size in refusals and limits, short: `16 MiB` when it is a whole number of a unit, `4,097 bytes`
+/// below 10 KiB, else `16.0 MiB (16,777,217 bytes)`, so the exact count is never lost.
+pub fn bytes(n: usize) -> String {
+    fn grouped(n: usize) -> String {
+        let s = n.to_string();
+        let mut out = String::with_capacity(s.len() + s.len() / 3);
+        for (i, c) in s.chars().enumerate() {
+            if i > 0 && (s.len() - i) % 3 == 0 {
+                out.push(',');
+            }
+            out.push(c);
+        }
+        out
+    }
+    let units = [(1usize << 30, "GiB"), (1 << 20, "MiB"), (1 << 10, "KiB")];
+    if let Some((u, name)) = units.iter().find(|(u, _)| n >= *u && n % u == 0) {
+        return format!("{} {name}", n / u);
+    }
+    if n < 10 << 10 {
+        return format!("{} bytes", grouped(n));
+    }
+    let (u, name) = units.iter().find(|(u, _)| n >= *u).expect("n is at least 10 KiB");
+    format!("{:.1} {name} ({} bytes)", n as f64 / *u as f64, grouped(n))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn sizes_are_short_and_exact() {
+        use super::bytes;
+        assert_eq!(bytes(16 << 20), "16 MiB");
+        assert_eq!(bytes(4096), "4 KiB");
+        assert_eq!(bytes(0), "0 bytes");
+        assert_eq!(bytes(4097), "4,097 bytes");
+        assert_eq!(bytes((16 << 20) + 1), "16.0 MiB (16,777,217 bytes)");
+        assert_eq!(bytes(3 << 30), "3 GiB");
+        assert_eq!(
+            bytes(usize::MAX),
+            format!(
+                "{:.1} GiB (18,446,744,073,709,551,615 bytes)",
+                usize::MAX as f64 / f64::from(1u32 << 30)
+            )
+        );
+    }
+}

@@ -168,9 +168,9 @@ impl Handler {
                 return Err(WireError::new(
                     status::TOO_LARGE,
                     format!(
-                        "payload of {} bytes exceeds the server's maximum of {}",
-                        payload.len(),
-                        self.info.max_request_bytes
+                        "a payload of {} exceeds the server's maximum of {} (bas serve --max-request-bytes)",
+                        crate::error::bytes(payload.len()),
+                        crate::error::bytes(self.info.max_request_bytes)
                     ),
                 ));
             }

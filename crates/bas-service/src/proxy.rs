@@ -107,6 +107,19 @@ struct Shared {
 /// Serves until the process ends. `info` describes the checkpoint (its `id` and `action_space`
 /// go into the metadata frame).
 pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) -> Result<()> {
+    bind(cfg, calibrator, info)?.run()
+}
+
+/// A proxy listening on its address (`--listen` may name port 0), not yet serving.
+pub struct Proxy {
+    listener: TcpListener,
+    shared: Arc<Shared>,
+    max_handshakes: usize,
+}
+
+/// Checks every limit, binds `--listen` and tries the upstream once (a failure is only logged:
+/// clients get an error frame until it is reachable).
+pub fn bind(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) -> Result<Proxy> {
     let invalid = |m: String| Err(ServiceError::Config(m));
     if !matches!(cfg.mode, Mode::Frozen | Mode::Core | Mode::Random | Mode::RandomPerRow) {
         return invalid(format!(
@@ -176,6 +189,26 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
         handshake_timeout,
     });
     tracing::info!(listen = %local, upstream = %shared.upstream, mode = %shared.mode, checkpoint = %shared.info["id"], max_clients, max_handshakes = cfg.max_handshakes, handshake_timeout_s = cfg.handshake_timeout, upstream_timeout_s = cfg.upstream_timeout, auth = shared.token.is_some(), "proxying");
+    Ok(Proxy { listener, shared, max_handshakes: cfg.max_handshakes })
+}
+
+impl Proxy {
+    /// The address clients connect to.
+    pub fn local_addr(&self) -> Result<SocketAddr> {
+        self.listener
+            .local_addr()
+            .map_err(|source| ServiceError::Io { what: "the listening address".into(), source })
+    }
+
+    /// Serves until the process ends.
+    pub fn run(self) -> Result<()> {
+        let Proxy { listener, shared, max_handshakes } = self;
+        serve_clients(listener, shared, max_handshakes)
+    }
+}
+
+fn serve_clients(listener: TcpListener, shared: Arc<Shared>, max_handshakes: usize) -> Result<()> {
+    let handshake_timeout = shared.handshake_timeout;
     let handshakes = Arc::new(Handshakes::default());
     {
         let (h, limit) = (handshakes.clone(), handshake_timeout);
@@ -205,7 +238,7 @@ pub fn serve(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) 
                 continue;
             }
         };
-        let Some(state) = handshakes.admit(&stream, cfg.max_handshakes) else {
+        let Some(state) = handshakes.admit(&stream, max_handshakes) else {
             continue;
         };
         let sh = shared.clone();
@@ -454,8 +487,8 @@ fn connection(stream: TcpStream, sh: &Shared, state: &AtomicU8) -> std::result::
             }
             Err(tungstenite::Error::Capacity(e)) => {
                 let _ = client.send(Message::text(format!(
-                    "bas proxy: {e}; the limit is {} bytes (--max-message-mib)",
-                    sh.ws_config.max_message_size.unwrap_or(0)
+                    "bas proxy: {e}; the limit is {} (--max-message-mib)",
+                    crate::error::bytes(sh.ws_config.max_message_size.unwrap_or(0))
                 )));
                 let _ = client.close(Some(CloseFrame {
                     code: CloseCode::Size,
