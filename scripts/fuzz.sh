@@ -22,8 +22,13 @@ run_target() {
     local t=$1
     mkdir -p "fuzz/corpus/$t" "fuzz/regressions/$t"
     # 4 GiB is far above what any target needs: an input that makes one allocate that much is a bug.
+    # proxy_conversation runs without libFuzzer's per-input timeout: its SIGALRM would interrupt
+    # the sockets' blocking reads (EINTR) in the proxy's own handshakes; the target's 5 s wait for
+    # each reply is its hang check.
+    local timeout=10
+    [ "$t" = proxy_conversation ] && timeout=0
     cargo +nightly fuzz run "$t" "fuzz/corpus/$t" "fuzz/regressions/$t" -- -max_total_time="$seconds" \
-        -rss_limit_mb=4096 -timeout=10 -print_final_stats=1 > "fuzz/logs/$t.log" 2>&1 || {
+        -rss_limit_mb=4096 -timeout="$timeout" -print_final_stats=1 > "fuzz/logs/$t.log" 2>&1 || {
         echo "$t: FAILED (input in fuzz/artifacts/$t, log fuzz/logs/$t.log)" >&2
         tail -30 "fuzz/logs/$t.log" >&2
         return 1

@@ -216,11 +216,16 @@ fn a_sleeping_server_is_woken_by_its_doorbell_across_restarts() {
     ask(&mut c);
 }
 
-/// Re-run by `many_client_processes_get_exactly_their_own_responses` as a client process.
 #[test]
-fn the_cadence_wait_answers_a_robot_rate_client_bursts_and_a_client_back_from_a_pause() {
-    let name = service("cadence");
-    let _s = Serve::start(&name, &["--wait", "cadence"]);
+fn the_cadence_waits_answer_a_robot_rate_client_bursts_and_a_client_back_from_a_pause() {
+    for wait in ["cadence", "warm"] {
+        cadence_wait_answers(wait);
+    }
+}
+
+fn cadence_wait_answers(wait: &str) {
+    let name = service(wait);
+    let _s = Serve::start(&name, &["--wait", wait]);
     let mut c = client(&name);
     let served = |c: &mut Client| c.info().unwrap()["requests_served"].as_u64().unwrap();
     let before = served(&mut c);
@@ -250,8 +255,12 @@ fn the_cadence_wait_answers_a_robot_rate_client_bursts_and_a_client_back_from_a_
     // Every chunk was sent once: the client never took an answered request for a dropped one
     // (it did, for a third of the chunks at a 50 ms cadence on a slow VM, and sent them again).
     assert_eq!(served(&mut c), before + 1 + seed, "{seed} chunks");
+    // Both warm the forward before a chunk that is due (the model learnt the 10 ms period).
+    let warmups = c.info().unwrap()["warmups"].as_u64().unwrap();
+    assert!(warmups >= 5, "--wait {wait}: {warmups} warm-ups in 30 periods");
 }
 
+/// Re-run by `many_client_processes_get_exactly_their_own_responses` as a client process.
 #[test]
 fn client_worker() {
     let Ok(name) = std::env::var("BAS_TEST_WORKER_SERVICE") else { return };

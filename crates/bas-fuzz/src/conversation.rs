@@ -220,7 +220,7 @@ fn harness() -> &'static Harness {
             upstream: format!("ws://{up_addr}"),
             listen: "127.0.0.1:0".into(),
             mode: Mode::Core,
-            max_clients: 4,
+            max_clients: 64,
             max_message_mib: 4,
             token: None,
             upstream_timeout: UPSTREAM_TIMEOUT.as_secs_f64(),
@@ -274,6 +274,9 @@ impl Client {
         loop {
             match self.ws.read() {
                 Ok(Message::Pong(_) | Message::Ping(_) | Message::Frame(_)) => continue,
+                Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::Interrupted => {
+                    continue;
+                }
                 Ok(m) => return m,
                 Err(e) => panic!("no reply to {what} within {REPLY_WAIT:?}: {e}"),
             }

@@ -368,7 +368,7 @@ pub struct LatencyOptions {
     /// Side of the square probe image (pres, full).
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 224))]
     pub image: usize,
-    /// Wait strategy of the ipc server: spin | event | hybrid | cadence.
+    /// Wait strategy of the ipc server: spin | event | hybrid | cadence | warm.
     #[cfg_attr(feature = "cli", arg(long, default_value = "hybrid"))]
     pub wait: WaitStrategy,
     /// After the ipc run, measure the idle server's CPU over this many seconds (0 = skip).

@@ -30,7 +30,7 @@ pub struct ServeFile {
     /// Clients served at once; more are refused.
     #[cfg_attr(feature = "cli", arg(long))]
     pub max_clients: Option<usize>,
-    /// spin | event | hybrid | cadence
+    /// spin | event | hybrid | cadence | warm
     #[cfg_attr(feature = "cli", arg(long))]
     pub wait: Option<String>,
     /// Hybrid: how long to spin after a request before blocking (microseconds; default 20, and

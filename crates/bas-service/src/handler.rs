@@ -52,6 +52,8 @@ pub struct Handler {
     panicked: u64,
     /// `prepare` hints taken (the server answers none).
     hints: u64,
+    /// Forwards computed again to warm the cache (`warm`).
+    warmups: u64,
     /// The outcome of the last SIGHUP reload (None: none yet).
     last_reload: Option<serde_json::Value>,
     latency: LatencyWindow,
@@ -95,6 +97,7 @@ impl Handler {
             errors: 0,
             panicked: 0,
             hints: 0,
+            warmups: 0,
             last_reload: None,
             latency: LatencyWindow::new(1024),
             warmup: None,
@@ -111,10 +114,12 @@ impl Handler {
 
     /// Computes the last calibrate request again and throws the answer away, so that the next
     /// one finds the calibrator's weights and scratch in cache (after 50-200 ms of idling the
-    /// forward takes 10-20x its back-to-back time). Counted nowhere; nothing without a request yet.
+    /// forward takes 10-20x its back-to-back time). Counted as `warmups` in `bas info`; nothing
+    /// without a request yet.
     pub fn warm(&mut self) {
         let Some(mut w) = self.warmup.take() else { return };
         if let Some(h) = w.header {
+            self.warmups += 1;
             let mut resp = ResponseHeader::default();
             let payload = &bytemuck::cast_slice(&w.words)[..w.len];
             let _ = guarded(&h, || self.calibrate(&h, payload, &mut w.out, &mut resp));
@@ -308,6 +313,7 @@ impl Handler {
         v["requests_refused"] = self.errors.into();
         v["requests_panicked"] = self.panicked.into();
         v["prepare_hints"] = self.hints.into();
+        v["warmups"] = self.warmups.into();
         v["sections_copied"] = self.scratch.copied_sections.into();
         v["last_reload"] = self.last_reload.clone().unwrap_or_default();
         v["uptime_s"] = self.started.elapsed().as_secs_f64().into();

@@ -476,12 +476,7 @@ fn connection(stream: TcpStream, sh: &Shared, state: &AtomicU8) -> std::result::
                     .map_err(ws_err)?;
                 continue;
             }
-            Err(tungstenite::Error::Io(e))
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
+            Err(tungstenite::Error::Io(e)) if retryable(&e) => {
                 up.keepalive();
                 continue;
             }
@@ -515,6 +510,17 @@ fn connection(stream: TcpStream, sh: &Shared, state: &AtomicU8) -> std::result::
             })
             .map_err(ws_err)?;
     }
+}
+
+/// A read that ended without data or error: its timeout (`WouldBlock` / `TimedOut`, as the
+/// platform says it) or a signal (`Interrupted`); the connection is fine, read again.
+fn retryable(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::WouldBlock
+            | std::io::ErrorKind::TimedOut
+            | std::io::ErrorKind::Interrupted
+    )
 }
 
 /// Reads and discards what the peer still sends (the rest of a refused message) for up to two
@@ -655,6 +661,9 @@ fn quiet(ws: &mut WebSocket<TcpStream>) -> std::result::Result<(), String> {
     let r = loop {
         match ws.read() {
             Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_)) => continue,
+            Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::Interrupted => {
+                continue;
+            }
             Ok(m) => break Err(format!("the upstream sent {} nobody asked for", kind(&m))),
             // Nothing more to read: send the queued pongs (a full socket buffer is fine too).
             Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::WouldBlock => {
@@ -791,11 +800,7 @@ impl UpstreamConnection {
                                 "the upstream closed the connection ({c:?})"
                             )));
                         }
-                        Err(tungstenite::Error::Io(e))
-                            if matches!(
-                                e.kind(),
-                                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                            ) => {}
+                        Err(tungstenite::Error::Io(e)) if retryable(&e) => {}
                         Err(e) => break Err(reply(format!("reading from the upstream: {e}"))),
                     }
                 }

@@ -32,9 +32,18 @@ pub enum WaitStrategy {
     /// due, then spin until it comes, so a robot at 5-50 Hz finds the server awake. A client
     /// that sends `prepare` hints is expected at its hints instead.
     Cadence,
+    /// Hybrid, and learn each client's period as `cadence` does, but instead of spinning wake
+    /// shortly before its next chunk is due only to compute its last request again (the forward
+    /// back in cache), then block until the chunk comes: one extra wake-up per chunk.
+    Warm,
 }
 
 impl WaitStrategy {
+    /// Whether the server learns each client's cadence (and keeps a request to warm up with).
+    pub fn learns_cadence(self) -> bool {
+        matches!(self, WaitStrategy::Cadence | WaitStrategy::Warm)
+    }
+
     /// The name `--wait` takes and `bas info` shows.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -42,6 +51,7 @@ impl WaitStrategy {
             WaitStrategy::Event => "event",
             WaitStrategy::Hybrid => "hybrid",
             WaitStrategy::Cadence => "cadence",
+            WaitStrategy::Warm => "warm",
         }
     }
 }
@@ -54,8 +64,9 @@ impl std::str::FromStr for WaitStrategy {
             "event" => Ok(WaitStrategy::Event),
             "hybrid" => Ok(WaitStrategy::Hybrid),
             "cadence" => Ok(WaitStrategy::Cadence),
+            "warm" => Ok(WaitStrategy::Warm),
             _ => Err(ServiceError::Invalid(format!(
-                "unknown wait strategy `{s}`, expected spin, event, hybrid or cadence"
+                "unknown wait strategy `{s}`, expected spin, event, hybrid, cadence or warm"
             ))),
         }
     }
@@ -96,7 +107,7 @@ pub struct Server {
     spinning: bool,
     /// The last block on the wake event: asked to end at, returned at, woken by an event.
     last_block: Option<(Instant, Instant, bool)>,
-    /// Cadence: the forward was warmed since the last request served.
+    /// Cadence and warm: the forward was warmed since the last request served.
     warmed: bool,
 }
 
@@ -108,7 +119,7 @@ const MAX_HINT_NS: u64 = 10_000_000_000;
 impl Server {
     /// Cleans up after crashed processes, opens the services and claims the single server slot.
     pub fn start(cfg: ServerConfig, mut handler: Handler) -> Result<Self> {
-        if cfg.wait == WaitStrategy::Cadence {
+        if cfg.wait.learns_cadence() {
             handler.keep_for_warmup();
         }
         let node = ipc::node(&format!("bas-serve-{}", std::process::id()))?;
@@ -179,7 +190,7 @@ impl Server {
             {
                 // A hint, not a request: nothing is answered, and only `bas info` counts it.
                 self.handler.hinted();
-                if self.cfg.wait == WaitStrategy::Cadence {
+                if self.cfg.wait.learns_cadence() {
                     // On the client's clock: not late by however long this server took to wake.
                     let (now, now_ns) = (Instant::now(), wire::monotonic_ns());
                     let within = header.step.saturating_sub(now_ns).min(MAX_HINT_NS);
@@ -188,13 +199,17 @@ impl Server {
                 continue;
             }
             n += 1;
-            self.warmed = false;
-            if self.cfg.wait == WaitStrategy::Cadence {
+            let warmed = std::mem::replace(&mut self.warmed, false);
+            if self.cfg.wait.learns_cadence() {
+                // Caught: found spinning (cadence) or after the warm-up (warm); a miss widens
+                // the client's margin.
+                let caught =
+                    if self.cfg.wait == WaitStrategy::Warm { warmed } else { self.spinning };
                 let now = Instant::now();
-                if !self.spinning {
+                if !caught {
                     self.log_miss(req.origin(), &header, now);
                 }
-                self.cadence.arrived(req.origin(), now, self.spinning);
+                self.cadence.arrived(req.origin(), now, caught);
             }
             // The response is written straight into its loan.
             let mut sink = LoanSink { request: &req, loan: None, failed: None };
@@ -261,7 +276,7 @@ impl Server {
             match self.cfg.wait {
                 WaitStrategy::Spin => std::hint::spin_loop(),
                 WaitStrategy::Event => self.block(),
-                WaitStrategy::Hybrid | WaitStrategy::Cadence if served > 0 => {
+                WaitStrategy::Hybrid | WaitStrategy::Cadence | WaitStrategy::Warm if served > 0 => {
                     self.spin_for(self.cfg.spin_window)
                 }
                 WaitStrategy::Hybrid => self.block(),
@@ -277,6 +292,20 @@ impl Server {
                             if self.spin_until(end) {
                                 self.spin_for(self.cfg.spin_window);
                             }
+                        }
+                        Next::BlockUntil(start) => self.block_until(Some(start)),
+                        Next::Block => self.block_until(None),
+                    }
+                }
+                WaitStrategy::Warm => {
+                    match self.cadence.next(Instant::now(), MIN_MARGIN, self.cfg.spin_window) {
+                        Next::SpinUntil(end) => {
+                            // The chunk is due: the forward back into cache, then a block.
+                            if !self.warmed {
+                                self.handler.warm();
+                                self.warmed = true;
+                            }
+                            self.block_until(Some(end));
                         }
                         Next::BlockUntil(start) => self.block_until(Some(start)),
                         Next::Block => self.block_until(None),
