@@ -1,7 +1,7 @@
 //! Bench of the shared-memory round trip: the real `bas serve` in its own process (one
 //! per wait strategy), the Rust client here; core mode 10 x 7, and a 224 x 224 probe request.
 //!
-//! And the wake-up a blocked server pays when a chunk comes after an idle period (issue 16: is
+//! And the wake-up a blocked server pays when a chunk comes after an idle period (is
 //! the futex doorbell faster than iceoryx2's event?):
 //! `wake_after_idle/{spin,futex,iceoryx2_event}/P ms`, the time from the notify to the waiting
 //! thread running again, after P ms of idling.

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Latency of bas from Python, as a carrier's process sees it (issue 16).
+"""Latency of bas from Python, as a carrier's process sees it.
 
     bas serve --service bench/py &
     python3 benches/python_latency.py --service bench/py [--chunks 2000 --passes 3] [--period-ms 50]

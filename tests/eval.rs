@@ -275,7 +275,7 @@ fn redirect_targets_from_the_changed_rollout_are_its_expert_chunks_before_the_gr
 
 #[test]
 fn campaign_episodes_on_the_can_path_move_the_emulated_arm_through_the_driver() {
-    // Issue 17 item 4: the same episodes with the arm behind IK, executor, driver and a virtual
+    // The same episodes with the arm behind IK, executor, driver and a virtual
     // CAN bus to the physics-backed emulator, in real time (at most 14 s an episode).
     let d = dir("can-path");
     let mcap = d.join("mcap");

@@ -482,7 +482,7 @@ fn cli_run_records_mcap_and_calibrates_through_the_service() {
 
 #[test]
 fn cli_run_at_its_defaults_never_trips_the_watchdog_and_refuses_bad_plans_before_moving() {
-    // Issue 13 item 3: at --control-hz 10 a target comes every 100 ms, exactly the old fixed
+    // At --control-hz 10 a target comes every 100 ms, exactly the old fixed
     // watchdog, which then tripped 1-11 times in a 6 s run while the run still exited 0.
     let name = bus_name("defaults");
     let bus = format!("virtual:{name}");
@@ -535,7 +535,7 @@ fn cli_run_at_its_defaults_never_trips_the_watchdog_and_refuses_bad_plans_before
 #[test]
 fn cli_run_turns_end_effector_chunks_into_joint_targets_and_refuses_unreachable_ones_before_enabling()
  {
-    // Issue 17 item 2: LIBERO-style 7-D end-effector deltas (what a VLA and the simulator's
+    // LIBERO-style 7-D end-effector deltas (what a VLA and the simulator's
     // carrier emit) on the arm, through bas_piper::ee's IK, the same definition the simulator uses.
     use bas_piper::kinematics::Kinematics;
     use glam::DVec3;
@@ -670,7 +670,7 @@ fn cli_run_turns_end_effector_chunks_into_joint_targets_and_refuses_unreachable_
 
 #[test]
 fn the_driver_moves_the_physics_backed_arm_through_a_calibrated_chunk_an_estop_and_bus_off() {
-    // Issue 17 item 3: the emulator's set point drives bas-sim's Rapier arm (object_milk's
+    // The emulator's set point drives bas-sim's Rapier arm (object_milk's
     // scene), so the measured joints are a servoed body's, not the targets echoed back.
     use bas_piper::kinematics::Kinematics;
     let name = bus_name("physics");
@@ -780,7 +780,7 @@ fn signal(p: &Process, signal: &str) {
 
 #[test]
 fn the_driver_stops_for_good_when_the_arm_stops_answering() {
-    // Issue 35 item 7: the emulator killed mid-stream; the driver must notice (no joint
+    // The emulator killed mid-stream; the driver must notice (no joint
     // feedback for its 200 ms feedback watchdog), quick-stop, and refuse every later target.
     let name = bus_name("killed");
     let emu = Emulator::start(&name, &[]);

@@ -407,7 +407,7 @@ fn malformed_requests_get_error_responses_and_the_server_keeps_serving() {
 
 #[test]
 fn a_probe_whose_byte_count_wraps_is_refused_and_the_server_keeps_serving() {
-    // Issue 13 item 1: cols x rows fits in 64 bits, x 3 wraps to 26, the image's length. This
+    // Cols x rows fits in 64 bits, x 3 wraps to 26, the image's length. This
     // request used to pass the size check and abort the server allocating 8 GB.
     let name = service("probewrap");
     let _s = Serve::start(&name, &[]);
@@ -434,7 +434,7 @@ fn a_probe_whose_byte_count_wraps_is_refused_and_the_server_keeps_serving() {
 
 #[test]
 fn a_request_that_computes_longer_than_the_old_resend_interval_is_answered_once() {
-    // Issue 13 item 4: the client used to resend with a new id after 250 ms and abandon the
+    // The client used to resend with a new id after 250 ms and abandon the
     // original, so a request that takes longer to compute (here a 4000 x 4000 probe, ~1 s) could
     // never succeed while the server computed every abandoned copy in turn.
     let name = service("slow");
@@ -529,7 +529,7 @@ fn clients_reconnect_within_a_second_after_a_server_restart() {
 
 #[test]
 fn a_restarted_server_with_other_limits_is_refused_while_clients_hold_the_old_ones() {
-    // Issue 35 item 4: iceoryx2 keeps a service its clients hold open, with the limits it was
+    // iceoryx2 keeps a service its clients hold open, with the limits it was
     // created with; a new server must not report one --max-clients and enforce another.
     let name = service("limits");
     let first = Serve::start(&name, &["--max-clients", "4"]);
@@ -654,7 +654,7 @@ fn sighup_reloads_the_checkpoint_without_dropping_requests_and_sigterm_stops() {
     assert_eq!(c.info().unwrap()["last_reload"]["ok"], true);
 
     // A reload that fails (a corrupt file) keeps the previous checkpoint and says so in `info`,
-    // not only in the log (issue 13 item 10).
+    // not only in the log.
     let id1 = c.info().unwrap()["checkpoint"]["id"].clone();
     let after = c.calibrate(&Request::core(&ac(&base), INSTRUCTION)).unwrap().action;
     std::fs::write(dir.join("calibrator.json"), "{ not json").unwrap();
@@ -732,9 +732,9 @@ fn the_client_and_the_in_process_calibrator_are_the_same_calibrate() {
 
 #[test]
 fn an_instruction_with_no_known_word_is_flagged_in_the_trace() {
-    // Issue 13 item 9: "xyzzy" or another script under bow are calibrated with all-zero
+    // "xyzzy" or another script under bow are calibrated with all-zero
     // features; the trace now says so, in process and over the service. Whitespace alone is no
-    // instruction (issue 35 item 8): refused by name, over the service and in process.
+    // instruction: refused by name, over the service and in process.
     let name = service("unknown");
     let _s = Serve::start(&name, &[]);
     let mut c = client(&name);

@@ -1,7 +1,7 @@
 //! `bas calibrate`: a checkpoint over a records file, offline (the reference's calibrate step).
 
 use anyhow::Result;
-use bas_gate::records::CalibrateOptions;
+use bas_gate::offline::CalibrateOptions;
 use clap::Args;
 use std::path::PathBuf;
 

@@ -3,7 +3,7 @@ use bas_core::checkpoint::Checkpoint;
 use bas_core::records::{self, RecordSet, Split};
 use bas_core::synth::{SynthOptions, generate};
 use bas_core::train::{TrainOptions, train_to};
-use bas_gate::records::{calibrate_records, comparison_table};
+use bas_gate::offline::{calibrate_records, comparison_table};
 use bas_gate::{Calibrator, GateConfig, Mode};
 use clap::Args;
 use std::path::PathBuf;
@@ -163,7 +163,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     Ok(())
 }
 
-/// One episode of the whole robot loop (issue 17): the carrier's end-effector chunk calibrated by
+/// One episode of the whole robot loop: the carrier's end-effector chunk calibrated by
 /// `bas serve` (core), turned into joint targets by the driver-side IK, played by the chunk
 /// executor through the driver over a virtual CAN bus to the physics-backed emulator, in real time.
 fn robot(dir: &std::path::Path) -> Result<()> {

@@ -11,7 +11,7 @@ use bas_piper::driver::{self, Driver, DriverConfig};
 use bas_piper::executor::JointChunk;
 use bas_piper::plan::{Motion, RunOptions, RunPlan};
 use bas_piper::record::PiperRecorder;
-use bas_piper::run::{BoxError, Calibrate, HOME_PERIOD};
+use bas_piper::run::{ChunkCalibration, ChunkError, HOME_PERIOD};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -281,8 +281,8 @@ fn service_calibrate(
     mut calibrator: Box<dyn bas_gate::Calibrate + Send>,
     instruction: String,
     mode: bas_gate::Mode,
-) -> Calibrate {
-    Box::new(move |k, chunk| -> Result<JointChunk, BoxError> {
+) -> ChunkCalibration {
+    Box::new(move |k, chunk| -> Result<JointChunk, ChunkError> {
         let flat: Vec<f32> = chunk.iter().flatten().map(|&v| v as f32).collect();
         let base = bas_core::ActionChunk::new(chunk.len(), 7, flat)?;
         let req = bas_gate::Request {

@@ -4,10 +4,10 @@
 //! storages, read with candle's pickle reader), `adapter_metadata.json` and `vocab.json`.
 
 use crate::action::Layout;
-use crate::calibrator::ResidualCalibrator;
 use crate::error::{CoreError, Result};
 use crate::features::{BowEncoder, EncoderSpec, InstructionEncoder};
 use crate::mlp::{Mlp, MlpShape};
+use crate::residual::ResidualCalibrator;
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;

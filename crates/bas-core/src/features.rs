@@ -297,7 +297,7 @@ mod tests {
 
     #[test]
     fn the_cache_is_bounded_in_bytes_not_only_entries() {
-        // Issue 13 item 5: 1,300 distinct 1 MB instructions took the server from 14 to 631 MB.
+        // 1,300 distinct 1 MB instructions took the server from 14 to 631 MB.
         let c = CachedEncoder::new(Arc::new(HashEncoder::new(64).unwrap()));
         let long = "a".repeat(1 << 20);
         for k in 0..40 {

@@ -175,7 +175,6 @@ impl<T: Real> Mlp<T> {
     }
 
     /// Fills dW = d^T input, db = colsum(d) into `g` ([w | b]); returns d(input) = d W.
-    #[allow(clippy::too_many_arguments)]
     fn layer_grad(
         &self,
         g: &mut [T],

@@ -346,7 +346,7 @@ mod tests {
                 .contains("JSON list")
         );
         // Mixed action spaces: refused when the file is read (what `records check` runs), not
-        // first by `train` (issue 13 item 10).
+        // first by `train`.
         let (mut a, mut b) = (rec("a", "train", "s0", 3), rec("b", "val", "s1", 3));
         a["action_space"] = "libero_env".into();
         b["action_space"] = "bas_sim_ee_delta".into();

@@ -1,4 +1,4 @@
-//! The serving forward allocates nothing per call (issue 16): heap allocations on this thread are
+//! The serving forward allocates nothing per call: heap allocations on this thread are
 //! counted by a global allocator around a feature-cache hit plus `calibrate_into`.
 
 use bas_core::features::{BowEncoder, CachedEncoder};

@@ -1,4 +1,4 @@
-//! Campaign episodes on the real driver path (`bas eval --arm-path can`, issue 17): the
+//! Campaign episodes on the real driver path (`bas eval --arm-path can`): the
 //! carrier's chunks, calibrated as on the direct path, are played by the chunk executor over a
 //! virtual CAN bus to bas-piper's emulator, whose body is the Rapier arm of this episode's own
 //! world. Each row becomes joint targets through the driver-side IK just before it is sent,
@@ -80,7 +80,6 @@ pub struct CanSetup<'a> {
 }
 
 /// One episode as `carrier_episode` runs it, with the arm on the CAN path.
-#[allow(clippy::too_many_arguments)]
 pub fn can_episode(
     task: &Task,
     condition: Condition,

@@ -472,7 +472,6 @@ impl<'a, 'b> ChunkSource<'a, 'b> {
 /// every `execute` steps on the agent view as the condition makes it look, with the episode's
 /// instruction; in pres/full also on the probe view. Frozen needs no backend; every other mode
 /// does.
-#[allow(clippy::too_many_arguments)]
 pub fn carrier_episode(
     task: &Task,
     condition: Condition,

@@ -1,7 +1,8 @@
 //! One interface for everything that calibrates a chunk: the `Calibrator` in this process, or a
-//! client of `bas serve` (bas-service implements it for its `Client`). Code that calibrates (the
-//! evaluation, the arm's chunk runner, the Python bindings) takes a `&mut dyn Calibrate` and
-//! does not care where the work happens.
+//! client of `bas serve` (bas-service implements it for its `Client`). The evaluation's rollouts
+//! take a `&mut dyn Calibrate` and do not care where the work happens; `bas piper run` wraps one
+//! in the chunk runner's `bas_piper::run::ChunkCalibration` (bas-piper does not depend on this
+//! crate).
 
 use crate::calibrator::{CalibrateResult, Calibrator, Request};
 use crate::error::GateError;

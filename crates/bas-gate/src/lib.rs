@@ -3,8 +3,8 @@ pub mod calibrate;
 pub mod calibrator;
 pub mod error;
 pub mod gate;
+pub mod offline;
 pub mod probe;
-pub mod records;
 
 pub use calibrate::{BoxError, Calibrate, ProbeView};
 pub use calibrator::{

@@ -366,7 +366,7 @@ mod tests {
 
     #[test]
     fn sizes_whose_byte_count_wraps_are_refused_not_allocated() {
-        // The adversarial request of issue 13: width x height fits in 64 bits, x 3 wraps to 26,
+        // An adversarial request: width x height fits in 64 bits, x 3 wraps to 26,
         // the length of the image that came with it.
         let (w, h) = (2_007_567_422usize, 3_062_868_337usize);
         assert_eq!(w.wrapping_mul(h).wrapping_mul(3), 26);

@@ -14,11 +14,13 @@ use std::path::PathBuf;
 use std::sync::mpsc::SyncSender;
 use std::time::{Duration, Instant};
 
-pub type BoxError = Box<dyn std::error::Error + Send + Sync>;
+/// Why a chunk could not be calibrated (its source chain kept).
+pub type ChunkError = Box<dyn std::error::Error + Send + Sync>;
 
 /// Calibrates chunk `k` (in the plan's action space) before it runs (`--service`). It runs on
 /// the producer thread, so the next chunk is calibrated while the current one executes.
-pub type Calibrate = Box<dyn FnMut(usize, &JointChunk) -> Result<JointChunk, BoxError> + Send>;
+pub type ChunkCalibration =
+    Box<dyn FnMut(usize, &JointChunk) -> Result<JointChunk, ChunkError> + Send>;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
@@ -40,7 +42,7 @@ pub enum RunError {
     Calibrate {
         chunk: usize,
         #[source]
-        source: BoxError,
+        source: ChunkError,
     },
     /// The calibrated chunk breaks a limit; the arm holds its last target (no mid-motion refusal).
     #[error("calibrated chunk {chunk} from `bas serve`")]
@@ -130,7 +132,7 @@ impl RunPlan {
         self,
         bus: Box<dyn CanBus>,
         mut recorder: Option<PiperRecorder>,
-        calibrate: Option<Calibrate>,
+        calibrate: Option<ChunkCalibration>,
     ) -> Result<RunReport, RunError> {
         let RunPlan { path, space, chunks, config, limits: plan } = self;
         let watchdog_ms = config.watchdog.as_millis() as u64;
@@ -235,7 +237,7 @@ fn ee_plan(
 /// in us. Stops when the executor hangs up.
 fn produce(
     chunks: Vec<JointChunk>,
-    mut calibrate: Option<Calibrate>,
+    mut calibrate: Option<ChunkCalibration>,
     mut planner: Option<EePlanner>,
     limits: PlanLimits,
     tx: SyncSender<JointChunk>,

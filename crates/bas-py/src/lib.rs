@@ -159,7 +159,6 @@ struct Call {
 }
 
 impl Call {
-    #[allow(clippy::too_many_arguments)]
     fn new(
         mode: &str,
         step: u64,
@@ -248,7 +247,6 @@ impl PyClient {
 
     /// Writes the action into `out` (float32, the base's shape); returns the trace dict.
     #[pyo3(signature = (out, base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None, episode_seed = 0))]
-    #[allow(clippy::too_many_arguments)]
     fn calibrate<'py>(
         &mut self,
         py: Python<'py>,
@@ -275,7 +273,6 @@ impl PyClient {
 
     /// The probe view (bytes, H x W x 3).
     #[pyo3(signature = (image, width, height, mask = None, id_image = None, keep = None, reference = false))]
-    #[allow(clippy::too_many_arguments)]
     fn probe<'py>(
         &mut self,
         py: Python<'py>,
@@ -355,7 +352,6 @@ impl PyCalibrator {
 
     /// Writes the action into `out` (float32, the base's shape); returns the trace dict.
     #[pyo3(signature = (out, base, instruction = None, features = None, step = 0, chunk_index = 0, mode = "core", probe_action = None, visual = None, episode_seed = 0))]
-    #[allow(clippy::too_many_arguments)]
     fn calibrate<'py>(
         &self,
         py: Python<'py>,
@@ -379,7 +375,6 @@ impl PyCalibrator {
     }
 
     #[pyo3(signature = (image, width, height, mask = None, id_image = None, keep = None, reference = false))]
-    #[allow(clippy::too_many_arguments)]
     fn probe<'py>(
         &self,
         py: Python<'py>,

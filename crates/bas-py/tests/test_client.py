@@ -38,7 +38,7 @@ def test_server_errors_arrive_as_value_errors(serve):
 
 
 def test_an_instruction_of_only_whitespace_is_no_instruction(serve):
-    # Issue 35 item 8: "   " used to be encoded (all-zero features) and calibrated as an unknown
+    # "   " used to be encoded (all-zero features) and calibrated as an unknown
     # instruction; now it is refused as a missing one, as the proxy refuses such a prompt.
     client = bas_py.Client(serve.service)
     for text in ("   ", "\t\n"):
@@ -59,7 +59,7 @@ def test_a_service_that_is_down_raises_connection_error_after_the_timeout():
 
 
 def test_a_server_that_dies_gives_connection_error_not_timeout_error(serve):
-    # Issue 13 item 10: docs/python.md promises ConnectionError for a service that is down; a killed
+    # docs/python.md promises ConnectionError for a service that is down; a killed
     # server used to look alive to the client until the timeout (TimeoutError).
     client = bas_py.Client(serve.service, timeout=1.0)
     assert client.calibrate(chunk(0), INSTRUCTION).action.shape == (10, 7)

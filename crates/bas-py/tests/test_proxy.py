@@ -67,7 +67,7 @@ def test_unchanged_openpi_client_gets_calibrated_actions(upstream, proxy):
 
 
 def test_replies_stay_with_their_observation_while_the_upstream_pings():
-    # Issue 13 item 2: a ping from the upstream used to fail one request and leave its reply
+    # A ping from the upstream used to fail one request and leave its reply
     # queued, so every later reply answered the previous observation.
     up = StandInOpenPIServer(ping_interval=0.05, ping_timeout=5, delay=0.12)
     p = Proxy(up)
@@ -193,7 +193,7 @@ def own_replies(policy, up, tags):
 
 
 def test_an_extra_frame_from_the_upstream_never_answers_a_later_observation():
-    # Issue 35 item 1: after one observation the upstream answered twice, every later observation
+    # After one observation the upstream answered twice, every later observation
     # got the previous one's actions.
     up = StandInOpenPIServer()
     p = Proxy(up)
@@ -271,7 +271,7 @@ policy.infer(o)
 
 
 def test_a_client_that_goes_away_while_its_observation_is_upstream_frees_its_slot():
-    # Issue 35 item 2: a killed client kept its slot for as long as the upstream did not answer.
+    # A killed client kept its slot for as long as the upstream did not answer.
     import sys
 
     up = StandInOpenPIServer()
@@ -299,7 +299,7 @@ def test_a_client_that_goes_away_while_its_observation_is_upstream_frees_its_slo
 
 
 def test_idle_tcp_connections_do_not_shut_a_real_client_out(upstream):
-    # Issue 35 item 3: with --token, plain TCP connections that send nothing took --max-clients
+    # With --token, plain TCP connections that send nothing took --max-clients
     # slots for 10 s each. Now they are in their handshake, 8 at most (a newer one closes the
     # oldest), closed at 2 s, and only an authorised handshake takes a slot.
     import os

@@ -77,7 +77,7 @@ def test_training_errors_name_what_was_wrong(tmp_path):
     ("lambda_margin", "x", "finite number"), ("lr", None, None), ("encoder", 5, "expected a string"), ("quiet", "yes", "True or False"),
 ])
 def test_options_of_the_wrong_type_or_range_are_refused_not_defaulted(tmp_path, option, value, expected):
-    # Issue 13 item 8: these used to fall back to the defaults without a word.
+    # These used to fall back to the defaults without a word.
     if expected is None:  # None means "not given": the default applies
         bas_py.train(records(), tmp_path / "ok", epochs=2, **{option: value})
         return

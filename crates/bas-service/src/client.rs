@@ -303,7 +303,7 @@ impl Client {
             // A server this request woke from its futex is often put on this thread's core
             // (the kernel's wake-affine placement): spinning or yielding here then keeps it
             // off that core for the rest of the slice, 2-4 ms measured (`perf sched timehist`,
-            // issue 37). So after waking it the client blocks until the server answers.
+            // docs/performance.md). So after waking it the client blocks until the server answers.
             let mut spins = if self.woke_server { YIELDS_UNTIL } else { 0 };
             loop {
                 // Read before receiving: a server that answers and then drops the request between

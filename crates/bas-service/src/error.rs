@@ -68,7 +68,7 @@ pub fn bytes(n: usize) -> String {
         let s = n.to_string();
         let mut out = String::with_capacity(s.len() + s.len() / 3);
         for (i, c) in s.chars().enumerate() {
-            if i > 0 && (s.len() - i) % 3 == 0 {
+            if i > 0 && (s.len() - i).is_multiple_of(3) {
                 out.push(',');
             }
             out.push(c);
@@ -76,7 +76,7 @@ pub fn bytes(n: usize) -> String {
         out
     }
     let units = [(1usize << 30, "GiB"), (1 << 20, "MiB"), (1 << 10, "KiB")];
-    if let Some((u, name)) = units.iter().find(|(u, _)| n >= *u && n % u == 0) {
+    if let Some((u, name)) = units.iter().find(|(u, _)| n >= *u && n.is_multiple_of(*u)) {
         return format!("{} {name}", n / u);
     }
     if n < 10 << 10 {

@@ -1,4 +1,4 @@
-//! Serving a calibrate request allocates nothing (issue 16): heap allocations on this thread are
+//! Serving a calibrate request allocates nothing: heap allocations on this thread are
 //! counted by a global allocator around `Handler::handle` (the request read in place, the action
 //! written into the response's slots) and the cadence wait's `Handler::warm`.
 

@@ -2,7 +2,6 @@
 //! repeatable, best-by-val selection (first minimum wins), per-epoch history of every term.
 
 use crate::action::Layout;
-use crate::calibrator::{DEFAULT_DELTA_SCALE, DEFAULT_HIDDEN, ResidualCalibrator};
 use crate::diagnostics::{RecordMetrics, Summary};
 use crate::error::{CoreError, Result};
 use crate::features::{BowEncoder, CachedEncoder, InstructionEncoder};
@@ -10,6 +9,7 @@ use crate::mlp::MlpShape;
 use crate::mlp::{Mlp, Real};
 use crate::objective::{Batch, ObjectiveConfig, Preset, Terms, evaluate};
 use crate::records::{RecordSet, Split, TripletRecord, to_f32};
+use crate::residual::{DEFAULT_DELTA_SCALE, DEFAULT_HIDDEN, ResidualCalibrator};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use serde::{Deserialize, Serialize};

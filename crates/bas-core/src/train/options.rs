@@ -113,9 +113,9 @@ pub struct TrainOptions {
     pub epochs: usize,
     #[cfg_attr(feature = "cli", arg(long, default_value_t = 64))]
     pub batch_size: usize,
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = crate::calibrator::DEFAULT_HIDDEN))]
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = crate::residual::DEFAULT_HIDDEN))]
     pub hidden_dim: usize,
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = f64::from(crate::calibrator::DEFAULT_DELTA_SCALE)))]
+    #[cfg_attr(feature = "cli", arg(long, default_value_t = f64::from(crate::residual::DEFAULT_DELTA_SCALE)))]
     pub delta_scale: f64,
     /// Action space of the carrier (default: the records' own, else libero_env).
     #[cfg_attr(feature = "cli", arg(long))]
