@@ -2,7 +2,8 @@
 # Issue 37's check: the added latency of `bas serve` at a robot's cadence against the pipe floor
 # measured in the same run, RUNS consecutive runs per tick and wait (alternated), one line each.
 #   scripts/latency-floor.sh [RUNS=5] [TICKS_MS="200 100 50"] [WAITS="hybrid warm"] [OUT=target/latency-floor]
-# Needs the release build. Run it on an idle machine; name the CPU (printed first) beside the figures.
+# With PY=1 the same for the Python client (benches/python_latency.py --arms client,floor against a
+# `bas serve --wait W`). Needs the release build (and for PY=1 the bas_py wheel installed). Run it on an idle machine; name the CPU (printed first) beside the figures.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 runs=${1:-5}
@@ -28,6 +29,23 @@ cpu = t.get("run_cpu_percent", float("nan"))
 print(f"{sys.argv[2]:>4} {sys.argv[3]:>7} {sys.argv[4]} | {t['added_over_trivial_p50_us']:7.1f} / {t['added_over_trivial_p95_us']:7.1f} | "
       f"{fl['p50_us']:6.1f} / {fl['p95_us']:6.1f} | {q['ipc_added_p50_over_floor_p50']:.2f}x, {q['ipc_added_p95_over_floor_p95']:.2f}x | {fwd:6.1f} | {cpu:.2f}")
 PY
+        done
+    done
+done
+
+[ "${PY:-0}" = 1 ] || exit 0
+echo "Python client: tick_ms wait run | added p50 / p95 over the floor"
+for tick in $ticks; do
+    for run in $(seq "$runs"); do
+        for wait in $waits; do
+            target/release/bas serve --service "bench/floor-$wait" --wait "$wait" >/dev/null 2>&1 &
+            pid=$!
+            sleep 1.5
+            python3 benches/python_latency.py --service "bench/floor-$wait" --arms client,floor \
+                --chunks 30 --passes 1 --warmup 5 --period-ms "$tick" --server-pid $pid \
+                --json "$out/py-${tick}ms-$wait-$run.json" > "$out/py-${tick}ms-$wait-$run.txt"
+            kill $pid; wait $pid 2>/dev/null || true
+            echo "$tick $wait $run | $(grep -E '^client: added' "$out/py-${tick}ms-$wait-$run.txt" | tr '\n' ' ')"
         done
     done
 done

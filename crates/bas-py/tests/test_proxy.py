@@ -110,6 +110,33 @@ def test_a_closed_upstream_gives_an_error_frame_then_reconnects(upstream, proxy)
     assert set(upstream.observations_per_connection().values()) == {1}
 
 
+def test_a_client_that_connects_while_the_upstream_is_down_is_served_once_it_is_up():
+    # It used to get a text frame and a close instead of the metadata frame, which openpi-client's
+    # constructor unpacks as msgpack: a TypeError, the most common error of the 30 min proxy soak.
+    port = free_port()
+
+    class Down:
+        pass
+
+    down = Down()
+    down.port = port
+    p = Proxy(down, "--upstream-timeout", "2")
+    try:
+        policy = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", p.port)
+        meta = policy.get_server_metadata()
+        assert "connecting to the upstream" in meta["upstream_error"], meta
+        assert "bas_proxy" in meta
+        with pytest.raises(RuntimeError, match="connecting to the upstream.*will retry"):
+            policy.infer(obs(tag=1.0))
+        up = StandInOpenPIServer(port=port)
+        try:
+            np.testing.assert_allclose(policy.infer(obs(tag=3.0))["actions"], calibrated(up.actions + 3), atol=1e-6)
+        finally:
+            up.stop()
+    finally:
+        p.stop()
+
+
 def test_the_token_is_required_when_set(upstream):
     import os
 

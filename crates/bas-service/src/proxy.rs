@@ -443,22 +443,17 @@ fn connection(stream: TcpStream, sh: &Shared, state: &AtomicU8) -> std::result::
     .map_err(|e| format!("websocket handshake with the client: {e}"))?;
     let _slot = slot;
     let mut up = UpstreamConnection::default();
-    // The upstream's metadata, with what the proxy adds.
-    let meta = match up.ensure(&sh.upstream, &sh.ws_config, sh.upstream_timeout) {
-        Ok(m) => m,
+    // The upstream's metadata, with what the proxy adds. An upstream that is down now still gets
+    // the client a metadata frame (openpi's client reads the first frame as msgpack: a text
+    // frame there is a TypeError in its constructor), saying so in `upstream_error`; each
+    // observation then tries the upstream again and gets an error frame until it answers.
+    let mut meta_map = match up.ensure(&sh.upstream, &sh.ws_config, sh.upstream_timeout) {
+        Ok(Value::Map(m)) => m,
+        Ok(other) => vec![(Value::from("upstream_metadata"), other)],
         Err(e) => {
-            let _ = client.send(Message::text(format!("bas proxy: {e}")));
-            let _ = client.close(Some(CloseFrame {
-                code: CloseCode::Again,
-                reason: "upstream unavailable".into(),
-            }));
-            let _ = client.flush();
-            return Err(e);
+            tracing::warn!("a client connected while the upstream is unavailable: {e}");
+            vec![(Value::from("upstream_error"), Value::from(refusal(e)))]
         }
-    };
-    let mut meta_map = match meta {
-        Value::Map(m) => m,
-        other => vec![(Value::from("upstream_metadata"), other)],
     };
     meta_map.push((Value::from("bas_proxy"), Value::from(serde_json::json!({"mode": sh.mode.as_str(), "checkpoint": sh.info["id"], "action_space": sh.info["action_space"]}).to_string())));
     let ws_err = |e: tungstenite::Error| e.to_string();
