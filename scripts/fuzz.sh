@@ -25,15 +25,17 @@ run_target() {
     # proxy_conversation runs without libFuzzer's per-input timeout: its SIGALRM would interrupt
     # the sockets' blocking reads (EINTR) in the proxy's own handshakes; the target's 5 s wait for
     # each reply is its hang check.
-    local timeout=10
-    [ "$t" = proxy_conversation ] && timeout=0
+    # Its proxy's client threads are still running when the fuzzer exits, so LeakSanitizer would
+    # report their thread-local scratch as leaked: no leak check for it either.
+    local extra=(-timeout=10)
+    [ "$t" = proxy_conversation ] && extra=(-timeout=0 -detect_leaks=0)
     cargo +nightly fuzz run "$t" "fuzz/corpus/$t" "fuzz/regressions/$t" -- -max_total_time="$seconds" \
-        -rss_limit_mb=4096 -timeout="$timeout" -print_final_stats=1 > "fuzz/logs/$t.log" 2>&1 || {
+        -rss_limit_mb=4096 "${extra[@]}" -print_final_stats=1 > "fuzz/logs/$t.log" 2>&1 || {
         echo "$t: FAILED (input in fuzz/artifacts/$t, log fuzz/logs/$t.log)" >&2
         tail -30 "fuzz/logs/$t.log" >&2
         return 1
     }
-    cargo +nightly fuzz cmin "$t" "fuzz/corpus/$t" > "fuzz/logs/$t.cmin.log" 2>&1
+    cargo +nightly fuzz cmin "$t" "fuzz/corpus/$t" -- "${extra[@]:1}" > "fuzz/logs/$t.cmin.log" 2>&1
     local runs
     runs=$(grep -o 'stat::number_of_executed_units: *[0-9]*' "fuzz/logs/$t.log" | grep -o '[0-9]*$')
     echo "$t: ${seconds} s, ${runs} executions, no crash; corpus $(ls "fuzz/corpus/$t" | wc -l) files"

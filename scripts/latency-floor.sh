@@ -19,7 +19,7 @@ for tick in $ticks; do
         for wait in $waits; do
             f="$out/${tick}ms-$wait-$run.json"
             target/release/bas bench latency --transport floor,ipc --mode core --shape 10x7 \
-                --period-ms "$tick" --chunks 30 --warmup 5 --passes 1 --wait "$wait" > "$f" 2>/dev/null
+                --period-ms "$tick" --chunks 30 --warmup 5 --passes 1 --wait "$wait" --json "$f" > /dev/null 2>&1
             python3 - "$f" "$tick" "$wait" "$run" <<'PY'
 import json, sys
 r = json.load(open(sys.argv[1]))

@@ -280,7 +280,7 @@ impl Server {
                     self.spin_for(self.cfg.spin_window)
                 }
                 WaitStrategy::Hybrid => self.block(),
-                WaitStrategy::Cadence => {
+                WaitStrategy::Cadence | WaitStrategy::Warm => {
                     match self.cadence.next(Instant::now(), MIN_MARGIN, self.cfg.spin_window) {
                         Next::SpinUntil(end) => {
                             // The chunk is due: bring the forward back into cache first.
@@ -288,24 +288,12 @@ impl Server {
                                 self.handler.warm();
                                 self.warmed = true;
                             }
-                            // A request that came may have another right behind it.
-                            if self.spin_until(end) {
+                            if self.cfg.wait == WaitStrategy::Warm {
+                                self.block_until(Some(end));
+                            } else if self.spin_until(end) {
+                                // A request that came may have another right behind it.
                                 self.spin_for(self.cfg.spin_window);
                             }
-                        }
-                        Next::BlockUntil(start) => self.block_until(Some(start)),
-                        Next::Block => self.block_until(None),
-                    }
-                }
-                WaitStrategy::Warm => {
-                    match self.cadence.next(Instant::now(), MIN_MARGIN, self.cfg.spin_window) {
-                        Next::SpinUntil(end) => {
-                            // The chunk is due: the forward back into cache, then a block.
-                            if !self.warmed {
-                                self.handler.warm();
-                                self.warmed = true;
-                            }
-                            self.block_until(Some(end));
                         }
                         Next::BlockUntil(start) => self.block_until(Some(start)),
                         Next::Block => self.block_until(None),
