@@ -374,7 +374,7 @@ fn malformed_requests_get_error_responses_and_the_server_keeps_serving() {
             header(&|h| h.sections[section::FEATURES] = 8192),
             [payload(&good), vec![0u8; 8192]].concat(),
             status::TOO_LARGE,
-            "maximum of 4096",
+            "a payload of 8,515 bytes exceeds the server's maximum of 4 KiB",
         ),
         (
             "utf8",
