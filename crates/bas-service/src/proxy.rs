@@ -203,55 +203,54 @@ impl Proxy {
     /// Serves until the process ends.
     pub fn run(self) -> Result<()> {
         let Proxy { listener, shared, max_handshakes } = self;
-        serve_clients(listener, shared, max_handshakes)
-    }
-}
-
-fn serve_clients(listener: TcpListener, shared: Arc<Shared>, max_handshakes: usize) -> Result<()> {
-    let handshake_timeout = shared.handshake_timeout;
-    let handshakes = Arc::new(Handshakes::default());
-    {
-        let (h, limit) = (handshakes.clone(), handshake_timeout);
-        std::thread::Builder::new()
-            .name("proxy-handshakes".into())
-            .spawn(move || {
-                loop {
-                    std::thread::sleep((limit / 4).min(Duration::from_millis(100)));
-                    h.close_overdue(limit);
+        let handshake_timeout = shared.handshake_timeout;
+        let handshakes = Arc::new(Handshakes::default());
+        {
+            let (h, limit) = (handshakes.clone(), handshake_timeout);
+            std::thread::Builder::new()
+                .name("proxy-handshakes".into())
+                .spawn(move || {
+                    loop {
+                        std::thread::sleep((limit / 4).min(Duration::from_millis(100)));
+                        h.close_overdue(limit);
+                    }
+                })
+                .map_err(|source| ServiceError::Io {
+                    what: "starting the handshake deadline thread".into(),
+                    source,
+                })?;
+        }
+        let mut backoff = AcceptBackoff::default();
+        loop {
+            let stream = match listener.accept() {
+                Ok((s, _)) => {
+                    backoff.reset();
+                    s
                 }
-            })
-            .map_err(|source| ServiceError::Io {
-                what: "starting the handshake deadline thread".into(),
-                source,
-            })?;
-    }
-    let mut backoff = AcceptBackoff::default();
-    loop {
-        let stream = match listener.accept() {
-            Ok((s, _)) => {
-                backoff.reset();
-                s
-            }
-            Err(e) => {
-                // Out of file descriptors (EMFILE) and the like: wait instead of spinning.
-                backoff.failed(&e);
+                Err(e) => {
+                    // Out of file descriptors (EMFILE) and the like: wait instead of spinning.
+                    backoff.failed(&e);
+                    continue;
+                }
+            };
+            let Some(state) = handshakes.admit(&stream, max_handshakes) else {
                 continue;
+            };
+            let sh = shared.clone();
+            let spawned =
+                std::thread::Builder::new().name("proxy-client".into()).spawn(move || {
+                    let peer = stream.peer_addr().ok();
+                    if let Err(e) = connection(stream, &sh, &state) {
+                        tracing::info!(?peer, "connection closed: {e}");
+                    }
+                    // Not finished as a client: out of the handshake set (a no-op once it
+                    // was a client).
+                    let _ =
+                        state.compare_exchange(PENDING, DONE, Ordering::AcqRel, Ordering::Acquire);
+                });
+            if let Err(e) = spawned {
+                tracing::warn!("no thread for a new client: {e}");
             }
-        };
-        let Some(state) = handshakes.admit(&stream, max_handshakes) else {
-            continue;
-        };
-        let sh = shared.clone();
-        let spawned = std::thread::Builder::new().name("proxy-client".into()).spawn(move || {
-            let peer = stream.peer_addr().ok();
-            if let Err(e) = connection(stream, &sh, &state) {
-                tracing::info!(?peer, "connection closed: {e}");
-            }
-            // Not finished as a client: out of the handshake set (a no-op once it was a client).
-            let _ = state.compare_exchange(PENDING, DONE, Ordering::AcqRel, Ordering::Acquire);
-        });
-        if let Err(e) = spawned {
-            tracing::warn!("no thread for a new client: {e}");
         }
     }
 }
@@ -530,11 +529,7 @@ fn drain(stream: &mut TcpStream) {
         match stream.read(&mut sink) {
             Ok(0) => return,
             Ok(_) => {}
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) => {}
+            Err(e) if retryable(&e) => {}
             Err(_) => return,
         }
     }
