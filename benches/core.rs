@@ -47,8 +47,8 @@ fn encoders() -> Vec<(&'static str, Arc<dyn InstructionEncoder>)> {
     .unwrap();
     let mut v: Vec<(&'static str, Arc<dyn InstructionEncoder>)> =
         vec![("bow", Arc::new(bow)), ("hash", Arc::new(HashEncoder::new(256).unwrap()))];
-    match bas_core::minilm::MiniLmEncoder::load(None) {
-        Ok(m) => v.push(("minilm", Arc::new(m))),
+    match bas_core::features::minilm_encoder(None) {
+        Ok(m) => v.push(("minilm", m)),
         Err(e) => eprintln!("minilm rows left out: {e}"),
     }
     v

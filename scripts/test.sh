@@ -29,6 +29,8 @@ cargo test --release --workspace
 # The benches, once each in test mode (a smoke test; `cargo bench` measures). `--workspace` keeps
 # the features the workspace build above resolved, so nothing is rebuilt for them.
 cargo test --release --workspace --bench '*'
+# The robot computer's `bas` (no simulator, no candle) still builds: type-checked, not linked.
+cargo check --quiet --no-default-features --bin bas
 
 # Python: build the wheel, install it, run the pytest suite against it.
 rm -rf target/wheels

@@ -25,6 +25,7 @@ enum Command {
     Train(cmd::train::TrainArgs),
     /// Calibrate the clean, control and break base actions of every record.
     Calibrate(cmd::calibrate::CalibrateArgs),
+    #[cfg(feature = "torch-import")]
     /// Import the reference implementation's PyTorch artifacts into a bas checkpoint.
     ImportReference(cmd::import::ImportArgs),
     /// Triplet record tools.
@@ -43,15 +44,19 @@ enum Command {
         #[command(subcommand)]
         command: cmd::piper::PiperCommand,
     },
+    #[cfg(feature = "sim")]
     /// The simulator: tasks, renders, recordings, the scripted expert.
     Sim {
         #[command(subcommand)]
         command: cmd::sim::SimCommand,
     },
+    #[cfg(feature = "sim")]
     /// An evaluation campaign of the reference carrier in simulation, calibrated through the service.
     Eval(cmd::eval::EvalArgs),
+    #[cfg(feature = "sim")]
     /// What a Ray worker runs: some episodes of a campaign planned by `bas eval --executor ray`.
     EvalShard(cmd::shard::ShardArgs),
+    #[cfg(feature = "sim")]
     /// Markdown tables (the paper's shapes) from a campaign directory.
     Report(cmd::report::ReportArgs),
     /// Latency measurements (the reference's protocol).
@@ -59,6 +64,7 @@ enum Command {
         #[command(subcommand)]
         command: cmd::bench::BenchCommand,
     },
+    #[cfg(feature = "sim")]
     /// End to end in a few seconds: synthetic records -> train -> calibrate -> table.
     Demo(cmd::demo::DemoArgs),
 }
@@ -74,17 +80,23 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Train(a) => cmd::train::run(a),
         Command::Calibrate(a) => cmd::calibrate::run(a),
+        #[cfg(feature = "torch-import")]
         Command::ImportReference(a) => cmd::import::run(a),
         Command::Records { command } => cmd::synth::run(command),
+        #[cfg(feature = "sim")]
         Command::Demo(a) => cmd::demo::run(a),
         Command::Serve(a) => cmd::serve::run(a),
         Command::Info(a) => cmd::info::run(a),
         Command::Proxy(a) => cmd::proxy::run(a),
         Command::Piper { command } => cmd::piper::run(command),
+        #[cfg(feature = "sim")]
         Command::Sim { command } => cmd::sim::run(command),
         Command::Bench { command } => cmd::bench::run(command),
+        #[cfg(feature = "sim")]
         Command::Eval(a) => cmd::eval::run(a),
+        #[cfg(feature = "sim")]
         Command::EvalShard(a) => cmd::shard::run(a),
+        #[cfg(feature = "sim")]
         Command::Report(a) => cmd::report::run(a),
     }
 }

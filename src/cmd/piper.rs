@@ -8,6 +8,7 @@ use bas_piper::CanFrame;
 use bas_piper::bus::{self, BusOptions};
 use bas_piper::codec::{CodecOptions, Message};
 use bas_piper::driver::{self, Driver, DriverConfig};
+use bas_piper::emulator::{ArmBody, Kinematic, REST};
 use bas_piper::executor::JointChunk;
 use bas_piper::plan::{Motion, RunOptions, RunPlan};
 use bas_piper::record::PiperRecorder;
@@ -134,8 +135,28 @@ pub struct EmulateArgs {
     pub bus: BusOptions,
     #[command(flatten)]
     pub config: bas_piper::emulator::EmulatorConfig,
+    // The arm's body in physics (the `sim` feature); without it the emulator is kinematic.
+    #[cfg(feature = "sim")]
     #[command(flatten)]
     pub physics: bas_sim::emulated::PhysicsOptions,
+}
+
+/// The emulated arm's body and how it is described: in physics with `--physics TASK` (the `sim`
+/// feature), kinematic otherwise.
+#[cfg(feature = "sim")]
+fn emulated_body(a: &EmulateArgs) -> Result<(Box<dyn ArmBody>, String)> {
+    Ok(match a.physics.arm()? {
+        Some(arm) => {
+            let task = a.physics.physics.clone().unwrap_or_default();
+            (Box::new(arm), format!("physics: {task}"))
+        }
+        None => (Box::new(Kinematic::at(REST)), "kinematic".into()),
+    })
+}
+
+#[cfg(not(feature = "sim"))]
+fn emulated_body(_: &EmulateArgs) -> Result<(Box<dyn ArmBody>, String)> {
+    Ok((Box::new(Kinematic::at(REST)), "kinematic".into()))
 }
 
 pub fn run(cmd: PiperCommand) -> Result<()> {
@@ -146,15 +167,7 @@ pub fn run(cmd: PiperCommand) -> Result<()> {
             for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
                 signal_hook::flag::register(sig, stop.clone())?;
             }
-            let body: Box<dyn bas_piper::emulator::ArmBody> = match a.physics.arm()? {
-                Some(arm) => Box::new(arm),
-                None => Box::new(bas_piper::emulator::Kinematic::at(bas_piper::emulator::REST)),
-            };
-            let what = a
-                .physics
-                .physics
-                .as_deref()
-                .map_or("kinematic".into(), |t| format!("physics: {t}"));
+            let (body, what) = emulated_body(&a)?;
             tracing::info!(bus = %a.bus.bus, "emulating a PiPER (virtual arm, {what})");
             Emulator::with_body(a.bus.open()?, a.config, body).run(&stop)?;
         }

@@ -5,7 +5,7 @@
 
 use crate::action::Layout;
 use crate::error::{CoreError, Result};
-use crate::features::{BowEncoder, EncoderSpec, InstructionEncoder};
+use crate::features::{EncoderSpec, InstructionEncoder};
 use crate::mlp::{Mlp, MlpShape};
 use crate::residual::ResidualCalibrator;
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
@@ -288,7 +288,8 @@ impl Checkpoint {
         Ok(())
     }
 
-    /// Imports the reference's artifacts without Python.
+    /// Imports the reference's artifacts without Python (the `torch-import` feature).
+    #[cfg(feature = "torch-import")]
     pub fn import_reference(pt: &Path, metadata: &Path, vocab: &Path) -> Result<Self> {
         let read_json = |p: &Path| -> Result<serde_json::Value> {
             let text = std::fs::read_to_string(p).map_err(|e| CoreError::io(p, e))?;
@@ -329,7 +330,7 @@ impl Checkpoint {
             .and_then(serde_json::Value::as_f64)
             .ok_or_else(|| bad("missing `delta_scale`".into()))? as f32;
         let layout: Layout = text("action_layout", "per_step").parse()?;
-        let bow = BowEncoder::from_token_map(&vocab_map)?;
+        let bow = crate::features::BowEncoder::from_token_map(&vocab_map)?;
 
         let tensors: HashMap<String, candle_core::Tensor> = candle_core::pickle::read_all(pt)
             .map_err(|e| {

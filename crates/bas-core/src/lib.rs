@@ -4,7 +4,6 @@ pub mod checkpoint;
 pub mod diagnostics;
 pub mod error;
 pub mod features;
-pub mod minilm;
 pub mod mlp;
 pub mod objective;
 pub mod random_residual;

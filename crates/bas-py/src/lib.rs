@@ -569,5 +569,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyCalibrator>()?;
     m.add_function(wrap_pyfunction!(train, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("HAS_MINILM", cfg!(feature = "minilm"))?;
     Ok(())
 }

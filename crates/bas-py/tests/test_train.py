@@ -89,3 +89,27 @@ def test_unknown_gate_keys_are_refused_like_serve_config():
     with pytest.raises(ValueError, match="bogus"):
         bas_py.Calibrator.load(CHECKPOINT, gate={"bogus": 1})
     assert bas_py.Calibrator.load(CHECKPOINT, gate={"alpha": 0.5}) is not None
+
+
+def test_a_wheel_without_minilm_refuses_it_by_name_and_keeps_bow_and_hash(tmp_path):
+    """The default wheel is built without candle (bas-core's `minilm` feature is opt-in): a MiniLM
+    checkpoint or training run is refused with the way to a build that has it."""
+    import shutil
+
+    ckpt = tmp_path / "minilm-ckpt"
+    shutil.copytree(CHECKPOINT, ckpt)
+    meta = json.loads((ckpt / "calibrator.json").read_text())
+    meta["encoder"] = {"id": "minilm", "model": "sentence-transformers/all-MiniLM-L6-v2", "dim": meta["feature_dim"]}
+    (ckpt / "calibrator.json").write_text(json.dumps(meta))
+    if bas_py.HAS_MINILM:
+        # A MiniLM build reads the encoder and then refuses the dimension this edited file claims.
+        with pytest.raises(ValueError, match="encoder model"):
+            bas_py.Calibrator.load(ckpt)
+        return
+    with pytest.raises(ValueError, match=r"no MiniLM encoder .*--features minilm"):
+        bas_py.Calibrator.load(ckpt)
+    with pytest.raises(ValueError, match=r"no MiniLM encoder .*--features minilm"):
+        bas_py.train(records(), tmp_path / "m", encoder="minilm", epochs=1)
+    summary = bas_py.train(records(), tmp_path / "h", encoder="hash", hash_dim=64, epochs=2, seed=1)
+    assert bas_py.Calibrator.load(tmp_path / "h").metadata()["encoder"]["id"] == "hash"
+    assert summary["test_metrics"]["num_records"] == 16

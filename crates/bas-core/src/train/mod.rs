@@ -278,9 +278,7 @@ pub fn fit_encoder(
             Arc::new(BowEncoder::fit(texts)?)
         }
         EncoderChoice::Hash { dim } => Arc::new(crate::features::HashEncoder::new(*dim)?),
-        EncoderChoice::Minilm { dir } => {
-            Arc::new(crate::minilm::MiniLmEncoder::load(dir.as_deref())?)
-        }
+        EncoderChoice::Minilm { dir } => crate::features::minilm_encoder(dir.as_deref())?,
     })
 }
 

@@ -11,8 +11,8 @@
 //! keypoints) ++ state ++ z -> 256 -> 256 -> H*7. The gate's features: `mid` = the channel means of
 //! the second conv (appearance-sensitive), `late` = the last hidden layer.
 
+use bas_core::features::minilm::MiniLmEncoder;
 use bas_core::features::{BowEncoder, InstructionEncoder};
-use bas_core::minilm::MiniLmEncoder;
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, Optimizer, VarBuilder, VarMap};
 use rand::seq::SliceRandom;

@@ -19,8 +19,11 @@ import numpy as np
 
 from . import _native
 
-__all__ = ["Client", "Calibrator", "Result", "train", "triplet_record", "save_records", "MODES"]
+__all__ = ["Client", "Calibrator", "Result", "train", "triplet_record", "save_records", "MODES", "HAS_MINILM"]
 __version__ = _native.__version__
+#: Whether this wheel was built with the MiniLM instruction encoder (`maturin build --features
+#: minilm`); without it a `minilm` checkpoint or `train(encoder="minilm")` is refused by name.
+HAS_MINILM: bool = _native.HAS_MINILM
 
 MODES = ("frozen", "core", "random", "random_per_row", "pres", "full")
 

@@ -1,8 +1,9 @@
 //! Instruction features z(x): the `InstructionEncoder` trait, the reference's bag-of-words, signed
-//! feature hashing, and a per-instruction cache. The MiniLM sentence encoder lives in `minilm`.
+//! feature hashing, and a per-instruction cache. The MiniLM sentence encoder lives in `minilm`,
+//! built with the `minilm` feature only (it brings candle and HF tokenizers, the heaviest
+//! dependencies of the workspace, which the service and the wheel do not otherwise need).
 
 use crate::error::{CoreError, Result};
-use crate::minilm::MiniLmEncoder;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::Path;
@@ -60,18 +61,41 @@ impl EncoderSpec {
             }
             EncoderSpec::Hash { dim } => Arc::new(HashEncoder::new(*dim)?),
             EncoderSpec::Minilm { model, dim } => {
-                let enc = MiniLmEncoder::load(minilm_dir)?;
-                if enc.model_id() != model || enc.dim() != *dim {
+                let enc = minilm_encoder(minilm_dir)?;
+                if enc.spec() != *self {
                     return Err(CoreError::Mismatch {
                         what: "encoder model",
                         checkpoint: format!("{model} ({dim}-d)"),
-                        request: format!("{} ({}-d)", enc.model_id(), enc.dim()),
+                        request: format!("{MINILM_MODEL_ID} ({}-d)", enc.dim()),
                     });
                 }
-                Arc::new(enc)
+                enc
             }
         })
     }
+}
+
+#[cfg(feature = "minilm")]
+pub mod minilm;
+
+/// The sentence encoder a `minilm` checkpoint names.
+pub const MINILM_MODEL_ID: &str = "sentence-transformers/all-MiniLM-L6-v2";
+
+/// The all-MiniLM-L6-v2 encoder from `dir` (see `minilm::resolve_model_dir` for the search order).
+#[cfg(feature = "minilm")]
+pub fn minilm_encoder(dir: Option<&Path>) -> Result<Arc<dyn InstructionEncoder>> {
+    Ok(Arc::new(minilm::MiniLmEncoder::load(dir)?))
+}
+
+/// What a build without the `minilm` feature answers when a checkpoint or a training run asks for
+/// MiniLM: which encoders it has and how to get one with MiniLM.
+pub const NO_MINILM: &str = "this build has no MiniLM encoder (bas-core's `minilm` feature, off in \
+     the bas_py wheel by default: `maturin build --features minilm`); it has bow and hash";
+
+/// Without the `minilm` feature: a refusal naming the feature (`NO_MINILM`).
+#[cfg(not(feature = "minilm"))]
+pub fn minilm_encoder(_dir: Option<&Path>) -> Result<Arc<dyn InstructionEncoder>> {
+    Err(CoreError::Encoder { encoder: "minilm".into(), message: NO_MINILM.into() })
 }
 
 /// The reference tokenizer: maximal runs of `[a-z0-9]` in the lower-cased text.

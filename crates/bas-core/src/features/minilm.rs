@@ -1,15 +1,14 @@
 //! The all-MiniLM-L6-v2 sentence encoder run in Rust (candle's BERT + HF tokenizers), mean pooling
 //! over the attention mask and L2 normalisation, as sentence-transformers computes it.
 
+use super::{EncoderSpec, InstructionEncoder, MINILM_MODEL_ID};
 use crate::error::{CoreError, Result};
-use crate::features::{EncoderSpec, InstructionEncoder};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use candle_transformers::models::bert::{BertModel, Config};
 use std::path::{Path, PathBuf};
 use tokenizers::{Tokenizer, TruncationParams};
 
-pub const MINILM_MODEL_ID: &str = "sentence-transformers/all-MiniLM-L6-v2";
 /// sentence-transformers' `max_seq_length` for this model.
 const MAX_TOKENS: usize = 256;
 
