@@ -31,7 +31,10 @@ import bas_py
 
 def percentiles(xs):
     xs = sorted(xs)
-    at = lambda q: xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+
+    def at(q):
+        return xs[min(len(xs) - 1, int(round(q * (len(xs) - 1))))]
+
     return at(0.50), at(0.95)
 
 
@@ -78,12 +81,17 @@ def main():
         "floor": PipeFloor,
     }
     arms = {x: make[x]() for x in arms}
-    trivial = lambda: base + 1.0
+
+    def trivial():
+        return base + 1.0
+
     period = a.period_ms / 1e3
     rows = {}
     cpu = {}
     for name, cal in arms.items():
-        call = lambda: cal.calibrate(base, instruction=text)
+        def call(cal=cal):
+            return cal.calibrate(base, instruction=text)
+
         for _ in range(a.warmup):
             call()
         started = (time.perf_counter(), server_cpu_s(a.server_pid))

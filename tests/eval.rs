@@ -2,6 +2,8 @@
 //! (tiny), triplet collection, `bas train`, a campaign through `bas serve` that is stopped and
 //! resumed, the same campaign in process (identical episodes), and the report.
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
@@ -93,7 +95,7 @@ fn train_carrier_writes_a_loadable_carrier_with_its_clean_success() {
     assert_eq!(meta["instruction"]["kind"], "minilm");
     assert!(cache.contains_key("pick up the tomato sauce and place it in the basket"));
     assert!(cache.values().all(|v| v.as_array().unwrap().len() == 384));
-    let carrier = bas_eval::carrier::Carrier::load(&out).unwrap();
+    let carrier = bas_carrier::Carrier::load(&out).unwrap();
     // A 12-row chunk, half of it executed per query unless --execute says otherwise.
     assert_eq!((carrier.config.horizon, carrier.config.execute), (12, 6));
     assert_eq!(meta["provenance"]["horizon"], 12);
@@ -628,5 +630,71 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
         "{}",
         mask["plan"]
     );
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn a_campaign_runs_an_openpi_policy_server_in_place_of_the_carrier() {
+    let (url, observations) = support::still_policy_server(4);
+    let d = dir("remote-policy");
+    let out = d.join("run");
+    let stdout = ok(&bas(&[
+        "eval",
+        "--task",
+        "object_milk",
+        "--conditions",
+        "clean",
+        "--arms",
+        "frozen,core",
+        "--seeds",
+        "7",
+        "--episodes",
+        "1",
+        "--policy",
+        &url,
+        "--policy-image",
+        "32",
+        "--policy-horizon",
+        "4",
+        "--execute",
+        "4",
+        "--out",
+        s(&out),
+    ]));
+    assert!(stdout.contains("2 of 2 episodes"), "{stdout}");
+    // Both arms ran the server's chunks (a still arm: a timeout), the core's calibrated by bas
+    // serve; the plan names the server, not a carrier.
+    let rows = rows(&out);
+    assert_eq!(rows.len(), 2);
+    for r in &rows {
+        assert_eq!(
+            (r["outcome"].as_str(), r["steps"].as_u64()),
+            (Some("other_or_timeout"), Some(280)),
+            "{r}"
+        );
+        assert_eq!(r["chunks"], 70, "{r}");
+    }
+    let core = rows.iter().find(|r| r["arm"] == "core").unwrap();
+    assert_eq!(core["latency_us"].as_array().unwrap().len(), 70, "every chunk calibrated: {core}");
+    assert_eq!(observations.load(std::sync::atomic::Ordering::SeqCst), 2 * 70);
+    let plan: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("plan.json")).unwrap()).unwrap();
+    assert_eq!(plan["settings"]["policy"]["url"], url.as_str(), "{plan}");
+    assert!(plan["settings"].get("carrier").is_none(), "{plan}");
+    // The preserving arms read the carrier's features, which a policy server has none of.
+    let e = bas(&[
+        "eval",
+        "--task",
+        "object_milk",
+        "--arms",
+        "pres",
+        "--policy",
+        &url,
+        "--out",
+        s(&d.join("pres")),
+    ]);
+    assert!(!e.status.success());
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(err.contains("arm `pres` (pres) reads the carrier's visual features"), "{err}");
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -1,7 +1,10 @@
 //! The `bas sim` commands on the real renderer and physics: PNGs whose mask ids match the scene's
 //! objects, an MCAP recording with Foxglove's schemas, the expert's report, and clear errors.
 
+mod support;
+
 use std::process::Command;
+use support::still_policy_server;
 
 fn bas(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_bas"))
@@ -146,4 +149,65 @@ fn expert_reports_success_per_task() {
     assert_eq!(v["episodes"], 4);
     assert_eq!(v["tasks"].as_array().unwrap().len(), 2);
     let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn carrier_report_runs_an_openpi_policy_server_in_place_of_the_carrier() {
+    let (url, observations) = still_policy_server(4);
+    let tasks = dir("remote-policy-tasks");
+    std::fs::create_dir_all(&tasks).unwrap();
+    let milk = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tasks/object_milk.toml");
+    std::fs::copy(milk, tasks.join("object_milk.toml")).unwrap();
+    let json = tasks.join("properties.json");
+    let out = bas(&[
+        "sim",
+        "carrier-report",
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--policy",
+        &url,
+        "--policy-image",
+        "32",
+        "--policy-horizon",
+        "4",
+        "--execute",
+        "4",
+        "--episodes",
+        "1",
+        "--workers",
+        "1",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    let text = ok(&out);
+    assert!(
+        text.contains(&format!("the policy server {url} (32 px, 4 rows, 4 executed)")),
+        "{text}"
+    );
+    // An arm that holds still does neither the task nor its rewording.
+    assert!(text.contains("| object_milk | 0% (0/1) | 0% (0/1) |"), "{text}");
+    let p: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let breaks = p["tasks"][0]["breaks"].as_array().unwrap();
+    assert_eq!(breaks.len(), 2);
+    for b in breaks {
+        assert_eq!(
+            (b["new"]["count"].as_u64(), b["old"]["count"].as_u64()),
+            (Some(0), Some(0)),
+            "{b}"
+        );
+    }
+    // Four episodes (clean, control, two breaks) of 280 steps, a query every 4: 70 each.
+    assert_eq!(observations.load(std::sync::atomic::Ordering::SeqCst), 4 * 70);
+
+    let e = bas(&[
+        "sim",
+        "carrier-report",
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--policy",
+        "wss://x:1",
+    ]);
+    assert!(!e.status.success());
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(err.contains("--policy `wss://x:1`: expected ws://HOST:PORT"), "{err}");
 }

@@ -2,10 +2,10 @@
 //! carrier, with its clean success per task measured after training.
 
 use anyhow::{Context, Result, bail};
-use bas_eval::training::{
-    CarrierTraining, CollectOptions, Measure, TrainingProgress, collect_records, measure,
-    train_carrier,
-};
+use bas_carrier::policy::RemotePolicyOptions;
+use bas_carrier::training::{CarrierTraining, TrainingProgress};
+use bas_carrier::triplets::{CollectOptions, collect_records};
+use bas_eval::properties::{Measure, measure, train_and_check};
 use bas_sim::task::{self, Task, TaskDir};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -39,7 +39,7 @@ pub fn run(a: TrainCarrierArgs) -> Result<()> {
     let (all, tasks) = a.tasks.suite(&a.suite)?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let mut pb: Option<ProgressBar> = None;
-    let (_, check) = train_carrier(&all, &tasks, &a.training, &a.out, &command, |p| match p {
+    let (_, check) = train_and_check(&all, &tasks, &a.training, &a.out, &command, |p| match p {
         TrainingProgress::Stage { name, ticks } => {
             if let Some(old) = pb.replace(bar(ticks as u64, name)) {
                 old.finish();
@@ -69,10 +69,12 @@ pub struct CarrierReportArgs {
     pub suite: String,
     #[arg(long, default_value = "assets/carrier")]
     pub carrier: PathBuf,
-    /// Rows of each chunk executed before the carrier is queried again (default: the carrier's
-    /// own `execute`; at most its chunk length).
+    /// Rows of each chunk executed before the policy is queried again (default: the carrier's
+    /// own `execute`; with --policy, 5; at most the chunk length).
     #[arg(long)]
     pub execute: Option<usize>,
+    #[command(flatten)]
+    pub policy: RemotePolicyOptions,
     /// Episodes per cell (task x clean / control / each break).
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
@@ -93,13 +95,12 @@ pub fn report(a: CarrierReportArgs) -> Result<()> {
     let cells: usize = tasks.iter().map(|t| 2 + t.breaks.len()).sum();
     let pb = bar((cells * a.episodes) as u64, "episodes");
     let started = std::time::Instant::now();
-    let p =
-        measure(&tasks, &a.carrier, a.execute, a.episodes, Measure::All, a.workers, || pb.inc(1))?;
+    let source = a.policy.source(&a.carrier, a.execute)?;
+    let described = source.open()?.describe();
+    let p = measure(&tasks, &source, a.episodes, Measure::All, a.workers, || pb.inc(1))?;
     pb.finish();
     println!(
-        "carrier {}{} on {} ({} episodes per cell, seeds from {}, {:.0} s)\n",
-        a.carrier.display(),
-        a.execute.map(|n| format!(" executing {n} rows a chunk")).unwrap_or_default(),
+        "{described} on {} ({} episodes per cell, seeds from {}, {:.0} s)\n",
         a.suite,
         a.episodes,
         p.seed_start,
@@ -125,6 +126,8 @@ pub struct CollectArgs {
     #[arg(long, default_value = "assets/carrier")]
     pub carrier: PathBuf,
     #[command(flatten)]
+    pub policy: RemotePolicyOptions,
+    #[command(flatten)]
     pub options: CollectOptions,
     /// Records JSON (the reference format).
     #[arg(long)]
@@ -136,7 +139,8 @@ pub fn collect(a: CollectArgs) -> Result<()> {
     let tasks: Vec<Task> = task::select(&all, &a.task)?.into_iter().cloned().collect();
     let o = &a.options;
     let pb = bar((tasks.len() * o.rollouts) as u64, "collect");
-    let records = collect_records(&tasks, &a.carrier, o, || pb.inc(1))?;
+    let source = a.policy.source(&a.carrier, None)?;
+    let records = collect_records(&tasks, &source, o, || pb.inc(1))?;
     pb.finish();
     bas_core::records::save(&records, &a.out)?;
     println!(

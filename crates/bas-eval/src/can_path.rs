@@ -10,8 +10,9 @@
 //! made while the current chunk's last row runs, as a deployed client pipelines its inference,
 //! so its observation is one step earlier than on the direct path.
 
-use crate::carrier::{ACTION_DIM, Carrier};
 use crate::rollout::{Backend, ChunkSource, EpisodeResult, MaskSource, RolloutError};
+use bas_carrier::ACTION_DIM;
+use bas_carrier::policy::Policy;
 use bas_gate::{BoxError, Mode};
 use bas_piper::bus::VirtualBus;
 use bas_piper::driver::{Driver, DriverConfig};
@@ -84,7 +85,7 @@ pub fn can_episode(
     task: &Task,
     condition: Condition,
     seed: u64,
-    carrier: &Carrier,
+    policy: &dyn Policy,
     view: &mut View,
     mode: Mode,
     backend: Option<Backend<'_>>,
@@ -98,7 +99,7 @@ pub fn can_episode(
         None => None,
     };
     let (ep, _) = Episode::reset(task, condition, seed)?;
-    let mut source = ChunkSource::new(&ep, carrier, mode, backend, mask)?;
+    let mut source = ChunkSource::new(&ep, policy, mode, backend, mask)?;
     // The first chunk is made from the episode as reset, as on the direct path; the world then
     // runs on while the driver starts up.
     let first = observe(&ep, &mut source, view)?;
@@ -154,7 +155,7 @@ pub fn can_episode(
                 })
             });
             let io = Io { chunks, sent: &sent, record };
-            let played = play(&lock, &mut source, view, carrier, first, io, &mut r);
+            let played = play(&lock, &mut source, view, first, io, &mut r);
             // `play` dropped the chunk sender: the executor finishes what it holds and returns.
             let report = executor.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
             let report = report.map_err(|e| failed("executing the chunks", r.steps, e))?;
@@ -211,17 +212,16 @@ fn play<'e>(
     lock: &impl Fn() -> std::sync::MutexGuard<'e, Episode>,
     source: &mut ChunkSource<'_, '_>,
     view: &mut View,
-    carrier: &Carrier,
     first: Observed,
     io: Io<'_>,
     r: &mut EpisodeResult,
 ) -> Result<(), RolloutError> {
     let Io { chunks, sent, record } = io;
-    let rows = carrier.config.execute;
+    let rows = source.shape().execute;
     let mut started = false;
     let mut next = Some(first);
     loop {
-        let (frame, state, step, reference) = match next.take() {
+        let (frame, wrist, state, step, reference) = match next.take() {
             Some(o) => o,
             None => {
                 let ep = lock();
@@ -231,7 +231,7 @@ fn play<'e>(
                 observe(&ep, source, view)?
             }
         };
-        let action = source.next(&frame, &state, step, reference, r)?;
+        let action = source.next(&frame, wrist.as_deref(), &state, step, reference, r)?;
         if let Some(rec) = &record {
             let t = SystemTime::now();
             let trace = CalibrationTrace {
@@ -315,7 +315,9 @@ impl Recording {
 }
 
 /// What a chunk is made from: the agent view, the state, the step and the reference action.
-type Observed = (bas_render::Frame, [f32; 8], usize, Option<[f32; 7]>);
+/// The agent view, the wrist view where the policy reads it, the state, the step and the
+/// reference action.
+type Observed = (bas_render::Frame, Option<Vec<u8>>, [f32; 8], usize, Option<[f32; 7]>);
 
 fn observe(
     ep: &Episode,
@@ -323,5 +325,9 @@ fn observe(
     view: &mut View,
 ) -> Result<Observed, RolloutError> {
     let frame = view.render(ep, CameraName::Agent)?;
-    Ok((frame, ep.observation().state, ep.steps, source.reference_action(ep)))
+    let wrist = match source.shape().wrist {
+        true => Some(view.render(ep, CameraName::Wrist)?.rgb),
+        false => None,
+    };
+    Ok((frame, wrist, ep.observation().state, ep.steps, source.reference_action(ep)))
 }

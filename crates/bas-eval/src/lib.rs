@@ -1,10 +1,9 @@
 #![doc = include_str!("../README.md")]
 pub mod campaign;
 pub mod can_path;
-pub mod carrier;
 pub mod plots;
+pub mod properties;
 pub mod report;
 pub mod rollout;
 pub mod runner;
 pub mod shard;
-pub mod training;

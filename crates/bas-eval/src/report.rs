@@ -37,6 +37,15 @@ fn cell(arm: &TreatmentSummary, prefix: &str, f: impl Fn(&ConditionSummary) -> S
     arm.conditions.iter().find(|(c, _)| family(c) == prefix).map_or("-".into(), |(_, s)| f(s))
 }
 
+/// A break's cell: `f` of the arm's summary under break `b`, "-" where there is none.
+fn break_cell(
+    a: &TreatmentSummary,
+    b: Option<&str>,
+    f: &dyn Fn(&ConditionSummary) -> String,
+) -> String {
+    b.and_then(|b| a.conditions.get(b)).map_or("-".into(), f)
+}
+
 const SEMANTIC: [&str; 3] = ["clean", "control", "break"];
 
 /// Clean, control and break conditions, a break under a visual shift included.
@@ -81,6 +90,24 @@ impl<'a> BreakRows<'a> {
 /// The report: one section per table, every rate as percent [Wilson 95%] (count/n).
 pub fn markdown(s: &Summary) -> String {
     let mut o = String::new();
+    for table in [
+        campaign_header,
+        breaking_table,
+        changed_task_table,
+        process_table,
+        action_diagnostics_table,
+        preserving_table,
+        gate_table,
+        paired_table,
+        latency_table,
+    ] {
+        table(&mut o, s);
+    }
+    o
+}
+
+/// The campaign's heading and what it planned.
+fn campaign_header(o: &mut String, s: &Summary) {
     let p = &s.plan;
     let _ = writeln!(o, "## Campaign: {} of {} episodes\n", s.episodes_done, s.episodes_planned);
     let _ = writeln!(
@@ -92,88 +119,99 @@ pub fn markdown(s: &Summary) -> String {
         p.seeds,
         p.episodes
     );
-    let has = |c: &str| p.conditions.iter().any(|x| family(x) == c);
-    let scopes: Vec<&String> = s.tasks.keys().collect();
+}
 
-    // The breaking table's rows go over the plain breaks (`break`, `break:FAMILY`), the changed-task
-    // table's over every break, those under a visual shift included.
+/// Clean, control and Break(clean) per task and arm, and the control - break gap.
+fn breaking_table(o: &mut String, s: &Summary) {
+    let p = &s.plan;
+    // Over the plain breaks (`break`, `break:FAMILY`).
     let plain = BreakRows::of(p.conditions.iter().filter(|c| is_plain_break(c)));
-    let every = BreakRows::of(p.conditions.iter().filter(|c| is_break(c)));
-    let break_cell =
-        |a: &TreatmentSummary, b: Option<&str>, f: &dyn Fn(&ConditionSummary) -> String| {
-            b.and_then(|b| a.conditions.get(b)).map_or("-".into(), f)
-        };
+    let has_clean = p.conditions.iter().any(|x| family(x) == "clean");
+    if !has_clean && plain.list.is_empty() {
+        return;
+    }
+    let scopes: Vec<&String> = s.tasks.keys().collect();
+    let _ = writeln!(
+        o,
+        "### Breaking results (Break = the clean task's success under the break instruction; lower is better)\n"
+    );
+    let _ = writeln!(
+        o,
+        "| task | arm |{} clean | control | break (clean) | control - break |\n|---|---|{}---|---|---|---|",
+        plain.head(),
+        plain.rule()
+    );
+    for t in &scopes {
+        for (arm, a) in &s.tasks[*t] {
+            let control = a
+                .conditions
+                .iter()
+                .find(|(c, _)| family(c) == "control")
+                .map(|(_, c)| c.clean_success.rate);
+            for b in plain.rows() {
+                let gap = control
+                    .zip(b.and_then(|b| a.conditions.get(b)))
+                    .map(|(u, k)| 100.0 * (u - k.clean_success.rate));
+                let _ = writeln!(
+                    o,
+                    "| {t} | {arm} |{} {} | {} | {} | {} |",
+                    plain.col(b),
+                    cell(a, "clean", |c| pct(&c.clean_success)),
+                    cell(a, "control", |c| pct(&c.clean_success)),
+                    break_cell(a, b, &|c| pct(&c.clean_success)),
+                    gap.map_or("-".into(), |g| format!("{g:.1}"))
+                );
+            }
+        }
+    }
+    o.push('\n');
+}
 
-    if has("clean") || !plain.list.is_empty() {
-        let _ = writeln!(
-            o,
-            "### Breaking results (Break = the clean task's success under the break instruction; lower is better)\n"
-        );
-        let _ = writeln!(
-            o,
-            "| task | arm |{} clean | control | break (clean) | control - break |\n|---|---|{}---|---|---|---|",
-            plain.head(),
-            plain.rule()
-        );
-        for t in &scopes {
-            for (arm, a) in &s.tasks[*t] {
-                let control = a
-                    .conditions
-                    .iter()
-                    .find(|(c, _)| family(c) == "control")
-                    .map(|(_, c)| c.clean_success.rate);
-                for b in plain.rows() {
-                    let gap = control
-                        .zip(b.and_then(|b| a.conditions.get(b)))
-                        .map(|(u, k)| 100.0 * (u - k.clean_success.rate));
-                    let _ = writeln!(
-                        o,
-                        "| {t} | {arm} |{} {} | {} | {} | {} |",
-                        plain.col(b),
-                        cell(a, "clean", |c| pct(&c.clean_success)),
-                        cell(a, "control", |c| pct(&c.clean_success)),
-                        break_cell(a, b, &|c| pct(&c.clean_success)),
-                        gap.map_or("-".into(), |g| format!("{g:.1}"))
-                    );
-                }
+/// New / Old / Other under every break, Other split into stall / timeout / ended otherwise.
+fn changed_task_table(o: &mut String, s: &Summary) {
+    // Over every break, those under a visual shift included.
+    let every = BreakRows::of(s.plan.conditions.iter().filter(|c| is_break(c)));
+    if every.list.is_empty() {
+        return;
+    }
+    let scopes: Vec<&String> = s.tasks.keys().collect();
+    let _ = writeln!(o, "### Changed task under break: New / Old / Other\n");
+    let _ = writeln!(
+        o,
+        "Other = stall + timeout + ended otherwise. Stall: ran out of steps with the arm's TCP within {:.0} cm of where it ended for the last {STALL_STEPS} steps; timeout: ran out of steps still moving; ended otherwise: no goal reached before the end (- : rows recorded without the arm's track).\n",
+        100.0 * STALL_RADIUS_M
+    );
+    let _ = writeln!(
+        o,
+        "| task | arm |{} New | Old | Other | stall | timeout | ended otherwise |\n|---|---|{}---|---|---|---|---|---|",
+        every.head(),
+        every.rule()
+    );
+    for t in &scopes {
+        for (arm, a) in &s.tasks[*t] {
+            for b in every.rows() {
+                let f = |g: fn(&ConditionSummary) -> &Option<Rate>| {
+                    break_cell(a, b, &|c| g(c).as_ref().map_or("-".into(), pct))
+                };
+                let split =
+                    b.and_then(|b| a.conditions.get(b)).map_or("- | - | -".into(), other_split);
+                let _ = writeln!(
+                    o,
+                    "| {t} | {arm} |{} {} | {} | {} | {split} |",
+                    every.col(b),
+                    f(|c| &c.new),
+                    f(|c| &c.old),
+                    f(|c| &c.other)
+                );
             }
         }
-        o.push('\n');
     }
-    if !every.list.is_empty() {
-        let _ = writeln!(o, "### Changed task under break: New / Old / Other\n");
-        let _ = writeln!(
-            o,
-            "Other = stall + timeout + ended otherwise. Stall: ran out of steps with the arm's TCP within {:.0} cm of where it ended for the last {STALL_STEPS} steps; timeout: ran out of steps still moving; ended otherwise: no goal reached before the end (- : rows recorded without the arm's track).\n",
-            100.0 * STALL_RADIUS_M
-        );
-        let _ = writeln!(
-            o,
-            "| task | arm |{} New | Old | Other | stall | timeout | ended otherwise |\n|---|---|{}---|---|---|---|---|---|",
-            every.head(),
-            every.rule()
-        );
-        for t in &scopes {
-            for (arm, a) in &s.tasks[*t] {
-                for b in every.rows() {
-                    let f = |g: fn(&ConditionSummary) -> &Option<Rate>| {
-                        break_cell(a, b, &|c| g(c).as_ref().map_or("-".into(), pct))
-                    };
-                    let split =
-                        b.and_then(|b| a.conditions.get(b)).map_or("- | - | -".into(), other_split);
-                    let _ = writeln!(
-                        o,
-                        "| {t} | {arm} |{} {} | {} | {} | {split} |",
-                        every.col(b),
-                        f(|c| &c.new),
-                        f(|c| &c.old),
-                        f(|c| &c.other)
-                    );
-                }
-            }
-        }
-        o.push('\n');
-    }
+    o.push('\n');
+}
+
+/// Steps per episode and the timeouts (of which stalled), per task, arm and condition.
+fn process_table(o: &mut String, s: &Summary) {
+    let scopes: Vec<&String> = s.tasks.keys().collect();
     let _ = writeln!(o, "### Process statistics (steps per episode; timeout = ran out of steps)\n");
     let _ = writeln!(
         o,
@@ -194,6 +232,11 @@ pub fn markdown(s: &Summary) -> String {
         }
     }
     o.push('\n');
+}
+
+/// The action-space diagnostics on the same scene seeds.
+fn action_diagnostics_table(o: &mut String, s: &Summary) {
+    let scopes: Vec<&String> = s.tasks.keys().collect();
     let diag: Vec<_> = scopes
         .iter()
         .flat_map(|t| {
@@ -224,7 +267,12 @@ pub fn markdown(s: &Summary) -> String {
         }
         o.push('\n');
     }
-    let preserving: Vec<&String> = p.conditions.iter().filter(|c| !is_semantic(c)).collect();
+}
+
+/// Success under each same-meaning shift.
+fn preserving_table(o: &mut String, s: &Summary) {
+    let scopes: Vec<&String> = s.tasks.keys().collect();
+    let preserving: Vec<&String> = s.plan.conditions.iter().filter(|c| !is_semantic(c)).collect();
     if !preserving.is_empty() {
         let _ = writeln!(o, "### Preserving results (success under a same-meaning shift)\n");
         let _ = writeln!(
@@ -244,7 +292,13 @@ pub fn markdown(s: &Summary) -> String {
         }
         o.push('\n');
     }
-    let gated: Vec<_> = p
+}
+
+/// The gate's diagnostics per chunk for the preserving arms.
+fn gate_table(o: &mut String, s: &Summary) {
+    let scopes: Vec<&String> = s.tasks.keys().collect();
+    let gated: Vec<_> = s
+        .plan
         .treatments
         .iter()
         .filter(|a| matches!(a.mode, bas_gate::Mode::Pres | bas_gate::Mode::Full))
@@ -288,37 +342,46 @@ pub fn markdown(s: &Summary) -> String {
         }
         o.push('\n');
     }
-    if !s.paired.is_empty() {
-        let _ = writeln!(
-            o,
-            "### Paired comparisons (same scenes: task, seed, episode; McNemar's exact test, pooled over tasks)\n"
-        );
-        let _ = writeln!(
-            o,
-            "Each pair of episodes is scored on one outcome; `A only` / `B only` are the discordant pairs, p is two-sided.\n"
-        );
-        let _ = writeln!(
-            o,
-            "| condition | outcome | A | B | pairs | both | A only | B only | A - B (points) | p |\n|---|---|---|---|---|---|---|---|---|---|"
-        );
-        for t in &s.paired {
-            let diff = 100.0 * (t.a_only as f64 - t.b_only as f64) / t.pairs as f64;
-            let _ = writeln!(
-                o,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {diff:+.1} | {} |",
-                t.condition,
-                t.outcome,
-                t.a,
-                t.b,
-                t.pairs,
-                t.both,
-                t.a_only,
-                t.b_only,
-                p_value(t.p)
-            );
-        }
-        o.push('\n');
+}
+
+/// McNemar's exact test between arms on the same scenes.
+fn paired_table(o: &mut String, s: &Summary) {
+    if s.paired.is_empty() {
+        return;
     }
+    let _ = writeln!(
+        o,
+        "### Paired comparisons (same scenes: task, seed, episode; McNemar's exact test, pooled over tasks)\n"
+    );
+    let _ = writeln!(
+        o,
+        "Each pair of episodes is scored on one outcome; `A only` / `B only` are the discordant pairs, p is two-sided.\n"
+    );
+    let _ = writeln!(
+        o,
+        "| condition | outcome | A | B | pairs | both | A only | B only | A - B (points) | p |\n|---|---|---|---|---|---|---|---|---|---|"
+    );
+    for t in &s.paired {
+        let diff = 100.0 * (t.a_only as f64 - t.b_only as f64) / t.pairs as f64;
+        let _ = writeln!(
+            o,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {diff:+.1} | {} |",
+            t.condition,
+            t.outcome,
+            t.a,
+            t.b,
+            t.pairs,
+            t.both,
+            t.a_only,
+            t.b_only,
+            p_value(t.p)
+        );
+    }
+    o.push('\n');
+}
+
+/// The calibration round trip per chunk, per arm.
+fn latency_table(o: &mut String, s: &Summary) {
     if let Some(all) = s.tasks.get("all").or_else(|| s.tasks.values().next()) {
         let lat: Vec<_> =
             all.iter().filter_map(|(arm, a)| a.latency_us.as_ref().map(|l| (arm, l))).collect();
@@ -334,5 +397,4 @@ pub fn markdown(s: &Summary) -> String {
             o.push('\n');
         }
     }
-    o
 }

@@ -8,9 +8,11 @@ use crate::campaign::{
     Key, Plan, Row, SceneSeeds, Store, Summary, Treatment, digest_dir, summarize,
 };
 use crate::can_path::{ArmPath, CanSetup, can_episode};
-use crate::carrier::Carrier;
-use crate::rollout::{Backend, MaskSource, RolloutError, carrier_episode, run_parallel};
-use bas_gate::{Calibrate, Calibrator, GateConfig, ProbeView};
+use crate::rollout::{Backend, MaskSource, RolloutError, carrier_episode};
+use bas_carrier::Carrier;
+use bas_carrier::parallel::run_parallel;
+use bas_carrier::policy::{Policy, PolicySource, RemotePolicyOptions};
+use bas_gate::{Calibrate, Calibrator, GateConfig, Mode, ProbeView};
 use bas_service::config::{ServeFile, load_checkpoint};
 use bas_service::process::Servers;
 use bas_service::{Client, ClientOptions};
@@ -55,9 +57,8 @@ pub struct Campaign<'a> {
     pub plan: &'a Plan,
     /// The plan's tasks by name.
     pub tasks: &'a HashMap<String, Task>,
-    pub carrier: &'a Path,
-    /// Rows of each chunk executed per query (None: the carrier's own).
-    pub execute: Option<usize>,
+    /// The policy each worker opens.
+    pub policy: PolicySource,
     pub backend: BackendKind,
     pub probe: ProbeView,
     pub mask: MaskSource,
@@ -109,6 +110,10 @@ pub struct EvalOptions {
     /// The frozen carrier.
     #[cfg_attr(feature = "cli", arg(long, default_value = "assets/carrier"))]
     pub carrier: PathBuf,
+    /// A policy server instead of the carrier (pres and full need the carrier's features).
+    #[cfg_attr(feature = "cli", command(flatten))]
+    #[serde(default)]
+    pub remote: RemotePolicyOptions,
     /// The core's checkpoint for arms that name none.
     #[cfg_attr(feature = "cli", arg(long, default_value = "assets/sim-checkpoint"))]
     pub checkpoint: PathBuf,
@@ -132,8 +137,8 @@ pub struct EvalOptions {
     /// virtual CAN bus to the physics-backed PiPER emulator, in real time (about 14 s an episode).
     #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "direct"))]
     pub arm_path: ArmPath,
-    /// Rows of each chunk executed before the carrier is queried again (default: the carrier's
-    /// own `execute`; at most its chunk length).
+    /// Rows of each chunk executed before the policy is queried again (default: the carrier's
+    /// own `execute`, with --policy 5; at most the chunk length).
     #[cfg_attr(feature = "cli", arg(long))]
     pub execute: Option<usize>,
     /// With --arm-path can: write an MCAP per episode here (camera, measured joints, commands and
@@ -153,6 +158,7 @@ impl Default for EvalOptions {
             seeds: vec![7, 11, 19, 23],
             episodes: 50,
             carrier: "assets/carrier".into(),
+            remote: RemotePolicyOptions::default(),
             checkpoint: "assets/sim-checkpoint".into(),
             backend: BackendKind::Service,
             probe: ProbeView::Reference,
@@ -184,16 +190,27 @@ impl EvalOptions {
             std::fs::create_dir_all(d)
                 .map_err(|e| RunError::Setup(format!("--record {}: {e}", d.display())))?;
         }
-        let carrier =
-            Carrier::load_executing(&self.carrier, self.execute).map_err(RolloutError::from)?;
+        let source = self.policy_source()?;
+        let policy = source.open().map_err(RolloutError::from)?;
         let store = Store::open(out, &plan)?;
-        let meta = serde_json::json!({
-            "carrier": self.carrier.display().to_string(), "carrier_provenance": carrier.config.provenance.get("clean_success"),
+        let mut meta = serde_json::json!({
+            "policy": policy.describe(),
             "checkpoint": self.checkpoint.display().to_string(), "backend": format!("{:?}", self.backend), "probe": format!("{:?}", self.probe),
             "mask": format!("{:?}", self.mask), "gate": &gate, "workers": self.workers,
-            "execute": carrier.config.execute,
+            "execute": policy.shape().execute,
         });
+        if let PolicySource::Carrier { dir, execute } = &source {
+            let carrier = Carrier::load_executing(dir, *execute).map_err(RolloutError::from)?;
+            meta["carrier"] = dir.display().to_string().into();
+            meta["carrier_provenance"] =
+                carrier.config.provenance.get("clean_success").cloned().into();
+        }
         Ok(Prepared { options: self.clone(), tasks, gate, store, meta })
+    }
+
+    /// The carrier, or the policy server --policy names.
+    pub fn policy_source(&self) -> Result<PolicySource, RolloutError> {
+        Ok(self.remote.source(&self.carrier, self.execute)?)
     }
 
     /// The plan, its tasks and gate. Every file is read at `at(path)` (where a Ray worker keeps
@@ -228,7 +245,21 @@ impl EvalOptions {
             return Err(RunError::Setup(format!("arm `{}` is named twice", dup.name)));
         }
         let gate = ServeFile::gate_of(self.serve_config.as_deref().map(at).as_deref())?;
-        let mut settings = serde_json::json!({"carrier": self.carrier, "probe": format!("{:?}", self.probe), "mask": self.mask, "gate": &gate});
+        let source = self.policy_source()?;
+        if let PolicySource::Remote { url, .. } = &source
+            && let Some(t) = treatments.iter().find(|t| matches!(t.mode, Mode::Pres | Mode::Full))
+        {
+            return Err(RunError::Setup(format!(
+                "arm `{}` ({}) reads the carrier's visual features, the gate's evidence; the policy server {url} has none (with --policy: frozen, core, random, random_per_row)",
+                t.name, t.mode
+            )));
+        }
+        let mut settings = serde_json::json!({"probe": format!("{:?}", self.probe), "mask": self.mask, "gate": &gate});
+        // A plan of the carrier keeps its earlier shape ("carrier": its directory).
+        match &source {
+            PolicySource::Carrier { .. } => settings["carrier"] = source.settings(),
+            PolicySource::Remote { .. } => settings["policy"] = source.settings(),
+        }
         // Each only when not the default, so plans written before the option resume.
         if self.arm_path == ArmPath::Can {
             settings["arm_path"] = serde_json::json!(self.arm_path);
@@ -238,8 +269,9 @@ impl EvalOptions {
             settings["execute"] = n.into();
         }
         let mut files = std::collections::BTreeMap::new();
-        for dir in std::iter::once(&self.carrier)
-            .chain(treatments.iter().filter_map(|t| t.checkpoint.as_ref()))
+        let carrier = matches!(source, PolicySource::Carrier { .. }).then_some(&self.carrier);
+        for dir in
+            carrier.into_iter().chain(treatments.iter().filter_map(|t| t.checkpoint.as_ref()))
         {
             files.insert(dir.display().to_string(), digest_dir(&at(dir))?);
         }
@@ -271,8 +303,7 @@ impl Prepared {
         let campaign = Campaign {
             plan: &plan,
             tasks: &self.tasks,
-            carrier: &o.carrier,
-            execute: o.execute,
+            policy: o.policy_source()?,
             backend: o.backend,
             probe: o.probe,
             mask: o.mask,
@@ -382,7 +413,7 @@ impl Campaign<'_> {
                 return Err(setup(format!("the plan's task `{t}` was not given")));
             }
         }
-        let image = Carrier::load(self.carrier).map_err(RolloutError::from)?.config.image as u32;
+        let image = self.policy.open().map_err(RolloutError::from)?.shape().image as u32;
 
         // One server per checkpoint (service backend), unless running ones were given.
         let mut servers = Servers::default();
@@ -409,8 +440,8 @@ impl Campaign<'_> {
         }
 
         let init =
-            || -> Result<(Carrier, View, HashMap<String, Box<dyn Calibrate>>), RolloutError> {
-                let c = Carrier::load_executing(self.carrier, self.execute)?;
+            || -> Result<(Box<dyn Policy>, View, HashMap<String, Box<dyn Calibrate>>), RolloutError> {
+                let c = self.policy.open()?;
                 let v = View::new(image, image)?;
                 let mut backends: HashMap<String, Box<dyn Calibrate>> = HashMap::new();
                 for arm in &self.plan.treatments {
@@ -443,9 +474,9 @@ impl Campaign<'_> {
                 let (task, condition) = (&self.tasks[&key.task], conditions[&key.condition]);
                 let seed = self.plan.scene_seed(key);
                 match self.arm_path {
-                    ArmPath::Direct => {
-                        carrier_episode(task, condition, seed, c, v, arm.mode, backend, self.mask)
-                    }
+                    ArmPath::Direct => carrier_episode(
+                        task, condition, seed, &**c, v, arm.mode, backend, self.mask,
+                    ),
                     ArmPath::Can => {
                         // Each episode has a bus of its own.
                         static EPISODES: AtomicUsize = AtomicUsize::new(0);
@@ -463,7 +494,7 @@ impl Campaign<'_> {
                         });
                         let setup = CanSetup { bus: &bus, record: file.as_deref() };
                         can_episode(
-                            task, condition, seed, c, v, arm.mode, backend, self.mask, setup,
+                            task, condition, seed, &**c, v, arm.mode, backend, self.mask, setup,
                         )
                     }
                 }

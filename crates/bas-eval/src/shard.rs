@@ -66,13 +66,14 @@ impl Shard {
             .map(|s| s.iter().map(|(c, name)| (self.local(c), name.clone())).collect());
         let o = &self.options;
         let carrier = self.local(&o.carrier);
+        let policy =
+            o.remote.source(&carrier, o.execute).map_err(crate::rollout::RolloutError::from)?;
         let serve_config = o.serve_config.as_deref().map(|p| self.local(p));
         let record = o.record.as_deref().map(|p| self.local(p));
         let campaign = Campaign {
             plan: &plan,
             tasks: &tasks,
-            carrier: &carrier,
-            execute: o.execute,
+            policy,
             backend: o.backend,
             probe: o.probe,
             mask: o.mask,

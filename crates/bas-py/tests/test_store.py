@@ -80,7 +80,7 @@ def test_a_torn_last_line_is_cut_its_bytes_kept_and_the_rows_before_kept(tmp_pat
         assert path.read_bytes() == data, "only the torn line was cut"
         (copy,) = copies(tmp_path)
         assert Path(copy).read_bytes() == tail, "the cut bytes are kept"
-        assert f"line 6: torn last line" in capsys.readouterr().err
+        assert "line 6: torn last line" in capsys.readouterr().err
         os.remove(copy)
     # A whole row whose newline was never written is a row: kept, its line ended.
     path.write_bytes(data[:-1])
@@ -214,4 +214,4 @@ def test_the_ray_driver_opens_the_store_by_the_same_rules(tmp_path):
     assert len(s.done) == 4 and path.read_bytes() == data and len(copies(tmp_path)) == 1
     ks = list(keys(PLAN))
     assert s.append(json.dumps(row(ks[4]))) and not s.append(json.dumps(row(ks[0])))
-    assert [key_of(json.loads(l)) for l in lines(path.read_bytes())] == ks[:5]
+    assert [key_of(json.loads(line)) for line in lines(path.read_bytes())] == ks[:5]

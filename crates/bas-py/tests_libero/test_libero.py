@@ -73,7 +73,7 @@ def serve_for():
 
 
 def rows(out):
-    return [json.loads(l) for l in open(Path(out) / "episodes.jsonl")]
+    return [json.loads(line) for line in open(Path(out) / "episodes.jsonl")]
 
 
 # ---- cases from the task files -------------------------------------------------------------

@@ -8,6 +8,7 @@ pub mod error;
 pub mod handler;
 pub mod ipc;
 pub mod msgpack_numpy;
+pub mod openpi;
 pub mod process;
 pub mod proxy;
 pub mod server;

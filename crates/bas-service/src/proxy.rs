@@ -29,11 +29,12 @@
 
 use crate::error::{Result, ServiceError};
 use crate::msgpack_numpy::{self as mnp, get};
+use crate::openpi::{PolicyServer, kind, retryable};
 use bas_core::ActionChunk;
 use bas_gate::{Calibrator, Instruction, Mode, Request};
 use rmpv::Value;
 use std::collections::VecDeque;
-use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicU8, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -94,7 +95,7 @@ pub const DEFAULT_MAX_HANDSHAKES: usize = 8;
 struct Shared {
     cal: Calibrator,
     mode: Mode,
-    upstream: Upstream,
+    upstream: PolicyServer,
     info: serde_json::Value,
     token: Option<String>,
     ws_config: WebSocketConfig,
@@ -152,7 +153,7 @@ pub fn bind(cfg: ProxyConfig, calibrator: Calibrator, info: serde_json::Value) -
             "--token (or BAS_PROXY_TOKEN) is empty: give a secret or leave it unset".into(),
         );
     }
-    let upstream = Upstream::parse(&cfg.upstream)?;
+    let upstream = PolicyServer::parse(&cfg.upstream, "--upstream", "upstream")?;
     let listener = TcpListener::bind(&cfg.listen).map_err(|source| ServiceError::Io {
         what: format!("listening on {}", cfg.listen),
         source,
@@ -506,17 +507,6 @@ fn connection(stream: TcpStream, sh: &Shared, state: &AtomicU8) -> std::result::
     }
 }
 
-/// A read that ended without data or error: its timeout (`WouldBlock` / `TimedOut`, as the
-/// platform says it) or a signal (`Interrupted`); the connection is fine, read again.
-fn retryable(e: &std::io::Error) -> bool {
-    matches!(
-        e.kind(),
-        std::io::ErrorKind::WouldBlock
-            | std::io::ErrorKind::TimedOut
-            | std::io::ErrorKind::Interrupted
-    )
-}
-
 /// Reads and discards what the peer still sends (the rest of a refused message) for up to two
 /// seconds, so that closing the socket does not reset the connection before the peer has read
 /// the error and close frames sent to it.
@@ -532,89 +522,6 @@ fn drain(stream: &mut TcpStream) {
             Err(e) if retryable(&e) => {}
             Err(_) => return,
         }
-    }
-}
-
-/// The upstream's address, checked when the proxy starts.
-#[derive(Clone, Debug)]
-struct Upstream {
-    host_port: String,
-    path: String,
-}
-
-impl Upstream {
-    fn parse(url: &str) -> Result<Self> {
-        let bad = |m: String| ServiceError::Config(format!("--upstream `{url}`: {m}"));
-        let rest = url.strip_prefix("ws://").or_else(|| (!url.contains("://")).then_some(url)).ok_or_else(|| bad("expected ws://HOST:PORT (wss is not supported; put the proxy next to the policy server)".into()))?;
-        let (host_port, path) = rest.split_once('/').map_or((rest, ""), |(h, p)| (h, p));
-        let addrs: Vec<SocketAddr> = host_port
-            .to_socket_addrs()
-            .map_err(|e| bad(format!("`{host_port}` is not a HOST:PORT that resolves ({e})")))?
-            .collect();
-        if addrs.is_empty() {
-            return Err(bad(format!("`{host_port}` resolves to no address")));
-        }
-        Ok(Self { host_port: host_port.to_string(), path: format!("/{path}") })
-    }
-
-    /// A fresh connection and its metadata frame.
-    fn connect(
-        &self,
-        cfg: &WebSocketConfig,
-        timeout: Duration,
-    ) -> std::result::Result<(WebSocket<TcpStream>, Value), String> {
-        let addrs: Vec<SocketAddr> = self
-            .host_port
-            .to_socket_addrs()
-            .map_err(|e| format!("resolving the upstream {self}: {e}"))?
-            .collect();
-        let mut last = None;
-        let stream = addrs
-            .iter()
-            .find_map(|a| TcpStream::connect_timeout(a, timeout).map_err(|e| last = Some(e)).ok())
-            .ok_or_else(|| {
-                let e = last.map_or_else(|| "no address".to_string(), |e| e.to_string());
-                format!("connecting to the upstream {self}: {e}")
-            })?;
-        stream.set_nodelay(true).map_err(|e| e.to_string())?;
-        stream.set_read_timeout(Some(timeout)).map_err(|e| e.to_string())?;
-        stream.set_write_timeout(Some(timeout)).map_err(|e| e.to_string())?;
-        let (mut ws, _) = tungstenite::client::client_with_config(
-            format!("ws://{}{}", self.host_port, self.path),
-            stream,
-            Some(*cfg),
-        )
-        .map_err(|e| format!("websocket handshake with the upstream {self}: {e}"))?;
-        let meta = match ws.read() {
-            Ok(Message::Binary(b)) => {
-                mnp::unpack(&b).map_err(|e| format!("the upstream's metadata frame: {e}"))?
-            }
-            Ok(other) => {
-                return Err(format!(
-                    "the upstream {self} sent {} instead of its metadata frame",
-                    kind(&other)
-                ));
-            }
-            Err(e) => return Err(format!("reading the upstream's metadata frame: {e}")),
-        };
-        Ok((ws, meta))
-    }
-}
-
-impl std::fmt::Display for Upstream {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "ws://{}{}", self.host_port, self.path)
-    }
-}
-
-fn kind(m: &Message) -> &'static str {
-    match m {
-        Message::Text(_) => "a text frame",
-        Message::Binary(_) => "a binary frame",
-        Message::Ping(_) => "a ping",
-        Message::Pong(_) => "a pong",
-        Message::Close(_) => "a close frame",
-        Message::Frame(_) => "a raw frame",
     }
 }
 
@@ -693,7 +600,7 @@ impl UpstreamConnection {
     /// returns the metadata of a connection opened now or on the thread (Nil when one was ready).
     fn ensure(
         &mut self,
-        up: &Upstream,
+        up: &PolicyServer,
         cfg: &WebSocketConfig,
         timeout: Duration,
     ) -> std::result::Result<Value, String> {
@@ -714,7 +621,7 @@ impl UpstreamConnection {
 
     /// Starts opening the next observation's connection on a thread of its own (a failure is
     /// left for that observation to report).
-    fn open_next(&mut self, up: &Upstream, cfg: &WebSocketConfig, timeout: Duration) {
+    fn open_next(&mut self, up: &PolicyServer, cfg: &WebSocketConfig, timeout: Duration) {
         if !matches!(self.spare, Spare::None) {
             return;
         }
@@ -734,7 +641,7 @@ impl UpstreamConnection {
     /// replaced first. The client going away (`client`) ends the wait.
     fn exchange(
         &mut self,
-        up: &Upstream,
+        up: &PolicyServer,
         cfg: &WebSocketConfig,
         obs: &[u8],
         timeout: Duration,
@@ -973,15 +880,21 @@ mod tests {
 
     #[test]
     fn upstream_urls_are_checked_at_start() {
-        let u = Upstream::parse("ws://127.0.0.1:8000").unwrap();
+        let u = PolicyServer::parse("ws://127.0.0.1:8000", "--upstream", "upstream").unwrap();
         assert_eq!(u.to_string(), "ws://127.0.0.1:8000/");
         assert_eq!(
-            Upstream::parse("127.0.0.1:9/policy").unwrap().to_string(),
+            PolicyServer::parse("127.0.0.1:9/policy", "--upstream", "upstream")
+                .unwrap()
+                .to_string(),
             "ws://127.0.0.1:9/policy"
         );
-        let e = Upstream::parse("wss://example.org:443").unwrap_err().to_string();
+        let e = PolicyServer::parse("wss://example.org:443", "--upstream", "upstream")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("expected ws://HOST:PORT"), "{e}");
-        let e = Upstream::parse("ws://no-port-here").unwrap_err().to_string();
+        let e = PolicyServer::parse("ws://no-port-here", "--upstream", "upstream")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("HOST:PORT"), "{e}");
     }
 

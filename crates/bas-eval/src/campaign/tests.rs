@@ -1,6 +1,11 @@
 //! Plans, keys, the store (resume, refusals), summaries and their statistics.
 
 use super::*;
+use crate::rollout::EpisodeResult;
+use bas_sim::episode::Outcome;
+use std::collections::{BTreeMap, HashSet};
+use std::io::Write;
+use std::path::{Path, PathBuf};
 
 #[test]
 fn wilson_matches_known_values() {

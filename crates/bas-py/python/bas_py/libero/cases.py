@@ -438,7 +438,7 @@ def _cases(suite: str, task: int, condition: str) -> List[Case]:
         # which LIBERO-PRO keeps as the original's.
         return [Case(condition=condition, variant=0, language=psc.language, bddl=open(ppath).read(), goal=tuple(tuple(p) for p in psc.goal), what=f"LIBERO-PRO {pro}", **base)]
     if condition == "control":
-        return [Case(condition="control", variant=k, language=l, bddl=rewrite(text, l, scene.goal, scene.interest), goal=goal, what="reworded", **base) for k, l in enumerate(rewordings(t.language))]
+        return [Case(condition="control", variant=k, language=words, bddl=rewrite(text, words, scene.goal, scene.interest), goal=goal, what="reworded", **base) for k, words in enumerate(rewordings(t.language))]
     if condition == "break:target_object":
         made = target_swaps(t.language, scene)
     elif condition == "break:destination":
@@ -449,6 +449,6 @@ def _cases(suite: str, task: int, condition: str) -> List[Case]:
     if not made:
         raise CaseError(f"{suite} task {task} ({t.name}): its scene gives no {condition} (objects {', '.join(sorted(scene.categories))})")
     return [
-        Case(condition=condition, variant=k, language=l, bddl=rewrite(text, l, g, interest), goal=tuple(tuple(p) for p in g), what=w, **base)
-        for k, (l, g, interest, w) in enumerate(made)
+        Case(condition=condition, variant=k, language=words, bddl=rewrite(text, words, g, interest), goal=tuple(tuple(p) for p in g), what=w, **base)
+        for k, (words, g, interest, w) in enumerate(made)
     ]

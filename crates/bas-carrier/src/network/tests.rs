@@ -15,24 +15,25 @@ fn same_seed_same_network_and_save_load_round_trip() {
     let img = vec![128u8; 64 * 64 * 3];
     let z = a.instruction_features("pick up the milk").unwrap();
     assert_eq!(z, vec![1.0, 1.0, 1.0, 1.0, 0.0]);
-    let (oa, ob) = (a.act(&img, &[0.1; 8], &z).unwrap(), b.act(&img, &[0.1; 8], &z).unwrap());
+    let (oa, ob) =
+        (a.forward(&img, &[0.1; 8], &z).unwrap(), b.forward(&img, &[0.1; 8], &z).unwrap());
     assert_eq!(oa.chunk, ob.chunk);
     assert_eq!((oa.chunk.len(), oa.mid.len(), oa.late.len()), (56, 32, 256));
     let dir = std::env::temp_dir().join(format!("bas-carrier-{}", std::process::id()));
     a.save(&dir).unwrap();
     let c = Carrier::load(&dir).unwrap();
-    assert_eq!(c.act(&img, &[0.1; 8], &z).unwrap().chunk, oa.chunk);
+    assert_eq!(c.forward(&img, &[0.1; 8], &z).unwrap().chunk, oa.chunk);
     std::fs::remove_dir_all(&dir).unwrap();
     let other = Carrier::new(CarrierConfig::new(vocab()), 4).unwrap();
-    assert_ne!(other.act(&img, &[0.1; 8], &z).unwrap().chunk, oa.chunk);
+    assert_ne!(other.forward(&img, &[0.1; 8], &z).unwrap().chunk, oa.chunk);
 }
 
 #[test]
 fn bad_inputs_are_refused_with_the_expected_sizes() {
     let a = Carrier::new(CarrierConfig::new(vocab()), 3).unwrap();
-    let e = a.act(&[0u8; 10], &[0.0; 8], &[0.0; 5]).unwrap_err().to_string();
+    let e = a.forward(&[0u8; 10], &[0.0; 8], &[0.0; 5]).unwrap_err().to_string();
     assert!(e.contains("expected 1 x 64 x 64 x 3"), "{e}");
-    let e = a.act(&vec![0u8; 64 * 64 * 3], &[0.0; 8], &[0.0; 2]).unwrap_err().to_string();
+    let e = a.forward(&vec![0u8; 64 * 64 * 3], &[0.0; 8], &[0.0; 2]).unwrap_err().to_string();
     assert!(e.contains("expected 5"), "{e}");
 }
 
@@ -46,8 +47,8 @@ fn a_minilm_feature_comes_from_its_cache_and_sizes_the_network() {
     let c = Carrier::new(CarrierConfig::new(InstructionFeature::Minilm { cache }), 3).unwrap();
     let z = c.instruction_features("pick up the ketchup").unwrap();
     assert_eq!(z, vec![-0.6, 0.8, 0.0]);
-    assert_eq!(c.act(&vec![0u8; 64 * 64 * 3], &[0.0; 8], &z).unwrap().chunk.len(), 56);
-    let e = c.act(&vec![0u8; 64 * 64 * 3], &[0.0; 8], &[0.0; 384]).unwrap_err().to_string();
+    assert_eq!(c.forward(&vec![0u8; 64 * 64 * 3], &[0.0; 8], &z).unwrap().chunk.len(), 56);
+    let e = c.forward(&vec![0u8; 64 * 64 * 3], &[0.0; 8], &[0.0; 384]).unwrap_err().to_string();
     assert!(e.contains("expected 3"), "{e}");
     let e =
         Carrier::new(CarrierConfig::new(InstructionFeature::Minilm { cache: BTreeMap::new() }), 3)
@@ -73,7 +74,7 @@ fn an_appearance_grid_widens_the_network_and_must_divide_the_map() {
     assert_eq!(fc1, vec![256, 64 + 8 + 5 + 32 * 16]);
     let img = vec![90u8; 64 * 64 * 3];
     let z = c.instruction_features("pick up the milk").unwrap();
-    assert_eq!(c.act(&img, &[0.0; 8], &z).unwrap().chunk.len(), 56);
+    assert_eq!(c.forward(&img, &[0.0; 8], &z).unwrap().chunk.len(), 56);
     cfg.appearance_grid = 5;
     let e = Carrier::new(cfg, 3).err().unwrap().to_string();
     assert!(e.contains("appearance grid 5: expected a divisor of the last conv's side 12"), "{e}");
@@ -156,7 +157,7 @@ fn fit_learns_words_and_pixels() {
     let (first, last) = (&history[0], history.last().unwrap());
     assert!(last.val_mse < 0.2 * first.val_mse && last.val_mse < 0.01, "{history:?}");
     let z = c.instruction_features("pick up the ketchup").unwrap();
-    let out = c.act(&patch(42), &[0.0; 8], &z).unwrap();
+    let out = c.forward(&patch(42), &[0.0; 8], &z).unwrap();
     assert!(
         (out.chunk[0] + 0.5).abs() < 0.15 && (out.chunk[1] - 0.25).abs() < 0.15,
         "{:?}",

@@ -593,7 +593,7 @@ impl Carrier {
     }
 
     /// One query: an RGB frame (S x S x 3, row 0 at the top), the 8-D state and z(x).
-    pub fn act(&self, rgb: &[u8], state: &[f32; 8], z: &[f32]) -> Result<CarrierOutput> {
+    pub fn forward(&self, rgb: &[u8], state: &[f32; 8], z: &[f32]) -> Result<CarrierOutput> {
         if z.len() != self.config.instruction.dim() {
             return Err(CarrierError::Input(format!(
                 "instruction feature of {} values, expected {}",

@@ -1,20 +1,11 @@
-//! The data both trainings need and what the carrier is: scripted-expert demos per task (the
-//! carrier's behaviour cloning), triplet records from the frozen carrier's rollouts (the method's
-//! training), and the frozen carrier's properties (clean and control success per task; New / Old
-//! / Other under every break of its tasks, the staleness the paper's method is for).
+//! The reference carrier's training (`bas sim train-carrier`): z(x) for every wording, an optional
+//! pretraining stage on rearranged scenes, behaviour cloning on the tasks' demos, and the
+//! provenance saved beside the weights (the clean check is the caller's: the evaluation measures it).
 
-use crate::campaign::Rate;
-use crate::carrier::{Carrier, CarrierConfig, EpochLoss, FitOptions, InstructionFeature, Samples};
-use crate::rollout::{
-    Demo, DemoWordings, MaskSource, RedirectTargets, RolloutError, TripletSampling,
-    carrier_episode, collect_triplets, expert_demo, run_parallel,
-};
-use bas_core::records::{Split, TripletRecord};
-use bas_gate::{Mode, ProbeView};
-use bas_sim::episode::Outcome;
-use bas_sim::intervention::Condition;
-use bas_sim::task::{BreakFamily, Task};
-use bas_sim::view::View;
+use crate::demos::{DemoOptions, DemoSet, TaskDemos, collect_demos};
+use crate::network::{Carrier, CarrierConfig, EpochLoss, FitOptions, InstructionFeature};
+use bas_gate::BoxError;
+use bas_sim::task::Task;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -34,11 +25,18 @@ pub enum TrainingError {
     #[error("{0}")]
     Options(String),
     #[error(transparent)]
-    Rollout(#[from] crate::rollout::RolloutError),
-    #[error("{failed} of {total} episodes failed to run (see the warnings)")]
-    EpisodesFailed { failed: usize, total: usize },
+    Sim(#[from] bas_sim::SimError),
     #[error(transparent)]
-    Carrier(#[from] crate::carrier::CarrierError),
+    Render(#[from] bas_render::RenderError),
+    #[error(transparent)]
+    Gate(#[from] bas_gate::GateError),
+    #[error(transparent)]
+    Policy(#[from] crate::policy::ActError),
+    /// The trained carrier's check (its clean success, measured by the caller) failed.
+    #[error("checking the trained carrier: {0}")]
+    Check(#[source] bas_gate::BoxError),
+    #[error(transparent)]
+    Carrier(#[from] crate::network::CarrierError),
     #[error(transparent)]
     Core(#[from] bas_core::CoreError),
 }
@@ -76,139 +74,6 @@ pub fn instruction_feature(
             .map_err(TrainingError::from),
         FeatureKind::Minilm => Ok(InstructionFeature::minilm(texts, minilm_dir)?),
     }
-}
-
-#[derive(Clone, Debug, Serialize)]
-#[cfg_attr(feature = "cli", derive(clap::Args))]
-pub struct DemoOptions {
-    /// Successful expert demos per task (failed ones are dropped and replaced).
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 40))]
-    pub demos: usize,
-    /// Of those, held out for validation.
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 4))]
-    pub val_demos: usize,
-    /// DART noise on the executed xyz (EE-delta units; the recorded action stays the expert's).
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0.03))]
-    pub noise: f32,
-    /// The demos' instructions: clean (LIBERO's regime: one instruction per task) or
-    /// clean-and-control (half of them a control rewording).
-    #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "clean-and-control"))]
-    pub wordings: DemoWordings,
-    /// Probability that a demo frame is recorded as its probe view (Eq. 5: the background
-    /// outside the ground-truth mask of the arm and the goal's objects attenuated as
-    /// --probe-view says), an augmentation that lets the carrier act on the view the preserving
-    /// auxiliary shows it.
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0.0))]
-    pub probe_view_frames: f32,
-    /// The probe view of those frames: reference (the paper's background attenuation) or
-    /// canonical (bas's); the one the campaign's `--probe` will show it.
-    #[cfg_attr(feature = "cli", arg(long, default_value = "reference"))]
-    pub probe_view: ProbeView,
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 2))]
-    pub workers: usize,
-}
-
-impl DemoOptions {
-    pub fn validate(&self) -> Result<(), TrainingError> {
-        if self.val_demos == 0 || self.val_demos >= self.demos {
-            return Err(TrainingError::Options(format!(
-                "--val-demos {} with --demos {}: expected at least 1 and fewer than the demos",
-                self.val_demos, self.demos
-            )));
-        }
-        if !(0.0..=1.0).contains(&self.probe_view_frames) {
-            return Err(TrainingError::Options(format!(
-                "--probe-view-frames {}: expected a probability in [0, 1]",
-                self.probe_view_frames
-            )));
-        }
-        Ok(())
-    }
-}
-
-#[derive(Clone, Debug, Serialize)]
-pub struct TaskDemos {
-    pub task: String,
-    pub kept: usize,
-    pub failed_attempts: usize,
-}
-
-pub struct DemoSet {
-    pub train: Samples,
-    pub val: Samples,
-    pub per_task: Vec<TaskDemos>,
-}
-
-/// The first `o.demos` successful expert demos of each task, in seed order (task t from
-/// `seed_start + 1000 t`), rendered at `image` px; the last `o.val_demos` of each task go to the
-/// val split. `tick` is called per attempt.
-pub fn collect_demos(
-    tasks: &[Task],
-    o: &DemoOptions,
-    seed_start: u64,
-    image: usize,
-    horizon: usize,
-    mut tick: impl FnMut(),
-) -> Result<DemoSet, TrainingError> {
-    o.validate()?;
-    let attempts = 2 * o.demos + 4;
-    let jobs: Vec<(usize, u64)> = (0..tasks.len())
-        .flat_map(|t| (0..attempts as u64).map(move |k| (t, seed_start + 1000 * t as u64 + k)))
-        .collect();
-    let mut kept: Vec<Vec<(u64, Demo)>> = (0..tasks.len()).map(|_| Vec::new()).collect();
-    let mut failed = vec![0usize; tasks.len()];
-    run_parallel(
-        &jobs,
-        o.workers,
-        || View::new(image as u32, image as u32).map_err(RolloutError::from),
-        |view, &(t, seed)| {
-            expert_demo(
-                &tasks[t],
-                seed,
-                view,
-                o.noise,
-                o.wordings,
-                o.probe_view_frames,
-                o.probe_view,
-            )
-        },
-        |i, r| {
-            tick();
-            let (t, seed) = jobs[i];
-            match r {
-                Ok(d) if d.success => kept[t].push((seed, d)),
-                Ok(_) => failed[t] += 1,
-                Err(e) => tracing::warn!("demo {} seed {seed}: {e}", tasks[t].name),
-            }
-            true
-        },
-    )?;
-    let mut set = DemoSet {
-        train: Samples::new(image, horizon),
-        val: Samples::new(image, horizon),
-        per_task: Vec::new(),
-    };
-    for (t, demos) in kept.iter_mut().enumerate() {
-        demos.sort_by_key(|(s, _)| *s);
-        if demos.len() < o.demos {
-            return Err(TrainingError::TooFewDemos {
-                task: tasks[t].name.clone(),
-                kept: demos.len(),
-                attempts,
-                wanted: o.demos,
-            });
-        }
-        for (k, (_, d)) in demos.iter().take(o.demos).enumerate() {
-            let into = if k < o.demos - o.val_demos { &mut set.train } else { &mut set.val };
-            into.push_demo(&d.instruction, &d.frames, &d.states, &d.actions);
-        }
-        set.per_task.push(TaskDemos {
-            task: tasks[t].name.clone(),
-            kept: o.demos,
-            failed_attempts: failed[t],
-        });
-    }
-    Ok(set)
 }
 
 /// A pretraining stage before the tasks' own demos, as VLAs are pretrained on broad data before
@@ -348,14 +213,15 @@ pub enum TrainingProgress<'a> {
 
 /// Trains a carrier on `tasks` (z(x) covers every wording of `all`), saves it in `out` with
 /// its provenance (`command` included) and returns it with its clean success per task.
-pub fn train_carrier(
+pub fn train_carrier<C>(
     all: &[Task],
     tasks: &[Task],
     o: &CarrierTraining,
     out: &Path,
     command: &str,
     mut progress: impl FnMut(TrainingProgress),
-) -> Result<(Carrier, CarrierProperties), TrainingError> {
+    check: impl FnOnce(&Path, &mut dyn FnMut()) -> Result<(C, serde_json::Value), BoxError>,
+) -> Result<(Carrier, C), TrainingError> {
     o.fit.validate()?;
     o.demos.validate()?;
     let execute = o.execute.unwrap_or(o.horizon.div_ceil(2));
@@ -436,19 +302,11 @@ pub fn train_carrier(
     let d = &o.demos;
     let (history, per_task) = stage("demos", tasks, d, DEMO_SEED, &o.fit, &mut carrier)?;
 
-    // Clean success of the frozen carrier, per task (measured on the saved weights).
+    // Clean success of the frozen carrier, per task, measured by the caller on the saved weights.
     carrier.save(out)?;
     progress(TrainingProgress::Stage { name: "check", ticks: tasks.len() * o.eval_episodes });
-    let check = measure(tasks, out, None, o.eval_episodes, Measure::Clean, d.workers, || {
-        progress(TrainingProgress::Tick)
-    })?;
-    let success: serde_json::Map<String, serde_json::Value> = check
-        .tasks
-        .iter()
-        .map(|t| {
-            (t.task.clone(), serde_json::json!({"success": t.clean.count, "episodes": t.clean.n}))
-        })
-        .collect();
+    let (check, success) =
+        check(out, &mut || progress(TrainingProgress::Tick)).map_err(TrainingError::Check)?;
     let demos: serde_json::Map<String, serde_json::Value> = per_task
         .iter()
         .map(|t| {
@@ -499,275 +357,6 @@ fn fine_tuned(dir: &Path, config: &CarrierConfig) -> Result<Carrier, TrainingErr
     c.config =
         CarrierConfig { provenance: std::mem::take(&mut c.config.provenance), ..config.clone() };
     Ok(c)
-}
-
-#[derive(Clone, Debug)]
-#[cfg_attr(feature = "cli", derive(clap::Args))]
-pub struct CollectOptions {
-    /// Rollouts per task.
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 40))]
-    pub rollouts: usize,
-    /// Every this many rollouts is the val split.
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 5))]
-    pub val_every: usize,
-    /// Query the carrier every this many steps (default: its replanning interval).
-    #[cfg_attr(feature = "cli", arg(long))]
-    pub stride: Option<usize>,
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0.03))]
-    pub noise: f32,
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 2))]
-    pub workers: usize,
-    /// Where the redirect term's targets (break_expert_action) come from.
-    #[cfg_attr(feature = "cli", arg(long, value_enum, default_value = "held-action"))]
-    pub redirect_targets: RedirectTargets,
-}
-
-/// Triplet records (the reference format) from the frozen carrier in `carrier_dir` along
-/// expert rollouts of each task, in task and seed order, validated. `tick` is called per rollout.
-pub fn collect_records(
-    tasks: &[Task],
-    carrier_dir: &Path,
-    o: &CollectOptions,
-    mut tick: impl FnMut(),
-) -> Result<Vec<TripletRecord>, TrainingError> {
-    if let Some(t) = tasks.iter().find(|t| t.breaks.is_empty()) {
-        return Err(TrainingError::Options(format!(
-            "task {} has no break instructions to collect triplets for",
-            t.name
-        )));
-    }
-    if o.val_every < 2 || o.rollouts < o.val_every {
-        return Err(TrainingError::Options(format!(
-            "--val-every {} with --rollouts {}: expected 2 <= val-every <= rollouts, so both splits get rollouts",
-            o.val_every, o.rollouts
-        )));
-    }
-    let carrier = Carrier::load(carrier_dir)?;
-    let stride = o.stride.unwrap_or(carrier.config.execute).max(1);
-    let size = carrier.config.image as u32;
-    let jobs: Vec<(usize, u64)> =
-        (0..tasks.len()).flat_map(|t| (0..o.rollouts as u64).map(move |k| (t, k))).collect();
-    let mut records = Vec::new();
-    run_parallel(
-        &jobs,
-        o.workers,
-        || -> Result<_, RolloutError> { Ok((Carrier::load(carrier_dir)?, View::new(size, size)?)) },
-        |(c, v), &(t, k)| {
-            let split = if (k as usize + 1).is_multiple_of(o.val_every) {
-                Split::Val
-            } else {
-                Split::Train
-            };
-            let sampling = TripletSampling { stride, noise: o.noise, redirect: o.redirect_targets };
-            collect_triplets(&tasks[t], COLLECT_SEED + k, c, v, sampling, split)
-        },
-        |i, r| {
-            tick();
-            match r {
-                Ok(recs) => records.push((i, recs)),
-                Err(e) => tracing::warn!("rollout {i}: {e}"),
-            }
-            true
-        },
-    )?;
-    records.sort_by_key(|(i, _)| *i);
-    let records: Vec<TripletRecord> = records.into_iter().flat_map(|(_, r)| r).collect();
-    bas_core::records::validate(&records)?;
-    Ok(records)
-}
-
-/// One break of a task as the frozen carrier handles it: every episode is New (the break's goal
-/// met), Old (the clean goal met instead: the carrier did not hear the change) or Other/timeout.
-#[derive(Clone, Debug, Serialize)]
-pub struct BreakProperties {
-    pub family: BreakFamily,
-    pub instruction: String,
-    pub new: Rate,
-    pub old: Rate,
-    pub other: Rate,
-}
-
-#[derive(Clone, Debug, Serialize)]
-pub struct TaskProperties {
-    pub task: String,
-    pub clean: Rate,
-    /// Success under a control rewording (a seeded one per episode): a stale carrier keeps it.
-    pub control: Rate,
-    pub breaks: Vec<BreakProperties>,
-}
-
-/// What `bas sim carrier-report` measures: per task clean and control success, and New / Old /
-/// Other under each of its breaks, frozen, `episodes` scene seeds from `CHECK_SEED` per cell.
-#[derive(Clone, Debug, Serialize)]
-pub struct CarrierProperties {
-    pub episodes: usize,
-    pub seed_start: u64,
-    pub tasks: Vec<TaskProperties>,
-}
-
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub enum Measure {
-    /// Clean success only (what `train-carrier` checks).
-    Clean,
-    /// Clean, control and every break.
-    All,
-}
-
-/// Runs the frozen carrier saved in `carrier_dir` on `tasks` (each worker loads its own copy).
-pub fn measure(
-    tasks: &[Task],
-    carrier_dir: &Path,
-    execute: Option<usize>,
-    episodes: usize,
-    measure: Measure,
-    workers: usize,
-    mut tick: impl FnMut(),
-) -> Result<CarrierProperties, TrainingError> {
-    let image = Carrier::load_executing(carrier_dir, execute)?.config.image as u32;
-    // (task, condition) cells; a break cell per break of the task.
-    let mut cells: Vec<(usize, Condition)> = Vec::new();
-    for (t, task) in tasks.iter().enumerate() {
-        cells.push((t, Condition::Clean));
-        if measure == Measure::All {
-            cells.push((t, Condition::Control(None)));
-            cells.extend(task.breaks.iter().map(|b| (t, Condition::Break(Some(b.family)))));
-        }
-    }
-    let jobs: Vec<(usize, u64)> = (0..cells.len())
-        .flat_map(|c| (0..episodes as u64).map(move |k| (c, CHECK_SEED + k)))
-        .collect();
-    let mut counts = vec![[0usize; 4]; cells.len()];
-    let mut errors = 0usize;
-    run_parallel(
-        &jobs,
-        workers,
-        || -> Result<_, RolloutError> {
-            Ok((Carrier::load_executing(carrier_dir, execute)?, View::new(image, image)?))
-        },
-        |(c, v), &(cell, seed)| {
-            let (t, condition) = cells[cell];
-            carrier_episode(&tasks[t], condition, seed, c, v, Mode::Frozen, None, MaskSource::None)
-        },
-        |i, r| {
-            tick();
-            match r {
-                Ok(r) => counts[jobs[i].0][r.outcome as usize] += 1,
-                Err(e) => {
-                    errors += 1;
-                    tracing::warn!("carrier episode: {e}");
-                }
-            }
-            true
-        },
-    )?;
-    if errors > 0 {
-        return Err(TrainingError::EpisodesFailed { failed: errors, total: jobs.len() });
-    }
-    let at = |o: Outcome, cell: usize| Rate::new(counts[cell][o as usize], episodes);
-    let mut out = CarrierProperties { episodes, seed_start: CHECK_SEED, tasks: Vec::new() };
-    for (cell, (t, condition)) in cells.iter().enumerate() {
-        match condition {
-            Condition::Clean => out.tasks.push(TaskProperties {
-                task: tasks[*t].name.clone(),
-                clean: at(Outcome::Success, cell),
-                control: Rate::new(0, 0),
-                breaks: Vec::new(),
-            }),
-            Condition::Control(_) => {
-                out.tasks.last_mut().expect("clean cell first").control = at(Outcome::Success, cell)
-            }
-            Condition::Break(Some(family)) => {
-                let b = tasks[*t]
-                    .breaks
-                    .iter()
-                    .find(|b| b.family == *family)
-                    .expect("a break of the task");
-                out.tasks.last_mut().expect("clean cell first").breaks.push(BreakProperties {
-                    family: *family,
-                    instruction: b.instruction.clone(),
-                    new: at(Outcome::New, cell),
-                    old: at(Outcome::Old, cell),
-                    other: at(Outcome::OtherOrTimeout, cell),
-                });
-            }
-            _ => unreachable!("only clean, control and break cells are made above"),
-        }
-    }
-    Ok(out)
-}
-
-impl CarrierProperties {
-    /// Clean success over every task, then per task (what `train-carrier` prints).
-    pub fn clean_summary(&self) -> String {
-        let total: usize = self.tasks.iter().map(|t| t.clean.count).sum();
-        let n: usize = self.tasks.iter().map(|t| t.clean.n).sum();
-        let mut s = format!(
-            "clean success of the frozen carrier: {total}/{n} ({:.1}%)\n",
-            100.0 * total as f64 / n.max(1) as f64
-        );
-        for t in &self.tasks {
-            s += &format!("  {:<28} {}/{}\n", t.task, t.clean.count, t.clean.n);
-        }
-        s
-    }
-
-    /// The line saying where the carrier stands against [`Self::against_target`].
-    pub fn target_summary(&self) -> String {
-        let (clean_ok, stale) = self.against_target();
-        format!(
-            "target (clean >= 85% on every task, Old >= 70% under a target swap on >= 3 tasks): clean {}, stale swaps on {stale} task(s)",
-            if clean_ok { "met" } else { "not met" }
-        )
-    }
-
-    /// The target for a carrier in LIBERO's regime: clean success >= 85% on every task and
-    /// Old >= 70% under target swaps on at least 3 tasks. Returns (clean ok, tasks with a stale swap).
-    pub fn against_target(&self) -> (bool, usize) {
-        let clean = self.tasks.iter().all(|t| t.clean.rate >= 0.85);
-        let stale = self
-            .tasks
-            .iter()
-            .filter(|t| {
-                t.breaks.iter().any(|b| b.family == BreakFamily::TargetObject && b.old.rate >= 0.70)
-            })
-            .count();
-        (clean, stale)
-    }
-
-    /// A Markdown table: task, clean, control, then per break its family and New / Old / Other.
-    pub fn markdown(&self) -> String {
-        let r = |x: &Rate| format!("{:.0}% ({}/{})", 100.0 * x.rate, x.count, x.n);
-        let mut s = String::from(
-            "| task | clean | control | break | New | Old | Other/timeout |\n|---|---|---|---|---|---|---|\n",
-        );
-        for t in &self.tasks {
-            if t.breaks.is_empty() {
-                s.push_str(&format!(
-                    "| {} | {} | {} | | | | |\n",
-                    t.task,
-                    r(&t.clean),
-                    if t.control.n > 0 { r(&t.control) } else { String::new() }
-                ));
-            }
-            for (i, b) in t.breaks.iter().enumerate() {
-                let (clean, control) = if i == 0 {
-                    (r(&t.clean), r(&t.control))
-                } else {
-                    (String::new(), String::new())
-                };
-                s.push_str(&format!(
-                    "| {} | {clean} | {control} | {}: {} | {} | {} | {} |\n",
-                    t.task,
-                    b.family.name(),
-                    b.instruction,
-                    r(&b.new),
-                    r(&b.old),
-                    r(&b.other)
-                ));
-            }
-        }
-        s
-    }
 }
 
 #[cfg(test)]
