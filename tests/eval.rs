@@ -535,7 +535,7 @@ fn collect_train_evaluate_through_the_service_resume_and_report() {
     );
 
     // A handful of episodes of each of the paper's other campaigns (docs/reproduction.md runs
-    // them at full size): ablation and redirect treatments with their own checkpoints, the
+    // them at full size): ablation and redirect arms with their own checkpoints, the
     // preserving families with the gate per chunk, the 2 x 2 gate design and a corrupted mask.
     let redirect = d.join("checkpoint-redirect");
     ok(&bas(&[

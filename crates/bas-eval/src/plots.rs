@@ -7,7 +7,7 @@
 //! - `action-gap.png`: the action side: first-chunk and executed-prefix distances to the clean
 //!   chunk, control ‖U−C‖ against break ‖B−C‖, and the clean-reference gap, per arm.
 
-use crate::campaign::{Summary, TreatmentSummary, family};
+use crate::campaign::{ArmSummary, Summary, family};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 
 const FONT: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
 const PANEL: (u32, u32) = (560, 420);
-/// Treatment colours (Tableau 10), in plan order.
+/// Arm colours (Tableau 10), in plan order.
 const COLOURS: [RGBColor; 6] = [
     RGBColor(78, 121, 167),
     RGBColor(242, 142, 43),
@@ -148,7 +148,7 @@ fn bars(area: &DrawingArea<BitMapBackend, Shift>, b: &Bars) -> Result<()> {
 /// Stacked New / Old / Other shares of the break episodes, one bar per arm.
 fn decomposition(
     area: &DrawingArea<BitMapBackend, Shift>,
-    arms: &[(&String, &TreatmentSummary)],
+    arms: &[(&String, &ArmSummary)],
 ) -> Result<()> {
     let mut chart = ChartBuilder::on(area)
         .caption("changed task under break", ("sans-serif", 18))
@@ -224,15 +224,15 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
         .get("all")
         .or_else(|| s.tasks.values().next())
         .ok_or(PlotError::Empty("no results"))?;
-    let arms: Vec<(&String, &TreatmentSummary)> =
-        s.plan.treatments.iter().filter_map(|a| pooled.get_key_value(&a.name)).collect();
+    let arms: Vec<(&String, &ArmSummary)> =
+        s.plan.arms.iter().filter_map(|a| pooled.get_key_value(&a.name)).collect();
     if arms.is_empty() {
         return Err(PlotError::Empty("no arm with episodes"));
     }
     let conditions: Vec<String> = s.plan.conditions.clone();
     let series: Vec<String> = arms.iter().map(|(n, _)| n.to_string()).collect();
     let value =
-        |arm: &TreatmentSummary,
+        |arm: &ArmSummary,
          c: &str,
          f: &dyn Fn(&crate::campaign::ConditionSummary) -> (f64, Option<(f64, f64)>)| {
             arm.conditions.get(c).map_or((0.0, None), f)
@@ -300,7 +300,7 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
     bas_render::image::write_png_rgb(&p, w, h, &buf)?;
     out.push(p);
 
-    let with_actions: Vec<(&String, &TreatmentSummary)> =
+    let with_actions: Vec<(&String, &ArmSummary)> =
         arms.iter().copied().filter(|(_, a)| a.actions.is_some()).collect();
     if !with_actions.is_empty() {
         let (w, h) = (2 * PANEL.0, PANEL.1);
@@ -308,7 +308,7 @@ pub fn write(s: &Summary, dir: &Path) -> Result<Vec<PathBuf>> {
         {
             let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
             let panels = root.split_evenly((1, 2));
-            let d = |a: &TreatmentSummary| a.actions.clone().expect("filtered");
+            let d = |a: &ArmSummary| a.actions.clone().expect("filtered");
             let metrics: [(&str, fn(&crate::campaign::ActionDiagnostics) -> f64); 4] = [
                 ("first U-C", |d| d.first_chunk_control),
                 ("first B-C", |d| d.first_chunk_break),

@@ -1,8 +1,8 @@
 //! The campaign summary as Markdown tables shaped like the paper's (`bas report`).
 
 use crate::campaign::{
-    ConditionSummary, OPEN_TAU, Rate, STALL_RADIUS_M, STALL_STEPS, Summary, TreatmentSummary,
-    family, is_break, is_plain_break,
+    ArmSummary, ConditionSummary, OPEN_TAU, Rate, STALL_RADIUS_M, STALL_STEPS, Summary, family,
+    is_break, is_plain_break,
 };
 use std::fmt::Write;
 
@@ -33,16 +33,12 @@ fn other_split(c: &ConditionSummary) -> String {
     format!("{} | {} | {}", pct(stall), pct(&Rate::new(moving, n)), pct(&Rate::new(early, n)))
 }
 
-fn cell(arm: &TreatmentSummary, prefix: &str, f: impl Fn(&ConditionSummary) -> String) -> String {
+fn cell(arm: &ArmSummary, prefix: &str, f: impl Fn(&ConditionSummary) -> String) -> String {
     arm.conditions.iter().find(|(c, _)| family(c) == prefix).map_or("-".into(), |(_, s)| f(s))
 }
 
 /// A break's cell: `f` of the arm's summary under break `b`, "-" where there is none.
-fn break_cell(
-    a: &TreatmentSummary,
-    b: Option<&str>,
-    f: &dyn Fn(&ConditionSummary) -> String,
-) -> String {
+fn break_cell(a: &ArmSummary, b: Option<&str>, f: &dyn Fn(&ConditionSummary) -> String) -> String {
     b.and_then(|b| a.conditions.get(b)).map_or("-".into(), f)
 }
 
@@ -115,7 +111,7 @@ fn campaign_header(o: &mut String, s: &Summary) {
         "Tasks {}; conditions {}; arms {}; seeds {:?} x {} episodes. Rates are % [Wilson 95%] (count/n).\n",
         p.tasks.join(", "),
         p.conditions.join(", "),
-        p.treatments.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(", "),
+        p.arms.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(", "),
         p.seeds,
         p.episodes
     );
@@ -299,7 +295,7 @@ fn gate_table(o: &mut String, s: &Summary) {
     let scopes: Vec<&String> = s.tasks.keys().collect();
     let gated: Vec<_> = s
         .plan
-        .treatments
+        .arms
         .iter()
         .filter(|a| matches!(a.mode, bas_gate::Mode::Pres | bas_gate::Mode::Full))
         .collect();

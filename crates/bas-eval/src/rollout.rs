@@ -60,7 +60,7 @@ pub struct Backend<'a> {
     pub calibrate: &'a mut dyn Calibrate,
     pub probe: ProbeView,
     /// pres only: execute the probe chunk exactly where its first row is closer to the expert's
-    /// (`Treatment::oracle_gate`); the backend still computes the gate, whose gaps are recorded.
+    /// (`Arm::oracle_gate`); the backend still computes the gate, whose gaps are recorded.
     pub oracle_gate: bool,
 }
 

@@ -1,12 +1,10 @@
 //! Running a campaign: the episodes of a plan not yet in its store, on worker threads, each with
-//! its own carrier, renderer and calibration backends (a `bas_service::Client` per treatment's
+//! its own carrier, renderer and calibration backends (a `bas_service::Client` per arm's
 //! server, or a `Calibrator` in process). Servers are started here, one per checkpoint, and
 //! stopped with SIGTERM when the run ends. A stop flag (SIGINT/SIGTERM in `bas eval`) ends the
 //! run after the running episodes; the store keeps what finished, so the same plan resumes.
 
-use crate::campaign::{
-    Key, Plan, Row, SceneSeeds, Store, Summary, Treatment, digest_dir, summarize,
-};
+use crate::campaign::{Arm, Key, Plan, Row, SceneSeeds, Store, Summary, digest_dir, summarize};
 use crate::can_path::{ArmPath, CanSetup, can_episode};
 use crate::rollout::{Backend, MaskSource, RolloutError, carrier_episode};
 use bas_carrier::Carrier;
@@ -24,7 +22,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
-/// Where the treatments' chunks are calibrated.
+/// Where the arms' chunks are calibrated.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum BackendKind {
@@ -235,19 +233,16 @@ impl EvalOptions {
         if self.seeds.is_empty() || self.episodes == 0 {
             return Err(RunError::Setup("--seeds and --episodes must not be empty or 0".into()));
         }
-        let treatments: Vec<Treatment> = self
-            .arms
-            .iter()
-            .map(|s| Treatment::parse(s, &self.checkpoint))
-            .collect::<Result<_, _>>()?;
+        let arms: Vec<Arm> =
+            self.arms.iter().map(|s| Arm::parse(s, &self.checkpoint)).collect::<Result<_, _>>()?;
         let mut names = std::collections::HashSet::new();
-        if let Some(dup) = treatments.iter().find(|t| !names.insert(t.name.clone())) {
+        if let Some(dup) = arms.iter().find(|t| !names.insert(t.name.clone())) {
             return Err(RunError::Setup(format!("arm `{}` is named twice", dup.name)));
         }
         let gate = ServeFile::gate_of(self.serve_config.as_deref().map(at).as_deref())?;
         let source = self.policy_source()?;
         if let PolicySource::Remote { url, .. } = &source
-            && let Some(t) = treatments.iter().find(|t| matches!(t.mode, Mode::Pres | Mode::Full))
+            && let Some(t) = arms.iter().find(|t| matches!(t.mode, Mode::Pres | Mode::Full))
         {
             return Err(RunError::Setup(format!(
                 "arm `{}` ({}) reads the carrier's visual features, the gate's evidence; the policy server {url} has none (with --policy: frozen, core, random, random_per_row)",
@@ -270,15 +265,13 @@ impl EvalOptions {
         }
         let mut files = std::collections::BTreeMap::new();
         let carrier = matches!(source, PolicySource::Carrier { .. }).then_some(&self.carrier);
-        for dir in
-            carrier.into_iter().chain(treatments.iter().filter_map(|t| t.checkpoint.as_ref()))
-        {
+        for dir in carrier.into_iter().chain(arms.iter().filter_map(|t| t.checkpoint.as_ref())) {
             files.insert(dir.display().to_string(), digest_dir(&at(dir))?);
         }
         let plan = Plan {
             tasks: self.tasks.clone(),
             conditions: self.conditions.clone(),
-            treatments,
+            arms,
             seeds: self.seeds.clone(),
             episodes: self.episodes,
             settings,
@@ -420,7 +413,7 @@ impl Campaign<'_> {
         let mut services: HashMap<PathBuf, String> = self.services.cloned().unwrap_or_default();
         if self.backend == BackendKind::Service && !todo.is_empty() && self.services.is_none() {
             let mut checkpoints: Vec<&PathBuf> =
-                self.plan.treatments.iter().filter_map(|a| a.checkpoint.as_ref()).collect();
+                self.plan.arms.iter().filter_map(|a| a.checkpoint.as_ref()).collect();
             checkpoints.sort();
             checkpoints.dedup();
             for (k, c) in checkpoints.iter().enumerate() {
@@ -444,7 +437,7 @@ impl Campaign<'_> {
                 let c = self.policy.open()?;
                 let v = View::new(image, image)?;
                 let mut backends: HashMap<String, Box<dyn Calibrate>> = HashMap::new();
-                for arm in &self.plan.treatments {
+                for arm in &self.plan.arms {
                     let Some(ckpt) = &arm.checkpoint else { continue };
                     backends.insert(
                         arm.name.clone(),
@@ -460,11 +453,11 @@ impl Campaign<'_> {
             self.workers,
             init,
             |(c, v, backends), key| {
-                let arm: &Treatment = self
+                let arm: &Arm = self
                     .plan
-                    .treatments
+                    .arms
                     .iter()
-                    .find(|arm| arm.name == key.treatment)
+                    .find(|arm| arm.name == key.arm)
                     .expect("keys come from the arms");
                 let backend = backends.get_mut(&arm.name).map(|b| Backend {
                     calibrate: b.as_mut(),
@@ -487,7 +480,7 @@ impl Campaign<'_> {
                                 "{}-{}-{}-{}-{}.mcap",
                                 key.task,
                                 key.condition.replace([':', '+'], "_"),
-                                key.treatment,
+                                key.arm,
                                 key.seed,
                                 key.episode
                             ))

@@ -55,7 +55,7 @@ impl Shard {
         }
         // The plan with its checkpoints where they are here (backends and servers use them).
         let mut plan = self.plan.clone();
-        for t in &mut plan.treatments {
+        for t in &mut plan.arms {
             if let Some(c) = &mut t.checkpoint {
                 *c = self.local(c);
             }
@@ -99,7 +99,7 @@ pub fn write_driver_files(options: &EvalOptions, plan: &Plan, dir: &Path) -> Res
     let io = |e: std::io::Error| RunError::Setup(format!("{}: {e}", ray.display()));
     std::fs::create_dir_all(&ray).map_err(io)?;
     let mut paths: Vec<&Path> = vec![&options.carrier, &options.tasks_dir];
-    paths.extend(plan.treatments.iter().filter_map(|t| t.checkpoint.as_deref()));
+    paths.extend(plan.arms.iter().filter_map(|t| t.checkpoint.as_deref()));
     paths.extend(options.serve_config.as_deref());
     paths.sort();
     paths.dedup();

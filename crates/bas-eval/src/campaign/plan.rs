@@ -6,10 +6,9 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// One treatment of a campaign (an "arm" on the command line and in its files): a name, the
-/// mode, and the checkpoint that mode's core uses.
+/// One arm of a campaign: a name, the mode, and the checkpoint that mode's core uses.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-pub struct Treatment {
+pub struct Arm {
     pub name: String,
     pub mode: bas_gate::Mode,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -23,23 +22,23 @@ pub struct Treatment {
     pub oracle_gate: bool,
 }
 
-impl Treatment {
+impl Arm {
     /// `MODE`, `NAME=MODE` or `NAME=MODE@CHECKPOINT_DIR` (MODE `oracle`: pres with the expert as
     /// its gate); a mode that uses the core without a checkpoint of its own uses
     /// `default_checkpoint`.
-    pub fn parse(s: &str, default_checkpoint: &Path) -> Result<Treatment, CampaignError> {
+    pub fn parse(s: &str, default_checkpoint: &Path) -> Result<Arm, CampaignError> {
         let (name, rest) = s.split_once('=').unwrap_or((s, s));
         let (mode, ckpt) =
             rest.split_once('@').map_or((rest, None), |(m, c)| (m, Some(PathBuf::from(c))));
         let oracle_gate = mode == "oracle";
         let mode: bas_gate::Mode = if oracle_gate { "pres" } else { mode }
             .parse()
-            .map_err(|source| CampaignError::Treatment { arm: s.to_string(), source })?;
+            .map_err(|source| CampaignError::Arm { arm: s.to_string(), source })?;
         let checkpoint = match mode {
             bas_gate::Mode::Frozen => None,
             _ => Some(ckpt.unwrap_or_else(|| default_checkpoint.to_path_buf())),
         };
-        Ok(Treatment { name: name.to_string(), mode, checkpoint, oracle_gate })
+        Ok(Arm { name: name.to_string(), mode, checkpoint, oracle_gate })
     }
 }
 
@@ -47,9 +46,7 @@ impl Treatment {
 pub struct Plan {
     pub tasks: Vec<String>,
     pub conditions: Vec<String>,
-    /// Kept as `arms` in plan.json (campaign files written before the rename read unchanged).
-    #[serde(rename = "arms")]
-    pub treatments: Vec<Treatment>,
+    pub arms: Vec<Arm>,
     pub seeds: Vec<u64>,
     pub episodes: usize,
     /// Everything else an episode depends on (carrier, probe, mask, gate), compared on resume.
@@ -104,9 +101,8 @@ pub fn digest_dir(dir: &Path) -> Result<String, CampaignError> {
 pub struct Key {
     pub task: String,
     pub condition: String,
-    /// The treatment's name; `arm` in the files.
-    #[serde(rename = "arm")]
-    pub treatment: String,
+    /// The arm's name.
+    pub arm: String,
     pub seed: u64,
     pub episode: usize,
 }
@@ -116,7 +112,7 @@ impl std::fmt::Display for Key {
         write!(
             f,
             "episode (task {}, condition {}, arm {}, seed {}, episode {})",
-            self.task, self.condition, self.treatment, self.seed, self.episode
+            self.task, self.condition, self.arm, self.seed, self.episode
         )
     }
 }
@@ -149,7 +145,7 @@ impl Plan {
         let differ: Vec<&str> = [
             ("tasks", self.tasks != now.tasks),
             ("conditions", self.conditions != now.conditions),
-            ("arms", self.treatments != now.treatments),
+            ("arms", self.arms != now.arms),
             ("seeds", self.seeds != now.seeds),
             ("episodes", self.episodes != now.episodes),
             ("settings", self.settings != now.settings),
@@ -181,7 +177,7 @@ impl Plan {
     pub fn has(&self, key: &Key) -> bool {
         self.tasks.contains(&key.task)
             && self.conditions.contains(&key.condition)
-            && self.treatments.iter().any(|t| t.name == key.treatment)
+            && self.arms.iter().any(|t| t.name == key.arm)
             && self.seeds.contains(&key.seed)
             && key.episode < self.episodes
     }
@@ -192,11 +188,11 @@ impl Plan {
             for &seed in &self.seeds {
                 for task in &self.tasks {
                     for condition in &self.conditions {
-                        for arm in &self.treatments {
+                        for arm in &self.arms {
                             keys.push(Key {
                                 task: task.clone(),
                                 condition: condition.clone(),
-                                treatment: arm.name.clone(),
+                                arm: arm.name.clone(),
                                 seed,
                                 episode,
                             });

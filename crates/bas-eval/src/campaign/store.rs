@@ -30,7 +30,7 @@ pub enum CampaignError {
     )]
     Changed { path: String, file: String, was: String, now: String },
     #[error("arm `{arm}`: {source}; expected MODE, NAME=MODE or NAME=MODE@CHECKPOINT")]
-    Treatment { arm: String, source: bas_gate::GateError },
+    Arm { arm: String, source: bas_gate::GateError },
     #[error("seed {seed}: expected a seed below 2^32")]
     SeedTooLarge { seed: u64 },
     #[error("{episodes} episodes: expected fewer than 2^32")]

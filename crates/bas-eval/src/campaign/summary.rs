@@ -161,7 +161,7 @@ pub struct ActionDiagnostics {
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-pub struct TreatmentSummary {
+pub struct ArmSummary {
     pub conditions: BTreeMap<String, ConditionSummary>,
     /// control success - Break(clean) of the first plain break condition by name, in points,
     /// when both were run (the report gives each break condition its own).
@@ -187,7 +187,7 @@ pub struct Summary {
     pub episodes_done: usize,
     pub episodes_planned: usize,
     /// task -> arm -> summary; "all" pools the tasks.
-    pub tasks: BTreeMap<String, BTreeMap<String, TreatmentSummary>>,
+    pub tasks: BTreeMap<String, BTreeMap<String, ArmSummary>>,
     /// Every pair of arms on the same scenes, pooled over the tasks: McNemar's exact test per
     /// condition and outcome.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -251,9 +251,9 @@ fn paired_tests(plan: &Plan, rows: &[Row]) -> Vec<Paired> {
     let mut by: HashMap<(&str, &str, &str, u64, usize), &EpisodeResult> = HashMap::new();
     for r in rows {
         let k = &r.key;
-        by.insert((&k.treatment, &k.condition, &k.task, k.seed, k.episode), &r.result);
+        by.insert((&k.arm, &k.condition, &k.task, k.seed, k.episode), &r.result);
     }
-    let arms = &plan.treatments;
+    let arms = &plan.arms;
     let mut out = Vec::new();
     for condition in &plan.conditions {
         for outcome in scored(condition) {
@@ -449,7 +449,7 @@ pub fn is_break(condition: &str) -> bool {
     family(condition).split('+').next() == Some("break")
 }
 
-fn treatment_summary(rows: &[&Row]) -> TreatmentSummary {
+fn arm_summary(rows: &[&Row]) -> ArmSummary {
     let mut conditions = BTreeMap::new();
     let names: std::collections::BTreeSet<&str> =
         rows.iter().map(|r| r.key.condition.as_str()).collect();
@@ -463,7 +463,7 @@ fn treatment_summary(rows: &[&Row]) -> TreatmentSummary {
     let brk = conditions.iter().find(|(c, _)| is_plain_break(c)).map(|(_, s)| s.clean_success.rate);
     let mut lat: Vec<f64> = rows.iter().flat_map(|r| r.result.latency_us.iter().copied()).collect();
     lat.sort_by(f64::total_cmp);
-    TreatmentSummary {
+    ArmSummary {
         conditions,
         control_break_gap: control.zip(brk).map(|(u, b)| 100.0 * (u - b)),
         actions: action_diagnostics(rows),
@@ -491,13 +491,13 @@ pub fn summarize(plan: &Plan, rows: &[Row], meta: serde_json::Value) -> Summary 
         plan.tasks.iter().map(Some).chain((plan.tasks.len() > 1).then_some(None)).collect();
     for scope in scopes {
         let mut arms = BTreeMap::new();
-        for arm in &plan.treatments {
+        for arm in &plan.arms {
             let sel: Vec<&Row> = rows
                 .iter()
-                .filter(|r| r.key.treatment == arm.name && scope.is_none_or(|t| &r.key.task == t))
+                .filter(|r| r.key.arm == arm.name && scope.is_none_or(|t| &r.key.task == t))
                 .collect();
             if !sel.is_empty() {
-                arms.insert(arm.name.clone(), treatment_summary(&sel));
+                arms.insert(arm.name.clone(), arm_summary(&sel));
             }
         }
         tasks.insert(scope.cloned().unwrap_or_else(|| "all".into()), arms);

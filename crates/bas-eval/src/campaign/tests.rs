@@ -18,12 +18,11 @@ fn wilson_matches_known_values() {
 }
 
 fn plan() -> Plan {
-    let arm =
-        |n: &str, m| Treatment { name: n.into(), mode: m, checkpoint: None, oracle_gate: false };
+    let arm = |n: &str, m| Arm { name: n.into(), mode: m, checkpoint: None, oracle_gate: false };
     Plan {
         tasks: vec!["t".into()],
         conditions: vec!["clean".into(), "control".into(), "break".into()],
-        treatments: vec![arm("frozen", bas_gate::Mode::Frozen), arm("core", bas_gate::Mode::Core)],
+        arms: vec![arm("frozen", bas_gate::Mode::Frozen), arm("core", bas_gate::Mode::Core)],
         seeds: vec![7, 11],
         episodes: 2,
         settings: serde_json::json!({"mask": "ground_truth"}),
@@ -37,7 +36,7 @@ fn the_gate_is_open_above_the_stated_tau_and_the_cell_reports_its_distribution()
     let key = Key {
         task: "t".into(),
         condition: "style".into(),
-        treatment: "pres".into(),
+        arm: "pres".into(),
         seed: 7,
         episode: 0,
     };
@@ -72,7 +71,7 @@ fn wide_scene_seeds_never_collide_and_legacy_ones_do() {
     let key = |seed, episode| Key {
         task: "t".into(),
         condition: "clean".into(),
-        treatment: "a".into(),
+        arm: "a".into(),
         seed,
         episode,
     };
@@ -199,7 +198,7 @@ fn breaks_split_other_into_stall_and_timeout_and_arms_are_compared_on_the_same_s
     let rows: Vec<Row> = p
         .keys()
         .into_iter()
-        .map(|k| match (k.condition.as_str(), k.treatment.as_str()) {
+        .map(|k| match (k.condition.as_str(), k.arm.as_str()) {
             ("break", "frozen") => row(k, Outcome::Old, 0.0),
             ("break", _) if k.seed == 7 => timed_out_moving(k, 0.0),
             ("break", _) => timed_out_moving(k, 0.01),
@@ -317,7 +316,7 @@ fn summary_counts_break_outcomes_and_pairs_conditions_by_seed() {
         .keys()
         .into_iter()
         .map(|k| {
-            let (o, first) = match (k.condition.as_str(), k.treatment.as_str()) {
+            let (o, first) = match (k.condition.as_str(), k.arm.as_str()) {
                 ("break", "frozen") => (Outcome::Old, 0.0),
                 ("break", _) => {
                     (if k.episode == 0 { Outcome::New } else { Outcome::OtherOrTimeout }, 1.0)
@@ -453,17 +452,17 @@ fn each_break_family_gets_its_own_report_rows_and_gap() {
 #[test]
 fn an_oracle_arm_is_pres_with_the_expert_as_its_gate() {
     let ckpt = Path::new("ckpt");
-    let o = Treatment::parse("oracle", ckpt).unwrap();
+    let o = Arm::parse("oracle", ckpt).unwrap();
     assert_eq!((o.name.as_str(), o.mode, o.oracle_gate), ("oracle", bas_gate::Mode::Pres, true));
     assert_eq!(o.checkpoint.as_deref(), Some(ckpt));
-    let named = Treatment::parse("upper=oracle@other", ckpt).unwrap();
+    let named = Arm::parse("upper=oracle@other", ckpt).unwrap();
     assert_eq!((named.name.as_str(), named.oracle_gate), ("upper", true));
     assert_eq!(named.checkpoint.as_deref(), Some(Path::new("other")));
-    assert!(!Treatment::parse("pres", ckpt).unwrap().oracle_gate);
-    let e = Treatment::parse("oracles", ckpt).unwrap_err().to_string();
+    assert!(!Arm::parse("pres", ckpt).unwrap().oracle_gate);
+    let e = Arm::parse("oracles", ckpt).unwrap_err().to_string();
     assert!(e.contains("oracles"), "{e}");
     // A plan written before the field reads as no oracle.
-    let old: Treatment = serde_json::from_str(r#"{"name":"pres","mode":"pres"}"#).unwrap();
+    let old: Arm = serde_json::from_str(r#"{"name":"pres","mode":"pres"}"#).unwrap();
     assert!(!old.oracle_gate);
 }
 
@@ -578,7 +577,7 @@ fn a_row_outside_the_plan_is_refused_with_its_line_on_open_and_in_the_report() {
     for (what, key) in [
         ("seed 99", Key { seed: 99, ..plan().keys()[0].clone() }),
         ("episode 2", Key { episode: 2, ..plan().keys()[0].clone() }),
-        ("arm pres", Key { treatment: "pres".into(), ..plan().keys()[0].clone() }),
+        ("arm pres", Key { arm: "pres".into(), ..plan().keys()[0].clone() }),
         ("task u", Key { task: "u".into(), ..plan().keys()[0].clone() }),
         ("condition shift", Key { condition: "shift".into(), ..plan().keys()[0].clone() }),
     ] {

@@ -140,12 +140,12 @@ def make_plan(suite: str, tasks: Sequence[int], conditions: Sequence[str], arms:
             cases_mod.cases(suite, label, c)  # every condition has a case on every task, or a CaseError names it
     if episodes < 1:
         raise ValueError(f"--episodes {episodes}: expected at least 1")
-    treatments = [arm(a, checkpoint, modes) for a in arms]
-    names = [t["name"] for t in treatments]
+    planned = [arm(a, checkpoint, modes) for a in arms]
+    names = [t["name"] for t in planned]
     if len(set(names)) != len(names):
         raise ValueError(f"arms {names}: each arm needs its own name (NAME=MODE@DIR)")
     files = {}
-    for t in treatments:
+    for t in planned:
         ck = t.get("checkpoint")
         if ck:
             if not os.path.isdir(ck):
@@ -154,7 +154,7 @@ def make_plan(suite: str, tasks: Sequence[int], conditions: Sequence[str], arms:
     return {
         "tasks": [task_label(suite, t) for t in tasks],
         "conditions": list(conditions),
-        "arms": treatments,
+        "arms": planned,
         "seeds": list(seeds),
         "episodes": episodes,
         "settings": settings,
