@@ -22,6 +22,10 @@ pub enum CoreError {
     #[error("unknown {kind} `{got}`, expected one of: {expected}")]
     Unknown { kind: &'static str, got: String, expected: String },
 
+    /// Options read from outside (`bas_py.train`'s keywords) that are not what they must be.
+    #[error("{0}")]
+    Options(String),
+
     #[error("checkpoint {what} mismatch: checkpoint has `{checkpoint}`, request has `{request}`")]
     Mismatch { what: &'static str, checkpoint: String, request: String },
 

@@ -408,47 +408,6 @@ impl PyCalibrator {
     }
 }
 
-/// `bas_py.train`'s keyword options, each read with its type checked: a value of the wrong type
-/// or range is an error naming the option, never a silent default.
-struct Options<'a>(&'a serde_json::Map<String, serde_json::Value>);
-
-impl Options<'_> {
-    fn get(&self, k: &str) -> Option<&serde_json::Value> {
-        self.0.get(k).filter(|v| !v.is_null())
-    }
-
-    fn string(&self, k: &str) -> Result<Option<String>, String> {
-        self.get(k)
-            .map(|v| {
-                v.as_str()
-                    .map(str::to_string)
-                    .ok_or_else(|| format!("`{k}` is {v}, expected a string"))
-            })
-            .transpose()
-    }
-
-    fn number(&self, k: &str) -> Result<Option<f64>, String> {
-        self.get(k)
-            .map(|v| {
-                v.as_f64()
-                    .filter(|x| x.is_finite())
-                    .ok_or_else(|| format!("`{k}` is {v}, expected a finite number"))
-            })
-            .transpose()
-    }
-
-    /// A whole number >= `min` (True, 2.7, "5" and -1 are refused).
-    fn count(&self, k: &str, min: u64) -> Result<Option<u64>, String> {
-        self.get(k)
-            .map(|v| {
-                v.as_u64()
-                    .filter(|&n| n >= min)
-                    .ok_or_else(|| format!("`{k}` is {v}, expected a whole number >= {min}"))
-            })
-            .transpose()
-    }
-}
-
 /// Trains from reference-format records (JSON bytes) into `out`; `config` is a JSON object of
 /// `bas train`'s options. Returns the results summary as JSON.
 #[pyfunction]
@@ -457,96 +416,13 @@ fn train(py: Python<'_>, records_json: &[u8], out: PathBuf, config: &str) -> PyR
     let records_json = records_json.to_vec();
     let config = config.to_string();
     py.detach(move || -> Result<String, String> {
-        let c: serde_json::Map<String, serde_json::Value> =
+        let mut c: serde_json::Map<String, serde_json::Value> =
             serde_json::from_str(&config).map_err(|e| format!("config: {e}"))?;
-        const KNOWN: [&str; 24] = [
-            "preset",
-            "encoder",
-            "layout",
-            "seed",
-            "action_dim",
-            "hash_dim",
-            "minilm_dir",
-            "lr",
-            "epochs",
-            "batch_size",
-            "hidden_dim",
-            "delta_scale",
-            "margin",
-            "squared_error_reduction",
-            "lambda_imitation",
-            "lambda_consistency",
-            "lambda_margin",
-            "lambda_expert_margin",
-            "lambda_anchor",
-            "lambda_redirect",
-            "action_space",
-            "action_normalization",
-            "carrier",
-            "quiet",
-        ];
-        if let Some(k) = c.keys().find(|k| !KNOWN.contains(&k.as_str())) {
-            return Err(format!(
-                "unknown training option `{k}`, expected one of: {}",
-                KNOWN.join(", ")
-            ));
-        }
-        let opts = Options(&c);
-        let mut o = bas_core::train::TrainOptions::default();
-        let typed = |e: bas_core::CoreError| e.to_string();
-        if let Some(p) = opts.string("preset")? {
-            o.preset = p.parse().map_err(typed)?;
-        }
-        if let Some(r) = opts.string("squared_error_reduction")? {
-            o.squared_error_reduction = Some(r.parse().map_err(typed)?);
-        }
-        if let Some(l) = opts.string("layout")? {
-            o.layout = l.parse().map_err(typed)?;
-        }
-        if let Some(e) = opts.string("encoder")? {
-            o.encoder = e.parse().map_err(typed)?;
-        }
-        for (k, slot) in [
-            ("lambda_imitation", &mut o.lambda_imitation),
-            ("lambda_consistency", &mut o.lambda_consistency),
-            ("lambda_margin", &mut o.lambda_margin),
-            ("lambda_expert_margin", &mut o.lambda_expert_margin),
-            ("lambda_anchor", &mut o.lambda_anchor),
-            ("lambda_redirect", &mut o.lambda_redirect),
-            ("margin", &mut o.margin),
-        ] {
-            if let Some(v) = opts.number(k)? {
-                *slot = Some(v);
-            }
-        }
-        for (k, slot) in [("lr", &mut o.lr), ("delta_scale", &mut o.delta_scale)] {
-            if let Some(v) = opts.number(k)? {
-                *slot = v;
-            }
-        }
-        for (k, slot) in [
-            ("epochs", &mut o.epochs),
-            ("batch_size", &mut o.batch_size),
-            ("hidden_dim", &mut o.hidden_dim),
-            ("hash_dim", &mut o.hash_dim),
-        ] {
-            if let Some(v) = opts.count(k, 1)? {
-                *slot = v as usize;
-            }
-        }
-        if let Some(v) = opts.count("seed", 0)? {
-            o.seed = v;
-        }
-        o.action_dim = opts.count("action_dim", 1)?.map(|v| v as usize);
-        o.action_space = opts.string("action_space")?;
-        if let Some(n) = opts.string("action_normalization")? {
-            o.action_normalization = n;
-        }
-        o.carrier = opts.string("carrier")?;
-        o.minilm_dir = opts.string("minilm_dir")?.map(PathBuf::from);
-        if let Some(v) = c.get("quiet").filter(|v| !v.is_boolean() && !v.is_null()) {
+        // `quiet` is the Python wrapper's own (training here prints nothing).
+        if let Some(v) = c.remove("quiet").filter(|v| !v.is_boolean() && !v.is_null()) {
             return Err(format!("`quiet` is {v}, expected True or False"));
         }
+        let o = bas_core::train::TrainOptions::from_json(c).map_err(|e| e.to_string())?;
         let records = bas_core::records::RecordSet::from_json_bytes(&records_json)
             .map_err(|e| e.to_string())?;
         let outcome = bas_core::train::train_to(&records, &out, &o, "bas_py.train", &mut |_| {})
