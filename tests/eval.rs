@@ -638,29 +638,11 @@ fn a_campaign_runs_an_openpi_policy_server_in_place_of_the_carrier() {
     let (url, observations) = support::still_policy_server(4);
     let d = dir("remote-policy");
     let out = d.join("run");
-    let stdout = ok(&bas(&[
-        "eval",
-        "--task",
-        "object_milk",
-        "--conditions",
-        "clean",
-        "--arms",
-        "frozen,core",
-        "--seeds",
-        "7",
-        "--episodes",
-        "1",
-        "--policy",
-        &url,
-        "--policy-image",
-        "32",
-        "--policy-horizon",
-        "4",
-        "--execute",
-        "4",
-        "--out",
-        s(&out),
-    ]));
+    let mut args = vec!["eval", "--task", "object_milk", "--conditions", "clean"];
+    args.extend(["--arms", "frozen,core", "--seeds", "7", "--episodes", "1", "--policy", &url]);
+    args.extend(support::SMALL_POLICY);
+    args.extend(["--out", s(&out)]);
+    let stdout = ok(&bas(&args));
     assert!(stdout.contains("2 of 2 episodes"), "{stdout}");
     // Both arms ran the server's chunks (a still arm: a timeout), the core's calibrated by bas
     // serve; the plan names the server, not a carrier.

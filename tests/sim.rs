@@ -159,26 +159,11 @@ fn carrier_report_runs_an_openpi_policy_server_in_place_of_the_carrier() {
     let milk = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tasks/object_milk.toml");
     std::fs::copy(milk, tasks.join("object_milk.toml")).unwrap();
     let json = tasks.join("properties.json");
-    let out = bas(&[
-        "sim",
-        "carrier-report",
-        "--tasks",
-        tasks.to_str().unwrap(),
-        "--policy",
-        &url,
-        "--policy-image",
-        "32",
-        "--policy-horizon",
-        "4",
-        "--execute",
-        "4",
-        "--episodes",
-        "1",
-        "--workers",
-        "1",
-        "--json",
-        json.to_str().unwrap(),
-    ]);
+    let mut args =
+        vec!["sim", "carrier-report", "--tasks", tasks.to_str().unwrap(), "--policy", &url];
+    args.extend(support::SMALL_POLICY);
+    args.extend(["--episodes", "1", "--workers", "1", "--json", json.to_str().unwrap()]);
+    let out = bas(&args);
     let text = ok(&out);
     assert!(
         text.contains(&format!("the policy server {url} (32 px, 4 rows, 4 executed)")),

@@ -1,5 +1,10 @@
 //! What more than one of the command's test files needs.
 
+/// The flags that make a policy server's episodes cheap in a test: 32 px views, 4-row chunks,
+/// all 4 executed (70 queries in a 280-step episode).
+pub const SMALL_POLICY: [&str; 6] =
+    ["--policy-image", "32", "--policy-horizon", "4", "--execute", "4"];
+
 /// An openpi policy server on loopback that answers every observation with `rows` x 7 zeros (an
 /// arm that holds still) and counts the observations it was sent.
 pub fn still_policy_server(
