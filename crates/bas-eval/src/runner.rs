@@ -50,27 +50,18 @@ pub enum RunError {
     Stopped { message: String, done: usize, planned: usize, dir: PathBuf },
 }
 
-/// Everything a campaign run needs besides its plan.
+/// Everything a campaign run needs besides its plan: the options as `bas eval` took them (their
+/// paths where they are here: a Ray worker's copies), and what the run adds.
 pub struct Campaign<'a> {
     pub plan: &'a Plan,
     /// The plan's tasks by name.
     pub tasks: &'a HashMap<String, Task>,
-    /// The policy each worker opens.
-    pub policy: PolicySource,
-    pub backend: BackendKind,
-    pub probe: ProbeView,
-    pub mask: MaskSource,
+    pub options: &'a EvalOptions,
     pub gate: &'a GateConfig,
-    /// A `bas serve --config` file for the servers.
-    pub serve_config: Option<&'a Path>,
     /// Running servers to calibrate through, by checkpoint (a Ray node's); None: start them.
     pub services: Option<&'a HashMap<PathBuf, String>>,
     /// The `bas` executable that `serve`s (service backend).
     pub bas_exe: &'a Path,
-    pub workers: usize,
-    pub arm_path: ArmPath,
-    /// A directory for one MCAP per CAN-path episode.
-    pub record: Option<&'a Path>,
     /// Goes into the summary's meta (with `wall_s_this_run`).
     pub meta: serde_json::Value,
     /// The summary is rewritten to `campaign.json` every this many episodes.
@@ -296,17 +287,10 @@ impl Prepared {
         let campaign = Campaign {
             plan: &plan,
             tasks: &self.tasks,
-            policy: o.policy_source()?,
-            backend: o.backend,
-            probe: o.probe,
-            mask: o.mask,
+            options: o,
             gate: &self.gate,
-            serve_config: o.serve_config.as_deref(),
             services: None,
             bas_exe,
-            workers: o.workers,
-            arm_path: o.arm_path,
-            record: o.record.as_deref(),
             meta: self.meta.clone(),
             summary_every: 100,
         };
@@ -406,12 +390,14 @@ impl Campaign<'_> {
                 return Err(setup(format!("the plan's task `{t}` was not given")));
             }
         }
-        let image = self.policy.open().map_err(RolloutError::from)?.shape().image as u32;
+        let o = self.options;
+        let policy = o.policy_source()?;
+        let image = policy.open().map_err(RolloutError::from)?.shape().image as u32;
 
         // One server per checkpoint (service backend), unless running ones were given.
         let mut servers = Servers::default();
         let mut services: HashMap<PathBuf, String> = self.services.cloned().unwrap_or_default();
-        if self.backend == BackendKind::Service && !todo.is_empty() && self.services.is_none() {
+        if o.backend == BackendKind::Service && !todo.is_empty() && self.services.is_none() {
             let mut checkpoints: Vec<&PathBuf> =
                 self.plan.arms.iter().filter_map(|a| a.checkpoint.as_ref()).collect();
             checkpoints.sort();
@@ -422,7 +408,7 @@ impl Campaign<'_> {
                 let service = format!("bas/eval-{}-{k}", std::process::id());
                 let mut extra: Vec<&std::ffi::OsStr> =
                     vec!["--max-clients".as_ref(), "16".as_ref()];
-                if let Some(config) = self.serve_config {
+                if let Some(config) = &o.serve_config {
                     extra.extend(["--config".as_ref(), config.as_os_str()]);
                 }
                 servers
@@ -434,7 +420,7 @@ impl Campaign<'_> {
 
         let init =
             || -> Result<(Box<dyn Policy>, View, HashMap<String, Box<dyn Calibrate>>), RolloutError> {
-                let c = self.policy.open()?;
+                let c = policy.open()?;
                 let v = View::new(image, image)?;
                 let mut backends: HashMap<String, Box<dyn Calibrate>> = HashMap::new();
                 for arm in &self.plan.arms {
@@ -450,7 +436,7 @@ impl Campaign<'_> {
         let mut failure = None;
         run_parallel(
             todo,
-            self.workers,
+            o.workers,
             init,
             |(c, v, backends), key| {
                 let arm: &Arm = self
@@ -461,21 +447,21 @@ impl Campaign<'_> {
                     .expect("keys come from the arms");
                 let backend = backends.get_mut(&arm.name).map(|b| Backend {
                     calibrate: b.as_mut(),
-                    probe: self.probe,
+                    probe: o.probe,
                     oracle_gate: arm.oracle_gate,
                 });
                 let (task, condition) = (&self.tasks[&key.task], conditions[&key.condition]);
                 let seed = self.plan.scene_seed(key);
-                match self.arm_path {
-                    ArmPath::Direct => carrier_episode(
-                        task, condition, seed, &**c, v, arm.mode, backend, self.mask,
-                    ),
+                match o.arm_path {
+                    ArmPath::Direct => {
+                        carrier_episode(task, condition, seed, &**c, v, arm.mode, backend, o.mask)
+                    }
                     ArmPath::Can => {
                         // Each episode has a bus of its own.
                         static EPISODES: AtomicUsize = AtomicUsize::new(0);
                         let n = EPISODES.fetch_add(1, Ordering::Relaxed);
                         let bus = format!("bas-eval-{}-{n}", std::process::id());
-                        let file = self.record.map(|d| {
+                        let file = o.record.as_ref().map(|d| {
                             d.join(format!(
                                 "{}-{}-{}-{}-{}.mcap",
                                 key.task,
@@ -487,7 +473,7 @@ impl Campaign<'_> {
                         });
                         let setup = CanSetup { bus: &bus, record: file.as_deref() };
                         can_episode(
-                            task, condition, seed, &**c, v, arm.mode, backend, self.mask, setup,
+                            task, condition, seed, &**c, v, arm.mode, backend, o.mask, setup,
                         )
                     }
                 }
@@ -514,7 +500,7 @@ impl Campaign<'_> {
         ckpt: &Path,
         services: &HashMap<PathBuf, String>,
     ) -> Result<Box<dyn Calibrate>, bas_service::ServiceError> {
-        Ok(match self.backend {
+        Ok(match self.options.backend {
             BackendKind::Service => {
                 let opts = ClientOptions { timeout: Duration::from_secs(20), ..Default::default() };
                 Box::new(Client::connect(&services[ckpt], opts)?)

@@ -64,26 +64,22 @@ impl Shard {
             .services
             .as_ref()
             .map(|s| s.iter().map(|(c, name)| (self.local(c), name.clone())).collect());
+        // The options with their files where they are here, and this worker's thread count.
         let o = &self.options;
-        let carrier = self.local(&o.carrier);
-        let policy =
-            o.remote.source(&carrier, o.execute).map_err(crate::rollout::RolloutError::from)?;
-        let serve_config = o.serve_config.as_deref().map(|p| self.local(p));
-        let record = o.record.as_deref().map(|p| self.local(p));
+        let here = EvalOptions {
+            carrier: self.local(&o.carrier),
+            serve_config: o.serve_config.as_deref().map(|p| self.local(p)),
+            record: o.record.as_deref().map(|p| self.local(p)),
+            workers: self.workers,
+            ..o.clone()
+        };
         let campaign = Campaign {
             plan: &plan,
             tasks: &tasks,
-            policy,
-            backend: o.backend,
-            probe: o.probe,
-            mask: o.mask,
+            options: &here,
             gate: &gate,
-            serve_config: serve_config.as_deref(),
             services: services.as_ref().filter(|_| o.backend == BackendKind::Service),
             bas_exe,
-            workers: self.workers,
-            arm_path: o.arm_path,
-            record: record.as_deref(),
             meta: serde_json::Value::Null,
             summary_every: usize::MAX,
         };
