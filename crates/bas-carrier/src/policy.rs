@@ -94,7 +94,10 @@ pub const DEFAULT_POLICY_TIMEOUT: Duration = Duration::from_secs(30);
 pub struct RemotePolicy {
     url: String,
     shape: PolicyShape,
-    connection: Mutex<PolicyConnection>,
+    timeout: Duration,
+    /// None after a failed exchange: the answer to that observation may still come on it, so the
+    /// next observation opens a new connection rather than read it as its own.
+    connection: Mutex<Option<PolicyConnection>>,
 }
 
 impl RemotePolicy {
@@ -107,9 +110,32 @@ impl RemotePolicy {
                 shape.image, shape.horizon, shape.execute
             )));
         }
-        let connection = PolicyConnection::open(url, "--policy", timeout)
-            .map_err(|e| ActError::Remote(PolicyError::Connect(e.to_string())))?;
-        Ok(Self { url: url.to_string(), shape, connection: Mutex::new(connection) })
+        let connection = Self::open(url, timeout)?;
+        Ok(Self { url: url.to_string(), shape, timeout, connection: Mutex::new(Some(connection)) })
+    }
+
+    fn open(url: &str, timeout: Duration) -> Result<PolicyConnection, ActError> {
+        PolicyConnection::open(url, "--policy", timeout)
+            .map_err(|e| ActError::Remote(PolicyError::Connect(e.to_string())))
+    }
+
+    /// One exchange on the open connection (a new one after a failure). The server's own error
+    /// (its text frame) answers this observation and keeps the connection; any other failure
+    /// drops it.
+    fn exchange(&self, observation: &Value) -> Result<Value, ActError> {
+        let mut slot = self.connection.lock().unwrap_or_else(|p| p.into_inner());
+        let connection = match slot.as_mut() {
+            Some(c) => c,
+            None => slot.insert(Self::open(&self.url, self.timeout)?),
+        };
+        match connection.infer(observation) {
+            Ok(answer) => Ok(answer),
+            Err(e @ PolicyError::Server { .. }) => Err(e.into()),
+            Err(e) => {
+                *slot = None;
+                Err(e.into())
+            }
+        }
     }
 }
 
@@ -128,8 +154,7 @@ impl Policy for RemotePolicy {
         if let Some(w) = obs.wrist {
             m.insert(1, (Value::from("observation/wrist_image"), mnp::ndarray_u8(w, &[s, s, 3])));
         }
-        let answer =
-            self.connection.lock().unwrap_or_else(|p| p.into_inner()).infer(&Value::Map(m))?;
+        let answer = self.exchange(&Value::Map(m))?;
         let bad = |m: String| ActError::Answer(format!("{}: {m}", self.url));
         let actions =
             mnp::get(&answer, "actions").ok_or_else(|| bad("no `actions` in the answer".into()))?;

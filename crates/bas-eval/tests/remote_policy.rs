@@ -25,6 +25,9 @@ enum Behaviour {
     Fail,
     /// Never answers.
     Silent,
+    /// Answers 6 x 7 actions all equal to the observation's state[0]; the server's very first
+    /// observation is answered only after 0.5 s (later than the client waits).
+    EchoFirstLate,
 }
 
 /// What the server was sent: per observation, its keys in order, the shapes of its arrays, the
@@ -36,10 +39,11 @@ fn scripted_server(behaviour: Behaviour) -> (String, Seen) {
     let url = format!("ws://{}", listener.local_addr().unwrap());
     let seen: Seen = Arc::default();
     let log = seen.clone();
+    let first = Arc::new(std::sync::atomic::AtomicBool::new(true));
     std::thread::spawn(move || {
         for stream in listener.incoming() {
             let Ok(stream) = stream else { return };
-            let log = log.clone();
+            let (log, first) = (log.clone(), first.clone());
             std::thread::spawn(move || {
                 let mut ws = tungstenite::accept(stream).unwrap();
                 let meta = Value::Map(vec![(Value::from("server"), Value::from("scripted"))]);
@@ -70,6 +74,19 @@ fn scripted_server(behaviour: Behaviour) -> (String, Seen) {
                         }
                         Behaviour::Fail => Message::Text("Traceback: policy exploded".into()),
                         Behaviour::Silent => continue,
+                        Behaviour::EchoFirstLate => {
+                            let state =
+                                mnp::as_ndarray(mnp::get(&obs, "observation/state").unwrap());
+                            let tag = state.unwrap().to_f32().unwrap()[0];
+                            if first.swap(false, std::sync::atomic::Ordering::SeqCst) {
+                                std::thread::sleep(Duration::from_millis(500));
+                            }
+                            let answer = Value::Map(vec![(
+                                Value::from("actions"),
+                                mnp::ndarray_f32(&[tag; 42], &[6, 7]),
+                            )]);
+                            Message::Binary(mnp::pack(&answer).into())
+                        }
                     };
                     if ws.send(reply).is_err() {
                         return;
@@ -160,6 +177,19 @@ fn a_servers_failures_are_reported_by_name_and_kind() {
     assert!(e.contains("3 rows, expected at least the horizon 4"), "{e}");
     let e = err(Behaviour::Silent, Duration::from_millis(300));
     assert!(e.contains("did not answer within 0.3 s"), "{e}");
+
+    // An answer that comes after the timeout is never taken for the next observation's: the
+    // policy opens another connection after a failed exchange.
+    let (url, _) = scripted_server(Behaviour::EchoFirstLate);
+    let p = RemotePolicy::connect(&url, SHAPE, Duration::from_millis(300)).unwrap();
+    let ask = |tag: f32| {
+        let state = [tag, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        p.act(&Observation { state: &state, ..obs }).map(|c| c.actions)
+    };
+    assert!(ask(0.25).unwrap_err().to_string().contains("did not answer within 0.3 s"));
+    std::thread::sleep(Duration::from_millis(400)); // the late answer is sent meanwhile
+    assert_eq!(ask(0.5).unwrap(), vec![0.5; SHAPE.horizon * 7]);
+    assert_eq!(ask(0.75).unwrap(), vec![0.75; SHAPE.horizon * 7]);
 
     // Nothing listening, a bad URL, a shape that cannot run: refused when connecting.
     let closed = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
