@@ -96,7 +96,7 @@ pub fn report(a: CarrierReportArgs) -> Result<()> {
     let pb = bar((cells * a.episodes) as u64, "episodes");
     let started = std::time::Instant::now();
     let source = a.policy.source(&a.carrier, a.execute)?;
-    let described = source.open()?.describe();
+    let (_, described) = source.shape_and_description()?;
     let p = measure(&tasks, &source, a.episodes, Measure::All, a.workers, || pb.inc(1))?;
     pb.finish();
     println!(

@@ -53,6 +53,9 @@ pub enum ActError {
     /// The answer is not a chunk of the policy's shape.
     #[error("policy answer: {0}")]
     Answer(String),
+    /// The policy's options cannot run (a shape or timeout out of range).
+    #[error("{0}")]
+    Options(String),
 }
 
 /// A policy the simulator can run.
@@ -105,7 +108,7 @@ impl RemotePolicy {
     /// with fewer is refused), `shape.execute` how many run.
     pub fn connect(url: &str, shape: PolicyShape, timeout: Duration) -> Result<Self, ActError> {
         if shape.image == 0 || shape.execute == 0 || shape.execute > shape.horizon {
-            return Err(ActError::Answer(format!(
+            return Err(ActError::Options(format!(
                 "--policy {url}: image {} px, horizon {} and execute {} (expected image > 0 and 1 <= execute <= horizon)",
                 shape.image, shape.horizon, shape.execute
             )));
@@ -174,27 +177,21 @@ impl Policy for RemotePolicy {
             )));
         }
         let values = arr.to_f32().map_err(|e| bad(format!("`actions`: {e}")))?;
-        let actions = values
-            .chunks(cols)
-            .take(self.shape.horizon)
-            .flat_map(|row| {
-                row[..ACTION_DIM]
-                    .iter()
-                    .map(|v| if v.is_finite() { v.clamp(-1.0, 1.0) } else { f32::NAN })
-            })
-            .collect::<Vec<f32>>();
-        if actions.iter().any(|v| v.is_nan()) {
+        let kept = values.chunks(cols).take(self.shape.horizon).flat_map(|row| &row[..ACTION_DIM]);
+        if kept.clone().any(|v| !v.is_finite()) {
             return Err(bad("`actions` holds a value that is not finite".into()));
         }
+        let actions = kept.map(|v| v.clamp(-1.0, 1.0)).collect();
         Ok(PolicyChunk { actions, features: None })
     }
 
     fn describe(&self) -> String {
-        format!(
-            "the policy server {} ({} px, {} rows, {} executed)",
-            self.url, self.shape.image, self.shape.horizon, self.shape.execute
-        )
+        remote_description(&self.url, self.shape)
     }
+}
+
+fn remote_description(url: &str, s: PolicyShape) -> String {
+    format!("the policy server {url} ({} px, {} rows, {} executed)", s.image, s.horizon, s.execute)
 }
 
 /// A policy server in place of the learned carrier (`bas sim carrier-report`, `bas eval`).
@@ -240,7 +237,7 @@ impl RemotePolicyOptions {
             return Ok(PolicySource::Carrier { dir: carrier.to_path_buf(), execute });
         };
         if !(self.policy_timeout.is_finite() && self.policy_timeout > 0.0) {
-            return Err(ActError::Answer(format!(
+            return Err(ActError::Options(format!(
                 "--policy-timeout {}: expected seconds above 0",
                 self.policy_timeout
             )));
@@ -275,6 +272,18 @@ impl PolicySource {
                 "execute": shape.execute, "timeout_s": timeout.as_secs_f64(),
             }),
         }
+    }
+
+    /// What the policy reads and returns, and what it is, without connecting to a server (a
+    /// carrier is loaded: its directory is checked too).
+    pub fn shape_and_description(&self) -> Result<(PolicyShape, String), ActError> {
+        Ok(match self {
+            PolicySource::Carrier { dir, execute } => {
+                let c = Carrier::load_executing(dir, *execute)?;
+                (Policy::shape(&c), c.describe())
+            }
+            PolicySource::Remote { url, shape, .. } => (*shape, remote_description(url, *shape)),
+        })
     }
 
     pub fn open(&self) -> Result<Box<dyn Policy>, ActError> {

@@ -258,7 +258,7 @@ pub fn collect_records(
             o.val_every, o.rollouts
         )));
     }
-    let shape = policy.open()?.shape();
+    let shape = policy.shape_and_description()?.0;
     let stride = o.stride.unwrap_or(shape.execute).max(1);
     let size = shape.image as u32;
     let jobs: Vec<(usize, u64)> =

@@ -92,7 +92,7 @@ pub fn measure(
     workers: usize,
     mut tick: impl FnMut(),
 ) -> Result<CarrierProperties, RolloutError> {
-    let image = policy.open()?.shape().image as u32;
+    let image = policy.shape_and_description()?.0.image as u32;
     // (task, condition) cells; a break cell per break of the task.
     let mut cells: Vec<(usize, Condition)> = Vec::new();
     for (t, task) in tasks.iter().enumerate() {

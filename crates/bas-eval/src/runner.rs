@@ -180,16 +180,16 @@ impl EvalOptions {
                 .map_err(|e| RunError::Setup(format!("--record {}: {e}", d.display())))?;
         }
         let source = self.policy_source()?;
-        let policy = source.open().map_err(RolloutError::from)?;
+        let (shape, described) = source.shape_and_description().map_err(RolloutError::from)?;
         let store = Store::open(out, &plan)?;
         let mut meta = serde_json::json!({
-            "policy": policy.describe(),
+            "policy": described,
             "checkpoint": self.checkpoint.display().to_string(), "backend": format!("{:?}", self.backend), "probe": format!("{:?}", self.probe),
             "mask": format!("{:?}", self.mask), "gate": &gate, "workers": self.workers,
-            "execute": policy.shape().execute,
+            "execute": shape.execute,
         });
-        if let PolicySource::Carrier { dir, execute } = &source {
-            let carrier = Carrier::load_executing(dir, *execute).map_err(RolloutError::from)?;
+        if let PolicySource::Carrier { dir, .. } = &source {
+            let carrier = Carrier::load(dir).map_err(RolloutError::from)?;
             meta["carrier"] = dir.display().to_string().into();
             meta["carrier_provenance"] =
                 carrier.config.provenance.get("clean_success").cloned().into();
@@ -392,7 +392,7 @@ impl Campaign<'_> {
         }
         let o = self.options;
         let policy = o.policy_source()?;
-        let image = policy.open().map_err(RolloutError::from)?.shape().image as u32;
+        let image = policy.shape_and_description().map_err(RolloutError::from)?.0.image as u32;
 
         // One server per checkpoint (service backend), unless running ones were given.
         let mut servers = Servers::default();
